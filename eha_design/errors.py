@@ -1,0 +1,28 @@
+"""Exception types of eha_design.
+
+Every error a user can provoke with bad input subclasses a built-in exception, so
+that callers can catch ``ValueError`` without knowing this package, and the CLI can
+turn any :class:`EHAInputError` into a one-line message and exit status 2.
+"""
+
+from __future__ import annotations
+
+
+class EHAInputError(Exception):
+    """Base class of errors caused by the user's input (files, options, values)."""
+
+
+class ParameterError(EHAInputError, ValueError):
+    """A plant parameter (or parameter file) is missing, unknown or out of range."""
+
+
+class GainsError(EHAInputError, ValueError):
+    """A gains file or a gain value is malformed or out of range."""
+
+
+class DesignError(EHAInputError, ValueError):
+    """A VDC design file is malformed (unknown symbol, bad bounds, ...)."""
+
+
+class CaseError(EHAInputError, ValueError):
+    """An unknown simulation case or a bad case option."""

@@ -1,0 +1,136 @@
+r"""The fifth-order EHA plant of seed eq. (1)-(4), stated once, in SymPy.
+
+Everything numeric (simulation, tuning, exported C) is generated from the expressions
+here through :mod:`eha_design.bridge`; no equation is typed twice.
+
+States ``x_e, v_e (= dx_e/dt), P_e, w_e (= omega_e), i_e``; input ``u_e`` (commanded
+motor voltage); disturbance ``F_e`` (load force).
+
+Corrections of the seed (see ``derivations/model_notes.md``):
+
+* Torque balance. The seed's second line reads ``K_m di_e/dt = J_m dw_e/dt + ...``;
+  the motor's torque is ``K_m i_e``, so the physics is
+  ``J_m dw_e/dt = K_m i_e - B_m w_e - T_e``.
+* Pump torque. ``T_e`` is the load torque of the pump, ``T_e = V_p P_e``; this makes
+  the pump a lossless transformer (``V_p w_e`` flow for ``V_p P_e`` torque), which the
+  energy balance proves.
+* Volumes. The seed uses ``V_p`` for both the pump displacement and the cylinder
+  volume. Here ``V_p`` is the pump displacement per radian (``V/(2 pi)``) and
+  ``V_e`` the total oil volume of the cylinder, so the fluid line is
+  ``V_e/(4 E_e) dP_e/dt = V_p w_e - C_el P_e - A_e v_e``.
+* Dead zone (2). The middle case is printed ``b_n < u_e < b_n`` (empty); it is
+  ``b_n < u_e < b_p``. The dead zone acts on the voltage that reaches the motor,
+  after the saturation at ``+-u_max`` of the DC bus: ``u_applied = DZ(sat(u_e))``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import sympy as sp
+
+from .params import PARAMETER_INFO, PARAMETER_NAMES
+
+t = sp.Symbol("t", real=True)
+
+# --- states, input, disturbance -------------------------------------------------------
+x_e, v_e, P_e, w_e, i_e = sp.symbols("x_e v_e P_e w_e i_e", real=True)
+u_e, F_e = sp.symbols("u_e F_e", real=True)
+STATE = (x_e, v_e, P_e, w_e, i_e)
+STATE_NAMES = ("x_e", "v_e", "P_e", "w_e", "i_e")
+
+
+def _param_symbol(name: str) -> sp.Symbol:
+    rule = PARAMETER_INFO[name][0]
+    if rule == "pos":
+        return sp.Symbol(name, positive=True)
+    if rule == "nonneg":
+        return sp.Symbol(name, nonnegative=True)
+    return sp.Symbol(name, real=True)
+
+
+#: The plant parameters as SymPy symbols, by name (same order as ``PARAMETER_NAMES``).
+P: dict[str, sp.Symbol] = {n: _param_symbol(n) for n in PARAMETER_NAMES}
+PARAMS = tuple(P[n] for n in PARAMETER_NAMES)
+
+R_e, L_e, K_e, K_m = P["R_e"], P["L_e"], P["K_e"], P["K_m"]
+J_m, B_m, V_p = P["J_m"], P["B_m"], P["V_p"]
+A_e, V_e, E_e, C_el = P["A_e"], P["V_e"], P["E_e"], P["C_el"]
+m_e, B_e = P["m_e"], P["B_e"]
+F_c, F_s, K_vis, alpha, beta = P["F_c"], P["F_s"], P["K_vis"], P["alpha"], P["beta"]
+m_p, m_n, b_p, b_n = P["m_p"], P["m_n"], P["b_p"], P["b_n"]
+u_max = P["u_max"]
+
+
+# --- nonlinearities ---------------------------------------------------------------------
+def friction(v: sp.Expr = v_e) -> sp.Expr:
+    """Stribeck friction with tanh, seed eq. (4): ``F_f(v)`` [N]."""
+    return (F_c + (F_s - F_c) * sp.exp(-sp.Abs(v) / alpha) + K_vis * sp.Abs(v)) * sp.tanh(v / beta)
+
+
+def dead_zone(u: sp.Expr) -> sp.Expr:
+    """Dead zone of the motor drive, seed eq. (2) with the middle case ``b_n < u < b_p``."""
+    return sp.Piecewise((m_p * (u - b_p), u >= b_p), (m_n * (u - b_n), u <= b_n), (0, True))
+
+
+def saturation(u: sp.Expr) -> sp.Expr:
+    """Voltage saturation of the DC bus at ``+-u_max``."""
+    return sp.Min(sp.Max(u, -u_max), u_max)
+
+
+def applied_voltage(u: sp.Expr = u_e) -> sp.Expr:
+    """The voltage that reaches the armature for a commanded ``u``: ``DZ(sat(u))``."""
+    return dead_zone(saturation(u))
+
+
+#: Pump load torque ``T_e = V_p P_e`` [N m].
+T_e = V_p * P_e
+
+
+@dataclass(frozen=True)
+class Balance:
+    """One line of eq. (1) in the form ``inertia * d(flow)/dt = rhs``."""
+
+    name: str
+    flow: sp.Symbol
+    inertia: sp.Expr
+    rhs: sp.Expr
+
+
+def balances(u: sp.Expr = u_e, F_f: sp.Expr | None = None) -> tuple[Balance, ...]:
+    """The four energy-storing balances of eq. (1), corrected, with armature voltage ``u``.
+
+    Parameters
+    ----------
+    u : sympy.Expr
+        Voltage across the armature (the output of dead zone and saturation in the
+        full plant; a plain symbol for the energy balance and the VDC proof).
+    F_f : sympy.Expr, optional
+        Friction force; default :func:`friction` of ``v_e``.
+    """
+    if F_f is None:
+        F_f = friction(v_e)
+    return (
+        Balance("load", v_e, m_e, A_e * P_e - B_e * v_e - F_e - F_f),
+        Balance("fluid", P_e, V_e / (4 * E_e), V_p * w_e - C_el * P_e - A_e * v_e),
+        Balance("rotor", w_e, J_m, K_m * i_e - B_m * w_e - T_e),
+        Balance("armature", i_e, L_e, u - R_e * i_e - K_e * w_e),
+    )
+
+
+def state_derivative(u: sp.Expr = u_e, F_f: sp.Expr | None = None) -> sp.Matrix:
+    """``d(x_e, v_e, P_e, w_e, i_e)/dt`` for armature voltage ``u`` (no dead zone applied)."""
+    rates = {b.flow: b.rhs / b.inertia for b in balances(u, F_f)}
+    return sp.Matrix([v_e, rates[v_e], rates[P_e], rates[w_e], rates[i_e]])
+
+
+def plant_rhs() -> sp.Matrix:
+    """The full plant: ``dx/dt`` for the *commanded* voltage ``u_e`` through ``DZ(sat(.))``."""
+    return state_derivative(applied_voltage(u_e))
+
+
+def stored_energy() -> sp.Expr:
+    """Energy stored in inductance, rotor, oil and load mass [J]."""
+    return (
+        L_e * i_e**2 / 2 + J_m * w_e**2 / 2 + V_e / (8 * E_e) * P_e**2 + m_e * v_e**2 / 2
+    )

@@ -1,0 +1,51 @@
+"""Open-loop simulation against an independent stiff SciPy reference (Radau)."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+import reference_plant
+from eha_design import PlantParams, builtin_plant
+from eha_design.simulation import CSV_HEADER, simulate_open_loop
+
+
+def _radau(plant, voltage, t_eval):
+    # rtol 1e-8 is 1000x tighter than the 1e-4 asserted below; tighter (1e-9) changes the
+    # reference by < 1e-8 relative here, so the comparison measures our integrator.
+    scale = np.array([plant.stroke, 0.1, plant.P_max / 10, 100.0, 10.0])
+    sol = solve_ivp(reference_plant.rhs, (0.0, t_eval[-1]), np.zeros(5), method="Radau",
+                    t_eval=t_eval, args=(voltage, plant), rtol=1e-8, atol=1e-10 * scale)
+    assert sol.status == 0
+    return sol.y.T
+
+
+@pytest.mark.parametrize("which", ["li2018", "small"])
+def test_open_loop_matches_radau(which, small_plant_file):
+    plant = builtin_plant() if which == "li2018" else PlantParams.from_toml(small_plant_file)
+    tr = simulate_open_loop(plant, 20.0, 0.2)
+    assert tr.status == "ok"
+    ref = _radau(plant, 20.0, tr.t)
+    rel = np.max(np.abs(tr.x - ref), axis=0) / np.max(np.abs(ref), axis=0)
+    assert np.all(rel <= 1e-4), rel
+    assert np.max(np.abs(ref[:, 0])) > 1e-4  # the piston did move: a real comparison
+
+
+def test_voltage_inside_dead_zone_does_nothing():
+    tr = simulate_open_loop(builtin_plant(), 0.4, 0.05)
+    assert np.all(tr.x == 0.0)
+
+
+def test_cli_writes_csv(tmp_path):
+    out = tmp_path / "out.csv"
+    r = subprocess.run([sys.executable, "-m", "eha_design", "simulate", "--controller", "open-loop",
+                        "--voltage", "20", "--duration", "0.5", "--csv", str(out)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    lines = out.read_text().splitlines()
+    assert lines[0] == ",".join(CSV_HEADER)
+    assert len(lines) == 1 + 5001
+    last = np.array(lines[-1].split(","), dtype=float)
+    assert last[0] == pytest.approx(0.5) and last[6] == 20.0 and last[1] > 0
