@@ -1,0 +1,54 @@
+"""The ``eha-design`` command line. It drives the pipeline and computes nothing itself.
+
+Exit status: 0 success, 1 a result that failed (a proof that does not hold, a diverged
+run), 2 bad input (one-line message, no traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+from typing import Callable, Sequence
+
+from ..errors import EHAInputError
+
+
+def _commands() -> list[Callable[[argparse._SubParsersAction], None]]:
+    # One module per subcommand; each exposes ``add(subparsers)``. Imported lazily so
+    # that ``--help`` and a bad option answer without loading SymPy/CasADi.
+    from . import simulate
+
+    return [simulate.add]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``eha-design`` with all subcommands."""
+    parser = argparse.ArgumentParser(
+        prog="eha-design",
+        description="Adaptive Virtual Decomposition Control of electro-hydrostatic actuators: "
+        "symbolic model, machine-checked stability proof, simulation, tuning, code export.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for add in _commands():
+        add(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except EHAInputError as exc:
+        print(f"eha-design: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("eha-design: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
