@@ -7,9 +7,7 @@ run), 2 bad input (one-line message, no traceback).
 from __future__ import annotations
 
 import argparse
-import math
 import sys
-from pathlib import Path
 from typing import Callable, Sequence
 
 from ..errors import EHAInputError
