@@ -1,0 +1,73 @@
+"""The interface every sampled controller of the toolkit implements.
+
+A controller is a discrete-time CasADi ``Function`` executed once per sample period
+``Ts`` (zero-order hold on its output), exactly as a motor drive executes it::
+
+    step(c[nc], y[6], r[6], g[ng], q[26]) -> (u, c_next[nc], log[nl])
+
+* ``c``: the controller's own state (parameter estimates, filters, integrators).
+* ``y``: measurements ``(x_e, v_e, P_e, w_e, i_e, F_e)`` (:data:`MEASUREMENT_NAMES`).
+* ``r``: reference ``(x_ed, dx_ed, ..., d^5 x_ed)`` at the sample (:data:`REFERENCE_NAMES`);
+  a controller uses the derivatives it needs.
+* ``g``: gains, ordered as ``gain_names`` (e.g. ``lambda, k1..k7`` for VDC).
+* ``q``: the plant parameters the controller *believes* (its nominal model), ordered as
+  :data:`eha_design.params.PARAMETER_NAMES`; the true plant may differ.
+* ``u``: commanded motor voltage [V]; ``log``: signals worth recording (estimates...).
+
+The simulation (:mod:`eha_design.simulation`), the tuner and the code export all use
+this one object, so the controller that is tuned is the one that is exported.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import casadi as ca
+import numpy as np
+
+MEASUREMENT_NAMES = ("x_e", "v_e", "P_e", "w_e", "i_e", "F_e")
+REFERENCE_NAMES = ("x_ed", "dx_ed", "ddx_ed", "d3x_ed", "d4x_ed", "d5x_ed")
+
+
+@dataclass(frozen=True)
+class SampledController:
+    """A sampled-data controller: a CasADi step function plus its bookkeeping.
+
+    Attributes
+    ----------
+    name : str
+        Registry name (``"vdc"``, ``"pid"``, ``"rsmc"``).
+    step : casadi.Function
+        ``(c, y, r, g, q) -> (u, c_next, log)``, see the module docstring.
+    gain_names : tuple of str
+        Names of the entries of ``g`` (the symbols used in gains files).
+    state_names : tuple of str
+        Names of the entries of ``c``.
+    log_names : tuple of str
+        Names of the entries of ``log``.
+    initial_state : callable
+        ``initial_state(q, g, y0, r0) -> ndarray[nc]``: the state at ``t = 0``.
+    Ts : float
+        Sample period [s].
+    options : dict
+        Options the controller was built with (for reports and gains files).
+    """
+
+    name: str
+    step: ca.Function
+    gain_names: tuple[str, ...]
+    state_names: tuple[str, ...]
+    log_names: tuple[str, ...]
+    initial_state: Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+    Ts: float
+    options: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        nc, ng = len(self.state_names), len(self.gain_names)
+        expect = [nc, len(MEASUREMENT_NAMES), len(REFERENCE_NAMES), ng, None]
+        for k, n in enumerate(expect):
+            if n is not None and self.step.size1_in(k) != n:
+                raise ValueError(f"{self.name}: step input {k} has size {self.step.size1_in(k)}, expected {n}")
+        if self.step.size1_out(1) != nc or self.step.size1_out(2) != len(self.log_names):
+            raise ValueError(f"{self.name}: step outputs do not match state_names/log_names")
