@@ -16,9 +16,9 @@ from ..errors import EHAInputError
 def _commands() -> list[Callable[[argparse._SubParsersAction], None]]:
     # One module per subcommand; each exposes ``add(subparsers)``. Imported lazily so
     # that ``--help`` and a bad option answer without loading SymPy/CasADi.
-    from . import simulate
+    from . import bench, simulate, verify
 
-    return [simulate.add]
+    return [verify.add, simulate.add, bench.add]
 
 
 def build_parser() -> argparse.ArgumentParser:

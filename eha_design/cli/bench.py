@@ -1,0 +1,32 @@
+"""``eha-design bench``: print timings of the pipeline's long steps (asserts nothing)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+
+def add(sub: argparse._SubParsersAction) -> None:
+    from ..bench import BENCHMARKS
+
+    p = sub.add_parser("bench", help="print benchmark timings",
+                       description="Time the pipeline's steps (median of several runs) and print them.")
+    p.add_argument("which", nargs="*", default=[], metavar="NAME",
+                   help=f"benchmarks to run (default all: {', '.join(BENCHMARKS)})")
+    p.add_argument("--repeat", type=int, default=5, help="runs per benchmark (default 5)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..bench import BENCHMARKS
+    from ..errors import CaseError
+
+    if args.repeat < 1:
+        raise CaseError(f"--repeat = {args.repeat} must be at least 1")
+    unknown = [w for w in args.which if w not in BENCHMARKS]
+    if unknown:
+        raise CaseError(f"unknown benchmark {unknown[0]!r} (known: {', '.join(BENCHMARKS)})")
+    print(f"machine: {os.cpu_count()} cores")
+    for name in args.which or list(BENCHMARKS):
+        print(BENCHMARKS[name](repeat=args.repeat).line(), flush=True)
+    return 0
