@@ -13,12 +13,15 @@ from typing import Callable, Sequence
 from ..errors import EHAInputError
 
 
-def _commands() -> list[Callable[[argparse._SubParsersAction], None]]:
-    # One module per subcommand; each exposes ``add(subparsers)``. Imported lazily so
-    # that ``--help`` and a bad option answer without loading SymPy/CasADi.
-    from . import bench, simulate, verify
+#: One module per subcommand (``eha_design.cli.<name>``), each exposing ``add(subparsers)``;
+#: the modules import the heavy packages (SymPy, CasADi) only when their command runs.
+SUBCOMMANDS = ("verify", "simulate", "bench")
 
-    return [verify.add, simulate.add, bench.add]
+
+def _commands() -> list[Callable[[argparse._SubParsersAction], None]]:
+    import importlib
+
+    return [importlib.import_module(f"{__name__}.{name}").add for name in SUBCOMMANDS]
 
 
 def build_parser() -> argparse.ArgumentParser:
