@@ -26,3 +26,7 @@ class DesignError(EHAInputError, ValueError):
 
 class CaseError(EHAInputError, ValueError):
     """An unknown simulation case or a bad case option."""
+
+
+class ControllerError(EHAInputError, ValueError):
+    """An unknown or unavailable controller, or a bad controller option."""

@@ -38,3 +38,52 @@ def applied_voltage_function() -> ca.Function:
         [("u", [model.u_e]), ("p", model.PARAMS)],
         [("u_a", [model.applied_voltage(model.u_e)])],
     )
+
+
+@lru_cache(maxsize=None)
+def plant_jacobian_function() -> ca.Function:
+    """``eha_plant_jac(x, u, F_e, p) -> (A, B, E)``: exact Jacobians of :func:`plant_function`.
+
+    ``A = d xdot/dx`` (5x5), ``B = d xdot/du`` (5x1), ``E = d xdot/dF_e`` (5x1), by CasADi's
+    algorithmic differentiation of the generated plant (no equation re-typed).
+    """
+    f = plant_function()
+    x = ca.SX.sym("x", f.size1_in(0))
+    u = ca.SX.sym("u")
+    F = ca.SX.sym("F_e")
+    p = ca.SX.sym("p", f.size1_in(3))
+    xdot = f(x, u, F, p)
+    return ca.Function("eha_plant_jac", [x, u, F, p],
+                       [ca.jacobian(xdot, x), ca.jacobian(xdot, u), ca.jacobian(xdot, F)],
+                       ["x", "u", "F_e", "p"], ["A", "B", "E"])
+
+
+def linearize_plant(p, x0=None, u0: float = 0.0, F0: float = 0.0):
+    """The plant linearised at an operating point: ``(A, B, E)`` as NumPy arrays.
+
+    Parameters
+    ----------
+    p : PlantParams or sequence of float
+        Plant parameters (a :class:`~eha_design.params.PlantParams` or its ``as_vector()``).
+    x0 : array_like, shape (5,), optional
+        State ``(x_e, v_e, P_e, w_e, i_e)`` of the operating point; default at rest.
+    u0 : float
+        Commanded voltage [V]. Inside the dead zone ``B`` is zero; choose ``u0`` beyond the
+        break points for a control design.
+    F0 : float
+        Load force [N].
+
+    Returns
+    -------
+    A : ndarray, shape (5, 5)
+    B : ndarray, shape (5, 1)
+    E : ndarray, shape (5, 1)
+        ``d(dx)/dt = A dx + B du + E dF_e`` around the operating point (it need not be an
+        equilibrium: the Jacobian is what a loop-shaping design needs).
+    """
+    import numpy as np
+
+    pv = p.as_vector() if hasattr(p, "as_vector") else list(p)
+    x0 = np.zeros(5) if x0 is None else np.asarray(x0, dtype=float)
+    A, B, E = plant_jacobian_function()(x0, float(u0), float(F0), pv)
+    return np.array(A), np.array(B), np.array(E)
