@@ -15,17 +15,23 @@ reference to better than 1e-4 relative (``tests/test_simulation.py``).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import casadi as ca
 import numpy as np
 
-from .errors import CaseError
+from .errors import CaseError, GainsError
 from .io import atomic_write_text
 from .numeric import plant_function
 from .params import PlantParams
+
+if TYPE_CHECKING:  # imported for annotations only: simulation does not depend on them at run time
+    from .cases import Case
+    from .controller import SampledController
 
 #: Default sample period of the controllers [s] (10 kHz).
 TS_DEFAULT = 1e-4
@@ -58,9 +64,12 @@ def rk4_step(f: ca.Function, h: float, n_sub: int) -> ca.Function:
 
 
 @lru_cache(maxsize=None)
-def plant_sample_function(Ts: float = TS_DEFAULT, n_sub: int = N_SUB_DEFAULT) -> ca.Function:
-    """The plant advanced by one sample period with zero-order-held input (cached)."""
-    return rk4_step(plant_function(), Ts, n_sub)
+def plant_sample_function(Ts: float = TS_DEFAULT, n_sub: int = N_SUB_DEFAULT, smooth: bool = False) -> ca.Function:
+    """The plant advanced by one sample period with zero-order-held input (cached).
+
+    ``smooth=True``: the tuning surrogate (:func:`eha_design.numeric.plant_function`).
+    """
+    return rk4_step(plant_function(smooth), Ts, n_sub)
 
 
 @dataclass(frozen=True)
@@ -74,7 +83,8 @@ class Trajectory:
     x : ndarray, shape (N+1, 5)
         States ``x_e [m], v_e [m/s], P_e [Pa], w_e [rad/s], i_e [A]``.
     u : ndarray, shape (N+1,)
-        Commanded voltage held from ``t_k`` to ``t_{k+1}`` [V] (the last row repeats).
+        Commanded voltage held from ``t_k`` to ``t_{k+1}`` [V]. In open loop the last row
+        repeats; in closed loop it is the controller's command at ``t_N`` (not applied).
     x_ref : ndarray, shape (N+1,)
         Reference position [m] (zeros in open loop).
     F_load : ndarray, shape (N+1,)
@@ -184,4 +194,177 @@ def simulate_open_loop(
         F_load=np.zeros(n + 1),
         status="diverged" if reason else "ok",
         message=reason or f"open loop, {voltage:g} V for {duration:g} s",
+    )
+
+
+# --- closed loop ----------------------------------------------------------------------------
+def closed_loop_step_function(
+    controller: "SampledController", n_sub: int = N_SUB_DEFAULT, Ts: float | None = None,
+    smooth: bool = False,
+) -> ca.Function:
+    """``loop_step(z, r, F_true, F_meas, g, q, p) -> (z_next, u, log)``: one closed-loop sample.
+
+    ``z = [x (5); c (nc)]`` stacks the plant state and the controller state. At the sample
+    the controller reads ``y = (x, F_meas)`` and the reference ``r`` (6), returns ``u`` and
+    ``c_next``; the plant is then advanced over ``Ts`` with ``u`` held and the true load
+    ``F_true`` and true parameters ``p``. Everything is CasADi (no callbacks), so the tuner
+    can differentiate through it.
+
+    Parameters
+    ----------
+    controller : SampledController
+        The controller; its ``step`` is called symbolically.
+    n_sub : int
+        RK4 sub-steps per sample.
+    Ts : float, optional
+        Sample period [s]; default ``controller.Ts``.
+    smooth : bool
+        Use the smooth surrogate plant (tuning); the default is the exact plant.
+    """
+    Ts = float(controller.Ts if Ts is None else Ts)
+    plant_step = plant_sample_function(Ts, int(n_sub), bool(smooth))
+    nc = len(controller.state_names)
+    ng = len(controller.gain_names)
+    npar = plant_step.size1_in(3)
+    nq = controller.step.size1_in(4)
+    # SX keeps the evaluation in CasADi's fast scalar VM; an MX-only controller falls back.
+    for sym in (ca.SX, ca.MX):
+        z = sym.sym("z", 5 + nc)
+        r = sym.sym("r", 6)
+        F_true = sym.sym("F_true")
+        F_meas = sym.sym("F_meas")
+        g = sym.sym("g", ng)
+        q = sym.sym("q", nq)
+        p = sym.sym("p", npar)
+        x, c = z[:5], z[5:]
+        try:
+            u, c_next, log = controller.step(c, ca.vertcat(x, F_meas), r, g, q)
+        except (RuntimeError, NotImplementedError):
+            if sym is ca.MX:
+                raise
+            continue
+        x_next = plant_step(x, u, F_true, p)
+        return ca.Function(
+            "loop_step", [z, r, F_true, F_meas, g, q, p], [ca.vertcat(x_next, c_next), u, log],
+            ["z", "r", "F_true", "F_meas", "g", "q", "p"], ["z_next", "u", "log"],
+        )
+    raise RuntimeError("unreachable")  # pragma: no cover
+
+
+def closed_loop_function(
+    controller: "SampledController", n_samples: int, n_sub: int = N_SUB_DEFAULT,
+    Ts: float | None = None, smooth: bool = False,
+) -> ca.Function:
+    """``closed_loop(z0, R[6xN], F_true[1xN], F_meas[1xN], g, q, p) -> (Z[nz x N], U[1xN], LOG[nl x N])``.
+
+    :func:`closed_loop_step_function` accumulated over ``n_samples`` with ``mapaccum``;
+    column ``k`` of ``Z`` is the state at sample ``k+1``, column ``k`` of ``U``/``LOG``
+    the controller's output at sample ``k``. ``g``, ``q``, ``p`` are broadcast.
+    """
+    return closed_loop_step_function(controller, n_sub, Ts, smooth).mapaccum("closed_loop", int(n_samples))
+
+
+def _gain_vector(controller: "SampledController", gains) -> np.ndarray:
+    names = controller.gain_names
+    if hasattr(gains, "vector"):  # a GainSet: checked for this controller by name
+        if getattr(gains, "controller", controller.name) != controller.name:
+            raise GainsError(f"gains are for controller {gains.controller!r}, not {controller.name!r}")
+        return np.asarray(gains.vector(names), dtype=float)
+    try:
+        g = np.asarray(gains, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise GainsError(f"gains {gains!r} are not numbers") from None
+    if g.shape != (len(names),):
+        raise GainsError(f"{controller.name}: {g.size} gains given, expected {len(names)} "
+                         f"({', '.join(names)})")
+    if not np.all(np.isfinite(g)):
+        raise GainsError(f"{controller.name}: gains {g.tolist()} are not all finite")
+    return g
+
+
+def simulate_closed_loop(
+    controller: "SampledController",
+    plant_true: PlantParams,
+    case: "Case",
+    gains,
+    plant_nominal: PlantParams | None = None,
+    n_sub: int = N_SUB_DEFAULT,
+    F_meas: np.ndarray | None = None,
+) -> Trajectory:
+    """Run ``controller`` against the plant on ``case``; a diverged run is data, not an error.
+
+    Parameters
+    ----------
+    controller : SampledController
+        The controller; its sample period must equal ``case.Ts``.
+    plant_true : PlantParams
+        The plant. The case's true-plant modification (Case 5) is applied to it to make
+        the simulated plant.
+    case : Case
+        Reference, load, horizon (:func:`eha_design.cases.get_case`).
+    gains : ndarray or GainSet
+        Gains ordered as ``controller.gain_names`` (or a :class:`~eha_design.gains.GainSet`).
+    plant_nominal : PlantParams, optional
+        What the controller believes (its ``q``); default ``plant_true`` before the case's
+        modification.
+    n_sub : int
+        RK4 sub-steps per sample period.
+    F_meas : ndarray, shape (N+1,), optional
+        Measured load force; default the true one (an ideal load cell).
+
+    Returns
+    -------
+    Trajectory
+        ``status`` ``"ok"`` or ``"diverged"`` (non-finite or implausible states, see
+        :func:`divergence_check`, or a non-finite controller output); ``extra`` holds the
+        controller's log columns by ``controller.log_names``.
+    """
+    if not math.isclose(controller.Ts, case.Ts, rel_tol=1e-9):
+        raise CaseError(f"controller {controller.name!r} runs at Ts = {controller.Ts!r} s, "
+                        f"case {case.number} at Ts = {case.Ts!r} s")
+    if not (isinstance(n_sub, (int, np.integer)) and n_sub >= 1):
+        raise CaseError(f"n_sub = {n_sub!r} must be a positive integer")
+    g = _gain_vector(controller, gains)
+    nominal = plant_true if plant_nominal is None else plant_nominal
+    true = case.true_plant(plant_true)
+    q = np.asarray(nominal.as_vector(), dtype=float)
+    p = np.asarray(true.as_vector(), dtype=float)
+    N = case.n_samples
+    R = case.reference
+    F_true = case.F_load
+    F_m = F_true if F_meas is None else np.asarray(F_meas, dtype=float)
+    if F_m.shape != F_true.shape:
+        raise CaseError(f"F_meas has shape {F_m.shape}, expected {F_true.shape}")
+
+    x0 = np.asarray(case.x0, dtype=float)
+    y0 = np.concatenate([x0, [F_m[0]]])
+    c0 = np.asarray(controller.initial_state(q, g, y0, R[0]), dtype=float).reshape(-1)
+    nc = len(controller.state_names)
+    if c0.shape != (nc,):
+        raise ValueError(f"{controller.name}: initial_state returned {c0.size} values, expected {nc}")
+
+    run = closed_loop_function(controller, N, n_sub)
+    Z, U, LOG = run(np.concatenate([x0, c0]), R[:N].T, F_true[None, :N], F_m[None, :N], g, q, p)
+    Z, U, LOG = np.asarray(Z), np.asarray(U).reshape(-1), np.asarray(LOG)
+    zN = Z[:, -1]
+    # The command at t_N is not applied; it completes the columns (and shows the last log).
+    uN, _, logN = controller.step(zN[5:], np.concatenate([zN[:5], [F_m[N]]]), R[N], g, q)
+    x = np.vstack([x0, Z[:5].T])
+    u = np.concatenate([U, np.asarray(uN).reshape(-1)])
+    logs = np.hstack([LOG, np.asarray(logN).reshape(-1, 1)]) if LOG.size else np.zeros((0, N + 1))
+    extra = {name: logs[k] for k, name in enumerate(controller.log_names)}
+
+    reason = divergence_check(x, true)
+    if not reason and not np.all(np.isfinite(u)):
+        reason = f"controller output not finite at sample {int(np.argmax(~np.isfinite(u)))}"
+    return Trajectory(
+        t=case.t.copy(),
+        x=x,
+        u=u,
+        x_ref=np.array(R[:, 0]),
+        F_load=np.array(F_true),
+        status="diverged" if reason else "ok",
+        message=reason or f"case {case.number}, controller {controller.name}, {N} samples, "
+                          f"n_sub = {n_sub}",
+        extra=extra,
     )
