@@ -1,0 +1,120 @@
+"""Registry of sampled controllers: one name -> one factory, its gains and its defaults.
+
+``get_controller(name, **options)`` builds a :class:`~eha_design.controller.SampledController`.
+The baselines (``pid``, ``rsmc``) register themselves when this package is imported; a
+controller living elsewhere registers with :func:`register_controller` when its module
+is imported, and :data:`PLUGIN_MODULES` names the module to import on first use (so
+``vdc`` works everywhere - CLI, tuning - as soon as ``eha_design.vdc`` registers it).
+
+The pattern follows ``scipy.integrate.solve_ivp``'s method table: one entry point, a
+small table, the work in the entries.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from ..controller import SampledController
+from ..errors import ControllerError
+from ..gains import GainSet, default_gains, register_gain_spec
+from ..params import PlantParams, builtin_plant
+from ._entry import ControllerEntry
+
+
+_REGISTRY: dict[str, ControllerEntry] = {}
+
+#: Controllers that live outside this package: name -> module whose import registers it.
+PLUGIN_MODULES: dict[str, str] = {"vdc": "eha_design.vdc"}
+#: Names shown as choices on the command line (whether or not a plug-in is installed).
+KNOWN_NAMES: tuple[str, ...] = ("vdc", "pid", "rsmc")
+
+
+def register_controller(entry: ControllerEntry, replace: bool = False) -> None:
+    """Add ``entry`` to the registry (and its gain spec to :mod:`eha_design.gains`)."""
+    if entry.name in _REGISTRY and _REGISTRY[entry.name] is not entry and not replace:
+        raise ControllerError(f"controller {entry.name!r} is already registered")
+    register_gain_spec(entry.gain_spec, replace=replace)
+    _REGISTRY[entry.name] = entry
+
+
+def load_controller_module(name: str) -> None:
+    """Import the plug-in module that registers ``name``, if there is one and it exists."""
+    if name in _REGISTRY or name not in PLUGIN_MODULES:
+        return
+    module = PLUGIN_MODULES[name]
+    try:
+        importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        # Only "the plug-in is not installed" means unavailable; a broken plug-in must be loud.
+        if exc.name is None or not module.startswith(exc.name):
+            raise
+
+
+def available_controllers() -> tuple[str, ...]:
+    """Names of the controllers that can be built now (plug-ins loaded on the way)."""
+    for name in PLUGIN_MODULES:
+        load_controller_module(name)
+    return tuple(sorted(_REGISTRY))
+
+
+def controller_entry(name: str) -> ControllerEntry:
+    """The registry entry of ``name``; :class:`ControllerError` if it is not available."""
+    load_controller_module(name)
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise ControllerError(f"controller {name!r} is not available (available: "
+                              f"{', '.join(sorted(_REGISTRY))})") from None
+
+
+def get_controller(name: str, **options: Any) -> SampledController:
+    """Build the controller ``name`` with ``options`` (e.g. ``Ts=1e-4``, ``derivatives="filter"``).
+
+    Raises
+    ------
+    ControllerError
+        Unknown or unavailable controller, or an option it does not take.
+    """
+    entry = controller_entry(name)
+    accepted = entry.option_names
+    for key in options:
+        if key not in accepted:
+            raise ControllerError(f"controller {name!r} has no option {key!r} "
+                                  f"(options: {', '.join(accepted) or 'none'})")
+    return entry.factory(**options)
+
+
+def starting_gains(name: str, plant: PlantParams | None = None) -> GainSet:
+    """Gains to start from: the shipped defaults for the built-in plant, else the design rule.
+
+    For a plant other than the built-in ``li2018`` the controller's ``design_gains`` rule
+    is applied to it (so a user plant gets gains made for it); a controller without a
+    rule uses its default gains file for every plant.
+    """
+    entry = controller_entry(name)
+    if plant is None or plant == builtin_plant() or entry.design_gains is None:
+        return default_gains(name)
+    return entry.design_gains(plant)
+
+
+def _register_builtins() -> None:
+    from . import pid, rsmc
+
+    for module in (pid, rsmc):
+        register_controller(module.ENTRY, replace=True)
+
+
+_register_builtins()
+
+__all__ = [
+    "ControllerEntry",
+    "KNOWN_NAMES",
+    "PLUGIN_MODULES",
+    "available_controllers",
+    "controller_entry",
+    "get_controller",
+    "load_controller_module",
+    "register_controller",
+    "starting_gains",
+]
