@@ -96,15 +96,15 @@ class GainSpec:
         """``value`` as a float if it is a valid value of gain ``key``, else :class:`GainsError`."""
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise GainsError(f"{origin}: gains.{key} = {value!r} is not a number")
-        value = float(value)
+        raw, value = value, float(value)  # messages show the value as written
         if not math.isfinite(value):
-            raise GainsError(f"{origin}: gains.{key} = {value!r} is not a finite number")
+            raise GainsError(f"{origin}: gains.{key} = {raw!r} is not a finite number")
         rule = self.rules[key]
         unit = f" [{self.units[key]}]" if key in self.units else ""
         if rule == "pos" and value <= 0:
-            raise GainsError(f"{origin}: gains.{key} = {value!r} must be positive{unit}")
+            raise GainsError(f"{origin}: gains.{key} = {raw!r} must be positive{unit}")
         if rule == "nonneg" and value < 0:
-            raise GainsError(f"{origin}: gains.{key} = {value!r} must be >= 0{unit}")
+            raise GainsError(f"{origin}: gains.{key} = {raw!r} must be >= 0{unit}")
         return value
 
 

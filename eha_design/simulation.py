@@ -357,6 +357,9 @@ def simulate_closed_loop(
     reason = divergence_check(x, true)
     if not reason and not np.all(np.isfinite(u)):
         reason = f"controller output not finite at sample {int(np.argmax(~np.isfinite(u)))}"
+    if not reason and logs.size and not np.all(np.isfinite(logs)):
+        bad = int(np.argmax(~np.all(np.isfinite(logs), axis=1)))
+        reason = f"controller log {controller.log_names[bad]!r} not finite"
     return Trajectory(
         t=case.t.copy(),
         x=x,

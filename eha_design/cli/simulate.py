@@ -1,40 +1,88 @@
-"""``eha-design simulate``: run the plant (and controllers) and write trajectories."""
+"""``eha-design simulate``: run the plant open loop, or a controller on a simulation case.
+
+Without ``--case`` (the original behaviour): a voltage step ``--voltage`` for
+``--duration`` seconds, optionally written to ``--csv``.
+
+With ``--case N``: the controller runs the case and the command writes, in ``--out``
+(default ``out/case<N>_<controller>``), ``metrics.json``, ``trajectory.csv`` and the
+figures ``error.png``, ``voltage_current.png``, ``pressure.png`` (and ``estimates.png``
+when the controller logs parameter estimates). Every input is checked before anything
+is written, and every file is written atomically.
+"""
 
 from __future__ import annotations
 
 import argparse
+import io
+import json
 import sys
+import time
 from pathlib import Path
 
 from .common import finite_float, positive_float
+
+CONTROLLERS = ("vdc", "pid", "rsmc", "open-loop")
+FIGURES = ("error.png", "voltage_current.png", "pressure.png", "estimates.png")
 
 
 def add(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "simulate",
-        help="simulate the EHA (open loop for now)",
-        description="Simulate the EHA plant. With --controller open-loop a voltage step "
-        "--voltage is applied at t = 0 to the plant at rest.",
+        help="simulate the EHA open loop, or a controller on a simulation case",
+        description="Simulate the EHA plant. Without --case, --controller open-loop applies a "
+        "voltage step --voltage at t = 0 to the plant at rest for --duration seconds. With "
+        "--case N the controller runs case N (1-5, seed Section V) and metrics, trajectory and "
+        "figures are written to --out.",
     )
-    p.add_argument("--controller", choices=["open-loop"], default="open-loop",
+    p.add_argument("--controller", choices=CONTROLLERS, default="open-loop",
                    help="controller (default: open-loop)")
+    p.add_argument("--case", default=None, metavar="N",
+                   help="simulation case 1-5 (reference, load, true plant, metric window)")
     p.add_argument("--voltage", type=finite_float, default=20.0,
                    help="open-loop voltage step [V] (default 20)")
-    p.add_argument("--duration", type=positive_float, default=0.5,
-                   help="simulated time [s] (default 0.5)")
+    p.add_argument("--duration", type=positive_float, default=None,
+                   help="simulated time [s] (open loop: default 0.5; with --case: cut the case "
+                   "to its first DURATION seconds)")
     p.add_argument("--plant", default=None,
                    help="plant TOML file or built-in name (default li2018)")
+    p.add_argument("--gains", type=Path, default=None,
+                   help="gains JSON file (default: the controller's starting gains for the plant)")
+    p.add_argument("--derivatives", choices=("filter", "exact"), default=None,
+                   help="VDC: how the required signals' derivatives are formed (ignored by pid, rsmc)")
+    p.add_argument("--n-sub", type=int, default=None, metavar="N",
+                   help="RK4 sub-steps per sample period (default 10)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="output folder with --case (default out/case<N>_<controller>)")
+    p.add_argument("--json", action="store_true",
+                   help="with --case: print one JSON object instead of the table")
     p.add_argument("--csv", type=Path, default=None,
-                   help="write the trajectory here (t,x,v,P,w,i,u,x_ref,F_load; SI units)")
+                   help="open loop without --case: write the trajectory here "
+                   "(t,x,v,P,w,i,u,x_ref,F_load; SI units)")
     p.set_defaults(func=_run_simulate)
 
 
 def _run_simulate(args: argparse.Namespace) -> int:
-    from ..params import load_plant
-    from ..simulation import simulate_open_loop
+    if args.case is None:
+        return _run_open_loop(args)
+    return _run_case(args)
 
+
+def _run_open_loop(args: argparse.Namespace) -> int:
+    from ..errors import CaseError
+    from ..params import load_plant
+    from ..simulation import N_SUB_DEFAULT, simulate_open_loop
+
+    if args.controller != "open-loop":
+        raise CaseError(f"--controller {args.controller} needs --case N (1-5)")
+    for opt in ("gains", "derivatives", "out"):
+        if getattr(args, opt) is not None:
+            raise CaseError(f"--{opt} needs --case N")
+    if args.json:
+        raise CaseError("--json needs --case N")
+    n_sub = _n_sub(args.n_sub, N_SUB_DEFAULT)
     plant = load_plant(args.plant)
-    traj = simulate_open_loop(plant, args.voltage, args.duration)
+    duration = 0.5 if args.duration is None else args.duration
+    traj = simulate_open_loop(plant, args.voltage, duration, n_sub=n_sub)
     if args.csv is not None:
         traj.write_csv(args.csv)
     x = traj.x[-1]
@@ -47,3 +95,136 @@ def _run_simulate(args: argparse.Namespace) -> int:
         print(f"diverged: {traj.message}", file=sys.stderr)
         return 1
     return 0
+
+
+def _n_sub(value: int | None, default: int) -> int:
+    from ..errors import CaseError
+
+    if value is None:
+        return default
+    if value < 1:
+        raise CaseError(f"--n-sub = {value} must be a positive integer")
+    return value
+
+
+def _run_case(args: argparse.Namespace) -> int:
+    from ..cases import get_case
+    from ..controllers import get_controller, starting_gains
+    from ..controllers.open_loop import open_loop_controller
+    from ..errors import CaseError, GainsError
+    from ..gains import GainSet, load_gains
+    from ..io import atomic_write_bytes, atomic_write_text
+    from ..metrics import compute_metrics
+    from ..params import load_plant
+    from ..simulation import N_SUB_DEFAULT, simulate_closed_loop
+
+    # --- every input first: nothing is written before all of them are good ---------------
+    case = get_case(args.case)
+    if args.duration is not None:
+        case = case.truncated(args.duration)
+    if args.csv is not None:
+        raise CaseError("--csv is for open loop without --case; with --case the trajectory "
+                        "goes to --out DIR/trajectory.csv")
+    n_sub = _n_sub(args.n_sub, N_SUB_DEFAULT)
+    plant = load_plant(args.plant)
+    name = args.controller
+    if name == "open-loop":
+        if args.gains is not None:
+            raise GainsError(f"{args.gains}: the open-loop controller takes no gains")
+        ctrl = open_loop_controller(args.voltage, case.Ts)
+        gains = None
+        gvec: list[float] = []
+    else:
+        options = {} if args.derivatives is None else {"derivatives": args.derivatives}
+        ctrl = get_controller(name, **options)
+        if args.gains is not None:
+            gains = load_gains(args.gains)
+            if gains.controller != name:
+                raise GainsError(f"{args.gains}: gains are for controller {gains.controller!r}, "
+                                 f"not {name!r}")
+        else:
+            gains = starting_gains(name, plant)
+        gvec = gains.vector(ctrl.gain_names)
+    out = args.out if args.out is not None else Path("out") / f"case{case.number}_{name}"
+    if out.exists() and not out.is_dir():
+        raise CaseError(f"--out {out} exists and is not a folder")
+
+    # --- run --------------------------------------------------------------------------------
+    t0 = time.perf_counter()
+    traj = simulate_closed_loop(ctrl, plant, case, gvec, n_sub=n_sub)
+    elapsed = time.perf_counter() - t0
+    metrics = compute_metrics(traj, case, name)
+    report = {
+        **metrics.to_dict(),
+        "plant": plant.source,
+        "true_plant_factors": dict(case.true_plant_factors),
+        "duration_s": case.duration,
+        "Ts_s": case.Ts,
+        "n_sub": n_sub,
+        "controller_options": dict(ctrl.options),
+        "gains": dict(gains.values) if isinstance(gains, GainSet) else {},
+        "gains_origin": gains.origin if isinstance(gains, GainSet) else None,
+        "elapsed_s": round(elapsed, 3),
+    }
+
+    # --- outputs (each atomically) ----------------------------------------------------------
+    from .. import plots
+
+    files = {"metrics.json": None, "trajectory.csv": None}
+    figures = {
+        "error.png": plots.tracking_error_figure(traj, case.window_start,
+                                                 f"case {case.number}, {name}: tracking error"),
+        "voltage_current.png": plots.voltage_current_figure(traj, plant.u_max, plant.i_max,
+                                                            f"case {case.number}, {name}"),
+        "pressure.png": plots.pressure_figure(traj, plant.P_max, f"case {case.number}, {name}"),
+    }
+    if plots.estimate_names(traj):
+        figures["estimates.png"] = plots.estimates_figure(
+            traj, case.true_plant(plant).as_dict(), title=f"case {case.number}, {name}: estimates "
+            "(dashed: true value)")
+    written = []
+    report["files"] = sorted(list(files) + list(figures))
+    atomic_write_text(out / "trajectory.csv", traj.to_csv_text())
+    written.append("trajectory.csv")
+    import matplotlib.pyplot as plt
+
+    for fname, fig in figures.items():
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=110)
+        plt.close(fig)
+        atomic_write_bytes(out / fname, buf.getvalue())
+        written.append(fname)
+    # metrics last: its presence says the run's files are complete
+    atomic_write_text(out / "metrics.json", json.dumps(report, indent=2) + "\n")
+    written.append("metrics.json")
+    report["out"] = str(out)
+
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(_table(report))
+    if metrics.diverged:
+        print(f"diverged: {metrics.message}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _fmt(v: float | None, scale: float, unit: str, digits: int = 4) -> str:
+    return "-" if v is None else f"{v * scale:.{digits}g} {unit}"
+
+
+def _table(r: dict) -> str:
+    lines = [f"case {r['case']}, controller {r['controller']}, plant {r['plant']}: {r['status']} "
+             f"({r['message']}; {r['elapsed_s']:.2f} s)"]
+    rows = [
+        ("rms error", _fmt(r["rms_error_m"], 1e6, "um"), f"t >= {r['window_start_s']:g} s"),
+        ("max |error|", _fmt(r["max_abs_error_m"], 1e6, "um"), f"t >= {r['window_start_s']:g} s"),
+        ("peak |u|", _fmt(r["peak_voltage_V"], 1, "V"), "whole run"),
+        ("peak |i_e|", _fmt(r["peak_current_A"], 1, "A"), "whole run"),
+        ("peak |P_e|", _fmt(r["peak_pressure_Pa"], 1e-6, "MPa"), "whole run"),
+    ]
+    lines += [f"  {a:<12} {b:>12}   ({c})" for a, b, c in rows]
+    for k, v in r.get("estimates", {}).items():
+        lines.append(f"  {k:<12} {v:>12.6g}   (final estimate)")
+    lines.append(f"wrote {r['out']}/: {', '.join(r['files'])}")
+    return "\n".join(lines)
