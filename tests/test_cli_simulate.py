@@ -1,0 +1,150 @@
+"""``eha-design simulate --case``: files, exit codes, one-line errors, nothing written on bad input."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from eha_design import builtin_plant
+from eha_design.simulation import CSV_HEADER
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "eha_design", "simulate", *map(str, args)],
+                          capture_output=True, text=True, cwd=cwd or ROOT,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+
+
+def _one_line_error(r):
+    assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("eha-design: error: "), r.stderr
+    assert "Traceback" not in r.stderr
+    return lines[0]
+
+
+def test_case1_pid_writes_the_files(tmp_path):
+    out = tmp_path / "run"
+    r = _cli("--case", 1, "--controller", "pid", "--out", out)
+    assert r.returncode == 0, r.stderr
+    assert {p.name for p in out.iterdir()} == {"metrics.json", "trajectory.csv", "error.png",
+                                               "voltage_current.png", "pressure.png"}
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["case"] == 1 and m["controller"] == "pid" and m["diverged"] is False
+    assert 1e-7 < m["rms_error_m"] < 15e-6  # measured 2.71 um
+    assert m["peak_voltage_V"] <= 270.0 and m["peak_current_A"] <= 150.0
+    assert m["gains_origin"].endswith("pid_default.json")
+    lines = (out / "trajectory.csv").read_text().splitlines()
+    assert lines[0] == ",".join(CSV_HEADER + ("w_ref", "i_ref"))
+    assert len(lines) == 1 + 20001
+    for f in ("error.png", "voltage_current.png", "pressure.png"):
+        assert (out / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "rms error" in r.stdout and "2.7" in r.stdout
+
+
+def test_json_output_and_default_folder(tmp_path):
+    r = _cli("--case", 2, "--controller", "rsmc", "--duration", 0.3, "--json", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    report = json.loads(r.stdout)  # one JSON object, nothing else on stdout
+    assert report["case"] == 2 and report["controller"] == "rsmc" and report["duration_s"] == pytest.approx(0.3)
+    assert (tmp_path / "out" / "case2_rsmc" / "metrics.json").is_file()
+
+
+def test_diverged_run_exits_1(tmp_path):
+    # A 1 mm half stroke: tracking 20 mm leaves 10 x stroke, which counts as diverged.
+    plant = tmp_path / "short.toml"
+    plant.write_text(builtin_plant().replace(stroke=0.001).to_toml())
+    out = tmp_path / "run"
+    r = _cli("--case", 1, "--controller", "pid", "--plant", plant, "--duration", 0.3, "--out", out)
+    assert r.returncode == 1, r.stderr
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["diverged"] is True and m["rms_error_m"] is None and "stroke" in m["message"]
+
+
+@pytest.mark.parametrize("case", ["9", "0", "abc"])
+def test_bad_case_exits_2_and_writes_nothing(tmp_path, case):
+    out = tmp_path / "run"
+    msg = _one_line_error(_cli("--case", case, "--controller", "pid", "--out", out))
+    assert "unknown case" in msg
+    assert not out.exists()
+
+
+def _existing(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "metrics.json").write_text("old")
+    return out
+
+
+def test_bad_gains_file_exits_2_and_keeps_old_files(tmp_path):
+    out = _existing(tmp_path)
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"controller": "pid", "gains": {"Kp_x": -1}}')
+    msg = _one_line_error(_cli("--case", 1, "--controller", "pid", "--gains", bad, "--out", out))
+    assert str(bad) in msg
+    assert [p.name for p in out.iterdir()] == ["metrics.json"] and (out / "metrics.json").read_text() == "old"
+
+
+def test_gains_for_another_controller_exit_2(tmp_path):
+    out = _existing(tmp_path)
+    gains = ROOT / "eha_design" / "data" / "rsmc_default.json"
+    msg = _one_line_error(_cli("--case", 1, "--controller", "pid", "--gains", gains, "--out", out))
+    assert "'rsmc', not 'pid'" in msg
+    assert (out / "metrics.json").read_text() == "old"
+
+
+def test_other_bad_inputs_exit_2(tmp_path):
+    _one_line_error(_cli("--case", 1, "--controller", "pid", "--plant", tmp_path / "nope.toml",
+                         "--out", tmp_path / "o"))
+    _one_line_error(_cli("--case", 1, "--controller", "pid", "--n-sub", 0, "--out", tmp_path / "o"))
+    _one_line_error(_cli("--controller", "pid", "--voltage", 5))  # a controller needs a case
+    assert not (tmp_path / "o").exists()
+
+
+def test_vdc_unavailable_is_an_input_error(monkeypatch):
+    """Without its plug-in module, 'vdc' is a one-line input error, not a crash."""
+    from eha_design import controllers
+    from eha_design.errors import ControllerError, EHAInputError
+
+    monkeypatch.setitem(controllers.PLUGIN_MODULES, "vdc", "eha_design._no_such_vdc_module")
+    monkeypatch.delitem(controllers._REGISTRY, "vdc", raising=False)
+    with pytest.raises(ControllerError) as exc:
+        controllers.get_controller("vdc")
+    assert isinstance(exc.value, EHAInputError)
+    assert str(exc.value).startswith("controller 'vdc' is not available")
+
+
+def test_registering_a_controller_needs_no_cli_change(monkeypatch, tmp_path):
+    """A controller registered under a CLI name runs through simulate --case unchanged."""
+    from eha_design import controllers
+    from eha_design.cli import main
+    from eha_design.controllers._entry import ControllerEntry
+    from eha_design.gains import GainSpec
+
+    entry = controllers.controller_entry("pid")
+    fake = ControllerEntry("vdc", lambda derivatives=None: controllers.pid.pid_controller(),
+                           GainSpec("vdc", entry.gain_spec.names, default_file="pid_default.json"))
+    monkeypatch.setitem(controllers._REGISTRY, "vdc", fake)
+    import eha_design.gains as gains_mod
+
+    monkeypatch.setitem(gains_mod._SPECS, "vdc", fake.gain_spec)
+    gfile = tmp_path / "g.json"
+    text = (ROOT / "eha_design" / "data" / "pid_default.json").read_text().replace('"pid"', '"vdc"', 1)
+    gfile.write_text(text)
+    rc = main(["simulate", "--case", "1", "--controller", "vdc", "--duration", "0.05",
+               "--derivatives", "exact", "--gains", str(gfile), "--out", str(tmp_path / "o")])
+    assert rc == 0 and (tmp_path / "o" / "metrics.json").is_file()
+
+
+def test_only_the_cli_imports_plots():
+    pkg = ROOT / "eha_design"
+    for f in pkg.rglob("*.py"):
+        if f.parent.name == "cli" or f.name == "plots.py":
+            continue
+        text = f.read_text()
+        assert "import plots" not in text and ".plots" not in text, f
