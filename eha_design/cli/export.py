@@ -1,0 +1,60 @@
+"""``eha-design export``: the VDC controller as a C99 library or a standalone Python module."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .common import positive_float
+
+
+def _cases(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(t) for t in text.split(",") if t.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of case numbers") from None
+
+
+def add(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "export",
+        help="export the VDC controller as C or Python code, with test vectors",
+        description="Generate the adaptive VDC controller with the given gains as a C99 library "
+        "(--target c: CasADi-generated step function, wrapper eha_vdc.h/.c, check.c, Makefile) or "
+        "as one standalone NumPy module (--target python), together with test vectors recorded from "
+        "the simulated closed loops of Cases 1 and 3 that prove the code equal to the simulated "
+        "controller. The directory is written completely or not at all. Exit 0 success, 1 a failed "
+        "result (a diverged loop, a failed --check), 2 bad input.",
+    )
+    p.add_argument("--gains", required=True, type=Path, help="gains file (JSON) of the vdc controller")
+    p.add_argument("--plant", default=None, help="nominal plant TOML file or built-in name (default li2018)")
+    p.add_argument("--derivatives", default=None, metavar="filter|exact",
+                   help="how the required values' rates are formed (default: the gains file's "
+                   "options.derivatives, else filter)")
+    p.add_argument("--target", required=True, metavar="c|python", help="what to generate")
+    p.add_argument("--out", required=True, type=Path, help="output directory (must not exist or be empty)")
+    p.add_argument("--cases", type=_cases, default=None, metavar="N,M",
+                   help="cases recorded as test vectors (default 1,3)")
+    p.add_argument("--duration", type=positive_float, default=None,
+                   help="record only the first DURATION seconds of each case (default: the full case)")
+    p.add_argument("--check", action="store_true",
+                   help="also build the export (C: strict flags) and replay the vectors")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..export import DEFAULT_CASES, ExportSpec, export
+    from ..gains import load_gains
+    from ..params import load_plant
+
+    # Every input is read and checked before any work starts, so bad input writes nothing.
+    spec = ExportSpec(load_gains(args.gains), load_plant(args.plant), target=args.target,
+                      derivatives=args.derivatives, cases=args.cases or DEFAULT_CASES, duration=args.duration)
+    result = export(spec, args.out, check=args.check,
+                    progress=lambda text: print(f"export: {text}", file=sys.stderr, flush=True))
+    if not result.ok:
+        print(f"export failed: {result.message}", file=sys.stderr)
+        return 1
+    print(result.message)
+    return 0

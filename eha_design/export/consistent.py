@@ -1,0 +1,213 @@
+"""Stage 1 of the export, *make consistent*: the one controller, its numbers, its functions.
+
+The controller is built exactly as the simulation builds it
+(:func:`eha_design.controllers.get_controller`), and the exported step function is that
+controller's own ``step``: the same CasADi instruction list under a systematic name
+(``eha_vdc_step_casadi``), checked instruction by instruction, so nothing is retyped.
+
+The initial state (:meth:`SampledController.initial_state`) is NumPy code in
+:mod:`eha_design.vdc`; to run on the target for any first measurement it is composed here,
+once, as a CasADi function of the two functions that code calls (the nominal parameters
+``theta(q)`` and the required-value chain), and checked against ``initial_state`` on the
+recorded first samples and on random points before anything is written.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from ..controller import SampledController
+from ..params import PARAMETER_INFO, PARAMETER_NAMES
+from .spec import PREFIX, ExportError, ExportSpec
+
+#: Tolerance of the check that the composed initial-state function equals
+#: ``controller.initial_state`` (relative to each state's magnitude, floor 1); both evaluate
+#: the same CasADi functions, so anything above rounding means the composition is wrong.
+INIT_CHECK_RTOL = 1e-12
+
+
+@dataclass(frozen=True)
+class ControllerBundle:
+    """The controller being exported and everything derived from it.
+
+    Attributes
+    ----------
+    spec : ExportSpec
+        The request.
+    controller : SampledController
+        The controller as the simulation builds it.
+    g, q : ndarray
+        Gain vector (``controller.gain_names`` order) and nominal plant vector.
+    step : casadi.Function
+        ``controller.step`` renamed ``<prefix>_step_casadi`` (same instructions).
+    initial_state : casadi.Function
+        ``(y0, r0, g, q) -> c0``, equal to ``controller.initial_state``.
+    gain_rules, plant_rules : dict
+        ``name -> "pos" | "nonneg" | "real"``: the checks the target repeats at run time.
+    """
+
+    spec: ExportSpec
+    controller: SampledController
+    g: np.ndarray
+    q: np.ndarray
+    step: ca.Function
+    initial_state: ca.Function
+    gain_rules: dict
+    plant_rules: dict
+
+    @property
+    def functions(self) -> dict[str, ca.Function]:
+        """The generated functions by role."""
+        return {"step": self.step, "initial_state": self.initial_state}
+
+
+def _instructions(f: ca.Function) -> list[tuple]:
+    out = []
+    for k in range(f.n_instructions()):
+        op = f.instruction_id(k)
+        const = f.instruction_constant(k) if op == ca.OP_CONST else None
+        out.append((op, tuple(f.instruction_input(k)), tuple(f.instruction_output(k)), const))
+    return out
+
+
+def renamed(f: ca.Function, name: str) -> ca.Function:
+    """``f`` under ``name``, with the identical instruction list (:class:`ExportError` otherwise)."""
+    if not f.is_a("SXFunction"):
+        raise ExportError(f"{f.name()}: the export needs an SX function (got {f.class_name()})")
+    sx_in = f.sx_in()
+    g = ca.Function(name, sx_in, f.call(sx_in), f.name_in(), f.name_out())
+    if _instructions(g) != _instructions(f):
+        raise ExportError(f"{f.name()}: renaming changed the instruction list; refusing to export "
+                          "a function that is not the simulated one")
+    check_dense(g)
+    return g
+
+
+def check_dense(f: ca.Function) -> None:
+    """:class:`ExportError` unless every input and output of ``f`` is a dense column.
+
+    The generated code maps each argument to a plain array of its entries; a sparse one
+    would silently shift entries.
+    """
+    for k in range(f.n_in()):
+        if not f.sparsity_in(k).is_dense() or f.sparsity_in(k).size2() != 1:
+            raise ExportError(f"{f.name()}: input {f.name_in(k)} is not a dense column")
+    for k in range(f.n_out()):
+        if not f.sparsity_out(k).is_dense() or f.sparsity_out(k).size2() != 1:
+            raise ExportError(f"{f.name()}: output {f.name_out(k)} is not a dense column")
+
+
+def _vdc_parts(ctrl: SampledController, design: str | None) -> tuple[ca.Function, ca.Function]:
+    """The chain and nominal-parameter functions behind ``ctrl.initial_state``.
+
+    :mod:`eha_design.vdc` does not expose them on the controller; its cached builder returns
+    them together with the step, and the identity of that step with ``ctrl.step`` proves
+    they belong to this controller. ``design`` is the option the controller was built with
+    (``ctrl.options`` records ``None`` as ``"eha5"``; the cache keys differ).
+    """
+    from .. import vdc
+
+    o = ctrl.options
+    for candidate in dict.fromkeys([design, None if o.get("design") == "eha5" else o.get("design"), "eha5"]):
+        try:
+            _, _, step, chain, theta_fun = vdc._build(candidate, o["derivatives"], float(ctrl.Ts),
+                                                      bool(o["dead_zone_compensation"]), o["friction_velocity"])
+        except (AttributeError, KeyError, TypeError, ValueError) as exc:  # vdc.py changed its internals
+            raise ExportError(f"cannot reach the VDC initial-state functions in eha_design.vdc ({exc})") from None
+        if step is ctrl.step:
+            return chain, theta_fun
+    raise ExportError("eha_design.vdc returned a different step function than the controller's; "
+                      "the initial state cannot be exported consistently")
+
+
+def initial_state_function(ctrl: SampledController, name: str, design: str | None = None) -> ca.Function:
+    """``name(y0, r0, g, q) -> c0``: :meth:`ctrl.initial_state` as one SX function.
+
+    Mirrors :func:`eha_design.vdc.vdc_controller`'s ``initial_state``: the estimates start
+    at the nominal parameters clipped to ``[a_p, b_p]``, the filter states at the chain's
+    required values and exact rates evaluated with those estimates and zero filter states
+    and ``u_prev = 0``.
+
+    Parameters
+    ----------
+    ctrl : SampledController
+        A VDC controller.
+    name : str
+        Name of the function.
+    design : str, optional
+        The ``design`` option ``ctrl`` was built with.
+    """
+    chain, theta_fun = _vdc_parts(ctrl, design)
+    gn, sn = ctrl.gain_names, ctrl.state_names
+    nth = theta_fun.size1_out(0)
+    nc = len(sn)
+    nf = nc - nth - 1
+    if nf < 0 or sn[-1] != "u_prev" or chain.size1_out(0) * 2 != nf:
+        raise ExportError(f"unexpected VDC state layout {sn!r}; the export needs updating")
+    hats = [n[: -len("_hat")] for n in sn[:nth]]
+    y0 = ca.SX.sym("y0", ctrl.step.size1_in(1))
+    r0 = ca.SX.sym("r0", ctrl.step.size1_in(2))
+    g = ca.SX.sym("g", len(gn))
+    q = ca.SX.sym("q", ctrl.step.size1_in(4))
+    th = theta_fun(q)
+    lo = ca.vertcat(*[g[gn.index(f"a_{p}")] for p in hats])
+    hi = ca.vertcat(*[g[gn.index(f"b_{p}")] for p in hats])
+    th = ca.fmin(ca.fmax(th, lo), hi)  # np.clip(th, lo, hi) = minimum(maximum(th, lo), hi)
+    c0 = ca.vertcat(th, ca.DM.zeros(nf + 1))
+    req, rates = chain(c0, y0, r0, g, q)
+    filt = []
+    for j in range(nf // 2):
+        filt += [req[j], rates[j]]
+    c0 = ca.vertcat(th, *filt, ca.DM.zeros(1))
+    return ca.Function(name, [y0, r0, g, q], [ca.densify(c0)], ["y0", "r0", "g", "q"], ["c0"])
+
+
+def check_initial_state(bundle: "ControllerBundle", points: list[tuple[np.ndarray, np.ndarray]]) -> float:
+    """Largest deviation of the composed initial state from ``controller.initial_state``."""
+    worst = 0.0
+    for y0, r0 in points:
+        want = np.asarray(bundle.controller.initial_state(bundle.q, bundle.g, y0, r0), dtype=float).ravel()
+        got = np.asarray(bundle.initial_state(y0, r0, bundle.g, bundle.q)).ravel()
+        dev = float(np.max(np.abs(got - want) / np.maximum(np.abs(want), 1.0)))
+        worst = max(worst, dev)
+        if not dev <= INIT_CHECK_RTOL:
+            raise ExportError(f"the exported initial state differs from controller.initial_state by {dev:.3g} "
+                              f"at y0 = {list(y0)}, r0 = {list(r0)}")
+    return worst
+
+
+def make_consistent(spec: ExportSpec) -> ControllerBundle:
+    """Build the controller of ``spec`` and the functions the targets are generated from.
+
+    Raises
+    ------
+    ExportError
+        The controller's functions cannot be exported as the simulated ones.
+    """
+    from ..controllers import get_controller
+
+    ctrl = get_controller("vdc", **spec.controller_options)
+    g = np.asarray(spec.gains.vector(ctrl.gain_names), dtype=float)
+    q = np.asarray(spec.plant.as_vector(), dtype=float)
+    if ctrl.step.size1_in(4) != len(PARAMETER_NAMES):
+        raise ExportError(f"controller q has {ctrl.step.size1_in(4)} entries, expected {len(PARAMETER_NAMES)}")
+    for names in (ctrl.gain_names, ctrl.state_names, ctrl.log_names, PARAMETER_NAMES):
+        for n in names:
+            if not n.isidentifier() or not n.isascii():
+                raise ExportError(f"signal name {n!r} is not a C identifier; cannot name its index macro")
+    step = renamed(ctrl.step, f"{PREFIX}_step_casadi")
+    init = initial_state_function(ctrl, f"{PREFIX}_initial_state_casadi", spec.controller_options.get("design"))
+    check_dense(init)
+    spec_rules = spec.gains.spec.rules
+    bundle = ControllerBundle(spec, ctrl, g, q, step, init, {n: spec_rules[n] for n in ctrl.gain_names},
+                              {n: PARAMETER_INFO[n][0] for n in PARAMETER_NAMES})
+    rng = np.random.default_rng(0)
+    pts = [(np.zeros(6), np.zeros(6))]
+    for _ in range(5):  # moderate random operating points around the origin
+        pts.append((rng.normal(size=6) * [0.01, 0.01, 1e6, 50, 5, 1e3],
+                    rng.normal(size=6) * [0.01, 0.1, 1, 10, 100, 1e3]))
+    check_initial_state(bundle, pts)
+    return bundle
