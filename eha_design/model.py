@@ -83,6 +83,31 @@ def applied_voltage(u: sp.Expr = u_e) -> sp.Expr:
     return dead_zone(saturation(u))
 
 
+# --- smooth surrogates (for gradient-based tuning only; validation uses the exact plant) ---
+#: Widths of the smooth surrogates: velocity [m/s] for |v|, voltage [V] for the dead zone
+#: and the saturation. Small against the signals (mm/s, volts), so the surrogate plant
+#: tracks like the exact one, yet every function has a continuous derivative.
+SMOOTH_V = 1e-4
+SMOOTH_U_DZ = 0.05
+SMOOTH_U_SAT = 1.0
+
+
+def softplus(z: sp.Expr, w: float) -> sp.Expr:
+    """``w log(1 + exp(z/w))`` in the overflow-free form ``max(z, 0) + w log(1 + exp(-|z|/w))``."""
+    return sp.Max(z, 0) + w * sp.log(1 + sp.exp(-sp.Abs(z) / w))
+
+
+def smooth_friction(v: sp.Expr = v_e) -> sp.Expr:
+    """Eq. (4) with ``|v|`` replaced by ``sqrt(v^2 + SMOOTH_V^2)``."""
+    return friction(v).subs(sp.Abs(v), sp.sqrt(v**2 + SMOOTH_V**2))
+
+
+def smooth_applied_voltage(u: sp.Expr = u_e) -> sp.Expr:
+    """``DZ(sat(u))`` with each kink rounded by a softplus of width ``SMOOTH_U_*``."""
+    sat = u - softplus(u - u_max, SMOOTH_U_SAT) + softplus(-u - u_max, SMOOTH_U_SAT)
+    return m_p * softplus(sat - b_p, SMOOTH_U_DZ) - m_n * softplus(b_n - sat, SMOOTH_U_DZ)
+
+
 #: Pump load torque ``T_e = V_p P_e`` [N m].
 T_e = V_p * P_e
 
@@ -124,8 +149,14 @@ def state_derivative(u: sp.Expr = u_e, F_f: sp.Expr | None = None) -> sp.Matrix:
     return sp.Matrix([v_e, rates[v_e], rates[P_e], rates[w_e], rates[i_e]])
 
 
-def plant_rhs() -> sp.Matrix:
-    """The full plant: ``dx/dt`` for the *commanded* voltage ``u_e`` through ``DZ(sat(.))``."""
+def plant_rhs(smooth: bool = False) -> sp.Matrix:
+    """The full plant: ``dx/dt`` for the *commanded* voltage ``u_e`` through ``DZ(sat(.))``.
+
+    ``smooth=True`` gives the surrogate used while tuning (:func:`smooth_friction`,
+    :func:`smooth_applied_voltage`).
+    """
+    if smooth:
+        return state_derivative(smooth_applied_voltage(u_e), smooth_friction(v_e))
     return state_derivative(applied_voltage(u_e))
 
 

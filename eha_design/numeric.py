@@ -17,16 +17,17 @@ from .bridge import casadi_function
 
 
 @lru_cache(maxsize=None)
-def plant_function() -> ca.Function:
+def plant_function(smooth: bool = False) -> ca.Function:
     """``eha_plant(x[5], u, F_e, p[26]) -> xdot[5]``: the full plant with dead zone and saturation.
 
     ``x = (x_e, v_e, P_e, w_e, i_e)``, ``u`` the commanded voltage [V], ``F_e`` the load
-    force [N], ``p`` the plant parameters.
+    force [N], ``p`` the plant parameters. ``smooth=True``: the tuning surrogate
+    (:func:`eha_design.model.plant_rhs`), named ``eha_plant_smooth``.
     """
     return casadi_function(
-        "eha_plant",
+        "eha_plant_smooth" if smooth else "eha_plant",
         [("x", model.STATE), ("u", [model.u_e]), ("F_e", [model.F_e]), ("p", model.PARAMS)],
-        [("xdot", list(model.plant_rhs()))],
+        [("xdot", list(model.plant_rhs(smooth)))],
     )
 
 

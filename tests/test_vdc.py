@@ -1,0 +1,162 @@
+"""The generated VDC controller against the symbolic laws, finite differences and bounds."""
+
+import numpy as np
+import pytest
+import sympy as sp
+from scipy.linalg import expm
+
+from eha_design import model, pfunction
+from eha_design.design import REFERENCE, derive, load_design
+from eha_design.filters import filter_step
+from eha_design.params import PARAMETER_NAMES, builtin_plant
+from eha_design.vdc import LIMITS, current_limit_voltages, dead_zone_inverse, design_defaults, design_gains, vdc_controller
+
+DER = derive(load_design())
+PLANT = builtin_plant()
+
+
+def _gains(plant=PLANT):
+    g = {**design_defaults(DER), **design_gains(plant).values}
+    return g
+
+
+def _random_point(rng, ctrl, g):
+    """A random controller state and measurement within the drive's limits."""
+    nth = len(DER.design.parameters)
+    c = np.zeros(len(ctrl.state_names))
+    for k, p in enumerate(DER.design.parameters):
+        c[k] = rng.uniform(p.a, p.b)
+    c[nth:-1] = rng.normal(size=len(ctrl.state_names) - nth - 1) * np.array([1e5, 1e5, 5, 500, 2, 200])[: len(c) - nth - 1]
+    c[-1] = rng.uniform(-50, 50)
+    y = rng.normal(size=6) * [0.01, 0.005, 1e5, 5, 1, 500]
+    r = rng.normal(size=6) * [0.01, 0.005, 0.05, 0.5, 5, 50]
+    y[0] = r[0] + 1e-5 * rng.normal()  # tracking: lambda (x_ed - x_e) stays moderate
+    return c, y, r
+
+
+def test_generated_step_equals_the_symbolic_laws():
+    """The step's required values and estimates equal the SymPy laws evaluated directly."""
+    ctrl = vdc_controller(derivatives="filter", friction_velocity="measured")
+    gd = _gains()
+    g = np.array([gd[n] for n in ctrl.gain_names])
+    q = np.array(PLANT.as_vector())
+    rng = np.random.default_rng(3)
+    nth = len(DER.design.parameters)
+    checked = 0
+    for _ in range(30):
+        c, y, r = _random_point(rng, ctrl, g)
+        u, c_next, log = (np.asarray(v).ravel() for v in ctrl.step(c, y, r, g, q))
+        vals = {s: y[k] for k, s in enumerate(model.STATE)} | {model.F_e: y[5]}
+        vals |= {s: r[k] for k, s in enumerate(REFERENCE)}
+        vals |= {model.P[n]: q[k] for k, n in enumerate(PARAMETER_NAMES)}
+        vals |= {p.hat: c[k] for k, p in enumerate(DER.design.parameters)}
+        vals |= {s: gd[s.name] for s in DER.design.gains}
+        d = DER.design
+        vals[d.required_velocity] = float(DER.definitions[d.required_velocity].subs(vals))
+        vals[d.subsystems[0].d_required] = float(DER.definitions[d.subsystems[0].d_required].subs(vals))
+        req, upd = [], []
+        for level, (s, law) in enumerate(zip(d.subsystems, DER.laws)):
+            if level > 0:
+                vals[s.d_required] = c[nth + 2 * (level - 1) + 1]  # the filter's rate
+            upd += [float(e.subs(vals)) for e in law.update]
+            vals[s.next_required] = float(law.next_required.subs(vals))
+            req.append(vals[s.next_required])
+        if abs(req[2]) >= LIMITS[model.i_e][1] * PLANT.i_max or abs(req[0]) >= LIMITS[model.P_e][1] * PLANT.P_max:
+            continue  # the drive's clamp is active: not the bare law
+        checked += 1
+        want = np.array(req)
+        got = log[nth:nth + 4]
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12 * np.abs(want).max())
+        for k, p in enumerate(DER.design.parameters):
+            sym = dict(zip(sp.symbols("P s k a b c Ts"), [c[k], upd[k], gd[f"k_{p.name}"], gd[f"a_{p.name}"],
+                                                           gd[f"b_{p.name}"], gd[f"c_{p.name}"], ctrl.Ts]))
+            P_, s_, k_, a_, b_, c_, T_ = sp.symbols("P s k a b c Ts")
+            want_th = float(pfunction.discrete_step(P_, s_, k_, a_, b_, c_, T_).subs(sym))
+            assert c_next[k] == pytest.approx(want_th, rel=1e-10, abs=1e-12 * abs(p.b - p.a))
+        pv = {model.P[n]: q[j] for j, n in enumerate(PARAMETER_NAMES)}
+        u_d = float(dead_zone_inverse(sp.Float(req[3])).subs(pv))
+        lo, hi = (float(e.subs(pv).subs(vals)) for e in current_limit_voltages(ctrl.Ts))
+        want_u = min(max(u_d, max(-PLANT.u_max, lo)), min(PLANT.u_max, hi))
+        assert u[0] == pytest.approx(want_u, rel=1e-10, abs=1e-9)
+    assert checked >= 10
+
+
+def test_exact_rates_match_finite_differences():
+    """The AD rates equal the derivative of the required values along the model, the
+    reference and the adaptation law (central differences, step 1e-7 s)."""
+    ctrl = vdc_controller(derivatives="exact")
+    gd = _gains()
+    g = np.array([gd[n] for n in ctrl.gain_names])
+    q = np.array(PLANT.as_vector())
+    from eha_design.bridge import casadi_function
+    from eha_design.vdc import _build
+
+    *_, chain, _ = _build(None, "exact", 1e-4, True, "desired")
+    nominal = casadi_function("f", [("x", model.STATE), ("u", [model.u_e]), ("F_e", [model.F_e]), ("p", model.PARAMS)],
+                              [("xdot", list(model.state_derivative(model.u_e)))])
+    rng = np.random.default_rng(0)
+    nth = len(DER.design.parameters)
+    for _ in range(5):
+        c, y, r = _random_point(rng, ctrl, g)
+        y[1] = 0.05 + abs(y[1])  # away from the friction's kink at v = 0
+        r[1] = y[1] + 0.01
+        req, rates = (np.asarray(v).ravel() for v in chain(c, y, r, g, q))
+        # the estimates' rates: from the step's log of s and the P-function rate
+        _, _, log = ctrl.step(c, y, r, g, q)
+        s = np.asarray(log).ravel()[-nth:]
+        th_rate = np.array([float(pfunction.rate(sp.Float(c[k]), sp.Float(s[k]), gd[f"k_{p.name}"], gd[f"a_{p.name}"],
+                                                 gd[f"b_{p.name}"], gd[f"c_{p.name}"]))
+                            for k, p in enumerate(DER.design.parameters)])
+        xdot = np.asarray(nominal(y[:5], c[-1], y[5], q)).ravel()
+        h = 1e-7
+
+        def at(sign):
+            cc = c.copy()
+            cc[:nth] += sign * h * th_rate
+            yy = y.copy()
+            yy[:5] += sign * h * xdot
+            rr = r + sign * h * np.append(r[1:], 0.0)
+            return np.asarray(chain(cc, yy, rr, g, q)[0]).ravel()
+
+        fd = (at(1) - at(-1)) / (2 * h)
+        for k in range(len(req)):
+            lim = [LIMITS[model.P_e][1] * PLANT.P_max, np.inf, LIMITS[model.i_e][1] * PLANT.i_max][k]
+            if abs(req[k]) < lim:  # clamps inactive
+                assert rates[k] == pytest.approx(fd[k], rel=1e-4, abs=1e-6 * abs(fd[k]) + 1e-9), k
+
+
+def test_filter_discretisation_is_the_matrix_exponential():
+    w, T = 1234.0, 1e-4
+    A = np.array([[0, 1], [-w**2, -2 * w]])
+    M = expm(np.block([[A, np.array([[0], [w**2]])], [np.zeros((1, 3))]]) * T)
+    x, dx, r = 0.3, -2.0, 1.5
+    want = M[:2, :2] @ [x, dx] + M[:2, 2] * r
+    got = [float(e) for e in filter_step(sp.Float(x), sp.Float(dx), sp.Float(r), sp.Float(w), sp.Float(T))]
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+
+
+@pytest.mark.parametrize("u_d", [-200.0, -3.0, -0.8, 0.8, 3.0, 150.0])
+def test_dead_zone_inverse(u_d):
+    """DZ(inverse(u_d)) = u_d away from the blend (|u_d| >> DZ_BLEND)."""
+    vals = {model.P[n]: v for n, v in PLANT.as_dict().items()}
+    u = float(dead_zone_inverse(sp.Float(u_d)).subs(vals))
+    assert float(model.dead_zone(sp.Float(u)).subs(vals)) == pytest.approx(u_d, rel=1e-6)
+
+
+def test_estimates_respect_bounds_on_case5():
+    """Over Case 5 each estimate stays within its bounds plus the P-function's margin,
+    measured as the largest |s|/c the run produced (the correction dynamics)."""
+    from eha_design.cases import get_case
+    from eha_design.simulation import simulate_closed_loop
+
+    ctrl = vdc_controller()
+    gd = _gains()
+    g = np.array([gd[n] for n in ctrl.gain_names])
+    tr = simulate_closed_loop(ctrl, PLANT, get_case(5), g)
+    assert tr.status == "ok"
+    for p in DER.design.parameters:
+        est = tr.extra[f"{p.name}_hat"]
+        margin = np.max(np.abs(tr.extra[f"s_{p.name}"])) / p.c
+        assert p.a - margin - 1e-15 <= est.min() and est.max() <= p.b + margin + 1e-15, p.name
+    moved = [p.name for p in DER.design.parameters if np.ptp(tr.extra[f"{p.name}_hat"]) > 0]
+    assert len(moved) >= 10  # the adaptation is active, so the bound check means something
