@@ -53,4 +53,115 @@ def bench_verify(repeat: int = 5) -> Timing:
                      setup=sp.core.cache.clear_cache, note="SymPy cache cleared before each run")
 
 
-BENCHMARKS: dict[str, Callable[..., Timing]] = {"verify": bench_verify}
+def _jit(f):
+    import casadi as ca
+
+    return ca.Function(f.name() + "_jit", f.sx_in(), f.call(f.sx_in()), f.name_in(), f.name_out(),
+                       {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}})
+
+
+def bench_simulate(repeat: int = 5) -> Timing:
+    """Closed-loop Case 1 (2 s, 20000 samples at 10 kHz) with VDC (exact derivatives, shipped
+    gains): CasADi VM, JIT-compiled loop (compile time reported apart), and a SciPy
+    ``solve_ivp`` + NumPy loop of the same controller and plant (timed on 0.02 s, scaled)."""
+    import numpy as np
+    from scipy.integrate import solve_ivp
+
+    from .cases import get_case
+    from .controllers import get_controller
+    from .gains import default_gains
+    from .numeric import plant_function
+    from .params import builtin_plant
+    from .simulation import closed_loop_step_function, simulate_closed_loop
+
+    plant = builtin_plant()
+    gains = default_gains("vdc")
+    ctrl = get_controller("vdc", derivatives=gains.metadata.get("options", {}).get("derivatives", "filter"))
+    case = get_case(1)
+    g = np.asarray(gains.vector(ctrl.gain_names))
+    q = np.asarray(plant.as_vector())
+    vm = [simulate_closed_loop(ctrl, plant, case, g) for _ in range(1)]  # warm-up (builds functions)
+    assert not vm[0].diverged
+    t_vm = time_runs("vm", lambda: simulate_closed_loop(ctrl, plant, case, g), repeat)
+    t0 = time.perf_counter()
+    step = _jit(closed_loop_step_function(ctrl))
+    loop = step.mapaccum("cl", case.n_samples)
+    c0 = ctrl.initial_state(q, g, np.zeros(6), case.reference[0])
+    z0 = np.concatenate([case.x0, c0])
+    R, F = case.reference[:-1].T, case.F_load[None, :-1]
+    loop(z0, R, F, F, g, q, q)
+    compile_s = time.perf_counter() - t0
+    t_jit = time_runs("jit", lambda: loop(z0, R, F, F, g, q, q), repeat)
+    # SciPy: the plant by solve_ivp (RK45, rtol 1e-8) between samples, the controller per sample.
+    f = plant_function()
+    n = 200
+    def scipy_loop() -> None:
+        x, c = np.zeros(5), c0.copy()
+        for k in range(n):
+            u, c_next, _ = ctrl.step(c, np.append(x, case.F_load[k]), case.reference[k], g, q)
+            u = float(u)
+            sol = solve_ivp(lambda t, s: np.asarray(f(s, u, case.F_load[k], q)).ravel(), (0, case.Ts), x,
+                            rtol=1e-8, atol=1e-12)
+            x, c = sol.y[:, -1], np.asarray(c_next).ravel()
+    t_sp = time_runs("scipy", scipy_loop, max(1, repeat // 2))
+    sp_full = t_sp.median * case.n_samples / n
+    rt = case.duration
+    return Timing("simulate (VDC, Case 1, 2 s)", t_jit.runs,
+                  f"JIT-compiled loop {t_jit.median * 1e3:.1f} ms = {rt / t_jit.median:.0f}x real time "
+                  f"(compile {compile_s:.1f} s, once); CasADi VM {t_vm.median:.2f} s = {rt / t_vm.median:.1f}x; "
+                  f"SciPy solve_ivp + NumPy loop ~{sp_full:.0f} s (measured on 0.02 s) = "
+                  f"{sp_full / t_jit.median:.0f}x slower than the JIT loop")
+
+
+def bench_export_step(repeat: int = 5) -> Timing:
+    """ns per controller step: exported C (-O2) beside the Python paths (eha_design.export)."""
+    from .export import bench_export
+
+    return bench_export(repeat=repeat)
+
+
+def bench_tune(repeat: int = 1) -> Timing:
+    """Tuning VDC over cases 1-4 with --robust 3 (IPOPT, exact gradients), then SciPy
+    Nelder-Mead on the same objective given the same wall time; the cost each reaches."""
+    import numpy as np
+    from scipy.optimize import minimize
+
+    from .params import builtin_plant
+    from .tuning import TuningConfig, build_problem, tune
+
+    plant = builtin_plant()
+    cfg = TuningConfig(controller="vdc", cases=(1, 2, 3, 4), robust=3, max_iter=30)
+    runs = []
+    for _ in range(repeat):
+        r = tune(cfg, plant)
+        runs.append(r.wall_time_s)
+    prob = build_problem(cfg, plant)
+    f = prob.terms_function(cfg.horizon)
+    budget = float(np.median(runs))
+    t0 = time.perf_counter()
+    best = [np.inf]
+
+    def obj(x: np.ndarray) -> float:
+        if time.perf_counter() - t0 > budget:
+            raise StopIteration
+        c, peak = (np.asarray(v).ravel() for v in f(np.clip(x, prob.lbx, prob.ubx)))
+        val = float(np.mean(c)) + 1e3 * max(0.0, float(peak[0]) - 1.0)
+        val = val if np.isfinite(val) else 1e9
+        best[0] = min(best[0], val if peak[0] <= 1.0 else np.inf)
+        return val
+
+    try:
+        minimize(obj, prob.x0, method="Nelder-Mead", options={"maxiter": 10**6})
+    except StopIteration:
+        pass
+    c_ipopt = float(np.asarray(f(np.log10(r.gains.vector(prob.controller.gain_names))[
+        [prob.controller.gain_names.index(n) for n in prob.names]])[0]).mean()) if r.ok else float("nan")
+    return Timing("tune (VDC, cases 1-4, robust 3)", tuple(runs),
+                  f"IPOPT: status {r.status}, cost {r.cost_start:.3f} -> {c_ipopt:.3f} (mean log10 normalised MSE); "
+                  f"Nelder-Mead in the same {budget:.0f} s: best feasible cost {best[0]:.3f}")
+
+
+BENCHMARKS: dict[str, Callable[..., Timing]] = {
+    "verify": bench_verify, "simulate": bench_simulate, "export": bench_export_step, "tune": bench_tune}
+#: Benchmarks that run when none is named (tune takes minutes: ask for it by name).
+DEFAULT_BENCHMARKS = ("verify", "simulate", "export")

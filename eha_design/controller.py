@@ -12,7 +12,8 @@ A controller is a discrete-time CasADi ``Function`` executed once per sample per
 * ``g``: gains, ordered as ``gain_names`` (e.g. ``lambda, k1..k7`` for VDC).
 * ``q``: the plant parameters the controller *believes* (its nominal model), ordered as
   :data:`eha_design.params.PARAMETER_NAMES`; the true plant may differ.
-* ``u``: commanded motor voltage [V]; ``log``: signals worth recording (estimates...).
+* ``u``: commanded motor voltage [V]; ``log``: signals worth recording. Parameter
+  estimates are logged as ``<name>_hat`` (reports pair them with the true values).
 
 The simulation (:mod:`eha_design.simulation`), the tuner and the code export all use
 this one object, so the controller that is tuned is the one that is exported.
@@ -52,6 +53,10 @@ class SampledController:
         Sample period [s].
     options : dict
         Options the controller was built with (for reports and gains files).
+    aux : dict
+        Further generated CasADi functions by name, for the export and the tests; VDC
+        has ``"initial_state"`` ``(y0, r0, g, q) -> c0`` (what :attr:`initial_state`
+        evaluates) and ``"required_chain"`` ``(c, y, r, g, q) -> (required, rates)``.
     """
 
     name: str
@@ -62,6 +67,7 @@ class SampledController:
     initial_state: Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
     Ts: float
     options: dict = field(default_factory=dict)
+    aux: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         nc, ng = len(self.state_names), len(self.gain_names)

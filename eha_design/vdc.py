@@ -20,8 +20,8 @@ Rates of the required values (``dP_ed``, ``dw_ed``, ``di_ed``), two ways
   filtering the error as well costs orders of magnitude in accuracy.
 * ``"exact"``: the total time derivative by CasADi AD, along the controller's own
   nominal model (the previous sample's voltage for ``di_e/dt``), the reference's next
-  derivative, and the adaptation law for ``d theta_hat/dt``; the load force is taken
-  as constant over the sample.
+  derivative, and the adaptation law for ``d theta_hat/dt``; the load force's rate is
+  the backward difference of its measurement.
 
 Start-up: the estimates start at the nominal parameters (clipped to their bounds), and
 the filter states at the exact required values and rates at ``t = 0``, so the filter
@@ -125,7 +125,7 @@ class _Builder:
         self.levels = d.subsystems[1:]  # subsystems whose required value needs a rate
         self.nth = len(self.params)
         self.nf = 2 * len(self.levels)
-        self.nc = self.nth + self.nf + 1
+        self.nc = self.nth + self.nf + 2
         self.c = ca.SX.sym("c", self.nc)
         self.y = ca.SX.sym("y", len(MEASUREMENT_NAMES))
         self.r = ca.SX.sym("r", len(REFERENCE_NAMES))
@@ -133,6 +133,11 @@ class _Builder:
         self.q = ca.SX.sym("q", len(PARAMETER_NAMES))
         self.theta_hat = self.c[: self.nth]
         self.u_prev = self.c[self.nc - 1]
+        self.F_prev = self.c[self.nc - 2]
+        # The load's rate enters the exact rates as a placeholder, replaced at the end by
+        # the backward difference of the measured load: differentiating through that
+        # difference again would turn it into a (noisy) second difference.
+        self.dF = ca.SX.sym("dF_e")
         t: dict[sp.Symbol, ca.SX] = {}
         for k, s in enumerate(model.STATE):
             t[s] = self.y[k]
@@ -170,7 +175,7 @@ class _Builder:
         t_model = dict(t)
         t_model[model.u_e] = self.u_prev
         xdot = ca.vertcat(*to_casadi(list(model.state_derivative(model.u_e)), t_model))
-        ydot = ca.vertcat(xdot, 0)  # the load force is taken as constant over a sample
+        ydot = ca.vertcat(xdot, self.dF)
         rdot = ca.vertcat(self.r[1:], 0)
 
         t[d.required_velocity] = self.T(der.definitions[d.required_velocity])
@@ -234,12 +239,15 @@ class _Builder:
             rs, ws = sp.symbols("rs ws", real=True)
             nx, ndx = filter_step(xs, dxs, rs, ws, sp.Float(self.Ts))
             f_next += to_casadi([nx, ndx], {xs: x0, dxs: dx0, rs: r_i, ws: self.G("omega_f")})
-        c_next = ca.vertcat(*theta_next, *f_next, u_out)
+        c_next = ca.vertcat(*theta_next, *f_next, self.y[5], u_out)
         log = ca.vertcat(self.theta_hat, *required, u_ed, *updates)
+        dF_est = (self.y[5] - self.F_prev) / self.Ts
+        u_out, c_next, log = (ca.substitute(v, self.dF, dF_est) for v in (u_out, c_next, log))
+        req_v, rates_v = (ca.substitute(ca.vertcat(*v), self.dF, dF_est) for v in (required, rates_exact))
         step = ca.Function("vdc_step", [self.c, self.y, self.r, self.g, self.q], [u_out, c_next, log],
                            ["c", "y", "r", "g", "q"], ["u", "c_next", "log"])
         chain = ca.Function("vdc_required", [self.c, self.y, self.r, self.g, self.q],
-                            [ca.vertcat(*required), ca.vertcat(*rates_exact)],
+                            [req_v, rates_v],
                             ["c", "y", "r", "g", "q"], ["required", "rates"])
         return step, chain
 
@@ -254,7 +262,26 @@ def _build(design_spec: str | None, mode: str, Ts: float, dead_zone_comp: bool, 
     step, chain = b.build()
     theta_fun = casadi_function("vdc_theta_nominal", [("q", model.PARAMS)],
                                 [("theta", [p.theta for p in der.design.parameters])])
-    return der, b, step, chain, theta_fun
+    init = _initial_state_function(b, chain, theta_fun)
+    return der, b, step, chain, theta_fun, init
+
+
+def _initial_state_function(b: "_Builder", chain: ca.Function, theta_fun: ca.Function) -> ca.Function:
+    """``vdc_initial_state(y0, r0, g, q) -> c0``.
+
+    The estimates start at the nominal parameters clipped to their bounds; the filters
+    at the exact required values and rates at ``t = 0`` (evaluated with those estimates,
+    zero filter states and no previous voltage).
+    """
+    y0, r0 = ca.SX.sym("y0", b.y.numel()), ca.SX.sym("r0", b.r.numel())
+    g, q = ca.SX.sym("g", b.g.numel()), ca.SX.sym("q", b.q.numel())
+    lo = ca.vertcat(*[g[b.gidx[f"a_{p.name}"]] for p in b.params])
+    hi = ca.vertcat(*[g[b.gidx[f"b_{p.name}"]] for p in b.params])
+    th = ca.fmin(ca.fmax(theta_fun(q), lo), hi)
+    req, rates = chain(ca.vertcat(th, ca.DM.zeros(b.nf), y0[5], 0), y0, r0, g, q)
+    filt = [v for j in range(b.nf // 2) for v in (req[j], rates[j])]
+    c0 = ca.densify(ca.vertcat(th, *filt, y0[5], 0))
+    return ca.Function("vdc_initial_state", [y0, r0, g, q], [c0], ["y0", "r0", "g", "q"], ["c0"])
 
 
 def vdc_controller(*, Ts: float = 1e-4, derivatives: str = "filter", design: str | None = None,
@@ -278,39 +305,29 @@ def vdc_controller(*, Ts: float = 1e-4, derivatives: str = "filter", design: str
         raise ControllerError(f"Ts = {Ts!r} must be a positive number [s]")
     if friction_velocity not in ("desired", "measured"):
         raise ControllerError(f"friction_velocity = {friction_velocity!r} must be 'desired' or 'measured'")
-    der, b, step, chain, theta_fun = _build(design, derivatives, float(Ts), bool(dead_zone_compensation),
-                                            friction_velocity)
+    der, b, step, chain, theta_fun, init = _build(design, derivatives, float(Ts), bool(dead_zone_compensation),
+                                                  friction_velocity)
     params = der.design.parameters
-    nth, nf = b.nth, b.nf
-    gn = b.gnames
 
     def initial_state(q: np.ndarray, g: np.ndarray, y0: np.ndarray, r0: np.ndarray) -> np.ndarray:
-        g = np.asarray(g, dtype=float).ravel()
-        th = np.asarray(theta_fun(q)).ravel()
-        lo = np.array([g[gn.index(f"a_{p.name}")] for p in params])
-        hi = np.array([g[gn.index(f"b_{p.name}")] for p in params])
-        c0 = np.zeros(b.nc)
-        c0[:nth] = np.clip(th, lo, hi)
-        req, rates = (np.asarray(v).ravel() for v in chain(c0, y0, r0, g, q))
-        c0[nth:nth + nf:2] = req
-        c0[nth + 1:nth + nf:2] = rates
-        return c0
+        return np.asarray(init(y0, r0, g, q)).ravel()
 
     state_names = tuple(f"{p.name}_hat" for p in params) + tuple(
-        n for s in der.design.subsystems[1:] for n in (f"{s.required}_f", f"d{s.required}_f")) + ("u_prev",)
+        n for s in der.design.subsystems[1:] for n in (f"{s.required}_f", f"d{s.required}_f")) + ("F_prev", "u_prev")
     log_names = tuple(f"{p.name}_hat" for p in params) + tuple(
         str(s.required) for s in der.design.subsystems[1:]) + (str(der.design.command),) + tuple(
         f"s_{p.name}" for p in params)
-    return SampledController(name="vdc", step=step, gain_names=gn, state_names=state_names,
+    return SampledController(name="vdc", step=step, gain_names=b.gnames, state_names=state_names,
                              log_names=log_names, initial_state=initial_state, Ts=float(Ts),
                              options={"derivatives": derivatives, "design": design or "eha5",
                                       "dead_zone_compensation": bool(dead_zone_compensation),
-                                      "friction_velocity": friction_velocity})
+                                      "friction_velocity": friction_velocity},
+                             aux={"initial_state": init, "required_chain": chain})
 
 
 def true_parameter_values(plant: PlantParams, design: str | None = None) -> dict[str, float]:
     """The true values of the design's uncertain parameters for ``plant`` (for reports)."""
-    der, *_, theta_fun = _build(design, "filter", 1e-4, True, "desired")
+    der, _, _, _, theta_fun, _ = _build(design, "filter", 1e-4, True, "desired")
     vals = np.asarray(theta_fun(plant.as_vector())).ravel()
     return {f"{p.name}_hat": float(v) for p, v in zip(der.design.parameters, vals)}
 

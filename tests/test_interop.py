@@ -207,7 +207,7 @@ def test_pid_loop_analysis_gives_finite_consistent_margins(plant):
     assert np.abs(np.linalg.eigvals(A_cl)).max() < 1.0
     # Independent of control.margin: at the plotted phase crossover nearest in gain, 1/|L|
     # equals the gain margin (within the plot grid's resolution, 2 %).
-    w, H = la.frequencies, la.response
+    H = la.response
     ang = np.degrees(np.angle(H))  # wrapped to (-180, 180]: a -180 crossing is a jump across +-180
     k = np.nonzero((np.abs(ang[:-1]) > 150.0) & (np.sign(ang[:-1]) != np.sign(ang[1:])))[0]
     assert k.size > 0

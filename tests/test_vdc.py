@@ -26,11 +26,13 @@ def _random_point(rng, ctrl, g):
     c = np.zeros(len(ctrl.state_names))
     for k, p in enumerate(DER.design.parameters):
         c[k] = rng.uniform(p.a, p.b)
-    c[nth:-1] = rng.normal(size=len(ctrl.state_names) - nth - 1) * np.array([1e5, 1e5, 5, 500, 2, 200])[: len(c) - nth - 1]
+    nf = len(c) - nth - 2  # filter states, then F_prev and u_prev
+    c[nth:nth + nf] = rng.normal(size=nf) * np.array([1e5, 1e5, 5, 500, 2, 200])[:nf]
     c[-1] = rng.uniform(-50, 50)
     y = rng.normal(size=6) * [0.01, 0.005, 1e5, 5, 1, 500]
     r = rng.normal(size=6) * [0.01, 0.005, 0.05, 0.5, 5, 50]
     y[0] = r[0] + 1e-5 * rng.normal()  # tracking: lambda (x_ed - x_e) stays moderate
+    c[-2] = y[5]  # the load was the same a sample ago (its rate is tested apart)
     return c, y, r
 
 
@@ -89,9 +91,7 @@ def test_exact_rates_match_finite_differences():
     g = np.array([gd[n] for n in ctrl.gain_names])
     q = np.array(PLANT.as_vector())
     from eha_design.bridge import casadi_function
-    from eha_design.vdc import _build
-
-    *_, chain, _ = _build(None, "exact", 1e-4, True, "desired")
+    chain = ctrl.aux["required_chain"]
     nominal = casadi_function("f", [("x", model.STATE), ("u", [model.u_e]), ("F_e", [model.F_e]), ("p", model.PARAMS)],
                               [("xdot", list(model.state_derivative(model.u_e)))])
     rng = np.random.default_rng(0)

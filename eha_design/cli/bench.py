@@ -12,13 +12,13 @@ def add(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="print benchmark timings",
                        description="Time the pipeline's steps (median of several runs) and print them.")
     p.add_argument("which", nargs="*", default=[], metavar="NAME",
-                   help=f"benchmarks to run (default all: {', '.join(BENCHMARKS)})")
+                   help=f"benchmarks to run: {', '.join(BENCHMARKS)} (default: all but tune)")
     p.add_argument("--repeat", type=int, default=5, help="runs per benchmark (default 5)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..bench import BENCHMARKS
+    from ..bench import BENCHMARKS, DEFAULT_BENCHMARKS
     from ..errors import CaseError
 
     if args.repeat < 1:
@@ -27,6 +27,6 @@ def run(args: argparse.Namespace) -> int:
     if unknown:
         raise CaseError(f"unknown benchmark {unknown[0]!r} (known: {', '.join(BENCHMARKS)})")
     print(f"machine: {os.cpu_count()} cores")
-    for name in args.which or list(BENCHMARKS):
+    for name in args.which or list(DEFAULT_BENCHMARKS):
         print(BENCHMARKS[name](repeat=args.repeat).line(), flush=True)
     return 0

@@ -135,8 +135,6 @@ def _run_case(args: argparse.Namespace) -> int:
         gains = None
         gvec: list[float] = []
     else:
-        options = {} if args.derivatives is None else {"derivatives": args.derivatives}
-        ctrl = get_controller(name, **options)
         if args.gains is not None:
             gains = load_gains(args.gains)
             if gains.controller != name:
@@ -144,6 +142,10 @@ def _run_case(args: argparse.Namespace) -> int:
                                  f"not {name!r}")
         else:
             gains = starting_gains(name, plant)
+        # Gains tuned for one way of forming the derivatives run that way unless told otherwise.
+        derivatives = args.derivatives or gains.metadata.get("options", {}).get("derivatives")
+        options = {"derivatives": derivatives} if derivatives is not None and name == "vdc" else {}
+        ctrl = get_controller(name, **options)
         gvec = gains.vector(ctrl.gain_names)
     out = args.out if args.out is not None else Path("out") / f"case{case.number}_{name}"
     if out.exists() and not out.is_dir():

@@ -100,36 +100,11 @@ def check_dense(f: ca.Function) -> None:
             raise ExportError(f"{f.name()}: output {f.name_out(k)} is not a dense column")
 
 
-def _vdc_parts(ctrl: SampledController, design: str | None) -> tuple[ca.Function, ca.Function]:
-    """The chain and nominal-parameter functions behind ``ctrl.initial_state``.
-
-    :mod:`eha_design.vdc` does not expose them on the controller; its cached builder returns
-    them together with the step, and the identity of that step with ``ctrl.step`` proves
-    they belong to this controller. ``design`` is the option the controller was built with
-    (``ctrl.options`` records ``None`` as ``"eha5"``; the cache keys differ).
-    """
-    from .. import vdc
-
-    o = ctrl.options
-    for candidate in dict.fromkeys([design, None if o.get("design") == "eha5" else o.get("design"), "eha5"]):
-        try:
-            _, _, step, chain, theta_fun = vdc._build(candidate, o["derivatives"], float(ctrl.Ts),
-                                                      bool(o["dead_zone_compensation"]), o["friction_velocity"])
-        except (AttributeError, KeyError, TypeError, ValueError) as exc:  # vdc.py changed its internals
-            raise ExportError(f"cannot reach the VDC initial-state functions in eha_design.vdc ({exc})") from None
-        if step is ctrl.step:
-            return chain, theta_fun
-    raise ExportError("eha_design.vdc returned a different step function than the controller's; "
-                      "the initial state cannot be exported consistently")
-
-
 def initial_state_function(ctrl: SampledController, name: str, design: str | None = None) -> ca.Function:
-    """``name(y0, r0, g, q) -> c0``: :meth:`ctrl.initial_state` as one SX function.
+    """``name(y0, r0, g, q) -> c0``: the function behind :meth:`ctrl.initial_state`, renamed.
 
-    Mirrors :func:`eha_design.vdc.vdc_controller`'s ``initial_state``: the estimates start
-    at the nominal parameters clipped to ``[a_p, b_p]``, the filter states at the chain's
-    required values and exact rates evaluated with those estimates and zero filter states
-    and ``u_prev = 0``.
+    The controller generates it (``ctrl.aux["initial_state"]``); the export only renames
+    it, so the exported initial state is the simulated one by construction.
 
     Parameters
     ----------
@@ -138,31 +113,12 @@ def initial_state_function(ctrl: SampledController, name: str, design: str | Non
     name : str
         Name of the function.
     design : str, optional
-        The ``design`` option ``ctrl`` was built with.
+        Unused (kept for callers); the controller carries its own function.
     """
-    chain, theta_fun = _vdc_parts(ctrl, design)
-    gn, sn = ctrl.gain_names, ctrl.state_names
-    nth = theta_fun.size1_out(0)
-    nc = len(sn)
-    nf = nc - nth - 1
-    if nf < 0 or sn[-1] != "u_prev" or chain.size1_out(0) * 2 != nf:
-        raise ExportError(f"unexpected VDC state layout {sn!r}; the export needs updating")
-    hats = [n[: -len("_hat")] for n in sn[:nth]]
-    y0 = ca.SX.sym("y0", ctrl.step.size1_in(1))
-    r0 = ca.SX.sym("r0", ctrl.step.size1_in(2))
-    g = ca.SX.sym("g", len(gn))
-    q = ca.SX.sym("q", ctrl.step.size1_in(4))
-    th = theta_fun(q)
-    lo = ca.vertcat(*[g[gn.index(f"a_{p}")] for p in hats])
-    hi = ca.vertcat(*[g[gn.index(f"b_{p}")] for p in hats])
-    th = ca.fmin(ca.fmax(th, lo), hi)  # np.clip(th, lo, hi) = minimum(maximum(th, lo), hi)
-    c0 = ca.vertcat(th, ca.DM.zeros(nf + 1))
-    req, rates = chain(c0, y0, r0, g, q)
-    filt = []
-    for j in range(nf // 2):
-        filt += [req[j], rates[j]]
-    c0 = ca.vertcat(th, *filt, ca.DM.zeros(1))
-    return ca.Function(name, [y0, r0, g, q], [ca.densify(c0)], ["y0", "r0", "g", "q"], ["c0"])
+    f = ctrl.aux.get("initial_state")
+    if f is None:
+        raise ExportError(f"controller {ctrl.name!r} has no generated initial-state function to export")
+    return ca.Function(name, f.sx_in(), f.call(f.sx_in()), ["y0", "r0", "g", "q"], ["c0"])
 
 
 def check_initial_state(bundle: "ControllerBundle", points: list[tuple[np.ndarray, np.ndarray]]) -> float:

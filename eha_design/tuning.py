@@ -1,0 +1,570 @@
+"""Gain tuning with CasADi and IPOPT: exact gradients through the sampled-data simulation.
+
+The decision variables are ``log10`` of a controller's positive gains (a gain spanning
+decades is then as easy to move as one near 1). The objective is the tracking error
+over each case's metric window, normalised by the case's reference amplitude so that no
+case dominates, plus a small control-effort term, averaged over cases and plants.
+Constraints keep the peaks within the limits: ``|i_e| <= i_max`` and ``|P_e| <= P_max``
+over the whole run and ``|u_e| <= u_max`` (no saturation) over the metric window, each
+through a log-sum-exp smooth maximum, which is an *upper* bound of the true peak (so a
+satisfied constraint is satisfied for the true peak too).
+
+Robustness of the tuner itself:
+
+* While optimising, the plant is the smooth surrogate of :func:`eha_design.model.plant_rhs`
+  (rounded ``|v|``, dead zone and saturation); the result is validated on the exact plant.
+* A diverging trial (NaN or inf) makes IPOPT cut its step back; the start is chosen
+  among a few scalings of the starting gains as the best finite, feasible one; the
+  horizon is continued from short to full (first stage on the first ``short_horizon``
+  seconds of every case).
+* The result is validated by :func:`eha_design.simulation.simulate_closed_loop` on the
+  exact plant; a diverged or limit-violating validation is reported as ``infeasible`` and
+  no gains are returned.
+
+Everything is seeded: the robust plant samples come from ``numpy.random.default_rng(seed)``
+and IPOPT is deterministic, so the same configuration gives the same gains.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import casadi as ca
+import numpy as np
+
+from .cases import Case, get_case
+from .controller import SampledController
+from .controllers import get_controller, starting_gains
+from .errors import CaseError, GainsError
+from .gains import GainSet, gain_spec
+from .params import PlantParams
+from .simulation import closed_loop_step_function, simulate_closed_loop
+
+#: Relative ranges of the robust plant samples (factor low, high; log-uniform), the
+#: parametric uncertainty of Case 5 made symmetric in the log. "F_c" moves the whole
+#: friction (F_c, F_s, K_vis) by one factor.
+ROBUST_RANGES: dict[str, tuple[float, float]] = {
+    "E_e": (0.6, 1 / 0.6), "C_el": (0.5, 2.0), "B_e": (0.5, 2.0), "J_m": (1 / 1.2, 1.2),
+    "B_m": (1 / 1.5, 1.5), "m_e": (1 / 1.3, 1.3), "F_c": (1 / 1.5, 1.5), "R_e": (1 / 1.2, 1.2),
+}
+#: Sharpness of the log-sum-exp peak: it over-estimates the peak by at most log(N)/BETA.
+LSE_BETA = 200.0
+#: Floor of the normalised mean-square error inside the log (1e-16: 2 nm on 20 mm).
+TRACK_FLOOR = 1e-16
+#: A trial whose error exceeds this fraction of the amplitude, or whose current or
+#: pressure exceeds this multiple of its limit, counts as diverged.
+ENVELOPE_ERROR = 0.5
+ENVELOPE_LIMIT = 3.0
+#: Constraint violation accepted as feasible (the smooth peaks are upper bounds already).
+FEAS_TOL = 1e-6
+#: IPOPT's initial quasi-Newton curvature (objective units per decade squared).
+LBFGS_INIT = 100.0
+#: How often a stage restarts IPOPT after a non-finite gradient.
+RESTARTS = 2
+#: Scalings of the starting gains tried for a feasible start (log10 offsets).
+START_OFFSETS = (0.0, -0.3, 0.3, -0.6)
+
+
+def sample_plants(nominal: PlantParams, n: int, seed: int = 0) -> list[PlantParams]:
+    """``n`` plants drawn log-uniformly within :data:`ROBUST_RANGES` of ``nominal``."""
+    if n < 0:
+        raise CaseError(f"robust = {n} must be >= 0")
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        f = {name: float(np.exp(rng.uniform(np.log(lo), np.log(hi)))) for name, (lo, hi) in ROBUST_RANGES.items()}
+        changes = {name: getattr(nominal, name) * v for name, v in f.items() if name != "F_c"}
+        changes.update({n_: getattr(nominal, n_) * f["F_c"] for n_ in ("F_c", "F_s", "K_vis")})
+        out.append(nominal.replace(**changes, source=f"{nominal.source} robust sample {k + 1} (seed {seed})"))
+    return out
+
+
+@dataclass(frozen=True)
+class TuningConfig:
+    """What to tune, on what, with what budget.
+
+    Attributes
+    ----------
+    controller : str
+        ``"vdc"``, ``"pid"`` or ``"rsmc"``.
+    cases : tuple of int
+        Cases of :func:`eha_design.cases.get_case` in the objective.
+    robust : int
+        Number of extra plant samples around the nominal one (:func:`sample_plants`).
+    seed : int
+        Seed of the plant samples.
+    max_iter : int
+        IPOPT iterations in all (split between the two continuation stages).
+    short_horizon : float
+        Horizon of the first stage [s]; ``0`` skips it.
+    horizon : float or None
+        Horizon of the final stage [s] (each case cut to it; ``None``: the full cases).
+        The validation always runs the full cases.
+    derivatives : str
+        VDC's ``derivatives`` option (ignored by the baselines).
+    tune_filter : bool
+        VDC: also tune the command-filter bandwidth ``omega_f``.
+    tune_adaptation : bool
+        VDC: also tune one common log-scale of all adaptation gains ``k_*``.
+    effort_weight : float
+        Weight of ``mean((u/u_max)^2)`` against ``log10`` of the normalised mean-square
+        tracking error (one unit = a tenfold error).
+    decades : float
+        Each log10 gain may move this far from its start.
+    n_sub : int
+        RK4 sub-steps per sample while optimising (5: h = 2e-5 s, inside RK4's stability
+        region for the stiffest mode; the validation uses the simulation default).
+    jit : bool
+        Compile the loop with the C compiler (much faster; falls back when unavailable).
+    max_time : float
+        Wall-clock budget of IPOPT per stage [s] (IPOPT's ``max_wall_time``).
+    """
+
+    controller: str = "vdc"
+    cases: tuple[int, ...] = (1, 2, 3, 4)
+    robust: int = 0
+    seed: int = 0
+    max_iter: int = 40
+    short_horizon: float = 0.6
+    horizon: float | None = 1.0
+    derivatives: str = "exact"
+    tune_filter: bool = False
+    tune_adaptation: bool = False
+    effort_weight: float = 0.1
+    decades: float = 2.0
+    n_sub: int = 5
+    jit: bool = True
+    max_time: float = 600.0
+
+    def __post_init__(self) -> None:
+        if not self.cases:
+            raise CaseError("cases: at least one case is needed")
+        object.__setattr__(self, "cases", tuple(int(c) for c in self.cases))
+        for c in self.cases:
+            get_case(c)  # validates the number
+        for name in ("robust", "max_iter", "n_sub"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or v < (0 if name == "robust" else 1):
+                raise CaseError(f"{name} = {v!r} must be an integer >= {0 if name == 'robust' else 1}")
+        for name in ("short_horizon", "effort_weight", "decades"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise CaseError(f"{name} = {v!r} must be a finite number >= 0")
+        if self.decades <= 0:
+            raise CaseError(f"decades = {self.decades!r} must be positive")
+        if self.horizon is not None and not (math.isfinite(self.horizon) and self.horizon > 0):
+            raise CaseError(f"horizon = {self.horizon!r} must be a positive number of seconds or None")
+
+
+@dataclass(frozen=True)
+class CaseReport:
+    """Cost and validated RMS error of one case (nominal plant) before and after tuning."""
+
+    case: int
+    cost_before: float
+    cost_after: float
+    rms_before_m: float | None
+    rms_after_m: float | None
+
+
+@dataclass(frozen=True)
+class TuningResult:
+    """Outcome of :func:`tune`: status and message, the gains (only when valid), the record."""
+
+    status: str
+    message: str
+    gains: GainSet | None
+    cost_start: float
+    cost_final: float
+    cases: tuple[CaseReport, ...]
+    iterations: int
+    wall_time_s: float
+    history: tuple[tuple[int, float, float, float], ...] = field(default=())
+
+    @property
+    def ok(self) -> bool:
+        return self.gains is not None
+
+
+# --- problem construction -------------------------------------------------------------------
+def _compiled_step(controller: SampledController, n_sub: int, jit: bool) -> ca.Function:
+    step = closed_loop_step_function(controller, n_sub, smooth=True)
+    if not jit:
+        return step
+    try:
+        return ca.Function(step.name() + "_jit", step.sx_in(), step.call(step.sx_in()),
+                           step.name_in(), step.name_out(),
+                           {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O1"], "verbose": False}})
+    except RuntimeError:  # no C compiler: the CasADi VM is slower but gives the same numbers
+        return step
+
+
+@dataclass(frozen=True)
+class _Problem:
+    x0: np.ndarray
+    lbx: np.ndarray
+    ubx: np.ndarray
+    f: ca.Function          # per-case costs and constraints of log10 gains
+    n_terms: int
+
+
+class _Builder:
+    """Assembles the NLP for a configuration (one instance per :func:`tune` call)."""
+
+    def __init__(self, config: TuningConfig, controller: SampledController, g_start: np.ndarray,
+                 tunable: list[int], adapt_idx: list[int], plants: list[PlantParams], nominal: PlantParams):
+        self.cfg, self.ctrl, self.g_start = config, controller, g_start
+        self.tunable, self.adapt_idx = tunable, adapt_idx
+        self.plants, self.nominal = plants, nominal
+        self.step = _compiled_step(controller, config.n_sub, config.jit)
+        self.nx = len(tunable) + (1 if adapt_idx else 0)
+
+    def gains_of(self, lg: ca.MX | np.ndarray):
+        """Full gain vector from the decision variables (log10 gains [, log10 adaptation scale])."""
+        n = len(self.tunable)
+        if isinstance(lg, np.ndarray):
+            g = self.g_start.copy()
+            g[self.tunable] = 10.0 ** lg[:n]
+            if self.adapt_idx:
+                g[self.adapt_idx] = self.g_start[self.adapt_idx] * 10.0 ** lg[n]
+            return g
+        parts = []
+        for k in range(len(self.g_start)):
+            if k in self.tunable:
+                parts.append(10 ** lg[self.tunable.index(k)])
+            elif self.adapt_idx and k in self.adapt_idx:
+                parts.append(self.g_start[k] * 10 ** lg[n])
+            else:
+                parts.append(ca.MX(self.g_start[k]))
+        return ca.vertcat(*parts)
+
+    def terms(self, lg: ca.MX, horizon: float | None) -> tuple[list[ca.MX], list[ca.MX]]:
+        """Cost per (case, plant) and the smooth peak constraints (each must be <= 1)."""
+        g = self.gains_of(lg)
+        q = np.asarray(self.nominal.as_vector(), dtype=float)
+        costs, cons = [], []
+        for cnum in self.cfg.cases:
+            case = get_case(cnum)
+            if horizon is not None and horizon < case.duration:
+                case = case.truncated(horizon)
+            N = case.n_samples
+            loop = self.step.mapaccum("cl", N)
+            R = ca.DM(case.reference[:N].T)
+            F = ca.DM(case.F_load[None, :N])
+            xref = ca.DM(case.reference[1:N + 1, 0]).T
+            A = float(np.max(np.abs(case.reference[:, 0])))
+            win = ca.DM((case.t[1:N + 1] >= case.window_start - 0.5 * case.Ts).astype(float)).T
+            nw = float(np.sum(win))
+            trues = [case.true_plant(plant) for plant in self.plants]
+            P = ca.DM(np.column_stack([t_.as_vector() for t_ in trues]))
+            z0 = ca.DM(np.concatenate([case.x0, self._c0(q, case)]))
+            # The plants of one case run side by side on the machine's cores.
+            run = loop.map(len(trues), "thread", 2) if len(trues) > 1 else loop
+            Zs, Us, _ = run(z0, R, F, F, g, q, P)
+            for k, true in enumerate(trues):
+                Z, U = Zs[:, k * N:(k + 1) * N], Us[:, k * N:(k + 1) * N]
+                e = (Z[0, :] - xref) / A
+                # log of the normalised mean-square error: every case counts by its relative
+                # improvement, whatever its amplitude or how well it already tracks.
+                track = ca.log10(ca.sum2(win * e**2) / nw + TRACK_FLOOR)
+                cost = track + self.cfg.effort_weight * ca.sumsqr(U / true.u_max) / N
+                # Leaving the plausible envelope counts as divergence: NaN makes IPOPT cut
+                # its step back before the gradients become meaningless.
+                out = ca.logic_or(ca.logic_or(ca.mmax(ca.fabs(e)) > ENVELOPE_ERROR,
+                                              ca.mmax(ca.fabs(Z[4, :])) > ENVELOPE_LIMIT * true.i_max),
+                                  ca.mmax(ca.fabs(Z[2, :])) > ENVELOPE_LIMIT * true.P_max)
+                costs.append(ca.if_else(out, ca.DM.nan(), cost))
+                # The drive saturates u_e itself; the limits to respect are the plant's.
+                cons.append(_lse(Z[4, :] / true.i_max))
+                cons.append(_lse(Z[2, :] / true.P_max))
+        return costs, cons
+
+    def _c0(self, q: np.ndarray, case: Case) -> np.ndarray:
+        """The controller's initial state at the *starting* gains.
+
+        Controllers compute it in NumPy; held fixed while optimising it ignores how the
+        command filters' start (VDC, ``derivatives="filter"``) moves with the gains, a
+        start-up effect only. The validation simulates with the exact initial state.
+        """
+        y0 = np.concatenate([case.x0, [case.F_load[0]]])
+        return np.asarray(self.ctrl.initial_state(q, self.g_start, y0, case.reference[0])).ravel()
+
+
+def _lse(z: ca.MX) -> ca.MX:
+    """Smooth upper bound of ``max |z|`` (log-sum-exp of ``|z|`` with the overflow-free shift)."""
+    a = ca.sqrt(z**2 + 1e-12)
+    m = ca.mmax(a)
+    return m + ca.log(ca.sum2(ca.exp(LSE_BETA * (a - m)))) / LSE_BETA
+
+
+# --- the tuner ------------------------------------------------------------------------------
+def _tunable_indices(controller: SampledController, config: TuningConfig) -> tuple[list[int], list[int]]:
+    spec = gain_spec(controller.name)
+    names = controller.gain_names
+    if controller.name == "vdc":
+        core = ["lambda", "k1", "k2", "k3", "k4", "k5", "k6", "k7"] + (["omega_f"] if config.tune_filter else [])
+        tun = [names.index(n) for n in core]
+        adapt = [k for k, n in enumerate(names) if n.startswith("k_")] if config.tune_adaptation else []
+        return tun, adapt
+    return [k for k, n in enumerate(names) if spec.rules[n] == "pos"], []
+
+
+@dataclass(frozen=True)
+class TuningProblem:
+    """The optimisation problem of a configuration, ready to evaluate (no solver attached).
+
+    Attributes
+    ----------
+    controller : SampledController
+    g_start : ndarray
+        The full starting gain vector (``controller.gain_names`` order).
+    x0, lbx, ubx : ndarray
+        Start and bounds of the decision variables (log10 gains [, log10 adaptation scale]).
+    names : tuple of str
+        What each decision variable is.
+    plants : tuple of PlantParams
+        Nominal plant first, then the robust samples.
+    """
+
+    config: TuningConfig
+    controller: SampledController
+    g_start: np.ndarray
+    x0: np.ndarray
+    lbx: np.ndarray
+    ubx: np.ndarray
+    names: tuple[str, ...]
+    plants: tuple[PlantParams, ...]
+    builder: "_Builder"
+
+    def gains(self, x: np.ndarray) -> np.ndarray:
+        """The full gain vector for decision variables ``x``."""
+        return self.builder.gains_of(np.asarray(x, dtype=float))
+
+    def terms_function(self, horizon: float | None) -> ca.Function:
+        """``terms(lg) -> (costs[n_cases * n_plants], peak)``: each (case, plant) cost
+        (log10 normalised mean-square error + effort; NaN when diverged) and the smooth
+        maximum of all peak ratios (must be <= 1), with every case cut to ``horizon``."""
+        lg = ca.MX.sym("lg", self.builder.nx)
+        costs, cons = self.builder.terms(lg, horizon)
+        # One constraint, the smooth maximum of all peaks: its gradient costs one reverse
+        # sweep, where a row per peak would cost one sweep each.
+        return ca.Function("terms", [lg], [ca.vertcat(*costs), _lse(ca.horzcat(*cons))])
+
+
+def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | None = None) -> TuningProblem:
+    """The :class:`TuningProblem` of ``config`` on ``plant`` from ``start`` (default starting gains)."""
+    opts = {"derivatives": config.derivatives} if config.controller == "vdc" else {}
+    ctrl = get_controller(config.controller, **opts)
+    start = starting_gains(config.controller, plant) if start is None else start
+    if start.controller != config.controller:
+        raise GainsError(f"starting gains are for {start.controller!r}, not {config.controller!r}")
+    g0 = np.asarray(start.vector(ctrl.gain_names), dtype=float)
+    tun, adapt = _tunable_indices(ctrl, config)
+    plants = [plant] + sample_plants(plant, config.robust, config.seed)
+    b = _Builder(config, ctrl, g0, tun, adapt, plants, plant)
+    x0 = np.concatenate([np.log10(g0[tun]), [0.0] if adapt else []])
+    names = tuple(ctrl.gain_names[k] for k in tun) + (("adaptation_scale",) if adapt else ())
+    return TuningProblem(config, ctrl, g0, x0, x0 - config.decades, x0 + config.decades, names,
+                         tuple(plants), b)
+
+
+def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
+         progress: Callable[[str], None] | None = None) -> TuningResult:
+    """Tune ``config.controller`` on ``plant`` (see the module docstring).
+
+    Parameters
+    ----------
+    config : TuningConfig
+    plant : PlantParams
+        The nominal plant (the controller's model; the robust samples are drawn around it).
+    start : GainSet, optional
+        Starting gains; default the controller's starting gains for ``plant``.
+    progress : callable, optional
+        Receives one line per IPOPT iteration and per stage.
+
+    Returns
+    -------
+    TuningResult
+        ``status`` is IPOPT's outcome (``converged`` / ``max_iter`` / ...) when the
+        validated result is finite and within the limits, else ``infeasible`` (and
+        ``gains`` is ``None``).
+    """
+    say = progress or (lambda s: None)
+    t_start = time.perf_counter()
+    say(f"tuning {config.controller} on cases {', '.join(map(str, config.cases))} x "
+        f"{1 + config.robust} plant(s); compiling the loop ...")
+    prob = build_problem(config, plant, start)
+    ctrl, g0, b = prob.controller, prob.g_start, prob.builder
+    x0, lbx, ubx = prob.x0, prob.lbx, prob.ubx
+    plants = prob.plants
+    say(f"  {len(x0)} variables: {', '.join(prob.names)}")
+    history: list[tuple[int, float, float, float]] = []
+    terms_function = prob.terms_function
+
+    stages = ([(config.short_horizon, max(1, config.max_iter // 2))] if config.short_horizon > 0 else [])
+    stages.append((config.horizon, None))
+    f_first = terms_function(stages[0][0])
+
+    # A finite start with the least limit violation among a few scalings.
+    best = None
+    for off in START_OFFSETS:
+        xs = np.clip(x0 + off, lbx, ubx)
+        c, g_ = (np.asarray(v).ravel() for v in f_first(xs))
+        viol = float(np.max(np.maximum(g_ - 1.0, 0.0))) if g_.size else 0.0
+        cost = float(np.mean(c))
+        ok = bool(np.isfinite(cost) and np.all(np.isfinite(g_)))
+        say(f"  start x{10 ** off:.2g}: cost {cost:.4g}, limit violation {viol:.3g}" + ("" if ok else " (diverged)"))
+        if ok and (best is None or (viol, cost) < (best[1], best[2])):
+            best = (xs, viol, cost)
+        if ok and viol <= FEAS_TOL and off == 0.0:
+            break  # the given start is feasible: keep it
+    if best is None:
+        return TuningResult("infeasible", "every starting point diverged", None, math.nan, math.nan, (), 0,
+                            time.perf_counter() - t_start)
+    x = best[0]
+    iters_left, total_iter, status = config.max_iter, 0, "not run"
+    f_terms = f_first
+    for k_stage, (hz, budget) in enumerate(stages):
+        if k_stage > 0:
+            f_terms = terms_function(hz)
+        budget = iters_left if budget is None else min(budget, iters_left)
+        lg = ca.MX.sym("lg", b.nx)
+        c, g_ = f_terms(lg)
+        J = ca.sum1(c) / c.numel()
+        label = f"{hz:g} s horizons" if hz is not None else "full horizons"
+        say(f"stage {k_stage + 1}/{len(stages)} ({label}), {budget} iterations at most")
+        cb = _Progress(b.nx, g_.numel(), say, history, t_start)
+        solver_opts = {
+            "ipopt.max_iter": budget, "ipopt.print_level": 0, "print_time": False,
+            "ipopt.max_wall_time": float(config.max_time),
+            "ipopt.hessian_approximation": "limited-memory", "ipopt.tol": 1e-6,
+            "ipopt.acceptable_tol": 1e-4, "ipopt.mu_strategy": "monotone",
+            # A small barrier parameter: the peak constraint sits near its bound at good
+            # gains, and a large barrier would trade tracking for peak margin.
+            "ipopt.mu_init": 1e-6,
+            "ipopt.nlp_scaling_method": "none", "iteration_callback": cb, "error_on_fail": False,
+            "ipopt.sb": "yes",
+            # A first quasi-Newton step of ~0.1 decade instead of the identity's
+            # "gradient-sized" jump: the landscape is rugged far from the start.
+            "ipopt.limited_memory_initialization": "constant", "ipopt.limited_memory_init_val": LBFGS_INIT}
+        solver = ca.nlpsol("tune", "ipopt", {"x": lg, "f": J, "g": g_}, solver_opts)
+        for attempt in range(RESTARTS + 1):
+            solver(x0=x, lbx=lbx, ubx=ubx, lbg=-np.inf, ubg=1.0)
+            st = solver.stats()
+            status = {"Solve_Succeeded": "converged", "Solved_To_Acceptable_Level": "converged",
+                      "Maximum_Iterations_Exceeded": "max_iter",
+                  "Maximum_WallTime_Exceeded": "max_time"}.get(st["return_status"], st["return_status"])
+            # IPOPT returns its last iterate; the best feasible one it visited is kept.
+            if cb.best is not None:
+                x = cb.best
+            n_it = int(st.get("iter_count", 0))
+            total_iter += n_it
+            budget -= n_it
+            iters_left = max(1, iters_left - n_it)
+            if status in ("converged", "max_iter", "max_time") or budget < 2:
+                break
+            # A trial whose gradient is not finite (a near-divergent simulation) ends
+            # IPOPT's run; restart it from the best point with what is left of the budget.
+            say(f"  IPOPT stopped ({status}); restarting from the best point")
+            solver = ca.nlpsol("tune", "ipopt", {"x": lg, "f": J, "g": g_}, {**solver_opts, "ipopt.max_iter": budget})
+    cost_start_terms = np.asarray(f_terms(best[0])[0]).ravel()
+    cost_final_terms = np.asarray(f_terms(x)[0]).ravel()
+
+    # Validation on the exact plant (nominal), case by case.
+    g_final = b.gains_of(x)
+    names = ctrl.gain_names
+    reports = []
+    problems = []
+    for k, cnum in enumerate(config.cases):
+        case = get_case(cnum)
+        before = simulate_closed_loop(ctrl, plant, case, g0)
+        after = simulate_closed_loop(ctrl, plant, case, g_final)
+        idx = k * len(plants)  # the nominal plant's term of this case
+        reports.append(CaseReport(cnum, float(cost_start_terms[idx]), float(cost_final_terms[idx]),
+                                  _rms(before, case), _rms(after, case)))
+        if after.diverged:
+            problems.append(f"case {cnum} diverged on the exact plant ({after.message})")
+            continue
+        true = case.true_plant(plant)
+        if np.max(np.abs(after.x[:, 4])) > true.i_max * (1 + 1e-9):
+            problems.append(f"case {cnum}: peak current {np.max(np.abs(after.x[:, 4])):.4g} A > i_max")
+        if np.max(np.abs(after.x[:, 2])) > true.P_max * (1 + 1e-9):
+            problems.append(f"case {cnum}: peak pressure {np.max(np.abs(after.x[:, 2])):.4g} Pa > P_max")
+    wall = time.perf_counter() - t_start
+    c0_mean = float(np.mean(cost_start_terms))
+    c_mean = float(np.mean(cost_final_terms))
+    if problems:
+        return TuningResult("infeasible", "; ".join(problems), None, c0_mean, c_mean, tuple(reports),
+                            total_iter, wall, tuple(history))
+    meta = {
+        "source": f"eha-design tune --controller {config.controller} --cases {','.join(map(str, config.cases))}"
+                  f" --robust {config.robust} --seed {config.seed} --max-iter {config.max_iter}"
+                  + (f" --derivatives {config.derivatives}" if config.controller == "vdc" else "")
+                  + (" --tune-filter" if config.tune_filter else "") + (" --tune-adaptation" if config.tune_adaptation else ""),
+        "cases": list(config.cases), "plant": plant.source, "seed": int(config.seed), "cost": c_mean,
+        "status": status,
+        "options": {"derivatives": config.derivatives, "robust": config.robust, "max_iter": config.max_iter,
+                    "iterations": total_iter, "cost_start": c0_mean, "wall_time_s": round(wall, 1)},
+    }
+    if config.controller != "vdc":
+        meta["options"].pop("derivatives")
+    gains = GainSet(config.controller, dict(zip(names, map(float, g_final))), meta)
+    return TuningResult(status, f"IPOPT {status} after {total_iter} iterations", gains, c0_mean, c_mean,
+                        tuple(reports), total_iter, wall, tuple(history))
+
+
+def _rms(tr, case: Case) -> float | None:
+    if tr.diverged:
+        return None
+    e = (tr.x[:, 0] - tr.x_ref)[case.window]
+    return float(np.sqrt(np.mean(e**2)))
+
+
+class _Progress(ca.Callback):
+    """IPOPT iteration callback: a progress line per iteration, and the best feasible iterate."""
+
+    def __init__(self, nx: int, ng: int, say: Callable[[str], None], history: list, t0: float):
+        ca.Callback.__init__(self)
+        self.nx, self.ng, self.say, self.history, self.t0 = nx, ng, say, history, t0
+        self.it = 0
+        self.best: np.ndarray | None = None
+        self.best_f = math.inf
+        self.construct("tune_progress", {})
+
+    def get_n_in(self) -> int:
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i: int) -> str:
+        return "ret"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        n = ca.nlpsol_out(i)
+        if n == "f":
+            return ca.Sparsity.scalar()
+        if n in ("x", "lam_x"):
+            return ca.Sparsity.dense(self.nx)
+        if n in ("g", "lam_g"):
+            return ca.Sparsity.dense(self.ng)
+        return ca.Sparsity(0, 0)
+
+    def eval(self, arg: Sequence) -> list:
+        d = dict(zip(ca.nlpsol_out(), arg))
+        f = float(d["f"])
+        g = np.asarray(d["g"]).ravel()
+        viol = float(np.max(np.maximum(g - 1.0, 0.0))) if g.size else 0.0
+        el = time.perf_counter() - self.t0
+        self.history.append((self.it, f, viol, el))
+        if viol <= FEAS_TOL and np.isfinite(f) and f < self.best_f:
+            self.best_f, self.best = f, np.asarray(d["x"]).ravel().copy()
+        self.say(f"  iter {self.it:3d}  cost {f:.5g}  limit violation {viol:.3g}  {el:6.1f} s")
+        self.it += 1
+        return [0]

@@ -1,0 +1,112 @@
+"""The tuner: exact gradients, divergence handling, reproducibility, gains files, CLI."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from eha_design import CaseError, builtin_plant
+from eha_design.controllers import starting_gains
+from eha_design.gains import load_gains
+from eha_design.tuning import TuningConfig, build_problem, sample_plants, tune
+
+PLANT = builtin_plant()
+# Small, fast problems: one case cut short, no compilation.
+FAST = dict(cases=(1,), short_horizon=0.0, horizon=0.25, jit=False)
+
+
+def test_gradient_matches_finite_differences():
+    """d(cost)/d(log10 gains) by AD through the whole sampled-data loop vs central
+    differences (step 1e-4 decade); tolerance 1e-3 relative to the gradient's norm,
+    the FD truncation error at this step being ~1e-7 of it."""
+    import casadi as ca
+
+    prob = build_problem(TuningConfig(controller="pid", **FAST), PLANT)
+    f = prob.terms_function(0.25)
+    x = ca.MX.sym("x", len(prob.x0))
+    c, peak = f(x)
+    grad = ca.Function("g", [x], [ca.gradient(ca.sum1(c), x), ca.gradient(peak, x)])
+    g_ad, p_ad = (np.asarray(v).ravel() for v in grad(prob.x0))
+    h = 1e-4
+    g_fd, p_fd = np.zeros_like(g_ad), np.zeros_like(p_ad)
+    for k in range(len(prob.x0)):
+        e = np.zeros_like(prob.x0)
+        e[k] = h
+        (cp, pp), (cm, pm) = ([np.asarray(v).ravel() for v in f(prob.x0 + s * e)] for s in (1, -1))
+        g_fd[k] = (cp.sum() - cm.sum()) / (2 * h)
+        p_fd[k] = (pp[0] - pm[0]) / (2 * h)
+    assert np.linalg.norm(g_ad) > 1e-3  # a real gradient, not a flat zero
+    np.testing.assert_allclose(g_ad, g_fd, atol=1e-3 * np.linalg.norm(g_fd))
+    np.testing.assert_allclose(p_ad, p_fd, atol=1e-3 * max(np.linalg.norm(p_fd), 1e-9))
+
+
+def test_tuning_improves_and_is_reproducible():
+    cfg = TuningConfig(controller="pid", max_iter=3, **FAST)
+    a = tune(cfg, PLANT)
+    b = tune(cfg, PLANT)
+    assert a.ok and a.cost_final <= a.cost_start
+    assert a.gains.values == b.gains.values  # same command, same gains
+
+
+def test_diverging_start_is_reported_not_crashing():
+    """A start whose every scaling leaves the plausible envelope (gains a millionth of
+    the working ones: the piston hardly moves and the error passes half the amplitude)
+    counts as diverged: NaN costs, an 'infeasible' result, no gains, no exception."""
+    start = starting_gains("pid", PLANT)
+    bad = start.replace(**{k: v * 1e-6 for k, v in start.values.items()})
+    r = tune(TuningConfig(controller="pid", max_iter=2, decades=0.1, cases=(1,), short_horizon=0.0,
+                          horizon=0.5, jit=False), PLANT, start=bad)
+    assert r.status == "infeasible" and r.gains is None
+    assert "diverged" in r.message
+
+
+def test_gains_file_round_trip(tmp_path):
+    r = tune(TuningConfig(controller="pid", max_iter=1, **FAST), PLANT)
+    f = tmp_path / "g.json"
+    r.gains.write(f)
+    g = load_gains(f)
+    assert g == r.gains
+    d = json.loads(f.read_text())
+    assert d["controller"] == "pid" and d["cases"] == [1] and d["seed"] == 0 and d["plant"] == "li2018"
+    assert "status" in d and "cost" in d and set(d["gains"]) == set(r.gains.values)
+
+
+def test_robust_samples_are_seeded_and_bounded():
+    a, b = sample_plants(PLANT, 3, seed=7), sample_plants(PLANT, 3, seed=7)
+    assert a == b and a != sample_plants(PLANT, 3, seed=8)
+    for p in a:
+        assert 0.6 - 1e-12 <= p.E_e / PLANT.E_e <= 1 / 0.6 + 1e-12
+        assert p.F_s / PLANT.F_s == pytest.approx(p.F_c / PLANT.F_c)
+
+
+def test_bad_config():
+    with pytest.raises(CaseError, match="case"):
+        TuningConfig(cases=(9,))
+    with pytest.raises(CaseError, match="max_iter"):
+        TuningConfig(max_iter=0)
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "eha_design", "tune", *args], capture_output=True, text=True)
+
+
+def test_cli_bad_start_file_exits_2(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"controller": "pid", "gains": {"Kp_x": -1}}')
+    out = tmp_path / "out.json"
+    r = _cli("--controller", "pid", "--start", str(bad), "--out", str(out))
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and not out.exists()
+    r = _cli("--controller", "pid", "--cases", "1,x", "--out", str(out))
+    assert r.returncode == 2 and not out.exists()
+
+
+def test_cli_writes_gains(tmp_path):
+    out = tmp_path / "g.json"
+    r = _cli("--controller", "pid", "--cases", "1", "--max-iter", "1", "--horizon", "0.25",
+             "--short-horizon", "0", "--no-jit", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert "iter" in r.stdout and "RMS after" in r.stdout
+    assert load_gains(out).controller == "pid"
