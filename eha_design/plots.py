@@ -55,7 +55,7 @@ def tracking_error_figure(trajs: Trajectory | _LABELLED, window_start: float | N
             ax.axvspan(tr0.t[0], window_start, color="0.9", zorder=0)
         # the start-up transient would set the scale; show the window's error range
         errs = [(tr.x[:, 0] - tr.x_ref)[tr.t >= window_start] * 1e6 for _, tr in _as_list(trajs)]
-        lim = max(float(np.max(np.abs(e))) for e in errs if e.size) if errs else 0.0
+        lim = max((float(np.max(np.abs(e))) for e in errs if e.size), default=0.0)
         if np.isfinite(lim) and lim > 0:
             ax1.set_ylim(-1.2 * lim, 1.2 * lim)
     if any(label for label, _ in _as_list(trajs)):

@@ -137,7 +137,7 @@ class TuningConfig:
     decades: float = 2.0
     n_sub: int = 5
     jit: bool = True
-    max_time: float = 600.0
+    max_time: float = 150.0
 
     def __post_init__(self) -> None:
         if not self.cases:
@@ -404,7 +404,7 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
     history: list[tuple[int, float, float, float]] = []
     terms_function = prob.terms_function
 
-    stages = ([(config.short_horizon, max(1, config.max_iter // 2))] if config.short_horizon > 0 else [])
+    stages = ([(config.short_horizon, max(1, (2 * config.max_iter) // 3))] if config.short_horizon > 0 else [])
     stages.append((config.horizon, None))
     f_first = terms_function(stages[0][0])
 
@@ -445,6 +445,10 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
             # A small barrier parameter: the peak constraint sits near its bound at good
             # gains, and a large barrier would trade tracking for peak margin.
             "ipopt.mu_init": 1e-6,
+            # No restoration phase: with feasible iterates it is entered only after a
+            # failed line search (a cliff into divergence), and then walks away from the
+            # good region; the stage ends instead and restarts from the best point.
+            "ipopt.max_resto_iter": 0,
             "ipopt.nlp_scaling_method": "none", "iteration_callback": cb, "error_on_fail": False,
             "ipopt.sb": "yes",
             # A first quasi-Newton step of ~0.1 decade instead of the identity's

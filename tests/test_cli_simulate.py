@@ -142,9 +142,12 @@ def test_registering_a_controller_needs_no_cli_change(monkeypatch, tmp_path):
 
 
 def test_only_the_cli_imports_plots():
+    """DESIGN: the drivers (the CLI and the report it runs) use the plots; nothing else
+    imports plots, the report or the CLI."""
     pkg = ROOT / "eha_design"
     for f in pkg.rglob("*.py"):
-        if f.parent.name == "cli" or f.name == "plots.py":
+        if f.parent.name == "cli" or f.name in ("plots.py", "report.py", "__main__.py"):
             continue
         text = f.read_text()
         assert "import plots" not in text and ".plots" not in text, f
+        assert ".report import" not in text and "from .cli" not in text and "from ..cli" not in text, f

@@ -46,7 +46,8 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plant", default=None,
                    help="plant TOML file or built-in name (default li2018)")
     p.add_argument("--gains", type=Path, default=None,
-                   help="gains JSON file (default: the controller's starting gains for the plant)")
+                   help="gains JSON file (default: the shipped tuned gains for li2018, the starting-gain "
+                   "rule for other plants)")
     p.add_argument("--derivatives", choices=("filter", "exact"), default=None,
                    help="VDC: how the required signals' derivatives are formed (ignored by pid, rsmc)")
     p.add_argument("--n-sub", type=int, default=None, metavar="N",
@@ -109,7 +110,7 @@ def _n_sub(value: int | None, default: int) -> int:
 
 def _run_case(args: argparse.Namespace) -> int:
     from ..cases import get_case
-    from ..controllers import get_controller, starting_gains
+    from ..controllers import get_controller, shipped_gains
     from ..controllers.open_loop import open_loop_controller
     from ..errors import CaseError, GainsError
     from ..gains import GainSet, load_gains
@@ -141,7 +142,7 @@ def _run_case(args: argparse.Namespace) -> int:
                 raise GainsError(f"{args.gains}: gains are for controller {gains.controller!r}, "
                                  f"not {name!r}")
         else:
-            gains = starting_gains(name, plant)
+            gains = shipped_gains(name, plant)
         # Gains tuned for one way of forming the derivatives run that way unless told otherwise.
         derivatives = args.derivatives or gains.metadata.get("options", {}).get("derivatives")
         options = {"derivatives": derivatives} if derivatives is not None and name == "vdc" else {}

@@ -17,6 +17,7 @@ from typing import Any
 
 from ..controller import SampledController
 from ..errors import ControllerError
+from ..errors import GainsError
 from ..gains import GainSet, default_gains, register_gain_spec
 from ..params import PlantParams, builtin_plant
 from ._entry import ControllerEntry
@@ -98,6 +99,21 @@ def starting_gains(name: str, plant: PlantParams | None = None) -> GainSet:
     return entry.design_gains(plant)
 
 
+def shipped_gains(name: str, plant: PlantParams | None = None) -> GainSet:
+    """The best gains the package ships for ``plant``: the tuned file
+    ``data/<name>_tuned.json`` for the built-in ``li2018`` (made by the command in its
+    ``source``), else :func:`starting_gains`."""
+    from ..gains import builtin_gains
+
+    controller_entry(name)
+    if plant is None or plant == builtin_plant():
+        try:
+            return builtin_gains(f"{name}_tuned.json")
+        except GainsError:
+            pass
+    return starting_gains(name, plant)
+
+
 def _register_builtins() -> None:
     from . import pid, rsmc
 
@@ -116,5 +132,6 @@ __all__ = [
     "get_controller",
     "load_controller_module",
     "register_controller",
+    "shipped_gains",
     "starting_gains",
 ]

@@ -1,0 +1,234 @@
+"""The main job: verification, every case for every controller, figures, C export, one report.
+
+This module only drives the pipeline (verify, simulate, metrics, plots, linearisation,
+export); it computes nothing of its own. :func:`write_report` writes the whole report
+into a temporary folder and renames it into place, so an interrupted run leaves the
+previous report untouched.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+CONTROLLERS = ("vdc", "pid", "rsmc")
+CASES = (1, 2, 3, 4, 5)
+LABELS = {"vdc": "VDC (adaptive)", "pid": "cascade PID", "rsmc": "sliding mode (RSMC)"}
+
+
+@dataclass(frozen=True)
+class ReportResult:
+    """Outcome of :func:`write_report`: where it went, the table rows, what held."""
+
+    out: Path
+    rows: tuple[dict, ...]
+    proof_holds: bool
+    export_passed: bool | None
+    wall_time_s: float
+    message: str
+
+
+def _fig_save(fig, path: Path) -> str:
+    import matplotlib.pyplot as plt
+
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path.name
+
+
+def _fmt(v: float | None, scale: float, digits: int = 4) -> str:
+    return "diverged" if v is None else f"{v * scale:.{digits}g}"
+
+
+def write_report(out: str | Path, *, retune: bool = False, duration: float | None = None,
+                 export_c: bool = True, progress: Callable[[str], None] | None = None) -> ReportResult:
+    """Run the main job and write ``out/report.md`` with tables, CSV and figures.
+
+    Parameters
+    ----------
+    out : path
+        Report folder (replaced as a whole when the run completes).
+    retune : bool
+        Tune vdc, pid and rsmc first (the shipped commands) and report with those gains.
+    duration : float, optional
+        Cut every case to its first ``duration`` seconds (a quick look; the shipped
+        report uses the full cases).
+    export_c : bool
+        Export the VDC controller to C and run its replay check.
+    progress : callable, optional
+        Receives a line per step.
+    """
+    from . import plots
+    from .cases import get_case
+    from .controllers import get_controller, shipped_gains
+    from .design import load_design
+    from .errata import compute_errata
+    from .gains import builtin_gains
+    from .interop import loop_analysis
+    from .metrics import compute_metrics
+    from .params import builtin_plant
+    from .simulation import simulate_closed_loop
+    from .vdc import true_parameter_values
+    from .verification import verify
+
+    say = progress or (lambda s: None)
+    t0 = time.perf_counter()
+    out = Path(out)
+    plant = builtin_plant()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        md: list[str] = ["# eha_design report", ""]
+        md.append(f"Plant `{plant.source}`; cases {', '.join(map(str, CASES))}; controllers "
+                  f"{', '.join(LABELS[c] for c in CONTROLLERS)}. Made by `eha-design report`"
+                  + (" --retune" if retune else "") + ".")
+        md.append("")
+
+        # 1. the proof
+        say("verifying the stability proof ...")
+        result = verify(load_design())
+        errata = compute_errata(result)
+        md += ["## 1. Stability proof (machine-checked)", "",
+               f"**{'The proof holds' if result.holds else 'THE PROOF FAILS'}** for the seed's design "
+               f"(`eha-design verify`). Weights cancelling the virtual power flows: "
+               + ", ".join(f"`w{k + 1} = {w}`" for k, w in enumerate(result.weights)) + "; "
+               "dissipation `dv_a/dt <= " + " ".join(f"- ({b}) e{k + 1}^2" for k, b in enumerate(result.dissipation))
+               + "`.", "", f"{len(errata)} errata against the seed (full derivation: `derivations/`):", "",
+               "| equation | printed | derived | explanation |", "|---|---|---|---|"]
+        for e in errata:
+            md.append("| " + " | ".join(x.replace("|", "\\|") for x in (e.equation, f"`{e.printed}`",
+                                                                    f"`{e.derived}`", e.explanation)) + " |")
+        md.append("")
+
+        # 2. gains
+        gains = {}
+        if retune:
+            from .tuning import TuningConfig, tune
+
+            for name in CONTROLLERS:
+                say(f"tuning {name} (cases 1-4, 30 iterations) ...")
+                r = tune(TuningConfig(controller=name, max_iter=30), plant, progress=lambda s: say("  " + s))
+                if r.gains is None:
+                    raise RuntimeError(f"tuning {name} found no valid gains: {r.message}")
+                r.gains.write(tmp / f"{name}_tuned.json")
+                gains[name] = r.gains
+        else:
+            gains = {name: shipped_gains(name, plant) for name in CONTROLLERS}
+        md += ["## 2. Gains", ""]
+        for name in CONTROLLERS:
+            g = gains[name]
+            md.append(f"- {LABELS[name]}: `{g.origin}` — {g.metadata.get('source', '')}")
+        md.append("")
+
+        # 3. simulations
+        rows: list[dict] = []
+        trajs: dict[tuple[str, int], object] = {}
+        cases = {}
+        for cnum in CASES:
+            case = get_case(cnum)
+            if duration is not None:
+                case = case.truncated(min(duration, case.duration))
+            cases[cnum] = case
+            for name in CONTROLLERS:
+                g = gains[name]
+                deriv = g.metadata.get("options", {}).get("derivatives")
+                ctrl = get_controller(name, **({"derivatives": deriv} if name == "vdc" and deriv else {}))
+                say(f"case {cnum}: {name} ...")
+                tr = simulate_closed_loop(ctrl, plant, case, g.vector(ctrl.gain_names))
+                trajs[(name, cnum)] = tr
+                rows.append(compute_metrics(tr, case, name).to_dict() | {"gains": g.origin})
+        # the seed's Table I gains on Case 1, for the comparison the issue asks
+        table1 = builtin_gains("paper_table1.json")
+        case1 = get_case(1) if duration is None else get_case(1).truncated(min(duration, 2.0))
+        for deriv in ("exact", "filter"):
+            ctrl = get_controller("vdc", derivatives=deriv)
+            tr = simulate_closed_loop(ctrl, plant, case1, table1.vector(ctrl.gain_names))
+            rows.append(compute_metrics(tr, case1, f"vdc (Table I gains, {deriv})").to_dict()
+                        | {"gains": table1.origin})
+
+        # 4. table (Markdown and CSV)
+        cols = ("controller", "case", "rms_error_m", "max_abs_error_m", "peak_voltage_V", "peak_current_A",
+                "peak_pressure_Pa", "diverged")
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow(cols)
+        for r in rows:
+            w.writerow([r.get(c) for c in cols])
+        (tmp / "comparison.csv").write_text(buf.getvalue())
+        md += ["## 3. Controllers compared", "",
+               "RMS and max tracking error over each case's metric window (t >= 0.2 s; Case 5: the last "
+               "2 s), peaks over the whole run; the limits are 270 V, 150 A, 28 MPa. "
+               "[comparison.csv](comparison.csv).", "",
+               "| controller | case | RMS error [um] | max error [um] | peak V [V] | peak I [A] | peak P [MPa] |",
+               "|---|---|---|---|---|---|---|"]
+        for r in rows:
+            md.append(f"| {r['controller']} | {r['case']} | {_fmt(r['rms_error_m'], 1e6)} | "
+                      f"{_fmt(r['max_abs_error_m'], 1e6)} | {_fmt(r['peak_voltage_V'], 1, 4)} | "
+                      f"{_fmt(r['peak_current_A'], 1, 4)} | {_fmt(r['peak_pressure_Pa'], 1e-6, 3)} |")
+        md.append("")
+
+        # 5. figures
+        say("figures ...")
+        md += ["## 4. Figures", ""]
+        for cnum in CASES:
+            case = cases[cnum]
+            runs = [(LABELS[n], trajs[(n, cnum)]) for n in CONTROLLERS]
+            f1 = _fig_save(plots.tracking_error_figure(runs, case.window_start, title=f"Case {cnum}: {case.title}"),
+                           tmp / f"case{cnum}_error.png")
+            f2 = _fig_save(plots.voltage_current_figure(runs, plant.u_max, plant.i_max,
+                                                        title=f"Case {cnum}: control effort"),
+                           tmp / f"case{cnum}_effort.png")
+            md += [f"### Case {cnum}: {case.title}", "", f"![tracking error]({f1})", "", f"![effort]({f2})", ""]
+        true5 = {k[: -len("_hat")]: v for k, v in
+                 true_parameter_values(get_case(5).true_plant(plant)).items()}
+        f3 = _fig_save(plots.estimates_figure(trajs[("vdc", 5)], true5,
+                                              title="Case 5: VDC parameter estimates (true values dashed)"),
+                       tmp / "case5_estimates.png")
+        md += ["### Parameter estimates (VDC, Case 5, uncertain plant)", "", f"![estimates]({f3})", ""]
+        la = loop_analysis("pid", plant, gains["pid"])
+        f4 = _fig_save(la.figure, tmp / "pid_bode.png")
+        md += ["### Linearised PID loop (python-control)", "",
+               f"Gain margin {la.gain_margin:.3g} (a lower margin: the loop is conditionally stable), "
+               f"phase margin {la.phase_margin:.1f} deg.", "", f"![bode]({f4})", ""]
+
+        # 6. C export with its check
+        export_ok = None
+        if export_c:
+            from .export import ExportSpec, export
+
+            say("exporting the VDC controller to C and running its replay check ...")
+            res = export(ExportSpec(gains["vdc"], plant, target="c",
+                                    duration=None if duration is None else min(duration, 2.0)),
+                         tmp / "vdc_c", check=True, progress=lambda s: say("  " + s))
+            export_ok = res.status == "ok" and res.check is not None and res.check.passed
+            dev = f"{res.check.max_dev_u:.3g}" if res.check is not None else "n/a"
+            md += ["## 5. Exported C controller", "",
+                   f"`vdc_c/` ({res.message}); replay of the recorded closed loops through the compiled "
+                   f"C `step`: largest relative command deviation **{dev}** (required <= 1e-9): "
+                   f"**{'pass' if export_ok else 'FAIL'}**. Build: `make -C vdc_c check`.", ""]
+        wall = time.perf_counter() - t0
+        md += ["---", f"Generated in {wall:.0f} s."]
+        (tmp / "report.md").write_text("\n".join(md) + "\n")
+        (tmp / "metrics.json").write_text(json.dumps(rows, indent=2) + "\n")
+        # Replace the old report only now, as a whole.
+        if out.exists():
+            old = out.with_name(f".{out.name}.old")
+            if old.exists():
+                shutil.rmtree(old)
+            out.rename(old)
+            tmp.rename(out)
+            shutil.rmtree(old)
+        else:
+            tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return ReportResult(out, tuple(rows), result.holds, export_ok, wall,
+                        f"report written to {out / 'report.md'} in {wall:.0f} s")

@@ -1,0 +1,36 @@
+"""The main job's report: every piece present, linked, and the export check run."""
+
+import csv
+import re
+import subprocess
+import sys
+
+
+def test_report_quick(tmp_path):
+    out = tmp_path / "rep"
+    r = subprocess.run([sys.executable, "-m", "eha_design", "report", "--out", str(out), "--duration", "0.25"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    md = (out / "report.md").read_text()
+    assert "The proof holds" in md and "(28)" in md
+    for link in re.findall(r"\]\(([^)]+)\)", md):
+        assert (out / link).exists(), link  # every link resolves
+    rows = list(csv.DictReader((out / "comparison.csv").open()))
+    got = {(row["controller"], row["case"]) for row in rows}
+    for c in ("vdc", "pid", "rsmc"):
+        for n in "12345":
+            assert (c, n) in got
+    assert "**pass**" in md  # the C replay check ran and passed
+    # an interrupted or failed run must not touch an existing report: here a second run replaces it whole
+    before = (out / "report.md").stat().st_mtime_ns
+    r2 = subprocess.run([sys.executable, "-m", "eha_design", "report", "--out", str(out), "--duration", "0.25",
+                         "--no-export"], capture_output=True, text=True)
+    assert r2.returncode == 0 and (out / "report.md").stat().st_mtime_ns != before
+    assert not (out / "vdc_c").exists()  # the new report, not a mixture of both
+
+
+def test_report_bad_out(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    r = subprocess.run([sys.executable, "-m", "eha_design", "report", "--out", str(f)], capture_output=True, text=True)
+    assert r.returncode == 2 and "not a folder" in r.stderr and f.read_text() == "x"
