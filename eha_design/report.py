@@ -210,7 +210,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
             export_ok = res.status == "ok" and res.check is not None and res.check.passed
             dev = f"{res.check.max_dev_u:.3g}" if res.check is not None else "n/a"
             md += ["## 5. Exported C controller", "",
-                   f"`vdc_c/` ({res.message}); replay of the recorded closed loops through the compiled "
+                   f"`vdc_c/` ({res.message.replace(str(tmp), str(out))}); replay of the recorded closed loops through the compiled "
                    f"C `step`: largest relative command deviation **{dev}** (required <= 1e-9): "
                    f"**{'pass' if export_ok else 'FAIL'}**. Build: `make -C vdc_c check`.", ""]
         wall = time.perf_counter() - t0

@@ -15,8 +15,12 @@ Robustness of the tuner itself:
   (rounded ``|v|``, dead zone and saturation); the result is validated on the exact plant.
 * A diverging trial (NaN or inf) makes IPOPT cut its step back; the start is chosen
   among a few scalings of the starting gains as the best finite, feasible one; the
-  horizon is continued from short to full (first stage on the first ``short_horizon``
-  seconds of every case).
+  horizon can be continued from short to long (``short_horizon``, then ``horizon``).
+* Horizons are short by default (0.6 s of every case: the start-up, the metric window
+  from 0.2 s and a velocity reversal). Measured on VDC: over 1 s horizons the exact
+  gradient through the stick-slip friction becomes so large and erratic that IPOPT's
+  line search fails from the very first iterations (25 iterations, no progress), while
+  0.6 s horizons improve steadily; the validation runs the full cases.
 * The result is validated by :func:`eha_design.simulation.simulate_closed_loop` on the
   exact plant; a diverged or limit-violating validation is reported as ``infeasible`` and
   no gains are returned.
@@ -120,7 +124,9 @@ class TuningConfig:
     jit : bool
         Compile the loop with the C compiler (much faster; falls back when unavailable).
     max_time : float
-        Wall-clock budget of IPOPT per stage [s] (IPOPT's ``max_wall_time``).
+        Wall-clock budget of IPOPT per stage [s] (IPOPT's ``max_wall_time``); a safety
+        net only: a run stopped by it depends on the machine's speed, one stopped by
+        ``max_iter`` does not.
     """
 
     controller: str = "vdc"
@@ -128,8 +134,8 @@ class TuningConfig:
     robust: int = 0
     seed: int = 0
     max_iter: int = 40
-    short_horizon: float = 0.6
-    horizon: float | None = 1.0
+    short_horizon: float = 0.0
+    horizon: float | None = 0.6
     derivatives: str = "exact"
     tune_filter: bool = False
     tune_adaptation: bool = False
@@ -137,7 +143,7 @@ class TuningConfig:
     decades: float = 2.0
     n_sub: int = 5
     jit: bool = True
-    max_time: float = 150.0
+    max_time: float = 3600.0
 
     def __post_init__(self) -> None:
         if not self.cases:
@@ -256,8 +262,9 @@ class _Builder:
             F = ca.DM(case.F_load[None, :N])
             xref = ca.DM(case.reference[1:N + 1, 0]).T
             A = float(np.max(np.abs(case.reference[:, 0])))
-            win = ca.DM((case.t[1:N + 1] >= case.window_start - 0.5 * case.Ts).astype(float)).T
-            nw = float(np.sum(win))
+            win_np = (case.t[1:N + 1] >= case.window_start - 0.5 * case.Ts).astype(float)
+            win = ca.DM(win_np).T
+            nw = float(np.sum(win_np))
             trues = [case.true_plant(plant) for plant in self.plants]
             P = ca.DM(np.column_stack([t_.as_vector() for t_ in trues]))
             z0 = ca.DM(np.concatenate([case.x0, self._c0(q, case)]))
@@ -449,6 +456,8 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
             # failed line search (a cliff into divergence), and then walks away from the
             # good region; the stage ends instead and restarts from the best point.
             "ipopt.max_resto_iter": 0,
+            # Fewer function evaluations per rejected trial (each is a full simulation).
+            "ipopt.max_soc": 0, "ipopt.alpha_red_factor": 0.2,
             "ipopt.nlp_scaling_method": "none", "iteration_callback": cb, "error_on_fail": False,
             "ipopt.sb": "yes",
             # A first quasi-Newton step of ~0.1 decade instead of the identity's

@@ -32,9 +32,10 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--robust", type=int, default=0, help="extra plant samples around the nominal (default 0)")
     p.add_argument("--seed", type=int, default=0, help="seed of the robust samples (default 0)")
     p.add_argument("--max-iter", type=int, default=30, help="IPOPT iterations in all (default 30)")
-    p.add_argument("--horizon", type=float, default=1.0,
-                   help="horizon of the final stage [s] (default 1.0; 0 = full cases)")
-    p.add_argument("--short-horizon", type=float, default=0.6, help="horizon of the first stage [s] (0 skips it)")
+    p.add_argument("--horizon", type=float, default=0.6,
+                   help="optimisation horizon: each case cut to its first HORIZON s (default 0.6; 0 = full cases)")
+    p.add_argument("--short-horizon", type=float, default=0.0,
+                   help="a first stage on shorter horizons [s] (default 0: none)")
     p.add_argument("--derivatives", choices=("filter", "exact"), default="exact",
                    help="VDC: how the required values' rates are formed (default exact)")
     p.add_argument("--tune-filter", action="store_true", help="VDC: also tune the command-filter bandwidth")

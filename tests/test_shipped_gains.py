@@ -1,0 +1,43 @@
+"""The shipped tuned gains: they load, they are what the tuner's recorded command made, and
+VDC's meet the Case 1 targets on the exact plant."""
+
+import numpy as np
+import pytest
+
+from eha_design import builtin_plant
+from eha_design.cases import get_case
+from eha_design.controllers import get_controller, shipped_gains
+from eha_design.gains import builtin_gains
+from eha_design.metrics import compute_metrics
+from eha_design.simulation import simulate_closed_loop
+
+PLANT = builtin_plant()
+
+
+@pytest.mark.parametrize("name", ["vdc", "pid", "rsmc"])
+def test_tuned_files_record_their_command(name):
+    g = shipped_gains(name, PLANT)
+    assert g.origin.endswith(f"{name}_tuned.json")
+    assert g.metadata["source"].startswith(f"eha-design tune --controller {name}")
+    assert g.metadata["plant"] == "li2018" and g.metadata["cases"] == [1, 2, 3, 4]
+
+
+def _run(gains, case, derivatives=None):
+    opts = {"derivatives": derivatives} if derivatives else {}
+    ctrl = get_controller("vdc", **opts)
+    return compute_metrics(simulate_closed_loop(ctrl, PLANT, case, gains.vector(ctrl.gain_names)), case, "vdc")
+
+
+def test_vdc_case1_targets():
+    """RMS after 0.2 s <= 20 um and >= 10x below the seed's Table I gains (same derivative
+    mode), within every limit."""
+    case = get_case(1)
+    g = shipped_gains("vdc", PLANT)
+    mode = g.metadata["options"]["derivatives"]
+    tuned = _run(g, case, mode)
+    table1 = _run(builtin_gains("paper_table1.json"), case, mode)
+    assert not tuned.diverged and tuned.rms_error_m <= 20e-6
+    assert tuned.rms_error_m * 10 <= table1.rms_error_m
+    assert tuned.peak_current_A <= PLANT.i_max and tuned.peak_pressure_Pa <= PLANT.P_max
+    assert tuned.peak_voltage_V <= PLANT.u_max + 1e-9
+    assert np.isfinite(tuned.max_abs_error_m)
