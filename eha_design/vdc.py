@@ -363,6 +363,21 @@ def design_gains(plant: PlantParams, design: str | None = None):
         "k6": plant.L_e * DESIGN_RATES["k6"],
         "k7": plant.K_m,
     }
+    # The design file's projection bounds and update gains are stated for li2018; for
+    # another plant each is scaled by the ratio of that plant's nominal parameter to
+    # li2018's (bounds linearly, update gains k ~ theta/rms(s) by the square), so that
+    # the bounds still bracket the nominal value.
+    from .params import builtin_plant
+
+    ref = builtin_plant()
+    if plant != ref:
+        der, _, _, _, theta_fun, _ = _build(design, "filter", 1e-4, True, "desired")
+        th_p = np.asarray(theta_fun(plant.as_vector())).ravel()
+        th_r = np.asarray(theta_fun(ref.as_vector())).ravel()
+        for p, tp, tr in zip(der.design.parameters, th_p, th_r):
+            ratio = tp / tr if tr > 0 and tp > 0 else 1.0
+            vals.update({f"a_{p.name}": p.a * ratio, f"b_{p.name}": p.b * ratio,
+                         f"k_{p.name}": p.k * ratio**2})
     return GainSet("vdc", vals, {"source": f"eha_design.vdc.design_gains rule on plant {plant.source}"})
 
 
