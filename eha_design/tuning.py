@@ -5,9 +5,10 @@ decades is then as easy to move as one near 1). The objective is the tracking er
 over each case's metric window, normalised by the case's reference amplitude so that no
 case dominates, plus a small control-effort term, averaged over cases and plants.
 Constraints keep the peaks within the limits: ``|i_e| <= i_max`` and ``|P_e| <= P_max``
-over the whole run and ``|u_e| <= u_max`` (no saturation) over the metric window, each
-through a log-sum-exp smooth maximum, which is an *upper* bound of the true peak (so a
-satisfied constraint is satisfied for the true peak too).
+over the whole (optimised) horizon, through one log-sum-exp smooth maximum of all peak
+ratios, an *upper* bound of the true peak (so a satisfied constraint is satisfied for the
+true peak too). ``|u_e| <= u_max`` holds by construction: every controller saturates its
+command at the bus voltage.
 
 Robustness of the tuner itself:
 
@@ -459,6 +460,8 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
             # Fewer function evaluations per rejected trial (each is a full simulation).
             "ipopt.max_soc": 0, "ipopt.alpha_red_factor": 0.2,
             "ipopt.nlp_scaling_method": "none", "iteration_callback": cb, "error_on_fail": False,
+            # NaN is our divergence signal, answered by a shorter step: not worth a warning.
+            "show_eval_warnings": False,
             "ipopt.sb": "yes",
             # A first quasi-Newton step of ~0.1 decade instead of the identity's
             # "gradient-sized" jump: the landscape is rugged far from the start.

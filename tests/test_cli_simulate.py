@@ -36,9 +36,9 @@ def test_case1_pid_writes_the_files(tmp_path):
                                                "voltage_current.png", "pressure.png"}
     m = json.loads((out / "metrics.json").read_text())
     assert m["case"] == 1 and m["controller"] == "pid" and m["diverged"] is False
-    assert 1e-7 < m["rms_error_m"] < 15e-6  # measured 2.71 um
+    assert 1e-7 < m["rms_error_m"] < 15e-6  # measured 2.23 um with the shipped tuned gains
     assert m["peak_voltage_V"] <= 270.0 and m["peak_current_A"] <= 150.0
-    assert m["gains_origin"].endswith("pid_default.json")
+    assert m["gains_origin"].endswith("pid_tuned.json")  # the default: shipped tuned gains
     lines = (out / "trajectory.csv").read_text().splitlines()
     assert lines[0] == ",".join(CSV_HEADER + ("w_ref", "i_ref"))
     assert len(lines) == 1 + 20001
