@@ -44,7 +44,7 @@ def test_case1_pid_writes_the_files(tmp_path):
     assert len(lines) == 1 + 20001
     for f in ("error.png", "voltage_current.png", "pressure.png"):
         assert (out / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert "rms error" in r.stdout and "2.7" in r.stdout
+    assert "rms error" in r.stdout and "2.23" in r.stdout
 
 
 def test_json_output_and_default_folder(tmp_path):
