@@ -209,15 +209,6 @@ def _compiled_step(controller: SampledController, n_sub: int, jit: bool) -> ca.F
         return step
 
 
-@dataclass(frozen=True)
-class _Problem:
-    x0: np.ndarray
-    lbx: np.ndarray
-    ubx: np.ndarray
-    f: ca.Function          # per-case costs and constraints of log10 gains
-    n_terms: int
-
-
 class _Builder:
     """Assembles the NLP for a configuration (one instance per :func:`tune` call)."""
 
@@ -519,7 +510,11 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
         "source": f"eha-design tune --controller {config.controller} --cases {','.join(map(str, config.cases))}"
                   f" --robust {config.robust} --seed {config.seed} --max-iter {config.max_iter}"
                   + (f" --derivatives {config.derivatives}" if config.controller == "vdc" else "")
-                  + (" --tune-filter" if config.tune_filter else "") + (" --tune-adaptation" if config.tune_adaptation else ""),
+                  + (" --tune-filter" if config.tune_filter else "") + (" --tune-adaptation" if config.tune_adaptation else "")
+                  + (f" --horizon {config.horizon:g}" if config.horizon not in (None, TuningConfig.horizon) else "")
+                  + (" --horizon 0" if config.horizon is None else "")
+                  + (f" --short-horizon {config.short_horizon:g}" if config.short_horizon else "")
+                  + (f" --plant {plant.source}" if plant.source != "li2018" else ""),
         "cases": list(config.cases), "plant": plant.source, "seed": int(config.seed), "cost": c_mean,
         "status": status,
         "options": {"derivatives": config.derivatives, "robust": config.robust, "max_iter": config.max_iter,
