@@ -80,7 +80,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
 
     say = progress or (lambda s: None)
     t0 = time.perf_counter()
-    out = Path(out)
+    out = Path(out).resolve()  # the export builds and runs its check inside it
     plant = builtin_plant()
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
