@@ -1,15 +1,21 @@
 """The main job's report: every piece present, linked, and the export check run."""
 
 import csv
+import os
 import re
 import subprocess
 import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_report_quick(tmp_path):
     out = tmp_path / "rep"
-    r = subprocess.run([sys.executable, "-m", "eha_design", "report", "--out", str(out), "--duration", "0.25"],
-                       capture_output=True, text=True)
+    # a relative --out from another working directory, as a user types it
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    r = subprocess.run([sys.executable, "-m", "eha_design", "report", "--out", "rep", "--duration", "0.25"],
+                       capture_output=True, text=True, cwd=tmp_path, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
     md = (out / "report.md").read_text()
     assert "The proof holds" in md and "(28)" in md
