@@ -160,8 +160,12 @@ def bench_tune(repeat: int = 1) -> Timing:
         minimize(obj, prob.x0, method="Nelder-Mead", options={"maxiter": 10**6})
     except StopIteration:
         pass
-    c_ipopt = float(np.asarray(f(np.log10(r.gains.vector(prob.controller.gain_names))[
-        [prob.controller.gain_names.index(n) for n in prob.names]])[0]).mean()) if r.ok else float("nan")
+    if r.ok:
+        gv = np.asarray(r.gains.vector(prob.controller.gain_names))
+        x_ipopt = np.log10(gv[[prob.controller.gain_names.index(n) for n in prob.names]])
+        c_ipopt = float(np.asarray(f(x_ipopt)[0]).mean())
+    else:
+        c_ipopt = float("nan")
     return Timing("tune (VDC, cases 1-4, robust 3)", tuple(runs),
                   f"IPOPT: status {r.status}, cost {r.cost_start:.3f} -> {c_ipopt:.3f} (mean log10 normalised MSE); "
                   f"Nelder-Mead in the same {budget:.0f} s: best feasible cost {best[0]:.3f}")
