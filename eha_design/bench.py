@@ -54,10 +54,9 @@ def bench_verify(repeat: int = 5) -> Timing:
 
 
 def _jit(f):
-    import casadi as ca
+    from .numeric import jit_function
 
-    return ca.Function(f.name() + "_jit", f.sx_in(), f.call(f.sx_in()), f.name_in(), f.name_out(),
-                       {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O2"], "verbose": False}})
+    return jit_function(f, ("-O2",))
 
 
 def bench_simulate(repeat: int = 5) -> Timing:

@@ -88,3 +88,22 @@ def linearize_plant(p, x0=None, u0: float = 0.0, F0: float = 0.0):
     x0 = np.zeros(5) if x0 is None else np.asarray(x0, dtype=float)
     A, B, E = plant_jacobian_function()(x0, float(u0), float(F0), pv)
     return np.array(A), np.array(B), np.array(E)
+
+
+def jit_function(f: ca.Function, flags: tuple[str, ...] = ("-O1",)) -> ca.Function:
+    """``f`` compiled just in time by the system C compiler (CasADi's "shell" compiler).
+
+    The generated source and library go to a private temporary folder, not to the
+    caller's working directory (CasADi's default). Raises ``RuntimeError`` when no C
+    compiler is available; callers fall back to CasADi's virtual machine.
+    """
+    import tempfile
+
+    old = ca.GlobalOptions.getTempWorkDir()
+    ca.GlobalOptions.setTempWorkDir(tempfile.mkdtemp(prefix="eha_design_jit_") + "/")
+    try:
+        return ca.Function(f.name() + "_jit", f.sx_in(), f.call(f.sx_in()), f.name_in(), f.name_out(),
+                           {"jit": True, "compiler": "shell",
+                            "jit_options": {"flags": list(flags), "verbose": False}})
+    finally:
+        ca.GlobalOptions.setTempWorkDir(old)

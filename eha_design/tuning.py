@@ -46,6 +46,7 @@ from .controllers import get_controller, starting_gains
 from .errors import CaseError, GainsError
 from .gains import GainSet, gain_spec
 from .params import PlantParams
+from .numeric import jit_function
 from .simulation import closed_loop_step_function, simulate_closed_loop
 
 #: Relative ranges of the robust plant samples (factor low, high; log-uniform), the
@@ -202,9 +203,7 @@ def _compiled_step(controller: SampledController, n_sub: int, jit: bool) -> ca.F
     if not jit:
         return step
     try:
-        return ca.Function(step.name() + "_jit", step.sx_in(), step.call(step.sx_in()),
-                           step.name_in(), step.name_out(),
-                           {"jit": True, "compiler": "shell", "jit_options": {"flags": ["-O1"], "verbose": False}})
+        return jit_function(step)
     except RuntimeError:  # no C compiler: the CasADi VM is slower but gives the same numbers
         return step
 
