@@ -498,7 +498,7 @@ def _laws(result: VerificationResult, nt: Notation) -> str:
         L += _display(nt.eq(s.next_required, law.next_required))
         L += ["Adaptation, one P-function per parameter:", ""]
         rows = []
-        for p, y, upd in zip(s.parameters, reg.Y, law.update):
+        for p, _y, upd in zip(s.parameters, reg.Y, law.update):
             rows.append((f"`{p.name}`", _cell(nt.latex(p.theta)), _cell(nt.latex(upd)),
                          f"[{_number(p.a)}, {_number(p.b)}]"))
         L += _table(("parameter", "true value", "update function s", "bounds [a, b]"), rows)

@@ -46,6 +46,7 @@ from .controllers import get_controller, starting_gains
 from .errors import CaseError, GainsError
 from .gains import GainSet, gain_spec
 from .params import PlantParams
+from .metrics import compute_metrics
 from .numeric import jit_function
 from .simulation import closed_loop_step_function, simulate_closed_loop
 
@@ -457,7 +458,7 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
             # "gradient-sized" jump: the landscape is rugged far from the start.
             "ipopt.limited_memory_initialization": "constant", "ipopt.limited_memory_init_val": LBFGS_INIT}
         solver = ca.nlpsol("tune", "ipopt", {"x": lg, "f": J, "g": g_}, solver_opts)
-        for attempt in range(RESTARTS + 1):
+        for _ in range(RESTARTS + 1):
             solver(x0=x, lbx=lbx, ubx=ubx, lbg=-np.inf, ubg=1.0)
             st = solver.stats()
             status = {"Solve_Succeeded": "converged", "Solved_To_Acceptable_Level": "converged",
@@ -490,7 +491,8 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
         after = simulate_closed_loop(ctrl, plant, case, g_final)
         idx = k * len(plants)  # the nominal plant's term of this case
         reports.append(CaseReport(cnum, float(cost_start_terms[idx]), float(cost_final_terms[idx]),
-                                  _rms(before, case), _rms(after, case)))
+                                  compute_metrics(before, case).rms_error_m,
+                                  compute_metrics(after, case).rms_error_m))
         if after.diverged:
             problems.append(f"case {cnum} diverged on the exact plant ({after.message})")
             continue
@@ -524,13 +526,6 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
     gains = GainSet(config.controller, dict(zip(names, map(float, g_final))), meta)
     return TuningResult(status, f"IPOPT {status} after {total_iter} iterations", gains, c0_mean, c_mean,
                         tuple(reports), total_iter, wall, tuple(history))
-
-
-def _rms(tr, case: Case) -> float | None:
-    if tr.diverged:
-        return None
-    e = (tr.x[:, 0] - tr.x_ref)[case.window]
-    return float(np.sqrt(np.mean(e**2)))
 
 
 class _Progress(ca.Callback):

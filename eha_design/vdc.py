@@ -181,7 +181,7 @@ class _Builder:
         t[d.required_velocity] = self.T(der.definitions[d.required_velocity])
         t[d.subsystems[0].d_required] = self.T(der.definitions[d.subsystems[0].d_required])
         theta_next, theta_rate, updates = [], [], []
-        required, rates_exact, rates_used = [], [], []
+        required, rates_exact = [], []
         k_th = 0
         for level, (s, law) in enumerate(zip(d.subsystems, der.laws)):
             if level > 0:
@@ -196,7 +196,6 @@ class _Builder:
                     t[s.d_required] = dr
                 else:
                     t[s.d_required] = self.c[self.nth + 2 * (level - 1) + 1]
-                rates_used.append(t[s.d_required])
             # Adaptation of this subsystem's parameters (Definition 1).
             for p, upd in zip(s.parameters, law.update):
                 s_sx = self.T(upd)

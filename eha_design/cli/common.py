@@ -21,3 +21,14 @@ def positive_float(text: str) -> float:
     if value <= 0:
         raise argparse.ArgumentTypeError(f"{text!r} must be positive")
     return value
+
+
+def case_list(text: str) -> tuple[int, ...]:
+    """``"1,3,4"`` -> ``(1, 3, 4)``; the case numbers themselves are checked by the cases module."""
+    try:
+        out = tuple(int(c) for c in text.split(",") if c.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of case numbers") from None
+    if not out:
+        raise argparse.ArgumentTypeError("no case given")
+    return out

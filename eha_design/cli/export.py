@@ -6,14 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .common import positive_float
-
-
-def _cases(text: str) -> tuple[int, ...]:
-    try:
-        return tuple(int(t) for t in text.split(",") if t.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of case numbers") from None
+from .common import case_list, positive_float
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -34,7 +27,7 @@ def add(sub: argparse._SubParsersAction) -> None:
                    "options.derivatives, else filter)")
     p.add_argument("--target", required=True, metavar="c|python", help="what to generate")
     p.add_argument("--out", required=True, type=Path, help="output directory (must not exist or be empty)")
-    p.add_argument("--cases", type=_cases, default=None, metavar="N,M",
+    p.add_argument("--cases", type=case_list, default=None, metavar="N,M",
                    help="cases recorded as test vectors (default 1,3)")
     p.add_argument("--duration", type=positive_float, default=None,
                    help="record only the first DURATION seconds of each case (default: the full case)")

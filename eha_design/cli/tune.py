@@ -6,15 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-
-def _cases(text: str) -> tuple[int, ...]:
-    try:
-        out = tuple(int(c) for c in text.split(",") if c.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of case numbers") from None
-    if not out:
-        raise argparse.ArgumentTypeError("no case given")
-    return out
+from .common import case_list
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -27,7 +19,7 @@ def add(sub: argparse._SubParsersAction) -> None:
         "no valid gains were found, 2 on bad input.",
     )
     p.add_argument("--controller", choices=("vdc", "pid", "rsmc"), default="vdc")
-    p.add_argument("--cases", type=_cases, default=(1, 2, 3, 4), help="cases in the objective (default 1,2,3,4)")
+    p.add_argument("--cases", type=case_list, default=(1, 2, 3, 4), help="cases in the objective (default 1,2,3,4)")
     p.add_argument("--plant", default=None, help="plant TOML file or built-in name (default li2018)")
     p.add_argument("--robust", type=int, default=0, help="extra plant samples around the nominal (default 0)")
     p.add_argument("--seed", type=int, default=0, help="seed of the robust samples (default 0)")
