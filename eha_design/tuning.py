@@ -260,9 +260,14 @@ class _Builder:
             trues = [case.true_plant(plant) for plant in self.plants]
             P = ca.DM(np.column_stack([t_.as_vector() for t_ in trues]))
             z0 = ca.DM(np.concatenate([case.x0, self._c0(q, case)]))
-            # The plants of one case run side by side on the machine's cores.
-            run = loop.map(len(trues), "thread", 2) if len(trues) > 1 else loop
-            Zs, Us, _ = run(z0, R, F, F, g, q, P)
+            # One run per plant with the plant's parameters held over the horizon (the
+            # mapaccum broadcasts a single column); the plants of one case run side by
+            # side on the machine's cores, each map slot receiving its own column of P.
+            zs, rs, fs = ca.MX.sym("z0", z0.shape), ca.MX.sym("R", R.shape), ca.MX.sym("F", F.shape)
+            gs, qs, ps = ca.MX.sym("g", g.shape), ca.MX.sym("q", q.size), ca.MX.sym("p", P.size1())
+            one = ca.Function("run_plant", [zs, rs, fs, gs, qs, ps], loop(zs, rs, fs, fs, gs, qs, ps)[:2])
+            run = one.map(len(trues), "thread", 2) if len(trues) > 1 else one
+            Zs, Us = run(z0, R, F, g, q, P)
             for k, true in enumerate(trues):
                 Z, U = Zs[:, k * N:(k + 1) * N], Us[:, k * N:(k + 1) * N]
                 e = (Z[0, :] - xref) / A
