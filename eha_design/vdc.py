@@ -182,6 +182,7 @@ class _Builder:
         t[d.subsystems[0].d_required] = self.T(der.definitions[d.subsystems[0].d_required])
         theta_next, theta_rate, updates = [], [], []
         required, rates_exact = [], []
+        clamped = []  # the drive-limit clamps of the required values, active or not
         k_th = 0
         for level, (s, law) in enumerate(zip(d.subsystems, der.laws)):
             if level > 0:
@@ -220,6 +221,7 @@ class _Builder:
                 # the proof's assumption of an exact required value does not hold.
                 lim_name, frac = LIMITS[nxt_flow]
                 lim = frac * self.q[PARAMETER_NAMES.index(lim_name)]
+                clamped.append(ca.fabs(nxt) > lim)
                 nxt = ca.fmin(ca.fmax(nxt, -lim), lim)
             t[s.next_required] = nxt
             if level < len(d.subsystems) - 1:
@@ -229,6 +231,12 @@ class _Builder:
         u_max = self.q[PARAMETER_NAMES.index("u_max")]
         u_lo, u_hi = (self.T(e) for e in current_limit_voltages(self.Ts))
         u_out = ca.fmin(ca.fmax(u_cmd, ca.fmax(-u_max, u_lo)), ca.fmin(u_max, u_hi))
+        # Conditional adaptation: while the voltage saturates or a required value is
+        # clamped, the errors e_i are not those of the proof (the required values are not
+        # applied) and integrating them winds the estimates away from the plant; the
+        # estimates hold instead (the P-function's bounds are unaffected).
+        limited = ca.logic_or(ca.fabs(u_out - u_cmd) > 0, _any(clamped))
+        theta_next = [ca.if_else(limited, self.theta_hat[k], tn) for k, tn in enumerate(theta_next)]
 
         # Command filters: driven by the unfiltered required values.
         f_next = []
@@ -249,6 +257,13 @@ class _Builder:
                             [req_v, rates_v],
                             ["c", "y", "r", "g", "q"], ["required", "rates"])
         return step, chain
+
+
+def _any(flags: list) -> ca.SX:
+    out = ca.SX(0)
+    for f in flags:
+        out = ca.logic_or(out, f)
+    return out
 
 
 @lru_cache(maxsize=None)

@@ -44,7 +44,7 @@ def test_generated_step_equals_the_symbolic_laws():
     q = np.array(PLANT.as_vector())
     rng = np.random.default_rng(3)
     nth = len(DER.design.parameters)
-    checked = 0
+    checked = held = 0
     for _ in range(30):
         c, y, r = _random_point(rng, ctrl, g)
         u, c_next, log = (np.asarray(v).ravel() for v in ctrl.step(c, y, r, g, q))
@@ -69,18 +69,21 @@ def test_generated_step_equals_the_symbolic_laws():
         want = np.array(req)
         got = log[nth:nth + 4]
         np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12 * np.abs(want).max())
-        for k, p in enumerate(DER.design.parameters):
-            sym = dict(zip(sp.symbols("P s k a b c Ts"), [c[k], upd[k], gd[f"k_{p.name}"], gd[f"a_{p.name}"],
-                                                           gd[f"b_{p.name}"], gd[f"c_{p.name}"], ctrl.Ts]))
-            P_, s_, k_, a_, b_, c_, T_ = sp.symbols("P s k a b c Ts")
-            want_th = float(pfunction.discrete_step(P_, s_, k_, a_, b_, c_, T_).subs(sym))
-            assert c_next[k] == pytest.approx(want_th, rel=1e-10, abs=1e-12 * abs(p.b - p.a))
         pv = {model.P[n]: q[j] for j, n in enumerate(PARAMETER_NAMES)}
         u_d = float(dead_zone_inverse(sp.Float(req[3])).subs(pv))
         lo, hi = (float(e.subs(pv).subs(vals)) for e in current_limit_voltages(ctrl.Ts))
         want_u = min(max(u_d, max(-PLANT.u_max, lo)), min(PLANT.u_max, hi))
         assert u[0] == pytest.approx(want_u, rel=1e-10, abs=1e-9)
-    assert checked >= 10
+        # Conditional adaptation: the estimates hold while the voltage is limited.
+        limited = want_u != u_d
+        held += limited
+        for k, p in enumerate(DER.design.parameters):
+            sym = dict(zip(sp.symbols("P s k a b c Ts"), [c[k], upd[k], gd[f"k_{p.name}"], gd[f"a_{p.name}"],
+                                                           gd[f"b_{p.name}"], gd[f"c_{p.name}"], ctrl.Ts]))
+            P_, s_, k_, a_, b_, c_, T_ = sp.symbols("P s k a b c Ts")
+            want_th = c[k] if limited else float(pfunction.discrete_step(P_, s_, k_, a_, b_, c_, T_).subs(sym))
+            assert c_next[k] == pytest.approx(want_th, rel=1e-10, abs=1e-12 * abs(p.b - p.a))
+    assert checked >= 10 and 0 < held < checked  # both branches exercised
 
 
 def test_exact_rates_match_finite_differences():
