@@ -19,8 +19,17 @@ from pathlib import Path
 from typing import Callable
 
 CONTROLLERS = ("vdc", "pid", "rsmc")
+#: Further runs of a controller with another shipped gains file: run name -> (controller,
+#: gains file in eha_design/data, the tuning configuration that remakes it with --retune).
+#: The filter-mode VDC tuned over robust plant samples is the one to use under model
+#: mismatch and unmeasured load dynamics (cases 3 and 5); exact-mode VDC wins on the
+#: nominal, smooth cases.
+VARIANTS = {"vdc-filter": ("vdc", "vdc_tuned_filter.json",
+                           dict(controller="vdc", derivatives="filter", robust=3, max_iter=30))}
+RUNS = CONTROLLERS + tuple(VARIANTS)
 CASES = (1, 2, 3, 4, 5)
-LABELS = {"vdc": "VDC (adaptive)", "pid": "cascade PID", "rsmc": "sliding mode (RSMC)"}
+LABELS = {"vdc": "VDC (adaptive, exact derivatives)", "pid": "cascade PID", "rsmc": "sliding mode (RSMC)",
+          "vdc-filter": "VDC (adaptive, filter derivatives, robust-tuned)"}
 
 
 @dataclass(frozen=True)
@@ -87,7 +96,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
     try:
         md: list[str] = ["# eha_design report", ""]
         md.append(f"Plant `{plant.source}`; cases {', '.join(map(str, CASES))}; controllers "
-                  f"{', '.join(LABELS[c] for c in CONTROLLERS)}. Made by `eha-design report`"
+                  f"{', '.join(LABELS[c] for c in RUNS)}. Made by `eha-design report`"
                   + (" --retune" if retune else "") + ".")
         md.append("")
 
@@ -112,17 +121,20 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
         if retune:
             from .tuning import TuningConfig, tune
 
-            for name in CONTROLLERS:
+            configs = {name: dict(controller=name, max_iter=30) for name in CONTROLLERS}
+            configs |= {name: v[2] for name, v in VARIANTS.items()}
+            for name, cfg in configs.items():
                 say(f"tuning {name} (cases 1-4, 30 iterations) ...")
-                r = tune(TuningConfig(controller=name, max_iter=30), plant, progress=lambda s: say("  " + s))
+                r = tune(TuningConfig(**cfg), plant, progress=lambda s: say("  " + s))
                 if r.gains is None:
                     raise RuntimeError(f"tuning {name} found no valid gains: {r.message}")
-                r.gains.write(tmp / f"{name}_tuned.json")
+                r.gains.write(tmp / (VARIANTS[name][1] if name in VARIANTS else f"{name}_tuned.json"))
                 gains[name] = r.gains
         else:
             gains = {name: shipped_gains(name, plant) for name in CONTROLLERS}
+            gains |= {name: builtin_gains(v[1]) for name, v in VARIANTS.items()}
         md += ["## 2. Gains", ""]
-        for name in CONTROLLERS:
+        for name in RUNS:
             g = gains[name]
             md.append(f"- {LABELS[name]}: `{g.origin}` — {g.metadata.get('source', '')}")
         md.append("")
@@ -136,10 +148,11 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
             if duration is not None:
                 case = case.truncated(min(duration, case.duration))
             cases[cnum] = case
-            for name in CONTROLLERS:
+            for name in RUNS:
                 g = gains[name]
+                kind = VARIANTS[name][0] if name in VARIANTS else name
                 deriv = g.metadata.get("options", {}).get("derivatives")
-                ctrl = get_controller(name, **({"derivatives": deriv} if name == "vdc" and deriv else {}))
+                ctrl = get_controller(kind, **({"derivatives": deriv} if kind == "vdc" and deriv else {}))
                 say(f"case {cnum}: {name} ...")
                 tr = simulate_closed_loop(ctrl, plant, case, g.vector(ctrl.gain_names))
                 trajs[(name, cnum)] = tr
@@ -179,7 +192,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
         md += ["## 4. Figures", ""]
         for cnum in CASES:
             case = cases[cnum]
-            runs = [(LABELS[n], trajs[(n, cnum)]) for n in CONTROLLERS]
+            runs = [(LABELS[n], trajs[(n, cnum)]) for n in RUNS]
             f1 = _fig_save(plots.tracking_error_figure(runs, case.window_start, title=f"Case {cnum}: {case.title}"),
                            tmp / f"case{cnum}_error.png")
             f2 = _fig_save(plots.voltage_current_figure(runs, plant.u_max, plant.i_max,

@@ -67,8 +67,16 @@ ENVELOPE_ERROR = 0.5
 ENVELOPE_LIMIT = 3.0
 #: Constraint violation accepted as feasible (the smooth peaks are upper bounds already).
 FEAS_TOL = 1e-6
-#: IPOPT's initial quasi-Newton curvature (objective units per decade squared).
+#: IPOPT's initial quasi-Newton curvature (objective units per decade squared), at least;
+#: raised where the start's gradient is steeper so that IPOPT's first step is at most
+#: :data:`FIRST_STEP` decades (robust problems: the mismatched plants' gradients reach
+#: 1e4 per decade and a gradient-sized step would jump to the box corner).
 LBFGS_INIT = 100.0
+FIRST_STEP = 0.1
+#: A start gradient above this (per decade of a gain) is reported: measured on exact-mode VDC
+#: with robust plant samples, up to 1e37 (sensitivities growing exponentially along a
+#: chattering trajectory), against 0.6-2.4 for every (case, plant) in filter mode.
+STEEP_GRADIENT = 1e6
 #: How often a stage restarts IPOPT after a non-finite gradient.
 RESTARTS = 2
 #: Scalings of the starting gains tried for a feasible start (log10 offsets).
@@ -441,6 +449,15 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
         label = f"{hz:g} s horizons" if hz is not None else "full horizons"
         say(f"stage {k_stage + 1}/{len(stages)} ({label}), {budget} iterations at most")
         cb = _Progress(b.nx, g_.numel(), say, history, t_start)
+        g_start = np.asarray(ca.Function("dJ", [lg], [ca.gradient(J, lg)])(x)).ravel()
+        g_inf = float(np.max(np.abs(g_start))) if np.all(np.isfinite(g_start)) else 0.0
+        lbfgs_init = max(LBFGS_INIT, g_inf / FIRST_STEP)
+        say(f"  start gradient {g_inf:.3g} per decade (max); first step scale {lbfgs_init:.3g}")
+        if g_inf > STEEP_GRADIENT:
+            say(f"  warning: the gradient exceeds {STEEP_GRADIENT:.0e} per decade: the loop's sensitivities "
+                "explode on some (case, plant) (a chattering, chaotic trajectory); the gradient says little "
+                "there" + (" - for VDC on mismatched plants try --derivatives filter" if
+                            config.controller == "vdc" and config.derivatives == "exact" else ""))
         solver_opts = {
             "ipopt.max_iter": budget, "ipopt.print_level": 0, "print_time": False,
             "ipopt.max_wall_time": float(config.max_time),
@@ -459,9 +476,9 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
             # NaN is our divergence signal, answered by a shorter step: not worth a warning.
             "show_eval_warnings": False,
             "ipopt.sb": "yes",
-            # A first quasi-Newton step of ~0.1 decade instead of the identity's
+            # A first quasi-Newton step of <= 0.1 decade instead of the identity's
             # "gradient-sized" jump: the landscape is rugged far from the start.
-            "ipopt.limited_memory_initialization": "constant", "ipopt.limited_memory_init_val": LBFGS_INIT}
+            "ipopt.limited_memory_initialization": "constant", "ipopt.limited_memory_init_val": lbfgs_init}
         solver = ca.nlpsol("tune", "ipopt", {"x": lg, "f": J, "g": g_}, solver_opts)
         for _ in range(RESTARTS + 1):
             solver(x0=x, lbx=lbx, ubx=ubx, lbg=-np.inf, ubg=1.0)
