@@ -127,7 +127,12 @@ def bench_export_step(repeat: int = 5) -> Timing:
 
 def bench_tune(repeat: int = 1) -> Timing:
     """Tuning VDC over cases 1-4 with --robust 3 (IPOPT, exact gradients), then SciPy
-    Nelder-Mead on the same objective given the same wall time; the cost each reaches."""
+    Nelder-Mead on the same objective given the same wall time; the cost each reaches.
+
+    VDC runs with filter derivatives: with exact (model-based) derivatives the mismatched
+    robust plants chatter and the loop's sensitivities explode (start gradients up to 1e37
+    per decade, measured), so no gradient-based tuner can use them; in filter mode every
+    (case, plant) gradient is of order 1."""
     import numpy as np
     from scipy.optimize import minimize
 
@@ -135,7 +140,7 @@ def bench_tune(repeat: int = 1) -> Timing:
     from .tuning import TuningConfig, build_problem, tune
 
     plant = builtin_plant()
-    cfg = TuningConfig(controller="vdc", cases=(1, 2, 3, 4), robust=3, max_iter=30)
+    cfg = TuningConfig(controller="vdc", cases=(1, 2, 3, 4), robust=3, max_iter=30, derivatives="filter")
     runs = []
     for _ in range(repeat):
         r = tune(cfg, plant)
@@ -165,7 +170,7 @@ def bench_tune(repeat: int = 1) -> Timing:
         c_ipopt = float(np.asarray(f(x_ipopt)[0]).mean())
     else:
         c_ipopt = float("nan")
-    return Timing("tune (VDC, cases 1-4, robust 3)", tuple(runs),
+    return Timing("tune (VDC filter mode, cases 1-4, robust 3)", tuple(runs),
                   f"IPOPT: status {r.status}, cost {r.cost_start:.3f} -> {c_ipopt:.3f} (mean log10 normalised MSE); "
                   f"Nelder-Mead in the same {budget:.0f} s: best feasible cost {best[0]:.3f}")
 

@@ -22,6 +22,11 @@ Robustness of the tuner itself:
   gradient through the stick-slip friction becomes so large and erratic that IPOPT's
   line search fails from the very first iterations (25 iterations, no progress), while
   0.6 s horizons improve steadily; the validation runs the full cases.
+* Robust tuning (``robust > 0``) runs each plant sample as its own mapped simulation.
+  Exact-derivative VDC on mismatched plants chatters and its sensitivities explode (start
+  gradients up to 1e37 per decade, measured on cases 1-4 x 3 samples): the tuner reports a
+  start gradient above :data:`STEEP_GRADIENT`; filter-mode VDC has gradients of order 1
+  there and tunes well (``eha-design bench tune``).
 * The result is validated by :func:`eha_design.simulation.simulate_closed_loop` on the
   exact plant; a diverged or limit-violating validation is reported as ``infeasible`` and
   no gains are returned.
@@ -69,10 +74,12 @@ ENVELOPE_LIMIT = 3.0
 FEAS_TOL = 1e-6
 #: IPOPT's initial quasi-Newton curvature (objective units per decade squared), at least;
 #: raised where the start's gradient is steeper so that IPOPT's first step is at most
-#: :data:`FIRST_STEP` decades (robust problems: the mismatched plants' gradients reach
-#: 1e4 per decade and a gradient-sized step would jump to the box corner).
+#: :data:`FIRST_STEP` decades (a gradient of 1e4 per decade, as on some mismatched plants,
+#: would otherwise jump to the box corner). Measured: at 0.1 decade the nominal VDC
+#: tuning (start gradient 56) ended at cost -8.81 instead of -9.1; 1 decade leaves every
+#: start gradient below 100 as it was.
 LBFGS_INIT = 100.0
-FIRST_STEP = 0.1
+FIRST_STEP = 1.0
 #: A start gradient above this (per decade of a gain) is reported: measured on exact-mode VDC
 #: with robust plant samples, up to 1e37 (sensitivities growing exponentially along a
 #: chattering trajectory), against 0.6-2.4 for every (case, plant) in filter mode.
@@ -476,8 +483,8 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
             # NaN is our divergence signal, answered by a shorter step: not worth a warning.
             "show_eval_warnings": False,
             "ipopt.sb": "yes",
-            # A first quasi-Newton step of <= 0.1 decade instead of the identity's
-            # "gradient-sized" jump: the landscape is rugged far from the start.
+            # A first quasi-Newton step of at most ~1 decade (gradient / lbfgs_init) instead
+            # of the identity's "gradient-sized" jump: the landscape is rugged far from the start.
             "ipopt.limited_memory_initialization": "constant", "ipopt.limited_memory_init_val": lbfgs_init}
         solver = ca.nlpsol("tune", "ipopt", {"x": lg, "f": J, "g": g_}, solver_opts)
         for _ in range(RESTARTS + 1):
