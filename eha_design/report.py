@@ -201,10 +201,12 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
             md += [f"### Case {cnum}: {case.title}", "", f"![tracking error]({f1})", "", f"![effort]({f2})", ""]
         true5 = {k[: -len("_hat")]: v for k, v in
                  true_parameter_values(get_case(5).true_plant(plant)).items()}
-        f3 = _fig_save(plots.estimates_figure(trajs[("vdc", 5)], true5,
-                                              title="Case 5: VDC parameter estimates (true values dashed)"),
+        # Case 5 is the uncertain plant: the estimates of the run meant for it.
+        f3 = _fig_save(plots.estimates_figure(trajs[("vdc-filter", 5)], true5,
+                                              title=f"Case 5: {LABELS['vdc-filter']}, estimates (true values dashed)"),
                        tmp / "case5_estimates.png")
-        md += ["### Parameter estimates (VDC, Case 5, uncertain plant)", "", f"![estimates]({f3})", ""]
+        md += [f"### Parameter estimates ({LABELS['vdc-filter']}, Case 5, uncertain plant)", "",
+               f"![estimates]({f3})", ""]
         la = loop_analysis("pid", plant, gains["pid"])
         f4 = _fig_save(la.figure, tmp / "pid_bode.png")
         md += ["### Linearised PID loop (python-control)", "",
