@@ -84,6 +84,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
     from .metrics import compute_metrics
     from .params import builtin_plant
     from .simulation import simulate_closed_loop
+    from .excitation import INDEPENDENCE_MIN, SHARE_MIN, excitation_report, excitation_table
     from .vdc import true_parameter_values
     from .verification import verify
 
@@ -207,6 +208,11 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
                        tmp / "case5_estimates.png")
         md += [f"### Parameter estimates ({LABELS['vdc-filter']}, Case 5, uncertain plant)", "",
                f"![estimates]({f3})", ""]
+        exc = excitation_report(trajs[("vdc-filter", 5)], cases[5], plant)
+        md += ["What the Case 5 reference excites (`eha_design.excitation`: each parameter's share of its "
+               "subsystem's parametric effort and the part of its regressor the other parameters cannot "
+               f"reproduce; excited: share >= {SHARE_MIN:g} and independence >= {INDEPENDENCE_MIN:g}), and how far "
+               "each estimate went from its start towards its true value:", "", excitation_table(exc), ""]
         la = loop_analysis("pid", plant, gains["pid"])
         f4 = _fig_save(la.figure, tmp / "pid_bode.png")
         md += ["### Linearised PID loop (python-control)", "",

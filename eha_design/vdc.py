@@ -183,6 +183,7 @@ class _Builder:
         theta_next, theta_rate, updates = [], [], []
         required, rates_exact = [], []
         clamped = []  # the drive-limit clamps of the required values, active or not
+        regressors = []  # Y_i entries, logged for excitation analysis (eha_design.excitation)
         k_th = 0
         for level, (s, law) in enumerate(zip(d.subsystems, der.laws)):
             if level > 0:
@@ -198,9 +199,10 @@ class _Builder:
                 else:
                     t[s.d_required] = self.c[self.nth + 2 * (level - 1) + 1]
             # Adaptation of this subsystem's parameters (Definition 1).
-            for p, upd in zip(s.parameters, law.update):
+            for p, upd, y_k in zip(s.parameters, law.update, law.regressor.Y):
                 s_sx = self.T(upd)
                 updates.append(s_sx)
+                regressors.append(self.T(y_k))
                 P = self.theta_hat[k_th]
                 k, c_, a, b = (self.G(f"{x}_{p.name}") for x in "kcab")
                 theta_rate.append(to_casadi([pfunction.rate(p.hat, sp.Symbol("s_"), sp.Symbol("k_"), sp.Symbol("a_"),
@@ -247,7 +249,7 @@ class _Builder:
             nx, ndx = filter_step(xs, dxs, rs, ws, sp.Float(self.Ts))
             f_next += to_casadi([nx, ndx], {xs: x0, dxs: dx0, rs: r_i, ws: self.G("omega_f")})
         c_next = ca.vertcat(*theta_next, *f_next, self.y[5], u_out)
-        log = ca.vertcat(self.theta_hat, *required, u_ed, *updates)
+        log = ca.vertcat(self.theta_hat, *required, u_ed, *updates, *regressors)
         dF_est = (self.y[5] - self.F_prev) / self.Ts
         u_out, c_next, log = (ca.substitute(v, self.dF, dF_est) for v in (u_out, c_next, log))
         req_v, rates_v = (ca.substitute(ca.vertcat(*v), self.dF, dF_est) for v in (required, rates_exact))
@@ -330,7 +332,7 @@ def vdc_controller(*, Ts: float = 1e-4, derivatives: str = "filter", design: str
         n for s in der.design.subsystems[1:] for n in (f"{s.required}_f", f"d{s.required}_f")) + ("F_prev", "u_prev")
     log_names = tuple(f"{p.name}_hat" for p in params) + tuple(
         str(s.required) for s in der.design.subsystems[1:]) + (str(der.design.command),) + tuple(
-        f"s_{p.name}" for p in params)
+        f"s_{p.name}" for p in params) + tuple(f"Y_{p.name}" for p in params)
     return SampledController(name="vdc", step=step, gain_names=b.gnames, state_names=state_names,
                              log_names=log_names, initial_state=initial_state, Ts=float(Ts),
                              options={"derivatives": derivatives, "design": design or "eha5",

@@ -106,7 +106,8 @@ def test_exact_rates_match_finite_differences():
         req, rates = (np.asarray(v).ravel() for v in chain(c, y, r, g, q))
         # the estimates' rates: from the step's log of s and the P-function rate
         _, _, log = ctrl.step(c, y, r, g, q)
-        s = np.asarray(log).ravel()[-nth:]
+        logv = np.asarray(log).ravel()
+        s = np.array([logv[ctrl.log_names.index(f"s_{p.name}")] for p in DER.design.parameters])
         th_rate = np.array([float(pfunction.rate(sp.Float(c[k]), sp.Float(s[k]), gd[f"k_{p.name}"], gd[f"a_{p.name}"],
                                                  gd[f"b_{p.name}"], gd[f"c_{p.name}"]))
                             for k, p in enumerate(DER.design.parameters)])
