@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import statistics
+import sys
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -142,10 +143,15 @@ def bench_tune(repeat: int = 1) -> Timing:
     plant = builtin_plant()
     cfg = TuningConfig(controller="vdc", cases=(1, 2, 3, 4), robust=3, max_iter=30, derivatives="filter")
     runs = []
-    for _ in range(repeat):
+    for k in range(repeat):
+        # Minutes per run: say where it stands (stderr, so the figures on stdout stay clean).
+        print(f"  tune run {k + 1}/{repeat} ...", file=sys.stderr, flush=True)
         r = tune(cfg, plant)
         runs.append(r.wall_time_s)
+        print(f"  tune run {k + 1}/{repeat}: {r.wall_time_s:.1f} s, cost {r.cost_start:.3f} -> {r.cost_final:.3f}",
+              file=sys.stderr, flush=True)
     prob = build_problem(cfg, plant)
+    print(f"  Nelder-Mead for {float(np.median(runs)):.0f} s ...", file=sys.stderr, flush=True)
     f = prob.terms_function(cfg.horizon)
     budget = float(np.median(runs))
     t0 = time.perf_counter()
