@@ -373,8 +373,31 @@ class TuningProblem:
         return ca.Function("terms", [lg], [ca.vertcat(*costs), _lse(ca.horzcat(*cons))])
 
 
+def check_cases_feasible(cases: Sequence[int], plants: Sequence[PlantParams]) -> None:
+    """Raise :class:`CaseError` for a case whose load no gains can hold within the limits.
+
+    A necessary condition only: the piston must push back the largest load force
+    ``max |F_e|`` with at most ``A_e P_max`` (a static balance; the inertia and friction only
+    add to it). Checked before anything is compiled, so an impossible request is answered
+    in a second instead of after a whole tuning run.
+    """
+    for cnum in cases:
+        case = get_case(cnum)
+        F_max = float(np.max(np.abs(case.F_load)))
+        for plant in plants:
+            true = case.true_plant(plant)
+            cap = true.A_e * true.P_max
+            if F_max > cap:
+                rest = [c for c in cases if c != cnum]
+                raise CaseError(
+                    f"case {cnum}: its load reaches {F_max:.4g} N, more than plant {plant.source} can hold within its "
+                    f"pressure limit (A_e P_max = {cap:.4g} N), so no gains can keep |P_e| <= P_max"
+                    + (f"; leave the case out (--cases {','.join(map(str, rest))})" if rest else ""))
+
+
 def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | None = None) -> TuningProblem:
     """The :class:`TuningProblem` of ``config`` on ``plant`` from ``start`` (default starting gains)."""
+    check_cases_feasible(config.cases, [plant] + sample_plants(plant, config.robust, config.seed))
     opts = {"derivatives": config.derivatives} if config.controller == "vdc" else {}
     ctrl = get_controller(config.controller, **opts)
     start = starting_gains(config.controller, plant) if start is None else start

@@ -129,3 +129,16 @@ def test_cli_writes_gains(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "iter" in r.stdout and "RMS after" in r.stdout
     assert load_gains(out).controller == "pid"
+
+
+def test_cli_case_beyond_the_actuator_exits_2_at_once(tmp_path):
+    """Case 3's load (up to 30 kN) exceeds the small EHA's A_e P_max (25 kN): no gains can
+    meet the pressure limit, and the tuner says so before compiling anything."""
+    from pathlib import Path
+
+    small = Path(__file__).parent / "data" / "small_eha.toml"
+    out = tmp_path / "g.json"
+    r = _cli("--controller", "pid", "--plant", str(small), "--out", str(out))
+    assert r.returncode == 2 and "Traceback" not in r.stderr and not out.exists()
+    assert "case 3" in r.stderr and "--cases 1,2,4" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
