@@ -479,8 +479,8 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
         label = f"{hz:g} s horizons" if hz is not None else "full horizons"
         say(f"stage {k_stage + 1}/{len(stages)} ({label}), {budget} iterations at most")
         cb = _Progress(b.nx, g_.numel(), say, history, t_start)
-        g_start = np.asarray(ca.Function("dJ", [lg], [ca.gradient(J, lg)])(x)).ravel()
-        g_inf = float(np.max(np.abs(g_start))) if np.all(np.isfinite(g_start)) else 0.0
+        grad0 = np.asarray(ca.Function("dJ", [lg], [ca.gradient(J, lg)])(x)).ravel()
+        g_inf = float(np.max(np.abs(grad0))) if np.all(np.isfinite(grad0)) else 0.0
         lbfgs_init = max(LBFGS_INIT, g_inf / FIRST_STEP)
         say(f"  start gradient {g_inf:.3g} per decade (max); first step scale {lbfgs_init:.3g}")
         if g_inf > STEEP_GRADIENT:

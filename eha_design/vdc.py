@@ -23,6 +23,12 @@ Rates of the required values (``dP_ed``, ``dw_ed``, ``di_ed``), two ways
   derivative, and the adaptation law for ``d theta_hat/dt``; the load force's rate is
   the backward difference of its measurement.
 
+Adaptation: each estimate follows its P-function (Definition 1) driven by ``s = e_i Y_i``,
+except while the voltage is limited or a required value is clamped: then the estimates
+hold (conditional adaptation), since the errors are not the proof's. The step logs the
+estimates, the required values, ``u_ed``, every ``s_*`` and every regressor entry ``Y_*``
+(for :mod:`eha_design.excitation`).
+
 Start-up: the estimates start at the nominal parameters (clipped to their bounds), and
 the filter states at the exact required values and rates at ``t = 0``, so the filter
 does not have to catch up with a jump it would otherwise see at the first sample.
