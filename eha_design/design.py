@@ -32,7 +32,7 @@ import sympy as sp
 from sympy.parsing.sympy_parser import parse_expr
 
 from . import model
-from .errors import DesignError
+from .errors import DesignError, read_input_text
 
 # --- symbols shared by every design --------------------------------------------------------
 #: Reference position and its first five time derivatives (a controller uses what it needs).
@@ -396,10 +396,7 @@ def load_design(spec: str | Path | None = None) -> Design:
         source = name
     else:
         path = Path(spec)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise DesignError(f"{path}: cannot read design file ({exc.strerror})") from None
+        text = read_input_text(path, "design file", DesignError)
         source = str(path)
     try:
         data = tomllib.loads(text)

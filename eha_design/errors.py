@@ -7,6 +7,8 @@ turn any :class:`EHAInputError` into a one-line message and exit status 2.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 
 class EHAInputError(Exception):
     """Base class of errors caused by the user's input (files, options, values)."""
@@ -30,3 +32,15 @@ class CaseError(EHAInputError, ValueError):
 
 class ControllerError(EHAInputError, ValueError):
     """An unknown or unavailable controller, or a bad controller option."""
+
+
+def read_input_text(path: str | Path, what: str, error: type[EHAInputError]) -> str:
+    """The text of a user's input file (``what``: "plant file", ...), or ``error`` with a
+    one-line message naming the file: unreadable, or not UTF-8 text."""
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise error(f"{path}: cannot read {what} ({exc.strerror})") from None
+    except UnicodeDecodeError:
+        raise error(f"{path}: not a text file (the {what} must be UTF-8)") from None

@@ -28,7 +28,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from .errors import GainsError
+from .errors import GainsError, read_input_text
 from .io import atomic_write_text
 
 #: Optional top-level keys of a gains file and the JSON types they accept.
@@ -257,12 +257,7 @@ def load_gains(path: str | Path) -> GainSet:
         names the file, the key and the value).
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise GainsError(f"{path}: cannot read gains file ({exc.strerror})") from None
-    except UnicodeDecodeError:
-        raise GainsError(f"{path}: not a text file") from None
+    text = read_input_text(path, "gains file", GainsError)
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:

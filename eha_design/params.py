@@ -14,7 +14,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
 
-from .errors import ParameterError
+from .errors import ParameterError, read_input_text
 
 #: name -> (sign rule, unit, description). Sign rules: "pos" (> 0), "nonneg" (>= 0),
 #: "real" (any finite number; checked by a relation, e.g. b_n < b_p).
@@ -143,10 +143,7 @@ class PlantParams:
     def from_toml(cls, path: str | Path) -> "PlantParams":
         """Read a plant TOML file (keys = symbol names, values in SI units)."""
         path = Path(path)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise ParameterError(f"{path}: cannot read plant file ({exc.strerror})") from None
+        text = read_input_text(path, "plant file", ParameterError)
         try:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
