@@ -101,19 +101,7 @@ def plant_system(plant: PlantParams | None = None, *, name: str = "eha") -> "con
         zone) and ``F_e`` (load force [N]); ``params`` keyed by
         :data:`~eha_design.params.PARAMETER_NAMES`.
     """
-    import control
-
-    f = plant_function()
-
-    def updfcn(t: float, x: np.ndarray, u: np.ndarray, params: Mapping[str, Any]) -> np.ndarray:
-        p = _vector(params, PARAMETER_NAMES)
-        return np.asarray(f(x, u[0], u[1], p)).reshape(-1)
-
-    def outfcn(t: float, x: np.ndarray, u: np.ndarray, params: Mapping[str, Any]) -> np.ndarray:
-        return np.asarray(x, dtype=float).reshape(-1)
-
-    return control.nlsys(updfcn, outfcn, inputs=list(PLANT_INPUTS), outputs=list(STATE_NAMES),
-                         states=list(STATE_NAMES), params=_plant_params(plant), dt=0, name=name)
+    return _plant_nlsys(plant_function(), 0, plant, name)
 
 
 def sampled_plant_system(plant: PlantParams | None = None, *, Ts: float = TS_DEFAULT,
@@ -124,23 +112,26 @@ def sampled_plant_system(plant: PlantParams | None = None, *, Ts: float = TS_DEF
     sub-steps over ``Ts`` with the inputs held), the same map the simulation uses.
     Signals and ``params`` as :func:`plant_system`.
     """
-    import control
-
     if not (isinstance(Ts, (int, float)) and math.isfinite(Ts) and Ts > 0):
         raise ControllerError(f"Ts = {Ts!r} must be a positive sample period [s]")
     if not (isinstance(n_sub, (int, np.integer)) and n_sub >= 1):
         raise ControllerError(f"n_sub = {n_sub!r} must be a positive integer")
-    step = plant_sample_function(float(Ts), int(n_sub))
+    return _plant_nlsys(plant_sample_function(float(Ts), int(n_sub)), float(Ts), plant, name)
+
+
+def _plant_nlsys(f, dt: float, plant: PlantParams | None, name: str) -> "control.NonlinearIOSystem":
+    """A plant map ``f(x, u_e, F_e, p)`` (the derivative for ``dt = 0``, the next state for
+    ``dt > 0``) as a ``NonlinearIOSystem`` whose outputs are its states."""
+    import control
 
     def updfcn(t: float, x: np.ndarray, u: np.ndarray, params: Mapping[str, Any]) -> np.ndarray:
-        p = _vector(params, PARAMETER_NAMES)
-        return np.asarray(step(x, u[0], u[1], p)).reshape(-1)
+        return np.asarray(f(x, u[0], u[1], _vector(params, PARAMETER_NAMES))).reshape(-1)
 
     def outfcn(t: float, x: np.ndarray, u: np.ndarray, params: Mapping[str, Any]) -> np.ndarray:
         return np.asarray(x, dtype=float).reshape(-1)
 
     return control.nlsys(updfcn, outfcn, inputs=list(PLANT_INPUTS), outputs=list(STATE_NAMES),
-                         states=list(STATE_NAMES), params=_plant_params(plant), dt=float(Ts), name=name)
+                         states=list(STATE_NAMES), params=_plant_params(plant), dt=dt, name=name)
 
 
 # --- the controllers ---------------------------------------------------------------------
