@@ -151,9 +151,9 @@ def bench_tune(repeat: int = 1) -> Timing:
         print(f"  tune run {k + 1}/{repeat}: {r.wall_time_s:.1f} s, cost {r.cost_start:.3f} -> {r.cost_final:.3f}",
               file=sys.stderr, flush=True)
     prob = build_problem(cfg, plant)
-    print(f"  Nelder-Mead for {float(np.median(runs)):.0f} s ...", file=sys.stderr, flush=True)
     f = prob.terms_function(cfg.horizon)
     budget = float(np.median(runs))
+    print(f"  Nelder-Mead for {budget:.0f} s ...", file=sys.stderr, flush=True)
     t0 = time.perf_counter()
     best = [np.inf]
 

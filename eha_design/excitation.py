@@ -76,27 +76,27 @@ class ParameterExcitation:
 def column_excitation(columns: Mapping[str, np.ndarray]) -> dict[str, tuple[float, float]]:
     """``{name: (share, independence)}`` of the columns of one subsystem (module docstring)."""
     names = list(columns)
-    C = np.column_stack([np.asarray(columns[n], dtype=float) for n in names]) if names else np.zeros((0, 0))
-    if C.size and not np.all(np.isfinite(C)):
+    if not names:
+        return {}
+    C = np.column_stack([np.asarray(columns[n], dtype=float) for n in names])
+    if not np.all(np.isfinite(C)):
         raise ValueError("regressor columns are not finite")
-    rms = np.sqrt(np.mean(C**2, axis=0)) if C.size else np.zeros(0)
-    total = float(np.sqrt(np.sum(rms**2)))
-    norms = np.linalg.norm(C, axis=0) if C.size else np.zeros(0)
+    norms = np.linalg.norm(C, axis=0)  # sqrt(N) rms: the shares are ratios of these
+    total = float(np.linalg.norm(norms))
     out = {}
     for k, n in enumerate(names):
-        if norms[k] == 0.0 or total == 0.0:
+        if norms[k] == 0.0:
             out[n] = (0.0, 0.0)
             continue
+        # Unit columns keep the least squares well conditioned across units.
         ck = C[:, k] / norms[k]
         others = [j for j in range(len(names)) if j != k and norms[j] > 0.0]
+        indep = 1.0
         if others:
-            # Normalised columns keep the least squares well conditioned across units.
             Co = C[:, others] / norms[others]
             beta, *_ = np.linalg.lstsq(Co, ck, rcond=None)
-            indep = float(np.linalg.norm(ck - Co @ beta))
-        else:
-            indep = 1.0
-        out[n] = (float(rms[k] / total), min(1.0, indep))
+            indep = min(1.0, float(np.linalg.norm(ck - Co @ beta)))
+        out[n] = (float(norms[k] / total), indep)
     return out
 
 

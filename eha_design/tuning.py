@@ -397,7 +397,8 @@ def check_cases_feasible(cases: Sequence[int], plants: Sequence[PlantParams]) ->
 
 def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | None = None) -> TuningProblem:
     """The :class:`TuningProblem` of ``config`` on ``plant`` from ``start`` (default starting gains)."""
-    check_cases_feasible(config.cases, [plant] + sample_plants(plant, config.robust, config.seed))
+    plants = [plant] + sample_plants(plant, config.robust, config.seed)
+    check_cases_feasible(config.cases, plants)
     opts = {"derivatives": config.derivatives} if config.controller == "vdc" else {}
     ctrl = get_controller(config.controller, **opts)
     start = starting_gains(config.controller, plant) if start is None else start
@@ -405,7 +406,6 @@ def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | Non
         raise GainsError(f"starting gains are for {start.controller!r}, not {config.controller!r}")
     g0 = np.asarray(start.vector(ctrl.gain_names), dtype=float)
     tun, adapt = _tunable_indices(ctrl, config)
-    plants = [plant] + sample_plants(plant, config.robust, config.seed)
     b = _Builder(config, ctrl, g0, tun, adapt, plants, plant)
     x0 = np.concatenate([np.log10(g0[tun]), [0.0] if adapt else []])
     names = tuple(ctrl.gain_names[k] for k in tun) + (("adaptation_scale",) if adapt else ())

@@ -85,6 +85,8 @@ def test_robust_terms_run_each_plant():
     """Each (case, plant) cost of a robust problem is that plant's own run: the batch of
     plants must not collapse onto one parameter column (a map-broadcast bug once made all
     robust costs equal to the nominal one)."""
+    import casadi as ca
+
     from eha_design.tuning import _Builder
 
     prob = build_problem(TuningConfig(controller="pid", robust=2, **FAST), PLANT)
@@ -93,8 +95,6 @@ def test_robust_terms_run_each_plant():
     b = prob.builder
     for k, plant in enumerate(prob.plants):
         alone = _Builder(b.cfg, b.ctrl, b.g_start, b.tunable, b.adapt_idx, [plant], PLANT)
-        import casadi as ca
-
         lg = ca.MX.sym("lg", b.nx)
         f = ca.Function("f", [lg], [ca.vertcat(*alone.terms(lg, 0.25)[0])])
         assert float(f(prob.x0)) == pytest.approx(costs[k], rel=1e-12, abs=1e-12)
