@@ -164,6 +164,11 @@ class Subsystem:
         """``e_i = required - flow``."""
         return self.required - self.flow
 
+    @property
+    def d_flow(self) -> sp.Symbol:
+        """The measured rate of the flow (``dv_e`` for ``v_e``), in the prediction regressor."""
+        return sp.Symbol(f"d{self.flow.name}", real=True)
+
 
 @dataclass(frozen=True)
 class Design:
@@ -432,13 +437,11 @@ class Regressor:
         return sp.Add(*[y * t for y, t in zip(self.Y, self.theta)]) + self.known
 
 
-def linear_regressor(expr: sp.Expr, params: tuple[DesignParameter, ...], where: str) -> Regressor:
-    """Write ``expr`` as ``Y theta + known`` for the uncertain ``params``.
+def parameter_coordinates(params: tuple[DesignParameter, ...], where: str) -> dict[sp.Symbol, sp.Expr]:
+    """Plant symbols as expressions of the parameters' ``_true`` coordinates.
 
-    Each compound ``theta`` (e.g. ``F_s - F_c``) is made a coordinate by solving it
-    for one plant symbol that no other parameter uses as its own; ``expr`` must then be
-    affine in the coordinates, with coefficients ``Y`` free of every uncertain symbol.
-    A parameter that does not appear gets ``Y = 0`` (the proof reports it).
+    Each compound ``theta`` (e.g. ``F_s - F_c``) is solved for one plant symbol that no
+    other parameter uses as its own (``F_s -> F_sc_true + F_c_true``).
     """
     subs: dict[sp.Symbol, sp.Expr] = {}
     singles = {p.theta for p in params if isinstance(p.theta, sp.Symbol)}
@@ -457,6 +460,18 @@ def linear_regressor(expr: sp.Expr, params: tuple[DesignParameter, ...], where: 
         else:
             raise DesignError(f"{where}: cannot make parameter {p.name} = {p.theta} a coordinate "
                               "(no plant symbol of its own to solve for)")
+    return subs
+
+
+def linear_regressor(expr: sp.Expr, params: tuple[DesignParameter, ...], where: str) -> Regressor:
+    """Write ``expr`` as ``Y theta + known`` for the uncertain ``params``.
+
+    Each compound ``theta`` (e.g. ``F_s - F_c``) is made a coordinate by solving it
+    for one plant symbol that no other parameter uses as its own; ``expr`` must then be
+    affine in the coordinates, with coefficients ``Y`` free of every uncertain symbol.
+    A parameter that does not appear gets ``Y = 0`` (the proof reports it).
+    """
+    subs = parameter_coordinates(params, where)
     e = sp.expand(sp.expand(expr).subs(subs))
     coords = [p.true for p in params]
     uncertain = set(subs)
@@ -493,6 +508,11 @@ class SubsystemLaw:
         ``s_i = e_i Y_i^T``, the update functions of the P-function per parameter.
     accompanying : sympy.Expr
         ``v_i = inertia e_i^2 / 2 + sum (theta - theta_hat)^2 / (2 k)``.
+    prediction : Regressor
+        The balance along the *measured* flow, ``inertia * d_flow - (dynamics - input)
+        == Y_p theta + known_p``, which equals ``input`` on the true plant: the
+        prediction error ``Y_p theta_hat + known_p - input`` of the composite update
+        (:mod:`eha_design.vdc`) vanishes at the true parameters.
     """
 
     subsystem: Subsystem
@@ -502,6 +522,7 @@ class SubsystemLaw:
     next_required: sp.Expr
     update: tuple[sp.Expr, ...]
     accompanying: sp.Expr
+    prediction: Regressor
 
 
 @dataclass(frozen=True)
@@ -535,10 +556,12 @@ def derive(design: Design) -> Derivation:
         effort = est + reg.known + s.local_gain * e + s.stabilizing_gain * e_prev
         accompanying = s.inertia * e**2 / 2 + sp.Add(
             *[(p.theta - p.hat) ** 2 / (2 * p.k_sym) for p in s.parameters])
+        pred = linear_regressor(sp.expand(s.inertia * s.d_flow - (s.dynamics - s.input)), s.parameters,
+                                where + " (prediction)")
         laws.append(SubsystemLaw(
             subsystem=s, model_terms=model_terms, regressor=reg, effort_law=effort,
             next_required=effort / s.coupling, update=tuple(e * y for y in reg.Y),
-            accompanying=accompanying))
+            accompanying=accompanying, prediction=pred))
     rv = design.required_velocity
     defs = {rv: design.required_velocity_definition,
             subs[0].d_required: time_derivative(design.required_velocity_definition)}

@@ -54,6 +54,36 @@ from .params import PARAMETER_NAMES, PlantParams
 CORE_GAINS = ("lambda", "k1", "k2", "k3", "k4", "k5", "k6", "k7", "omega_f")
 #: Default command-filter bandwidth [rad/s].
 OMEGA_F_DEFAULT = 1000.0
+#: Default bandwidth of the prediction filter of the composite update [rad/s] ...
+OMEGA_P_DEFAULT = 200.0
+#: ... and its default rates gamma_<subsystem> [1/s]: 0 is the seed's gradient law alone.
+GAMMA_DEFAULT = 0.0
+#: Floor of the normalisation (the regressors vanish at rest, so does epsilon).
+NORM_FLOOR = 1e-30
+#: Time constant [s] of the running mean of ||psi||^2 that normalises the update.
+POWER_TAU = 1.0
+#: Default forgetting time of the least-squares gain [s].
+TAU_LS_DEFAULT = 1.0
+
+
+def _n_composite_states(n: int) -> int:
+    """Filtered regressor (n), filtered input (1), power (1), gain matrix (upper triangle)."""
+    return n + 2 + n * (n + 1) // 2
+
+
+def _sym_from_upper(v: list, n: int) -> ca.SX:
+    G = ca.SX(n, n)
+    k = 0
+    for i in range(n):
+        for j in range(i, n):
+            G[i, j] = v[k]
+            G[j, i] = v[k]
+            k += 1
+    return G
+
+
+def _upper(G: ca.SX, n: int) -> list:
+    return [G[i, j] for i in range(n) for j in range(i, n)]
 #: Width of the smooth blend between the two branches of the dead-zone inverse [V].
 DZ_BLEND = 0.05
 DERIVATIVE_MODES = ("filter", "exact")
@@ -64,18 +94,23 @@ LIMITS = {model.i_e: ("i_max", 0.8), model.P_e: ("P_max", 0.9)}
 
 
 def gain_names(der: Derivation) -> tuple[str, ...]:
-    """``lambda, k1..k7, omega_f`` then ``k_, c_, a_, b_`` of every uncertain parameter."""
+    """``lambda, k1..k7, omega_f``, ``k_, c_, a_, b_`` of every uncertain parameter, then
+    the composite update's ``omega_p`` and ``gamma_<subsystem>``."""
     names = list(CORE_GAINS)
     for p in der.design.parameters:
         names += [f"k_{p.name}", f"c_{p.name}", f"a_{p.name}", f"b_{p.name}"]
+    names += ["omega_p", "tau_ls"]
+    names += [f"gamma_{s.name}" for s in der.design.subsystems]
     return tuple(names)
 
 
 def design_defaults(der: Derivation) -> dict[str, float]:
-    """The design file's adaptation constants and the default filter bandwidth."""
-    out = {"omega_f": OMEGA_F_DEFAULT}
+    """The design file's adaptation constants, the default filter bandwidths, and the
+    composite update off (the seed's method)."""
+    out = {"omega_f": OMEGA_F_DEFAULT, "omega_p": OMEGA_P_DEFAULT, "tau_ls": TAU_LS_DEFAULT}
     for p in der.design.parameters:
         out.update({f"k_{p.name}": p.k, f"c_{p.name}": p.c, f"a_{p.name}": p.a, f"b_{p.name}": p.b})
+    out.update({f"gamma_{s.name}": GAMMA_DEFAULT for s in der.design.subsystems})
     return out
 
 
@@ -131,7 +166,12 @@ class _Builder:
         self.levels = d.subsystems[1:]  # subsystems whose required value needs a rate
         self.nth = len(self.params)
         self.nf = 2 * len(self.levels)
-        self.nc = self.nth + self.nf + 2
+        # Composite update: the previous measurement (5) and, per subsystem, the filtered
+        # prediction regressor (one per parameter) and the filtered input (one).
+        self.off_y = self.nth + self.nf
+        self.off_p = self.off_y + len(model.STATE)
+        self.np_ = sum(_n_composite_states(len(s.parameters)) for s in d.subsystems)
+        self.nc = self.off_p + self.np_ + 2
         self.c = ca.SX.sym("c", self.nc)
         self.y = ca.SX.sym("y", len(MEASUREMENT_NAMES))
         self.r = ca.SX.sym("r", len(REFERENCE_NAMES))
@@ -174,9 +214,86 @@ class _Builder:
         return expr.replace(lambda e: isinstance(e, (sp.tanh, sp.exp, sp.Abs)) and e.has(model.v_e),
                             lambda e: e.subs(model.v_e, REFERENCE[1]))
 
+    def composite(self) -> tuple[list, list, list]:
+        """The prediction-error part of the update (composite adaptation), per parameter.
+
+        Each subsystem's balance along the measured flow, ``Y_p theta + known_p = input``
+        (:attr:`eha_design.design.SubsystemLaw.prediction`), is integrated over the last
+        sample period: the flow's rate as ``(flow_k - flow_{k-1}) / Ts``, the other terms
+        by the trapezoid rule, the voltage and the load as held (zero-order hold), so the
+        identity holds to O(Ts^2) with no differentiation of a measurement. Both sides
+        pass the same low-pass (bandwidth ``omega_p``), which keeps the identity exact;
+        the prediction error ``eps = phi theta_hat - b`` then vanishes at the true
+        parameters whatever the tracking error. In coordinates relative to each
+        parameter's scale (its nominal value), ``psi = phi * scale``, the normalised
+        gradient ``d theta/dt = -gamma scale psi eps / ||psi||^2`` drives ``eps`` to zero at
+        the rate ``gamma`` along the excited directions, whatever the units of the
+        subsystem. Returns the terms in the units of the P-function's ``s`` (divided by
+        ``k``), the next filter states, and ``eps`` per subsystem.
+        """
+        d = self.der.design
+        yp = self.c[self.off_y: self.off_p]
+        common: dict = {model.P[n]: self.q[k] for k, n in enumerate(PARAMETER_NAMES)}
+        u_applied = to_casadi([model.applied_voltage(model.u_e)], {**common, model.u_e: self.u_prev})[0]
+        common.update({model.u_e: u_applied, model.F_e: self.F_prev})
+        now = {s: self.y[k] for k, s in enumerate(model.STATE)}
+        prev = {s: yp[k] for k, s in enumerate(model.STATE)}
+        alpha = ca.exp(-self.G("omega_p") * self.Ts)
+        s_comp, p_next, eps_all = [], [], []
+        off = self.off_p
+        for s, law in zip(d.subsystems, self.der.laws):
+            pr, n = law.prediction, len(s.parameters)
+            j = model.STATE.index(s.flow)
+            dflow = (self.y[j] - yp[j]) / self.Ts
+            exprs = list(pr.Y) + [s.input - pr.known]
+            a_now = to_casadi(exprs, {**common, **now, s.d_flow: dflow})
+            a_prev = to_casadi(exprs, {**common, **prev, s.d_flow: dflow})
+            filt = [alpha * self.c[off + m] + (1 - alpha) * (a_now[m] + a_prev[m]) / 2 for m in range(n + 1)]
+            phi, b = filt[:n], filt[n]
+            power = self.c[off + n + 1]
+            th = [self.theta_hat[self.params.index(p)] for p in s.parameters]
+            eps = sum((f * h for f, h in zip(phi, th)), ca.SX(0)) - b
+            eps_all.append(eps)
+            scale = []
+            for p in s.parameters:
+                nom = ca.fabs(self.T(p.theta))
+                half_range = (self.G(f"b_{p.name}") - self.G(f"a_{p.name}")) / 2
+                scale.append(ca.if_else(nom > 0, nom, half_range))
+            psi = [f * sc for f, sc in zip(phi, scale)]
+            psi2 = sum((v * v for v in psi), ca.SX(0))
+            # Normalised by the running mean of ||psi||^2 (plus the instant value, which
+            # bounds the step per sample): every sample weighs alike, so the estimates go
+            # to the least-squares fit of the balance; normalising by the instant value
+            # alone would weigh the near-rest samples most, where the friction's steep
+            # tanh makes the sampled balance least exact.
+            a_pow = float(np.exp(-self.Ts / POWER_TAU))
+            power_next = a_pow * power + (1 - a_pow) * psi2
+            m = ca.sqrt(power_next + psi2 + NORM_FLOOR)
+            psi_n, eps_n = ca.vertcat(*psi) / m, eps / m
+            # Least squares with exponential forgetting (information R_k = mu R_{k-1} +
+            # Ts psi psi^T, gain Gamma = R^-1 by Sherman-Morrison): along every excited
+            # direction the error decays at 1/tau_ls, however correlated the columns (a
+            # gradient law crawls along the weak ones: friction F_c vs K_vis). The gain's
+            # trace is capped at n gamma, so an unexcited direction (B_e vs K_vis) cannot
+            # wind it up; gamma = 0 keeps it at zero: the seed's law alone.
+            Gm = _sym_from_upper([self.c[off + n + 2 + k] for k in range(n * (n + 1) // 2)], n)
+            mu = ca.exp(-self.Ts / self.G("tau_ls"))
+            Gp = ca.mtimes(Gm, psi_n)
+            G_next = (Gm - self.Ts * ca.mtimes(Gp, Gp.T) / (mu + self.Ts * ca.dot(psi_n, Gp))) / mu
+            gamma = self.G(f"gamma_{s.name}")
+            tr = ca.trace(G_next)
+            G_next = G_next * ca.if_else(tr > n * gamma, n * gamma / tr, 1)
+            dvartheta = -self.Ts * ca.mtimes(G_next, psi_n) * eps_n
+            p_next += filt + [power_next] + _upper(G_next, n)
+            off += _n_composite_states(n)
+            for k, (p, sc) in enumerate(zip(s.parameters, scale)):
+                s_comp.append(dvartheta[k] * sc / (self.Ts * self.G(f"k_{p.name}")))
+        return s_comp, p_next, eps_all
+
     def build(self) -> tuple[ca.Function, ca.Function]:
         d, der = self.der.design, self.der
         t = self.table
+        s_comp, p_next, eps_log = self.composite()
         # The controller's own model of the plant (nominal q, last applied voltage).
         t_model = dict(t)
         t_model[model.u_e] = self.u_prev
@@ -186,7 +303,7 @@ class _Builder:
 
         t[d.required_velocity] = self.T(der.definitions[d.required_velocity])
         t[d.subsystems[0].d_required] = self.T(der.definitions[d.subsystems[0].d_required])
-        theta_next, theta_rate, updates = [], [], []
+        theta_next, theta_held, theta_rate, updates = [], [], [], []
         required, rates_exact = [], []
         clamped = []  # the drive-limit clamps of the required values, active or not
         regressors = []  # Y_i entries, logged for excitation analysis (eha_design.excitation)
@@ -211,15 +328,16 @@ class _Builder:
                 regressors.append(self.T(y_k))
                 P = self.theta_hat[k_th]
                 k, c_, a, b = (self.G(f"{x}_{p.name}") for x in "kcab")
-                theta_rate.append(to_casadi([pfunction.rate(p.hat, sp.Symbol("s_"), sp.Symbol("k_"), sp.Symbol("a_"),
-                                                            sp.Symbol("b_"), sp.Symbol("c_"))],
-                                            {p.hat: P, sp.Symbol("s_"): s_sx, sp.Symbol("k_"): k,
-                                             sp.Symbol("a_"): a, sp.Symbol("b_"): b, sp.Symbol("c_"): c_})[0])
-                theta_next.append(to_casadi([pfunction.discrete_step(
-                    p.hat, sp.Symbol("s_"), sp.Symbol("k_"), sp.Symbol("a_"), sp.Symbol("b_"), sp.Symbol("c_"),
-                    sp.Float(self.Ts))],
-                    {p.hat: P, sp.Symbol("s_"): s_sx, sp.Symbol("k_"): k, sp.Symbol("a_"): a,
-                     sp.Symbol("b_"): b, sp.Symbol("c_"): c_})[0])
+                s_sym, k_sym, a_sym, b_sym, c_sym = sp.symbols("s_ k_ a_ b_ c_")
+                vals = {p.hat: P, k_sym: k, a_sym: a, b_sym: b, c_sym: c_}
+                rate = pfunction.rate(p.hat, s_sym, k_sym, a_sym, b_sym, c_sym)
+                step = pfunction.discrete_step(p.hat, s_sym, k_sym, a_sym, b_sym, c_sym, sp.Float(self.Ts))
+                s_all = s_sx + s_comp[k_th]
+                theta_rate.append(to_casadi([rate], {**vals, s_sym: s_all})[0])
+                theta_next.append(to_casadi([step], {**vals, s_sym: s_all})[0])
+                # While the loop is limited only the prediction part (valid whatever the
+                # command) adapts; with gamma = 0 the estimate holds.
+                theta_held.append(to_casadi([step], {**vals, s_sym: s_comp[k_th]})[0])
                 k_th += 1
             nxt = self.T(law.next_required)
             nxt_flow = d.subsystems[level + 1].flow if level + 1 < len(d.subsystems) else None
@@ -244,7 +362,7 @@ class _Builder:
         # applied) and integrating them winds the estimates away from the plant; the
         # estimates hold instead (the P-function's bounds are unaffected).
         limited = ca.logic_or(ca.fabs(u_out - u_cmd) > 0, _any(clamped))
-        theta_next = [ca.if_else(limited, self.theta_hat[k], tn) for k, tn in enumerate(theta_next)]
+        theta_next = [ca.if_else(limited, th, tn) for th, tn in zip(theta_held, theta_next)]
 
         # Command filters: driven by the unfiltered required values.
         f_next = []
@@ -254,8 +372,8 @@ class _Builder:
             rs, ws = sp.symbols("rs ws", real=True)
             nx, ndx = filter_step(xs, dxs, rs, ws, sp.Float(self.Ts))
             f_next += to_casadi([nx, ndx], {xs: x0, dxs: dx0, rs: r_i, ws: self.G("omega_f")})
-        c_next = ca.vertcat(*theta_next, *f_next, self.y[5], u_out)
-        log = ca.vertcat(self.theta_hat, *required, u_ed, *updates, *regressors)
+        c_next = ca.vertcat(*theta_next, *f_next, self.y[:5], *p_next, self.y[5], u_out)
+        log = ca.vertcat(self.theta_hat, *required, u_ed, *updates, *regressors, *eps_log)
         dF_est = (self.y[5] - self.F_prev) / self.Ts
         u_out, c_next, log = (ca.substitute(v, self.dF, dF_est) for v in (u_out, c_next, log))
         req_v, rates_v = (ca.substitute(ca.vertcat(*v), self.dF, dF_est) for v in (required, rates_exact))
@@ -300,9 +418,16 @@ def _initial_state_function(b: "_Builder", chain: ca.Function, theta_fun: ca.Fun
     lo = ca.vertcat(*[g[b.gidx[f"a_{p.name}"]] for p in b.params])
     hi = ca.vertcat(*[g[b.gidx[f"b_{p.name}"]] for p in b.params])
     th = ca.fmin(ca.fmax(theta_fun(q), lo), hi)
-    req, rates = chain(ca.vertcat(th, ca.DM.zeros(b.nf), y0[5], 0), y0, r0, g, q)
+    comp0 = []
+    for s in b.der.design.subsystems:
+        n = len(s.parameters)
+        comp0 += [0] * (n + 2) + _upper(g[b.gidx[f"gamma_{s.name}"]] * ca.SX.eye(n), n)
+    rest = (y0[:5], *comp0, y0[5], 0)
+    req, rates = chain(ca.vertcat(th, ca.DM.zeros(b.nf), *rest), y0, r0, g, q)
     filt = [v for j in range(b.nf // 2) for v in (req[j], rates[j])]
-    c0 = ca.densify(ca.vertcat(th, *filt, y0[5], 0))
+    # The prediction filters start at rest: a first sample the plant did not spend at
+    # y0 (a non-equilibrium start) enters them once, weighted by 1 - exp(-omega_p Ts).
+    c0 = ca.densify(ca.vertcat(th, *filt, *rest))
     return ca.Function("vdc_initial_state", [y0, r0, g, q], [c0], ["y0", "r0", "g", "q"], ["c0"])
 
 
@@ -335,10 +460,16 @@ def vdc_controller(*, Ts: float = 1e-4, derivatives: str = "filter", design: str
         return np.asarray(init(y0, r0, g, q)).ravel()
 
     state_names = tuple(f"{p.name}_hat" for p in params) + tuple(
-        n for s in der.design.subsystems[1:] for n in (f"{s.required}_f", f"d{s.required}_f")) + ("F_prev", "u_prev")
+        n for s in der.design.subsystems[1:] for n in (f"{s.required}_f", f"d{s.required}_f")) + tuple(
+        f"{n}_prev" for n in model.STATE_NAMES) + tuple(
+        f"{n}_{s.name}" for s in der.design.subsystems
+        for n in [f"phi_{p.name}" for p in s.parameters] + ["b", "power"] + [
+            f"G_{a.name}_{c.name}" for i, a in enumerate(s.parameters) for c in s.parameters[i:]]) + (
+        "F_prev", "u_prev")
     log_names = tuple(f"{p.name}_hat" for p in params) + tuple(
         str(s.required) for s in der.design.subsystems[1:]) + (str(der.design.command),) + tuple(
-        f"s_{p.name}" for p in params) + tuple(f"Y_{p.name}" for p in params)
+        f"s_{p.name}" for p in params) + tuple(f"Y_{p.name}" for p in params) + tuple(
+        f"eps_{s.name}" for s in der.design.subsystems)
     return SampledController(name="vdc", step=step, gain_names=b.gnames, state_names=state_names,
                              log_names=log_names, initial_state=initial_state, Ts=float(Ts),
                              options={"derivatives": derivatives, "design": design or "eha5",
@@ -358,6 +489,8 @@ def true_parameter_values(plant: PlantParams, design: str | None = None) -> dict
 #: Decay rates [1/s] of the four local loops used by :func:`design_gains`.
 DESIGN_RATES = {"k1": 100.0, "k2": 200.0, "k4": 400.0, "k6": 3000.0}
 DESIGN_LAMBDA = 100.0
+#: Rate cap of the composite update's least-squares gain in the starting gains [1/s].
+COMPOSITE_GAMMA = 3000.0
 
 
 def design_gains(plant: PlantParams, design: str | None = None):
@@ -372,6 +505,11 @@ def design_gains(plant: PlantParams, design: str | None = None):
       load to the armature, the fastest still 3x below the 10 kHz sample rate's
       Nyquist limit; ``lambda = 100 1/s``.
     * Filter bandwidth and adaptation constants: the defaults (design file).
+    * The composite update on, ``gamma = COMPOSITE_GAMMA`` per subsystem (the gain file
+      default, 0, is the seed's gradient law alone): scale-free, so one value serves any
+      plant. Measured on Case 5 (filter derivatives, ``tau_ls = 1 s``): gamma = 1000 left
+      K_vis at 96 % and C_h at 87 % of the way to its true value after 4 s, 3000 brought
+      every excited estimate within 6 %, 10000 no closer (K_vis 108 %).
     """
     from .gains import GainSet
 
@@ -384,6 +522,7 @@ def design_gains(plant: PlantParams, design: str | None = None):
         "k5": plant.V_p,
         "k6": plant.L_e * DESIGN_RATES["k6"],
         "k7": plant.K_m,
+        **{f"gamma_{s.name}": COMPOSITE_GAMMA for s in derive(load_design(design)).design.subsystems},
     }
     # The design file's projection bounds and update gains are stated for li2018; for
     # another plant each is scaled by the ratio of that plant's nominal parameter to
@@ -410,9 +549,11 @@ def _register() -> None:
 
     der = derive(load_design())
     names = gain_names(der)
-    rules = {n: ("real" if n[:2] in ("a_", "b_") else "pos") for n in names}
+    rules = {n: ("real" if n[:2] in ("a_", "b_") else "nonneg" if n.startswith("gamma_") else "pos")
+             for n in names}
     units = {"lambda": "1/s", "k1": "N*s/m", "k2": "m^3/(s*Pa)", "k3": "m^2", "k4": "N*m*s/rad",
-             "k5": "m^3/rad", "k6": "V/A", "k7": "V*s/rad", "omega_f": "rad/s"}
+             "k5": "m^3/rad", "k6": "V/A", "k7": "V*s/rad", "omega_f": "rad/s", "omega_p": "rad/s", "tau_ls": "s",
+             **{f"gamma_{s.name}": "1/s" for s in der.design.subsystems}}
     spec = GainSpec("vdc", names, rules, units, "vdc_default.json", design_defaults(der))
     register_controller(ControllerEntry("vdc", vdc_controller, spec, design_gains,
                                         "adaptive Virtual Decomposition Control (the seed's method)"),

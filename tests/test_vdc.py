@@ -15,8 +15,11 @@ DER = derive(load_design())
 PLANT = builtin_plant()
 
 
-def _gains(plant=PLANT):
+def _gains(plant=PLANT, composite=False):
+    """The rule's gains; without the composite update (the seed's laws) unless asked."""
     g = {**design_defaults(DER), **design_gains(plant).values}
+    if not composite:
+        g.update({f"gamma_{s.name}": 0.0 for s in DER.design.subsystems})
     return g
 
 
@@ -26,13 +29,14 @@ def _random_point(rng, ctrl, g):
     c = np.zeros(len(ctrl.state_names))
     for k, p in enumerate(DER.design.parameters):
         c[k] = rng.uniform(p.a, p.b)
-    nf = len(c) - nth - 2  # filter states, then F_prev and u_prev
-    c[nth:nth + nf] = rng.normal(size=nf) * np.array([1e5, 1e5, 5, 500, 2, 200])[:nf]
+    nf = 2 * (len(DER.design.subsystems) - 1)  # command filters (then the composite's states)
+    c[nth:nth + nf] = rng.normal(size=nf) * np.array([1e5, 1e5, 5, 500, 2, 200])
     c[-1] = rng.uniform(-50, 50)
     y = rng.normal(size=6) * [0.01, 0.005, 1e5, 5, 1, 500]
     r = rng.normal(size=6) * [0.01, 0.005, 0.05, 0.5, 5, 50]
     y[0] = r[0] + 1e-5 * rng.normal()  # tracking: lambda (x_ed - x_e) stays moderate
     c[-2] = y[5]  # the load was the same a sample ago (its rate is tested apart)
+    c[nth + nf:nth + nf + 5] = y[:5]  # the previous measurement (the composite update's)
     return c, y, r
 
 

@@ -1,0 +1,91 @@
+"""The composite (prediction-error, least-squares) update of the VDC estimates."""
+
+import numpy as np
+import pytest
+import sympy as sp
+
+from eha_design import model
+from eha_design.cases import Case, get_case
+from eha_design.design import derive, load_design
+from eha_design.gains import builtin_gains
+from eha_design.params import builtin_plant
+from eha_design.simulation import simulate_closed_loop
+from eha_design.vdc import true_parameter_values, vdc_controller
+
+DER = derive(load_design())
+PLANT = builtin_plant()
+SUBSYSTEMS = [s.name for s in DER.design.subsystems]
+#: The parameters the Case 5 reference excites (eha_design.excitation; B_e and K_vis only
+#: as a sum, C_el below 1 % of its balance).
+EXCITED = ("m_e", "F_c", "F_sc", "C_h", "J_m", "B_m", "R_e")
+
+
+def test_prediction_regressor_reproduces_the_balance():
+    """``Y_p theta + known_p - input`` is the balance ``inertia d_flow - dynamics``."""
+    for law in DER.laws:
+        s, pr = law.subsystem, law.prediction
+        lhs = pr.reproduce() - s.input
+        want = s.inertia * s.d_flow - s.dynamics
+        assert sp.simplify(sp.expand(lhs - want)) == 0, s.name
+
+
+def _run(case, gamma):
+    """Filter-derivative VDC with the shipped robust-tuned gains and the given gamma."""
+    ctrl = vdc_controller(derivatives="filter")
+    vals = dict(builtin_gains("vdc_tuned_filter.json").values)
+    vals.update({f"gamma_{n}": gamma for n in SUBSYSTEMS})
+    tr = simulate_closed_loop(ctrl, PLANT, case, np.array([vals[n] for n in ctrl.gain_names]))
+    assert tr.status == "ok", tr.message
+    return tr
+
+
+def test_prediction_error_vanishes_on_the_true_model():
+    """On a plant equal to the controller's model the sampled balances hold: every
+    prediction error stays below 0.5 % of its subsystem's input effort (measured: 0.12 %
+    for the load, where the friction's steep tanh crosses v = 0 within a few samples,
+    <= 0.01 % for the others; a flow's rate or the held voltage a sample off would make it
+    of the order of the inertia term, 50-100 % of the input here)."""
+    c5 = get_case(5).truncated(1.0)
+    nominal = Case(c5.number, c5.title, c5.Ts, c5.reference, c5.F_load, c5.window_start, {}, c5.x0)
+    tr = _run(nominal, gamma=0.0)
+    x = dict(zip(model.STATE_NAMES, tr.x.T))
+    inputs = {"actuator": PLANT.A_e * x["P_e"], "cylinder": PLANT.V_p * x["w_e"],
+              "motor_torque": PLANT.K_m * x["i_e"], "motor_electrical": tr.u}
+    for n in SUBSYSTEMS:
+        eps = tr.extra[f"eps_{n}"][100:]
+        scale = np.sqrt(np.mean(inputs[n][100:] ** 2))
+        assert np.sqrt(np.mean(eps**2)) < 5e-3 * scale, n
+
+
+@pytest.fixture(scope="module")
+def case5_runs():
+    case = get_case(5)
+    return case, _run(case, gamma=0.0), _run(case, gamma=3000.0)
+
+
+def test_composite_update_finds_the_case5_parameters(case5_runs):
+    """Case 5: with the composite update every excited estimate ends within 10 % of the
+    way from the nominal to the true value (and B_e + K_vis, which only the sum is
+    identified, within 10 %); the seed's gradient law alone moves none 10 % of the way."""
+    case, seed_only, composite = case5_runs
+    nom, true = true_parameter_values(PLANT), true_parameter_values(case.true_plant(PLANT))
+    for name in EXCITED:
+        k = f"{name}_hat"
+        progress = (composite.extra[k][-1] - nom[k]) / (true[k] - nom[k])
+        assert abs(progress - 1) < 0.1, (name, progress)
+        assert abs((seed_only.extra[k][-1] - nom[k]) / (true[k] - nom[k])) < 0.1, name
+    total = lambda d: d["B_e_hat"] + d["K_vis_hat"]  # noqa: E731
+    end = {k: composite.extra[k][-1] for k in ("B_e_hat", "K_vis_hat")}
+    assert abs((total(end) - total(nom)) / (total(true) - total(nom)) - 1) < 0.1
+    # Parameters the true plant shares with the nominal one stay put.
+    for name in ("A_e", "V_p", "L_e", "K_e"):
+        k = f"{name}_hat"
+        assert abs(composite.extra[k][-1] / nom[k] - 1) < 0.02, name
+
+
+def test_composite_update_keeps_the_tracking(case5_runs):
+    """Identifying the plant does not cost tracking accuracy on Case 5 (within 10 %)."""
+    case, seed_only, composite = case5_runs
+    w = case.window
+    rms = lambda tr: np.sqrt(np.mean((tr.x[w, 0] - tr.x_ref[w]) ** 2))  # noqa: E731
+    assert rms(composite) < 1.1 * rms(seed_only)
