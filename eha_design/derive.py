@@ -502,6 +502,13 @@ def _laws(result: VerificationResult, nt: Notation) -> str:
             rows.append((f"`{p.name}`", _cell(nt.latex(p.theta)), _cell(nt.latex(upd)),
                          f"[{_number(p.a)}, {_number(p.b)}]"))
         L += _table(("parameter", "true value", "update function s", "bounds [a, b]"), rows)
+        pr = law.prediction
+        L += ["Composite update (optional, gain `gamma_" + s.name + "`): the balance along the measured flow, "
+              f"$Y^p_{{{i}}} \\theta_{{{i}}} + {nt.latex(pr.known)} = {nt.latex(s.input)}$, with", ""]
+        L += _display(f"Y^p_{{{i}}} = {nt.latex(sp.Matrix([list(pr.Y)]))}")
+        L += ["its prediction error $\\varepsilon_{" + str(i) + "} = Y^p_{" + str(i) + "} \\hat\\theta_{" + str(i)
+              + "} + " + nt.latex(pr.known) + " - " + nt.latex(s.input) + "$ (sampled and low-passed, "
+              "`eha_design.vdc`) adds a least-squares step to the estimates.", ""]
     return "\n".join(L)
 
 

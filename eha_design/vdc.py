@@ -19,7 +19,7 @@ Rates of the required values (``dP_ed``, ``dw_ed``, ``di_ed``), two ways
   derivative, while the *unfiltered* required value sets the local error, because
   filtering the error as well costs orders of magnitude in accuracy.
 * ``"exact"``: the total time derivative by CasADi AD, along the controller's own
-  nominal model (the previous sample's voltage for ``di_e/dt``), the reference's next
+  model with the current estimates (the previous sample's voltage for ``di_e/dt``), the reference's next
   derivative, and the adaptation law for ``d theta_hat/dt``; the load force's rate is
   the backward difference of its measurement.
 
@@ -45,7 +45,7 @@ import sympy as sp
 from . import model, pfunction
 from .bridge import casadi_function, to_casadi
 from .controller import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
-from .design import REFERENCE, Derivation, derive, load_design
+from .design import REFERENCE, Derivation, derive, load_design, parameter_coordinates
 from .errors import ControllerError
 from .filters import filter_step
 from .params import PARAMETER_NAMES, PlantParams
@@ -268,8 +268,8 @@ class _Builder:
             # tanh makes the sampled balance least exact.
             a_pow = float(np.exp(-self.Ts / POWER_TAU))
             power_next = a_pow * power + (1 - a_pow) * psi2
-            m = ca.sqrt(power_next + psi2 + NORM_FLOOR)
-            psi_n, eps_n = ca.vertcat(*psi) / m, eps / m
+            m2 = power_next + psi2 + NORM_FLOOR
+            psi_v = ca.vertcat(*psi)
             # Least squares with exponential forgetting (information R_k = mu R_{k-1} +
             # Ts psi psi^T, gain Gamma = R^-1 by Sherman-Morrison): along every excited
             # direction the error decays at 1/tau_ls, however correlated the columns (a
@@ -278,12 +278,13 @@ class _Builder:
             # wind it up; gamma = 0 keeps it at zero: the seed's law alone.
             Gm = _sym_from_upper([self.c[off + n + 2 + k] for k in range(n * (n + 1) // 2)], n)
             mu = ca.exp(-self.Ts / self.G("tau_ls"))
-            Gp = ca.mtimes(Gm, psi_n)
-            G_next = (Gm - self.Ts * ca.mtimes(Gp, Gp.T) / (mu + self.Ts * ca.dot(psi_n, Gp))) / mu
+            # (with the normalised regressor psi / m, m^2 = the running power + ||psi||^2)
+            Gp = ca.mtimes(Gm, psi_v)
+            G_next = (Gm - self.Ts * ca.mtimes(Gp, Gp.T) / (mu * m2 + self.Ts * ca.dot(psi_v, Gp))) / mu
             gamma = self.G(f"gamma_{s.name}")
             tr = ca.trace(G_next)
             G_next = G_next * ca.if_else(tr > n * gamma, n * gamma / tr, 1)
-            dvartheta = -self.Ts * ca.mtimes(G_next, psi_n) * eps_n
+            dvartheta = -self.Ts * ca.mtimes(G_next, psi_v) * eps / m2
             p_next += filt + [power_next] + _upper(G_next, n)
             off += _n_composite_states(n)
             for k, (p, sc) in enumerate(zip(s.parameters, scale)):
@@ -294,10 +295,17 @@ class _Builder:
         d, der = self.der.design, self.der
         t = self.table
         s_comp, p_next, eps_log = self.composite()
-        # The controller's own model of the plant (nominal q, last applied voltage).
+        # The controller's own model of the plant: the current estimates where the design
+        # has a parameter (E_e from C_h = V_e/(4 E_e), F_s from F_sc + F_c, ...), nominal
+        # values elsewhere, the last applied voltage. Along the nominal model instead, the
+        # rates contradict the laws (which use the estimates) once the estimates have
+        # converged: measured on Case 5 with the composite update, RMS 67 um instead of 16.
         t_model = dict(t)
         t_model[model.u_e] = self.u_prev
-        xdot = ca.vertcat(*to_casadi(list(model.state_derivative(model.u_e)), t_model))
+        coords = parameter_coordinates(d.parameters, f"{d.source}: the controller's model")
+        estimated = [e.subs(coords).subs({p.true: p.hat for p in d.parameters})
+                     for e in model.state_derivative(model.u_e)]
+        xdot = ca.vertcat(*to_casadi(estimated, t_model))
         ydot = ca.vertcat(xdot, self.dF)
         rdot = ca.vertcat(self.r[1:], 0)
 

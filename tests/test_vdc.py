@@ -90,6 +90,20 @@ def test_generated_step_equals_the_symbolic_laws():
     assert checked >= 10 and 0 < held < checked  # both branches exercised
 
 
+def _estimated_plant(q, theta_hat):
+    """The plant vector with each symbol the design's parameters define set from the
+    estimates (E_e = V_e / (4 C_h), F_s = F_sc + F_c, the others directly)."""
+    from eha_design.design import parameter_coordinates
+    coords = parameter_coordinates(DER.design.parameters, "test")
+    vals = {p.true: v for p, v in zip(DER.design.parameters, theta_hat)}
+    vals |= {model.P[n]: q[k] for k, n in enumerate(PARAMETER_NAMES)}
+    out = np.array(q, dtype=float)
+    for k, n in enumerate(PARAMETER_NAMES):
+        if model.P[n] in coords:
+            out[k] = float(coords[model.P[n]].subs(vals))
+    return out
+
+
 def test_exact_rates_match_finite_differences():
     """The AD rates equal the derivative of the required values along the model, the
     reference and the adaptation law (central differences, step 1e-7 s)."""
@@ -115,7 +129,8 @@ def test_exact_rates_match_finite_differences():
         th_rate = np.array([float(pfunction.rate(sp.Float(c[k]), sp.Float(s[k]), gd[f"k_{p.name}"], gd[f"a_{p.name}"],
                                                  gd[f"b_{p.name}"], gd[f"c_{p.name}"]))
                             for k, p in enumerate(DER.design.parameters)])
-        xdot = np.asarray(nominal(y[:5], c[-1], y[5], q)).ravel()
+        # along the controller's model: the estimates in place of the plant symbols
+        xdot = np.asarray(nominal(y[:5], c[-1], y[5], _estimated_plant(q, c[:nth]))).ravel()
         h = 1e-7
 
         def at(sign):
