@@ -346,6 +346,9 @@ class TuningProblem:
         What each decision variable is.
     plants : tuple of PlantParams
         Nominal plant first, then the robust samples.
+    kept : dict
+        Gains held at zero while optimising and written back with their start value
+        (index -> value): VDC's composite update (:data:`UNTUNED_OFF`).
     """
 
     config: TuningConfig
@@ -357,6 +360,7 @@ class TuningProblem:
     names: tuple[str, ...]
     plants: tuple[PlantParams, ...]
     builder: "_Builder"
+    kept: dict = field(default_factory=dict)
 
     def gains(self, x: np.ndarray) -> np.ndarray:
         """The full gain vector for decision variables ``x``."""
@@ -395,6 +399,15 @@ def check_cases_feasible(cases: Sequence[int], plants: Sequence[PlantParams]) ->
                     + (f"; leave the case out (--cases {','.join(map(str, rest))})" if rest else ""))
 
 
+#: Gains (name prefixes) switched off while optimising and written back unchanged: the
+#: composite update of VDC. On the tuning cases the estimates start at the values of the
+#: (nominal) plant, so there is nothing to identify and its least-squares steps only add
+#: jitter to the cost; measured (li2018, cases 1-4, exact derivatives, 30 iterations),
+#: validated with it on: tuned with it on, Case 1 0.047 um and Case 4 2.70 um; tuned
+#: with it off, 0.042 and 0.249 um.
+UNTUNED_OFF = ("gamma_",)
+
+
 def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | None = None) -> TuningProblem:
     """The :class:`TuningProblem` of ``config`` on ``plant`` from ``start`` (default starting gains)."""
     plants = [plant] + sample_plants(plant, config.robust, config.seed)
@@ -405,12 +418,14 @@ def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | Non
     if start.controller != config.controller:
         raise GainsError(f"starting gains are for {start.controller!r}, not {config.controller!r}")
     g0 = np.asarray(start.vector(ctrl.gain_names), dtype=float)
+    kept = {k: float(g0[k]) for k, n in enumerate(ctrl.gain_names) if n.startswith(UNTUNED_OFF)}
+    g0[list(kept)] = 0.0
     tun, adapt = _tunable_indices(ctrl, config)
     b = _Builder(config, ctrl, g0, tun, adapt, plants, plant)
     x0 = np.concatenate([np.log10(g0[tun]), [0.0] if adapt else []])
     names = tuple(ctrl.gain_names[k] for k in tun) + (("adaptation_scale",) if adapt else ())
     return TuningProblem(config, ctrl, g0, x0, x0 - config.decades, x0 + config.decades, names,
-                         tuple(plants), b)
+                         tuple(plants), b, kept)
 
 
 def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
@@ -443,6 +458,9 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
     x0, lbx, ubx = prob.x0, prob.lbx, prob.ubx
     plants = prob.plants
     say(f"  {len(x0)} variables: {', '.join(prob.names)}")
+    if any(prob.kept.values()):
+        say(f"  held off while optimising, validated and written as started: "
+            f"{', '.join(f'{ctrl.gain_names[k]} = {v:g}' for k, v in prob.kept.items())}")
     history: list[tuple[int, float, float, float]] = []
     terms_function = prob.terms_function
 
@@ -534,6 +552,8 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
 
     # Validation on the exact plant (nominal), case by case.
     g_final = b.gains_of(x)
+    for k, v in prob.kept.items():  # validated and written as they will run
+        g_final[k] = g0[k] = v
     names = ctrl.gain_names
     reports = []
     problems = []

@@ -142,3 +142,14 @@ def test_cli_case_beyond_the_actuator_exits_2_at_once(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr and not out.exists()
     assert "case 3" in r.stderr and "--cases 1,2,4" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_vdc_composite_update_is_held_off_while_tuning_and_written_back():
+    """The composite update's gammas are not decision variables, are zero in the
+    optimised loop, and come back with their start values (the starting gains have it on)."""
+    prob = build_problem(TuningConfig(controller="vdc", **FAST), PLANT)
+    names = prob.controller.gain_names
+    kept = {names[k]: v for k, v in prob.kept.items()}
+    assert set(kept) == {n for n in names if n.startswith("gamma_")} and all(v > 0 for v in kept.values())
+    assert not any(n.startswith("gamma_") for n in prob.names)
+    assert all(prob.g_start[k] == 0.0 for k in prob.kept)
