@@ -19,13 +19,16 @@ Rates of the required values (``dP_ed``, ``dw_ed``, ``di_ed``), two ways
   derivative, while the *unfiltered* required value sets the local error, because
   filtering the error as well costs orders of magnitude in accuracy.
 * ``"exact"``: the total time derivative by CasADi AD, along the controller's own
-  model with the current estimates (the previous sample's voltage for ``di_e/dt``), the reference's next
-  derivative, and the adaptation law for ``d theta_hat/dt``; the load force's rate is
-  the backward difference of its measurement.
+  model with the current estimates (the previous sample's voltage for ``di_e/dt``), the
+  reference's next derivative, and the adaptation law for ``d theta_hat/dt``; the load
+  force's rate is the backward difference of its measurement.
 
 Adaptation: each estimate follows its P-function (Definition 1) driven by ``s = e_i Y_i``,
-except while the voltage is limited or a required value is clamped: then the estimates
-hold (conditional adaptation), since the errors are not the proof's. The step logs the
+except while the voltage is limited or a required value is clamped: then that part
+holds (conditional adaptation), since the errors are not the proof's. Beyond the seed,
+a composite update (:meth:`_Builder.composite`, gains ``gamma_<subsystem>``, off at 0)
+adds a least-squares fit of each subsystem's sampled balance, which holds whatever the
+command. The step logs the
 estimates, the required values, ``u_ed``, every ``s_*`` and every regressor entry ``Y_*``
 (for :mod:`eha_design.excitation`).
 
@@ -45,7 +48,7 @@ import sympy as sp
 from . import model, pfunction
 from .bridge import casadi_function, to_casadi
 from .controller import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
-from .design import REFERENCE, Derivation, derive, load_design, parameter_coordinates
+from .design import REFERENCE, Derivation, Subsystem, derive, load_design, parameter_coordinates
 from .errors import ControllerError
 from .filters import filter_step
 from .params import PARAMETER_NAMES, PlantParams
@@ -65,25 +68,6 @@ POWER_TAU = 1.0
 #: Default forgetting time of the least-squares gain [s].
 TAU_LS_DEFAULT = 1.0
 
-
-def _n_composite_states(n: int) -> int:
-    """Filtered regressor (n), filtered input (1), power (1), gain matrix (upper triangle)."""
-    return n + 2 + n * (n + 1) // 2
-
-
-def _sym_from_upper(v: list, n: int) -> ca.SX:
-    G = ca.SX(n, n)
-    k = 0
-    for i in range(n):
-        for j in range(i, n):
-            G[i, j] = v[k]
-            G[j, i] = v[k]
-            k += 1
-    return G
-
-
-def _upper(G: ca.SX, n: int) -> list:
-    return [G[i, j] for i in range(n) for j in range(i, n)]
 #: Width of the smooth blend between the two branches of the dead-zone inverse [V].
 DZ_BLEND = 0.05
 DERIVATIVE_MODES = ("filter", "exact")
@@ -93,9 +77,35 @@ DERIVATIVE_MODES = ("filter", "exact")
 LIMITS = {model.i_e: ("i_max", 0.8), model.P_e: ("P_max", 0.9)}
 
 
+def composite_state_names(s: Subsystem) -> tuple[str, ...]:
+    """The composite update's states of subsystem ``s``, in their order: the filtered
+    prediction regressor (one per parameter), the filtered input, the running power of
+    the regressor, and the least-squares gain's upper triangle row by row (:func:`_upper`)."""
+    ps = s.parameters
+    return tuple(f"{n}_{s.name}" for n in [f"phi_{p.name}" for p in ps] + ["b", "power"]
+                 + [f"G_{a.name}_{c.name}" for i, a in enumerate(ps) for c in ps[i:]])
+
+
+def _upper_pairs(n: int) -> list[tuple[int, int]]:
+    return [(i, j) for i in range(n) for j in range(i, n)]
+
+
+def _upper(G: ca.SX, n: int) -> list:
+    """The upper triangle of a symmetric ``G``, row by row."""
+    return [G[i, j] for i, j in _upper_pairs(n)]
+
+
+def _sym_from_upper(v: list, n: int) -> ca.SX:
+    """The symmetric matrix whose :func:`_upper` is ``v``."""
+    G = ca.SX(n, n)
+    for (i, j), x in zip(_upper_pairs(n), v):
+        G[i, j] = G[j, i] = x
+    return G
+
+
 def gain_names(der: Derivation) -> tuple[str, ...]:
     """``lambda, k1..k7, omega_f``, ``k_, c_, a_, b_`` of every uncertain parameter, then
-    the composite update's ``omega_p`` and ``gamma_<subsystem>``."""
+    the composite update's ``omega_p``, ``tau_ls`` and ``gamma_<subsystem>``."""
     names = list(CORE_GAINS)
     for p in der.design.parameters:
         names += [f"k_{p.name}", f"c_{p.name}", f"a_{p.name}", f"b_{p.name}"]
@@ -166,11 +176,11 @@ class _Builder:
         self.levels = d.subsystems[1:]  # subsystems whose required value needs a rate
         self.nth = len(self.params)
         self.nf = 2 * len(self.levels)
-        # Composite update: the previous measurement (5) and, per subsystem, the filtered
-        # prediction regressor (one per parameter) and the filtered input (one).
+        # Composite update: the previous measurement, then each subsystem's
+        # composite_state_names.
         self.off_y = self.nth + self.nf
         self.off_p = self.off_y + len(model.STATE)
-        self.np_ = sum(_n_composite_states(len(s.parameters)) for s in d.subsystems)
+        self.np_ = sum(len(composite_state_names(s)) for s in d.subsystems)
         self.nc = self.off_p + self.np_ + 2
         self.c = ca.SX.sym("c", self.nc)
         self.y = ca.SX.sym("y", len(MEASUREMENT_NAMES))
@@ -286,7 +296,7 @@ class _Builder:
             G_next = G_next * ca.if_else(tr > n * gamma, n * gamma / tr, 1)
             dvartheta = -self.Ts * ca.mtimes(G_next, psi_v) * eps / m2
             p_next += filt + [power_next] + _upper(G_next, n)
-            off += _n_composite_states(n)
+            off += len(composite_state_names(s))
             for k, (p, sc) in enumerate(zip(s.parameters, scale)):
                 s_comp.append(dvartheta[k] * sc / (self.Ts * self.G(f"k_{p.name}")))
         return s_comp, p_next, eps_all
@@ -312,6 +322,11 @@ class _Builder:
         t[d.required_velocity] = self.T(der.definitions[d.required_velocity])
         t[d.subsystems[0].d_required] = self.T(der.definitions[d.subsystems[0].d_required])
         theta_next, theta_held, theta_rate, updates = [], [], [], []
+        # The P-function's rate and sampled step, once, in placeholder symbols.
+        P_sym = sp.Symbol("P_", real=True)
+        s_sym, *constants = sp.symbols("s_ k_ a_ b_ c_")
+        rate = pfunction.rate(P_sym, s_sym, *constants)
+        step = pfunction.discrete_step(P_sym, s_sym, *constants, sp.Float(self.Ts))
         required, rates_exact = [], []
         clamped = []  # the drive-limit clamps of the required values, active or not
         regressors = []  # Y_i entries, logged for excitation analysis (eha_design.excitation)
@@ -335,11 +350,7 @@ class _Builder:
                 updates.append(s_sx)
                 regressors.append(self.T(y_k))
                 P = self.theta_hat[k_th]
-                k, c_, a, b = (self.G(f"{x}_{p.name}") for x in "kcab")
-                s_sym, k_sym, a_sym, b_sym, c_sym = sp.symbols("s_ k_ a_ b_ c_")
-                vals = {p.hat: P, k_sym: k, a_sym: a, b_sym: b, c_sym: c_}
-                rate = pfunction.rate(p.hat, s_sym, k_sym, a_sym, b_sym, c_sym)
-                step = pfunction.discrete_step(p.hat, s_sym, k_sym, a_sym, b_sym, c_sym, sp.Float(self.Ts))
+                vals = {P_sym: P, **{sym: self.G(f"{x}_{p.name}") for x, sym in zip("kabc", constants)}}
                 s_all = s_sx + s_comp[k_th]
                 theta_rate.append(to_casadi([rate], {**vals, s_sym: s_all})[0])
                 theta_next.append(to_casadi([step], {**vals, s_sym: s_all})[0])
@@ -367,8 +378,8 @@ class _Builder:
         u_out = ca.fmin(ca.fmax(u_cmd, ca.fmax(-u_max, u_lo)), ca.fmin(u_max, u_hi))
         # Conditional adaptation: while the voltage saturates or a required value is
         # clamped, the errors e_i are not those of the proof (the required values are not
-        # applied) and integrating them winds the estimates away from the plant; the
-        # estimates hold instead (the P-function's bounds are unaffected).
+        # applied) and integrating them winds the estimates away from the plant; only the
+        # composite part adapts then (the P-function's bounds are unaffected).
         limited = ca.logic_or(ca.fabs(u_out - u_cmd) > 0, _any(clamped))
         theta_next = [ca.if_else(limited, th, tn) for th, tn in zip(theta_held, theta_next)]
 
@@ -470,10 +481,7 @@ def vdc_controller(*, Ts: float = 1e-4, derivatives: str = "filter", design: str
     state_names = tuple(f"{p.name}_hat" for p in params) + tuple(
         n for s in der.design.subsystems[1:] for n in (f"{s.required}_f", f"d{s.required}_f")) + tuple(
         f"{n}_prev" for n in model.STATE_NAMES) + tuple(
-        f"{n}_{s.name}" for s in der.design.subsystems
-        for n in [f"phi_{p.name}" for p in s.parameters] + ["b", "power"] + [
-            f"G_{a.name}_{c.name}" for i, a in enumerate(s.parameters) for c in s.parameters[i:]]) + (
-        "F_prev", "u_prev")
+        n for s in der.design.subsystems for n in composite_state_names(s)) + ("F_prev", "u_prev")
     log_names = tuple(f"{p.name}_hat" for p in params) + tuple(
         str(s.required) for s in der.design.subsystems[1:]) + (str(der.design.command),) + tuple(
         f"s_{p.name}" for p in params) + tuple(f"Y_{p.name}" for p in params) + tuple(
@@ -530,7 +538,7 @@ def design_gains(plant: PlantParams, design: str | None = None):
         "k5": plant.V_p,
         "k6": plant.L_e * DESIGN_RATES["k6"],
         "k7": plant.K_m,
-        **{f"gamma_{s.name}": COMPOSITE_GAMMA for s in derive(load_design(design)).design.subsystems},
+        **{f"gamma_{s.name}": COMPOSITE_GAMMA for s in load_design(design).subsystems},
     }
     # The design file's projection bounds and update gains are stated for li2018; for
     # another plant each is scaled by the ratio of that plant's nominal parameter to

@@ -15,11 +15,11 @@ DER = derive(load_design())
 PLANT = builtin_plant()
 
 
-def _gains(plant=PLANT, composite=False):
-    """The rule's gains; without the composite update (the seed's laws) unless asked."""
+def _gains(plant=PLANT):
+    """The rule's gains without the composite update: the seed's laws, which these tests
+    evaluate symbolically (tests/test_composite.py covers the composite part)."""
     g = {**design_defaults(DER), **design_gains(plant).values}
-    if not composite:
-        g.update({f"gamma_{s.name}": 0.0 for s in DER.design.subsystems})
+    g.update({f"gamma_{s.name}": 0.0 for s in DER.design.subsystems})
     return g
 
 
