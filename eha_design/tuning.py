@@ -366,6 +366,13 @@ class TuningProblem:
         """The full gain vector for decision variables ``x``."""
         return self.builder.gains_of(np.asarray(x, dtype=float))
 
+    def as_written(self, g: np.ndarray) -> np.ndarray:
+        """A copy of the gain vector ``g`` with the :attr:`kept` gains at their start values:
+        the gains as validated and written."""
+        out = np.array(g, dtype=float)
+        out[list(self.kept)] = list(self.kept.values())
+        return out
+
     def terms_function(self, horizon: float | None) -> ca.Function:
         """``terms(lg) -> (costs[n_cases * n_plants], peak)``: each (case, plant) cost
         (log10 normalised mean-square error + effort; NaN when diverged) and the smooth
@@ -551,15 +558,13 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
     cost_final_terms = np.asarray(f_terms(x)[0]).ravel()
 
     # Validation on the exact plant (nominal), case by case.
-    g_final = b.gains_of(x)
-    for k, v in prob.kept.items():  # validated and written as they will run
-        g_final[k] = g0[k] = v
+    g_final, g_begin = prob.as_written(b.gains_of(x)), prob.as_written(g0)
     names = ctrl.gain_names
     reports = []
     problems = []
     for k, cnum in enumerate(config.cases):
         case = get_case(cnum)
-        before = simulate_closed_loop(ctrl, plant, case, g0)
+        before = simulate_closed_loop(ctrl, plant, case, g_begin)
         after = simulate_closed_loop(ctrl, plant, case, g_final)
         idx = k * len(plants)  # the nominal plant's term of this case
         reports.append(CaseReport(cnum, float(cost_start_terms[idx]), float(cost_final_terms[idx]),

@@ -153,3 +153,6 @@ def test_vdc_composite_update_is_held_off_while_tuning_and_written_back():
     assert set(kept) == {n for n in names if n.startswith("gamma_")} and all(v > 0 for v in kept.values())
     assert not any(n.startswith("gamma_") for n in prob.names)
     assert all(prob.g_start[k] == 0.0 for k in prob.kept)
+    r = tune(TuningConfig(controller="vdc", max_iter=1, cases=(1,), short_horizon=0.0, horizon=0.05, jit=False),
+             PLANT)
+    assert {n: r.gains.values[n] for n in kept} == kept
