@@ -159,13 +159,8 @@ class State:
     def __init__(self):
         self._c = [0.0] * NC
         self._c_init = [0.0] * NC
-        self._log = [0.0] * NLOG
-        self.u = 0.0
-        self.fault = 0
-        self.fault_latched = 0
-        self.n_steps = 0
-        self.n_faults = 0
         self.initialized = False
+        _clear_run(self)
 
     @property
     def c(self):
@@ -213,13 +208,17 @@ def reset(state):
     if not state.initialized:
         return ERR_NOT_INITIALIZED
     state._c = list(state._c_init)
+    _clear_run(state)
+    return OK
+
+
+def _clear_run(state):
+    """No command, log, faults or counters yet (a new state, and reset)."""
     state._log = [0.0] * NLOG
     state.u = 0.0
-    state.fault = 0
-    state.fault_latched = 0
     state.n_steps = 0
     state.n_faults = 0
-    return OK
+    clear_faults(state)
 
 
 def clear_faults(state):
