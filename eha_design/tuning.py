@@ -411,7 +411,8 @@ def check_cases_feasible(cases: Sequence[int], plants: Sequence[PlantParams]) ->
 #: (nominal) plant, so there is nothing to identify and its least-squares steps only add
 #: jitter to the cost; measured (li2018, cases 1-4, exact derivatives, 30 iterations),
 #: validated with it on: tuned with it on, Case 1 0.047 um and Case 4 2.70 um; tuned
-#: with it off, 0.042 and 0.249 um.
+#: with it off, 0.042 and 0.249 um. The optimised loop is built without it
+#: (``vdc_controller(composite=False)``).
 UNTUNED_OFF = ("gamma_",)
 
 
@@ -428,7 +429,10 @@ def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | Non
     kept = {k: float(g0[k]) for k, n in enumerate(ctrl.gain_names) if n.startswith(UNTUNED_OFF)}
     g0[list(kept)] = 0.0
     tun, adapt = _tunable_indices(ctrl, config)
-    b = _Builder(config, ctrl, g0, tun, adapt, plants, plant)
+    # The optimised loop leaves the held-off update out of the graph (the same values,
+    # a cheaper step); the validation runs ``ctrl``, with it.
+    loop_ctrl = get_controller(config.controller, **opts, composite=False) if kept else ctrl
+    b = _Builder(config, loop_ctrl, g0, tun, adapt, plants, plant)
     x0 = np.concatenate([np.log10(g0[tun]), [0.0] if adapt else []])
     names = tuple(ctrl.gain_names[k] for k in tun) + (("adaptation_scale",) if adapt else ())
     return TuningProblem(config, ctrl, g0, x0, x0 - config.decades, x0 + config.decades, names,

@@ -167,9 +167,10 @@ def current_limit_voltages(Ts: float) -> tuple[sp.Expr, sp.Expr]:
 class _Builder:
     """Assembles the step function from the derivation (one instance per build)."""
 
-    def __init__(self, der: Derivation, mode: str, Ts: float, dead_zone_comp: bool, friction_velocity: str):
+    def __init__(self, der: Derivation, mode: str, Ts: float, dead_zone_comp: bool, friction_velocity: str,
+                 composite: bool):
         self.der, self.mode, self.Ts, self.dzc = der, mode, Ts, dead_zone_comp
-        self.fv = friction_velocity
+        self.fv, self.with_composite = friction_velocity, composite
         d = der.design
         self.params = d.parameters
         self.gnames = gain_names(der)
@@ -235,13 +236,17 @@ class _Builder:
         pass the same low-pass (bandwidth ``omega_p``), which keeps the identity exact;
         the prediction error ``eps = phi theta_hat - b`` then vanishes at the true
         parameters whatever the tracking error. In coordinates relative to each
-        parameter's scale (its nominal value), ``psi = phi * scale``, the normalised
-        gradient ``d theta/dt = -gamma scale psi eps / ||psi||^2`` drives ``eps`` to zero at
-        the rate ``gamma`` along the excited directions, whatever the units of the
-        subsystem. Returns the terms in the units of the P-function's ``s`` (divided by
-        ``k``), the next filter states, and ``eps`` per subsystem.
+        parameter's scale (its nominal value), ``psi = phi * scale``, and normalised by the
+        regressor's running power, a least-squares step with forgetting time ``tau_ls``
+        drives ``eps`` to zero along every excited direction, whatever the units of the
+        subsystem; ``gamma`` caps the gain (and 0 switches the update off). Returns the
+        steps in the units of the P-function's ``s`` (divided by ``Ts k``), the next
+        composite states, and ``eps`` per subsystem.
         """
         d = self.der.design
+        if not self.with_composite:  # the same state layout, carried unchanged
+            return ([ca.SX(0)] * self.nth, [self.c[self.off_p + m] for m in range(self.np_)],
+                    [ca.SX(0)] * len(d.subsystems))
         yp = self.c[self.off_y: self.off_p]
         common: dict = {model.P[n]: self.q[k] for k, n in enumerate(PARAMETER_NAMES)}
         u_applied = to_casadi([model.applied_voltage(model.u_e)], {**common, model.u_e: self.u_prev})[0]
@@ -286,14 +291,14 @@ class _Builder:
             # gradient law crawls along the weak ones: friction F_c vs K_vis). The gain's
             # trace is capped at n gamma, so an unexcited direction (B_e vs K_vis) cannot
             # wind it up; gamma = 0 keeps it at zero: the seed's law alone.
-            Gm = _sym_from_upper([self.c[off + n + 2 + k] for k in range(n * (n + 1) // 2)], n)
+            Gm = _sym_from_upper([self.c[off + n + 2 + k] for k in range(len(_upper_pairs(n)))], n)
             mu = ca.exp(-self.Ts / self.G("tau_ls"))
             # (with the normalised regressor psi / m, m^2 = the running power + ||psi||^2)
             Gp = ca.mtimes(Gm, psi_v)
             G_next = (Gm - self.Ts * ca.mtimes(Gp, Gp.T) / (mu * m2 + self.Ts * ca.dot(psi_v, Gp))) / mu
             gamma = self.G(f"gamma_{s.name}")
-            tr = ca.trace(G_next)
-            G_next = G_next * ca.if_else(tr > n * gamma, n * gamma / tr, 1)
+            # (fmax: with gamma = 0 the gain is 0 and no 0/0 arises, even in a branch not taken)
+            G_next = G_next * ca.fmin(1, n * gamma / ca.fmax(ca.trace(G_next), NORM_FLOOR))
             dvartheta = -self.Ts * ca.mtimes(G_next, psi_v) * eps / m2
             p_next += filt + [power_next] + _upper(G_next, n)
             off += len(composite_state_names(s))
@@ -412,12 +417,13 @@ def _any(flags: list) -> ca.SX:
 
 
 @lru_cache(maxsize=None)
-def _build(design_spec: str | None, mode: str, Ts: float, dead_zone_comp: bool, friction_velocity: str):
+def _build(design_spec: str | None, mode: str, Ts: float, dead_zone_comp: bool, friction_velocity: str,
+           composite: bool = True):
     der = derive(load_design(design_spec))
     if der.design.control_input != model.u_e:
         raise ControllerError(f"design {der.design.name!r}: the VDC controller drives the motor voltage; "
                               f"its control input is {der.design.control_input}")
-    b = _Builder(der, mode, Ts, dead_zone_comp, friction_velocity)
+    b = _Builder(der, mode, Ts, dead_zone_comp, friction_velocity, composite)
     step, chain = b.build()
     theta_fun = casadi_function("vdc_theta_nominal", [("q", model.PARAMS)],
                                 [("theta", [p.theta for p in der.design.parameters])])
@@ -451,7 +457,8 @@ def _initial_state_function(b: "_Builder", chain: ca.Function, theta_fun: ca.Fun
 
 
 def vdc_controller(*, Ts: float = 1e-4, derivatives: str = "filter", design: str | None = None,
-                   dead_zone_compensation: bool = True, friction_velocity: str = "desired") -> SampledController:
+                   dead_zone_compensation: bool = True, friction_velocity: str = "desired",
+                   composite: bool = True) -> SampledController:
     """The adaptive VDC controller of ``design`` (default: the seed's ``eha5``).
 
     Parameters
@@ -464,6 +471,10 @@ def vdc_controller(*, Ts: float = 1e-4, derivatives: str = "filter", design: str
         Design file path or built-in name.
     dead_zone_compensation : bool
         Apply the smooth dead-zone inverse of the nominal model to ``u_ed``.
+    composite : bool
+        ``False`` builds the step without the composite update (its states are carried
+        unchanged, its gains ignored): the same loop as ``gamma = 0``, cheaper to
+        evaluate; the tuner optimises it (:data:`eha_design.tuning.UNTUNED_OFF`).
     """
     if derivatives not in DERIVATIVE_MODES:
         raise ControllerError(f"derivatives = {derivatives!r} must be one of {', '.join(DERIVATIVE_MODES)}")
@@ -472,7 +483,7 @@ def vdc_controller(*, Ts: float = 1e-4, derivatives: str = "filter", design: str
     if friction_velocity not in ("desired", "measured"):
         raise ControllerError(f"friction_velocity = {friction_velocity!r} must be 'desired' or 'measured'")
     der, b, step, chain, theta_fun, init = _build(design, derivatives, float(Ts), bool(dead_zone_compensation),
-                                                  friction_velocity)
+                                                  friction_velocity, bool(composite))
     params = der.design.parameters
 
     def initial_state(q: np.ndarray, g: np.ndarray, y0: np.ndarray, r0: np.ndarray) -> np.ndarray:
@@ -490,7 +501,7 @@ def vdc_controller(*, Ts: float = 1e-4, derivatives: str = "filter", design: str
                              log_names=log_names, initial_state=initial_state, Ts=float(Ts),
                              options={"derivatives": derivatives, "design": design or "eha5",
                                       "dead_zone_compensation": bool(dead_zone_compensation),
-                                      "friction_velocity": friction_velocity},
+                                      "friction_velocity": friction_velocity, "composite": bool(composite)},
                              aux={"initial_state": init, "required_chain": chain})
 
 
