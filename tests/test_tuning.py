@@ -156,3 +156,16 @@ def test_vdc_composite_update_is_held_off_while_tuning_and_written_back():
     r = tune(TuningConfig(controller="vdc", max_iter=1, cases=(1,), short_horizon=0.0, horizon=0.05, jit=False),
              PLANT)
     assert {n: r.gains.values[n] for n in kept} == kept
+
+
+def test_cli_notes_a_case_the_tuning_made_worse():
+    """The tune command says which case validates worse than the start, and what to try."""
+    from eha_design.cli.tune import validation_notes
+    from eha_design.tuning import CaseReport, TuningResult
+    cases = (CaseReport(1, -11.0, -13.0, 4.6e-8, 1.6e-8), CaseReport(4, -9.7, -10.4, 1.89e-7, 4.59e-6),
+             CaseReport(2, -9.0, -9.5, None, 1e-7))
+    r = TuningResult("max_iter", "", None, -10.0, -11.0, cases, 11, 1.0)
+    notes = validation_notes(r, TuningConfig(controller="vdc", derivatives="exact"))
+    assert len(notes) == 1 and "case 4" in notes[0] and "4.59 um against 0.189 um" in notes[0]
+    assert "--derivatives filter" in notes[0]
+    assert "--horizon" in validation_notes(r, TuningConfig(controller="pid"))[0]

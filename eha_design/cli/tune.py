@@ -61,6 +61,8 @@ def run(args: argparse.Namespace) -> int:
         rb = "diverged" if c.rms_before_m is None else f"{c.rms_before_m * 1e6:.4g}"
         ra = "diverged" if c.rms_after_m is None else f"{c.rms_after_m * 1e6:.4g}"
         print(f"{c.case:>4}  {c.cost_before:>12.4f}  {c.cost_after:>12.4f}  {rb:>16}  {ra:>15}")
+    for line in validation_notes(result, cfg):
+        print(line)
     print(f"status: {result.status} ({result.message}); {result.iterations} iterations, "
           f"{result.wall_time_s:.1f} s")
     if result.gains is None:
@@ -69,3 +71,20 @@ def run(args: argparse.Namespace) -> int:
     result.gains.write(args.out)
     print(f"wrote {args.out}")
     return 0
+
+
+def validation_notes(result, cfg) -> list[str]:
+    """A note per case the tuned gains track worse than the start on the whole case.
+
+    The optimiser sees short horizons of a smoothed plant, the validation the whole case
+    on the exact one; they can disagree (measured: exact-mode VDC on
+    ``tests/data/small_eha.toml``, case 4 0.189 -> 4.59 um, a saturated start-up; with
+    ``--derivatives filter`` 1.01 -> 0.383 um).
+    """
+    hint = ("try --derivatives filter" if cfg.controller == "vdc" and cfg.derivatives == "exact"
+            else "try a longer --horizon (0: whole cases)")
+    return [f"note: case {c.case}: the tuned gains track it worse than the start on the whole case "
+            f"({c.rms_after_m * 1e6:.4g} um against {c.rms_before_m * 1e6:.4g} um): the tuning horizons "
+            f"or the smoothed plant miss it; {hint}"
+            for c in result.cases
+            if c.rms_before_m is not None and c.rms_after_m is not None and c.rms_after_m > c.rms_before_m]
