@@ -73,6 +73,22 @@ def dead_zone(u: sp.Expr) -> sp.Expr:
     return sp.Piecewise((m_p * (u - b_p), u >= b_p), (m_n * (u - b_n), u <= b_n), (0, True))
 
 
+def dead_zone_branch_inverses(u_d: sp.Expr) -> tuple[sp.Expr, sp.Expr]:
+    """The inputs at which the positive and the negative branch of :func:`dead_zone` give ``u_d``."""
+    if sp.sympify(u_d).has(u_e):
+        raise ValueError(f"dead-zone inverse: the output {u_d} must not contain u_e (it is solved for u_e)")
+    branches = [(expr, cond) for expr, cond in dead_zone(u_e).args if expr != 0]
+    pos = next(e for e, c in branches if c.has(b_p))
+    neg = next(e for e, c in branches if c.has(b_n))
+    return sp.solve(sp.Eq(pos, u_d), u_e)[0], sp.solve(sp.Eq(neg, u_d), u_e)[0]
+
+
+def dead_zone_inverse(u_d: sp.Expr) -> sp.Expr:
+    """The exact right inverse of :func:`dead_zone`: ``DZ(inverse(u_d)) == u_d`` (``0`` for ``u_d = 0``)."""
+    inv_p, inv_n = dead_zone_branch_inverses(u_d)
+    return sp.Piecewise((inv_p, u_d > 0), (inv_n, u_d < 0), (0, True))
+
+
 def saturation(u: sp.Expr) -> sp.Expr:
     """Voltage saturation of the DC bus at ``+-u_max``."""
     return sp.Min(sp.Max(u, -u_max), u_max)

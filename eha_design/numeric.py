@@ -11,6 +11,7 @@ from __future__ import annotations
 from functools import lru_cache
 
 import casadi as ca
+import sympy as sp
 
 from . import model
 from .bridge import casadi_function
@@ -38,6 +39,32 @@ def applied_voltage_function() -> ca.Function:
         "eha_applied_voltage",
         [("u", [model.u_e]), ("p", model.PARAMS)],
         [("u_a", [model.applied_voltage(model.u_e)])],
+    )
+
+
+@lru_cache(maxsize=None)
+def armature_plant_function() -> ca.Function:
+    """``eha_plant_armature(x, u_a, F_e, p) -> xdot``: the plant driven by its armature voltage.
+
+    The same model as :func:`plant_function` without the dead zone and the saturation:
+    the input is the voltage that reaches the armature (for optimal control over the
+    reachable voltages, :mod:`eha_design.bound`).
+    """
+    return casadi_function(
+        "eha_plant_armature",
+        [("x", model.STATE), ("u_a", [model.u_e]), ("F_e", [model.F_e]), ("p", model.PARAMS)],
+        [("xdot", list(model.state_derivative(model.u_e)))],
+    )
+
+
+@lru_cache(maxsize=None)
+def dead_zone_inverse_function() -> ca.Function:
+    """``eha_dead_zone_inverse(u_a, p) -> u``: the command that the dead zone turns into ``u_a``."""
+    u_a = sp.Symbol("u_a", real=True)  # not u_e: the inverse is solved for u_e
+    return casadi_function(
+        "eha_dead_zone_inverse",
+        [("u_a", [u_a]), ("p", model.PARAMS)],
+        [("u", [model.dead_zone_inverse(u_a)])],
     )
 
 

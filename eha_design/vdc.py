@@ -127,15 +127,10 @@ def design_defaults(der: Derivation) -> dict[str, float]:
 def dead_zone_inverse(u_d: sp.Expr) -> sp.Expr:
     """A smooth right inverse of the model's dead zone: ``DZ(inverse(u_d)) ~ u_d``.
 
-    Each branch of :func:`eha_design.model.dead_zone` is solved for its input; the two
-    are blended by ``tanh(u_d / DZ_BLEND)`` so the command has no jump at ``u_d = 0``.
+    The branch inverses of :func:`eha_design.model.dead_zone_branch_inverses` are blended
+    by ``tanh(u_d / DZ_BLEND)`` so the command has no jump at ``u_d = 0``.
     """
-    u = model.u_e
-    branches = [(expr, cond) for expr, cond in model.dead_zone(u).args if expr != 0]
-    pos = next(e for e, c in branches if c.has(model.b_p))
-    neg = next(e for e, c in branches if c.has(model.b_n))
-    inv_p = sp.solve(sp.Eq(pos, u_d), u)[0]
-    inv_n = sp.solve(sp.Eq(neg, u_d), u)[0]
+    inv_p, inv_n = model.dead_zone_branch_inverses(u_d)
     sigma = (1 + sp.tanh(u_d / DZ_BLEND)) / 2
     return sigma * inv_p + (1 - sigma) * inv_n
 

@@ -28,7 +28,7 @@ def _uses(path: Path, *names: str) -> set[str]:
 
 def test_numeric_side_never_imports_sympy():
     # Below the bridge: simulation, cases, metrics, tuning, controllers, export.
-    files = [PKG / f for f in ("simulation.py", "cases.py", "metrics.py", "tuning.py", "controller.py")]
+    files = [PKG / f for f in ("simulation.py", "cases.py", "metrics.py", "tuning.py", "controller.py", "bound.py")]
     files += sorted((PKG / "controllers").glob("*.py")) + sorted((PKG / "export").glob("*.py"))
     for f in files:
         assert "sympy" not in {i.split(".")[0] for i in _imports(f)}, f
@@ -38,7 +38,9 @@ def test_upstream_modules_do_not_import_downstream():
     assert not _uses(PKG / "model.py", ".design", ".verification", ".numeric", ".simulation")
     assert not _uses(PKG / "design.py", ".verification", ".numeric", ".simulation", ".tuning")
     assert not _uses(PKG / "verification.py", ".numeric", ".simulation", ".tuning", ".export")
-    assert not _uses(PKG / "simulation.py", ".tuning", ".export", ".report")
+    assert not _uses(PKG / "simulation.py", ".tuning", ".export", ".report", ".bound")
+    # The bound sits beside tuning: it optimises over the simulator, no controller inside.
+    assert not _uses(PKG / "bound.py", ".tuning", ".export", ".report", ".controllers", ".vdc")
     for f in PKG.rglob("*.py"):
         if f.parent.name != "cli" and f.name != "__main__.py":
             assert not any(i.lstrip(".").startswith("cli") for i in _imports(f)), f

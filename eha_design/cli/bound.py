@@ -1,0 +1,138 @@
+"""``eha-design bound``: the best tracking any controller could reach on a case.
+
+Runs a controller on the case (the start, and the figure the bound is compared with),
+then :func:`eha_design.bound.tracking_bound`. Prints both RMS errors over the window;
+with ``--out DIR`` writes ``bound.json``, ``trajectory.csv`` (the optimal command
+replayed on the exact plant) and ``error.png``/``voltage_current.png`` overlaying the
+controller and the optimum. Every input is checked before anything is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import io
+import json
+import sys
+from pathlib import Path
+
+from .common import positive_float
+
+
+def add(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "bound",
+        help="the preview-optimal tracking of a case within the drive's limits",
+        description="Optimise the voltage sequence of a case with IPOPT (multiple shooting on the "
+        "simulator's discretisation), knowing the plant, the reference and the load in advance, "
+        "within |u_e| <= u_max, |i_e| <= i_max, |P_e| <= P_max; compare its RMS error over the "
+        "case's window with a controller's. No causal controller can beat the global optimum; "
+        "IPOPT's is local. Long cases are slow (0.4 s of a case: about 2 minutes on 2 cores): "
+        "cut them with --duration.",
+    )
+    p.add_argument("--case", required=True, metavar="N", help="simulation case 1-5")
+    p.add_argument("--duration", type=positive_float, default=None,
+                   help="cut the case to its first DURATION seconds (default: the whole case)")
+    p.add_argument("--window-start", type=positive_float, default=None, metavar="S",
+                   help="start of the metric window [s] (default: the case's; 0 when the cut case "
+                   "ends before it)")
+    p.add_argument("--plant", default=None, help="plant TOML file or built-in name (default li2018)")
+    p.add_argument("--controller", choices=("vdc", "pid", "rsmc"), default="vdc",
+                   help="the controller compared and started from (default vdc)")
+    p.add_argument("--gains", type=Path, default=None,
+                   help="its gains file (default: the shipped tuned gains, or the starting-gain rule)")
+    p.add_argument("--derivatives", choices=("filter", "exact"), default=None,
+                   help="VDC: how the required values' rates are formed (default: the gains file's)")
+    p.add_argument("--max-iter", type=int, default=300, help="IPOPT iterations (default 300)")
+    p.add_argument("--out", type=Path, default=None, help="folder for bound.json, trajectory.csv, figures")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from ..bound import tracking_bound
+    from ..cases import get_case
+    from ..controllers import get_controller, shipped_gains
+    from ..errors import CaseError, GainsError
+    from ..gains import load_gains
+    from ..io import atomic_write_bytes, atomic_write_text
+    from ..params import load_plant
+    from ..simulation import simulate_closed_loop
+
+    # --- every input first ----------------------------------------------------------------
+    case = get_case(args.case)
+    if args.duration is not None:
+        case = case.truncated(args.duration)
+    if args.window_start is not None:
+        if args.window_start >= case.duration:
+            raise CaseError(f"--window-start {args.window_start} must be before the case's end "
+                            f"({case.duration} s)")
+        case = dataclasses.replace(case, window_start=args.window_start)
+    if args.max_iter < 1:
+        raise CaseError(f"--max-iter = {args.max_iter} must be a positive integer")
+    plant = load_plant(args.plant)
+    if args.gains is not None:
+        gains = load_gains(args.gains)
+        if gains.controller != args.controller:
+            raise GainsError(f"{args.gains}: gains are for controller {gains.controller!r}, "
+                             f"not {args.controller!r}")
+    else:
+        gains = shipped_gains(args.controller, plant)
+    derivatives = args.derivatives or gains.metadata.get("options", {}).get("derivatives")
+    options = {"derivatives": derivatives} if derivatives and args.controller == "vdc" else {}
+    ctrl = get_controller(args.controller, **options)
+    if args.out is not None and args.out.exists() and not args.out.is_dir():
+        raise CaseError(f"--out {args.out} exists and is not a folder")
+
+    # --- run --------------------------------------------------------------------------------
+    run = simulate_closed_loop(ctrl, plant, case, gains.vector(ctrl.gain_names))
+    if run.diverged:
+        print(f"eha-design: the {args.controller} run diverged ({run.message}); the bound needs a "
+              "finite start: try other --gains", file=sys.stderr)
+        return 1
+    label = f"{args.controller}" + (f" ({derivatives})" if options else "")
+    print(f"case {case.number}, {case.duration:g} s, window from {case.window_start:g} s; plant "
+          f"{plant.source}; start: {label}")
+
+    def progress(i: int, rms: float, elapsed: float) -> None:
+        print(f"  iter {i:4d}  RMS {rms * 1e6:10.4g} um  {elapsed:7.1f} s", flush=True)
+
+    b = tracking_bound(plant, case, run, max_iter=args.max_iter, progress=progress)
+    print(f"\n{'':28s}{'RMS error [um]':>16s}")
+    print(f"{label:28s}{b.guess_rms_m * 1e6:16.4g}")
+    print(f"{'preview optimum':28s}{b.rms_m * 1e6:16.4g}")
+    print(f"ratio {b.ratio:.3g}; optimum at the bus limit in {100 * b.at_limit_fraction:.1f} % of the "
+          f"window; replay deviation {b.replay_deviation_m:.2g} m; {b.message}; {b.wall_s:.1f} s")
+
+    if args.out is not None:
+        from .. import plots
+
+        result = {
+            "case": b.case, "duration_s": b.duration, "window_start_s": b.window_start,
+            "plant": plant.source, "controller": args.controller, "controller_options": options,
+            "gains_origin": gains.origin, "status": b.status, "message": b.message,
+            "rms_error_m": b.rms_m, "controller_rms_error_m": b.guess_rms_m,
+            "replay_deviation_m": b.replay_deviation_m, "at_limit_fraction": b.at_limit_fraction,
+            "iterations": b.iterations, "wall_s": round(b.wall_s, 3),
+        }
+        pair = [(label, run), ("preview optimum", b.trajectory)]
+        figures = {
+            "error.png": plots.tracking_error_figure(pair, case.window_start,
+                                                     f"case {case.number}: {label} vs preview optimum"),
+            "voltage_current.png": plots.voltage_current_figure(pair, plant.u_max, plant.i_max,
+                                                                f"case {case.number}"),
+        }
+        atomic_write_text(args.out / "trajectory.csv", b.trajectory.to_csv_text())
+        import matplotlib.pyplot as plt
+
+        for name, fig in figures.items():
+            buf = io.BytesIO()
+            fig.savefig(buf, format="png", dpi=110)
+            plt.close(fig)
+            atomic_write_bytes(args.out / name, buf.getvalue())
+        atomic_write_text(args.out / "bound.json", json.dumps(result, indent=2) + "\n")
+        print(f"wrote {args.out}/bound.json, trajectory.csv, error.png, voltage_current.png")
+    if b.status != "optimal":
+        print(f"eha-design: IPOPT did not converge ({b.message}); the optimum is not reached, "
+              "the figure is only what the last iterate reaches", file=sys.stderr)
+        return 1
+    return 0
