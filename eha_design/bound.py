@@ -123,7 +123,7 @@ def tracking_bound(
     *,
     n_sub: int = N_SUB_DEFAULT,
     max_iter: int = 300,
-    progress: Callable[[int, float, float], None] | None = None,
+    progress: Callable[[int, float, float, float], None] | None = None,
 ) -> TrackingBound:
     """The preview-optimal tracking of ``case`` on ``plant`` within the drive's limits.
 
@@ -141,8 +141,9 @@ def tracking_bound(
     max_iter : int
         IPOPT iteration limit.
     progress : callable, optional
-        Called as ``progress(iteration, rms_m, elapsed_s)`` every 10 iterations with the
-        current iterate's window RMS.
+        Called as ``progress(iteration, rms_m, defect, elapsed_s)`` every 10 iterations:
+        the current iterate's window RMS and its largest dynamics defect (in units of
+        the state scales; the RMS means little until the defect is small).
 
     Returns
     -------
@@ -172,7 +173,8 @@ def tracking_bound(
     X = ca.diag(ca.DM(S)) @ Xs
     Xn = step.map(N)(X[:, :-1], U, ca.DM(F[:N]).T, ca.repmat(ca.DM(p), 1, N))
     opti.subject_to(Xs[:, 0] == np.asarray(case.x0) / S)
-    opti.subject_to(ca.diag(ca.DM(1 / S)) @ (X[:, 1:] - Xn) == 0)
+    defect = ca.diag(ca.DM(1 / S)) @ (X[:, 1:] - Xn)
+    opti.subject_to(defect == 0)
     opti.subject_to(opti.bounded(ua_lo, U, ua_hi))
     opti.subject_to(opti.bounded(-true.i_max / S[4], Xs[4, :], true.i_max / S[4]))
     opti.subject_to(opti.bounded(-true.P_max / S[2], Xs[2, :], true.P_max / S[2]))
@@ -187,7 +189,8 @@ def tracking_bound(
         def _cb(i: int) -> None:
             if i % 10 == 0:
                 xi = np.asarray(opti.debug.value(X[0, :])).ravel()
-                progress(int(i), _window_rms(xi, ref, k0), time.perf_counter() - t0)
+                d = float(np.max(np.abs(opti.debug.value(defect))))
+                progress(int(i), _window_rms(xi, ref, k0), d, time.perf_counter() - t0)
         opti.callback(_cb)
     opti.solver("ipopt", {"print_time": False},
                 {"max_iter": int(max_iter), "print_level": 0, "tol": 1e-8, "mu_strategy": "adaptive",

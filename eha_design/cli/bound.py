@@ -93,8 +93,8 @@ def _run(args: argparse.Namespace) -> int:
     print(f"case {case.number}, {case.duration:g} s, window from {case.window_start:g} s; plant "
           f"{plant.source}; start: {label}")
 
-    def progress(i: int, rms: float, elapsed: float) -> None:
-        print(f"  iter {i:4d}  RMS {rms * 1e6:10.4g} um  {elapsed:7.1f} s", flush=True)
+    def progress(i: int, rms: float, defect: float, elapsed: float) -> None:
+        print(f"  iter {i:4d}  RMS {rms * 1e6:10.4g} um  defect {defect:8.2g}  {elapsed:7.1f} s", flush=True)
 
     b = tracking_bound(plant, case, run, max_iter=args.max_iter, progress=progress)
     print(f"\n{'':28s}{'RMS error [um]':>16s}")
