@@ -11,12 +11,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import io
 import json
 import sys
 from pathlib import Path
 
-from .common import positive_float
+from .common import controller_and_gains, positive_float, write_png
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -51,10 +50,8 @@ def add(sub: argparse._SubParsersAction) -> None:
 def _run(args: argparse.Namespace) -> int:
     from ..bound import tracking_bound
     from ..cases import get_case
-    from ..controllers import get_controller, shipped_gains
-    from ..errors import CaseError, GainsError
-    from ..gains import load_gains
-    from ..io import atomic_write_bytes, atomic_write_text
+    from ..errors import CaseError
+    from ..io import atomic_write_text
     from ..params import load_plant
     from ..simulation import simulate_closed_loop
 
@@ -70,16 +67,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.max_iter < 1:
         raise CaseError(f"--max-iter = {args.max_iter} must be a positive integer")
     plant = load_plant(args.plant)
-    if args.gains is not None:
-        gains = load_gains(args.gains)
-        if gains.controller != args.controller:
-            raise GainsError(f"{args.gains}: gains are for controller {gains.controller!r}, "
-                             f"not {args.controller!r}")
-    else:
-        gains = shipped_gains(args.controller, plant)
-    derivatives = args.derivatives or gains.metadata.get("options", {}).get("derivatives")
-    options = {"derivatives": derivatives} if derivatives and args.controller == "vdc" else {}
-    ctrl = get_controller(args.controller, **options)
+    ctrl, gains, options = controller_and_gains(args.controller, args.gains, plant, args.derivatives)
     if args.out is not None and args.out.exists() and not args.out.is_dir():
         raise CaseError(f"--out {args.out} exists and is not a folder")
 
@@ -89,7 +77,7 @@ def _run(args: argparse.Namespace) -> int:
         print(f"eha-design: the {args.controller} run diverged ({run.message}); the bound needs a "
               "finite start: try other --gains", file=sys.stderr)
         return 1
-    label = f"{args.controller}" + (f" ({derivatives})" if options else "")
+    label = f"{args.controller}" + (f" ({options['derivatives']})" if options else "")
     print(f"case {case.number}, {case.duration:g} s, window from {case.window_start:g} s; plant "
           f"{plant.source}; start: {label}")
 
@@ -122,13 +110,8 @@ def _run(args: argparse.Namespace) -> int:
                                                                 f"case {case.number}"),
         }
         atomic_write_text(args.out / "trajectory.csv", b.trajectory.to_csv_text())
-        import matplotlib.pyplot as plt
-
         for name, fig in figures.items():
-            buf = io.BytesIO()
-            fig.savefig(buf, format="png", dpi=110)
-            plt.close(fig)
-            atomic_write_bytes(args.out / name, buf.getvalue())
+            write_png(args.out / name, fig)
         atomic_write_text(args.out / "bound.json", json.dumps(result, indent=2) + "\n")
         print(f"wrote {args.out}/bound.json, trajectory.csv, error.png, voltage_current.png")
     if b.status != "optimal":

@@ -13,13 +13,12 @@ is written, and every file is written atomically.
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import sys
 import time
 from pathlib import Path
 
-from .common import finite_float, positive_float
+from .common import controller_and_gains, finite_float, positive_float, write_png
 
 CONTROLLERS = ("vdc", "pid", "rsmc", "open-loop")
 FIGURES = ("error.png", "voltage_current.png", "pressure.png", "estimates.png")
@@ -110,11 +109,10 @@ def _n_sub(value: int | None, default: int) -> int:
 
 def _run_case(args: argparse.Namespace) -> int:
     from ..cases import get_case
-    from ..controllers import get_controller, shipped_gains
     from ..controllers.open_loop import open_loop_controller
     from ..errors import CaseError, GainsError
-    from ..gains import GainSet, load_gains
-    from ..io import atomic_write_bytes, atomic_write_text
+    from ..gains import GainSet
+    from ..io import atomic_write_text
     from ..metrics import compute_metrics
     from ..params import load_plant
     from ..simulation import N_SUB_DEFAULT, simulate_closed_loop
@@ -136,17 +134,7 @@ def _run_case(args: argparse.Namespace) -> int:
         gains = None
         gvec: list[float] = []
     else:
-        if args.gains is not None:
-            gains = load_gains(args.gains)
-            if gains.controller != name:
-                raise GainsError(f"{args.gains}: gains are for controller {gains.controller!r}, "
-                                 f"not {name!r}")
-        else:
-            gains = shipped_gains(name, plant)
-        # Gains tuned for one way of forming the derivatives run that way unless told otherwise.
-        derivatives = args.derivatives or gains.metadata.get("options", {}).get("derivatives")
-        options = {"derivatives": derivatives} if derivatives is not None and name == "vdc" else {}
-        ctrl = get_controller(name, **options)
+        ctrl, gains, _ = controller_and_gains(name, args.gains, plant, args.derivatives)
         gvec = gains.vector(ctrl.gain_names)
     out = args.out if args.out is not None else Path("out") / f"case{case.number}_{name}"
     if out.exists() and not out.is_dir():
@@ -189,13 +177,8 @@ def _run_case(args: argparse.Namespace) -> int:
     report["files"] = sorted(list(files) + list(figures))
     atomic_write_text(out / "trajectory.csv", traj.to_csv_text())
     written.append("trajectory.csv")
-    import matplotlib.pyplot as plt
-
     for fname, fig in figures.items():
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=110)
-        plt.close(fig)
-        atomic_write_bytes(out / fname, buf.getvalue())
+        write_png(out / fname, fig)
         written.append(fname)
     # metrics last: its presence says the run's files are complete
     atomic_write_text(out / "metrics.json", json.dumps(report, indent=2) + "\n")
