@@ -181,3 +181,77 @@ def stored_energy() -> sp.Expr:
     return (
         L_e * i_e**2 / 2 + J_m * w_e**2 / 2 + V_e / (8 * E_e) * P_e**2 + m_e * v_e**2 / 2
     )
+
+
+# --- the flat inverse -------------------------------------------------------------------------
+def flat_inverse(y: tuple[sp.Symbol, ...], F: sp.Expr = F_e) -> tuple[tuple[sp.Expr, ...], sp.Expr]:
+    """The states and the armature voltage that make the piston follow ``x_e(t)`` exactly.
+
+    The EHA is flat with output ``x_e``: each balance of :func:`balances`, from the load
+    to the armature, is solved for the flow of the next one (``P_e``, ``w_e``, ``i_e``,
+    then the voltage), and the time derivative of a desired flow is its total derivative
+    along ``y``. Friction is evaluated at the desired velocity ``y[1]``.
+
+    Parameters
+    ----------
+    y : tuple of sympy.Symbol, length 6
+        ``x_e`` and its first five time derivatives (the voltage needs the fifth).
+    F : sympy.Expr
+        The load force (a symbol, or 0 for the feedforward of the reference alone; its
+        derivatives are taken as zero).
+
+    Returns
+    -------
+    states : tuple of sympy.Expr
+        ``(x_e, v_e, P_e, w_e, i_e)`` along ``y``.
+    u : sympy.Expr
+        The armature voltage along ``y`` (before the dead zone: invert it with
+        :func:`dead_zone_inverse`).
+    """
+    if len(y) != 6:
+        raise ValueError(f"flat inverse: y must hold x_e and 5 derivatives, got {len(y)} symbols")
+
+    def d(expr: sp.Expr) -> sp.Expr:  # total time derivative along y
+        out = sum((sp.diff(expr, y[k]) * y[k + 1] for k in range(5)), sp.Integer(0))
+        # |v|' = sign(v), whose derivative is a DiracDelta at v = 0: an instant, where
+        # the friction's tanh(v/beta) factor is 0 anyway; dropped, as CasADi's AD does.
+        return out.replace(lambda e: isinstance(e, sp.DiracDelta), lambda e: sp.Integer(0))
+
+    u = sp.Symbol("u_flat", real=True)
+    desired: dict[sp.Symbol, sp.Expr] = {x_e: y[0], v_e: y[1], F_e: F}
+    nexts = (P_e, w_e, i_e, u)
+    for b, nxt in zip(balances(u), nexts):
+        # Each balance is affine in the next flow: solve it as such (sp.solve would
+        # simplify the friction's growing derivatives for minutes).
+        residual = b.rhs.subs(desired) - b.inertia * d(desired[b.flow])
+        gain = sp.diff(residual, nxt)
+        if gain == 0 or gain.has(nxt):
+            raise ValueError(f"flat inverse: the {b.name} balance is not affine in {nxt}")
+        desired[nxt] = -residual.subs(nxt, 0) / gain
+    return tuple(desired[s] for s in STATE), desired[u]
+
+
+# --- the drive's current protection ------------------------------------------------------------
+#: The current limiter keeps |i_e| below this fraction of i_max ...
+CURRENT_LIMIT_FRACTION = 0.95
+#: ... reaching it no faster than in this many sample periods.
+CURRENT_LIMIT_SAMPLES = 2
+
+
+def current_limit_voltages(Ts: float) -> tuple[sp.Expr, sp.Expr]:
+    """The voltage window that keeps the armature current within the drive's limit.
+
+    The armature balance, solved for the voltage at which
+    ``di_e/dt = (+-i_lim - i_e) / tau`` (``i_lim = CURRENT_LIMIT_FRACTION i_max``,
+    ``tau = CURRENT_LIMIT_SAMPLES Ts``), bounds the command: the current approaches the
+    limit at most exponentially and never crosses it in the nominal model. This is the
+    drive's protection layer, under every controller that uses it (the VDC, whose
+    stabilizing term ``k7 e3`` would otherwise push the current past a clamped ``i_ed``
+    when the motor speed lags far behind ``w_ed``; the LQ reference of
+    :mod:`eha_design.causal`).
+    """
+    arm = next(b for b in balances(u_e) if b.flow == i_e)
+    i_lim = CURRENT_LIMIT_FRACTION * P["i_max"]
+    tau = CURRENT_LIMIT_SAMPLES * Ts
+    solve = lambda di: sp.solve(sp.Eq(arm.inertia * di, arm.rhs), u_e)[0]  # noqa: E731
+    return solve((-i_lim - i_e) / tau), solve((i_lim - i_e) / tau)

@@ -86,6 +86,27 @@ def plant_jacobian_function() -> ca.Function:
                        ["x", "u", "F_e", "p"], ["A", "B", "E"])
 
 
+@lru_cache(maxsize=None)
+def flat_feedforward_function() -> ca.Function:
+    """``eha_flat_feedforward(r[6], p) -> (x_d[5], u_d)``: :func:`eha_design.model.flat_inverse`
+    of the reference ``r = (x_ed, dx_ed, ..., d5x_ed)`` without load: the states and the
+    armature voltage along which the nominal plant follows ``x_ed`` exactly."""
+    from .design import REFERENCE
+
+    states, u = model.flat_inverse(tuple(REFERENCE), sp.Integer(0))
+    return casadi_function("eha_flat_feedforward", [("r", REFERENCE), ("p", model.PARAMS)],
+                           [("x_d", list(states)), ("u_d", [u])])
+
+
+@lru_cache(maxsize=None)
+def current_limit_function(Ts: float) -> ca.Function:
+    """``eha_current_limit(x[5], p) -> (u_lo, u_hi)``: the voltage window of
+    :func:`eha_design.model.current_limit_voltages` at the sample period ``Ts``."""
+    lo, hi = model.current_limit_voltages(float(Ts))
+    return casadi_function("eha_current_limit", [("x", model.STATE), ("p", model.PARAMS)],
+                           [("u_lo", [lo]), ("u_hi", [hi])])
+
+
 def linearize_plant(p, x0=None, u0: float = 0.0, F0: float = 0.0):
     """The plant linearised at an operating point: ``(A, B, E)`` as NumPy arrays.
 

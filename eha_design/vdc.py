@@ -135,28 +135,11 @@ def dead_zone_inverse(u_d: sp.Expr) -> sp.Expr:
     return sigma * inv_p + (1 - sigma) * inv_n
 
 
-#: The current limiter keeps |i_e| below this fraction of i_max ...
-CURRENT_LIMIT_FRACTION = 0.95
-#: ... reaching it no faster than in this many sample periods.
-CURRENT_LIMIT_SAMPLES = 2
-
-
-def current_limit_voltages(Ts: float) -> tuple[sp.Expr, sp.Expr]:
-    """The voltage window that keeps the armature current within the drive's limit.
-
-    The armature balance of the model, solved for the voltage at which
-    ``di_e/dt = (+-i_lim - i_e) / tau`` (``i_lim = CURRENT_LIMIT_FRACTION i_max``,
-    ``tau = CURRENT_LIMIT_SAMPLES Ts``), bounds the command: the current approaches the
-    limit at most exponentially and never crosses it in the nominal model. This is the
-    drive's protection layer; the VDC's stabilizing term ``k7 e3`` would otherwise push
-    the current past a clamped ``i_ed`` when the motor speed lags far behind ``w_ed``
-    (start-up on a moving reference).
-    """
-    arm = next(b for b in model.balances(model.u_e) if b.flow == model.i_e)
-    i_lim = CURRENT_LIMIT_FRACTION * model.P["i_max"]
-    tau = CURRENT_LIMIT_SAMPLES * Ts
-    solve = lambda di: sp.solve(sp.Eq(arm.inertia * di, arm.rhs), model.u_e)[0]  # noqa: E731
-    return solve((-i_lim - model.i_e) / tau), solve((i_lim - model.i_e) / tau)
+# The drive's current protection is part of the model (used by every controller that runs
+# behind it); re-exported here, where the VDC applies it.
+CURRENT_LIMIT_FRACTION = model.CURRENT_LIMIT_FRACTION
+CURRENT_LIMIT_SAMPLES = model.CURRENT_LIMIT_SAMPLES
+current_limit_voltages = model.current_limit_voltages
 
 
 class _Builder:

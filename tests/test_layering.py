@@ -28,7 +28,8 @@ def _uses(path: Path, *names: str) -> set[str]:
 
 def test_numeric_side_never_imports_sympy():
     # Below the bridge: simulation, cases, metrics, tuning, controllers, export.
-    files = [PKG / f for f in ("simulation.py", "cases.py", "metrics.py", "tuning.py", "controller.py", "bound.py")]
+    files = [PKG / f for f in ("simulation.py", "cases.py", "metrics.py", "tuning.py", "controller.py", "bound.py",
+                                    "causal.py")]
     files += sorted((PKG / "controllers").glob("*.py")) + sorted((PKG / "export").glob("*.py"))
     for f in files:
         assert "sympy" not in {i.split(".")[0] for i in _imports(f)}, f
@@ -41,6 +42,9 @@ def test_upstream_modules_do_not_import_downstream():
     assert not _uses(PKG / "simulation.py", ".tuning", ".export", ".report", ".bound")
     # The bound sits beside tuning: it optimises over the simulator, no controller inside.
     assert not _uses(PKG / "bound.py", ".tuning", ".export", ".report", ".controllers", ".vdc")
+    # The causal reference builds its own controller on the numeric layer and the baselines'
+    # operating point; it does not tune, export or reach into the VDC.
+    assert not _uses(PKG / "causal.py", ".tuning", ".export", ".report", ".vdc", ".bound")
     for f in PKG.rglob("*.py"):
         if f.parent.name != "cli" and f.name != "__main__.py":
             assert not any(i.lstrip(".").startswith("cli") for i in _imports(f)), f

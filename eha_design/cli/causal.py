@@ -1,0 +1,157 @@
+"""``eha-design causal``: what a causal LQ controller that knows the plant (and the load's
+spectrum) reaches on a case, beside a controller of the toolkit.
+
+Runs :func:`eha_design.causal.causal_reference` (a sweep of the LQ weights) and the
+controller on the same case; prints each setting and both RMS errors over the window.
+With ``--out DIR`` writes ``causal.json``, ``trajectory.csv`` (the best setting's run) and
+``error.png``/``voltage_current.png`` overlaying the controller and the LQ reference.
+Every input is checked before anything runs or is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+from .common import controller_and_gains, positive_float, write_png
+
+
+def _float_list(text: str) -> tuple[float, ...]:
+    """``"10,20,30"`` -> ``(10.0, 20.0, 30.0)``; the values are checked by the LQ design."""
+    try:
+        out = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of numbers") from None
+    if not out:
+        raise argparse.ArgumentTypeError("no value given")
+    return out
+
+
+#: eha_design.causal.LOAD_MODELS, spelled here so that building the parser imports no
+#: CasADi (a test holds the two equal).
+LOAD_MODELS = ("spectrum", "persistent")
+
+
+def add(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "causal",
+        help="the tracking of a causal LQ controller that knows the plant and the load's spectrum",
+        description="Run a discrete LQ tracker (flat feedforward plus state and load-cell feedback, "
+        "designed on the linearised plant with a model of the load) on a case within the bus "
+        "voltage and the drive's current protection, over a sweep of its weights, and compare "
+        "the best RMS error over the case's window with a controller's. It knows more than the "
+        "VDC (every state, the exact nominal plant and, with --load-model spectrum, how the random "
+        "load is generated); LQ is optimal only without limits, so the figure is a reference, "
+        "not a bound (the preview bound is `eha-design bound`). About 2 s per setting and "
+        "second of case on 2 cores.",
+    )
+    p.add_argument("--case", required=True, metavar="N", help="simulation case 1-5")
+    p.add_argument("--duration", type=positive_float, default=None,
+                   help="cut the case to its first DURATION seconds (default: the whole case)")
+    p.add_argument("--plant", default=None, help="plant TOML file or built-in name (default li2018)")
+    p.add_argument("--load-model", choices=LOAD_MODELS, default="spectrum",
+                   help="what the LQ knows of the load: its generating spectrum, or only that its "
+                   "rate persists (what the VDC's exact rates assume); default spectrum")
+    p.add_argument("--rho", type=_float_list, default=None, metavar="LIST",
+                   help="voltage weights swept, comma-separated (default: eha_design.causal.RHO_DEFAULT, "
+                   "printed when the command runs)")
+    p.add_argument("--q-v", type=_float_list, default=None, metavar="LIST",
+                   help="velocity weights swept, comma-separated (default: eha_design.causal.Q_V_DEFAULT)")
+    p.add_argument("--controller", choices=("vdc", "pid", "rsmc"), default="vdc",
+                   help="the controller compared (default vdc)")
+    p.add_argument("--gains", type=Path, default=None,
+                   help="its gains file (default: the shipped tuned gains, or the starting-gain rule)")
+    p.add_argument("--derivatives", choices=("filter", "exact"), default=None,
+                   help="VDC: how the required values' rates are formed (default: the gains file's)")
+    p.add_argument("--out", type=Path, default=None, help="folder for causal.json, trajectory.csv, figures")
+    p.set_defaults(func=_run)
+
+
+def _csv(v: tuple[float, ...]) -> str:
+    return ",".join(f"{x:g}" for x in v)
+
+
+def _um(v: float | None) -> str:
+    return f"{v * 1e6:10.4g}" if v is not None else f"{'diverged':>10s}"
+
+
+def _run(args: argparse.Namespace) -> int:
+    from ..causal import Q_V_DEFAULT, RHO_DEFAULT, causal_reference, lq_design
+    from ..cases import get_case
+    from ..errors import CaseError
+    from ..io import atomic_write_text
+    from ..metrics import compute_metrics
+    from ..params import load_plant
+    from ..simulation import simulate_closed_loop
+
+    # --- every input first ----------------------------------------------------------------
+    case = get_case(args.case)
+    if args.duration is not None:
+        case = case.truncated(args.duration)
+    plant = load_plant(args.plant)
+    rhos = RHO_DEFAULT if args.rho is None else args.rho
+    q_vs = Q_V_DEFAULT if args.q_v is None else args.q_v
+    for rho in rhos:  # the weights, checked before the first run
+        for q_v in q_vs:
+            lq_design(plant, case.Ts, rho, q_v, args.load_model)
+    ctrl, gains, options = controller_and_gains(args.controller, args.gains, plant, args.derivatives)
+    if args.out is not None and args.out.exists() and not args.out.is_dir():
+        raise CaseError(f"--out {args.out} exists and is not a folder")
+
+    # --- run --------------------------------------------------------------------------------
+    label = f"{args.controller}" + (f" ({options['derivatives']})" if options else "")
+    run = simulate_closed_loop(ctrl, plant, case, gains.vector(ctrl.gain_names))
+    m = compute_metrics(run, case, args.controller)
+    print(f"case {case.number}, {case.duration:g} s, window from {case.window_start:g} s; plant "
+          f"{plant.source}; LQ load model: {args.load_model}; sweep rho {_csv(rhos)} x q_v {_csv(q_vs)}")
+    print(f"  {'rho':>8s} {'q_v':>6s} {'RMS [um]':>10s} {'at u_max':>9s} {'max|i| [A]':>11s} {'max|P| [MPa]':>13s}")
+
+    def progress(r) -> None:
+        lim = f"{100 * r.at_limit_fraction:8.1f}%" if r.at_limit_fraction is not None else f"{'':9s}"
+        peaks = (f"{r.peak_current_A:11.1f} {r.peak_pressure_Pa / 1e6:13.3f}" if r.peak_current_A is not None
+                 else "")
+        print(f"  {r.rho:8g} {r.q_v:6g} {_um(r.rms_m)} {lim} {peaks}", flush=True)
+
+    ref = causal_reference(plant, case, rhos, q_vs, args.load_model, progress=progress)
+    print(f"\n{'':30s}{'RMS error [um]':>16s}")
+    print(f"{label:30s}{_um(m.rms_error_m):>16s}")
+    best = ref.best
+    if best is not None:
+        print(f"{'LQ reference (' + args.load_model + ')':30s}{_um(best.rms_m):>16s}")
+        print(f"best setting rho = {best.rho:g}, q_v = {best.q_v:g}; at the bus limit in "
+              f"{100 * best.at_limit_fraction:.1f} % of the window; sweep {ref.wall_s:.1f} s")
+
+    if args.out is not None:
+        from .. import plots
+
+        result = {
+            "case": case.number, "duration_s": case.duration, "window_start_s": case.window_start,
+            "plant": plant.source, "load_model": args.load_model,
+            "controller": args.controller, "controller_options": options, "gains_origin": gains.origin,
+            "controller_rms_error_m": m.rms_error_m,
+            "best": dataclasses.asdict(best) if best is not None else None,
+            "runs": [dataclasses.asdict(r) for r in ref.runs], "wall_s": round(ref.wall_s, 3),
+        }
+        written = ["causal.json"]
+        if best is not None:
+            lq_label = f"LQ, {args.load_model} (rho {best.rho:g}, q_v {best.q_v:g})"
+            pair = [(label, run), (lq_label, ref.trajectory)]
+            figures = {
+                "error.png": plots.tracking_error_figure(pair, case.window_start,
+                                                         f"case {case.number}: {label} vs causal LQ"),
+                "voltage_current.png": plots.voltage_current_figure(pair, plant.u_max, plant.i_max,
+                                                                    f"case {case.number}"),
+            }
+            atomic_write_text(args.out / "trajectory.csv", ref.trajectory.to_csv_text())
+            for name, fig in figures.items():
+                write_png(args.out / name, fig)
+            written = ["causal.json", "trajectory.csv", *figures]
+        atomic_write_text(args.out / "causal.json", json.dumps(result, indent=2) + "\n")
+        print(f"wrote {', '.join(str(args.out / w) for w in written)}")
+    if best is None:
+        print("eha-design: every LQ setting diverged; try larger --rho", file=sys.stderr)
+        return 1
+    return 0

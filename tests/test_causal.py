@@ -1,0 +1,125 @@
+"""The causal LQ reference (eha_design.causal): its pieces against independent statements,
+and its sweep on a short piece of Case 3."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+import sympy as sp
+
+from eha_design import causal, model
+from eha_design.cases import CASE3_LOAD_CUTOFF_HZ, get_case
+from eha_design.cli import main
+from eha_design.cli import causal as cli_causal
+from eha_design.design import REFERENCE
+from eha_design.errors import CaseError
+from eha_design.params import builtin_plant
+
+
+def test_flat_inverse_solves_the_model():
+    # Along the flat states and voltage, each state's total derivative along the reference
+    # equals the model's right-hand side: d/dt x_d = f(x_d, u_d, F = 0). Checked at random
+    # points of the reference (velocity away from 0, where |v| is smooth), li2018's values.
+    states, u = model.flat_inverse(tuple(REFERENCE), sp.Integer(0))
+    rhs = model.state_derivative(model.u_e).subs({model.F_e: 0, model.u_e: u})
+    rhs = rhs.subs(dict(zip(model.STATE, states)))
+    pv = dict(zip(model.PARAMS, builtin_plant().as_vector()))
+    rng = np.random.default_rng(1)
+    scales = [0.02, 0.1, 1.0, 10.0, 100.0, 1000.0]
+    for _ in range(3):
+        point = {s: sc * rng.uniform(-1, 1) for s, sc in zip(REFERENCE, scales)}
+        point[REFERENCE[1]] = 0.05 + abs(point[REFERENCE[1]])
+        for k in range(5):
+            dk = sum(sp.diff(states[k], REFERENCE[j]) * REFERENCE[j + 1] for j in range(5))
+            dk = dk.replace(lambda e: isinstance(e, sp.DiracDelta), lambda e: sp.Integer(0))
+            lhs_v = float(dk.subs(pv).subs(point))
+            rhs_v = float(rhs[k].subs(pv).subs(point))
+            assert lhs_v == pytest.approx(rhs_v, rel=1e-9, abs=1e-9 * (1 + abs(rhs_v))), k
+
+
+def test_spectrum_load_model_has_the_cases_butterworth_poles():
+    # Independent closed form: a 2nd-order Butterworth at w_c has s^2 + sqrt(2) w_c s + w_c^2.
+    w_c = 2 * math.pi * CASE3_LOAD_CUTOFF_HZ
+    A = causal.load_exosystem("spectrum")
+    assert np.poly(A) == pytest.approx([1.0, math.sqrt(2) * w_c, w_c**2], rel=1e-9)
+    # (F, F') coordinates: the first row says d F/dt = F'.
+    assert A[0] == pytest.approx([0.0, 1.0], abs=1e-9)
+    a = causal.PERSISTENT_RATE
+    assert np.poly(causal.load_exosystem("persistent")) == pytest.approx([1.0, 2 * a, a * a])
+    with pytest.raises(CaseError, match="load model"):
+        causal.load_exosystem("white")
+
+
+@pytest.mark.parametrize("rho,q_v", [(0.0, 0.0), (-1.0, 0.0), (10.0, -0.1), (math.nan, 0.0), (10.0, math.inf)])
+def test_bad_weights_are_rejected(rho, q_v):
+    with pytest.raises(CaseError, match="rho|q_v"):
+        causal.lq_design(builtin_plant(), 1e-4, rho, q_v)
+
+
+def test_lq_designs_are_stable():
+    plant = builtin_plant()
+    for model_name in causal.LOAD_MODELS:
+        for rho in causal.RHO_DEFAULT:
+            d = causal.lq_design(plant, 1e-4, rho, 0.1, model_name)
+            assert d.spectral_radius < 1.0
+            assert np.all(np.isfinite(d.K))
+
+
+@pytest.fixture(scope="module")
+def sweeps():
+    plant = builtin_plant()
+    case = dataclasses.replace(get_case(3).truncated(0.5), window_start=0.25)
+    return plant, case, {m: causal.causal_reference(plant, case, (20.0, 45.0), (0.0,), m) for m in causal.LOAD_MODELS}
+
+
+def test_sweep_reports_its_best_run_within_the_limits(sweeps):
+    plant, case, refs = sweeps
+    for ref in refs.values():
+        assert len(ref.runs) == 2 and all(r.status == "ok" for r in ref.runs)
+        assert ref.best.rms_m == min(r.rms_m for r in ref.runs)
+        tr = ref.trajectory
+        e = (tr.x[:, 0] - tr.x_ref)[case.window]
+        assert ref.best.rms_m == pytest.approx(np.sqrt(np.mean(e**2)), rel=1e-12)
+        assert np.max(np.abs(tr.u)) <= plant.u_max
+        assert np.max(np.abs(tr.x[:, 4])) <= plant.i_max
+        assert np.max(np.abs(tr.x[:, 2])) <= plant.P_max
+
+
+def test_knowing_the_load_spectrum_helps(sweeps):
+    # The spectrum model predicts the load's conditional future; the persistent one (the
+    # VDC's assumption) extrapolates its rate. Measured on this piece: 4.39 vs 5.20 um
+    # (best of rho 20, 45); the margin of 5 % is well inside that 16 % gap.
+    _, _, refs = sweeps
+    assert refs["spectrum"].best.rms_m < 0.95 * refs["persistent"].best.rms_m
+
+
+def test_cli_load_models_match_the_module():
+    assert cli_causal.LOAD_MODELS == causal.LOAD_MODELS
+
+
+@pytest.mark.parametrize("argv,msg", [
+    (["--rho", "-1"], "rho"),
+    (["--q-v", "nan"], "q_v"),
+    (["--case", "9"], "case"),
+])
+def test_cli_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, argv, msg):
+    out = tmp_path / "o"
+    args = ["causal", "--case", "3", "--duration", "0.05", "--out", str(out)]
+    rc = main(args + argv)
+    err = capsys.readouterr().err
+    assert rc == 2 and msg in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_cli_writes_its_result(tmp_path, capsys):
+    out = tmp_path / "o"
+    rc = main(["causal", "--case", "3", "--duration", "0.3", "--rho", "30", "--q-v", "0", "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    res = json.loads((out / "causal.json").read_text())
+    assert res["load_model"] == "spectrum" and len(res["runs"]) == 1
+    assert res["best"]["rms_m"] == res["runs"][0]["rms_m"] > 0
+    assert {p.name for p in out.iterdir()} == {"causal.json", "trajectory.csv", "error.png", "voltage_current.png"}
