@@ -24,9 +24,12 @@ bus voltage and the drive's current protection (the VDC's:
 through :func:`eha_design.simulation.simulate_closed_loop`.
 
 LQ is the optimal causal controller of the *linear, unconstrained* problem with Gaussian
-load; with the bus and current limits active it is not, so the figure is a reference
-("a causal controller with this knowledge reaches this"), not a bound. The best over a
-sweep of ``rho`` and ``q_v`` is reported, each setting's run beside it.
+load; with the bus and current limits active it is not. ``horizon = N`` replaces it by its
+model-predictive form (:func:`simulate_mpc`): the same cost over ``N`` samples with the LQ
+cost-to-go at the end, within the bus voltage and the current limit, solved as a QP at
+every sample; without active limits it moves exactly as the LQ does. Either figure is a
+reference ("a causal controller with this knowledge reaches this"), not a bound. The best
+over a sweep of ``rho`` and ``q_v`` is reported, each setting's run beside it.
 """
 
 from __future__ import annotations
@@ -61,6 +64,8 @@ PERSISTENT_RATE = 1.0
 #: The default sweep: voltage weights ``rho`` and velocity weights ``q_v``.
 RHO_DEFAULT = (10.0, 20.0, 30.0, 45.0, 70.0, 100.0)
 Q_V_DEFAULT = (0.0, 0.1)
+#: Longest MPC prediction [samples] (the condensed QP is dense in it).
+MPC_HORIZON_MAX = 500
 #: A sample counts as at the bus limit within this fraction of ``u_max`` (as in bound).
 AT_LIMIT = 1e-3
 
@@ -103,6 +108,10 @@ class LQDesign:
         ``u = u_d - K [x - x_d; F_e; dF_e/dt]`` [V per SI unit].
     spectral_radius : float
         Largest ``|eig|`` of the closed loop of the discretised linear model (< 1).
+    Ad, Bd : ndarray, shapes (7, 7), (7, 1)
+        The discretised augmented model ``s_{k+1} = Ad s_k + Bd (u_k - u_d)``.
+    Q, R, S : ndarray
+        Stage weights and the Riccati solution (the LQ cost-to-go, the MPC's terminal cost).
     """
 
     rho: float
@@ -110,6 +119,11 @@ class LQDesign:
     load_model: str
     K: np.ndarray
     spectral_radius: float
+    Ad: np.ndarray
+    Bd: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    S: np.ndarray
 
 
 def lq_design(plant: PlantParams, Ts: float, rho: float, q_v: float = 0.0,
@@ -134,7 +148,7 @@ def lq_design(plant: PlantParams, Ts: float, rho: float, q_v: float = 0.0,
     S = linalg.solve_discrete_are(Ad, Bd, Q, R)
     K = np.linalg.solve(R + Bd.T @ S @ Bd, Bd.T @ S @ Ad)
     radius = float(np.max(np.abs(np.linalg.eigvals(Ad - Bd @ K))))
-    return LQDesign(float(rho), float(q_v), load_model, K.reshape(-1), radius)
+    return LQDesign(float(rho), float(q_v), load_model, K.reshape(-1), radius, Ad, Bd, Q, R, S)
 
 
 def lq_controller(design: LQDesign, Ts: float) -> SampledController:
@@ -160,6 +174,114 @@ def lq_controller(design: LQDesign, Ts: float) -> SampledController:
     )
 
 
+def _state_index(name: str) -> int:
+    """Index of a plant state in ``(x_e, v_e, P_e, w_e, i_e)``."""
+    return MEASUREMENT_NAMES.index(name)
+
+
+@dataclass(frozen=True)
+class MPCProblem:
+    """The condensed quadratic program of the ``horizon``-step MPC of an :class:`LQDesign`.
+
+    With ``du`` the voltage deviations from ``u_d`` over the horizon and ``s0`` the
+    augmented state, the cost is ``du' H du / 2 + (G s0)' du`` (up to a constant, scaled so
+    that ``mean(diag(H)) = 1``), and the predicted current deviations at steps ``1..N`` are
+    ``Ci_Phi s0 + Ci_Gamma du``.
+    """
+
+    horizon: int
+    H: np.ndarray
+    G: np.ndarray
+    Ci_Phi: np.ndarray
+    Ci_Gamma: np.ndarray
+
+
+def mpc_problem(design: LQDesign, horizon: int) -> MPCProblem:
+    """The QP of the MPC: the LQ stage cost over ``horizon`` steps and the LQ cost-to-go
+    ``S`` at the end, so that without active limits its first move is the LQ's, ``-K s0``,
+    for every horizon."""
+    if not (isinstance(horizon, (int, np.integer)) and 1 <= horizon <= MPC_HORIZON_MAX):
+        raise CaseError(f"MPC horizon = {horizon!r} must be an integer in 1..{MPC_HORIZON_MAX} samples")
+    Ad, Bd, n, N = design.Ad, design.Bd, design.Ad.shape[0], int(horizon)
+    Phi, Gam = np.zeros((n * N, n)), np.zeros((n * N, N))
+    powers = [np.eye(n)]
+    for _ in range(N):
+        powers.append(Ad @ powers[-1])
+    for j in range(N):  # s_{j+1} = Ad^{j+1} s0 + sum_l Ad^{j-l} Bd du_l
+        Phi[j * n:(j + 1) * n] = powers[j + 1]
+        for l in range(j + 1):
+            Gam[j * n:(j + 1) * n, l] = (powers[j - l] @ Bd).ravel()
+    from scipy.linalg import block_diag
+
+    Qb = block_diag(*([design.Q] * (N - 1) + [design.S]))
+    H = Gam.T @ Qb @ Gam + float(design.R.item()) * np.eye(N)
+    G = Gam.T @ Qb @ Phi
+    scale = 1.0 / float(np.mean(np.diag(H)))  # the weights span 1e12: keep the QP near unit scale
+    rows = np.arange(N) * n + _state_index("i_e")
+    return MPCProblem(N, H * scale, G * scale, Phi[rows], Gam[rows])
+
+
+def simulate_mpc(plant: PlantParams, case: "Case", design: LQDesign, horizon: int) -> Trajectory:
+    """Run the MPC of ``design`` with a ``horizon``-step prediction on the exact plant.
+
+    At each sample the QP of :func:`mpc_problem` is solved (DAQP through CasADi) within
+    the bus voltage ``|u_d + du_j| <= u_max`` and the predicted current
+    ``|i_d + e_i| <= CURRENT_LIMIT_FRACTION i_max`` (``u_d``, ``i_d`` held over the horizon;
+    the load follows its model from the measured ``F_e``, ``dF_e/dt``: certainty
+    equivalence); the first move is applied through the same dead-zone inverse, bus and
+    current protection as :func:`lq_controller`. If a QP fails (limits that cannot all be
+    met), that sample takes the clipped LQ move; the count is in the message and in the
+    ``qp_fallback`` column. The reference is not previewed: ``u_d`` is the present one.
+    """
+    from .model import CURRENT_LIMIT_FRACTION
+    from .simulation import divergence_check, plant_sample_function
+
+    qp = mpc_problem(design, horizon)
+    # DAQP (dense active set, bundled with CasADi): prints nothing, unlike qpOASES's banner.
+    solver = ca.conic("causal_mpc", "daqp", {"h": ca.DM(qp.H).sparsity(), "a": ca.DM(qp.Ci_Gamma).sparsity()},
+                      {"error_on_fail": False})
+    Ts = case.Ts
+    true = case.true_plant(plant)
+    q, p = np.asarray(plant.as_vector(), float), np.asarray(true.as_vector(), float)
+    ff, dzi, guard = flat_feedforward_function(), dead_zone_inverse_function(), current_limit_function(Ts)
+    step = plant_sample_function(Ts)
+    i_lim = CURRENT_LIMIT_FRACTION * plant.i_max
+    n = case.n_samples
+    X = np.zeros((n + 1, 5))
+    X[0] = case.x0
+    U, U_lq, fallback = np.zeros(n + 1), np.zeros(n + 1), np.zeros(n + 1)
+    F, F_prev = case.F_load, float(case.F_load[0])
+    K = design.K
+    for k in range(n + 1):
+        x = X[k]
+        x_d, u_d = ff(case.reference[k], q)
+        x_d, u_d = np.asarray(x_d).ravel(), float(u_d)
+        s0 = np.concatenate([x - x_d, [F[k], (F[k] - F_prev) / Ts]])
+        F_prev = float(F[k])
+        base = x_d[_state_index("i_e")] + qp.Ci_Phi @ s0
+        sol = solver(h=qp.H, g=qp.G @ s0, a=qp.Ci_Gamma, lbx=-plant.u_max - u_d, ubx=plant.u_max - u_d,
+                     lba=-i_lim - base, uba=i_lim - base)
+        if solver.stats()["success"]:
+            du = float(sol["x"][0])
+        else:
+            fallback[k] = 1.0
+            du = float(np.clip(-K @ s0, -plant.u_max - u_d, plant.u_max - u_d))
+        U_lq[k] = u_d + du
+        lo, hi = (float(v) for v in guard(x, q))
+        U[k] = min(max(float(dzi(U_lq[k], q)), max(-plant.u_max, lo)), min(plant.u_max, hi))
+        if k < n:
+            X[k + 1] = np.asarray(step(x, U[k], F[k], p)).ravel()
+            if not np.all(np.isfinite(X[k + 1])):
+                X[k + 2:] = np.nan
+                break
+    reason = divergence_check(X, true)
+    return Trajectory(case.t.copy(), X, U, np.array(case.reference[:, 0]), np.array(F),
+                      status="diverged" if reason else "ok",
+                      message=reason or f"case {case.number}, MPC horizon {horizon}, "
+                                        f"{int(fallback.sum())} QP fallbacks",
+                      extra={"u_lq": U_lq, "qp_fallback": fallback})
+
+
 @dataclass(frozen=True)
 class CausalRun:
     """One setting of the sweep on the case: its weights and what its run reached."""
@@ -173,6 +295,7 @@ class CausalRun:
     peak_current_A: float | None
     peak_pressure_Pa: float | None
     spectral_radius: float
+    qp_fallbacks: int = 0
 
 
 @dataclass(frozen=True)
@@ -183,6 +306,9 @@ class CausalReference:
     ----------
     case : int
     load_model : str
+    horizon : int
+        0 for the LQ controller (clipped at the limits), else the MPC's prediction horizon
+        [samples].
     runs : tuple of CausalRun
         Every setting, in sweep order.
     best : CausalRun or None
@@ -196,6 +322,7 @@ class CausalReference:
 
     case: int
     load_model: str
+    horizon: int
     runs: tuple[CausalRun, ...]
     best: CausalRun | None
     trajectory: Trajectory | None
@@ -203,9 +330,9 @@ class CausalReference:
 
 
 def causal_reference(plant: PlantParams, case: "Case", rhos: Sequence[float] = RHO_DEFAULT,
-                     q_vs: Sequence[float] = Q_V_DEFAULT, load_model: str = "spectrum",
+                     q_vs: Sequence[float] = Q_V_DEFAULT, load_model: str = "spectrum", horizon: int = 0,
                      progress: Callable[[CausalRun], None] | None = None) -> CausalReference:
-    """Sweep the LQ reference over ``rhos x q_vs`` on ``case``; the best setting wins.
+    """Sweep the LQ reference (or its MPC) over ``rhos x q_vs`` on ``case``; the best setting wins.
 
     Parameters
     ----------
@@ -217,32 +344,43 @@ def causal_reference(plant: PlantParams, case: "Case", rhos: Sequence[float] = R
         The weights swept (``rho > 0``, ``q_v >= 0``).
     load_model : str
         One of :data:`LOAD_MODELS`.
+    horizon : int
+        0: the LQ controller, clipped at the limits (:func:`lq_controller`); ``N >= 1``: the
+        MPC with an ``N``-step prediction (:func:`simulate_mpc`, slower: about 6 s per
+        second of case at ``N = 50`` on 2 cores).
     progress : callable, optional
         Called with each setting's :class:`CausalRun` as it finishes.
 
     Raises
     ------
     CaseError
-        Empty or invalid weights, or an unknown load model.
+        Empty or invalid weights, an unknown load model, or a horizon out of range.
     """
     rhos, q_vs = tuple(rhos), tuple(q_vs)
     if not rhos or not q_vs:
         raise CaseError("the LQ sweep needs at least one rho and one q_v")
     designs = [lq_design(plant, case.Ts, rho, qv, load_model) for qv in q_vs for rho in rhos]
+    if horizon != 0:
+        mpc_problem(designs[0], horizon)  # checks the horizon before the first run
     t0 = time.perf_counter()
     runs, best, best_traj = [], None, None
     for d in designs:
-        tr = simulate_closed_loop(lq_controller(d, case.Ts), plant, case, np.zeros(0))
+        if horizon == 0:
+            tr = simulate_closed_loop(lq_controller(d, case.Ts), plant, case, np.zeros(0))
+        else:
+            tr = simulate_mpc(plant, case, d, horizon)
         m = compute_metrics(tr, case, "lq")
         at_limit = None
         if not m.diverged:
             u = tr.u[case.window]
             at_limit = float(np.mean(np.abs(u) >= plant.u_max * (1 - AT_LIMIT)))
         run = CausalRun(d.rho, d.q_v, tr.status, m.rms_error_m, at_limit, m.peak_voltage_V,
-                        m.peak_current_A, m.peak_pressure_Pa, d.spectral_radius)
+                        m.peak_current_A, m.peak_pressure_Pa, d.spectral_radius,
+                        int(tr.extra["qp_fallback"].sum()) if "qp_fallback" in tr.extra else 0)
         runs.append(run)
         if run.rms_m is not None and (best is None or run.rms_m < best.rms_m):
             best, best_traj = run, tr
         if progress is not None:
             progress(run)
-    return CausalReference(case.number, load_model, tuple(runs), best, best_traj, time.perf_counter() - t0)
+    return CausalReference(case.number, load_model, int(horizon), tuple(runs), best, best_traj,
+                           time.perf_counter() - t0)

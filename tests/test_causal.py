@@ -123,3 +123,44 @@ def test_cli_writes_its_result(tmp_path, capsys):
     assert res["load_model"] == "spectrum" and len(res["runs"]) == 1
     assert res["best"]["rms_m"] == res["runs"][0]["rms_m"] > 0
     assert {p.name for p in out.iterdir()} == {"causal.json", "trajectory.csv", "error.png", "voltage_current.png"}
+
+
+@pytest.mark.parametrize("horizon", [1, 7, 30])
+def test_mpc_moves_as_the_lq_without_active_limits(horizon):
+    # The QP's unconstrained minimiser, -H^-1 G s0, starts with the LQ move -K s0 for every
+    # horizon, because the terminal cost is the Riccati cost-to-go.
+    d = causal.lq_design(builtin_plant(), 1e-4, 30.0, 0.1)
+    qp = causal.mpc_problem(d, horizon)
+    rng = np.random.default_rng(horizon)
+    for _ in range(3):
+        s0 = rng.normal(size=7) * [1e-5, 1e-3, 1e5, 10.0, 10.0, 1e4, 1e6]
+        du = -np.linalg.solve(qp.H, qp.G @ s0)
+        assert du[0] == pytest.approx(-(d.K @ s0), rel=1e-6)
+
+
+def test_mpc_horizon_out_of_range_is_rejected():
+    d = causal.lq_design(builtin_plant(), 1e-4, 30.0)
+    for h in (0, -3, causal.MPC_HORIZON_MAX + 1, 2.5):
+        with pytest.raises(CaseError, match="horizon"):
+            causal.mpc_problem(d, h)
+
+
+def test_mpc_run_within_the_limits_and_no_worse_than_lq():
+    plant = builtin_plant()
+    case = dataclasses.replace(get_case(3).truncated(0.35), window_start=0.2)
+    lq = causal.causal_reference(plant, case, (30.0,), (0.1,), "spectrum")
+    mpc = causal.causal_reference(plant, case, (30.0,), (0.1,), "spectrum", horizon=20)
+    tr = mpc.trajectory
+    assert mpc.horizon == 20 and mpc.best.status == "ok" and mpc.best.qp_fallbacks == 0
+    assert np.max(np.abs(tr.u)) <= plant.u_max
+    assert np.max(np.abs(tr.x[:, 4])) <= plant.i_max
+    # The MPC handles the limits the LQ only clips. Measured on this piece: 5.09 um against
+    # the LQ's 5.17 um (1.6 %), so the comparison has a margin but no tolerance.
+    assert mpc.best.rms_m <= lq.best.rms_m
+
+
+def test_cli_horizon_out_of_range_exits_2(tmp_path, capsys):
+    out = tmp_path / "o"
+    rc = main(["causal", "--case", "3", "--duration", "0.05", "--horizon", "-1", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "horizon" in err and not out.exists()

@@ -1,5 +1,5 @@
-"""``eha-design causal``: what a causal LQ controller that knows the plant (and the load's
-spectrum) reaches on a case, beside a controller of the toolkit.
+"""``eha-design causal``: what a causal LQ (or MPC) controller that knows the plant (and the
+load's spectrum) reaches on a case, beside a controller of the toolkit.
 
 Runs :func:`eha_design.causal.causal_reference` (a sweep of the LQ weights) and the
 controller on the same case; prints each setting and both RMS errors over the window.
@@ -60,6 +60,10 @@ def add(sub: argparse._SubParsersAction) -> None:
                    "printed when the command runs)")
     p.add_argument("--q-v", type=_float_list, default=None, metavar="LIST",
                    help="velocity weights swept, comma-separated (default: eha_design.causal.Q_V_DEFAULT)")
+    p.add_argument("--horizon", type=int, default=0, metavar="N",
+                   help="0: the LQ controller clipped at the limits (default); N >= 1: its MPC, an "
+                   "N-sample prediction within the bus voltage and the current limit, LQ cost-to-go at "
+                   "the end (N = 50: about 13 s per setting on the 2 s of case 3)")
     p.add_argument("--controller", choices=("vdc", "pid", "rsmc"), default="vdc",
                    help="the controller compared (default vdc)")
     p.add_argument("--gains", type=Path, default=None,
@@ -79,7 +83,7 @@ def _um(v: float | None) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ..causal import Q_V_DEFAULT, RHO_DEFAULT, causal_reference, lq_design
+    from ..causal import Q_V_DEFAULT, RHO_DEFAULT, causal_reference, lq_design, mpc_problem
     from ..cases import get_case
     from ..errors import CaseError
     from ..io import atomic_write_text
@@ -96,7 +100,9 @@ def _run(args: argparse.Namespace) -> int:
     q_vs = Q_V_DEFAULT if args.q_v is None else args.q_v
     for rho in rhos:  # the weights, checked before the first run
         for q_v in q_vs:
-            lq_design(plant, case.Ts, rho, q_v, args.load_model)
+            design = lq_design(plant, case.Ts, rho, q_v, args.load_model)
+    if args.horizon != 0:
+        mpc_problem(design, args.horizon)
     ctrl, gains, options = controller_and_gains(args.controller, args.gains, plant, args.derivatives)
     if args.out is not None and args.out.exists() and not args.out.is_dir():
         raise CaseError(f"--out {args.out} exists and is not a folder")
@@ -115,12 +121,13 @@ def _run(args: argparse.Namespace) -> int:
                  else "")
         print(f"  {r.rho:8g} {r.q_v:6g} {_um(r.rms_m)} {lim} {peaks}", flush=True)
 
-    ref = causal_reference(plant, case, rhos, q_vs, args.load_model, progress=progress)
+    ref = causal_reference(plant, case, rhos, q_vs, args.load_model, args.horizon, progress=progress)
+    kind = "LQ" if args.horizon == 0 else f"MPC N={args.horizon}"
     print(f"\n{'':30s}{'RMS error [um]':>16s}")
     print(f"{label:30s}{_um(m.rms_error_m):>16s}")
     best = ref.best
     if best is not None:
-        print(f"{'LQ reference (' + args.load_model + ')':30s}{_um(best.rms_m):>16s}")
+        print(f"{kind + ' reference (' + args.load_model + ')':30s}{_um(best.rms_m):>16s}")
         print(f"best setting rho = {best.rho:g}, q_v = {best.q_v:g}; at the bus limit in "
               f"{100 * best.at_limit_fraction:.1f} % of the window; sweep {ref.wall_s:.1f} s")
 
@@ -129,7 +136,7 @@ def _run(args: argparse.Namespace) -> int:
 
         result = {
             "case": case.number, "duration_s": case.duration, "window_start_s": case.window_start,
-            "plant": plant.source, "load_model": args.load_model,
+            "plant": plant.source, "load_model": args.load_model, "horizon": args.horizon,
             "controller": args.controller, "controller_options": options, "gains_origin": gains.origin,
             "controller_rms_error_m": m.rms_error_m,
             "best": dataclasses.asdict(best) if best is not None else None,
@@ -137,11 +144,11 @@ def _run(args: argparse.Namespace) -> int:
         }
         written = ["causal.json"]
         if best is not None:
-            lq_label = f"LQ, {args.load_model} (rho {best.rho:g}, q_v {best.q_v:g})"
+            lq_label = f"{kind}, {args.load_model} (rho {best.rho:g}, q_v {best.q_v:g})"
             pair = [(label, run), (lq_label, ref.trajectory)]
             figures = {
                 "error.png": plots.tracking_error_figure(pair, case.window_start,
-                                                         f"case {case.number}: {label} vs causal LQ"),
+                                                         f"case {case.number}: {label} vs causal {kind}"),
                 "voltage_current.png": plots.voltage_current_figure(pair, plant.u_max, plant.i_max,
                                                                     f"case {case.number}"),
             }
