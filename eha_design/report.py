@@ -188,6 +188,36 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
                       f"{_fmt(r['peak_current_A'], 1, 4)} | {_fmt(r['peak_pressure_Pa'], 1e-6, 3)} |")
         md.append("")
 
+        # Case 3 beside causal references: what a causal controller that knows more reaches.
+        from .causal import LOAD_MODELS, causal_reference
+
+        refs = {}
+        for lm in LOAD_MODELS:
+            say(f"case 3: causal LQ reference, load model {lm} ...")
+            refs[lm] = causal_reference(plant, cases[3], load_model=lm)
+        pid3 = next(r["rms_error_m"] for r in rows if r["controller"] == "pid" and r["case"] == 3)
+        md += ["### Case 3 beside causal references", "",
+               "A discrete LQ tracker on the linearised plant (`eha-design causal`, `eha_design.causal`) "
+               "measures every state and the load, knows the exact nominal plant and, with the "
+               "*spectrum* load model, how the random load is generated; with *persistent*, only "
+               "that the load's rate persists, as the VDC's exact rates assume. Best of a sweep of its "
+               "weights, on the exact plant within the same limits. A reference, not a bound "
+               "(`eha-design bound` gives the preview optimum; `eha-design causal --horizon 50` "
+               "the constrained MPC form, slower).", "",
+               "| controller | case 3 RMS error [um] | x tuned PID |", "|---|---|---|"]
+        for name in RUNS:
+            r = next(r for r in rows if r["controller"] == name and r["case"] == 3)
+            ratio = pid3 / r["rms_error_m"] if r["rms_error_m"] else float("nan")
+            md.append(f"| {LABELS[name]} | {_fmt(r['rms_error_m'], 1e6)} | {ratio:.2f} |")
+        for lm, ref in refs.items():
+            b = ref.best
+            if b is None:
+                md.append(f"| causal LQ, {lm} load model | every setting diverged | |")
+                continue
+            md.append(f"| causal LQ, {lm} load model (rho {b.rho:g}, q_v {b.q_v:g}) | {_fmt(b.rms_m, 1e6)} | "
+                      f"{pid3 / b.rms_m:.2f} |")
+        md.append("")
+
         # 5. figures
         say("figures ...")
         md += ["## 4. Figures", ""]
@@ -200,6 +230,14 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
                                                         title=f"Case {cnum}: control effort"),
                            tmp / f"case{cnum}_effort.png")
             md += [f"### Case {cnum}: {case.title}", "", f"![tracking error]({f1})", "", f"![effort]({f2})", ""]
+            if cnum == 3 and refs["spectrum"].best is not None:
+                b = refs["spectrum"].best
+                pair = [(LABELS["vdc-filter"], trajs[("vdc-filter", 3)]),
+                        (f"causal LQ, spectrum (rho {b.rho:g}, q_v {b.q_v:g})", refs["spectrum"].trajectory)]
+                f5 = _fig_save(plots.tracking_error_figure(pair, case.window_start,
+                                                           title="Case 3: VDC beside the causal LQ reference"),
+                               tmp / "case3_causal.png")
+                md += [f"![causal reference]({f5})", ""]
         true5 = {k[: -len("_hat")]: v for k, v in
                  true_parameter_values(get_case(5).true_plant(plant)).items()}
         # Case 5 is the uncertain plant: the estimates of the run meant for it.

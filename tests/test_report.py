@@ -27,6 +27,9 @@ def test_report_quick(tmp_path):
         for n in "12345":
             assert (c, n) in got
     assert "**pass**" in md  # the C replay check ran and passed
+    # Case 3 beside both causal LQ references, each with a number (not "diverged")
+    for lm in ("spectrum", "persistent"):
+        assert re.search(rf"\| causal LQ, {lm} load model \(rho [0-9.]+, q_v [0-9.]+\) \| [0-9.]+ \|", md), lm
     # an interrupted or failed run must not touch an existing report: here a second run replaces it whole
     before = (out / "report.md").stat().st_mtime_ns
     r2 = subprocess.run([sys.executable, "-m", "eha_design", "report", "--out", str(out), "--duration", "0.25",
