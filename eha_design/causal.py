@@ -17,7 +17,7 @@ figure a causal controller reaches when it knows far more than the VDC does:
 The controller: the flat feedforward of the reference
 (:func:`eha_design.numeric.flat_feedforward_function`, friction at the desired velocity)
 plus the discrete LQ state feedback of the deviation and the load states, for the cost
-``sum((e_x/1 um)^2 + q_v (e_v/1 mm/s)^2 + rho (u/u_max)^2)``, on the plant and the load
+``sum((e_x/1 um)^2 + q_v (e_v/1 mm/s)^2 + rho ((u - u_d)/u_max)^2)``, on the plant and the load
 model discretised with zero-order hold at ``Ts``; then the exact dead-zone inverse, the
 bus voltage and the drive's current protection (the VDC's:
 :func:`eha_design.model.current_limit_voltages`). It runs on the exact nonlinear plant
@@ -101,7 +101,7 @@ class LQDesign:
     Attributes
     ----------
     rho, q_v : float
-        Weights of ``(u/u_max)^2`` and ``(e_v/1 mm/s)^2`` against ``(e_x/1 um)^2``.
+        Weights of ``((u - u_d)/u_max)^2`` and ``(e_v/1 mm/s)^2`` against ``(e_x/1 um)^2``.
     load_model : str
         One of :data:`LOAD_MODELS`.
     K : ndarray, shape (7,)
