@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 from pathlib import Path
 
-from .common import controller_and_gains, positive_float, write_png
+from .common import (add_comparison_arguments, check_out_folder, controller_and_gains, positive_float,
+                     write_comparison)
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -29,19 +29,10 @@ def add(sub: argparse._SubParsersAction) -> None:
         "IPOPT's is local. Long cases are slow (the first 0.4 s of case 3: 216 iterations, "
         "about 3.3 minutes on 2 cores): cut them with --duration.",
     )
-    p.add_argument("--case", required=True, metavar="N", help="simulation case 1-5")
-    p.add_argument("--duration", type=positive_float, default=None,
-                   help="cut the case to its first DURATION seconds (default: the whole case)")
+    add_comparison_arguments(p, "compared and started from")
     p.add_argument("--window-start", type=positive_float, default=None, metavar="S",
                    help="start of the metric window [s] (default: the case's; 0 when the cut case "
                    "ends before it)")
-    p.add_argument("--plant", default=None, help="plant TOML file or built-in name (default li2018)")
-    p.add_argument("--controller", choices=("vdc", "pid", "rsmc"), default="vdc",
-                   help="the controller compared and started from (default vdc)")
-    p.add_argument("--gains", type=Path, default=None,
-                   help="its gains file (default: the shipped tuned gains, or the starting-gain rule)")
-    p.add_argument("--derivatives", choices=("filter", "exact"), default=None,
-                   help="VDC: how the required values' rates are formed (default: the gains file's)")
     p.add_argument("--max-iter", type=int, default=300, help="IPOPT iterations (default 300)")
     p.add_argument("--out", type=Path, default=None, help="folder for bound.json, trajectory.csv, figures")
     p.set_defaults(func=_run)
@@ -51,7 +42,6 @@ def _run(args: argparse.Namespace) -> int:
     from ..bound import tracking_bound
     from ..cases import get_case
     from ..errors import CaseError
-    from ..io import atomic_write_text
     from ..params import load_plant
     from ..simulation import simulate_closed_loop
 
@@ -68,8 +58,7 @@ def _run(args: argparse.Namespace) -> int:
         raise CaseError(f"--max-iter = {args.max_iter} must be a positive integer")
     plant = load_plant(args.plant)
     ctrl, gains, options = controller_and_gains(args.controller, args.gains, plant, args.derivatives)
-    if args.out is not None and args.out.exists() and not args.out.is_dir():
-        raise CaseError(f"--out {args.out} exists and is not a folder")
+    check_out_folder(args.out)
 
     # --- run --------------------------------------------------------------------------------
     run = simulate_closed_loop(ctrl, plant, case, gains.vector(ctrl.gain_names))
@@ -92,8 +81,6 @@ def _run(args: argparse.Namespace) -> int:
           f"window; replay deviation {b.replay_deviation_m:.2g} m; {b.message}; {b.wall_s:.1f} s")
 
     if args.out is not None:
-        from .. import plots
-
         result = {
             "case": b.case, "duration_s": b.duration, "window_start_s": b.window_start,
             "plant": plant.source, "controller": args.controller, "controller_options": options,
@@ -102,18 +89,9 @@ def _run(args: argparse.Namespace) -> int:
             "replay_deviation_m": b.replay_deviation_m, "at_limit_fraction": b.at_limit_fraction,
             "iterations": b.iterations, "wall_s": round(b.wall_s, 3),
         }
-        pair = [(label, run), ("preview optimum", b.trajectory)]
-        figures = {
-            "error.png": plots.tracking_error_figure(pair, case.window_start,
-                                                     f"case {case.number}: {label} vs preview optimum"),
-            "voltage_current.png": plots.voltage_current_figure(pair, plant.u_max, plant.i_max,
-                                                                f"case {case.number}"),
-        }
-        atomic_write_text(args.out / "trajectory.csv", b.trajectory.to_csv_text())
-        for name, fig in figures.items():
-            write_png(args.out / name, fig)
-        atomic_write_text(args.out / "bound.json", json.dumps(result, indent=2) + "\n")
-        print(f"wrote {args.out}/bound.json, trajectory.csv, error.png, voltage_current.png")
+        written = write_comparison(args.out, "bound.json", result, [(label, run), ("preview optimum", b.trajectory)],
+                                   case, plant, f"case {case.number}: {label} vs preview optimum")
+        print(f"wrote {args.out}/" + ", ".join(written))
     if b.status != "optimal":
         print(f"eha-design: IPOPT did not converge ({b.message}); the optimum is not reached, "
               "the figure is only what the last iterate reaches", file=sys.stderr)

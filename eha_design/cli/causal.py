@@ -16,18 +16,7 @@ import json
 import sys
 from pathlib import Path
 
-from .common import controller_and_gains, positive_float, write_png
-
-
-def _float_list(text: str) -> tuple[float, ...]:
-    """``"10,20,30"`` -> ``(10.0, 20.0, 30.0)``; the values are checked by the LQ design."""
-    try:
-        out = tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of numbers") from None
-    if not out:
-        raise argparse.ArgumentTypeError("no value given")
-    return out
+from .common import add_comparison_arguments, check_out_folder, controller_and_gains, float_list, write_comparison
 
 
 #: eha_design.causal.LOAD_MODELS, spelled here so that building the parser imports no
@@ -45,31 +34,22 @@ def add(sub: argparse._SubParsersAction) -> None:
         "the best RMS error over the case's window with a controller's. It knows more than the "
         "VDC (every state, the exact nominal plant and, with --load-model spectrum, how the random "
         "load is generated); LQ is optimal only without limits, so the figure is a reference, "
-        "not a bound (the preview bound is `eha-design bound`). About 2 s per setting and "
-        "second of case on 2 cores.",
+        "not a bound (the preview bound is `eha-design bound`). The default sweep of the LQ "
+        "takes about 20 s on the 2 s of case 3 on 2 cores.",
     )
-    p.add_argument("--case", required=True, metavar="N", help="simulation case 1-5")
-    p.add_argument("--duration", type=positive_float, default=None,
-                   help="cut the case to its first DURATION seconds (default: the whole case)")
-    p.add_argument("--plant", default=None, help="plant TOML file or built-in name (default li2018)")
+    add_comparison_arguments(p, "compared")
     p.add_argument("--load-model", choices=LOAD_MODELS, default="spectrum",
                    help="what the LQ knows of the load: its generating spectrum, or only that its "
                    "rate persists (what the VDC's exact rates assume); default spectrum")
-    p.add_argument("--rho", type=_float_list, default=None, metavar="LIST",
+    p.add_argument("--rho", type=float_list, default=None, metavar="LIST",
                    help="voltage weights swept, comma-separated (default: eha_design.causal.RHO_DEFAULT, "
                    "printed when the command runs)")
-    p.add_argument("--q-v", type=_float_list, default=None, metavar="LIST",
+    p.add_argument("--q-v", type=float_list, default=None, metavar="LIST",
                    help="velocity weights swept, comma-separated (default: eha_design.causal.Q_V_DEFAULT)")
     p.add_argument("--horizon", type=int, default=0, metavar="N",
                    help="0: the LQ controller clipped at the limits (default); N >= 1: its MPC, an "
                    "N-sample prediction within the bus voltage and the current limit, LQ cost-to-go at "
                    "the end (N = 50: about 13 s per setting on the 2 s of case 3)")
-    p.add_argument("--controller", choices=("vdc", "pid", "rsmc"), default="vdc",
-                   help="the controller compared (default vdc)")
-    p.add_argument("--gains", type=Path, default=None,
-                   help="its gains file (default: the shipped tuned gains, or the starting-gain rule)")
-    p.add_argument("--derivatives", choices=("filter", "exact"), default=None,
-                   help="VDC: how the required values' rates are formed (default: the gains file's)")
     p.add_argument("--out", type=Path, default=None, help="folder for causal.json, trajectory.csv, figures")
     p.set_defaults(func=_run)
 
@@ -85,7 +65,6 @@ def _um(v: float | None) -> str:
 def _run(args: argparse.Namespace) -> int:
     from ..causal import Q_V_DEFAULT, RHO_DEFAULT, causal_reference, lq_design, mpc_problem
     from ..cases import get_case
-    from ..errors import CaseError
     from ..io import atomic_write_text
     from ..metrics import compute_metrics
     from ..params import load_plant
@@ -104,8 +83,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.horizon != 0:
         mpc_problem(design, args.horizon)
     ctrl, gains, options = controller_and_gains(args.controller, args.gains, plant, args.derivatives)
-    if args.out is not None and args.out.exists() and not args.out.is_dir():
-        raise CaseError(f"--out {args.out} exists and is not a folder")
+    check_out_folder(args.out)
 
     # --- run --------------------------------------------------------------------------------
     label = f"{args.controller}" + (f" ({options['derivatives']})" if options else "")
@@ -132,8 +110,6 @@ def _run(args: argparse.Namespace) -> int:
               f"{100 * best.at_limit_fraction:.1f} % of the window; sweep {ref.wall_s:.1f} s")
 
     if args.out is not None:
-        from .. import plots
-
         result = {
             "case": case.number, "duration_s": case.duration, "window_start_s": case.window_start,
             "plant": plant.source, "load_model": args.load_model, "horizon": args.horizon,
@@ -142,22 +118,14 @@ def _run(args: argparse.Namespace) -> int:
             "best": dataclasses.asdict(best) if best is not None else None,
             "runs": [dataclasses.asdict(r) for r in ref.runs], "wall_s": round(ref.wall_s, 3),
         }
-        written = ["causal.json"]
         if best is not None:
-            lq_label = f"{kind}, {args.load_model} (rho {best.rho:g}, q_v {best.q_v:g})"
-            pair = [(label, run), (lq_label, ref.trajectory)]
-            figures = {
-                "error.png": plots.tracking_error_figure(pair, case.window_start,
-                                                         f"case {case.number}: {label} vs causal {kind}"),
-                "voltage_current.png": plots.voltage_current_figure(pair, plant.u_max, plant.i_max,
-                                                                    f"case {case.number}"),
-            }
-            atomic_write_text(args.out / "trajectory.csv", ref.trajectory.to_csv_text())
-            for name, fig in figures.items():
-                write_png(args.out / name, fig)
-            written = ["causal.json", "trajectory.csv", *figures]
-        atomic_write_text(args.out / "causal.json", json.dumps(result, indent=2) + "\n")
-        print(f"wrote {', '.join(str(args.out / w) for w in written)}")
+            pair = [(label, run), (f"{kind}, {args.load_model} (rho {best.rho:g}, q_v {best.q_v:g})", ref.trajectory)]
+            written = write_comparison(args.out, "causal.json", result, pair, case, plant,
+                                       f"case {case.number}: {label} vs causal {kind}")
+        else:  # nothing to draw: the sweep's table alone
+            atomic_write_text(args.out / "causal.json", json.dumps(result, indent=2) + "\n")
+            written = ["causal.json"]
+        print(f"wrote {args.out}/" + ", ".join(written))
     if best is None:
         print("eha-design: every LQ setting diverged; try larger --rho", file=sys.stderr)
         return 1

@@ -23,15 +23,70 @@ def positive_float(text: str) -> float:
     return value
 
 
+def _number_list(text: str, convert, what: str) -> tuple:
+    try:
+        out = tuple(convert(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of {what}") from None
+    if not out:
+        raise argparse.ArgumentTypeError(f"no {what[:-1]} given")
+    return out
+
+
 def case_list(text: str) -> tuple[int, ...]:
     """``"1,3,4"`` -> ``(1, 3, 4)``; the case numbers themselves are checked by the cases module."""
-    try:
-        out = tuple(int(c) for c in text.split(",") if c.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of case numbers") from None
-    if not out:
-        raise argparse.ArgumentTypeError("no case given")
-    return out
+    return _number_list(text, int, "case numbers")
+
+
+def float_list(text: str) -> tuple[float, ...]:
+    """``"10,20,30"`` -> ``(10.0, 20.0, 30.0)``; the values themselves are checked where used."""
+    return _number_list(text, float, "numbers")
+
+
+def add_comparison_arguments(p: argparse.ArgumentParser, compared: str) -> None:
+    """The arguments of a command that holds a reference against a controller on a case:
+    ``--case --duration --plant --controller --gains --derivatives``."""
+    from pathlib import Path
+
+    p.add_argument("--case", required=True, metavar="N", help="simulation case 1-5")
+    p.add_argument("--duration", type=positive_float, default=None,
+                   help="cut the case to its first DURATION seconds (default: the whole case)")
+    p.add_argument("--plant", default=None, help="plant TOML file or built-in name (default li2018)")
+    p.add_argument("--controller", choices=("vdc", "pid", "rsmc"), default="vdc",
+                   help=f"the controller {compared} (default vdc)")
+    p.add_argument("--gains", type=Path, default=None,
+                   help="its gains file (default: the shipped tuned gains, or the starting-gain rule)")
+    p.add_argument("--derivatives", choices=("filter", "exact"), default=None,
+                   help="VDC: how the required values' rates are formed (default: the gains file's)")
+
+
+def check_out_folder(out) -> None:
+    """``--out`` must be a folder or not exist yet (checked before anything runs)."""
+    from ..errors import CaseError
+
+    if out is not None and out.exists() and not out.is_dir():
+        raise CaseError(f"--out {out} exists and is not a folder")
+
+
+def write_comparison(out, json_name: str, result: dict, pair, case, plant, title: str) -> list[str]:
+    """Write a controller's run beside a reference run into ``out``: ``trajectory.csv`` (the
+    reference, the last of ``pair``), ``error.png``, ``voltage_current.png`` and, last,
+    ``json_name`` holding ``result``; each file atomically. Returns the names written."""
+    import json
+
+    from .. import plots
+    from ..io import atomic_write_text
+
+    figures = {
+        "error.png": plots.tracking_error_figure(pair, case.window_start, title),
+        "voltage_current.png": plots.voltage_current_figure(pair, plant.u_max, plant.i_max,
+                                                            f"case {case.number}"),
+    }
+    atomic_write_text(out / "trajectory.csv", pair[-1][1].to_csv_text())
+    for name, fig in figures.items():
+        write_png(out / name, fig)
+    atomic_write_text(out / json_name, json.dumps(result, indent=2) + "\n")
+    return [json_name, "trajectory.csv", *figures]
 
 
 def controller_and_gains(name: str, gains_path, plant, derivatives: str | None):
