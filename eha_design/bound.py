@@ -37,6 +37,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import CaseError
+from .metrics import at_limit_fraction
 from .numeric import applied_voltage_function, armature_plant_function, dead_zone_inverse_function
 from .params import PlantParams
 from .simulation import N_SUB_DEFAULT, Trajectory, plant_sample_function, rk4_step
@@ -48,8 +49,6 @@ if TYPE_CHECKING:
 ERROR_UNIT = 1e-6
 #: Weight of ``mean((u_a/u_max)^2)`` against the mean-square error in um^2.
 EFFORT_WEIGHT = 1e-3
-#: A sample counts as at the bus limit within this fraction of ``u_max``.
-AT_LIMIT = 1e-3
 #: IPOPT's exit statuses read as converged.
 CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
@@ -214,10 +213,9 @@ def tracking_bound(
     traj = Trajectory(t=np.arange(N + 1) * case.Ts, x=xr, u=np.append(u_cmd, u_cmd[-1]), x_ref=ref,
                       F_load=F, status="ok" if np.all(np.isfinite(xr)) else "diverged",
                       message=f"case {case.number} preview optimum, IPOPT {ret}")
-    at_limit = np.abs(u_cmd[k0:]) >= true.u_max * (1 - AT_LIMIT)
     return TrackingBound(
         case=case.number, window_start=case.window_start, duration=case.duration, status=status,
         message=f"IPOPT {ret} after {iters} iterations", rms_m=_window_rms(xr[:, 0], ref, k0),
         guess_rms_m=_window_rms(guess.x[:, 0], ref, k0),
         replay_deviation_m=float(np.max(np.abs(xr[:, 0] - x_opt[:, 0]))),
-        at_limit_fraction=float(np.mean(at_limit)), iterations=iters, wall_s=wall, trajectory=traj)
+        at_limit_fraction=at_limit_fraction(u_cmd[k0:], true.u_max), iterations=iters, wall_s=wall, trajectory=traj)

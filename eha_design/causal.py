@@ -37,6 +37,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import TYPE_CHECKING, Callable, Sequence
 
 import casadi as ca
@@ -47,7 +48,7 @@ from .controller import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
 from .controllers._common import design_operating_point
 from .controllers.pid import V_OP
 from .errors import CaseError
-from .metrics import compute_metrics
+from .metrics import at_limit_fraction, compute_metrics
 from .numeric import current_limit_function, dead_zone_inverse_function, flat_feedforward_function, linearize_plant
 from .params import PARAMETER_NAMES, PlantParams
 from .simulation import Trajectory, simulate_closed_loop
@@ -66,8 +67,6 @@ RHO_DEFAULT = (10.0, 20.0, 30.0, 45.0, 70.0, 100.0)
 Q_V_DEFAULT = (0.0, 0.1)
 #: Longest MPC prediction [samples] (the condensed QP is dense in it).
 MPC_HORIZON_MAX = 500
-#: A sample counts as at the bus limit within this fraction of ``u_max`` (as in bound).
-AT_LIMIT = 1e-3
 
 
 def load_exosystem(load_model: str) -> np.ndarray:
@@ -126,16 +125,39 @@ class LQDesign:
     S: np.ndarray
 
 
-def lq_design(plant: PlantParams, Ts: float, rho: float, q_v: float = 0.0,
-              load_model: str = "spectrum") -> LQDesign:
-    """The LQ gain of one setting (see the module docstring)."""
-    from scipy import linalg
-
+def _check_weights(rho: float, q_v: float) -> None:
     for name, v in (("rho", rho), ("q_v", q_v)):
         if not (isinstance(v, (int, float)) and math.isfinite(v)):
             raise CaseError(f"LQ weight {name} = {v!r} is not a finite number")
     if rho <= 0 or q_v < 0:
         raise CaseError(f"LQ weights: rho = {rho!r} must be > 0 and q_v = {q_v!r} >= 0")
+
+
+def _check_horizon(horizon: int) -> None:
+    if not (isinstance(horizon, (int, np.integer)) and 1 <= horizon <= MPC_HORIZON_MAX):
+        raise CaseError(f"MPC horizon = {horizon!r} must be an integer in 1..{MPC_HORIZON_MAX} samples")
+
+
+def check_sweep(rhos: Sequence[float], q_vs: Sequence[float], load_model: str, horizon: int = 0) -> None:
+    """Raise :class:`~eha_design.errors.CaseError` for a sweep :func:`causal_reference` cannot
+    run: no weights, a weight out of range, an unknown load model, a horizon out of range
+    (``0`` is the LQ). Cheap: nothing is designed."""
+    if not tuple(rhos) or not tuple(q_vs):
+        raise CaseError("the LQ sweep needs at least one rho and one q_v")
+    for rho in rhos:
+        for q_v in q_vs:
+            _check_weights(rho, q_v)
+    load_exosystem(load_model)  # an unknown load model raises
+    if horizon != 0:
+        _check_horizon(horizon)
+
+
+def lq_design(plant: PlantParams, Ts: float, rho: float, q_v: float = 0.0,
+              load_model: str = "spectrum") -> LQDesign:
+    """The LQ gain of one setting (see the module docstring)."""
+    from scipy import linalg
+
+    _check_weights(rho, q_v)
     A_F = load_exosystem(load_model)
     x_op, u_op = design_operating_point(plant, V_OP)
     A, B, E = linearize_plant(plant, x_op, u_op)
@@ -151,6 +173,31 @@ def lq_design(plant: PlantParams, Ts: float, rho: float, q_v: float = 0.0,
     return LQDesign(float(rho), float(q_v), load_model, K.reshape(-1), radius, Ad, Bd, Q, R, S)
 
 
+@lru_cache(maxsize=None)
+def augmented_state_function(Ts: float) -> ca.Function:
+    """``causal_state(y[6], F_prev, r[6], q) -> (s[7], u_d, x_d[5])``: what the LQ and its MPC
+    feed back, ``s = [x - x_d; F_e; (F_e - F_prev)/Ts]``, with the flat feedforward of ``r``."""
+    y, F_prev = ca.SX.sym("y", len(MEASUREMENT_NAMES)), ca.SX.sym("F_prev")
+    r, q = ca.SX.sym("r", len(REFERENCE_NAMES)), ca.SX.sym("q", len(PARAMETER_NAMES))
+    x_d, u_d = flat_feedforward_function()(r, q)
+    F = y[5]
+    s = ca.vertcat(y[:5] - x_d, F, (F - F_prev) / Ts)
+    return ca.Function("causal_state", [y, F_prev, r, q], [s, u_d, x_d],
+                       ["y", "F_prev", "r", "q"], ["s", "u_d", "x_d"])
+
+
+@lru_cache(maxsize=None)
+def drive_command_function(Ts: float) -> ca.Function:
+    """``causal_command(u_a, x[5], q) -> u``: the command for an armature voltage ``u_a``: the
+    exact dead-zone inverse, then the bus ``+-u_max`` and the drive's current protection."""
+    u_a, x, q = ca.SX.sym("u_a"), ca.SX.sym("x", 5), ca.SX.sym("q", len(PARAMETER_NAMES))
+    u_cmd = dead_zone_inverse_function()(u_a, q)
+    u_lo, u_hi = current_limit_function(Ts)(x, q)
+    u_max = q[PARAMETER_NAMES.index("u_max")]
+    u = ca.fmin(ca.fmax(u_cmd, ca.fmax(-u_max, u_lo)), ca.fmin(u_max, u_hi))
+    return ca.Function("causal_command", [u_a, x, q], [u], ["u_a", "x", "q"], ["u"])
+
+
 def lq_controller(design: LQDesign, Ts: float) -> SampledController:
     """The LQ reference as a :class:`~eha_design.controller.SampledController` named ``"lq"``
     (no gains; its state is the previous load measurement)."""
@@ -159,15 +206,10 @@ def lq_controller(design: LQDesign, Ts: float) -> SampledController:
     r = ca.SX.sym("r", len(REFERENCE_NAMES))
     g = ca.SX.sym("g", 0)
     q = ca.SX.sym("q", len(PARAMETER_NAMES))
-    x_d, u_d = flat_feedforward_function()(r, q)
-    F = y[5]
-    s = ca.vertcat(y[:5] - x_d, F, (F - c[0]) / Ts)
+    s, u_d, _ = augmented_state_function(Ts)(y, c[0], r, q)
     u_lin = u_d - ca.dot(ca.DM(design.K), s)
-    u_cmd = dead_zone_inverse_function()(u_lin, q)
-    u_lo, u_hi = current_limit_function(Ts)(y[:5], q)
-    u_max = q[PARAMETER_NAMES.index("u_max")]
-    u = ca.fmin(ca.fmax(u_cmd, ca.fmax(-u_max, u_lo)), ca.fmin(u_max, u_hi))
-    step = ca.Function("lq_step", [c, y, r, g, q], [u, F, u_lin], ["c", "y", "r", "g", "q"], ["u", "c_next", "log"])
+    u = drive_command_function(Ts)(u_lin, y[:5], q)
+    step = ca.Function("lq_step", [c, y, r, g, q], [u, y[5], u_lin], ["c", "y", "r", "g", "q"], ["u", "c_next", "log"])
     return SampledController(
         "lq", step, (), ("F_prev",), ("u_lq",), lambda q_, g_, y0, r0: np.array([float(y0[5])]), Ts,
         options={"rho": design.rho, "q_v": design.q_v, "load_model": design.load_model},
@@ -200,8 +242,7 @@ def mpc_problem(design: LQDesign, horizon: int) -> MPCProblem:
     """The QP of the MPC: the LQ stage cost over ``horizon`` steps and the LQ cost-to-go
     ``S`` at the end, so that without active limits its first move is the LQ's, ``-K s0``,
     for every horizon."""
-    if not (isinstance(horizon, (int, np.integer)) and 1 <= horizon <= MPC_HORIZON_MAX):
-        raise CaseError(f"MPC horizon = {horizon!r} must be an integer in 1..{MPC_HORIZON_MAX} samples")
+    _check_horizon(horizon)
     Ad, Bd, n, N = design.Ad, design.Bd, design.Ad.shape[0], int(horizon)
     Phi, Gam = np.zeros((n * N, n)), np.zeros((n * N, N))
     powers = [np.eye(n)]
@@ -243,7 +284,7 @@ def simulate_mpc(plant: PlantParams, case: "Case", design: LQDesign, horizon: in
     Ts = case.Ts
     true = case.true_plant(plant)
     q, p = np.asarray(plant.as_vector(), float), np.asarray(true.as_vector(), float)
-    ff, dzi, guard = flat_feedforward_function(), dead_zone_inverse_function(), current_limit_function(Ts)
+    front, command = augmented_state_function(Ts), drive_command_function(Ts)
     step = plant_sample_function(Ts)
     i_lim = CURRENT_LIMIT_FRACTION * plant.i_max
     n = case.n_samples
@@ -254,9 +295,8 @@ def simulate_mpc(plant: PlantParams, case: "Case", design: LQDesign, horizon: in
     K = design.K
     for k in range(n + 1):
         x = X[k]
-        x_d, u_d = ff(case.reference[k], q)
-        x_d, u_d = np.asarray(x_d).ravel(), float(u_d)
-        s0 = np.concatenate([x - x_d, [F[k], (F[k] - F_prev) / Ts]])
+        s0, u_d, x_d = front(np.append(x, F[k]), F_prev, case.reference[k], q)
+        s0, u_d, x_d = np.asarray(s0).ravel(), float(u_d), np.asarray(x_d).ravel()
         F_prev = float(F[k])
         base = x_d[_state_index("i_e")] + qp.Ci_Phi @ s0
         sol = solver(h=qp.H, g=qp.G @ s0, a=qp.Ci_Gamma, lbx=-plant.u_max - u_d, ubx=plant.u_max - u_d,
@@ -267,8 +307,7 @@ def simulate_mpc(plant: PlantParams, case: "Case", design: LQDesign, horizon: in
             fallback[k] = 1.0
             du = float(np.clip(-K @ s0, -plant.u_max - u_d, plant.u_max - u_d))
         U_lq[k] = u_d + du
-        lo, hi = (float(v) for v in guard(x, q))
-        U[k] = min(max(float(dzi(U_lq[k], q)), max(-plant.u_max, lo)), min(plant.u_max, hi))
+        U[k] = float(command(U_lq[k], x, q))
         if k < n:
             X[k + 1] = np.asarray(step(x, U[k], F[k], p)).ravel()
             if not np.all(np.isfinite(X[k + 1])):
@@ -357,11 +396,8 @@ def causal_reference(plant: PlantParams, case: "Case", rhos: Sequence[float] = R
         Empty or invalid weights, an unknown load model, or a horizon out of range.
     """
     rhos, q_vs = tuple(rhos), tuple(q_vs)
-    if not rhos or not q_vs:
-        raise CaseError("the LQ sweep needs at least one rho and one q_v")
+    check_sweep(rhos, q_vs, load_model, horizon)
     designs = [lq_design(plant, case.Ts, rho, qv, load_model) for qv in q_vs for rho in rhos]
-    if horizon != 0:
-        mpc_problem(designs[0], horizon)  # checks the horizon before the first run
     t0 = time.perf_counter()
     runs, best, best_traj = [], None, None
     for d in designs:
@@ -370,10 +406,7 @@ def causal_reference(plant: PlantParams, case: "Case", rhos: Sequence[float] = R
         else:
             tr = simulate_mpc(plant, case, d, horizon)
         m = compute_metrics(tr, case, "lq")
-        at_limit = None
-        if not m.diverged:
-            u = tr.u[case.window]
-            at_limit = float(np.mean(np.abs(u) >= plant.u_max * (1 - AT_LIMIT)))
+        at_limit = None if m.diverged else at_limit_fraction(tr.u[case.window], plant.u_max)
         run = CausalRun(d.rho, d.q_v, tr.status, m.rms_error_m, at_limit, m.peak_voltage_V,
                         m.peak_current_A, m.peak_pressure_Pa, d.spectral_radius,
                         int(tr.extra["qp_fallback"].sum()) if "qp_fallback" in tr.extra else 0)

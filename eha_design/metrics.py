@@ -98,6 +98,15 @@ class RunMetrics:
         return d
 
 
+#: A command counts as at the bus limit within this fraction of ``u_max``.
+AT_LIMIT = 1e-3
+
+
+def at_limit_fraction(u: np.ndarray, u_max: float) -> float:
+    """Fraction of the commands ``u`` at the bus limit ``+-u_max`` (within :data:`AT_LIMIT`)."""
+    return float(np.mean(np.abs(np.asarray(u, dtype=float)) >= u_max * (1 - AT_LIMIT)))
+
+
 def compute_metrics(traj: "Trajectory", case: "Case", controller: str = "") -> RunMetrics:
     """The :class:`RunMetrics` of ``traj`` run on ``case``.
 

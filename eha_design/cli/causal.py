@@ -63,7 +63,7 @@ def _um(v: float | None) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ..causal import Q_V_DEFAULT, RHO_DEFAULT, causal_reference, lq_design, mpc_problem
+    from ..causal import Q_V_DEFAULT, RHO_DEFAULT, causal_reference, check_sweep
     from ..cases import get_case
     from ..io import atomic_write_text
     from ..metrics import compute_metrics
@@ -77,11 +77,7 @@ def _run(args: argparse.Namespace) -> int:
     plant = load_plant(args.plant)
     rhos = RHO_DEFAULT if args.rho is None else args.rho
     q_vs = Q_V_DEFAULT if args.q_v is None else args.q_v
-    for rho in rhos:  # the weights, checked before the first run
-        for q_v in q_vs:
-            design = lq_design(plant, case.Ts, rho, q_v, args.load_model)
-    if args.horizon != 0:
-        mpc_problem(design, args.horizon)
+    check_sweep(rhos, q_vs, args.load_model, args.horizon)  # before the first run
     ctrl, gains, options = controller_and_gains(args.controller, args.gains, plant, args.derivatives)
     check_out_folder(args.out)
 

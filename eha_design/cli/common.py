@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
 
 
 def finite_float(text: str) -> float:
@@ -46,8 +47,6 @@ def float_list(text: str) -> tuple[float, ...]:
 def add_comparison_arguments(p: argparse.ArgumentParser, compared: str) -> None:
     """The arguments of a command that holds a reference against a controller on a case:
     ``--case --duration --plant --controller --gains --derivatives``."""
-    from pathlib import Path
-
     p.add_argument("--case", required=True, metavar="N", help="simulation case 1-5")
     p.add_argument("--duration", type=positive_float, default=None,
                    help="cut the case to its first DURATION seconds (default: the whole case)")
