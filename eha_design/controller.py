@@ -22,7 +22,7 @@ this one object, so the controller that is tuned is the one that is exported.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Any, Callable
 
 import casadi as ca
 import numpy as np
@@ -53,6 +53,9 @@ class SampledController:
         Sample period [s].
     options : dict
         Options the controller was built with (for reports and gains files).
+    sensors : SensorProfile or None
+        The sensor profile the controller was built for (:mod:`eha_design.sensors`):
+        simulations run it by default; ``None`` is the ideal profile.
     aux : dict
         Further generated CasADi functions by name, for the export and the tests; VDC
         has ``"initial_state"`` ``(y0, r0, g, q) -> c0`` (what :attr:`initial_state`
@@ -68,6 +71,7 @@ class SampledController:
     Ts: float
     options: dict = field(default_factory=dict)
     aux: dict = field(default_factory=dict)
+    sensors: Any = None
 
     def __post_init__(self) -> None:
         nc, ng = len(self.state_names), len(self.gain_names)
@@ -77,3 +81,19 @@ class SampledController:
                 raise ValueError(f"{self.name}: step input {k} has size {self.step.size1_in(k)}, expected {n}")
         if self.step.size1_out(1) != nc or self.step.size1_out(2) != len(self.log_names):
             raise ValueError(f"{self.name}: step outputs do not match state_names/log_names")
+
+
+def signals_read(controller: SampledController) -> tuple[str, ...]:
+    """The measurements (:data:`MEASUREMENT_NAMES`) the controller's step depends on.
+
+    Read off the expression graph, not declared: a controller cannot claim to do without
+    a sensor it actually uses. A step that only evaluates as MX is taken to read all.
+    """
+    f = controller.step
+    try:
+        args = [ca.SX.sym(f"a{k}", f.sparsity_in(k)) for k in range(f.n_in())]
+        out = ca.vertcat(*[ca.vec(o) for o in f.call(args)])
+    except (RuntimeError, NotImplementedError):
+        return MEASUREMENT_NAMES
+    y = args[1]
+    return tuple(n for k, n in enumerate(MEASUREMENT_NAMES) if ca.depends_on(out, y[k]))

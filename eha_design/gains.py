@@ -42,6 +42,9 @@ METADATA_KEYS: dict[str, tuple[type, ...]] = {
     "options": (dict,),
 }
 _REQUIRED_KEYS = ("controller", "gains")
+#: Gains of the estimators any controller may be wrapped with (:mod:`eha_design.estimator`),
+#: name -> (default, unit): every controller's gains file may give them, none must.
+ESTIMATOR_GAINS: dict[str, tuple[float, str]] = {"omega_v": (1000.0, "rad/s")}
 _RULES = ("pos", "nonneg", "real")
 
 
@@ -79,6 +82,11 @@ class GainSpec:
         names = tuple(self.names)
         if len(set(names)) != len(names) or not names:
             raise GainsError(f"GainSpec {self.controller}: names = {names!r} must be distinct and non-empty")
+        # Every controller may be wrapped with the estimators, so every spec has their gains,
+        # with defaults: no gains file has to name them.
+        names += tuple(n for n in ESTIMATOR_GAINS if n not in names)
+        object.__setattr__(self, "units", {**{n: u for n, (_, u) in ESTIMATOR_GAINS.items()}, **dict(self.units)})
+        object.__setattr__(self, "defaults", {**{n: v for n, (v, _) in ESTIMATOR_GAINS.items()}, **dict(self.defaults)})
         for k, rule in self.rules.items():
             if k not in names:
                 raise GainsError(f"GainSpec {self.controller}: rule for unknown gain {k!r}")
@@ -197,8 +205,11 @@ class GainSet:
         return gain_spec(self.controller)
 
     def vector(self, names: Sequence[str] | None = None) -> list[float]:
-        """The values in the order of ``names`` (default: the spec's order, i.e. ``g``)."""
-        names = self.spec.names if names is None else names
+        """The values in the order of ``names`` (default: the spec's order without the
+        estimator gains, i.e. the ``g`` of the controller built without estimators; a
+        controller's own order is ``controller.gain_names``)."""
+        if names is None:
+            names = [n for n in self.spec.names if n not in ESTIMATOR_GAINS]
         missing = [n for n in names if n not in self.values]
         if missing:
             raise GainsError(f"{self.origin}: no gain {missing[0]!r} in this {self.controller} gain set")

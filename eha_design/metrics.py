@@ -1,7 +1,18 @@
-"""Metrics of a closed-loop run: tracking error in the case's window, peaks over the run.
+"""Metrics of a closed-loop run: tracking, effort and chatter in the case's window, peaks over the run.
 
 A diverged run has ``diverged = True`` and every metric ``None`` (JSON ``null``), never
 NaN: a number that is not a measurement must not look like one.
+
+RMS tracking error alone rewards a controller that bangs the drive's rails, so every
+run also reports, over the same window, how it gets there (:func:`effort_metrics`):
+the share of samples with the voltage at the bus limit, the RMS sample-to-sample voltage
+change, the RMS current (copper loss ~ R_e i^2) and the share of the voltage's power
+above :data:`HF_CUTOFF_HZ`. A run that is not deployable is flagged in ``status``
+(:func:`effort_flags`): ``saturating`` (at the limit more than :data:`AT_LIMIT_FLAG` of
+the window), ``chattering`` (most of the voltage's power above the cutoff) or
+``oscillating`` (a sustained limit cycle: a line of the current's spectrum that the
+reference does not have, above :data:`OSC_AMPLITUDE` of ``i_max`` in both halves of the
+window). Only ``ok`` is a clean run.
 
 Logged signals whose names end in ``_hat`` are parameter estimates (the convention of
 the adaptive controllers); their final values are reported in ``estimates``.
@@ -28,7 +39,25 @@ METRIC_UNITS = {
     "peak_voltage_V": "V",
     "peak_current_A": "A",
     "peak_pressure_Pa": "Pa",
+    "at_limit_fraction": "1",
+    "du_rms_V": "V",
+    "i_rms_A": "A",
+    "hf_share": "1",
 }
+#: The voltage's power above this frequency counts as chatter: the references of the
+#: cases have their content below ~50 Hz, the piston mode is at ~550 Hz.
+HF_CUTOFF_HZ = 250.0
+#: Flags (see the module docstring): at the limit more than 2 % of the window ...
+AT_LIMIT_FLAG = 0.02
+#: ... more than half of the voltage's AC power above the cutoff ...
+HF_FLAG = 0.5
+#: ... a spectral line of the current, absent from the reference, above 10 % of i_max.
+OSC_AMPLITUDE = 0.10
+#: A line counts as the reference's when the reference has at least this share of its peak
+#: power within OSC_BINS bins of it.
+OSC_REFERENCE_SHARE = 1e-3
+OSC_BINS = 2
+STATUSES = ("ok", "saturating", "chattering", "oscillating", "diverged")
 
 
 def _opt_float(name: str, v: float | None) -> float | None:
@@ -62,6 +91,18 @@ class RunMetrics:
         ``max |i_e|`` [A] and ``max |P_e|`` [Pa] over the whole run.
     window_start_s : float
         Start of the metric window [s].
+    at_limit_fraction : float or None
+        Share of the window's commands at the bus voltage (:func:`at_limit_fraction`).
+    du_rms_V : float or None
+        RMS of the command's sample-to-sample change over the window [V].
+    i_rms_A : float or None
+        RMS motor current over the window [A].
+    hf_share : float or None
+        Share of the command's AC power above :data:`HF_CUTOFF_HZ`.
+    flags : tuple of str
+        What makes the run not clean (``status`` is the first, or ``ok``), in words.
+    sensors : str
+        The sensor profile of the run; ``seed``: its noise seed.
     estimates : mapping
         Final value of every logged ``*_hat`` column (empty when there are none or the
         run diverged).
@@ -78,9 +119,20 @@ class RunMetrics:
     peak_current_A: float | None
     peak_pressure_Pa: float | None
     window_start_s: float
+    at_limit_fraction: float | None = None
+    du_rms_V: float | None = None
+    i_rms_A: float | None = None
+    hf_share: float | None = None
+    hf_cutoff_hz: float = HF_CUTOFF_HZ
+    flags: tuple[str, ...] = ()
+    sensors: str = "ideal"
+    seed: int = 0
     estimates: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        if self.status not in STATUSES:
+            raise ValueError(f"RunMetrics: status = {self.status!r} not in {STATUSES}")
+        object.__setattr__(self, "flags", tuple(self.flags))
         for name in METRIC_UNITS:
             value = _opt_float(name, getattr(self, name))
             if self.diverged and value is not None:
@@ -95,7 +147,13 @@ class RunMetrics:
         """A JSON-ready dict (``None`` for missing metrics)."""
         d = asdict(self)
         d["estimates"] = dict(self.estimates)
+        d["flags"] = list(self.flags)
         return d
+
+    @property
+    def clean(self) -> bool:
+        """Neither diverged nor flagged."""
+        return self.status == "ok"
 
 
 #: A command counts as at the bus limit within this fraction of ``u_max``.
@@ -107,7 +165,82 @@ def at_limit_fraction(u: np.ndarray, u_max: float) -> float:
     return float(np.mean(np.abs(np.asarray(u, dtype=float)) >= u_max * (1 - AT_LIMIT)))
 
 
-def compute_metrics(traj: "Trajectory", case: "Case", controller: str = "") -> RunMetrics:
+def effort_metrics(traj: "Trajectory", case: "Case", u_max: float) -> dict[str, float]:
+    """Effort and chatter of the commands over the case's metric window.
+
+    ``at_limit_fraction``, ``du_rms_V`` (RMS of ``u[k+1] - u[k]``), ``i_rms_A``, and
+    ``hf_share``: the share of the mean-removed command's power (periodogram) above
+    :data:`HF_CUTOFF_HZ`; 0 for a constant command.
+    """
+    w = case.window
+    u = np.asarray(traj.u, dtype=float)[w]
+    i = np.asarray(traj.x, dtype=float)[w, 4]
+    return {
+        "at_limit_fraction": at_limit_fraction(u, u_max),
+        "du_rms_V": float(np.sqrt(np.mean(np.diff(u) ** 2))) if u.size > 1 else 0.0,
+        "i_rms_A": float(np.sqrt(np.mean(i**2))),
+        "hf_share": _power_share_above(u, case.Ts, HF_CUTOFF_HZ),
+    }
+
+
+def _power_share_above(u: np.ndarray, Ts: float, f_c: float) -> float:
+    spec = np.abs(np.fft.rfft(u - np.mean(u))) ** 2
+    total = float(np.sum(spec))
+    if total <= 0.0:
+        return 0.0
+    f = np.fft.rfftfreq(u.size, Ts)
+    return float(np.sum(spec[f > f_c]) / total)
+
+
+def oscillation(traj: "Trajectory", case: "Case", i_max: float) -> tuple[float, float] | None:
+    """``(frequency [Hz], amplitude [A])`` of a sustained limit cycle of the current, or ``None``.
+
+    A limit cycle is a spectral line of the motor current that is in both halves of the
+    window, at the same frequency, above :data:`OSC_AMPLITUDE` ``i_max`` in amplitude, and
+    that the reference's spectrum does not have (a current that follows the reference's
+    own periodicity is tracking, not oscillating).
+    """
+    w = np.flatnonzero(case.window)
+    if w.size < 64:
+        return None
+    halves = np.array_split(w, 2)
+    n = min(h.size for h in halves)
+    lines = []
+    for h in halves:
+        h = h[:n]
+        i = np.asarray(traj.x, dtype=float)[h, 4]
+        amp = 2.0 * np.abs(np.fft.rfft(i - np.mean(i))) / n
+        r = np.asarray(traj.x_ref, dtype=float)[h]
+        ref = np.abs(np.fft.rfft(r - np.mean(r))) ** 2
+        amp[0] = 0.0
+        k = int(np.argmax(amp))
+        lo, hi = max(0, k - OSC_BINS), k + OSC_BINS + 1
+        in_reference = ref.max() > 0 and ref[lo:hi].max() >= OSC_REFERENCE_SHARE * ref.max()
+        lines.append((k, float(amp[k]), in_reference))
+    (k1, a1, r1), (k2, a2, r2) = lines
+    f = np.fft.rfftfreq(n, case.Ts)
+    if abs(k1 - k2) <= OSC_BINS and min(a1, a2) > OSC_AMPLITUDE * i_max and not (r1 or r2):
+        return float(f[k1]), float(min(a1, a2))
+    return None
+
+
+def effort_flags(effort: Mapping[str, float], osc: tuple[float, float] | None) -> list[tuple[str, str]]:
+    """``(status, words)`` for each reason the run is not clean, most serious first."""
+    out = []
+    if osc is not None:
+        out.append(("oscillating", f"sustained oscillation of the current at {osc[0]:.4g} Hz, "
+                                   f"{osc[1]:.3g} A amplitude"))
+    if effort["hf_share"] > HF_FLAG:
+        out.append(("chattering", f"{effort['hf_share'] * 100:.0f} % of the voltage's power above "
+                                  f"{HF_CUTOFF_HZ:g} Hz (RMS increment {effort['du_rms_V']:.3g} V)"))
+    if effort["at_limit_fraction"] > AT_LIMIT_FLAG:
+        out.append(("saturating", f"voltage at its limit {effort['at_limit_fraction'] * 100:.1f} % of the "
+                                  f"window (more than {AT_LIMIT_FLAG * 100:g} %)"))
+    return out
+
+
+def compute_metrics(traj: "Trajectory", case: "Case", controller: str = "",
+                    plant: Any = None) -> RunMetrics:
     """The :class:`RunMetrics` of ``traj`` run on ``case``.
 
     Parameters
@@ -118,14 +251,25 @@ def compute_metrics(traj: "Trajectory", case: "Case", controller: str = "") -> R
         Supplies the metric window.
     controller : str
         Controller name for the report.
+    plant : PlantParams, optional
+        Supplies the limits ``u_max`` and ``i_max`` of the effort flags; default the
+        built-in plant's.
     """
+    from .params import builtin_plant
+
+    limits = plant if plant is not None else builtin_plant()
     if traj.t.shape != case.t.shape:
         raise ValueError(f"trajectory has {traj.t.size} samples, case {case.number} has {case.t.size}")
-    common = dict(case=case.number, controller=controller, status=traj.status, message=traj.message,
-                  window_start_s=float(case.window_start))
+    common = dict(case=case.number, controller=controller, window_start_s=float(case.window_start),
+                  sensors=traj.sensors, seed=traj.seed)
     if traj.diverged:
-        return RunMetrics(diverged=True, rms_error_m=None, max_abs_error_m=None, peak_voltage_V=None,
-                          peak_current_A=None, peak_pressure_Pa=None, **common)
+        return RunMetrics(status="diverged", message=traj.message, diverged=True, rms_error_m=None,
+                          max_abs_error_m=None, peak_voltage_V=None, peak_current_A=None,
+                          peak_pressure_Pa=None, **common)
+    effort = effort_metrics(traj, case, limits.u_max)
+    flags = effort_flags(effort, oscillation(traj, case, limits.i_max))
+    status = flags[0][0] if flags else "ok"
+    message = traj.message + "".join(f"; {words}" for _, words in flags)
     e = (traj.x[:, 0] - traj.x_ref)[case.window]
     estimates = {k: float(v[-1]) for k, v in traj.extra.items() if k.endswith(ESTIMATE_SUFFIX)}
     return RunMetrics(
@@ -136,5 +280,9 @@ def compute_metrics(traj: "Trajectory", case: "Case", controller: str = "") -> R
         peak_current_A=float(np.max(np.abs(traj.x[:, 4]))),
         peak_pressure_Pa=float(np.max(np.abs(traj.x[:, 2]))),
         estimates=estimates,
+        status=status,
+        message=message,
+        flags=tuple(words for _, words in flags),
+        **effort,
         **common,
     )

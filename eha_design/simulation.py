@@ -24,10 +24,12 @@ from typing import TYPE_CHECKING
 import casadi as ca
 import numpy as np
 
-from .errors import CaseError, GainsError
+from .controller import signals_read
+from .errors import CaseError, ControllerError, GainsError
 from .io import atomic_write_text
 from .numeric import plant_function
 from .params import PlantParams
+from .sensors import NOISE_ROWS, SIGNALS, SensorProfile, initial_sensor_state, load_sensors, measure, noise_inputs
 
 if TYPE_CHECKING:  # imported for annotations only: simulation does not depend on them at run time
     from .cases import Case
@@ -95,6 +97,10 @@ class Trajectory:
         Human-readable outcome.
     extra : dict
         Further named columns (for example parameter estimates), each shape (N+1,).
+    sensors : str
+        Name of the sensor profile of the run (``"ideal"`` in open loop).
+    seed : int
+        Seed of its sensor noise.
     """
 
     t: np.ndarray
@@ -105,6 +111,8 @@ class Trajectory:
     status: str = "ok"
     message: str = ""
     extra: dict = field(default_factory=dict)
+    sensors: str = "ideal"
+    seed: int = 0
 
     @property
     def diverged(self) -> bool:
@@ -200,15 +208,19 @@ def simulate_open_loop(
 # --- closed loop ----------------------------------------------------------------------------
 def closed_loop_step_function(
     controller: "SampledController", n_sub: int = N_SUB_DEFAULT, Ts: float | None = None,
-    smooth: bool = False,
+    smooth: bool = False, sensors: "SensorProfile | None" = None,
 ) -> ca.Function:
-    """``loop_step(z, r, F_true, F_meas, g, q, p) -> (z_next, u, log)``: one closed-loop sample.
+    """``loop_step(z, r, F_true, F_meas, w, g, q, p) -> (z_next, u, log)``: one closed-loop sample.
 
-    ``z = [x (5); c (nc)]`` stacks the plant state and the controller state. At the sample
-    the controller reads ``y = (x, F_meas)`` and the reference ``r`` (6), returns ``u`` and
-    ``c_next``; the plant is then advanced over ``Ts`` with ``u`` held and the true load
-    ``F_true`` and true parameters ``p``. Everything is CasADi (no callbacks), so the tuner
-    can differentiate through it.
+    ``z = [x (5); c (nc); s (ns)]`` stacks the plant state, the controller state and the
+    sensor chain's states (:attr:`SensorProfile.n_states`: its low-pass filters, then the
+    commands still in the drive's delay line, oldest first). At the sample the sensors
+    turn ``(x, F_meas)`` into readings with this sample's noise ``w``
+    (:func:`eha_design.sensors.measure`); the controller reads them and the reference ``r``
+    (6) and returns ``u`` and ``c_next``; the plant is advanced over ``Ts`` with the applied
+    voltage held (``u`` itself without delay, else the command of ``delay`` samples ago),
+    the true load ``F_true`` and the true parameters ``p``. Everything is CasADi (no
+    callbacks), so the tuner can differentiate through it.
 
     Parameters
     ----------
@@ -219,49 +231,106 @@ def closed_loop_step_function(
     Ts : float, optional
         Sample period [s]; default ``controller.Ts``.
     smooth : bool
-        Use the smooth surrogate plant (tuning); the default is the exact plant.
+        Use the smooth surrogate plant and quantiser (tuning); the default is the exact plant.
+    sensors : SensorProfile, optional
+        Default: the controller's own (``controller.sensors``), else ideal.
     """
+    profile = _profile(controller, sensors)
     Ts = float(controller.Ts if Ts is None else Ts)
     plant_step = plant_sample_function(Ts, int(n_sub), bool(smooth))
     nc = len(controller.state_names)
     ng = len(controller.gain_names)
     npar = plant_step.size1_in(3)
     nq = controller.step.size1_in(4)
+    n_lp, n_d = len(profile.lowpass_signals), profile.delay
     # SX keeps the evaluation in CasADi's fast scalar VM; an MX-only controller falls back.
     for sym in (ca.SX, ca.MX):
-        z = sym.sym("z", 5 + nc)
+        z = sym.sym("z", 5 + nc + n_lp + n_d)
         r = sym.sym("r", 6)
         F_true = sym.sym("F_true")
         F_meas = sym.sym("F_meas")
+        w = sym.sym("w", NOISE_ROWS)
         g = sym.sym("g", ng)
         q = sym.sym("q", nq)
         p = sym.sym("p", npar)
-        x, c = z[:5], z[5:]
+        x, c = z[:5], z[5:5 + nc]
+        s_lp, line = z[5 + nc:5 + nc + n_lp], z[5 + nc + n_lp:]
+        y, s_next = measure(profile, ca.vertcat(x, F_meas), s_lp, w, Ts, smooth)
         try:
-            u, c_next, log = controller.step(c, ca.vertcat(x, F_meas), r, g, q)
+            u, c_next, log = controller.step(c, y, r, g, q)
         except (RuntimeError, NotImplementedError):
             if sym is ca.MX:
                 raise
             continue
-        x_next = plant_step(x, u, F_true, p)
+        u_applied = line[0] if n_d else u
+        x_next = plant_step(x, u_applied, F_true, p)
+        parts = [x_next, c_next] + ([s_next] if n_lp else []) + [line[k] for k in range(1, n_d)] + ([u] if n_d else [])
         return ca.Function(
-            "loop_step", [z, r, F_true, F_meas, g, q, p], [ca.vertcat(x_next, c_next), u, log],
-            ["z", "r", "F_true", "F_meas", "g", "q", "p"], ["z_next", "u", "log"],
+            "loop_step", [z, r, F_true, F_meas, w, g, q, p], [ca.vertcat(*parts), u, log],
+            ["z", "r", "F_true", "F_meas", "w", "g", "q", "p"], ["z_next", "u", "log"],
         )
     raise RuntimeError("unreachable")  # pragma: no cover
 
 
 def closed_loop_function(
     controller: "SampledController", n_samples: int, n_sub: int = N_SUB_DEFAULT,
-    Ts: float | None = None, smooth: bool = False,
+    Ts: float | None = None, smooth: bool = False, sensors: "SensorProfile | None" = None,
 ) -> ca.Function:
-    """``closed_loop(z0, R[6xN], F_true[1xN], F_meas[1xN], g, q, p) -> (Z[nz x N], U[1xN], LOG[nl x N])``.
+    """``closed_loop(z0, R[6xN], F_true[1xN], F_meas[1xN], W[12xN], g, q, p) -> (Z[nz x N], U[1xN], LOG[nl x N])``.
 
     :func:`closed_loop_step_function` accumulated over ``n_samples`` with ``mapaccum``;
     column ``k`` of ``Z`` is the state at sample ``k+1``, column ``k`` of ``U``/``LOG``
     the controller's output at sample ``k``. ``g``, ``q``, ``p`` are broadcast.
     """
-    return closed_loop_step_function(controller, n_sub, Ts, smooth).mapaccum("closed_loop", int(n_samples))
+    return closed_loop_step_function(controller, n_sub, Ts, smooth, sensors).mapaccum(
+        "closed_loop", int(n_samples))
+
+
+_COMPILED: dict = {}
+
+
+def compiled_loop_step(controller: "SampledController", n_sub: int = N_SUB_DEFAULT,
+                       sensors: "SensorProfile | None" = None) -> ca.Function:
+    """:func:`closed_loop_step_function` compiled just in time (kept for this process)."""
+    from .numeric import jit_function
+
+    profile = _profile(controller, sensors)
+    key = (id(controller.step), int(n_sub), repr(profile.to_dict()))
+    hit = _COMPILED.get(key)
+    if hit is None or hit[0] is not controller.step:
+        step = closed_loop_step_function(controller, n_sub, sensors=profile)
+        try:
+            step = jit_function(step)
+        except RuntimeError:  # no C compiler: the VM gives the same numbers, slower
+            pass
+        hit = _COMPILED[key] = (controller.step, step)
+    return hit[1]
+
+
+def _profile(controller: "SampledController", sensors) -> "SensorProfile":
+    """The profile a loop runs under, checked against what the controller reads."""
+    profile = load_sensors(sensors if sensors is not None else (controller.sensors or "ideal"))
+    missing = [n for n in profile.unmeasured if n in signals_read(controller)]
+    if missing:
+        raise ControllerError(
+            f"controller {controller.name!r} reads {', '.join(missing)}, which sensor profile "
+            f"{profile.name!r} does not measure: build it for the profile "
+            f"(get_controller({controller.name!r}, sensors=...)), which adds the estimator")
+    return profile
+
+
+def initial_loop_state(controller: "SampledController", profile: "SensorProfile", x0: np.ndarray,
+                       F0: float, r0: np.ndarray, g: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """``z0`` of :func:`closed_loop_step_function`: the plant at ``x0``, the controller's
+    initial state from the readings of the plant at rest (unmeasured signals read 0),
+    the low-pass filters settled, and the drive's delay line holding 0 V."""
+    y0 = np.concatenate([np.asarray(x0, dtype=float), [float(F0)]])
+    y0_read = np.where([profile.signals[n].measured for n in SIGNALS], y0, 0.0)
+    c0 = np.asarray(controller.initial_state(q, g, y0_read, r0), dtype=float).reshape(-1)
+    nc = len(controller.state_names)
+    if c0.shape != (nc,):
+        raise ValueError(f"{controller.name}: initial_state returned {c0.size} values, expected {nc}")
+    return np.concatenate([x0, c0, initial_sensor_state(profile, y0), np.zeros(profile.delay)])
 
 
 def _gain_vector(controller: "SampledController", gains) -> np.ndarray:
@@ -290,6 +359,9 @@ def simulate_closed_loop(
     plant_nominal: PlantParams | None = None,
     n_sub: int = N_SUB_DEFAULT,
     F_meas: np.ndarray | None = None,
+    sensors: "str | Path | SensorProfile | None" = None,
+    seed: int = 0,
+    jit: bool = False,
 ) -> Trajectory:
     """Run ``controller`` against the plant on ``case``; a diverged run is data, not an error.
 
@@ -310,20 +382,31 @@ def simulate_closed_loop(
     n_sub : int
         RK4 sub-steps per sample period.
     F_meas : ndarray, shape (N+1,), optional
-        Measured load force; default the true one (an ideal load cell).
+        The load force at the load cell; default the true one (its reading then passes
+        the profile's load-cell model).
+    sensors : str, Path or SensorProfile, optional
+        The sensor profile (:mod:`eha_design.sensors`); default the one the controller was
+        built for (``controller.sensors``), else ``ideal``.
+    seed : int
+        Seed of the sensor noise (:func:`eha_design.sensors.noise_inputs`).
+    jit : bool
+        Run the loop compiled by the C compiler (:func:`compiled_loop_step`): the same
+        arithmetic, several times faster; falls back to CasADi's VM without a compiler.
 
     Returns
     -------
     Trajectory
         ``status`` ``"ok"`` or ``"diverged"`` (non-finite or implausible states, see
         :func:`divergence_check`, or a non-finite controller output); ``extra`` holds the
-        controller's log columns by ``controller.log_names``.
+        controller's log columns by ``controller.log_names``; ``sensors`` and ``seed``
+        say what it ran with.
     """
     if not math.isclose(controller.Ts, case.Ts, rel_tol=1e-9):
         raise CaseError(f"controller {controller.name!r} runs at Ts = {controller.Ts!r} s, "
                         f"case {case.number} at Ts = {case.Ts!r} s")
     if not (isinstance(n_sub, (int, np.integer)) and n_sub >= 1):
         raise CaseError(f"n_sub = {n_sub!r} must be a positive integer")
+    profile = _profile(controller, sensors)
     g = _gain_vector(controller, gains)
     nominal = plant_true if plant_nominal is None else plant_nominal
     true = case.true_plant(plant_true)
@@ -335,23 +418,20 @@ def simulate_closed_loop(
     F_m = F_true if F_meas is None else np.asarray(F_meas, dtype=float)
     if F_m.shape != F_true.shape:
         raise CaseError(f"F_meas has shape {F_m.shape}, expected {F_true.shape}")
+    W = noise_inputs(N + 1, seed)
 
     x0 = np.asarray(case.x0, dtype=float)
-    y0 = np.concatenate([x0, [F_m[0]]])
-    c0 = np.asarray(controller.initial_state(q, g, y0, R[0]), dtype=float).reshape(-1)
-    nc = len(controller.state_names)
-    if c0.shape != (nc,):
-        raise ValueError(f"{controller.name}: initial_state returned {c0.size} values, expected {nc}")
-
-    run = closed_loop_function(controller, N, n_sub)
-    Z, U, LOG = run(np.concatenate([x0, c0]), R[:N].T, F_true[None, :N], F_m[None, :N], g, q, p)
-    Z, U, LOG = np.asarray(Z), np.asarray(U).reshape(-1), np.asarray(LOG)
-    zN = Z[:, -1]
-    # The command at t_N is not applied; it completes the columns (and shows the last log).
-    uN, _, logN = controller.step(zN[5:], np.concatenate([zN[:5], [F_m[N]]]), R[N], g, q)
+    z0 = initial_loop_state(controller, profile, x0, F_m[0], R[0], g, q)
+    # N + 1 controller samples: the command at t_N is not applied (its plant step is
+    # dropped); it completes the columns and shows the last log.
+    step = (compiled_loop_step(controller, n_sub, profile) if jit
+            else closed_loop_step_function(controller, n_sub, sensors=profile))
+    run = step.mapaccum("closed_loop", N + 1)
+    Z, U, LOG = run(z0, R[:N + 1].T, F_true[None, :N + 1], F_m[None, :N + 1], W, g, q, p)
+    Z, u, logs = np.asarray(Z)[:, :N], np.asarray(U).reshape(-1), np.asarray(LOG)
     x = np.vstack([x0, Z[:5].T])
-    u = np.concatenate([U, np.asarray(uN).reshape(-1)])
-    logs = np.hstack([LOG, np.asarray(logN).reshape(-1, 1)]) if LOG.size else np.zeros((0, N + 1))
+    if not logs.size:
+        logs = np.zeros((0, N + 1))
     extra = {name: logs[k] for k, name in enumerate(controller.log_names)}
 
     reason = divergence_check(x, true)
@@ -368,6 +448,8 @@ def simulate_closed_loop(
         F_load=np.array(F_true),
         status="diverged" if reason else "ok",
         message=reason or f"case {case.number}, controller {controller.name}, {N} samples, "
-                          f"n_sub = {n_sub}",
+                          f"n_sub = {n_sub}, sensors {profile.name}",
         extra=extra,
+        sensors=profile.name,
+        seed=int(seed),
     )

@@ -49,11 +49,12 @@ from .cases import Case, get_case
 from .controller import SampledController
 from .controllers import get_controller, starting_gains
 from .errors import CaseError, GainsError
-from .gains import GainSet, gain_spec
+from .gains import ESTIMATOR_GAINS, GainSet, gain_spec
 from .params import PlantParams
 from .metrics import compute_metrics
 from .numeric import jit_function
-from .simulation import closed_loop_step_function, simulate_closed_loop
+from .sensors import load_sensors, noise_inputs
+from .simulation import closed_loop_step_function, initial_loop_state, simulate_closed_loop
 
 #: Relative ranges of the robust plant samples (factor low, high; log-uniform), the
 #: parametric uncertainty of Case 5 made symmetric in the log. "F_c" moves the whole
@@ -86,6 +87,17 @@ FIRST_STEP = 1.0
 STEEP_GRADIENT = 1e6
 #: How often a stage restarts IPOPT after a non-finite gradient.
 RESTARTS = 2
+#: The voltage increment [V] that costs ``increment_weight`` (the deployable controller's
+#: target: an RMS sample-to-sample change of 5 V at 10 kHz, 2 % of a 270 V bus).
+DU_REF = 5.0
+#: Smooth at-limit share: a logistic of ``(|u| - (1 - AT_LIMIT_BAND) u_max) / (AT_LIMIT_WIDTH u_max)``,
+#: about 1/2 at 98 % of the bus voltage and > 0.98 at the limit, where the saturated command sits.
+AT_LIMIT_BAND = 0.02
+AT_LIMIT_WIDTH = 0.005
+#: Noise seeds of the tuning runs and of the validation (disjoint, and neither is the
+#: seed 0 that ``simulate`` and ``report`` use by default).
+TUNE_SEED_BASE = 1000
+VALIDATION_SEED_BASE = 2000
 #: Scalings of the starting gains tried for a feasible start (log10 offsets).
 START_OFFSETS = (0.0, -0.3, 0.3, -0.6)
 
@@ -141,6 +153,21 @@ class TuningConfig:
         region for the stiffest mode; the validation uses the simulation default).
     jit : bool
         Compile the loop with the C compiler (much faster; falls back when unavailable).
+    sensors : str
+        Sensor profile of every tuning and validation run (:func:`eha_design.sensors.load_sensors`:
+        a built-in name or a file); the controller is built for it (with the estimators it needs).
+    noise_seeds : int
+        Noise realisations per (case, plant) while optimising (seeds ``TUNE_SEED_BASE + k``).
+    increment_weight : float
+        Weight of ``mean((du / DU_REF)^2)``, the voltage's sample-to-sample increments
+        against :data:`DU_REF` (one unit = a tenfold tracking error).
+    at_limit_max : float
+        Largest fraction of the metric window the command may spend at the bus voltage
+        (a smooth surrogate, :func:`_at_limit_share`, is constrained).
+    validation_seeds : int
+        Fresh noise seeds of the validation on the nominal plant (``VALIDATION_SEED_BASE + k``).
+    validation_plants : int
+        Fresh plant samples (drawn with ``seed + 1``) of the held-out validation.
     max_time : float
         Wall-clock budget of IPOPT per stage [s] (IPOPT's ``max_wall_time``); a safety
         net only: a run stopped by it depends on the machine's speed, one stopped by
@@ -162,6 +189,12 @@ class TuningConfig:
     n_sub: int = 5
     jit: bool = True
     max_time: float = 3600.0
+    sensors: str = "typical"
+    noise_seeds: int = 2
+    increment_weight: float = 0.2
+    at_limit_max: float = 0.005
+    validation_seeds: int = 2
+    validation_plants: int = 2
 
     def __post_init__(self) -> None:
         if not self.cases:
@@ -169,11 +202,14 @@ class TuningConfig:
         object.__setattr__(self, "cases", tuple(int(c) for c in self.cases))
         for c in self.cases:
             get_case(c)  # validates the number
-        for name in ("robust", "max_iter", "n_sub"):
+        for name in ("robust", "max_iter", "n_sub", "noise_seeds", "validation_seeds", "validation_plants"):
             v = getattr(self, name)
-            if not isinstance(v, (int, np.integer)) or v < (0 if name == "robust" else 1):
-                raise CaseError(f"{name} = {v!r} must be an integer >= {0 if name == 'robust' else 1}")
-        for name in ("short_horizon", "effort_weight", "decades"):
+            low = 1 if name in ("max_iter", "n_sub", "noise_seeds") else 0
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
+                raise CaseError(f"{name} = {v!r} must be an integer >= {low}")
+        if not (isinstance(self.at_limit_max, (int, float)) and 0 < self.at_limit_max <= 1):
+            raise CaseError(f"at_limit_max = {self.at_limit_max!r} must be a fraction in (0, 1]")
+        for name in ("short_horizon", "effort_weight", "decades", "increment_weight"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise CaseError(f"{name} = {v!r} must be a finite number >= 0")
@@ -185,13 +221,31 @@ class TuningConfig:
 
 @dataclass(frozen=True)
 class CaseReport:
-    """Cost and validated RMS error of one case (nominal plant) before and after tuning."""
+    """Cost and validated figures of one case before and after tuning.
+
+    ``rms_*_m``, ``at_limit_*`` and ``du_rms_*_V`` are means over the validation's fresh
+    noise seeds on the nominal plant (``None``: a run diverged); ``held_out_*`` the same
+    figures of the tuned gains on fresh plant samples (the worst sample).
+    """
 
     case: int
     cost_before: float
     cost_after: float
     rms_before_m: float | None
     rms_after_m: float | None
+    at_limit_before: float | None = None
+    at_limit_after: float | None = None
+    du_rms_before_V: float | None = None
+    du_rms_after_V: float | None = None
+    held_out_rms_m: float | None = None
+    held_out_at_limit: float | None = None
+
+    @property
+    def worse(self) -> bool:
+        """The tuned gains validate worse than the start (RMS error, or a divergence)."""
+        if self.rms_after_m is None:
+            return self.rms_before_m is not None
+        return self.rms_before_m is not None and self.rms_after_m > self.rms_before_m
 
 
 @dataclass(frozen=True)
@@ -232,6 +286,7 @@ class _Builder:
         self.cfg, self.ctrl, self.g_start = config, controller, g_start
         self.tunable, self.adapt_idx = tunable, adapt_idx
         self.plants, self.nominal = plants, nominal
+        self.profile = controller.sensors
         self.step = _compiled_step(controller, config.n_sub, config.jit)
         self.nx = len(tunable) + (1 if adapt_idx else 0)
 
@@ -255,9 +310,11 @@ class _Builder:
         return ca.vertcat(*parts)
 
     def terms(self, lg: ca.MX, horizon: float | None) -> tuple[list[ca.MX], list[ca.MX]]:
-        """Cost per (case, plant) and the smooth peak constraints (each must be <= 1)."""
+        """Cost per (case, plant, noise seed) and the smooth constraints (each must be <= 1):
+        the current and pressure peaks, and the share of the window at the bus voltage."""
         g = self.gains_of(lg)
         q = np.asarray(self.nominal.as_vector(), dtype=float)
+        seeds = [TUNE_SEED_BASE + k for k in range(self.cfg.noise_seeds)]
         costs, cons = [], []
         for cnum in self.cfg.cases:
             case = get_case(cnum)
@@ -271,45 +328,59 @@ class _Builder:
             A = float(np.max(np.abs(case.reference[:, 0])))
             win_np = (case.t[1:N + 1] >= case.window_start - 0.5 * case.Ts).astype(float)
             win = ca.DM(win_np).T
+            win_u = ca.DM((case.t[:N] >= case.window_start - 0.5 * case.Ts).astype(float)).T
             nw = float(np.sum(win_np))
             trues = [case.true_plant(plant) for plant in self.plants]
-            P = ca.DM(np.column_stack([t_.as_vector() for t_ in trues]))
-            z0 = ca.DM(np.concatenate([case.x0, self._c0(q, case)]))
-            # One run per plant with the plant's parameters held over the horizon (the
-            # mapaccum broadcasts a single column); the plants of one case run side by
-            # side on the machine's cores, each map slot receiving its own column of P.
+            runs = [(t_, sd) for t_ in trues for sd in seeds]
+            P = ca.DM(np.column_stack([t_.as_vector() for t_, _ in runs]))
+            W = ca.DM(np.hstack([noise_inputs(N, sd) for _, sd in runs]))
+            z0 = ca.DM(self._z0(q, case))
+            # One run per (plant, seed) with the plant's parameters and the seed's noise held
+            # over the horizon; the runs of one case go side by side on the machine's cores,
+            # each map slot receiving its own column of P and its own N columns of W.
             zs, rs, fs = ca.MX.sym("z0", z0.shape), ca.MX.sym("R", R.shape), ca.MX.sym("F", F.shape)
+            ws = ca.MX.sym("W", W.size1(), N)
             gs, qs, ps = ca.MX.sym("g", g.shape), ca.MX.sym("q", q.size), ca.MX.sym("p", P.size1())
-            one = ca.Function("run_plant", [zs, rs, fs, gs, qs, ps], loop(zs, rs, fs, fs, gs, qs, ps)[:2])
-            run = one.map(len(trues), "thread", 2) if len(trues) > 1 else one
-            Zs, Us = run(z0, R, F, g, q, P)
-            for k, true in enumerate(trues):
+            one = ca.Function("run_plant", [zs, rs, fs, ws, gs, qs, ps], loop(zs, rs, fs, fs, ws, gs, qs, ps)[:2])
+            run = one.map(len(runs), "thread", 2) if len(runs) > 1 else one
+            Zs, Us = run(z0, R, F, W, g, q, P)
+            for k, (true, _) in enumerate(runs):
                 Z, U = Zs[:, k * N:(k + 1) * N], Us[:, k * N:(k + 1) * N]
                 e = (Z[0, :] - xref) / A
                 # log of the normalised mean-square error: every case counts by its relative
                 # improvement, whatever its amplitude or how well it already tracks.
                 track = ca.log10(ca.sum2(win * e**2) / nw + TRACK_FLOOR)
-                cost = track + self.cfg.effort_weight * ca.sumsqr(U / true.u_max) / N
+                dU = U[:, 1:] - U[:, :-1]
+                cost = (track + self.cfg.effort_weight * ca.sumsqr(U / true.u_max) / N
+                        + self.cfg.increment_weight * ca.sum2(win_u[:, 1:] * dU**2) / nw / DU_REF**2)
                 # Leaving the plausible envelope counts as divergence: NaN makes IPOPT cut
                 # its step back before the gradients become meaningless.
                 out = ca.logic_or(ca.logic_or(ca.mmax(ca.fabs(e)) > ENVELOPE_ERROR,
                                               ca.mmax(ca.fabs(Z[4, :])) > ENVELOPE_LIMIT * true.i_max),
                                   ca.mmax(ca.fabs(Z[2, :])) > ENVELOPE_LIMIT * true.P_max)
                 costs.append(ca.if_else(out, ca.DM.nan(), cost))
-                # The drive saturates u_e itself; the limits to respect are the plant's.
+                # The drive saturates u_e itself; the limits to respect are the plant's ...
                 cons.append(_lse(Z[4, :] / true.i_max))
                 cons.append(_lse(Z[2, :] / true.P_max))
+                # ... and a command that sits at the bus voltage is not deployable.
+                cons.append(_at_limit_share(U, win_u, nw, true.u_max) / self.cfg.at_limit_max)
         return costs, cons
 
-    def _c0(self, q: np.ndarray, case: Case) -> np.ndarray:
-        """The controller's initial state at the *starting* gains.
+    def _z0(self, q: np.ndarray, case: Case) -> np.ndarray:
+        """The loop's initial state at the *starting* gains.
 
         Controllers compute it in NumPy; held fixed while optimising it ignores how the
         command filters' start (VDC, ``derivatives="filter"``) moves with the gains, a
         start-up effect only. The validation simulates with the exact initial state.
         """
-        y0 = np.concatenate([case.x0, [case.F_load[0]]])
-        return np.asarray(self.ctrl.initial_state(q, self.g_start, y0, case.reference[0])).ravel()
+        return initial_loop_state(self.ctrl, load_sensors(self.profile), case.x0, case.F_load[0],
+                                  case.reference[0], self.g_start, q)
+
+
+def _at_limit_share(U: ca.MX, win: ca.DM, n: float, u_max: float) -> ca.MX:
+    """Smooth share of the window's commands at the bus voltage (see :data:`AT_LIMIT_BAND`)."""
+    z = (ca.fabs(U) - (1 - AT_LIMIT_BAND) * u_max) / (AT_LIMIT_WIDTH * u_max)
+    return ca.sum2(win / (1 + ca.exp(-z))) / n
 
 
 def _lse(z: ca.MX) -> ca.MX:
@@ -325,6 +396,8 @@ def _tunable_indices(controller: SampledController, config: TuningConfig) -> tup
     names = controller.gain_names
     if controller.name == "vdc":
         core = ["lambda", "k1", "k2", "k3", "k4", "k5", "k6", "k7"] + (["omega_f"] if config.tune_filter else [])
+        # The estimators a profile makes part of the controller are tuned with it.
+        core += [n for n in ESTIMATOR_GAINS if n in names]
         tun = [names.index(n) for n in core]
         adapt = [k for k, n in enumerate(names) if n.startswith("k_")] if config.tune_adaptation else []
         return tun, adapt
@@ -421,7 +494,8 @@ def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | Non
     plants = [plant] + sample_plants(plant, config.robust, config.seed)
     check_cases_feasible(config.cases, plants)
     opts = {"derivatives": config.derivatives} if config.controller == "vdc" else {}
-    ctrl = get_controller(config.controller, **opts)
+    profile = load_sensors(config.sensors)
+    ctrl = get_controller(config.controller, sensors=profile, **opts)
     start = starting_gains(config.controller, plant) if start is None else start
     if start.controller != config.controller:
         raise GainsError(f"starting gains are for {start.controller!r}, not {config.controller!r}")
@@ -431,7 +505,7 @@ def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | Non
     tun, adapt = _tunable_indices(ctrl, config)
     # The optimised loop leaves the held-off update out of the graph (the same values,
     # a cheaper step); the validation runs ``ctrl``, with it.
-    loop_ctrl = get_controller(config.controller, **opts, composite=False) if kept else ctrl
+    loop_ctrl = get_controller(config.controller, sensors=profile, **opts, composite=False) if kept else ctrl
     b = _Builder(config, loop_ctrl, g0, tun, adapt, plants, plant)
     x0 = np.concatenate([np.log10(g0[tun]), [0.0] if adapt else []])
     names = tuple(ctrl.gain_names[k] for k in tun) + (("adaptation_scale",) if adapt else ())
@@ -561,27 +635,12 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
     cost_start_terms = np.asarray(f_terms(best[0])[0]).ravel()
     cost_final_terms = np.asarray(f_terms(x)[0]).ravel()
 
-    # Validation on the exact plant (nominal), case by case.
+    # Validation on the exact plant: the nominal one with fresh noise seeds, then fresh plants.
     g_final, g_begin = prob.as_written(b.gains_of(x)), prob.as_written(g0)
     names = ctrl.gain_names
-    reports = []
-    problems = []
-    for k, cnum in enumerate(config.cases):
-        case = get_case(cnum)
-        before = simulate_closed_loop(ctrl, plant, case, g_begin)
-        after = simulate_closed_loop(ctrl, plant, case, g_final)
-        idx = k * len(plants)  # the nominal plant's term of this case
-        reports.append(CaseReport(cnum, float(cost_start_terms[idx]), float(cost_final_terms[idx]),
-                                  compute_metrics(before, case).rms_error_m,
-                                  compute_metrics(after, case).rms_error_m))
-        if after.diverged:
-            problems.append(f"case {cnum} diverged on the exact plant ({after.message})")
-            continue
-        true = case.true_plant(plant)
-        if np.max(np.abs(after.x[:, 4])) > true.i_max * (1 + 1e-9):
-            problems.append(f"case {cnum}: peak current {np.max(np.abs(after.x[:, 4])):.4g} A > i_max")
-        if np.max(np.abs(after.x[:, 2])) > true.P_max * (1 + 1e-9):
-            problems.append(f"case {cnum}: peak pressure {np.max(np.abs(after.x[:, 2])):.4g} Pa > P_max")
+    say(f"validating on the exact plant: {config.validation_seeds} fresh noise seed(s), "
+        f"{config.validation_plants} fresh plant sample(s) ...")
+    reports, problems = _validate(config, prob, plant, g_begin, g_final, cost_start_terms, cost_final_terms)
     wall = time.perf_counter() - t_start
     c0_mean = float(np.mean(cost_start_terms))
     c_mean = float(np.mean(cost_final_terms))
@@ -596,17 +655,71 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
                   + (f" --horizon {config.horizon:g}" if config.horizon not in (None, TuningConfig.horizon) else "")
                   + (" --horizon 0" if config.horizon is None else "")
                   + (f" --short-horizon {config.short_horizon:g}" if config.short_horizon else "")
-                  + (f" --plant {plant.source}" if plant.source != "li2018" else ""),
+                  + (f" --plant {plant.source}" if plant.source != "li2018" else "")
+                  + f" --sensors {config.sensors}",
         "cases": list(config.cases), "plant": plant.source, "seed": int(config.seed), "cost": c_mean,
         "status": status,
         "options": {"derivatives": config.derivatives, "robust": config.robust, "max_iter": config.max_iter,
-                    "iterations": total_iter, "cost_start": c0_mean, "wall_time_s": round(wall, 1)},
+                    "iterations": total_iter, "cost_start": c0_mean, "sensors": ctrl.sensors.name,
+                    "noise_seeds": config.noise_seeds, "increment_weight": config.increment_weight,
+                    "at_limit_max": config.at_limit_max},
     }
     if config.controller != "vdc":
         meta["options"].pop("derivatives")
     gains = GainSet(config.controller, dict(zip(names, map(float, g_final))), meta)
     return TuningResult(status, f"IPOPT {status} after {total_iter} iterations", gains, c0_mean, c_mean,
                         tuple(reports), total_iter, wall, tuple(history))
+
+
+def _validation_figures(ctrl: SampledController, plant: PlantParams, case: Case, g: np.ndarray,
+                        seeds: Sequence[int]) -> tuple[float | None, float | None, float | None, list]:
+    """Mean RMS error, at-limit share and RMS voltage increment over ``seeds`` (``None``
+    when a run diverged), and the runs."""
+    from .metrics import effort_metrics
+
+    runs = [simulate_closed_loop(ctrl, plant, case, g, seed=sd, jit=True) for sd in seeds]
+    if any(r.diverged for r in runs):
+        return None, None, None, runs
+    rms = [compute_metrics(r, case).rms_error_m for r in runs]
+    eff = [effort_metrics(r, case, case.true_plant(plant).u_max) for r in runs]
+    return (float(np.mean(rms)), float(np.mean([e["at_limit_fraction"] for e in eff])),
+            float(np.mean([e["du_rms_V"] for e in eff])), runs)
+
+
+def _validate(config: TuningConfig, prob: TuningProblem, plant: PlantParams, g_begin: np.ndarray,
+              g_final: np.ndarray, cost_start_terms: np.ndarray, cost_final_terms: np.ndarray):
+    """Case by case on the exact plant: the start and the tuned gains on fresh noise seeds of
+    the nominal plant, and the tuned gains on fresh plant samples; what violates a limit."""
+    ctrl = prob.controller
+    seeds = [VALIDATION_SEED_BASE + k for k in range(max(1, config.validation_seeds))]
+    held_out = sample_plants(plant, config.validation_plants, config.seed + 1)
+    per_case = len(prob.plants) * config.noise_seeds
+    reports, problems = [], []
+    for k, cnum in enumerate(config.cases):
+        case = get_case(cnum)
+        rb, lb, db, _ = _validation_figures(ctrl, plant, case, g_begin, seeds)
+        ra, la, da, after = _validation_figures(ctrl, plant, case, g_final, seeds)
+        h_rms, h_lim = [], []
+        for hp in held_out:
+            r_, l_, _, _ = _validation_figures(ctrl, hp, case, g_final, seeds[:1])
+            h_rms.append(math.inf if r_ is None else r_)
+            h_lim.append(math.inf if l_ is None else l_)
+        idx = k * per_case  # the nominal plant's first seed's term of this case
+        reports.append(CaseReport(cnum, float(cost_start_terms[idx]), float(cost_final_terms[idx]), rb, ra,
+                                  lb, la, db, da,
+                                  None if not h_rms or not np.isfinite(max(h_rms)) else max(h_rms),
+                                  None if not h_lim or not np.isfinite(max(h_lim)) else max(h_lim)))
+        if ra is None:
+            bad = next(r for r in after if r.diverged)
+            problems.append(f"case {cnum} diverged on the exact plant ({bad.message})")
+            continue
+        true = case.true_plant(plant)
+        for r in after:
+            if np.max(np.abs(r.x[:, 4])) > true.i_max * (1 + 1e-9):
+                problems.append(f"case {cnum}: peak current {np.max(np.abs(r.x[:, 4])):.4g} A > i_max (seed {r.seed})")
+            if np.max(np.abs(r.x[:, 2])) > true.P_max * (1 + 1e-9):
+                problems.append(f"case {cnum}: peak pressure {np.max(np.abs(r.x[:, 2])):.4g} Pa > P_max (seed {r.seed})")
+    return reports, problems
 
 
 class _Progress(ca.Callback):

@@ -69,8 +69,17 @@ def controller_entry(name: str) -> ControllerEntry:
                               f"{', '.join(sorted(_REGISTRY))})") from None
 
 
-def get_controller(name: str, **options: Any) -> SampledController:
+def get_controller(name: str, sensors: Any = None, **options: Any) -> SampledController:
     """Build the controller ``name`` with ``options`` (e.g. ``Ts=1e-4``, ``derivatives="filter"``).
+
+    Parameters
+    ----------
+    sensors : str, Path or SensorProfile, optional
+        The sensors it will run with (:func:`eha_design.sensors.load_sensors`: ``"typical"``,
+        ``"ideal"`` or a file). A signal the controller reads that the profile does not
+        measure is estimated by a part of the controller (:mod:`eha_design.estimator`);
+        the simulations run it under this profile by default. ``None``: the controller
+        of the proof, every state measured exactly (the ``ideal`` profile).
 
     Raises
     ------
@@ -83,7 +92,18 @@ def get_controller(name: str, **options: Any) -> SampledController:
         if key not in accepted:
             raise ControllerError(f"controller {name!r} has no option {key!r} "
                                   f"(options: {', '.join(accepted) or 'none'})")
-    return entry.factory(**options)
+    ctrl = entry.factory(**options)
+    if sensors is None:
+        return ctrl
+    from dataclasses import replace
+
+    from ..estimator import with_velocity_observer
+    from ..sensors import load_sensors
+
+    profile = load_sensors(sensors)
+    if "v_e" in profile.unmeasured:
+        ctrl = with_velocity_observer(ctrl)
+    return replace(ctrl, sensors=profile, options={**ctrl.options, "sensors": profile.name})
 
 
 def starting_gains(name: str, plant: PlantParams | None = None) -> GainSet:

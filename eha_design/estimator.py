@@ -1,0 +1,75 @@
+"""Estimators of unmeasured signals, made part of the controller that needs them.
+
+The piston velocity ``v_e`` has no sensor on a real EHA (:mod:`eha_design.sensors`,
+profile ``typical``), and the VDC's required velocity and friction feedforward use it.
+:func:`with_velocity_observer` wraps a controller so that it reads ``v_hat`` in place of
+``v_e``: a second-order observer of the piston driven by the position reading,
+
+    e       = x_m - x_hat
+    x_hat+  = x_hat + Ts (v_hat + 2 omega_v e)
+    v_hat+  = v_hat + Ts (a + omega_v^2 e),
+
+where ``a`` is the piston's acceleration from the plant model (the second row of
+:func:`eha_design.numeric.plant_function`, the smooth friction, at the measured
+pressure, load and the estimate itself) with the controller's nominal parameters ``q``.
+The model carries the acceleration, so the observer does not lag a moving piston; the
+position feedback removes the model's error. Its error dynamics are a double pole at
+``1 - omega_v Ts`` (stable for ``omega_v Ts < 2``); ``omega_v`` [rad/s] is a gain of the
+wrapped controller (every gains file may give it; default :data:`OMEGA_V_DEFAULT`), so the
+tuner tunes it with the rest and the export carries it.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from .controller import MEASUREMENT_NAMES, SampledController, signals_read
+from .gains import ESTIMATOR_GAINS
+from .numeric import plant_function
+
+#: Default observer bandwidth [rad/s] (omega_v Ts = 0.1 at 10 kHz: a well-damped
+#: discrete double pole at 0.9, fast beside the position loop's ~100 rad/s).
+OMEGA_V_DEFAULT = ESTIMATOR_GAINS["omega_v"][0]
+_IV = MEASUREMENT_NAMES.index("v_e")
+_IX = MEASUREMENT_NAMES.index("x_e")
+
+
+def with_velocity_observer(ctrl: SampledController) -> SampledController:
+    """``ctrl`` reading the observer's ``v_hat`` instead of a measured ``v_e``.
+
+    A controller that does not read ``v_e`` (:func:`eha_design.controller.signals_read`)
+    is returned unchanged: it needs no estimate.
+    """
+    if "v_e" not in signals_read(ctrl):
+        return ctrl
+    f = plant_function(True)
+    nc, ng = len(ctrl.state_names), len(ctrl.gain_names)
+    c = ca.SX.sym("c", nc + 2)
+    y = ca.SX.sym("y", len(MEASUREMENT_NAMES))
+    r = ca.SX.sym("r", ctrl.step.size1_in(2))
+    g = ca.SX.sym("g", ng + 1)
+    q = ca.SX.sym("q", ctrl.step.size1_in(4))
+    x_hat, v_hat, omega = c[nc], c[nc + 1], g[ng]
+    y_in = ca.vertcat(y[:_IV], v_hat, y[_IV + 1:])
+    u, c_next, log = ctrl.step(c[:nc], y_in, r, g[:ng], q)
+    e = y[_IX] - x_hat
+    a = f(ca.vertcat(x_hat, v_hat, y[2], y[3], y[4]), 0, y[5], q)[1]
+    Ts = ctrl.Ts
+    x_next = x_hat + Ts * (v_hat + 2 * omega * e)
+    v_next = v_hat + Ts * (a + omega**2 * e)
+    step = ca.Function(f"{ctrl.name}_observed_step", [c, y, r, g, q],
+                       [u, ca.vertcat(c_next, x_next, v_next), ca.vertcat(log, v_hat)],
+                       ["c", "y", "r", "g", "q"], ["u", "c_next", "log"])
+
+    def initial_state(q0: np.ndarray, g0: np.ndarray, y0: np.ndarray, r0: np.ndarray) -> np.ndarray:
+        # The run starts at rest: the observer starts at the position reading, at zero velocity.
+        y0 = np.array(y0, dtype=float)
+        y0[_IV] = 0.0
+        inner = np.asarray(ctrl.initial_state(q0, np.asarray(g0)[:ng], y0, r0), dtype=float).ravel()
+        return np.concatenate([inner, [y0[_IX], 0.0]])
+
+    return SampledController(
+        name=ctrl.name, step=step, gain_names=ctrl.gain_names + ("omega_v",),
+        state_names=ctrl.state_names + ("x_hat", "v_hat"), log_names=ctrl.log_names + ("v_hat",),
+        initial_state=initial_state, Ts=ctrl.Ts, options={**ctrl.options, "velocity": "observer"}, aux={})
