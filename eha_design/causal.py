@@ -370,7 +370,8 @@ class CausalReference:
 
 def causal_reference(plant: PlantParams, case: "Case", rhos: Sequence[float] = RHO_DEFAULT,
                      q_vs: Sequence[float] = Q_V_DEFAULT, load_model: str = "spectrum", horizon: int = 0,
-                     progress: Callable[[CausalRun], None] | None = None) -> CausalReference:
+                     progress: Callable[[CausalRun], None] | None = None, sensors=None,
+                     seed: int = 0) -> CausalReference:
     """Sweep the LQ reference (or its MPC) over ``rhos x q_vs`` on ``case``; the best setting wins.
 
     Parameters
@@ -389,23 +390,44 @@ def causal_reference(plant: PlantParams, case: "Case", rhos: Sequence[float] = R
         second of case at ``N = 50`` on 2 cores).
     progress : callable, optional
         Called with each setting's :class:`CausalRun` as it finishes.
+    sensors : str, Path or SensorProfile, optional
+        The sensors the LQ reads (:mod:`eha_design.sensors`; default ideal): an unmeasured
+        velocity is estimated by the same observer the controllers use
+        (:mod:`eha_design.estimator`), so the reference is an LQG-type tracker under the
+        same sensors as the controller it is held against. The MPC form reads ideal
+        sensors only.
+    seed : int
+        Seed of the sensor noise.
 
     Raises
     ------
     CaseError
-        Empty or invalid weights, an unknown load model, or a horizon out of range.
+        Empty or invalid weights, an unknown load model, a horizon out of range, or the
+        MPC asked for under non-ideal sensors.
     """
+    from .estimator import OMEGA_V_DEFAULT, with_velocity_observer
+    from .sensors import load_sensors
+
     rhos, q_vs = tuple(rhos), tuple(q_vs)
     check_sweep(rhos, q_vs, load_model, horizon)
+    profile = load_sensors(sensors if sensors is not None else "ideal")
+    if horizon and not profile.ideal:
+        raise CaseError(f"the MPC reference (horizon {horizon}) reads ideal sensors only; "
+                        f"sensors {profile.name!r} go with the LQ (horizon 0)")
     designs = [lq_design(plant, case.Ts, rho, qv, load_model) for qv in q_vs for rho in rhos]
     t0 = time.perf_counter()
     runs, best, best_traj = [], None, None
     for d in designs:
         if horizon == 0:
-            tr = simulate_closed_loop(lq_controller(d, case.Ts), plant, case, np.zeros(0))
+            ctrl = lq_controller(d, case.Ts)
+            gains = np.zeros(0)
+            if "v_e" in profile.unmeasured:
+                ctrl = with_velocity_observer(ctrl)
+                gains = np.array([OMEGA_V_DEFAULT])
+            tr = simulate_closed_loop(ctrl, plant, case, gains, sensors=profile, seed=seed, jit=not profile.ideal)
         else:
             tr = simulate_mpc(plant, case, d, horizon)
-        m = compute_metrics(tr, case, "lq")
+        m = compute_metrics(tr, case, "lq", case.true_plant(plant))
         at_limit = None if m.diverged else at_limit_fraction(tr.u[case.window], plant.u_max)
         run = CausalRun(d.rho, d.q_v, tr.status, m.rms_error_m, at_limit, m.peak_voltage_V,
                         m.peak_current_A, m.peak_pressure_Pa, d.spectral_radius,

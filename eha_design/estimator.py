@@ -7,14 +7,20 @@ profile ``typical``), and the VDC's required velocity and friction feedforward u
 
     e       = x_m - x_hat
     x_hat+  = x_hat + Ts (v_hat + 2 omega_v e)
-    v_hat+  = v_hat + Ts (a + omega_v^2 e),
+    v_hat+  = v_hat + Ts (a + omega_v^2 e) / (1 + Ts max(0, -da/dv)),
 
 where ``a`` is the piston's acceleration from the plant model (the second row of
 :func:`eha_design.numeric.plant_function`, the smooth friction, at the measured
 pressure, load and the estimate itself) with the controller's nominal parameters ``q``.
 The model carries the acceleration, so the observer does not lag a moving piston; the
-position feedback removes the model's error. Its error dynamics are a double pole at
-``1 - omega_v Ts`` (stable for ``omega_v Ts < 2``); ``omega_v`` [rad/s] is a gain of the
+position feedback removes the model's error. The velocity step is linearly implicit in
+the friction (one Newton step of backward Euler, with the exact CasADi derivative
+``da/dv``): near rest the friction's slope ``F_s / (beta m_e)`` is ~3e4 1/s, and forward
+Euler at 10 kHz multiplies the estimate's error by ``1 - 3`` per sample there (measured:
+gradients of 1e38 per decade through the tuner's loop on Case 2); the negative slope of
+the Stribeck band is left explicit, since dividing by it could vanish. Without friction
+the error dynamics are a double pole at ``1 - omega_v Ts`` (stable for ``omega_v Ts < 2``);
+``omega_v`` [rad/s] is a gain of the
 wrapped controller (every gains file may give it; default :data:`OMEGA_V_DEFAULT`), so the
 tuner tunes it with the rest and the export carries it.
 """
@@ -55,9 +61,10 @@ def with_velocity_observer(ctrl: SampledController) -> SampledController:
     u, c_next, log = ctrl.step(c[:nc], y_in, r, g[:ng], q)
     e = y[_IX] - x_hat
     a = f(ca.vertcat(x_hat, v_hat, y[2], y[3], y[4]), 0, y[5], q)[1]
+    damping = ca.fmax(0, -ca.jacobian(a, v_hat))
     Ts = ctrl.Ts
     x_next = x_hat + Ts * (v_hat + 2 * omega * e)
-    v_next = v_hat + Ts * (a + omega**2 * e)
+    v_next = v_hat + Ts * (a + omega**2 * e) / (1 + Ts * damping)
     step = ca.Function(f"{ctrl.name}_observed_step", [c, y, r, g, q],
                        [u, ca.vertcat(c_next, x_next, v_next), ca.vertcat(log, v_hat)],
                        ["c", "y", "r", "g", "q"], ["u", "c_next", "log"])

@@ -64,24 +64,68 @@ def tracking_error_figure(trajs: Trajectory | _LABELLED, window_start: float | N
     return fig
 
 
+#: Length of the zoomed view of the effort figures [s]: long enough to see the command's
+#: shape at 10 kHz (500 samples), short enough to see every sample-to-sample jump.
+ZOOM_S = 0.05
+
+
 def voltage_current_figure(trajs: Trajectory | _LABELLED, u_max: float | None = None,
-                           i_max: float | None = None, title: str = "") -> Figure:
-    """Commanded voltage [V] and motor current [A] vs time, with the limits if given."""
-    fig, (ax0, ax1) = plt.subplots(2, 1, sharex=True, figsize=(8, 6), constrained_layout=True)
-    for label, tr in _as_list(trajs):
-        ax0.plot(tr.t, tr.u, lw=0.8, label=label or None)
-        ax1.plot(tr.t, tr.x[:, 4], lw=0.8, label=label or None)
-    for ax, lim in ((ax0, u_max), (ax1, i_max)):
-        if lim is not None:
-            ax.axhline(lim, color="r", ls=":", lw=0.8)
-            ax.axhline(-lim, color="r", ls=":", lw=0.8)
-    ax0.set_ylabel("u [V]")
-    ax1.set_ylabel("i_e [A]")
-    ax1.set_xlabel("t [s]")
-    if any(label for label, _ in _as_list(trajs)):
-        ax0.legend(loc="upper right", fontsize="small")
+                           i_max: float | None = None, title: str = "", window_start: float | None = None,
+                           zoom: float = ZOOM_S) -> Figure:
+    """Commanded voltage [V] and motor current [A], one pair of axes per run, each run's whole
+    horizon on the left and a ``zoom``-second view on the right, with the limits if given.
+
+    Overlaid at 10 kHz, a chattering command becomes a solid block that hides the other
+    runs, so every run gets its own axes; the zoom (centred in the scored window, from
+    ``window_start`` to the end) shows what the drive sees sample by sample.
+    """
+    runs = _as_list(trajs)
+    n = len(runs)
+    fig, axes = plt.subplots(2 * n, 2, figsize=(11, 1.9 * 2 * n + 0.8), constrained_layout=True,
+                             squeeze=False, gridspec_kw={"width_ratios": [2, 1]})
+    t_all = runs[0][1].t
+    start = t_all[0] if window_start is None else window_start
+    mid = 0.5 * (start + t_all[-1])
+    z0, z1 = max(t_all[0], mid - zoom / 2), min(t_all[-1], mid + zoom / 2)
+    for k, (label, tr) in enumerate(runs):
+        pre = f"{label}: " if label else ""
+        for row, (sig, lim, name) in enumerate(((tr.u, u_max, "u [V]"), (tr.x[:, 4], i_max, "i_e [A]"))):
+            for col in (0, 1):
+                ax = axes[2 * k + row, col]
+                sel = slice(None) if col == 0 else (tr.t >= z0) & (tr.t <= z1)
+                ax.plot(tr.t[sel], sig[sel], lw=0.6 if col == 0 else 0.9, color=f"C{k}",
+                        drawstyle="steps-post" if col == 1 else "default")
+                if lim is not None:
+                    ax.axhline(lim, color="r", ls=":", lw=0.8)
+                    ax.axhline(-lim, color="r", ls=":", lw=0.8)
+                if col == 0:
+                    ax.set_ylabel(f"{pre}{name}", fontsize="small")
+                    if window_start is not None:
+                        ax.axvspan(t_all[0], window_start, color="0.9", zorder=0)
+                        ax.axvspan(z0, z1, color="y", alpha=0.3, zorder=0)
+    axes[0, 0].set_title("whole run (grey: start-up, yellow: the zoom)" if window_start is not None else "whole run",
+                         fontsize="small")
+    axes[0, 1].set_title(f"zoom: the {zoom * 1e3:g} ms of largest voltage steps (t = {z0:.3f} s)",
+                         fontsize="small")
+    axes[-1, 0].set_xlabel("t [s]")
+    axes[-1, 1].set_xlabel("t [s]")
     fig.suptitle(title or "voltage and current")
     return fig
+
+
+def _worst_stretch(tr: Trajectory, window_start: float | None, length: float) -> tuple[float, float]:
+    """``(t0, t1)``: the ``length`` seconds after ``window_start`` with the largest sum of
+    squared voltage increments (the whole run when it is shorter)."""
+    t = tr.t
+    start = t[0] if window_start is None else window_start
+    n = max(1, int(round(length / max(t[1] - t[0], 1e-12)))) if t.size > 1 else 1
+    idx = np.flatnonzero(t >= start)
+    if idx.size <= n + 1:
+        return float(t[0]), float(t[-1])
+    du2 = np.diff(np.nan_to_num(tr.u[idx[0]:])) ** 2
+    sums = np.convolve(du2, np.ones(n), "valid")
+    k = idx[0] + int(np.argmax(sums))
+    return float(t[k]), float(t[min(k + n, t.size - 1)])
 
 
 def pressure_figure(trajs: Trajectory | _LABELLED, P_max: float | None = None, title: str = "") -> Figure:

@@ -51,7 +51,7 @@ from .controllers import get_controller, starting_gains
 from .errors import CaseError, GainsError
 from .gains import ESTIMATOR_GAINS, GainSet, gain_spec
 from .params import PlantParams
-from .metrics import compute_metrics
+from .metrics import AT_LIMIT_FLAG, compute_metrics
 from .numeric import jit_function
 from .sensors import load_sensors, noise_inputs
 from .simulation import closed_loop_step_function, initial_loop_state, simulate_closed_loop
@@ -163,7 +163,10 @@ class TuningConfig:
         against :data:`DU_REF` (one unit = a tenfold tracking error).
     at_limit_max : float
         Largest fraction of the metric window the command may spend at the bus voltage
-        (a smooth surrogate, :func:`_at_limit_share`, is constrained).
+        (a smooth surrogate, :func:`_at_limit_share`, is constrained). Default: the share
+        above which :mod:`eha_design.metrics` flags a run (Case 3's random load needs the
+        limit 1-2 % of the time with any gains tried, so a tighter bound on every case is
+        infeasible; the increment penalty keeps the smooth cases well below it).
     validation_seeds : int
         Fresh noise seeds of the validation on the nominal plant (``VALIDATION_SEED_BASE + k``).
     validation_plants : int
@@ -178,10 +181,10 @@ class TuningConfig:
     cases: tuple[int, ...] = (1, 2, 3, 4)
     robust: int = 0
     seed: int = 0
-    max_iter: int = 40
+    max_iter: int = 30
     short_horizon: float = 0.0
     horizon: float | None = 0.6
-    derivatives: str = "exact"
+    derivatives: str = "filter"
     tune_filter: bool = False
     tune_adaptation: bool = False
     effort_weight: float = 0.1
@@ -192,7 +195,7 @@ class TuningConfig:
     sensors: str = "typical"
     noise_seeds: int = 2
     increment_weight: float = 0.2
-    at_limit_max: float = 0.005
+    at_limit_max: float = AT_LIMIT_FLAG
     validation_seeds: int = 2
     validation_plants: int = 2
 
@@ -656,7 +659,11 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
                   + (" --horizon 0" if config.horizon is None else "")
                   + (f" --short-horizon {config.short_horizon:g}" if config.short_horizon else "")
                   + (f" --plant {plant.source}" if plant.source != "li2018" else "")
-                  + f" --sensors {config.sensors}",
+                  + f" --sensors {config.sensors}"
+                  + (f" --noise-seeds {config.noise_seeds}" if config.noise_seeds != TuningConfig.noise_seeds else "")
+                  + (f" --increment-weight {config.increment_weight:g}"
+                     if config.increment_weight != TuningConfig.increment_weight else "")
+                  + (f" --at-limit-max {config.at_limit_max:g}" if config.at_limit_max != TuningConfig.at_limit_max else ""),
         "cases": list(config.cases), "plant": plant.source, "seed": int(config.seed), "cost": c_mean,
         "status": status,
         "options": {"derivatives": config.derivatives, "robust": config.robust, "max_iter": config.max_iter,

@@ -498,6 +498,11 @@ DESIGN_LAMBDA = 100.0
 COMPOSITE_GAMMA = 3000.0
 
 
+def _involves_piston_velocity(s: Subsystem) -> bool:
+    """Whether the balance of ``s`` (its flow, inertia or dynamics) involves ``v_e``."""
+    return model.v_e == s.flow or model.v_e in (s.inertia.free_symbols | s.dynamics.free_symbols)
+
+
 def design_gains(plant: PlantParams, design: str | None = None):
     """Starting gains for any plant, by a documented rule (not tuned).
 
@@ -510,11 +515,17 @@ def design_gains(plant: PlantParams, design: str | None = None):
       load to the armature, the fastest still 3x below the 10 kHz sample rate's
       Nyquist limit; ``lambda = 100 1/s``.
     * Filter bandwidth and adaptation constants: the defaults (design file).
-    * The composite update on, ``gamma = COMPOSITE_GAMMA`` per subsystem (the gain file
-      default, 0, is the seed's gradient law alone): scale-free, so one value serves any
-      plant. Measured on Case 5 (filter derivatives, ``tau_ls = 1 s``): gamma = 1000 left
-      K_vis at 96 % and C_h at 87 % of the way to its true value after 4 s, 3000 brought
-      every excited estimate within 6 %, 10000 no closer (K_vis 108 %).
+    * The composite update on, ``gamma = COMPOSITE_GAMMA``, for every subsystem whose
+      balance does not involve the piston velocity ``v_e`` (the gain file default, 0, is
+      the seed's gradient law alone): scale-free, so one value serves any plant. Measured
+      on Case 5 with ideal sensors (filter derivatives, ``tau_ls = 1 s``): gamma = 1000
+      left K_vis at 96 % and C_h at 87 % of the way to its true value after 4 s, 3000
+      brought every excited estimate within 6 %, 10000 no closer (K_vis 108 %). But
+      ``v_e`` has no sensor on a real EHA (profile ``typical``): its observer estimate
+      (:mod:`eha_design.estimator`) comes from the nominal model, so fitting a balance
+      in ``v_e`` with it is circular, and the noisy pressure rate dominates the cylinder's.
+      Measured on Case 5, typical sensors, starting gains: with those updates on,
+      178 um RMS and the voltage at its limit 41 % of the time; off, 16.7 um and 0.07 %.
     """
     from .gains import GainSet
 
@@ -527,7 +538,8 @@ def design_gains(plant: PlantParams, design: str | None = None):
         "k5": plant.V_p,
         "k6": plant.L_e * DESIGN_RATES["k6"],
         "k7": plant.K_m,
-        **{f"gamma_{s.name}": COMPOSITE_GAMMA for s in load_design(design).subsystems},
+        **{f"gamma_{s.name}": 0.0 if _involves_piston_velocity(s) else COMPOSITE_GAMMA
+           for s in load_design(design).subsystems},
     }
     # The design file's projection bounds and update gains are stated for li2018; for
     # another plant each is scaled by the ratio of that plant's nominal parameter to

@@ -43,6 +43,7 @@ def _run(args: argparse.Namespace) -> int:
     from ..cases import get_case
     from ..errors import CaseError
     from ..params import load_plant
+    from ..sensors import load_sensors
     from ..simulation import simulate_closed_loop
 
     # --- every input first ----------------------------------------------------------------
@@ -57,18 +58,20 @@ def _run(args: argparse.Namespace) -> int:
     if args.max_iter < 1:
         raise CaseError(f"--max-iter = {args.max_iter} must be a positive integer")
     plant = load_plant(args.plant)
-    ctrl, gains, options = controller_and_gains(args.controller, args.gains, plant, args.derivatives)
+    profile = load_sensors(args.sensors)
+    ctrl, gains, options = controller_and_gains(args.controller, args.gains, plant, args.derivatives, profile)
     check_out_folder(args.out)
 
     # --- run --------------------------------------------------------------------------------
-    run = simulate_closed_loop(ctrl, plant, case, gains.vector(ctrl.gain_names))
+    # The controller runs under the sensors; the preview optimum knows the plant exactly.
+    run = simulate_closed_loop(ctrl, plant, case, gains.vector(ctrl.gain_names), seed=args.noise_seed, jit=True)
     if run.diverged:
         print(f"eha-design: the {args.controller} run diverged ({run.message}); the bound needs a "
               "finite start: try other --gains", file=sys.stderr)
         return 1
     label = f"{args.controller}" + (f" ({options['derivatives']})" if options else "")
     print(f"case {case.number}, {case.duration:g} s, window from {case.window_start:g} s; plant "
-          f"{plant.source}; start: {label}")
+          f"{plant.source}; start: {label} under sensors {profile.name} (noise seed {args.noise_seed})")
 
     def progress(i: int, rms: float, defect: float, elapsed: float) -> None:
         print(f"  iter {i:4d}  RMS {rms * 1e6:10.4g} um  defect {defect:8.2g}  {elapsed:7.1f} s", flush=True)
@@ -84,7 +87,8 @@ def _run(args: argparse.Namespace) -> int:
         result = {
             "case": b.case, "duration_s": b.duration, "window_start_s": b.window_start,
             "plant": plant.source, "controller": args.controller, "controller_options": options,
-            "gains_origin": gains.origin, "status": b.status, "message": b.message,
+            "gains_origin": gains.origin, "sensors": profile.to_dict(), "noise_seed": args.noise_seed,
+            "status": b.status, "message": b.message,
             "rms_error_m": b.rms_m, "controller_rms_error_m": b.guess_rms_m,
             "replay_deviation_m": b.replay_deviation_m, "at_limit_fraction": b.at_limit_fraction,
             "iterations": b.iterations, "wall_s": round(b.wall_s, 3),

@@ -68,6 +68,7 @@ def _run(args: argparse.Namespace) -> int:
     from ..io import atomic_write_text
     from ..metrics import compute_metrics
     from ..params import load_plant
+    from ..sensors import load_sensors
     from ..simulation import simulate_closed_loop
 
     # --- every input first ----------------------------------------------------------------
@@ -78,15 +79,19 @@ def _run(args: argparse.Namespace) -> int:
     rhos = RHO_DEFAULT if args.rho is None else args.rho
     q_vs = Q_V_DEFAULT if args.q_v is None else args.q_v
     check_sweep(rhos, q_vs, args.load_model, args.horizon)  # before the first run
-    ctrl, gains, options = controller_and_gains(args.controller, args.gains, plant, args.derivatives)
+    profile = load_sensors(args.sensors)
+    ctrl, gains, options = controller_and_gains(args.controller, args.gains, plant, args.derivatives, profile)
     check_out_folder(args.out)
+    # The MPC form reads ideal sensors only (eha_design.causal.causal_reference).
+    ref_sensors = profile if args.horizon == 0 else load_sensors("ideal")
 
     # --- run --------------------------------------------------------------------------------
     label = f"{args.controller}" + (f" ({options['derivatives']})" if options else "")
-    run = simulate_closed_loop(ctrl, plant, case, gains.vector(ctrl.gain_names))
-    m = compute_metrics(run, case, args.controller)
+    run = simulate_closed_loop(ctrl, plant, case, gains.vector(ctrl.gain_names), seed=args.noise_seed, jit=True)
+    m = compute_metrics(run, case, args.controller, case.true_plant(plant))
     print(f"case {case.number}, {case.duration:g} s, window from {case.window_start:g} s; plant "
-          f"{plant.source}; LQ load model: {args.load_model}; sweep rho {_csv(rhos)} x q_v {_csv(q_vs)}")
+          f"{plant.source}; LQ load model: {args.load_model}; sweep rho {_csv(rhos)} x q_v {_csv(q_vs)}; "
+          f"sensors: controller {profile.name}, reference {ref_sensors.name}")
     print(f"  {'rho':>8s} {'q_v':>6s} {'RMS [um]':>10s} {'at u_max':>9s} {'max|i| [A]':>11s} {'max|P| [MPa]':>13s}")
 
     def progress(r) -> None:
@@ -95,7 +100,8 @@ def _run(args: argparse.Namespace) -> int:
                  else "")
         print(f"  {r.rho:8g} {r.q_v:6g} {_um(r.rms_m)} {lim} {peaks}", flush=True)
 
-    ref = causal_reference(plant, case, rhos, q_vs, args.load_model, args.horizon, progress=progress)
+    ref = causal_reference(plant, case, rhos, q_vs, args.load_model, args.horizon, progress=progress,
+                           sensors=ref_sensors, seed=args.noise_seed)
     kind = "LQ" if args.horizon == 0 else f"MPC N={args.horizon}"
     print(f"\n{'':30s}{'RMS error [um]':>16s}")
     print(f"{label:30s}{_um(m.rms_error_m):>16s}")
@@ -110,7 +116,8 @@ def _run(args: argparse.Namespace) -> int:
             "case": case.number, "duration_s": case.duration, "window_start_s": case.window_start,
             "plant": plant.source, "load_model": args.load_model, "horizon": args.horizon,
             "controller": args.controller, "controller_options": options, "gains_origin": gains.origin,
-            "controller_rms_error_m": m.rms_error_m,
+            "controller_rms_error_m": m.rms_error_m, "sensors": profile.to_dict(),
+            "reference_sensors": ref_sensors.name, "noise_seed": args.noise_seed,
             "best": dataclasses.asdict(best) if best is not None else None,
             "runs": [dataclasses.asdict(r) for r in ref.runs], "wall_s": round(ref.wall_s, 3),
         }

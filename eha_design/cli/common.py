@@ -57,6 +57,19 @@ def add_comparison_arguments(p: argparse.ArgumentParser, compared: str) -> None:
                    help="its gains file (default: the shipped tuned gains, or the starting-gain rule)")
     p.add_argument("--derivatives", choices=("filter", "exact"), default=None,
                    help="VDC: how the required values' rates are formed (default: the gains file's)")
+    add_sensor_arguments(p)
+
+
+def add_sensor_arguments(p: argparse.ArgumentParser, seed: bool = True) -> None:
+    """``--sensors NAME|FILE`` (default ``typical``) and, with ``seed``, ``--noise-seed``."""
+    from ..sensors import BUILTIN_PROFILES, DEFAULT_PROFILE
+
+    p.add_argument("--sensors", default=DEFAULT_PROFILE, metavar="NAME|FILE",
+                   help=f"sensor profile: {', '.join(BUILTIN_PROFILES)} or a TOML file (default "
+                   f"{DEFAULT_PROFILE}: what a real EHA reads; ideal = every state exact, the proof's loop)")
+    if seed:
+        p.add_argument("--noise-seed", type=int, default=0, metavar="S",
+                       help="seed of the sensor noise (default 0; recorded in the outputs)")
 
 
 def check_out_folder(out) -> None:
@@ -88,10 +101,12 @@ def write_comparison(out, json_name: str, result: dict, pair, case, plant, title
     return [json_name, "trajectory.csv", *figures]
 
 
-def controller_and_gains(name: str, gains_path, plant, derivatives: str | None):
+def controller_and_gains(name: str, gains_path, plant, derivatives: str | None, sensors=None):
     """The controller ``name`` and its gains: from ``gains_path`` (checked to be for ``name``)
     or the shipped ones for ``plant``. Gains tuned for one way of forming the VDC's
     derivatives run that way unless ``derivatives`` says otherwise.
+
+    ``sensors``: the profile the controller is built for (adds the estimators it needs).
 
     Returns ``(controller, gains, options)``, ``options`` the controller options used.
     """
@@ -107,7 +122,7 @@ def controller_and_gains(name: str, gains_path, plant, derivatives: str | None):
         gains = shipped_gains(name, plant)
     derivatives = derivatives or gains.metadata.get("options", {}).get("derivatives")
     options = {"derivatives": derivatives} if derivatives is not None and name == "vdc" else {}
-    return get_controller(name, **options), gains, options
+    return get_controller(name, sensors=sensors, **options), gains, options
 
 
 def write_png(path, fig) -> None:

@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from .common import controller_and_gains, finite_float, positive_float, write_png
+from .common import add_sensor_arguments, controller_and_gains, finite_float, positive_float, write_png
 
 CONTROLLERS = ("vdc", "pid", "rsmc", "open-loop")
 FIGURES = ("error.png", "voltage_current.png", "pressure.png", "estimates.png")
@@ -49,6 +49,7 @@ def add(sub: argparse._SubParsersAction) -> None:
                    "rule for other plants)")
     p.add_argument("--derivatives", choices=("filter", "exact"), default=None,
                    help="VDC: how the required signals' derivatives are formed (ignored by pid, rsmc)")
+    add_sensor_arguments(p)
     p.add_argument("--n-sub", type=int, default=None, metavar="N",
                    help="RK4 sub-steps per sample period (default 10)")
     p.add_argument("--out", type=Path, default=None,
@@ -115,6 +116,7 @@ def _run_case(args: argparse.Namespace) -> int:
     from ..io import atomic_write_text
     from ..metrics import compute_metrics
     from ..params import load_plant
+    from ..sensors import load_sensors
     from ..simulation import N_SUB_DEFAULT, simulate_closed_loop
 
     # --- every input first: nothing is written before all of them are good ---------------
@@ -126,6 +128,9 @@ def _run_case(args: argparse.Namespace) -> int:
                         "goes to --out DIR/trajectory.csv")
     n_sub = _n_sub(args.n_sub, N_SUB_DEFAULT)
     plant = load_plant(args.plant)
+    profile = load_sensors(args.sensors)
+    if args.noise_seed < 0:
+        raise CaseError(f"--noise-seed = {args.noise_seed} must be >= 0")
     name = args.controller
     if name == "open-loop":
         if args.gains is not None:
@@ -134,7 +139,7 @@ def _run_case(args: argparse.Namespace) -> int:
         gains = None
         gvec: list[float] = []
     else:
-        ctrl, gains, _ = controller_and_gains(name, args.gains, plant, args.derivatives)
+        ctrl, gains, _ = controller_and_gains(name, args.gains, plant, args.derivatives, profile)
         gvec = gains.vector(ctrl.gain_names)
     out = args.out if args.out is not None else Path("out") / f"case{case.number}_{name}"
     if out.exists() and not out.is_dir():
@@ -142,9 +147,10 @@ def _run_case(args: argparse.Namespace) -> int:
 
     # --- run --------------------------------------------------------------------------------
     t0 = time.perf_counter()
-    traj = simulate_closed_loop(ctrl, plant, case, gvec, n_sub=n_sub)
+    traj = simulate_closed_loop(ctrl, plant, case, gvec, n_sub=n_sub, sensors=profile,
+                                seed=args.noise_seed, jit=True)
     elapsed = time.perf_counter() - t0
-    metrics = compute_metrics(traj, case, name)
+    metrics = compute_metrics(traj, case, name, case.true_plant(plant))
     report = {
         **metrics.to_dict(),
         "plant": plant.source,
@@ -152,6 +158,7 @@ def _run_case(args: argparse.Namespace) -> int:
         "duration_s": case.duration,
         "Ts_s": case.Ts,
         "n_sub": n_sub,
+        "sensor_profile": profile.to_dict(),
         "controller_options": dict(ctrl.options),
         "gains": dict(gains.values) if isinstance(gains, GainSet) else {},
         "gains_origin": gains.origin if isinstance(gains, GainSet) else None,
@@ -166,7 +173,8 @@ def _run_case(args: argparse.Namespace) -> int:
         "error.png": plots.tracking_error_figure(traj, case.window_start,
                                                  f"case {case.number}, {name}: tracking error"),
         "voltage_current.png": plots.voltage_current_figure(traj, plant.u_max, plant.i_max,
-                                                            f"case {case.number}, {name}"),
+                                                            f"case {case.number}, {name}, sensors {profile.name}",
+                                                            window_start=case.window_start),
         "pressure.png": plots.pressure_figure(traj, plant.P_max, f"case {case.number}, {name}"),
     }
     if plots.estimate_names(traj):
@@ -175,6 +183,10 @@ def _run_case(args: argparse.Namespace) -> int:
             "(dashed: true value)")
     written = []
     report["files"] = sorted(list(files) + list(figures))
+    # A figure this run does not make must not survive from an earlier run in the folder.
+    stale = out / "estimates.png"
+    if "estimates.png" not in figures and stale.is_file():
+        stale.unlink()
     atomic_write_text(out / "trajectory.csv", traj.to_csv_text())
     written.append("trajectory.csv")
     for fname, fig in figures.items():
@@ -192,6 +204,8 @@ def _run_case(args: argparse.Namespace) -> int:
     if metrics.diverged:
         print(f"diverged: {metrics.message}", file=sys.stderr)
         return 1
+    for words in metrics.flags:
+        print(f"warning: {metrics.status}: {words}: not a controller to deploy", file=sys.stderr)
     return 0
 
 
@@ -200,11 +214,16 @@ def _fmt(v: float | None, scale: float, unit: str, digits: int = 4) -> str:
 
 
 def _table(r: dict) -> str:
-    lines = [f"case {r['case']}, controller {r['controller']}, plant {r['plant']}: {r['status']} "
-             f"({r['message']}; {r['elapsed_s']:.2f} s)"]
+    lines = [f"case {r['case']}, controller {r['controller']}, plant {r['plant']}, sensors {r['sensors']} "
+             f"(noise seed {r['seed']}): {r['status']} ({r['message']}; {r['elapsed_s']:.2f} s)"]
+    win = f"t >= {r['window_start_s']:g} s"
     rows = [
-        ("rms error", _fmt(r["rms_error_m"], 1e6, "um"), f"t >= {r['window_start_s']:g} s"),
-        ("max |error|", _fmt(r["max_abs_error_m"], 1e6, "um"), f"t >= {r['window_start_s']:g} s"),
+        ("rms error", _fmt(r["rms_error_m"], 1e6, "um"), win),
+        ("max |error|", _fmt(r["max_abs_error_m"], 1e6, "um"), win),
+        ("at limit", _fmt(r["at_limit_fraction"], 100, "%"), f"{win}, share of samples at +-u_max"),
+        ("rms du", _fmt(r["du_rms_V"], 1, "V"), f"{win}, sample-to-sample voltage change"),
+        ("rms i_e", _fmt(r["i_rms_A"], 1, "A"), f"{win}, copper loss"),
+        ("hf power", _fmt(r["hf_share"], 100, "%"), f"{win}, voltage power above {r['hf_cutoff_hz']:g} Hz"),
         ("peak |u|", _fmt(r["peak_voltage_V"], 1, "V"), "whole run"),
         ("peak |i_e|", _fmt(r["peak_current_A"], 1, "A"), "whole run"),
         ("peak |P_e|", _fmt(r["peak_pressure_Pa"], 1e-6, "MPa"), "whole run"),

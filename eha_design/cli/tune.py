@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .common import case_list
+from .common import add_sensor_arguments, case_list, finite_float
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -28,12 +28,23 @@ def add(sub: argparse._SubParsersAction) -> None:
                    help="optimisation horizon: each case cut to its first HORIZON s (default 0.6; 0 = full cases)")
     p.add_argument("--short-horizon", type=float, default=0.0,
                    help="a first stage on shorter horizons [s] (default 0: none)")
-    p.add_argument("--derivatives", choices=("filter", "exact"), default="exact",
-                   help="VDC: how the required values' rates are formed (default exact)")
+    p.add_argument("--derivatives", choices=("filter", "exact"), default="filter",
+                   help="VDC: how the required values' rates are formed (default filter: exact "
+                   "derivatives differentiate the sensors' noise and chatter)")
     p.add_argument("--tune-filter", action="store_true", help="VDC: also tune the command-filter bandwidth")
     p.add_argument("--tune-adaptation", action="store_true", help="VDC: also tune a common scale of the adaptation gains")
     p.add_argument("--start", type=Path, default=None, help="starting gains file (default: the starting gains)")
     p.add_argument("--no-jit", action="store_true", help="do not compile the loop (slower)")
+    add_sensor_arguments(p, seed=False)
+    p.add_argument("--noise-seeds", type=int, default=2, metavar="K",
+                   help="noise realisations per case and plant while optimising (default 2)")
+    p.add_argument("--increment-weight", type=finite_float, default=0.2,
+                   help="weight of the squared voltage increments (per 5 V) in the cost (default 0.2)")
+    p.add_argument("--at-limit-max", type=finite_float, default=None,
+                   help="largest share of the scored window at the voltage limit (default 0.02, the share "
+                   "above which a run is flagged)")
+    p.add_argument("--allow-worse", action="store_true",
+                   help="write the gains even when they validate worse than the start on a tuning case")
     p.add_argument("--out", type=Path, required=True, help="gains JSON file to write")
     p.set_defaults(func=run)
 
@@ -44,11 +55,16 @@ def run(args: argparse.Namespace) -> int:
     from ..params import load_plant
     from ..tuning import TuningConfig, tune
 
+    from ..sensors import load_sensors
+
     plant = load_plant(args.plant)
+    load_sensors(args.sensors)  # a bad profile is refused before anything is compiled
     cfg = TuningConfig(controller=args.controller, cases=args.cases, robust=args.robust, seed=args.seed,
                        max_iter=args.max_iter, horizon=None if args.horizon == 0 else args.horizon,
                        short_horizon=args.short_horizon, derivatives=args.derivatives,
-                       tune_filter=args.tune_filter, tune_adaptation=args.tune_adaptation, jit=not args.no_jit)
+                       tune_filter=args.tune_filter, tune_adaptation=args.tune_adaptation, jit=not args.no_jit,
+                       sensors=args.sensors, noise_seeds=args.noise_seeds, increment_weight=args.increment_weight,
+                       **({} if args.at_limit_max is None else {"at_limit_max": args.at_limit_max}))
     start = load_gains(args.start) if args.start is not None else None
     if start is not None and start.controller != args.controller:
         raise GainsError(f"{args.start}: gains are for controller {start.controller!r}, not {args.controller!r}")
@@ -56,21 +72,53 @@ def run(args: argparse.Namespace) -> int:
         raise GainsError(f"--out {args.out} is a folder; give a file name")
     result = tune(cfg, plant, start, progress=lambda s: print(s, flush=True))
     print()
-    print(f"{'case':>4}  {'cost before':>12}  {'cost after':>12}  {'RMS before [um]':>16}  {'RMS after [um]':>15}")
-    for c in result.cases:
-        rb = "diverged" if c.rms_before_m is None else f"{c.rms_before_m * 1e6:.4g}"
-        ra = "diverged" if c.rms_after_m is None else f"{c.rms_after_m * 1e6:.4g}"
-        print(f"{c.case:>4}  {c.cost_before:>12.4f}  {c.cost_after:>12.4f}  {rb:>16}  {ra:>15}")
-    for line in validation_notes(result, cfg):
+    print(validation_table(result, cfg))
+    notes = validation_notes(result, cfg)
+    for line in notes:
         print(line)
     print(f"status: {result.status} ({result.message}); {result.iterations} iterations, "
           f"{result.wall_time_s:.1f} s")
     if result.gains is None:
         print(f"eha-design: no gains written: {result.message}", file=sys.stderr)
         return 1
+    if notes and not args.allow_worse:
+        # Nothing is lost: the result goes beside the target, which keeps its old gains.
+        aside = args.out.with_name(args.out.stem + ".worse" + (args.out.suffix or ".json"))
+        result.gains.write(aside)
+        print(f"eha-design: the tuned gains validate worse than the start on case(s) "
+              f"{', '.join(str(c.case) for c in result.cases if c.worse)}; {args.out} is left as it was, "
+              f"the result is in {aside} (--allow-worse writes it to --out)", file=sys.stderr)
+        return 1
     result.gains.write(args.out)
     print(f"wrote {args.out}")
     return 0
+
+
+def validation_table(result, cfg) -> str:
+    """Start against tuned gains on fresh noise seeds of the nominal plant, and the tuned
+    gains on fresh plant samples (the worst), case by case."""
+    def um(v):
+        return "diverged" if v is None else f"{v * 1e6:.4g}"
+
+    def pct(v):
+        return "-" if v is None else f"{v * 100:.2f}"
+
+    def volt(v):
+        return "-" if v is None else f"{v:.3g}"
+
+    head = (f"{'case':>4}  {'cost':>17}  {'RMS [um]':>19}  {'at limit [%]':>15}  {'RMS du [V]':>13}  "
+            f"{'held-out plants':>22}")
+    sub = (f"{'':>4}  {'before':>8} {'after':>8}  {'before':>9} {'after':>9}  {'before':>7} {'after':>7}  "
+           f"{'before':>6} {'after':>6}  {'RMS [um]':>11} {'lim [%]':>10}")
+    lines = [f"validation on the exact plant, sensors {cfg.sensors}: nominal plant on "
+             f"{cfg.validation_seeds} fresh noise seed(s); held out: {cfg.validation_plants} fresh plant "
+             f"sample(s), worst", head, sub]
+    for c in result.cases:
+        lines.append(f"{c.case:>4}  {c.cost_before:>8.3f} {c.cost_after:>8.3f}  {um(c.rms_before_m):>9} "
+                     f"{um(c.rms_after_m):>9}  {pct(c.at_limit_before):>7} {pct(c.at_limit_after):>7}  "
+                     f"{volt(c.du_rms_before_V):>6} {volt(c.du_rms_after_V):>6}  {um(c.held_out_rms_m):>11} "
+                     f"{pct(c.held_out_at_limit):>10}")
+    return "\n".join(lines)
 
 
 def validation_notes(result, cfg) -> list[str]:
@@ -83,8 +131,11 @@ def validation_notes(result, cfg) -> list[str]:
     """
     hint = ("try --derivatives filter" if cfg.controller == "vdc" and cfg.derivatives == "exact"
             else "try a longer --horizon (0: whole cases)")
-    return [f"note: case {c.case}: the tuned gains track it worse than the start on the whole case "
-            f"({c.rms_after_m * 1e6:.4g} um against {c.rms_before_m * 1e6:.4g} um): the tuning horizons "
-            f"or the smoothed plant miss it; {hint}"
-            for c in result.cases
-            if c.rms_before_m is not None and c.rms_after_m is not None and c.rms_after_m > c.rms_before_m]
+    def words(c) -> str:
+        if c.rms_after_m is None:
+            return "the tuned gains diverge on it where the start did not"
+        return (f"the tuned gains track it worse than the start on the whole case "
+                f"({c.rms_after_m * 1e6:.4g} um against {c.rms_before_m * 1e6:.4g} um)")
+
+    return [f"note: case {c.case}: {words(c)}: the tuning horizons, the noise seeds or the smoothed "
+            f"plant miss it; {hint}" for c in result.cases if c.worse]
