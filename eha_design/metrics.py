@@ -9,7 +9,8 @@ the share of samples with the voltage at the bus limit, the RMS sample-to-sample
 change, the RMS current (copper loss ~ R_e i^2) and the share of the voltage's power
 above :data:`HF_CUTOFF_HZ`. A run that is not deployable is flagged in ``status``
 (:func:`effort_flags`): ``saturating`` (at the limit more than :data:`AT_LIMIT_FLAG` of
-the window), ``chattering`` (most of the voltage's power above the cutoff) or
+the window), ``chattering`` (the voltage's content above the cutoff over :data:`HF_FLAG`
+of ``u_max`` RMS) or
 ``oscillating`` (a sustained limit cycle: a line of the current's spectrum that the
 reference does not have, above :data:`OSC_AMPLITUDE` of ``i_max`` in both halves of the
 window). Only ``ok`` is a clean run.
@@ -43,14 +44,18 @@ METRIC_UNITS = {
     "du_rms_V": "V",
     "i_rms_A": "A",
     "hf_share": "1",
+    "hf_rms_V": "V",
 }
 #: The voltage's power above this frequency counts as chatter: the references of the
 #: cases have their content below ~50 Hz, the piston mode is at ~550 Hz.
 HF_CUTOFF_HZ = 250.0
 #: Flags (see the module docstring): at the limit more than 2 % of the window ...
 AT_LIMIT_FLAG = 0.02
-#: ... more than half of the voltage's AC power above the cutoff ...
-HF_FLAG = 0.5
+#: ... the voltage's content above the cutoff larger than 5 % of u_max RMS (13.5 V on a 270 V
+#: bus; white sensor noise through a smooth controller stays at a few volts, a command that
+#: bangs between the rails reaches ~u_max). An absolute measure: the *share* of the power
+#: above the cutoff is near 1 for any controller holding still, whose command is noise alone.
+HF_FLAG = 0.05
 #: ... a spectral line of the current, absent from the reference, above 10 % of i_max.
 OSC_AMPLITUDE = 0.10
 #: A line counts as the reference's when the reference has at least this share of its peak
@@ -97,8 +102,8 @@ class RunMetrics:
         RMS of the command's sample-to-sample change over the window [V].
     i_rms_A : float or None
         RMS motor current over the window [A].
-    hf_share : float or None
-        Share of the command's AC power above :data:`HF_CUTOFF_HZ`.
+    hf_share, hf_rms_V : float or None
+        Share of the command's AC power above :data:`HF_CUTOFF_HZ`, and the RMS of that part [V].
     flags : tuple of str
         What makes the run not clean (``status`` is the first, or ``ok``), in words.
     sensors : str
@@ -123,6 +128,7 @@ class RunMetrics:
     du_rms_V: float | None = None
     i_rms_A: float | None = None
     hf_share: float | None = None
+    hf_rms_V: float | None = None
     hf_cutoff_hz: float = HF_CUTOFF_HZ
     flags: tuple[str, ...] = ()
     sensors: str = "ideal"
@@ -168,9 +174,9 @@ def at_limit_fraction(u: np.ndarray, u_max: float) -> float:
 def effort_metrics(traj: "Trajectory", case: "Case", u_max: float) -> dict[str, float]:
     """Effort and chatter of the commands over the case's metric window.
 
-    ``at_limit_fraction``, ``du_rms_V`` (RMS of ``u[k+1] - u[k]``), ``i_rms_A``, and
+    ``at_limit_fraction``, ``du_rms_V`` (RMS of ``u[k+1] - u[k]``), ``i_rms_A``,
     ``hf_share``: the share of the mean-removed command's power (periodogram) above
-    :data:`HF_CUTOFF_HZ`; 0 for a constant command.
+    :data:`HF_CUTOFF_HZ` (0 for a constant command), and ``hf_rms_V``, the RMS of that part.
     """
     w = case.window
     u = np.asarray(traj.u, dtype=float)[w]
@@ -179,17 +185,19 @@ def effort_metrics(traj: "Trajectory", case: "Case", u_max: float) -> dict[str, 
         "at_limit_fraction": at_limit_fraction(u, u_max),
         "du_rms_V": float(np.sqrt(np.mean(np.diff(u) ** 2))) if u.size > 1 else 0.0,
         "i_rms_A": float(np.sqrt(np.mean(i**2))),
-        "hf_share": _power_share_above(u, case.Ts, HF_CUTOFF_HZ),
+        **_power_above(u, case.Ts, HF_CUTOFF_HZ),
     }
 
 
-def _power_share_above(u: np.ndarray, Ts: float, f_c: float) -> float:
-    spec = np.abs(np.fft.rfft(u - np.mean(u))) ** 2
+def _power_above(u: np.ndarray, Ts: float, f_c: float) -> dict[str, float]:
+    """Share and RMS of the part of ``u - mean(u)`` above ``f_c`` (Parseval on the rfft)."""
+    ac = u - np.mean(u)
+    spec = np.abs(np.fft.rfft(ac)) ** 2
     total = float(np.sum(spec))
     if total <= 0.0:
-        return 0.0
-    f = np.fft.rfftfreq(u.size, Ts)
-    return float(np.sum(spec[f > f_c]) / total)
+        return {"hf_share": 0.0, "hf_rms_V": 0.0}
+    share = float(np.sum(spec[np.fft.rfftfreq(u.size, Ts) > f_c]) / total)
+    return {"hf_share": share, "hf_rms_V": float(np.sqrt(share * np.mean(ac**2)))}
 
 
 def oscillation(traj: "Trajectory", case: "Case", i_max: float) -> tuple[float, float] | None:
@@ -224,15 +232,17 @@ def oscillation(traj: "Trajectory", case: "Case", i_max: float) -> tuple[float, 
     return None
 
 
-def effort_flags(effort: Mapping[str, float], osc: tuple[float, float] | None) -> list[tuple[str, str]]:
+def effort_flags(effort: Mapping[str, float], osc: tuple[float, float] | None,
+                 u_max: float) -> list[tuple[str, str]]:
     """``(status, words)`` for each reason the run is not clean, most serious first."""
     out = []
     if osc is not None:
         out.append(("oscillating", f"sustained oscillation of the current at {osc[0]:.4g} Hz, "
                                    f"{osc[1]:.3g} A amplitude"))
-    if effort["hf_share"] > HF_FLAG:
-        out.append(("chattering", f"{effort['hf_share'] * 100:.0f} % of the voltage's power above "
-                                  f"{HF_CUTOFF_HZ:g} Hz (RMS increment {effort['du_rms_V']:.3g} V)"))
+    if effort["hf_rms_V"] > HF_FLAG * u_max:
+        out.append(("chattering", f"{effort['hf_rms_V']:.3g} V RMS of the voltage above {HF_CUTOFF_HZ:g} Hz "
+                                  f"(more than {HF_FLAG * 100:g} % of u_max; RMS increment "
+                                  f"{effort['du_rms_V']:.3g} V)"))
     if effort["at_limit_fraction"] > AT_LIMIT_FLAG:
         out.append(("saturating", f"voltage at its limit {effort['at_limit_fraction'] * 100:.1f} % of the "
                                   f"window (more than {AT_LIMIT_FLAG * 100:g} %)"))
@@ -267,7 +277,7 @@ def compute_metrics(traj: "Trajectory", case: "Case", controller: str = "",
                           max_abs_error_m=None, peak_voltage_V=None, peak_current_A=None,
                           peak_pressure_Pa=None, **common)
     effort = effort_metrics(traj, case, limits.u_max)
-    flags = effort_flags(effort, oscillation(traj, case, limits.i_max))
+    flags = effort_flags(effort, oscillation(traj, case, limits.i_max), limits.u_max)
     status = flags[0][0] if flags else "ok"
     message = traj.message + "".join(f"; {words}" for _, words in flags)
     e = (traj.x[:, 0] - traj.x_ref)[case.window]

@@ -19,17 +19,11 @@ from pathlib import Path
 from typing import Callable
 
 CONTROLLERS = ("vdc", "pid", "rsmc")
-#: Further runs of a controller with another shipped gains file: run name -> (controller,
-#: gains file in eha_design/data, the tuning configuration that remakes it with --retune).
-#: The filter-mode VDC tuned over robust plant samples is the one to use under model
-#: mismatch and unmeasured load dynamics (cases 3 and 5); exact-mode VDC wins on the
-#: nominal, smooth cases.
-VARIANTS = {"vdc-filter": ("vdc", "vdc_tuned_filter.json",
-                           dict(controller="vdc", derivatives="filter", robust=3, max_iter=30))}
-RUNS = CONTROLLERS + tuple(VARIANTS)
+RUNS = CONTROLLERS
 CASES = (1, 2, 3, 4, 5)
-LABELS = {"vdc": "VDC (adaptive, exact derivatives)", "pid": "cascade PID", "rsmc": "sliding mode (RSMC)",
-          "vdc-filter": "VDC (adaptive, filter derivatives, robust-tuned)"}
+#: Cases of the short ideal-against-typical comparison.
+COMPARED_CASES = (1, 3, 5)
+LABELS = {"vdc": "VDC (adaptive)", "pid": "cascade PID", "rsmc": "sliding mode (RSMC)"}
 
 
 @dataclass(frozen=True)
@@ -56,8 +50,13 @@ def _fmt(v: float | None, scale: float, digits: int = 4) -> str:
     return "diverged" if v is None else f"{v * scale:.{digits}g}"
 
 
+#: Noise seed of every run of the report (the tuner never tunes on it).
+NOISE_SEED = 0
+
+
 def write_report(out: str | Path, *, retune: bool = False, duration: float | None = None,
-                 export_c: bool = True, progress: Callable[[str], None] | None = None) -> ReportResult:
+                 export_c: bool = True, progress: Callable[[str], None] | None = None,
+                 sensors: str = "typical") -> ReportResult:
     """Run the main job and write ``out/report.md`` with tables, CSV and figures.
 
     Parameters
@@ -73,6 +72,9 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
         Export the VDC controller to C and run its replay check.
     progress : callable, optional
         Receives a line per step.
+    sensors : str
+        Sensor profile of the runs (:func:`eha_design.sensors.load_sensors`); the ideal
+        profile is run beside it on :data:`COMPARED_CASES`.
     """
     from . import plots
     from .cases import get_case
@@ -81,8 +83,9 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
     from .errata import compute_errata
     from .gains import builtin_gains
     from .interop import loop_analysis
-    from .metrics import compute_metrics
+    from .metrics import AT_LIMIT_FLAG, HF_CUTOFF_HZ, HF_FLAG, compute_metrics
     from .params import builtin_plant
+    from .sensors import load_sensors
     from .simulation import simulate_closed_loop
     from .excitation import INDEPENDENCE_MIN, SHARE_MIN, excitation_report, excitation_table
     from .vdc import true_parameter_values
@@ -92,6 +95,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
     t0 = time.perf_counter()
     out = Path(out).resolve()  # the export builds and runs its check inside it
     plant = builtin_plant()
+    profile = load_sensors(sensors)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
@@ -122,23 +126,35 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
         if retune:
             from .tuning import TuningConfig, tune
 
-            configs = {name: dict(controller=name, max_iter=30) for name in CONTROLLERS}
-            configs |= {name: v[2] for name, v in VARIANTS.items()}
-            for name, cfg in configs.items():
-                say(f"tuning {name} (cases 1-4, 30 iterations) ...")
-                r = tune(TuningConfig(**cfg), plant, progress=lambda s: say("  " + s))
+            for name in CONTROLLERS:
+                say(f"tuning {name} (cases 1-4, sensors {profile.name}, 30 iterations) ...")
+                r = tune(TuningConfig(controller=name, sensors=sensors), plant, progress=lambda s: say("  " + s))
                 if r.gains is None:
                     raise RuntimeError(f"tuning {name} found no valid gains: {r.message}")
-                r.gains.write(tmp / (VARIANTS[name][1] if name in VARIANTS else f"{name}_tuned.json"))
+                r.gains.write(tmp / f"{name}_tuned.json")
                 gains[name] = r.gains
         else:
             gains = {name: shipped_gains(name, plant) for name in CONTROLLERS}
-            gains |= {name: builtin_gains(v[1]) for name, v in VARIANTS.items()}
-        md += ["## 2. Gains", ""]
+        md += ["## 2. Gains and sensors", ""]
         for name in RUNS:
             g = gains[name]
             md.append(f"- {LABELS[name]}: `{g.origin}` — {g.metadata.get('source', '')}")
-        md.append("")
+        md += ["", f"Every run below reads the sensor profile **{profile.name}** (`--sensors`; noise seed "
+               f"{NOISE_SEED}) unless it says otherwise: {profile.summary()}. Measured: "
+               f"{', '.join(profile.measured)}; not measured: {', '.join(profile.unmeasured) or 'none'} "
+               "(estimated by the observer that is part of each controller reading it, "
+               "`eha_design.estimator`).", ""]
+
+        built: dict = {}  # one controller (and one compiled loop) per kind, mode and profile
+
+        def run(name: str, case, g, prof, derivatives=None):
+            deriv = derivatives or g.metadata.get("options", {}).get("derivatives")
+            opts = {"derivatives": deriv} if name == "vdc" and deriv else {}
+            key = (name, deriv, prof if isinstance(prof, str) else prof.name)
+            if key not in built:
+                built[key] = get_controller(name, sensors=prof, **opts)
+            ctrl = built[key]
+            return simulate_closed_loop(ctrl, plant, case, g.vector(ctrl.gain_names), seed=NOISE_SEED, jit=True)
 
         # 3. simulations
         rows: list[dict] = []
@@ -150,42 +166,69 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
                 case = case.truncated(min(duration, case.duration))
             cases[cnum] = case
             for name in RUNS:
-                g = gains[name]
-                kind = VARIANTS[name][0] if name in VARIANTS else name
-                deriv = g.metadata.get("options", {}).get("derivatives")
-                ctrl = get_controller(kind, **({"derivatives": deriv} if kind == "vdc" and deriv else {}))
                 say(f"case {cnum}: {name} ...")
-                tr = simulate_closed_loop(ctrl, plant, case, g.vector(ctrl.gain_names))
+                tr = run(name, case, gains[name], profile)
                 trajs[(name, cnum)] = tr
-                rows.append(compute_metrics(tr, case, name).to_dict() | {"gains": g.origin})
-        # the seed's Table I gains on Case 1, for the comparison the issue asks
+                rows.append(compute_metrics(tr, case, name, case.true_plant(plant)).to_dict()
+                            | {"gains": gains[name].origin})
+        # the same gains with ideal sensors: what the sensors cost
+        ideal_rows: list[dict] = []
+        for cnum in COMPARED_CASES:
+            for name in RUNS:
+                say(f"case {cnum}: {name}, ideal sensors ...")
+                tr = run(name, cases[cnum], gains[name], "ideal")
+                ideal_rows.append(compute_metrics(tr, cases[cnum], name, cases[cnum].true_plant(plant)).to_dict()
+                                  | {"gains": gains[name].origin})
+        # the seed's Table I gains on Case 1: its method as printed (ideal sensors), then as deployed
         table1 = builtin_gains("paper_table1.json")
-        case1 = get_case(1) if duration is None else get_case(1).truncated(min(duration, 2.0))
-        for deriv in ("exact", "filter"):
-            ctrl = get_controller("vdc", derivatives=deriv)
-            tr = simulate_closed_loop(ctrl, plant, case1, table1.vector(ctrl.gain_names))
-            rows.append(compute_metrics(tr, case1, f"vdc (Table I gains, {deriv})").to_dict()
-                        | {"gains": table1.origin})
+        case1 = cases[1]
+        for prof in ("ideal", profile):
+            for deriv in ("exact", "filter"):
+                tr = run("vdc", case1, table1, prof, deriv)
+                pname = prof if isinstance(prof, str) else prof.name
+                rows.append(compute_metrics(tr, case1, f"vdc (Table I gains, {deriv}, {pname} sensors)",
+                                            case1.true_plant(plant)).to_dict() | {"gains": table1.origin})
 
         # 4. table (Markdown and CSV)
-        cols = ("controller", "case", "rms_error_m", "max_abs_error_m", "peak_voltage_V", "peak_current_A",
-                "peak_pressure_Pa", "diverged")
+        cols = ("controller", "case", "sensors", "status", "rms_error_m", "max_abs_error_m", "at_limit_fraction",
+                "du_rms_V", "i_rms_A", "hf_share", "peak_voltage_V", "peak_current_A", "peak_pressure_Pa",
+                "diverged")
         buf = io.StringIO()
         w = csv.writer(buf)
         w.writerow(cols)
-        for r in rows:
+        for r in rows + ideal_rows:
             w.writerow([r.get(c) for c in cols])
         (tmp / "comparison.csv").write_text(buf.getvalue())
         md += ["## 3. Controllers compared", "",
-               "RMS and max tracking error over each case's metric window (t >= 0.2 s; Case 5: the last "
-               "2 s), peaks over the whole run; the limits are 270 V, 150 A, 28 MPa. "
+               f"Sensors **{profile.name}**. Over each case's metric window (t >= 0.2 s; Case 5: the last 2 s): "
+               "RMS and max tracking error, the share of samples with the voltage at its limit, the RMS "
+               "sample-to-sample voltage change, the RMS current (copper loss) and the share of the voltage's "
+               f"power above {HF_CUTOFF_HZ:g} Hz (and its RMS); peaks over the whole run; the limits are 270 V, 150 A, 28 MPa. "
+               "A status other than `ok` says the run is not deployable (`eha_design.metrics`: "
+               f"`saturating` above {AT_LIMIT_FLAG * 100:g} % at the limit, `chattering` when the voltage's "
+               f"content above the cutoff exceeds {HF_FLAG * 100:g} % of u_max RMS, `oscillating` for a "
+               "sustained limit cycle of the current). "
                "[comparison.csv](comparison.csv).", "",
-               "| controller | case | RMS error [um] | max error [um] | peak V [V] | peak I [A] | peak P [MPa] |",
-               "|---|---|---|---|---|---|---|"]
+               "| controller | case | status | RMS error [um] | max error [um] | at limit [%] | RMS du [V] | "
+               "RMS i [A] | HF power [%] | peak I [A] | peak P [MPa] |",
+               "|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in rows:
-            md.append(f"| {r['controller']} | {r['case']} | {_fmt(r['rms_error_m'], 1e6)} | "
-                      f"{_fmt(r['max_abs_error_m'], 1e6)} | {_fmt(r['peak_voltage_V'], 1, 4)} | "
+            md.append(f"| {r['controller']} | {r['case']} | {r['status']} | {_fmt(r['rms_error_m'], 1e6)} | "
+                      f"{_fmt(r['max_abs_error_m'], 1e6)} | {_fmt(r['at_limit_fraction'], 100, 3)} | "
+                      f"{_fmt(r['du_rms_V'], 1, 3)} | {_fmt(r['i_rms_A'], 1, 3)} | {_fmt(r['hf_share'], 100, 3)} | "
                       f"{_fmt(r['peak_current_A'], 1, 4)} | {_fmt(r['peak_pressure_Pa'], 1e-6, 3)} |")
+        md += ["", "### Ideal against typical sensors", "",
+               "The same gains with every state measured exactly and no delay (`--sensors ideal`, the "
+               "proof's loop) and under the profile above:", "",
+               f"| controller | case | RMS ideal [um] | at limit ideal [%] | RMS {profile.name} [um] | "
+               f"at limit {profile.name} [%] | RMS du ideal [V] | RMS du {profile.name} [V] |",
+               "|---|---|---|---|---|---|---|---|"]
+        for ri in ideal_rows:
+            rt = next(r for r in rows if r["controller"] == ri["controller"] and r["case"] == ri["case"])
+            md.append(f"| {ri['controller']} | {ri['case']} | {_fmt(ri['rms_error_m'], 1e6)} | "
+                      f"{_fmt(ri['at_limit_fraction'], 100, 3)} | {_fmt(rt['rms_error_m'], 1e6)} | "
+                      f"{_fmt(rt['at_limit_fraction'], 100, 3)} | {_fmt(ri['du_rms_V'], 1, 3)} | "
+                      f"{_fmt(rt['du_rms_V'], 1, 3)} |")
         md.append("")
 
         # Case 3 beside causal references: what a causal controller that knows more reaches.
@@ -194,20 +237,21 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
         refs = {}
         for lm in LOAD_MODELS:
             say(f"case 3: causal LQ reference, load model {lm} ...")
-            refs[lm] = causal_reference(plant, cases[3], load_model=lm)
+            refs[lm] = causal_reference(plant, cases[3], load_model=lm, sensors=profile, seed=NOISE_SEED)
         pid3 = next(r["rms_error_m"] for r in rows if r["controller"] == "pid" and r["case"] == 3)
         md += ["### Case 3 beside causal references", "",
                "A discrete LQ tracker on the linearised plant (`eha-design causal`, `eha_design.causal`) "
-               "measures every state and the load, knows the exact nominal plant and, with the "
+               f"reads the same sensors ({profile.name}; the unmeasured velocity from the same observer), "
+               "the load cell, knows the exact nominal plant and, with the "
                "*spectrum* load model, how the random load is generated; with *persistent*, only "
                "that the load's rate persists, as the VDC's exact rates assume. Best of a sweep of its "
                "weights, on the exact plant within the same limits. A reference, not a bound "
                "(`eha-design bound` gives the preview optimum; `eha-design causal --horizon 50` "
-               "the constrained MPC form, slower).", "",
+               "the constrained MPC form with ideal sensors, slower).", "",
                "| controller | case 3 RMS error [um] | x tuned PID |", "|---|---|---|"]
         for name in RUNS:
             r = next(r for r in rows if r["controller"] == name and r["case"] == 3)
-            ratio = pid3 / r["rms_error_m"] if r["rms_error_m"] else float("nan")
+            ratio = pid3 / r["rms_error_m"] if r["rms_error_m"] and pid3 else float("nan")
             md.append(f"| {LABELS[name]} | {_fmt(r['rms_error_m'], 1e6)} | {ratio:.2f} |")
         for lm, ref in refs.items():
             b = ref.best
@@ -215,7 +259,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
                 md.append(f"| causal LQ, {lm} load model | every setting diverged | |")
                 continue
             md.append(f"| causal LQ, {lm} load model (rho {b.rho:g}, q_v {b.q_v:g}) | {_fmt(b.rms_m, 1e6)} | "
-                      f"{pid3 / b.rms_m:.2f} |")
+                      f"{(pid3 / b.rms_m) if pid3 else float('nan'):.2f} |")
         md.append("")
 
         # 5. figures
@@ -227,12 +271,13 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
             f1 = _fig_save(plots.tracking_error_figure(runs, case.window_start, title=f"Case {cnum}: {case.title}"),
                            tmp / f"case{cnum}_error.png")
             f2 = _fig_save(plots.voltage_current_figure(runs, plant.u_max, plant.i_max,
-                                                        title=f"Case {cnum}: control effort"),
+                                                        title=f"Case {cnum}: control effort, sensors {profile.name}",
+                                                        window_start=case.window_start),
                            tmp / f"case{cnum}_effort.png")
             md += [f"### Case {cnum}: {case.title}", "", f"![tracking error]({f1})", "", f"![effort]({f2})", ""]
             if cnum == 3 and refs["spectrum"].best is not None:
                 b = refs["spectrum"].best
-                pair = [(LABELS["vdc-filter"], trajs[("vdc-filter", 3)]),
+                pair = [(LABELS["vdc"], trajs[("vdc", 3)]),
                         (f"causal LQ, spectrum (rho {b.rho:g}, q_v {b.q_v:g})", refs["spectrum"].trajectory)]
                 f5 = _fig_save(plots.tracking_error_figure(pair, case.window_start,
                                                            title="Case 3: VDC beside the causal LQ reference"),
@@ -241,12 +286,12 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
         true5 = {k[: -len("_hat")]: v for k, v in
                  true_parameter_values(get_case(5).true_plant(plant)).items()}
         # Case 5 is the uncertain plant: the estimates of the run meant for it.
-        f3 = _fig_save(plots.estimates_figure(trajs[("vdc-filter", 5)], true5,
-                                              title=f"Case 5: {LABELS['vdc-filter']}, estimates (true values dashed)"),
+        f3 = _fig_save(plots.estimates_figure(trajs[("vdc", 5)], true5,
+                                              title=f"Case 5: {LABELS['vdc']}, estimates (true values dashed)"),
                        tmp / "case5_estimates.png")
-        md += [f"### Parameter estimates ({LABELS['vdc-filter']}, Case 5, uncertain plant)", "",
+        md += [f"### Parameter estimates ({LABELS['vdc']}, Case 5, uncertain plant, sensors {profile.name})", "",
                f"![estimates]({f3})", ""]
-        exc = excitation_report(trajs[("vdc-filter", 5)], cases[5], plant)
+        exc = excitation_report(trajs[("vdc", 5)], cases[5], plant)
         md += ["What the Case 5 reference excites (`eha_design.excitation`: each parameter's share of its "
                "subsystem's parametric effort and the part of its regressor the other parameters cannot "
                f"reproduce; excited: share >= {SHARE_MIN:g} and independence >= {INDEPENDENCE_MIN:g}), and how far "
@@ -275,7 +320,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
         wall = time.perf_counter() - t0
         md += ["---", f"Generated in {wall:.0f} s."]
         (tmp / "report.md").write_text("\n".join(md) + "\n")
-        (tmp / "metrics.json").write_text(json.dumps(rows, indent=2) + "\n")
+        (tmp / "metrics.json").write_text(json.dumps(rows + ideal_rows, indent=2) + "\n")
         # Replace the old report only now, as a whole.
         if out.exists():
             old = out.with_name(f".{out.name}.old")

@@ -287,6 +287,36 @@ def closed_loop_function(
 
 
 _COMPILED: dict = {}
+#: Samples per evaluation of the accumulated loop: building ``mapaccum`` over a whole case
+#: costs more than running it (measured, filter-mode VDC: 0.4 s for 2 000 samples, 10 s for
+#: 20 000), so runs go through one accumulated chunk, called chunk after chunk.
+CHUNK = 1000
+_CHUNKED: dict = {}
+
+
+def run_chunked(step: ca.Function, z0: np.ndarray, *columns_and_rest) -> tuple[np.ndarray, ...]:
+    """``step``'s loop from ``z0``: like ``step.mapaccum(N)`` on the per-sample inputs (the
+    leading arguments with ``N`` columns: reference, loads, noise) and the broadcast ones
+    (``g, q, p``), evaluated in chunks of :data:`CHUNK` samples. The same arithmetic, sample
+    by sample, as the whole accumulation; the last chunk is padded and its tail dropped."""
+    n_cols = step.n_in() - 4  # z, then the per-sample inputs, then g, q, p
+    cols = [np.atleast_2d(np.asarray(a, dtype=float)) for a in columns_and_rest[:n_cols]]
+    rest = columns_and_rest[n_cols:]
+    N = cols[0].shape[1]
+    hit = _CHUNKED.get(id(step))
+    if hit is None or hit[0] is not step:
+        hit = _CHUNKED[id(step)] = (step, step.mapaccum("closed_loop_chunk", CHUNK))
+    run = hit[1]
+    outs: list[list[np.ndarray]] = [[] for _ in range(step.n_out())]
+    z = np.asarray(z0, dtype=float)
+    for k0 in range(0, N, CHUNK):
+        k1 = min(k0 + CHUNK, N)
+        chunk = [np.pad(c[:, k0:k1], ((0, 0), (0, CHUNK - (k1 - k0))), mode="edge") for c in cols]
+        res = [np.asarray(r) for r in run(z, *chunk, *rest)]
+        for o, r in zip(outs, res):
+            o.append(r[:, :k1 - k0])
+        z = res[0][:, k1 - k0 - 1]
+    return tuple(np.hstack(o) for o in outs)
 
 
 def compiled_loop_step(controller: "SampledController", n_sub: int = N_SUB_DEFAULT,
@@ -426,9 +456,8 @@ def simulate_closed_loop(
     # dropped); it completes the columns and shows the last log.
     step = (compiled_loop_step(controller, n_sub, profile) if jit
             else closed_loop_step_function(controller, n_sub, sensors=profile))
-    run = step.mapaccum("closed_loop", N + 1)
-    Z, U, LOG = run(z0, R[:N + 1].T, F_true[None, :N + 1], F_m[None, :N + 1], W, g, q, p)
-    Z, u, logs = np.asarray(Z)[:, :N], np.asarray(U).reshape(-1), np.asarray(LOG)
+    Z, U, LOG = run_chunked(step, z0, R[:N + 1].T, F_true[None, :N + 1], F_m[None, :N + 1], W, g, q, p)
+    Z, u, logs = Z[:, :N], U.reshape(-1), LOG
     x = np.vstack([x0, Z[:5].T])
     if not logs.size:
         logs = np.zeros((0, N + 1))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import positive_float
+from .common import add_sensor_arguments, positive_float
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -22,16 +22,19 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=positive_float, default=None,
                    help="cut every case to its first DURATION seconds (a quick look)")
     p.add_argument("--no-export", action="store_true", help="skip the C export and its check")
+    add_sensor_arguments(p, seed=False)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from ..errors import CaseError
     from ..report import write_report
+    from ..sensors import load_sensors
 
     if args.out.exists() and not args.out.is_dir():
         raise CaseError(f"--out {args.out} exists and is not a folder")
+    load_sensors(args.sensors)  # a bad profile is refused before anything runs
     r = write_report(args.out, retune=args.retune, duration=args.duration, export_c=not args.no_export,
-                     progress=lambda s: print(s, flush=True))
+                     progress=lambda s: print(s, flush=True), sensors=args.sensors)
     print(r.message)
     return 0 if r.proof_holds and r.export_passed in (True, None) else 1
