@@ -20,6 +20,7 @@ the error of the control input ``e_{n+1} = command - control_input`` (``u_ed - u
 
 from __future__ import annotations
 
+import ast
 import math
 import re
 import tomllib
@@ -136,7 +137,10 @@ class Subsystem:
     """One subsystem of the virtual decomposition: ``inertia * d(flow)/dt = dynamics``.
 
     ``input = coupling * next_flow`` is the effort received from the next subsystem
-    (for the last one, from the control input).
+    (for the last one, from the control input). ``local_gain`` and ``stabilizing_gain``
+    are expressions of the (positive) gain symbols. ``known`` lists the plant parameters
+    the law uses as known exactly (not estimated); the proof checks that every plant
+    parameter in the law is either estimated or listed here.
     """
 
     index: int
@@ -150,9 +154,10 @@ class Subsystem:
     next_flow: sp.Symbol
     next_required: sp.Symbol
     coupling: sp.Expr
-    local_gain: sp.Symbol
+    local_gain: sp.Expr
     stabilizing_gain: sp.Expr
     parameters: tuple[DesignParameter, ...]
+    known: tuple[sp.Symbol, ...] = ()
 
     @property
     def d_required(self) -> sp.Symbol:
@@ -207,12 +212,81 @@ def _namespace(required_names: list[str], control_input: str, command: str) -> d
     return ns
 
 
+#: Limits on a design's expressions (a design is data, not a program): characters, AST nodes,
+#: nesting depth of brackets and calls, digits of an integer literal, and the size of a
+#: power's exponent, which must be a number written out (``x**2``, ``x**-1``, ``x**0.5``):
+#: ``0*9**9**9`` would have SymPy (and Python's big integers) compute 9**387420489 first.
+MAX_EXPRESSION_CHARS = 2000
+MAX_EXPRESSION_NODES = 500
+MAX_EXPRESSION_DEPTH = 24
+MAX_INTEGER_DIGITS = 30
+MAX_EXPONENT = 16
+
+_AST_OPERATORS = (ast.Add, ast.Sub, ast.Mult, ast.Div, ast.Pow, ast.UAdd, ast.USub)
+
+
+def _literal_number(node: ast.AST) -> float | None:
+    """The value of a number written out (``2``, ``-1``, ``0.5``), else ``None``."""
+    if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.UAdd, ast.USub)):
+        v = _literal_number(node.operand)
+        return None if v is None else (-v if isinstance(node.op, ast.USub) else v)
+    if isinstance(node, ast.Constant) and type(node.value) in (int, float):
+        return float(node.value)
+    return None
+
+
+def _check_expression_limits(src: str, where: str, text: str, functions: set[str]) -> None:
+    """Refuse an expression whose parsing or evaluation could run away (see the limits above)."""
+    def bad(why: str) -> DesignError:
+        return DesignError(f"{where} = {_shown(text)}: {why}")
+
+    if len(src) > MAX_EXPRESSION_CHARS:
+        raise bad(f"longer than {MAX_EXPRESSION_CHARS} characters")
+    depth = 0
+    for ch in src:
+        depth += (ch in "([{") - (ch in ")]}")
+        if depth > MAX_EXPRESSION_DEPTH:
+            raise bad(f"nested deeper than {MAX_EXPRESSION_DEPTH} brackets")
+    try:
+        tree = ast.parse(src.strip(), mode="eval")
+    except (SyntaxError, ValueError, RecursionError, MemoryError):
+        raise bad("cannot parse") from None
+    nodes = list(ast.walk(tree))
+    if len(nodes) > MAX_EXPRESSION_NODES:
+        raise bad(f"more than {MAX_EXPRESSION_NODES} terms and operators")
+    for node in nodes:
+        if isinstance(node, (ast.Expression, ast.Load, ast.BinOp, ast.UnaryOp, ast.Name) + _AST_OPERATORS):
+            pass
+        elif isinstance(node, ast.Constant) and type(node.value) in (int, float):
+            if type(node.value) is int and len(str(abs(node.value))) > MAX_INTEGER_DIGITS:
+                raise bad(f"an integer literal longer than {MAX_INTEGER_DIGITS} digits")
+        elif isinstance(node, ast.Call):
+            if not (isinstance(node.func, ast.Name) and node.func.id in functions) or node.keywords:
+                raise bad("only calls of " + ", ".join(sorted(functions)) + " are allowed")
+        else:
+            raise bad(f"{type(node).__name__} is not allowed in an expression")
+        if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Pow):
+            e = _literal_number(node.right)
+            if e is None or abs(e) > MAX_EXPONENT:
+                raise bad(f"exponents must be numbers within +-{MAX_EXPONENT} written out, "
+                          f"got {ast.unparse(node.right)!r}")
+
+
+def _shown(value: Any, limit: int = 80) -> str:
+    """``repr`` of a file's value for a one-line message, shortened if long."""
+    r = repr(value)
+    return r if len(r) <= limit else r[:limit - 3] + "..."
+
+
 def _parse(text: Any, where: str, ns: Mapping[str, sp.Basic], allow_gains: bool = False) -> sp.Expr:
     if isinstance(text, (int, float)) and not isinstance(text, bool):
+        if not math.isfinite(text):
+            raise DesignError(f"{where} = {text!r} is not finite")
         return sp.nsimplify(text)
     if not isinstance(text, str) or not text.strip():
-        raise DesignError(f"{where}: expected an expression string, got {text!r}")
+        raise DesignError(f"{where}: expected an expression string, got {_shown(text)}")
     src = re.sub(r"\blambda\b", "lambda_", text)
+    _check_expression_limits(src, where, text, {n for n, f in _SAFE_FUNCTIONS.items() if callable(f)})
     local = dict(ns)
     names = set(re.findall(r"[A-Za-z_][A-Za-z0-9_]*", src))
     for n in names:
@@ -222,15 +296,26 @@ def _parse(text: Any, where: str, ns: Mapping[str, sp.Basic], allow_gains: bool 
     unknown = sorted(n for n in names if n not in local)
     if unknown:
         bad = "lambda" if unknown[0] == "lambda_" else unknown[0]
-        raise DesignError(f"{where}: unknown symbol {bad!r} in {text!r}")
+        raise DesignError(f"{where}: unknown symbol {bad!r} in {_shown(text)}")
     try:
         expr = parse_expr(src, local_dict=local, global_dict={"Integer": sp.Integer,
                           "Float": sp.Float, "Rational": sp.Rational, "Symbol": sp.Symbol})
     except Exception as exc:  # SymPy raises many types for bad syntax
-        raise DesignError(f"{where}: cannot parse {text!r} ({type(exc).__name__})") from None
+        raise DesignError(f"{where}: cannot parse {_shown(text)} ({type(exc).__name__})") from None
     if not isinstance(expr, sp.Expr):
-        raise DesignError(f"{where}: {text!r} is not an expression")
+        raise DesignError(f"{where}: {_shown(text)} is not an expression")
     return expr
+
+
+def _gain_expression(raw: Any, where: str) -> sp.Expr:
+    """A gain term of a law: ``"0"`` or an expression of gain symbols and numbers only."""
+    if raw in ("0", 0):
+        return sp.Integer(0)
+    names = set(re.findall(r"[A-Za-z_][A-Za-z0-9_]*", raw)) if isinstance(raw, str) else {None}
+    if not names or not all(n is not None and _GAIN_NAME.match(n) for n in names):
+        raise DesignError(f"{where} = {_shown(raw)} must be an expression of gain symbols "
+                          "(lambda, k1, k2, ...) or \"0\"")
+    return _parse(raw, where, {}, allow_gains=True)
 
 
 def _check_keys(table: Mapping[str, Any], allowed: set[str], required: set[str], where: str) -> None:
@@ -253,7 +338,7 @@ def _number(v: Any, where: str) -> float:
 _TOP_KEYS = {"name", "description", "control_input", "command", "required_velocity",
              "claimed_weights", "subsystem"}
 _SUB_KEYS = {"name", "description", "flow", "required", "inertia", "dynamics", "input",
-             "local_gain", "stabilizing_gain", "parameters"}
+             "local_gain", "stabilizing_gain", "parameters", "known"}
 _PAR_KEYS = {"name", "theta", "bounds", "k", "c"}
 
 
@@ -315,21 +400,21 @@ def parse_design(data: Mapping[str, Any], source: str = "<design>") -> Design:
         if coupling.has(next_flow) or coupling.free_symbols & set(model.STATE) or coupling == 0:
             raise DesignError(f"{where}: input {s['input']!r} must be a coefficient times "
                               f"{next_flow} (the next subsystem's flow)")
-        lg = s["local_gain"]
-        if not isinstance(lg, str) or not _GAIN_NAME.match(lg):
-            raise DesignError(f"{where}: local_gain must be a positive gain symbol (lambda, k1, k2, ...), got {lg!r}")
+        # Gains are positive symbols; a gain term may be any expression of them ("k1",
+        # "-k1", "2*k3"): whether it dissipates or cancels is the proof's to decide.
+        lg = _gain_expression(s["local_gain"], f"{where}: local_gain")
+        if lg == 0:
+            raise DesignError(f"{where}: local_gain = {_shown(s['local_gain'])} must contain a gain symbol")
         if k == 0:
             if "stabilizing_gain" in s:
                 raise DesignError(f"{where}: the first subsystem has no stabilizing_gain")
             sg: sp.Expr = sp.Integer(0)
         else:
-            sg_raw = s.get("stabilizing_gain", "0")
-            if isinstance(sg_raw, str) and _GAIN_NAME.match(sg_raw):
-                sg = gain_symbol(sg_raw)
-            elif sg_raw in ("0", 0):
-                sg = sp.Integer(0)
-            else:
-                raise DesignError(f"{where}: stabilizing_gain must be a gain symbol or \"0\", got {sg_raw!r}")
+            sg = _gain_expression(s.get("stabilizing_gain", "0"), f"{where}: stabilizing_gain")
+        known_raw = s.get("known", [])
+        if not isinstance(known_raw, list) or not all(isinstance(n, str) and n in model.P for n in known_raw):
+            raise DesignError(f"{where}: known = {_shown(known_raw)} must list plant parameter names")
+        known = tuple(model.P[n] for n in known_raw)
         params_raw = s["parameters"]
         if not isinstance(params_raw, list):
             raise DesignError(f"{where}: parameters must be an array of tables")
@@ -346,6 +431,9 @@ def parse_design(data: Mapping[str, Any], source: str = "<design>") -> Design:
             bounds = pr["bounds"]
             if not isinstance(bounds, list) or len(bounds) != 2:
                 raise DesignError(f"{pw}: bounds must be [a, b], got {bounds!r}")
+            if not (isinstance(bounds[0], (int, float)) and isinstance(bounds[1], (int, float))
+                    and bounds[0] < bounds[1]):
+                raise DesignError(f"{pw} ({name}): bounds = {_shown(bounds)}: need [a, b] with a < b")
             try:
                 params.append(DesignParameter(
                     name=name, theta=theta, a=_number(bounds[0], f"{pw}: a"),
@@ -357,7 +445,7 @@ def parse_design(data: Mapping[str, Any], source: str = "<design>") -> Design:
             index=k + 1, name=s["name"], description=s.get("description", ""), flow=flows[k],
             required=ns[required_names[k]], inertia=inertia, dynamics=dynamics, input=inp,
             next_flow=next_flow, next_required=next_req, coupling=coupling,
-            local_gain=gain_symbol(lg), stabilizing_gain=sg, parameters=tuple(params)))
+            local_gain=lg, stabilizing_gain=sg, parameters=tuple(params), known=known))
 
     all_names = [p.name for s in subsystems for p in s.parameters]
     dup = sorted({n for n in all_names if all_names.count(n) > 1})
@@ -375,9 +463,9 @@ def parse_design(data: Mapping[str, Any], source: str = "<design>") -> Design:
 
     gains = {g for g in rv_def.free_symbols if _GAIN_NAME.match(g.name)}
     for s in subsystems:
-        gains |= {s.local_gain} | (s.stabilizing_gain.free_symbols)
+        gains |= s.local_gain.free_symbols | s.stabilizing_gain.free_symbols
     gain_order = sorted(gains, key=lambda g: (g.name != "lambda", int(g.name[1:]) if g.name[1:].isdigit() else 0))
-    local = [s.local_gain for s in subsystems]
+    local = [g for s in subsystems for g in s.local_gain.free_symbols]
     if len(set(local)) != len(local):
         raise DesignError(f"{source}: two subsystems share a local gain")
 
