@@ -40,7 +40,7 @@ from .design import REFERENCE, Design, load_design
 from .errata import Erratum, compute_errata, load_printed
 from .io import atomic_write_text
 from .params import PARAMETER_INFO, PARAMETER_NAMES
-from .verification import ASSUMPTIONS, CONCLUSIONS, LEMMA, VerificationResult, verify
+from .verification import LEMMA, VerificationResult, verify
 
 #: The generated files, in reading order.
 DOCUMENT_NAMES = ("index.md", "model.md", "decomposition.md", "laws.md", "proof.md", "errata.md")
@@ -600,21 +600,35 @@ def _proof(result: VerificationResult, nt: Notation) -> str:
               "$\\Phi \\le 0$:", ""]
         L += _display(f"\\dot{{v}}_a \\le {nt.latex(b_sum)} \\le 0")
         L += ["### Lemma", "", LEMMA, "", "### Conclusions", ""]
-        L += [f"- {c}" for c in CONCLUSIONS]
-        L += ["", "For this design's errors:", ""]
-        L += [f"- ${nt.latex(e[k])} = {nt.latex(s.required)} - {nt.latex(s.flow)} "
-              "\\in L_2 \\cap L_\\infty$, and $\\to 0$" for k, s in enumerate(subs)]
+        L += [f"- {c}" for c in result.conclusions]
         L.append("")
     else:
         L += ["**The proof fails:**", ""]
         L += [f"- {f}" for f in result.failures]
         L.append("")
-    L += ["## Assumptions", ""]
-    L += [f"- {a_}" for a_ in ASSUMPTIONS]
+    if result.filter is not None:
+        f = result.filter
+        L += ["## The required-velocity filter", "",
+              f"With $\\epsilon = x_{{ed}} - x_e$ the first error is $e_1 = v_{{er}} - v_e = {_filter_latex(f)}$, "
+              f"a filter of the position error with characteristic polynomial ${nt.latex(f.polynomial)}$; "
+              "Routh-Hurwitz: " + ", ".join(f"${nt.latex(c)} > 0$" for c in f.hurwitz) + ".", ""]
+    if result.boundedness:
+        L += ["## The boundedness chain", "", "Signals shown bounded, in order, and from what:", ""]
+        L += _table(("signal", "from"), [(sig, why) for sig, why in result.boundedness])
+    L += ["## Assumptions", "", "*shown*: checked by the verifier; *stated*: taken for granted.", ""]
+    L += _table(("assumption", "", "used in"),
+                [(a_.statement, "shown" if a_.shown else "stated", "; ".join(a_.used_in))
+                 for a_ in result.assumptions])
     L += ["", "## Checks", ""]
     L += _table(("check", "holds", "detail"),
                 [(c.name, "yes" if c.holds else "**no**", _code(c.detail)) for c in result.checks])
     return "\n".join(L)
+
+
+def _filter_latex(f) -> str:
+    """``e_1`` of the required-velocity filter in ``epsilon`` and its rate."""
+    d_eps = sp.Symbol("d" + f.epsilon.name, real=True)
+    return sp.latex(f.e1, symbol_names={f.epsilon: r"\epsilon", d_eps: r"\dot{\epsilon}"})
 
 
 def _errata(result: VerificationResult, errata: Sequence[Erratum], nt: Notation) -> str:

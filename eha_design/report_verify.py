@@ -7,13 +7,13 @@ from typing import Any
 import sympy as sp
 
 from .errata import Erratum
-from .verification import ASSUMPTIONS, CONCLUSIONS, LEMMA, VerificationResult
+from .verification import LEMMA, VerificationResult
 
 
 def verification_dict(result: VerificationResult, errata: list[Erratum]) -> dict[str, Any]:
     """The JSON object of ``eha-design verify --json`` (SymPy strings in the paper's symbols)."""
     d = result.design
-    laws = result.derivation.laws
+    laws = result.derivation.laws if result.derivation is not None else ()
     return {
         "design": d.name,
         "source": d.source,
@@ -23,7 +23,7 @@ def verification_dict(result: VerificationResult, errata: list[Erratum]) -> dict
         "dissipation": [str(b) for b in result.dissipation],
         "virtual_power_flows": [f.to_dict() for f in result.power_flows],
         "boundary_flow": str(sp.expand(result.weights[-1] * result.rates[-1].outgoing))
-        if result.weights[-1] is not None else None,
+        if result.weights[-1] is not None and result.rates else None,
         "residual": str(result.residual),
         "regressors": {
             law.subsystem.name: {"Y": [str(y) for y in law.regressor.Y],
@@ -42,9 +42,13 @@ def verification_dict(result: VerificationResult, errata: list[Erratum]) -> dict
         "adaptation_cases": list(result.adaptation_cases),
         "claimed_weights": None if d.claimed_weights is None else [str(w) for w in d.claimed_weights],
         "claimed_weights_hold": result.claimed_weights_hold,
-        "checks": [{"name": c.name, "holds": c.holds, "detail": c.detail} for c in result.checks],
-        "assumptions": list(ASSUMPTIONS),
-        "conclusions": list(CONCLUSIONS) if result.holds else [],
+        "checks": [{"name": c.name, "holds": c.holds, "detail": c.detail, "rests_on": list(c.rests_on)}
+                   for c in result.checks],
+        "required_velocity_filter": None if result.filter is None else result.filter.to_dict(),
+        "reference_orders": dict(result.reference_orders),
+        "boundedness_chain": [{"signal": sig, "from": why} for sig, why in result.boundedness],
+        "assumptions": [a.to_dict() for a in result.assumptions],
+        "conclusions": list(result.conclusions),
         "lemma": LEMMA,
         "errata": [e.to_dict() for e in errata],
     }
@@ -58,7 +62,7 @@ def verification_text(result: VerificationResult, errata: list[Erratum]) -> str:
     L.append("")
     L.append("Required velocity (6):  " + f"{d.required_velocity} = {d.required_velocity_definition}")
     L.append("")
-    for law, rate in zip(result.derivation.laws, result.rates):
+    for law, rate in zip(result.derivation.laws if result.derivation is not None else (), result.rates):
         s = law.subsystem
         L.append(f"Subsystem {s.index}: {s.name} ({s.description})")
         L.append(f"  balance        {s.inertia} d{s.flow}/dt = {s.dynamics}")
@@ -91,12 +95,29 @@ def verification_text(result: VerificationResult, errata: list[Erratum]) -> str:
         if not (c["inside"] and c["below_a"] and c["above_b"]):
             L.append(f"  {c['parameter']}: {c}")
     L.append("")
-    L.append("Assumptions:")
-    L += [f"  - {a}" for a in ASSUMPTIONS]
+    if result.filter is not None:
+        f = result.filter
+        L.append(f"Required-velocity filter:  e1 = v_er - v_e = {f.text()},  characteristic "
+                 f"polynomial {f.polynomial},  Routh-Hurwitz: " + ", ".join(f"{c} > 0" for c in f.hurwitz))
+    if result.reference_orders:
+        L.append("Derivatives of x_ed each law takes:  "
+                 + ", ".join(f"{r}: {k}" for r, k in result.reference_orders))
+    L.append("")
+    L.append("Checks:")
+    L += [f"  {'ok ' if c.holds else 'NO '} {c.name}" + (f"  (rests on {', '.join(c.rests_on)})" if c.rests_on else "")
+          for c in result.checks]
+    L.append("")
+    if result.boundedness:
+        L.append("Boundedness chain (signal: from what):")
+        L += [f"  {sig}: {why}" for sig, why in result.boundedness]
+        L.append("")
+    L.append("Assumptions (shown = checked by the verifier; stated = taken for granted) and where used:")
+    L += [f"  - [{'shown' if a.shown else 'stated'}] {a.statement}  -- used in: {'; '.join(a.used_in)}"
+          for a in result.assumptions]
     L.append("")
     if result.holds:
         L.append("Conclusions (lemma: " + LEMMA + "):")
-        L += [f"  {c}" for c in CONCLUSIONS]
+        L += [f"  {c}" for c in result.conclusions]
     else:
         L.append("THE PROOF FAILS:")
         L += [f"  - {f}" for f in result.failures]

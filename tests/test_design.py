@@ -74,7 +74,7 @@ def test_required_values_chain():
         (lambda d: d["subsystem"][1].update(dynamics="V_p*w_e - (C_el*P_e"), "cannot parse"),
         # A gain term is any expression of gain symbols ("-k2" parses; its sign is the proof's
         # to judge, tests/test_verification_mutations.py), but nothing else.
-        (lambda d: d["subsystem"][1].update(local_gain="k2*P_e"), "local_gain = 'k2*P_e' must be an expression of gain"),
+        (lambda d: d["subsystem"][1].update(local_gain="k2*P_e"), "local_gain = 'k2*P_e' must be an expression"),
         (lambda d: d["subsystem"][1].update(local_gain="0"), "local_gain = '0' must contain a gain symbol"),
         (lambda d: d["subsystem"][2].update(stabilizing_gain="k5 + x"), "stabilizing_gain = 'k5 + x' must be"),
         (lambda d: d["subsystem"][1].update(known=["A_e", "colour"]), "known = ['A_e', 'colour'] must list"),

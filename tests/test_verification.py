@@ -131,6 +131,13 @@ def test_cli_verify_default_exit_0_and_json():
                                                                "motor_electrical"}
     assert all(set(e) >= {"equation", "printed", "derived", "explanation"} for e in d["errata"])
     assert "(28)" in {e["equation"] for e in d["errata"]}
+    # The last step of the argument and its premises travel with the verdict.
+    assert d["required_velocity_filter"]["characteristic_polynomial"] == "lambda + s"
+    assert d["reference_orders"] == {"v_er": 1, "P_ed": 2, "w_ed": 3, "i_ed": 4, "u_ed": 5}
+    assert d["boundedness_chain"] and all(set(x) == {"signal", "from"} for x in d["boundedness_chain"])
+    assert all(set(a) == {"statement", "used_in", "shown"} and a["used_in"] for a in d["assumptions"])
+    names = {c["name"] for c in d["checks"]}
+    assert {a for x in d["assumptions"] for a in x["used_in"]} <= names  # each use names a check of this run
     text = _cli()
     assert text.returncode == 0 and "the stability proof holds" in text.stdout
 

@@ -5,6 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 
+from .common import positive_float
+
+#: eha_design.deciding.DEFAULT_BUDGET (not imported here: the parser is built without SymPy;
+#: tests/test_verification.py holds the two equal).
+_DEFAULT_BUDGET_TEXT = "120"
+
 
 def add(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -12,23 +18,29 @@ def add(sub: argparse._SubParsersAction) -> None:
         help="machine-check the VDC stability proof of a design",
         description="Derive regressors, control and adaptation laws from the plant model and a "
         "design file, check the stability proof symbolically, and list the errata against the "
-        "seed. Exit 0 when the proof holds, 1 when it fails, 2 on bad input.",
+        "seed. Exit 0 when the proof holds, 1 when it fails or a step could not be decided within "
+        "its time budget, 2 on bad input.",
     )
     p.add_argument("--design", default=None,
                    help="design TOML file or built-in name (eha5 default, eha3)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
+    p.add_argument("--budget", type=positive_float, default=None, metavar="SECONDS",
+                   help="time each step of the proof may take before it fails as 'could not decide' "
+                   f"(default {_DEFAULT_BUDGET_TEXT} s; a good design takes a few seconds in all)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..deciding import DEFAULT_BUDGET
     from ..design import load_design
     from ..errata import compute_errata
     from ..report_verify import verification_dict, verification_text
     from ..verification import verify
 
     design = load_design(args.design)
-    result = verify(design)
-    errata = compute_errata(result)
+    result = verify(design, budget=DEFAULT_BUDGET if args.budget is None else args.budget)
+    # The errata compare the seed with the derivation (none when the laws could not be derived).
+    errata = compute_errata(result) if result.derivation is not None else []
     if args.json:
         print(json.dumps(verification_dict(result, errata), indent=2))
     else:
