@@ -744,7 +744,6 @@ def _chain(pf: _Proof, design: Design, der, chain: list) -> None:
     for k, law in enumerate(der.laws):
         s = law.subsystem
         pending = []
-        deps = set(law.next_required.free_symbols)
         # The states the law needs, through the rates of the required values it uses
         # (dP_ed needs dv_e, which needs P_e): each must be shown bounded before.
         states = {x for x in model.STATE if f"state:{x}" in orders.of(law.next_required, 0)}
@@ -765,6 +764,11 @@ def _chain(pf: _Proof, design: Design, der, chain: list) -> None:
         else:
             chain.append((str(design.control_input), f"= {design.command} (u_e = u_ed)"))
             bounded.add(design.control_input)
+    if not problems:  # de_i/dt = dr_i - d(flow_i)/dt: the rates' states must be bounded too
+        late = sorted({str(x) for sub in subs for x in model.STATE + (design.control_input,)
+                       if f"state:{x}" in orders.symbol(sub.required, 1)} - {str(b) for b in bounded})
+        if late:
+            problems.append("the rates of the required values need " + ", ".join(late) + ", never shown bounded")
     if not problems:
         chain.append(("de_i/dt", "dr_i (exact rates along the closed loop: functions of the bounded states, "
                       "estimates and their P-function rates, and the reference) minus the plant's rate of the flow"))

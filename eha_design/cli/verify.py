@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 from .common import positive_float
 
@@ -31,16 +32,24 @@ def add(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..deciding import DEFAULT_BUDGET
+    from ..deciding import DEFAULT_BUDGET, Undecided, time_budget
     from ..design import load_design
     from ..errata import compute_errata
     from ..report_verify import verification_dict, verification_text
     from ..verification import verify
 
+    budget = DEFAULT_BUDGET if args.budget is None else args.budget
     design = load_design(args.design)
-    result = verify(design, budget=DEFAULT_BUDGET if args.budget is None else args.budget)
-    # The errata compare the seed with the derivation (none when the laws could not be derived).
-    errata = compute_errata(result) if result.derivation is not None else []
+    result = verify(design, budget=budget)
+    # The errata compare the seed with the derivation (none when the laws could not be
+    # derived); they simplify too, so they get a budget of their own.
+    errata = []
+    if result.derivation is not None:
+        try:
+            with time_budget(budget, "errata"):
+                errata = compute_errata(result)
+        except Undecided as exc:
+            print(f"eha-design: note: {exc}; the errata are left out", file=sys.stderr)
     if args.json:
         print(json.dumps(verification_dict(result, errata), indent=2))
     else:
