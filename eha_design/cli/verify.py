@@ -4,6 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
+
+from .common import positive_float
+
+#: eha_design.deciding.DEFAULT_BUDGET (not imported here: the parser is built without SymPy;
+#: tests/test_verification.py holds the two equal).
+_DEFAULT_BUDGET_TEXT = "120"
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -12,23 +19,37 @@ def add(sub: argparse._SubParsersAction) -> None:
         help="machine-check the VDC stability proof of a design",
         description="Derive regressors, control and adaptation laws from the plant model and a "
         "design file, check the stability proof symbolically, and list the errata against the "
-        "seed. Exit 0 when the proof holds, 1 when it fails, 2 on bad input.",
+        "seed. Exit 0 when the proof holds, 1 when it fails or a step could not be decided within "
+        "its time budget, 2 on bad input.",
     )
     p.add_argument("--design", default=None,
                    help="design TOML file or built-in name (eha5 default, eha3)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
+    p.add_argument("--budget", type=positive_float, default=None, metavar="SECONDS",
+                   help="time each step of the proof may take before it fails as 'could not decide' "
+                   f"(default {_DEFAULT_BUDGET_TEXT} s; a good design takes a few seconds in all)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..deciding import DEFAULT_BUDGET, Undecided, time_budget
     from ..design import load_design
     from ..errata import compute_errata
     from ..report_verify import verification_dict, verification_text
     from ..verification import verify
 
+    budget = DEFAULT_BUDGET if args.budget is None else args.budget
     design = load_design(args.design)
-    result = verify(design)
-    errata = compute_errata(result)
+    result = verify(design, budget=budget)
+    # The errata compare the seed with the derivation (none when the laws could not be
+    # derived); they simplify too, so they get a budget of their own.
+    errata = []
+    if result.derivation is not None:
+        try:
+            with time_budget(budget, "errata"):
+                errata = compute_errata(result)
+        except Undecided as exc:
+            print(f"eha-design: note: {exc}; the errata are left out", file=sys.stderr)
     if args.json:
         print(json.dumps(verification_dict(result, errata), indent=2))
     else:
