@@ -1,5 +1,10 @@
 """Estimators of unmeasured signals, made part of the controller that needs them.
 
+Two things a controller cannot measure on a real EHA are estimated here: the piston
+velocity (:func:`with_velocity_observer`) and the voltage the drive actually applied
+over the last sample when the drive applies each command some samples late
+(:func:`with_drive_delay`).
+
 The piston velocity ``v_e`` has no sensor on a real EHA (:mod:`eha_design.sensors`,
 profile ``typical``), and the VDC's required velocity and friction feedforward use it.
 :func:`with_velocity_observer` wraps a controller so that it reads ``v_hat`` in place of
@@ -80,3 +85,47 @@ def with_velocity_observer(ctrl: SampledController) -> SampledController:
         name=ctrl.name, step=step, gain_names=ctrl.gain_names + ("omega_v",),
         state_names=ctrl.state_names + ("x_hat", "v_hat"), log_names=ctrl.log_names + ("v_hat",),
         initial_state=initial_state, Ts=ctrl.Ts, options={**ctrl.options, "velocity": "observer"}, aux={})
+
+
+#: The state in which a controller keeps the voltage applied over the last sample (the VDC's
+#: composite update integrates the electrical balance with it, its exact rates use it).
+APPLIED_STATE = "u_prev"
+
+
+def with_drive_delay(ctrl: SampledController, delay: int) -> SampledController:
+    """``ctrl`` told the truth about the drive: each command is applied ``delay`` samples late.
+
+    A controller that keeps the last applied voltage (a state named :data:`APPLIED_STATE`)
+    believes it is its own last command; with a computation delay that is the command of
+    ``delay`` samples before. The wrapper keeps the commands still in the drive's line and
+    writes the one applied over the coming sample into that state. Measured (VDC, Case 1,
+    typical sensors but exact current, starting gains): without it the electrical balance's
+    composite fit drove ``R_e`` to -87 ohm and ``K_e`` to 36 V s, and the piston to the stroke
+    end (29 mm RMS). A controller without that state is returned unchanged.
+    """
+    if delay <= 0 or APPLIED_STATE not in ctrl.state_names:
+        return ctrl
+    nc = len(ctrl.state_names)
+    j = ctrl.state_names.index(APPLIED_STATE)
+    c = ca.SX.sym("c", nc + delay)
+    y = ca.SX.sym("y", ctrl.step.size1_in(1))
+    r = ca.SX.sym("r", ctrl.step.size1_in(2))
+    g = ca.SX.sym("g", ctrl.step.size1_in(3))
+    q = ca.SX.sym("q", ctrl.step.size1_in(4))
+    line = c[nc:]
+    u, c_next, log = ctrl.step(c[:nc], y, r, g, q)
+    # applied over [t_k, t_k+1): the oldest command in the line (0 V before the first)
+    c_next = ca.vertcat(c_next[:j], line[0], c_next[j + 1:])
+    line_next = ca.vertcat(*[line[k] for k in range(1, delay)], u)
+    step = ca.Function(f"{ctrl.step.name()}_delayed", [c, y, r, g, q], [u, ca.vertcat(c_next, line_next), log],
+                       ["c", "y", "r", "g", "q"], ["u", "c_next", "log"])
+
+    def initial_state(q0: np.ndarray, g0: np.ndarray, y0: np.ndarray, r0: np.ndarray) -> np.ndarray:
+        inner = np.asarray(ctrl.initial_state(q0, g0, y0, r0), dtype=float).ravel()
+        inner[j] = 0.0  # the drive has applied nothing yet
+        return np.concatenate([inner, np.zeros(delay)])
+
+    return SampledController(
+        name=ctrl.name, step=step, gain_names=ctrl.gain_names,
+        state_names=ctrl.state_names + tuple(f"u_line_{k}" for k in range(delay)), log_names=ctrl.log_names,
+        initial_state=initial_state, Ts=ctrl.Ts, options={**ctrl.options, "drive_delay": delay}, aux={})

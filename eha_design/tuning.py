@@ -264,9 +264,13 @@ class TuningResult:
     iterations: int
     wall_time_s: float
     history: tuple[tuple[int, float, float, float], ...] = field(default=())
+    #: The optimiser's gains whatever the validation said (``status`` ``infeasible`` keeps
+    #: them here, not in ``gains``), so that a failed run can still be examined.
+    candidate: GainSet | None = None
 
     @property
     def ok(self) -> bool:
+        """Whether valid gains were found (``gains`` is then not ``None``)."""
         return self.gains is not None
 
 
@@ -647,9 +651,6 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
     wall = time.perf_counter() - t_start
     c0_mean = float(np.mean(cost_start_terms))
     c_mean = float(np.mean(cost_final_terms))
-    if problems:
-        return TuningResult("infeasible", "; ".join(problems), None, c0_mean, c_mean, tuple(reports),
-                            total_iter, wall, tuple(history))
     meta = {
         "source": f"eha-design tune --controller {config.controller} --cases {','.join(map(str, config.cases))}"
                   f" --robust {config.robust} --seed {config.seed} --max-iter {config.max_iter}"
@@ -674,8 +675,12 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
     if config.controller != "vdc":
         meta["options"].pop("derivatives")
     gains = GainSet(config.controller, dict(zip(names, map(float, g_final))), meta)
+    if problems:
+        return TuningResult("infeasible", "; ".join(problems), None, c0_mean, c_mean, tuple(reports),
+                            total_iter, wall, tuple(history),
+                            gains.with_metadata(status="infeasible: " + "; ".join(problems)))
     return TuningResult(status, f"IPOPT {status} after {total_iter} iterations", gains, c0_mean, c_mean,
-                        tuple(reports), total_iter, wall, tuple(history))
+                        tuple(reports), total_iter, wall, tuple(history), gains)
 
 
 def _validation_figures(ctrl: SampledController, plant: PlantParams, case: Case, g: np.ndarray,

@@ -79,7 +79,12 @@ def run(args: argparse.Namespace) -> int:
     print(f"status: {result.status} ({result.message}); {result.iterations} iterations, "
           f"{result.wall_time_s:.1f} s")
     if result.gains is None:
-        print(f"eha-design: no gains written: {result.message}", file=sys.stderr)
+        where = ""
+        if result.candidate is not None:
+            aside = args.out.with_name(args.out.stem + ".rejected" + (args.out.suffix or ".json"))
+            result.candidate.write(aside)
+            where = f"; the rejected gains are in {aside} to examine ({args.out} is left as it was)"
+        print(f"eha-design: no valid gains: {result.message}{where}", file=sys.stderr)
         return 1
     if notes and not args.allow_worse:
         # Nothing is lost: the result goes beside the target, which keeps its old gains.

@@ -77,8 +77,9 @@ def get_controller(name: str, sensors: Any = None, **options: Any) -> SampledCon
     sensors : str, Path or SensorProfile, optional
         The sensors it will run with (:func:`eha_design.sensors.load_sensors`: ``"typical"``,
         ``"ideal"`` or a file). A signal the controller reads that the profile does not
-        measure is estimated by a part of the controller (:mod:`eha_design.estimator`);
-        the simulations run it under this profile by default. ``None``: the controller
+        measure is estimated by a part of the controller (:mod:`eha_design.estimator`),
+        and so is the voltage applied over the last sample when the profile's drive
+        applies commands late; the simulations run it under this profile by default. ``None``: the controller
         of the proof, every state measured exactly (the ``ideal`` profile).
 
     Raises
@@ -97,10 +98,11 @@ def get_controller(name: str, sensors: Any = None, **options: Any) -> SampledCon
         return ctrl
     from dataclasses import replace
 
-    from ..estimator import with_velocity_observer
+    from ..estimator import with_drive_delay, with_velocity_observer
     from ..sensors import load_sensors
 
     profile = load_sensors(sensors)
+    ctrl = with_drive_delay(ctrl, profile.delay)
     if "v_e" in profile.unmeasured:
         ctrl = with_velocity_observer(ctrl)
     return replace(ctrl, sensors=profile, options={**ctrl.options, "sensors": profile.name})
