@@ -622,6 +622,8 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
         solver = ca.nlpsol("tune", "ipopt", {"x": lg, "f": J, "g": g_}, solver_opts)
         for _ in range(RESTARTS + 1):
             solver(x0=x, lbx=lbx, ubx=ubx, lbg=-np.inf, ubg=1.0)
+            if cb.interrupted:
+                raise KeyboardInterrupt
             st = solver.stats()
             status = {"Solve_Succeeded": "converged", "Solved_To_Acceptable_Level": "converged",
                       "Maximum_Iterations_Exceeded": "max_iter",
@@ -684,12 +686,12 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
 
 
 def _validation_figures(ctrl: SampledController, plant: PlantParams, case: Case, g: np.ndarray,
-                        seeds: Sequence[int]) -> tuple[float | None, float | None, float | None, list]:
+                        seeds: Sequence[int], jit: bool) -> tuple[float | None, float | None, float | None, list]:
     """Mean RMS error, at-limit share and RMS voltage increment over ``seeds`` (``None``
     when a run diverged), and the runs."""
     from .metrics import effort_metrics
 
-    runs = [simulate_closed_loop(ctrl, plant, case, g, seed=sd, jit=True) for sd in seeds]
+    runs = [simulate_closed_loop(ctrl, plant, case, g, seed=sd, jit=jit) for sd in seeds]
     if any(r.diverged for r in runs):
         return None, None, None, runs
     rms = [compute_metrics(r, case).rms_error_m for r in runs]
@@ -709,11 +711,11 @@ def _validate(config: TuningConfig, prob: TuningProblem, plant: PlantParams, g_b
     reports, problems = [], []
     for k, cnum in enumerate(config.cases):
         case = get_case(cnum)
-        rb, lb, db, _ = _validation_figures(ctrl, plant, case, g_begin, seeds)
-        ra, la, da, after = _validation_figures(ctrl, plant, case, g_final, seeds)
+        rb, lb, db, _ = _validation_figures(ctrl, plant, case, g_begin, seeds, config.jit)
+        ra, la, da, after = _validation_figures(ctrl, plant, case, g_final, seeds, config.jit)
         h_rms, h_lim = [], []
         for hp in held_out:
-            r_, l_, _, _ = _validation_figures(ctrl, hp, case, g_final, seeds[:1])
+            r_, l_, _, _ = _validation_figures(ctrl, hp, case, g_final, seeds[:1], config.jit)
             h_rms.append(math.inf if r_ is None else r_)
             h_lim.append(math.inf if l_ is None else l_)
         idx = k * per_case  # the nominal plant's first seed's term of this case
@@ -743,6 +745,7 @@ class _Progress(ca.Callback):
         self.it = 0
         self.best: np.ndarray | None = None
         self.best_f = math.inf
+        self.interrupted = False
         self.construct("tune_progress", {})
 
     def get_n_in(self) -> int:
@@ -768,6 +771,15 @@ class _Progress(ca.Callback):
         return ca.Sparsity(0, 0)
 
     def eval(self, arg: Sequence) -> list:
+        # Ctrl-C or SIGTERM (which the CLI turns into KeyboardInterrupt) lands here, inside
+        # IPOPT, which would swallow it: ask IPOPT to stop (a non-zero return) and say so.
+        try:
+            return self._eval(arg)
+        except KeyboardInterrupt:
+            self.interrupted = True
+            return [1]
+
+    def _eval(self, arg: Sequence) -> list:
         d = dict(zip(ca.nlpsol_out(), arg))
         f = float(d["f"])
         g = np.asarray(d["g"]).ravel()

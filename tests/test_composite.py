@@ -1,5 +1,7 @@
 """The composite (prediction-error, least-squares) update of the VDC estimates."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import sympy as sp
@@ -7,7 +9,7 @@ import sympy as sp
 from eha_design import model
 from eha_design.cases import Case, get_case
 from eha_design.design import derive, load_design
-from eha_design.gains import builtin_gains
+from eha_design.gains import load_gains
 from eha_design.params import builtin_plant
 from eha_design.simulation import simulate_closed_loop
 from eha_design.vdc import true_parameter_values, vdc_controller
@@ -30,9 +32,10 @@ def test_prediction_regressor_reproduces_the_balance():
 
 
 def _run(case, gamma):
-    """Filter-derivative VDC with the shipped robust-tuned gains and the given gamma."""
+    """Filter-derivative VDC with gains tuned over robust plants with ideal sensors (the
+    composite update's own test: every balance measured, so every estimate can converge)."""
     ctrl = vdc_controller(derivatives="filter")
-    vals = dict(builtin_gains("vdc_tuned_filter.json").values)
+    vals = dict(load_gains(Path(__file__).parent / "data" / "vdc_filter_robust_ideal.json").values)
     vals.update({f"gamma_{n}": gamma for n in SUBSYSTEMS})
     tr = simulate_closed_loop(ctrl, PLANT, case, np.array([vals[n] for n in ctrl.gain_names]))
     assert tr.status == "ok", tr.message

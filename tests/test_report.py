@@ -23,7 +23,7 @@ def test_report_quick(tmp_path):
         assert (out / link).exists(), link  # every link resolves
     rows = list(csv.DictReader((out / "comparison.csv").open()))
     got = {(row["controller"], row["case"]) for row in rows}
-    for c in ("vdc", "pid", "rsmc", "vdc-filter"):
+    for c in ("vdc", "pid", "rsmc"):
         for n in "12345":
             assert (c, n) in got
     assert "**pass**" in md  # the C replay check ran and passed

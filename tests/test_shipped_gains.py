@@ -41,16 +41,3 @@ def test_vdc_case1_targets():
     assert tuned.peak_current_A <= PLANT.i_max and tuned.peak_pressure_Pa <= PLANT.P_max
     assert tuned.peak_voltage_V <= PLANT.u_max + 1e-9
     assert np.isfinite(tuned.max_abs_error_m)
-
-
-def test_vdc_filter_robust_file_and_case5_target():
-    """The robust-tuned filter-mode VDC (the report's 'vdc-filter' run): recorded command,
-    and on the uncertain plant of Case 5 RMS over the last 2 s <= 100 um within the limits."""
-    g = builtin_gains("vdc_tuned_filter.json")
-    assert g.metadata["source"].startswith("eha-design tune --controller vdc")
-    assert "--robust 3" in g.metadata["source"] and "--derivatives filter" in g.metadata["source"]
-    case = get_case(5)
-    m = _run(g, case, "filter")
-    true = case.true_plant(PLANT)
-    assert not m.diverged and m.rms_error_m <= 100e-6
-    assert m.peak_current_A <= true.i_max and m.peak_pressure_Pa <= true.P_max

@@ -127,8 +127,31 @@ def test_cli_writes_gains(tmp_path):
     r = _cli("--controller", "pid", "--cases", "1", "--max-iter", "1", "--horizon", "0.25",
              "--short-horizon", "0", "--no-jit", "--out", str(out))
     assert r.returncode == 0, r.stderr
-    assert "iter" in r.stdout and "RMS after" in r.stdout
-    assert load_gains(out).controller == "pid"
+    assert "iter" in r.stdout and "held-out plants" in r.stdout and "fresh noise seed" in r.stdout
+    g = load_gains(out)
+    assert g.controller == "pid" and g.metadata["options"]["sensors"] == "typical"
+    assert "--sensors typical" in g.metadata["source"]
+
+
+def test_cli_refuses_gains_that_validate_worse(tmp_path, monkeypatch, capsys):
+    """Gains that validate worse than the start on a tuning case: exit 1, --out untouched,
+    the result kept beside it; --allow-worse writes it."""
+    import eha_design.tuning as tuning_mod
+    from eha_design.cli import main
+    from eha_design.tuning import CaseReport, TuningResult
+
+    g = starting_gains("pid", PLANT)
+    worse = TuningResult("max_iter", "IPOPT max_iter", g, -10.0, -11.0,
+                         (CaseReport(1, -10.0, -11.0, 1e-6, 2e-6),), 3, 1.0, (), g)
+    monkeypatch.setattr(tuning_mod, "tune", lambda *a, **k: worse)
+    out = tmp_path / "g.json"
+    out.write_text("previous")
+    rc = main(["tune", "--controller", "pid", "--cases", "1", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 1 and out.read_text() == "previous" and "worse than the start" in err
+    assert load_gains(tmp_path / "g.worse.json") == g
+    rc = main(["tune", "--controller", "pid", "--cases", "1", "--out", str(out), "--allow-worse"])
+    assert rc == 0 and load_gains(out) == g
 
 
 def test_cli_case_beyond_the_actuator_exits_2_at_once(tmp_path):
@@ -150,7 +173,9 @@ def test_vdc_composite_update_is_held_off_while_tuning_and_written_back():
     prob = build_problem(TuningConfig(controller="vdc", **FAST), PLANT)
     names = prob.controller.gain_names
     kept = {names[k]: v for k, v in prob.kept.items()}
-    assert set(kept) == {n for n in names if n.startswith("gamma_")} and all(v > 0 for v in kept.values())
+    start = starting_gains("vdc", PLANT)
+    assert set(kept) == {n for n in names if n.startswith("gamma_")} and kept == {n: start.values[n] for n in kept}
+    assert any(v > 0 for v in kept.values())
     assert not any(n.startswith("gamma_") for n in prob.names)
     assert all(prob.g_start[k] == 0.0 for k in prob.kept)
     r = tune(TuningConfig(controller="vdc", max_iter=1, cases=(1,), short_horizon=0.0, horizon=0.05, jit=False),

@@ -37,10 +37,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _terminate(signum, frame) -> None:  # pragma: no cover - exercised by subprocess tests
+    # SIGTERM ends the command like Ctrl-C: cleanups (temporary folders, atomic writes) run.
+    raise KeyboardInterrupt
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit status."""
+    import signal
+    import threading
+
     parser = build_parser()
     args = parser.parse_args(argv)
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _terminate)
+        # also where a parent started us with SIGINT ignored (a background job): Ctrl-C stops
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         return int(args.func(args))
     except EHAInputError as exc:
