@@ -242,13 +242,22 @@ class CaseReport:
     du_rms_after_V: float | None = None
     held_out_rms_m: float | None = None
     held_out_at_limit: float | None = None
+    validation_cost_before: float | None = None
+    validation_cost_after: float | None = None
 
     @property
     def worse(self) -> bool:
-        """The tuned gains validate worse than the start (RMS error, or a divergence)."""
+        """The tuned gains validate worse than the start: a divergence where the start did
+        not, or a higher validation cost (:func:`run_cost`, the objective the tuner
+        minimises, on the exact plant, the whole case and fresh noise seeds), or, without
+        validation costs, a larger RMS error."""
         if self.rms_after_m is None:
             return self.rms_before_m is not None
-        return self.rms_before_m is not None and self.rms_after_m > self.rms_before_m
+        if self.rms_before_m is None:
+            return False
+        if self.validation_cost_before is not None and self.validation_cost_after is not None:
+            return self.validation_cost_after > self.validation_cost_before
+        return self.rms_after_m > self.rms_before_m
 
 
 @dataclass(frozen=True)
@@ -356,10 +365,9 @@ class _Builder:
                 e = (Z[0, :] - xref) / A
                 # log of the normalised mean-square error: every case counts by its relative
                 # improvement, whatever its amplitude or how well it already tracks.
-                track = ca.log10(ca.sum2(win * e**2) / nw + TRACK_FLOOR)
                 dU = U[:, 1:] - U[:, :-1]
-                cost = (track + self.cfg.effort_weight * ca.sumsqr(U / true.u_max) / N
-                        + self.cfg.increment_weight * ca.sum2(win_u[:, 1:] * dU**2) / nw / DU_REF**2)
+                cost = run_cost(ca.sum2(win * e**2) / nw, ca.sumsqr(U / true.u_max) / N,
+                                ca.sum2(win_u[:, 1:] * dU**2) / nw, self.cfg, ca.log10)
                 # Leaving the plausible envelope counts as divergence: NaN makes IPOPT cut
                 # its step back before the gradients become meaningless.
                 out = ca.logic_or(ca.logic_or(ca.mmax(ca.fabs(e)) > ENVELOPE_ERROR,
@@ -382,6 +390,15 @@ class _Builder:
         """
         return initial_loop_state(self.ctrl, load_sensors(self.profile), case.x0, case.F_load[0],
                                   case.reference[0], self.g_start, q)
+
+
+def run_cost(track_ms, effort_ms, du_ms, cfg: TuningConfig, log10=np.log10):
+    """The objective of one run: ``log10`` of the window's mean-square error relative to the
+    reference's amplitude, plus ``effort_weight`` times the mean of ``(u/u_max)^2`` and
+    ``increment_weight`` times the window's mean ``du^2`` over :data:`DU_REF`\ ``^2``.
+    The same formula in the optimisation (CasADi, ``log10=ca.log10``) and the validation."""
+    return (log10(track_ms + TRACK_FLOOR) + cfg.effort_weight * effort_ms
+            + cfg.increment_weight * du_ms / DU_REF**2)
 
 
 def _at_limit_share(U: ca.MX, win: ca.DM, n: float, u_max: float) -> ca.MX:
@@ -686,18 +703,22 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
 
 
 def _validation_figures(ctrl: SampledController, plant: PlantParams, case: Case, g: np.ndarray,
-                        seeds: Sequence[int], jit: bool) -> tuple[float | None, float | None, float | None, list]:
-    """Mean RMS error, at-limit share and RMS voltage increment over ``seeds`` (``None``
-    when a run diverged), and the runs."""
+                        seeds: Sequence[int], config: TuningConfig) -> tuple:
+    """Mean RMS error, at-limit share, RMS voltage increment and :func:`run_cost` over
+    ``seeds`` (``None`` when a run diverged), and the runs."""
     from .metrics import effort_metrics
 
-    runs = [simulate_closed_loop(ctrl, plant, case, g, seed=sd, jit=jit) for sd in seeds]
+    runs = [simulate_closed_loop(ctrl, plant, case, g, seed=sd, jit=config.jit) for sd in seeds]
     if any(r.diverged for r in runs):
-        return None, None, None, runs
+        return None, None, None, None, runs
+    u_max = case.true_plant(plant).u_max
     rms = [compute_metrics(r, case).rms_error_m for r in runs]
-    eff = [effort_metrics(r, case, case.true_plant(plant).u_max) for r in runs]
+    eff = [effort_metrics(r, case, u_max) for r in runs]
+    A = float(np.max(np.abs(case.reference[:, 0])))
+    costs = [run_cost((rm / A) ** 2, float(np.mean((r.u / u_max) ** 2)), e["du_rms_V"] ** 2, config)
+             for rm, r, e in zip(rms, runs, eff)]
     return (float(np.mean(rms)), float(np.mean([e["at_limit_fraction"] for e in eff])),
-            float(np.mean([e["du_rms_V"] for e in eff])), runs)
+            float(np.mean([e["du_rms_V"] for e in eff])), float(np.mean(costs)), runs)
 
 
 def _validate(config: TuningConfig, prob: TuningProblem, plant: PlantParams, g_begin: np.ndarray,
@@ -711,18 +732,18 @@ def _validate(config: TuningConfig, prob: TuningProblem, plant: PlantParams, g_b
     reports, problems = [], []
     for k, cnum in enumerate(config.cases):
         case = get_case(cnum)
-        rb, lb, db, _ = _validation_figures(ctrl, plant, case, g_begin, seeds, config.jit)
-        ra, la, da, after = _validation_figures(ctrl, plant, case, g_final, seeds, config.jit)
+        rb, lb, db, cb, _ = _validation_figures(ctrl, plant, case, g_begin, seeds, config)
+        ra, la, da, ca_, after = _validation_figures(ctrl, plant, case, g_final, seeds, config)
         h_rms, h_lim = [], []
         for hp in held_out:
-            r_, l_, _, _ = _validation_figures(ctrl, hp, case, g_final, seeds[:1], config.jit)
+            r_, l_, _, _, _ = _validation_figures(ctrl, hp, case, g_final, seeds[:1], config)
             h_rms.append(math.inf if r_ is None else r_)
             h_lim.append(math.inf if l_ is None else l_)
         idx = k * per_case  # the nominal plant's first seed's term of this case
         reports.append(CaseReport(cnum, float(cost_start_terms[idx]), float(cost_final_terms[idx]), rb, ra,
                                   lb, la, db, da,
                                   None if not h_rms or not np.isfinite(max(h_rms)) else max(h_rms),
-                                  None if not h_lim or not np.isfinite(max(h_lim)) else max(h_lim)))
+                                  None if not h_lim or not np.isfinite(max(h_lim)) else max(h_lim), cb, ca_))
         if ra is None:
             bad = next(r for r in after if r.diverged)
             problems.append(f"case {cnum} diverged on the exact plant ({bad.message})")

@@ -17,19 +17,21 @@ PLANT = builtin_plant()
 FAST = dict(cases=(1,), short_horizon=0.0, horizon=0.25, jit=False)
 
 
-def test_gradient_matches_finite_differences():
+@pytest.mark.parametrize("sensors, h", [("ideal", 1e-4), ("typical", 1e-6)])
+def test_gradient_matches_finite_differences(sensors, h):
     """d(cost)/d(log10 gains) by AD through the whole sampled-data loop vs central
-    differences (step 1e-4 decade); tolerance 1e-3 relative to the gradient's norm,
-    the FD truncation error at this step being ~1e-7 of it."""
+    differences; tolerance 1e-3 relative to the gradient's norm, the FD truncation error
+    being ~1e-7 of it. Under the typical sensors the noisy trajectory switches the PID's
+    clamps often, so the cost is smooth only piecewise: a step of 1e-4 decade crosses a kink
+    (measured: Kp_x 4.96 by FD against 23.8 by AD), 1e-6 and 1e-7 agree with AD to 4 digits."""
     import casadi as ca
 
-    prob = build_problem(TuningConfig(controller="pid", **FAST), PLANT)
+    prob = build_problem(TuningConfig(controller="pid", sensors=sensors, **FAST), PLANT)
     f = prob.terms_function(0.25)
     x = ca.MX.sym("x", len(prob.x0))
     c, peak = f(x)
     grad = ca.Function("g", [x], [ca.gradient(ca.sum1(c), x), ca.gradient(peak, x)])
     g_ad, p_ad = (np.asarray(v).ravel() for v in grad(prob.x0))
-    h = 1e-4
     g_fd, p_fd = np.zeros_like(g_ad), np.zeros_like(p_ad)
     for k in range(len(prob.x0)):
         e = np.zeros_like(prob.x0)
@@ -89,7 +91,7 @@ def test_robust_terms_run_each_plant():
 
     from eha_design.tuning import _Builder
 
-    prob = build_problem(TuningConfig(controller="pid", robust=2, **FAST), PLANT)
+    prob = build_problem(TuningConfig(controller="pid", robust=2, noise_seeds=1, **FAST), PLANT)
     costs = np.asarray(prob.terms_function(0.25)(prob.x0)[0]).ravel()
     assert len(costs) == 3 and len(set(costs.round(9))) == 3
     b = prob.builder
@@ -194,3 +196,14 @@ def test_cli_notes_a_case_the_tuning_made_worse():
     assert len(notes) == 1 and "case 4" in notes[0] and "4.59 um against 0.189 um" in notes[0]
     assert "--derivatives filter" in notes[0]
     assert "--horizon" in validation_notes(r, TuningConfig(controller="pid"))[0]
+
+
+def test_noise_seeds_are_runs_of_their_own():
+    """Each noise realisation is its own term: the seeds differ, and one (case, plant) has
+    as many terms as seeds."""
+    prob = build_problem(TuningConfig(controller="pid", noise_seeds=3, **FAST), PLANT)
+    costs = np.asarray(prob.terms_function(0.25)(prob.x0)[0]).ravel()
+    assert len(costs) == 3 and len(set(costs.round(12))) == 3
+    ideal = build_problem(TuningConfig(controller="pid", noise_seeds=3, sensors="ideal", **FAST), PLANT)
+    same = np.asarray(ideal.terms_function(0.25)(ideal.x0)[0]).ravel()
+    assert len(set(same.round(12))) == 1  # without noise the seeds are the same run

@@ -111,7 +111,10 @@ def validation_table(result, cfg) -> str:
     def volt(v):
         return "-" if v is None else f"{v:.3g}"
 
-    head = (f"{'case':>4}  {'cost':>17}  {'RMS [um]':>19}  {'at limit [%]':>15}  {'RMS du [V]':>13}  "
+    def cost(v):
+        return "-" if v is None else f"{v:.3f}"
+
+    head = (f"{'case':>4}  {'validation cost':>17}  {'RMS [um]':>19}  {'at limit [%]':>15}  {'RMS du [V]':>13}  "
             f"{'held-out plants':>22}")
     sub = (f"{'':>4}  {'before':>8} {'after':>8}  {'before':>9} {'after':>9}  {'before':>7} {'after':>7}  "
            f"{'before':>6} {'after':>6}  {'RMS [um]':>11} {'lim [%]':>10}")
@@ -119,7 +122,8 @@ def validation_table(result, cfg) -> str:
              f"{cfg.validation_seeds} fresh noise seed(s); held out: {cfg.validation_plants} fresh plant "
              f"sample(s), worst", head, sub]
     for c in result.cases:
-        lines.append(f"{c.case:>4}  {c.cost_before:>8.3f} {c.cost_after:>8.3f}  {um(c.rms_before_m):>9} "
+        lines.append(f"{c.case:>4}  {cost(c.validation_cost_before):>8} {cost(c.validation_cost_after):>8}  "
+                     f"{um(c.rms_before_m):>9} "
                      f"{um(c.rms_after_m):>9}  {pct(c.at_limit_before):>7} {pct(c.at_limit_after):>7}  "
                      f"{volt(c.du_rms_before_V):>6} {volt(c.du_rms_after_V):>6}  {um(c.held_out_rms_m):>11} "
                      f"{pct(c.held_out_at_limit):>10}")
@@ -139,6 +143,10 @@ def validation_notes(result, cfg) -> list[str]:
     def words(c) -> str:
         if c.rms_after_m is None:
             return "the tuned gains diverge on it where the start did not"
+        if c.validation_cost_after is not None and c.validation_cost_before is not None:
+            return (f"the tuned gains validate worse than the start on the whole case (cost "
+                    f"{c.validation_cost_after:.3f} against {c.validation_cost_before:.3f}; RMS "
+                    f"{c.rms_after_m * 1e6:.4g} um against {c.rms_before_m * 1e6:.4g} um)")
         return (f"the tuned gains track it worse than the start on the whole case "
                 f"({c.rms_after_m * 1e6:.4g} um against {c.rms_before_m * 1e6:.4g} um)")
 
