@@ -89,14 +89,15 @@ def bench_simulate(repeat: int = 5) -> Timing:
     c0 = ctrl.initial_state(q, g, np.zeros(6), case.reference[0])
     z0 = np.concatenate([case.x0, c0])
     R, F = case.reference[:-1].T, case.F_load[None, :-1]
-    loop(z0, R, F, F, g, q, q)
+    W = np.zeros((12, case.n_samples))  # the ideal profile reads no noise
+    loop(z0, R, F, F, W, g, q, q)
     compile_s = time.perf_counter() - t0
-    t_jit = time_runs("jit", lambda: loop(z0, R, F, F, g, q, q), repeat)
+    t_jit = time_runs("jit", lambda: loop(z0, R, F, F, W, g, q, q), repeat)
     # RK4 with 3 sub-steps changes Case 1's RMS error by 0.01 % against 10 (measured):
     # the coarsest step that still tracks the stiff friction mode.
     loop3 = _jit(closed_loop_step_function(ctrl, 3)).mapaccum("cl3", case.n_samples)
-    loop3(z0, R, F, F, g, q, q)
-    t_jit3 = time_runs("jit3", lambda: loop3(z0, R, F, F, g, q, q), repeat)
+    loop3(z0, R, F, F, W, g, q, q)
+    t_jit3 = time_runs("jit3", lambda: loop3(z0, R, F, F, W, g, q, q), repeat)
     # SciPy: the plant by solve_ivp (RK45, rtol 1e-8) between samples, the controller per sample.
     f = plant_function()
     n = 200

@@ -81,10 +81,18 @@ def with_velocity_observer(ctrl: SampledController) -> SampledController:
         inner = np.asarray(ctrl.initial_state(q0, np.asarray(g0)[:ng], y0, r0), dtype=float).ravel()
         return np.concatenate([inner, [y0[_IX], 0.0]])
 
+    aux = {}
+    inner_init = ctrl.aux.get("initial_state")
+    if inner_init is not None:  # the same start as a CasADi function, for the export
+        y0s, r0s = ca.SX.sym("y0", y.numel()), ca.SX.sym("r0", r.numel())
+        y0r = ca.vertcat(y0s[:_IV], 0, y0s[_IV + 1:])
+        c0 = ca.vertcat(inner_init(y0r, r0s, g[:ng], q), y0s[_IX], 0)
+        aux["initial_state"] = ca.Function(f"{ctrl.name}_observed_initial_state", [y0s, r0s, g, q], [c0],
+                                           ["y0", "r0", "g", "q"], ["c0"])
     return SampledController(
         name=ctrl.name, step=step, gain_names=ctrl.gain_names + ("omega_v",),
         state_names=ctrl.state_names + ("x_hat", "v_hat"), log_names=ctrl.log_names + ("v_hat",),
-        initial_state=initial_state, Ts=ctrl.Ts, options={**ctrl.options, "velocity": "observer"}, aux={})
+        initial_state=initial_state, Ts=ctrl.Ts, options={**ctrl.options, "velocity": "observer"}, aux=aux)
 
 
 #: The state in which a controller keeps the voltage applied over the last sample (the VDC's
@@ -125,7 +133,15 @@ def with_drive_delay(ctrl: SampledController, delay: int) -> SampledController:
         inner[j] = 0.0  # the drive has applied nothing yet
         return np.concatenate([inner, np.zeros(delay)])
 
+    aux = {}
+    inner_init = ctrl.aux.get("initial_state")
+    if inner_init is not None:  # the same start as a CasADi function, for the export
+        y0s, r0s = ca.SX.sym("y0", y.numel()), ca.SX.sym("r0", r.numel())
+        ci = inner_init(y0s, r0s, g, q)
+        c0 = ca.vertcat(ci[:j], 0, ci[j + 1:], ca.SX.zeros(delay))
+        aux["initial_state"] = ca.Function(f"{ctrl.name}_delayed_initial_state", [y0s, r0s, g, q], [c0],
+                                           ["y0", "r0", "g", "q"], ["c0"])
     return SampledController(
         name=ctrl.name, step=step, gain_names=ctrl.gain_names,
         state_names=ctrl.state_names + tuple(f"u_line_{k}" for k in range(delay)), log_names=ctrl.log_names,
-        initial_state=initial_state, Ts=ctrl.Ts, options={**ctrl.options, "drive_delay": delay}, aux={})
+        initial_state=initial_state, Ts=ctrl.Ts, options={**ctrl.options, "drive_delay": delay}, aux=aux)

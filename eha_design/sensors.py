@@ -284,7 +284,7 @@ def measure(profile: SensorProfile, y_true, s, w, Ts: float, smooth: bool = Fals
     for k, name in enumerate(SIGNALS):
         sen = profile.signals[name]
         if not sen.measured:
-            out.append(ca.DM(0.0) if isinstance(y_true, ca.DM) else 0 * y_true[k])
+            out.append(0 * y_true[k])
             continue
         y = y_true[k]
         if sen.lowpass_hz > 0:

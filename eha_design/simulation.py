@@ -101,6 +101,10 @@ class Trajectory:
         Name of the sensor profile of the run (``"ideal"`` in open loop).
     seed : int
         Seed of its sensor noise.
+    readings : ndarray, shape (N+1, 6), or None
+        What the controller read at each sample (closed loop; unmeasured signals read 0).
+    c0 : ndarray or None
+        The controller's state at ``t = 0`` (closed loop).
     """
 
     t: np.ndarray
@@ -113,6 +117,8 @@ class Trajectory:
     extra: dict = field(default_factory=dict)
     sensors: str = "ideal"
     seed: int = 0
+    readings: np.ndarray | None = None
+    c0: np.ndarray | None = None
 
     @property
     def diverged(self) -> bool:
@@ -210,7 +216,7 @@ def closed_loop_step_function(
     controller: "SampledController", n_sub: int = N_SUB_DEFAULT, Ts: float | None = None,
     smooth: bool = False, sensors: "SensorProfile | None" = None,
 ) -> ca.Function:
-    """``loop_step(z, r, F_true, F_meas, w, g, q, p) -> (z_next, u, log)``: one closed-loop sample.
+    """``loop_step(z, r, F_true, F_meas, w, g, q, p) -> (z_next, u, log, y)``: one closed-loop sample.
 
     ``z = [x (5); c (nc); s (ns)]`` stacks the plant state, the controller state and the
     sensor chain's states (:attr:`SensorProfile.n_states`: its low-pass filters, then the
@@ -220,7 +226,8 @@ def closed_loop_step_function(
     (6) and returns ``u`` and ``c_next``; the plant is advanced over ``Ts`` with the applied
     voltage held (``u`` itself without delay, else the command of ``delay`` samples ago),
     the true load ``F_true`` and the true parameters ``p``. Everything is CasADi (no
-    callbacks), so the tuner can differentiate through it.
+    callbacks), so the tuner can differentiate through it. ``y`` is what the controller read
+    (the export replays it).
 
     Parameters
     ----------
@@ -266,8 +273,8 @@ def closed_loop_step_function(
         x_next = plant_step(x, u_applied, F_true, p)
         parts = [x_next, c_next] + ([s_next] if n_lp else []) + [line[k] for k in range(1, n_d)] + ([u] if n_d else [])
         return ca.Function(
-            "loop_step", [z, r, F_true, F_meas, w, g, q, p], [ca.vertcat(*parts), u, log],
-            ["z", "r", "F_true", "F_meas", "w", "g", "q", "p"], ["z_next", "u", "log"],
+            "loop_step", [z, r, F_true, F_meas, w, g, q, p], [ca.vertcat(*parts), u, log, y],
+            ["z", "r", "F_true", "F_meas", "w", "g", "q", "p"], ["z_next", "u", "log", "y"],
         )
     raise RuntimeError("unreachable")  # pragma: no cover
 
@@ -276,7 +283,7 @@ def closed_loop_function(
     controller: "SampledController", n_samples: int, n_sub: int = N_SUB_DEFAULT,
     Ts: float | None = None, smooth: bool = False, sensors: "SensorProfile | None" = None,
 ) -> ca.Function:
-    """``closed_loop(z0, R[6xN], F_true[1xN], F_meas[1xN], W[12xN], g, q, p) -> (Z[nz x N], U[1xN], LOG[nl x N])``.
+    """``closed_loop(z0, R[6xN], F_true[1xN], F_meas[1xN], W[12xN], g, q, p) -> (Z[nz x N], U[1xN], LOG[nl x N], Y[6xN])``.
 
     :func:`closed_loop_step_function` accumulated over ``n_samples`` with ``mapaccum``;
     column ``k`` of ``Z`` is the state at sample ``k+1``, column ``k`` of ``U``/``LOG``
@@ -350,17 +357,21 @@ def _profile(controller: "SampledController", sensors) -> "SensorProfile":
 
 
 def initial_loop_state(controller: "SampledController", profile: "SensorProfile", x0: np.ndarray,
-                       F0: float, r0: np.ndarray, g: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """``z0`` of :func:`closed_loop_step_function`: the plant at ``x0``, the controller's
-    initial state from the readings of the plant at rest (unmeasured signals read 0),
-    the low-pass filters settled, and the drive's delay line holding 0 V."""
+                       F0: float, r0: np.ndarray, g: np.ndarray, q: np.ndarray,
+                       w0: np.ndarray | None = None) -> np.ndarray:
+    """``z0`` of :func:`closed_loop_step_function`: the plant at ``x0``, the low-pass filters
+    settled on it, the drive's delay line holding 0 V, and the controller started from its
+    first readings (``w0``: the noise of sample 0, default none), as a drive starts from
+    what its sensors say; the loop's first sample reads the same values."""
     y0 = np.concatenate([np.asarray(x0, dtype=float), [float(F0)]])
-    y0_read = np.where([profile.signals[n].measured for n in SIGNALS], y0, 0.0)
+    s0 = initial_sensor_state(profile, y0)
+    w0 = np.zeros(NOISE_ROWS) if w0 is None else np.asarray(w0, dtype=float)
+    y0_read = np.asarray(measure(profile, ca.DM(y0), ca.DM(s0), ca.DM(w0), float(controller.Ts))[0]).ravel()
     c0 = np.asarray(controller.initial_state(q, g, y0_read, r0), dtype=float).reshape(-1)
     nc = len(controller.state_names)
     if c0.shape != (nc,):
         raise ValueError(f"{controller.name}: initial_state returned {c0.size} values, expected {nc}")
-    return np.concatenate([x0, c0, initial_sensor_state(profile, y0), np.zeros(profile.delay)])
+    return np.concatenate([x0, c0, s0, np.zeros(profile.delay)])
 
 
 def _gain_vector(controller: "SampledController", gains) -> np.ndarray:
@@ -451,12 +462,12 @@ def simulate_closed_loop(
     W = noise_inputs(N + 1, seed)
 
     x0 = np.asarray(case.x0, dtype=float)
-    z0 = initial_loop_state(controller, profile, x0, F_m[0], R[0], g, q)
+    z0 = initial_loop_state(controller, profile, x0, F_m[0], R[0], g, q, W[:, 0])
     # N + 1 controller samples: the command at t_N is not applied (its plant step is
     # dropped); it completes the columns and shows the last log.
     step = (compiled_loop_step(controller, n_sub, profile) if jit
             else closed_loop_step_function(controller, n_sub, sensors=profile))
-    Z, U, LOG = run_chunked(step, z0, R[:N + 1].T, F_true[None, :N + 1], F_m[None, :N + 1], W, g, q, p)
+    Z, U, LOG, Y = run_chunked(step, z0, R[:N + 1].T, F_true[None, :N + 1], F_m[None, :N + 1], W, g, q, p)
     Z, u, logs = Z[:, :N], U.reshape(-1), LOG
     x = np.vstack([x0, Z[:5].T])
     if not logs.size:
@@ -481,4 +492,6 @@ def simulate_closed_loop(
         extra=extra,
         sensors=profile.name,
         seed=int(seed),
+        readings=Y.T,
+        c0=z0[5:5 + len(controller.state_names)],
     )

@@ -350,7 +350,7 @@ class _Builder:
             runs = [(t_, sd) for t_ in trues for sd in seeds]
             P = ca.DM(np.column_stack([t_.as_vector() for t_, _ in runs]))
             W = ca.DM(np.hstack([noise_inputs(N, sd) for _, sd in runs]))
-            z0 = ca.DM(self._z0(q, case))
+            z0 = ca.DM(self._z0(q, case, W[:, 0]))
             # One run per (plant, seed) with the plant's parameters and the seed's noise held
             # over the horizon; the runs of one case go side by side on the machine's cores,
             # each map slot receiving its own column of P and its own N columns of W.
@@ -381,15 +381,16 @@ class _Builder:
                 cons.append(_at_limit_share(U, win_u, nw, true.u_max) / self.cfg.at_limit_max)
         return costs, cons
 
-    def _z0(self, q: np.ndarray, case: Case) -> np.ndarray:
+    def _z0(self, q: np.ndarray, case: Case, w0) -> np.ndarray:
         """The loop's initial state at the *starting* gains.
 
         Controllers compute it in NumPy; held fixed while optimising it ignores how the
         command filters' start (VDC, ``derivatives="filter"``) moves with the gains, a
         start-up effect only. The validation simulates with the exact initial state.
         """
+        # (the first run's noise: all runs of a case share one start, held fixed)
         return initial_loop_state(self.ctrl, load_sensors(self.profile), case.x0, case.F_load[0],
-                                  case.reference[0], self.g_start, q)
+                                  case.reference[0], self.g_start, q, np.asarray(w0).ravel())
 
 
 def run_cost(track_ms, effort_ms, du_ms, cfg: TuningConfig, log10=np.log10):

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .common import case_list, positive_float
+from .common import add_sensor_arguments, case_list, positive_float
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -33,6 +33,7 @@ def add(sub: argparse._SubParsersAction) -> None:
                    help="record only the first DURATION seconds of each case (default: the full case)")
     p.add_argument("--check", action="store_true",
                    help="also build the export (C: strict flags) and replay the vectors")
+    add_sensor_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -43,7 +44,8 @@ def run(args: argparse.Namespace) -> int:
 
     # Every input is read and checked before any work starts, so bad input writes nothing.
     spec = ExportSpec(load_gains(args.gains), load_plant(args.plant), target=args.target,
-                      derivatives=args.derivatives, cases=args.cases or DEFAULT_CASES, duration=args.duration)
+                      derivatives=args.derivatives, cases=args.cases or DEFAULT_CASES, duration=args.duration,
+                      sensors=args.sensors, seed=args.noise_seed)
     result = export(spec, args.out, check=args.check,
                     progress=lambda text: print(f"export: {text}", file=sys.stderr, flush=True))
     if not result.ok:

@@ -145,7 +145,7 @@ def make_consistent(spec: ExportSpec) -> ControllerBundle:
     """
     from ..controllers import get_controller
 
-    ctrl = get_controller("vdc", **spec.controller_options)
+    ctrl = get_controller("vdc", sensors=spec.sensors, **spec.controller_options)
     g = np.asarray(spec.gains.vector(ctrl.gain_names), dtype=float)
     q = np.asarray(spec.plant.as_vector(), dtype=float)
     if ctrl.step.size1_in(4) != len(PARAMETER_NAMES):

@@ -56,6 +56,13 @@ class ExportSpec:
     duration : float or None
         Cut every case to its first ``duration`` seconds (short vectors for tests);
         ``None`` records the full cases.
+    sensors : str, Path or SensorProfile
+        The sensors the controller is built for (:mod:`eha_design.sensors`): the exported
+        step contains the estimators the profile needs (velocity observer, the drive's
+        delay line), and the test vectors record the profile's readings. Default
+        ``typical``: the controller as it will run on the actuator.
+    seed : int
+        Noise seed of the recorded loops.
     """
 
     gains: GainSet
@@ -64,6 +71,8 @@ class ExportSpec:
     derivatives: str | None = None
     cases: tuple[int, ...] = DEFAULT_CASES
     duration: float | None = None
+    sensors: Any = "typical"
+    seed: int = 0
     controller_options: Mapping[str, Any] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -106,3 +115,7 @@ class ExportSpec:
                 raise ExportError(f"duration = {self.duration!r} must be a positive number of seconds or None")
         object.__setattr__(self, "cases", cases)
         object.__setattr__(self, "controller_options", dict(opts))
+        from ..sensors import load_sensors, noise_inputs
+
+        object.__setattr__(self, "sensors", load_sensors(self.sensors))
+        noise_inputs(0, self.seed)  # validates the seed

@@ -190,14 +190,15 @@ def record_vectors(bundle) -> Recording:
         case = get_case(number)
         if spec.duration is not None:
             case = case.truncated(spec.duration)
-        traj = simulate_closed_loop(ctrl, spec.plant, case, bundle.g)
+        traj = simulate_closed_loop(ctrl, spec.plant, case, bundle.g, sensors=spec.sensors, seed=spec.seed)
         if traj.diverged:
             return Recording("failed", f"case {number}: the simulated closed loop diverged ({traj.message}); "
                                        "no test vectors can be recorded")
-        y = np.column_stack([traj.x, case.F_load])
+        # what the controller read (the sensor profile's readings), and its start
+        y = np.asarray(traj.readings, dtype=float)
         r = np.asarray(case.reference, dtype=float)
         n = y.shape[0]
-        c0 = np.asarray(ctrl.initial_state(bundle.q, bundle.g, y[0], r[0]), dtype=float).ravel()
+        c0 = np.asarray(traj.c0, dtype=float).ravel()
         replay = ctrl.step.mapaccum("replay", n, [0], [1])
         U, C, _ = replay(c0, y.T, r.T, bundle.g, bundle.q)
         U, C = np.asarray(U).ravel(), np.asarray(C)
