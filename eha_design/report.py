@@ -179,6 +179,21 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
                 tr = run(name, cases[cnum], gains[name], "ideal")
                 ideal_rows.append(compute_metrics(tr, cases[cnum], name, cases[cnum].true_plant(plant)).to_dict()
                                   | {"gains": gains[name].origin})
+        # robust to the profile, not tuned to it: the same gains, every noise doubled; two
+        # samples of delay where the controller was built for the profile's one
+        variants = {"noise x2": profile.scaled(noise=2.0, name=f"{profile.name}, noise x2"),
+                    f"delay {profile.delay + 1}": profile.scaled(delay=profile.delay + 1,
+                                                                 name=f"{profile.name}, delay {profile.delay + 1}")}
+        robust_rows: list[dict] = []
+        for cnum in COMPARED_CASES:
+            for name in RUNS:
+                for label, prof in variants.items():
+                    say(f"case {cnum}: {name}, {label} ...")
+                    ctrl = built.get((name, gains[name].metadata.get("options", {}).get("derivatives"), profile.name))
+                    tr = simulate_closed_loop(ctrl, plant, cases[cnum], gains[name].vector(ctrl.gain_names),
+                                              sensors=prof, seed=NOISE_SEED, jit=True)
+                    robust_rows.append(compute_metrics(tr, cases[cnum], name, cases[cnum].true_plant(plant)).to_dict()
+                                       | {"variant": label, "gains": gains[name].origin})
         # the seed's Table I gains on Case 1: its method as printed (ideal sensors), then as deployed
         table1 = builtin_gains("paper_table1.json")
         case1 = cases[1]
@@ -196,7 +211,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
         buf = io.StringIO()
         w = csv.writer(buf)
         w.writerow(cols)
-        for r in rows + ideal_rows:
+        for r in rows + ideal_rows + robust_rows:
             w.writerow([r.get(c) for c in cols])
         (tmp / "comparison.csv").write_text(buf.getvalue())
         md += ["## 3. Controllers compared", "",
@@ -229,6 +244,22 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
                       f"{_fmt(ri['at_limit_fraction'], 100, 3)} | {_fmt(rt['rms_error_m'], 1e6)} | "
                       f"{_fmt(rt['at_limit_fraction'], 100, 3)} | {_fmt(ri['du_rms_V'], 1, 3)} | "
                       f"{_fmt(rt['du_rms_V'], 1, 3)} |")
+        md += ["", "### Robust to the profile", "",
+               f"The same controllers (built for {profile.name}) with every noise level doubled, and with "
+               f"{profile.delay + 1} samples of delay where they expect {profile.delay}; RMS error and status, "
+               "and the ratio to their own RMS under the profile:", "",
+               "| controller | case | " + " | ".join(f"{v} RMS [um] | ratio | status" for v in variants) + " |",
+               "|---|---|" + "---|---|---|" * len(variants)]
+        for cnum in COMPARED_CASES:
+            for name in RUNS:
+                base = next(r for r in rows if r["controller"] == name and r["case"] == cnum)["rms_error_m"]
+                cells = []
+                for v in variants:
+                    rr = next(r for r in robust_rows if r["controller"] == name and r["case"] == cnum
+                              and r["variant"] == v)
+                    ratio = rr["rms_error_m"] / base if rr["rms_error_m"] and base else float("nan")
+                    cells.append(f"{_fmt(rr['rms_error_m'], 1e6)} | {ratio:.2f} | {rr['status']}")
+                md.append(f"| {name} | {cnum} | " + " | ".join(cells) + " |")
         md.append("")
 
         # Case 3 beside causal references: what a causal controller that knows more reaches.
@@ -320,7 +351,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
         wall = time.perf_counter() - t0
         md += ["---", f"Generated in {wall:.0f} s."]
         (tmp / "report.md").write_text("\n".join(md) + "\n")
-        (tmp / "metrics.json").write_text(json.dumps(rows + ideal_rows, indent=2) + "\n")
+        (tmp / "metrics.json").write_text(json.dumps(rows + ideal_rows + robust_rows, indent=2) + "\n")
         # Replace the old report only now, as a whole.
         if out.exists():
             old = out.with_name(f".{out.name}.old")
