@@ -7,7 +7,22 @@ turn any :class:`EHAInputError` into a one-line message and exit status 2.
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
+
+#: Set when the user interrupted the run (Ctrl-C, SIGTERM). Long work that calls into C++
+#: (IPOPT), where the KeyboardInterrupt may be swallowed, checks it when control returns.
+_INTERRUPTED = threading.Event()
+
+
+def note_interrupt() -> None:
+    """Record that the run was interrupted (the CLI's signal handlers call it)."""
+    _INTERRUPTED.set()
+
+
+def interrupted() -> bool:
+    """Whether the run was interrupted (:func:`note_interrupt`)."""
+    return _INTERRUPTED.is_set()
 
 
 class EHAInputError(Exception):

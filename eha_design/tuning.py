@@ -48,7 +48,7 @@ import numpy as np
 from .cases import Case, get_case
 from .controller import SampledController
 from .controllers import get_controller, starting_gains
-from .errors import CaseError, GainsError
+from .errors import CaseError, GainsError, interrupted
 from .gains import ESTIMATOR_GAINS, GainSet, gain_spec
 from .params import PlantParams
 from .metrics import AT_LIMIT_FLAG, compute_metrics
@@ -640,7 +640,7 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
         solver = ca.nlpsol("tune", "ipopt", {"x": lg, "f": J, "g": g_}, solver_opts)
         for _ in range(RESTARTS + 1):
             solver(x0=x, lbx=lbx, ubx=ubx, lbg=-np.inf, ubg=1.0)
-            if cb.interrupted:
+            if cb.interrupted or interrupted():
                 raise KeyboardInterrupt
             st = solver.stats()
             status = {"Solve_Succeeded": "converged", "Solved_To_Acceptable_Level": "converged",

@@ -39,6 +39,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _terminate(signum, frame) -> None:  # pragma: no cover - exercised by subprocess tests
     # SIGTERM ends the command like Ctrl-C: cleanups (temporary folders, atomic writes) run.
+    # Recorded as well: inside IPOPT's C++ the KeyboardInterrupt may be swallowed.
+    from ..errors import note_interrupt
+
+    note_interrupt()
     raise KeyboardInterrupt
 
 
@@ -50,9 +54,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if threading.current_thread() is threading.main_thread():
+        # (SIGINT too, also where a parent started us with SIGINT ignored, as a background job)
         signal.signal(signal.SIGTERM, _terminate)
-        # also where a parent started us with SIGINT ignored (a background job): Ctrl-C stops
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGINT, _terminate)
     try:
         return int(args.func(args))
     except EHAInputError as exc:
