@@ -424,7 +424,7 @@ def causal_reference(plant: PlantParams, case: "Case", rhos: Sequence[float] = R
             if "v_e" in profile.unmeasured:
                 ctrl = with_velocity_observer(ctrl)
                 gains = np.array([OMEGA_V_DEFAULT])
-            tr = simulate_closed_loop(ctrl, plant, case, gains, sensors=profile, seed=seed, jit=not profile.ideal)
+            tr = simulate_closed_loop(ctrl, plant, case, gains, sensors=profile, seed=seed, jit=None)
         else:
             tr = simulate_mpc(plant, case, d, horizon)
         m = compute_metrics(tr, case, "lq", case.true_plant(plant))

@@ -154,7 +154,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
             if key not in built:
                 built[key] = get_controller(name, sensors=prof, **opts)
             ctrl = built[key]
-            return simulate_closed_loop(ctrl, plant, case, g.vector(ctrl.gain_names), seed=NOISE_SEED, jit=True)
+            return simulate_closed_loop(ctrl, plant, case, g.vector(ctrl.gain_names), seed=NOISE_SEED, jit=None)
 
         # 3. simulations
         rows: list[dict] = []
@@ -191,7 +191,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
                     say(f"case {cnum}: {name}, {label} ...")
                     ctrl = built.get((name, gains[name].metadata.get("options", {}).get("derivatives"), profile.name))
                     tr = simulate_closed_loop(ctrl, plant, cases[cnum], gains[name].vector(ctrl.gain_names),
-                                              sensors=prof, seed=NOISE_SEED, jit=True)
+                                              sensors=prof, seed=NOISE_SEED, jit=None)
                     robust_rows.append(compute_metrics(tr, cases[cnum], name, cases[cnum].true_plant(plant)).to_dict()
                                        | {"variant": label, "gains": gains[name].origin})
         # the seed's Table I gains on Case 1: its method as printed (ideal sensors), then as deployed

@@ -294,6 +294,9 @@ def closed_loop_function(
 
 
 _COMPILED: dict = {}
+#: Runs longer than this many samples are compiled when ``jit=None`` (measured, filter-mode
+#: VDC under typical sensors: ~5 s to compile, ~0.3 ms per sample in the VM).
+JIT_MIN_SAMPLES = 10000
 #: Samples per evaluation of the accumulated loop: building ``mapaccum`` over a whole case
 #: costs more than running it (measured, filter-mode VDC: 0.4 s for 2 000 samples, 10 s for
 #: 20 000), so runs go through one accumulated chunk, called chunk after chunk.
@@ -402,7 +405,7 @@ def simulate_closed_loop(
     F_meas: np.ndarray | None = None,
     sensors: "str | Path | SensorProfile | None" = None,
     seed: int = 0,
-    jit: bool = False,
+    jit: bool | None = False,
 ) -> Trajectory:
     """Run ``controller`` against the plant on ``case``; a diverged run is data, not an error.
 
@@ -430,9 +433,11 @@ def simulate_closed_loop(
         built for (``controller.sensors``), else ``ideal``.
     seed : int
         Seed of the sensor noise (:func:`eha_design.sensors.noise_inputs`).
-    jit : bool
+    jit : bool or None
         Run the loop compiled by the C compiler (:func:`compiled_loop_step`): the same
         arithmetic, several times faster; falls back to CasADi's VM without a compiler.
+        ``None``: compile when the run is longer than :data:`JIT_MIN_SAMPLES` (a compile
+        costs seconds, a short run in the VM less).
 
     Returns
     -------
@@ -465,6 +470,8 @@ def simulate_closed_loop(
     z0 = initial_loop_state(controller, profile, x0, F_m[0], R[0], g, q, W[:, 0])
     # N + 1 controller samples: the command at t_N is not applied (its plant step is
     # dropped); it completes the columns and shows the last log.
+    if jit is None:
+        jit = N + 1 > JIT_MIN_SAMPLES
     step = (compiled_loop_step(controller, n_sub, profile) if jit
             else closed_loop_step_function(controller, n_sub, sensors=profile))
     Z, U, LOG, Y = run_chunked(step, z0, R[:N + 1].T, F_true[None, :N + 1], F_m[None, :N + 1], W, g, q, p)

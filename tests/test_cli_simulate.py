@@ -36,7 +36,19 @@ def test_case1_pid_writes_the_files(tmp_path):
                                                "voltage_current.png", "pressure.png"}
     m = json.loads((out / "metrics.json").read_text())
     assert m["case"] == 1 and m["controller"] == "pid" and m["diverged"] is False
-    assert 1e-7 < m["rms_error_m"] < 15e-6  # measured 2.23 um with the shipped tuned gains
+    assert m["sensors"] == "typical" and m["seed"] == 0 and m["sensor_profile"]["delay"] == 1
+    # the same run through the library (the defaults: typical sensors, seed 0, shipped gains)
+    from eha_design.cases import get_case
+    from eha_design.controllers import get_controller, shipped_gains
+    from eha_design.metrics import compute_metrics
+    from eha_design.simulation import simulate_closed_loop
+
+    case, plant = get_case(1), builtin_plant()
+    ctrl = get_controller("pid", sensors="typical")
+    lib = compute_metrics(simulate_closed_loop(ctrl, plant, case, shipped_gains("pid", plant), jit=True), case, "pid",
+                          plant)
+    assert m["rms_error_m"] == pytest.approx(lib.rms_error_m, rel=1e-9)
+    assert m["du_rms_V"] == pytest.approx(lib.du_rms_V, rel=1e-9) and m["status"] == lib.status
     assert m["peak_voltage_V"] <= 270.0 and m["peak_current_A"] <= 150.0
     assert m["gains_origin"].endswith("pid_tuned.json")  # the default: shipped tuned gains
     lines = (out / "trajectory.csv").read_text().splitlines()
@@ -44,7 +56,8 @@ def test_case1_pid_writes_the_files(tmp_path):
     assert len(lines) == 1 + 20001
     for f in ("error.png", "voltage_current.png", "pressure.png"):
         assert (out / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert "rms error" in r.stdout and "2.23" in r.stdout
+    assert "rms error" in r.stdout and f"{lib.rms_error_m * 1e6:.4g} um" in r.stdout
+    assert "at limit" in r.stdout and "rms du" in r.stdout and "rms i_e" in r.stdout
 
 
 def test_json_output_and_default_folder(tmp_path):

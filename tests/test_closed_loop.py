@@ -144,7 +144,7 @@ def test_gradient_through_the_loop_matches_finite_differences():
     N = case.n_samples
     F = closed_loop_function(ctrl, N)
     g = ca.MX.sym("g", 6)
-    Z, _, _ = F(np.zeros(8), case.reference[:N].T, np.zeros((1, N)), np.zeros((1, N)), np.zeros((12, N)), g,
+    Z, _, _, _ = F(np.zeros(8), case.reference[:N].T, np.zeros((1, N)), np.zeros((1, N)), np.zeros((12, N)), g,
                 PLANT.as_vector(), PLANT.as_vector())
     e = Z[0, :] - ca.DM(case.reference[1:, 0]).T
     J = ca.sumsqr(e) * 1e6

@@ -109,7 +109,7 @@ def test_object_has_no_writable_globals_and_calls_only_libc_and_libm(c_dir, tmp_
     writable = [r for r in rows if len(r) == 3 and r[1] in "bBdDcCgGsS"]
     assert writable == []  # no global mutable state (the name tables are const char arrays)
     undefined = {r[1] for r in rows if len(r) == 2 and r[0] == "U"}
-    assert undefined <= {"exp", "tanh", "fmin", "fmax", "fabs", "strcmp", "memcpy", "memset"}
+    assert undefined <= {"exp", "tanh", "sqrt", "fmin", "fmax", "fabs", "strcmp", "memcpy", "memset"}
     assert not undefined & {"malloc", "calloc", "realloc", "free"}
 
 
@@ -258,29 +258,46 @@ def test_c_initial_state_and_retuned_step_equal_the_controller(clib, bundle):
 @needs_gcc
 def test_closed_loop_with_c_controller_gives_the_same_tracking(clib, bundle):
     """Case 1 cut to 0.3 s (the metric window 0.2-0.3 s) to keep the test fast: the C
-    controller in closed loop with the Python plant (simulation.plant_sample_function)
-    against simulate_closed_loop; metrics to 1e-9 relative."""
+    controller in closed loop with the Python plant (simulation.plant_sample_function),
+    reading through the export's sensor profile (sensors.measure, the same noise seed, the
+    drive's delay line written out here), against simulate_closed_loop; metrics to 1e-9
+    relative."""
+    import casadi as ca
+
     from eha_design.cases import get_case
     from eha_design.metrics import compute_metrics
+    from eha_design.sensors import initial_sensor_state, measure, noise_inputs
     from eha_design.simulation import Trajectory, plant_sample_function, simulate_closed_loop
 
     case = get_case(1).truncated(0.3)
     plant = builtin_plant()
-    ref = simulate_closed_loop(bundle.controller, plant, case, bundle.g)
+    prof = bundle.spec.sensors
+    ref = simulate_closed_loop(bundle.controller, plant, case, bundle.g, sensors=prof, seed=bundle.spec.seed)
     step = plant_sample_function(case.Ts)
     p = case.true_plant(plant).as_vector()
     ctl = clib()
     n = case.n_samples
+    ys, ss, ws = ca.SX.sym("y", 6), ca.SX.sym("s", len(prof.lowpass_signals)), ca.SX.sym("w", 12)
+    read = ca.Function("read", [ys, ss, ws], list(measure(prof, ys, ss, ws, case.Ts)))
+    W = noise_inputs(n + 1, bundle.spec.seed)
     x = np.zeros((n + 1, 5))
     x[0] = case.x0
     u = np.zeros(n + 1)
     R, F = case.reference, case.F_load
-    assert ctl.init(np.append(x[0], F[0]), R[0]) == 0
+    s = initial_sensor_state(prof, np.append(x[0], F[0]))
+    line = [0.0] * prof.delay
     for k in range(n + 1):
-        status, u[k] = ctl.step(np.append(x[k], F[k]), R[k])
+        y, s_next = read(np.append(x[k], F[k]), s, W[:, k])
+        y = np.asarray(y).ravel()
+        s = np.asarray(s_next).ravel() if prof.lowpass_signals else s
+        if k == 0:
+            assert ctl.init(y, R[0]) == 0
+        status, u[k] = ctl.step(y, R[k])
         assert status == 0
+        line.append(u[k])
+        applied = line.pop(0)
         if k < n:
-            x[k + 1] = np.asarray(step(x[k], u[k], F[k], p)).ravel()
+            x[k + 1] = np.asarray(step(x[k], applied, F[k], p)).ravel()
     traj = Trajectory(case.t.copy(), x, u, np.array(R[:, 0]), np.array(F))
     m_c, m_py = compute_metrics(traj, case, "vdc").to_dict(), compute_metrics(ref, case, "vdc").to_dict()
     for key in ("rms_error_m", "max_abs_error_m", "peak_voltage_V", "peak_current_A", "peak_pressure_Pa"):

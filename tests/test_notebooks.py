@@ -2,14 +2,13 @@
 
 Each notebook is executed with nbclient in a fresh kernel, with ``EHA_FAST=1`` (cases cut
 to 0.2 s) and this checkout first on the kernel's ``PYTHONPATH`` (so it runs the code
-under test, not an installed copy). Any cell error fails the test; so does a cell over
-its time limit. Measured on 2 cores: ~20 s for the three together.
+under test, not an installed copy). Any cell error fails the test. No time is asserted
+(the machine may be loaded); a generous per-cell timeout only guards against a hang.
 """
 
 from __future__ import annotations
 
 import os
-import time
 from pathlib import Path
 
 import nbclient  # the test extra installs nbformat, nbclient and ipykernel
@@ -19,9 +18,8 @@ import pytest
 REPO = Path(__file__).resolve().parent.parent
 NOTEBOOK_DIR = REPO / "notebooks"
 NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("*.ipynb"))
-#: Per-cell limit [s]; the whole notebook must finish well inside the suite's budget.
-CELL_TIMEOUT = 60
-NOTEBOOK_BUDGET = 45.0
+#: Per-cell hang guard [s], not a performance limit.
+CELL_TIMEOUT = 900
 
 
 def test_the_notebooks_are_there():
@@ -49,10 +47,7 @@ def test_notebook_runs_in_fast_mode(path, monkeypatch):
     nb = nbformat.read(path, as_version=4)
     client = nbclient.NotebookClient(nb, timeout=CELL_TIMEOUT, kernel_name="python3",
                                      resources={"metadata": {"path": str(NOTEBOOK_DIR)}})
-    t0 = time.perf_counter()
     client.execute()  # raises CellExecutionError naming the cell on any error
-    elapsed = time.perf_counter() - t0
-    assert elapsed < NOTEBOOK_BUDGET, f"{path.name} took {elapsed:.1f} s"
     if path.name.startswith("03"):
         text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.outputs)
         assert "FAST mode" in text

@@ -153,7 +153,9 @@ def test_cli_refuses_gains_that_validate_worse(tmp_path, monkeypatch, capsys):
     assert rc == 1 and out.read_text() == "previous" and "worse than the start" in err
     assert load_gains(tmp_path / "g.worse.json") == g
     rc = main(["tune", "--controller", "pid", "--cases", "1", "--out", str(out), "--allow-worse"])
-    assert rc == 0 and load_gains(out) == g
+    written = load_gains(out)
+    assert rc == 0 and written.values == g.values
+    assert written.metadata["source"] == g.metadata["source"] + " --allow-worse"  # reproduces the file
 
 
 def test_cli_case_beyond_the_actuator_exits_2_at_once(tmp_path):

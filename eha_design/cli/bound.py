@@ -64,7 +64,7 @@ def _run(args: argparse.Namespace) -> int:
 
     # --- run --------------------------------------------------------------------------------
     # The controller runs under the sensors; the preview optimum knows the plant exactly.
-    run = simulate_closed_loop(ctrl, plant, case, gains.vector(ctrl.gain_names), seed=args.noise_seed, jit=True)
+    run = simulate_closed_loop(ctrl, plant, case, gains.vector(ctrl.gain_names), seed=args.noise_seed, jit=None)
     if run.diverged:
         print(f"eha-design: the {args.controller} run diverged ({run.message}); the bound needs a "
               "finite start: try other --gains", file=sys.stderr)

@@ -87,7 +87,7 @@ def _run(args: argparse.Namespace) -> int:
 
     # --- run --------------------------------------------------------------------------------
     label = f"{args.controller}" + (f" ({options['derivatives']})" if options else "")
-    run = simulate_closed_loop(ctrl, plant, case, gains.vector(ctrl.gain_names), seed=args.noise_seed, jit=True)
+    run = simulate_closed_loop(ctrl, plant, case, gains.vector(ctrl.gain_names), seed=args.noise_seed, jit=None)
     m = compute_metrics(run, case, args.controller, case.true_plant(plant))
     print(f"case {case.number}, {case.duration:g} s, window from {case.window_start:g} s; plant "
           f"{plant.source}; LQ load model: {args.load_model}; sweep rho {_csv(rhos)} x q_v {_csv(q_vs)}; "

@@ -148,7 +148,7 @@ def _run_case(args: argparse.Namespace) -> int:
     # --- run --------------------------------------------------------------------------------
     t0 = time.perf_counter()
     traj = simulate_closed_loop(ctrl, plant, case, gvec, n_sub=n_sub, sensors=profile,
-                                seed=args.noise_seed, jit=True)
+                                seed=args.noise_seed, jit=None)
     elapsed = time.perf_counter() - t0
     metrics = compute_metrics(traj, case, name, case.true_plant(plant))
     report = {

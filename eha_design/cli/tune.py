@@ -94,7 +94,10 @@ def run(args: argparse.Namespace) -> int:
               f"{', '.join(str(c.case) for c in result.cases if c.worse)}; {args.out} is left as it was, "
               f"the result is in {aside} (--allow-worse writes it to --out)", file=sys.stderr)
         return 1
-    result.gains.write(args.out)
+    gains = result.gains
+    if notes:  # written by --allow-worse: the recorded command must say so to reproduce the file
+        gains = gains.with_metadata(source=gains.metadata["source"] + " --allow-worse")
+    gains.write(args.out)
     print(f"wrote {args.out}")
     return 0
 
