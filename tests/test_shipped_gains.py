@@ -22,22 +22,34 @@ def test_tuned_files_record_their_command(name):
     assert g.metadata["plant"] == "li2018" and g.metadata["cases"] == [1, 2, 3, 4]
 
 
-def _run(gains, case, derivatives=None):
+def _run(gains, case, derivatives=None, sensors="typical"):
     opts = {"derivatives": derivatives} if derivatives else {}
-    ctrl = get_controller("vdc", **opts)
-    return compute_metrics(simulate_closed_loop(ctrl, PLANT, case, gains.vector(ctrl.gain_names)), case, "vdc")
+    ctrl = get_controller("vdc", sensors=sensors, **opts)
+    tr = simulate_closed_loop(ctrl, PLANT, case, gains.vector(ctrl.gain_names), jit=True)
+    return compute_metrics(tr, case, "vdc", PLANT)
 
 
-def test_vdc_case1_targets():
-    """RMS after 0.2 s <= 20 um and >= 10x below the seed's Table I gains (same derivative
-    mode), within every limit."""
+@pytest.mark.parametrize("name", ["vdc", "pid", "rsmc"])
+def test_tuned_files_are_the_deployable_ones(name):
+    g = shipped_gains(name, PLANT)
+    assert "--sensors typical" in g.metadata["source"] and g.metadata["options"]["sensors"] == "typical"
+    if name == "vdc":
+        assert g.metadata["options"]["derivatives"] == "filter" and "omega_v" in g.values
+
+
+def test_vdc_case1_under_typical_sensors():
+    """The shipped VDC on Case 1 as it runs on the actuator (typical sensors, seed 0): a clean
+    run, at the voltage limit in <= 0.5 % of the window, RMS voltage increment <= 5 V (the
+    issue's effort targets), RMS <= 20 um and >= 10x below the seed's Table I gains read
+    through the same sensors, within every limit."""
     case = get_case(1)
     g = shipped_gains("vdc", PLANT)
     mode = g.metadata["options"]["derivatives"]
     tuned = _run(g, case, mode)
     table1 = _run(builtin_gains("paper_table1.json"), case, mode)
-    assert not tuned.diverged and tuned.rms_error_m <= 20e-6
-    assert tuned.rms_error_m * 10 <= table1.rms_error_m
+    assert tuned.status == "ok", tuned.message
+    assert tuned.at_limit_fraction <= 0.005 and tuned.du_rms_V <= 5.0
+    assert tuned.rms_error_m <= 20e-6 and tuned.rms_error_m * 10 <= table1.rms_error_m
     assert tuned.peak_current_A <= PLANT.i_max and tuned.peak_pressure_Pa <= PLANT.P_max
     assert tuned.peak_voltage_V <= PLANT.u_max + 1e-9
     assert np.isfinite(tuned.max_abs_error_m)
