@@ -32,7 +32,7 @@ def test_report_quick(tmp_path):
         assert re.search(rf"\| causal LQ, {lm} load model \(rho [0-9.]+, q_v [0-9.]+\) \| [0-9.]+ \|", md), lm
     # an interrupted or failed run must not touch an existing report: here a second run replaces it whole
     before = (out / "report.md").stat().st_mtime_ns
-    r2 = subprocess.run([sys.executable, "-m", "eha_design", "report", "--out", str(out), "--duration", "0.25",
+    r2 = subprocess.run([sys.executable, "-m", "eha_design", "report", "--out", str(out), "--duration", "0.21",
                          "--no-export"], capture_output=True, text=True)
     assert r2.returncode == 0 and (out / "report.md").stat().st_mtime_ns != before
     assert not (out / "vdc_c").exists()  # the new report, not a mixture of both
