@@ -37,6 +37,7 @@ import casadi as ca
 import numpy as np
 
 from .errors import CaseError
+from .limits import MAX_BOUND_ITER
 from .metrics import at_limit_fraction
 from .numeric import applied_voltage_function, armature_plant_function, dead_zone_inverse_function
 from .params import PlantParams
@@ -115,6 +116,14 @@ def _window_rms(x: np.ndarray, ref: np.ndarray, k0: int) -> float:
     return float(np.sqrt(np.mean(e**2)))
 
 
+def check_max_iter(max_iter: int) -> None:
+    """:class:`~eha_design.errors.CaseError` unless ``max_iter`` is an iteration count
+    :func:`tracking_bound` takes (1 to :data:`~eha_design.limits.MAX_BOUND_ITER`)."""
+    if isinstance(max_iter, bool) or not (isinstance(max_iter, (int, np.integer)) and 1 <= max_iter <= MAX_BOUND_ITER):
+        raise CaseError(f"max_iter = {max_iter!r} must be an integer in 1..{MAX_BOUND_ITER} "
+                        "(eha_design.limits.MAX_BOUND_ITER)")
+
+
 def tracking_bound(
     plant: PlantParams,
     case: "Case",
@@ -155,8 +164,7 @@ def tracking_bound(
                         f"{case.number} has {N + 1}")
     if not np.all(np.isfinite(guess.x)):
         raise CaseError("bound: the starting trajectory is not finite (a diverged run)")
-    if not (isinstance(max_iter, (int, np.integer)) and max_iter >= 1):
-        raise CaseError(f"max_iter = {max_iter!r} must be a positive integer")
+    check_max_iter(max_iter)
     true = case.true_plant(plant)
     p = np.asarray(true.as_vector(), dtype=float)
     ref = np.asarray(case.reference[:, 0], dtype=float)

@@ -48,6 +48,7 @@ from .controller import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
 from .controllers._common import design_operating_point
 from .controllers.pid import V_OP
 from .errors import CaseError
+from .limits import MPC_HORIZON_MAX  # the longest MPC prediction [samples]
 from .metrics import at_limit_fraction, compute_metrics
 from .numeric import current_limit_function, dead_zone_inverse_function, flat_feedforward_function, linearize_plant
 from .params import PARAMETER_NAMES, PlantParams
@@ -65,8 +66,6 @@ PERSISTENT_RATE = 1.0
 #: The default sweep: voltage weights ``rho`` and velocity weights ``q_v``.
 RHO_DEFAULT = (10.0, 20.0, 30.0, 45.0, 70.0, 100.0)
 Q_V_DEFAULT = (0.0, 0.1)
-#: Longest MPC prediction [samples] (the condensed QP is dense in it).
-MPC_HORIZON_MAX = 500
 
 
 def load_exosystem(load_model: str) -> np.ndarray:

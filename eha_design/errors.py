@@ -34,6 +34,11 @@ class ControllerError(EHAInputError, ValueError):
     """An unknown or unavailable controller, or a bad controller option."""
 
 
+class OutputError(EHAInputError, ValueError):
+    """An output path that cannot be written (a file where a folder is needed, a folder
+    where a file is needed, a parent that is a file, a read-only folder)."""
+
+
 def read_input_text(path: str | Path, what: str, error: type[EHAInputError]) -> str:
     """The text of a user's input file (``what``: "plant file", ...), or ``error`` with a
     one-line message naming the file: unreadable, or not UTF-8 text."""

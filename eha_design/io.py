@@ -32,3 +32,73 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
             pass
         raise
     return path
+
+
+def _nearest_existing(path: Path) -> Path:
+    """``path`` or its nearest ancestor that exists (as a file or a folder)."""
+    path = Path(os.path.abspath(path))
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    return path
+
+
+def check_writable_folder(folder: Path, what: str) -> None:
+    """:class:`~eha_design.errors.OutputError` unless a file can be created in the existing
+    ``folder`` (``what`` names the output in the message).
+
+    ``os.access`` alone is not enough (root passes it on a read-only folder, and a
+    read-only file system is not in the mode bits); a temporary file created and removed
+    is the real test."""
+    from .errors import OutputError
+
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise OutputError(f"{what}: cannot write in {folder} (permission denied)")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".eha-write-probe.", dir=folder)
+    except OSError as exc:
+        raise OutputError(f"{what}: cannot write in {folder} ({exc.strerror})") from None
+    os.close(fd)
+    os.unlink(probe)
+
+
+def _check_parent_chain(path: Path, what: str) -> None:
+    """The folders above ``path`` exist or can be created, and the nearest that exists is writable."""
+    from .errors import OutputError
+
+    base = _nearest_existing(Path(path).parent)
+    if not base.is_dir():
+        raise OutputError(f"{what}: {base} is a file, not a folder")
+    check_writable_folder(base, what)
+
+
+def check_output_folder(path: str | Path, what: str) -> Path:
+    """``path`` as a Path if a folder of outputs can be written there, else :class:`OutputError`.
+
+    The folder may exist (it must be a writable folder) or not (then its nearest existing
+    ancestor must be a writable folder: :func:`atomic_write_bytes` creates the rest).
+    ``what`` names the path in the message (e.g. ``"--out run"``). Checked before any work,
+    so that a run is not lost for want of a place to put it.
+    """
+    from .errors import OutputError
+
+    path = Path(path)
+    if path.exists():
+        if not path.is_dir():
+            raise OutputError(f"{what}: exists and is not a folder")
+        check_writable_folder(path, what)
+    else:
+        _check_parent_chain(path, what)
+    return path
+
+
+def check_output_file(path: str | Path, what: str) -> Path:
+    """``path`` as a Path if a file can be written there atomically, else :class:`OutputError`:
+    not a folder, and its folder exists or can be created and is writable (the atomic
+    write's temporary file goes beside it)."""
+    from .errors import OutputError
+
+    path = Path(path)
+    if path.is_dir():
+        raise OutputError(f"{what}: is a folder; give a file name")
+    _check_parent_chain(path, what)
+    return path

@@ -27,6 +27,7 @@ import numpy as np
 from .controller import signals_read
 from .errors import CaseError, ControllerError, GainsError
 from .io import atomic_write_text
+from .limits import MAX_DURATION_S
 from .numeric import plant_function
 from .params import PlantParams
 from .sensors import NOISE_ROWS, SIGNALS, SensorProfile, initial_sensor_state, load_sensors, measure, noise_inputs
@@ -138,7 +139,10 @@ class Trajectory:
         return atomic_write_text(path, self.to_csv_text())
 
 
-def _check_horizon(duration: float, Ts: float) -> int:
+def check_duration(duration: float, Ts: float = TS_DEFAULT) -> int:
+    """The number of samples of a run of ``duration`` seconds at ``Ts``, or
+    :class:`~eha_design.errors.CaseError` (not positive, shorter than a sample, longer than
+    :data:`~eha_design.limits.MAX_DURATION_S`)."""
     if not (np.isfinite(duration) and duration > 0):
         raise CaseError(f"duration = {duration!r} must be a positive finite number [s]")
     if not (np.isfinite(Ts) and Ts > 0):
@@ -146,6 +150,9 @@ def _check_horizon(duration: float, Ts: float) -> int:
     n = int(round(duration / Ts))
     if n < 1:
         raise CaseError(f"duration = {duration!r} is shorter than one sample ({Ts} s)")
+    if duration > MAX_DURATION_S:
+        raise CaseError(f"duration = {duration!r} s is longer than the {MAX_DURATION_S:g} s one run may "
+                        f"simulate (eha_design.limits.MAX_DURATION_S)")
     return n
 
 
@@ -192,7 +199,7 @@ def simulate_open_loop(
     """
     if not np.isfinite(voltage):
         raise CaseError(f"voltage = {voltage!r} is not a finite number [V]")
-    n = _check_horizon(duration, Ts)
+    n = check_duration(duration, Ts)
     x0 = np.zeros(5) if x0 is None else np.asarray(x0, dtype=float)
     step = plant_sample_function(float(Ts), int(n_sub))
     traj = step.mapaccum("plant_traj", n)

@@ -50,6 +50,7 @@ from .controller import SampledController
 from .controllers import get_controller, starting_gains
 from .errors import CaseError, GainsError
 from .gains import ESTIMATOR_GAINS, GainSet, gain_spec
+from .limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
 from .params import PlantParams
 from .metrics import AT_LIMIT_FLAG, compute_metrics
 from .numeric import jit_function
@@ -205,11 +206,17 @@ class TuningConfig:
         object.__setattr__(self, "cases", tuple(int(c) for c in self.cases))
         for c in self.cases:
             get_case(c)  # validates the number
+        # the bounds of eha_design.limits: name -> (constant, value)
+        highs = {"robust": ("MAX_ROBUST", MAX_ROBUST), "max_iter": ("MAX_TUNE_ITER", MAX_TUNE_ITER),
+                 "noise_seeds": ("MAX_NOISE_SEEDS", MAX_NOISE_SEEDS)}
         for name in ("robust", "max_iter", "n_sub", "noise_seeds", "validation_seeds", "validation_plants"):
             v = getattr(self, name)
             low = 1 if name in ("max_iter", "n_sub", "noise_seeds") else 0
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
                 raise CaseError(f"{name} = {v!r} must be an integer >= {low}")
+            if name in highs and v > highs[name][1]:
+                raise CaseError(f"{name} = {v!r} must be at most {highs[name][1]} (eha_design.limits."
+                                f"{highs[name][0]})")
         if not (isinstance(self.at_limit_max, (int, float)) and 0 < self.at_limit_max <= 1):
             raise CaseError(f"at_limit_max = {self.at_limit_max!r} must be a fraction in (0, 1]")
         for name in ("short_horizon", "effort_weight", "decades", "increment_weight"):

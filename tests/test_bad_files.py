@@ -21,3 +21,165 @@ def test_binary_input_file_exits_2(tmp_path, args, what):
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert r.stderr.strip().splitlines() == [f"eha-design: error: {f}: not a text file (the {what} must be UTF-8)"]
     assert not out.exists()
+
+
+# --- output paths: refused before any work, nothing written ---------------------------------
+import os  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+AS_ROOT = hasattr(os, "geteuid") and os.geteuid() == 0
+#: root writes into a chmod-read-only folder: the read-only case cannot be staged as root
+#: (the checker's write probe, not only os.access, decides there).
+READ_ONLY_SKIP = pytest.mark.skipif(AS_ROOT, reason="root writes into read-only folders")
+#: The work each command would start; the tests replace them so that reaching one fails.
+WORK = ("eha_design.simulation.simulate_closed_loop", "eha_design.simulation.simulate_open_loop",
+        "eha_design.tuning.tune", "eha_design.derive.render_derivations", "eha_design.report.write_report",
+        "eha_design.bound.tracking_bound", "eha_design.causal.causal_reference",
+        "eha_design.export.consistent.make_consistent")
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Any of :data:`WORK` called fails the test: an input error must come first."""
+    import importlib
+
+    for dotted in WORK:
+        module, name = dotted.rsplit(".", 1)
+
+        def started(*a, _name=dotted, **k):
+            raise AssertionError(f"{_name} started before the input was refused")
+
+        monkeypatch.setattr(importlib.import_module(module), name, started)
+
+
+def _main_exit_2(argv, capsys):
+    from eha_design.cli import main
+
+    assert main([str(a) for a in argv]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("eha-design: error: "), lines
+    return lines[0]
+
+
+#: Commands writing a folder of outputs (``--out DIR``), cut short; none reaches its work.
+FOLDER_COMMANDS = {
+    "simulate": ["simulate", "--case", "1", "--controller", "pid", "--duration", "0.01"],
+    "derive": ["derive"],
+    "report": ["report", "--duration", "0.01", "--no-export"],
+    "bound": ["bound", "--case", "1", "--controller", "pid", "--duration", "0.01"],
+    "causal": ["causal", "--case", "1", "--controller", "pid", "--duration", "0.01"],
+    "export": ["export", "--gains", ROOT / "eha_design" / "data" / "vdc_tuned.json", "--target", "c",
+               "--duration", "0.01"],
+}
+#: Commands writing one file: (arguments, the option naming it).
+FILE_COMMANDS = {
+    "simulate --csv": (["simulate", "--duration", "0.01"], "--csv"),
+    "tune": (["tune", "--controller", "pid", "--max-iter", "1", "--cases", "1"], "--out"),
+}
+
+
+def _stage(tmp_path, kind):
+    """A bad output path of class ``kind`` and the file that must survive it untouched."""
+    old = tmp_path / "old.txt"
+    old.write_text("old")
+    if kind == "existing file":
+        return old, old
+    if kind == "parent is a file":
+        return old / "sub" / "x", old
+    if kind == "existing folder":
+        return tmp_path, old
+    if kind == "read-only folder":
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        ro.chmod(0o555)
+        return ro / "x", old
+    raise ValueError(kind)
+
+
+@pytest.mark.parametrize("kind", ["existing file", "parent is a file",
+                                  pytest.param("read-only folder", marks=READ_ONLY_SKIP)])
+@pytest.mark.parametrize("command", list(FOLDER_COMMANDS))
+def test_bad_out_folder_is_refused_before_work(tmp_path, capsys, no_work, command, kind):
+    out, old = _stage(tmp_path, kind)
+    msg = _main_exit_2([*FOLDER_COMMANDS[command], "--out", out], capsys)
+    assert f"--out {out}" in msg
+    assert old.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir() if p.name != "ro") == ["old.txt"]
+
+
+@pytest.mark.parametrize("kind", ["existing folder", "parent is a file",
+                                  pytest.param("read-only folder", marks=READ_ONLY_SKIP)])
+@pytest.mark.parametrize("command", list(FILE_COMMANDS))
+def test_bad_out_file_is_refused_before_work(tmp_path, capsys, no_work, command, kind):
+    args, option = FILE_COMMANDS[command]
+    out, old = _stage(tmp_path, kind)
+    msg = _main_exit_2([*args, option, out], capsys)
+    assert f"{option} {out}" in msg
+    assert old.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir() if p.name != "ro") == ["old.txt"]
+
+
+def test_write_probe_catches_what_os_access_allows(tmp_path, monkeypatch):
+    """A folder that os.access calls writable but where no file can be made (read-only
+    mount, root on a read-only folder) is refused by the probe."""
+    import tempfile
+
+    from eha_design.errors import OutputError
+    from eha_design.io import check_output_file, check_output_folder
+
+    def refuse(*a, **k):
+        raise OSError(30, "Read-only file system")
+
+    monkeypatch.setattr(tempfile, "mkstemp", refuse)
+    for check in (check_output_folder, check_output_file):
+        with pytest.raises(OutputError, match="cannot write in .*Read-only file system"):
+            check(tmp_path / "x", "--out x")
+
+
+@pytest.mark.parametrize("argv", [
+    ["simulate", "--case", "1", "--controller", "pid", "--out", "{old}"],
+    ["simulate", "--duration", "0.01", "--csv", "{old}/x.csv"],
+])
+def test_bad_output_path_one_line_from_the_command(tmp_path, argv):
+    """The real command: exit 2, one line, no traceback (timeout only a hang guard)."""
+    old = tmp_path / "old.txt"
+    old.write_text("old")
+    r = subprocess.run([sys.executable, "-m", "eha_design", *(a.format(old=old) for a in argv)],
+                       capture_output=True, text=True, timeout=600,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert r.returncode == 2 and "Traceback" not in r.stderr and r.stdout == ""
+    assert len(r.stderr.strip().splitlines()) == 1 and str(old) in r.stderr
+    assert old.read_text() == "old"
+
+
+# --- bounded work -----------------------------------------------------------------------------
+@pytest.mark.parametrize("argv, words", [
+    (["simulate", "--duration", "60.5"], "duration = 60.5 s is longer than the 60 s"),
+    (["tune", "--max-iter", "1001", "--out", "{tmp}/g.json"], "max_iter = 1001 must be at most 1000"),
+    (["tune", "--robust", "17", "--out", "{tmp}/g.json"], "robust = 17 must be at most 16"),
+    (["tune", "--noise-seeds", "17", "--out", "{tmp}/g.json"], "noise_seeds = 17 must be at most 16"),
+    (["bound", "--case", "1", "--controller", "pid", "--max-iter", "2001"], "max_iter = 2001 must be an integer in 1..2000"),
+    (["causal", "--case", "1", "--controller", "pid", "--horizon", "501"], "MPC horizon = 501 must be an integer in 1..500"),
+])
+def test_work_beyond_the_bounds_is_bad_input(tmp_path, capsys, no_work, argv, words):
+    msg = _main_exit_2([a.format(tmp=tmp_path) for a in argv], capsys)
+    assert words in msg
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_bounds_are_documented_where_they_are_stated():
+    """Each bound of eha_design.limits is in its command's --help and the README's table."""
+    from eha_design import limits
+    from eha_design.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command").choices
+    readme = (ROOT / "README.md").read_text()
+    for command, option, value in [("simulate", "--duration", f"{limits.MAX_DURATION_S:g}"),
+                                   ("tune", "--max-iter", limits.MAX_TUNE_ITER),
+                                   ("tune", "--robust", limits.MAX_ROBUST),
+                                   ("tune", "--noise-seeds", limits.MAX_NOISE_SEEDS),
+                                   ("bound", "--max-iter", limits.MAX_BOUND_ITER),
+                                   ("causal", "--horizon", limits.MPC_HORIZON_MAX)]:
+        action = next(a for a in sub[command]._actions if option in a.option_strings)
+        assert f"at most {value}" in action.help, (command, option)
+        row = next(line for line in readme.splitlines() if line.startswith(f"| `{command} ") and option in line)
+        assert f"{value}" in row.rsplit("` | ", 1)[1], (command, option)  # the description cell

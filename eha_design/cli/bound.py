@@ -14,6 +14,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
+from ..limits import MAX_BOUND_ITER
 from .common import (add_comparison_arguments, check_out_folder, controller_and_gains, positive_float,
                      write_comparison)
 
@@ -33,13 +34,14 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--window-start", type=positive_float, default=None, metavar="S",
                    help="start of the metric window [s] (default: the case's; 0 when the cut case "
                    "ends before it)")
-    p.add_argument("--max-iter", type=int, default=300, help="IPOPT iterations (default 300)")
+    p.add_argument("--max-iter", type=int, default=300,
+                   help=f"IPOPT iterations (default 300, at most {MAX_BOUND_ITER})")
     p.add_argument("--out", type=Path, default=None, help="folder for bound.json, trajectory.csv, figures")
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ..bound import tracking_bound
+    from ..bound import check_max_iter, tracking_bound
     from ..cases import get_case
     from ..errors import CaseError
     from ..params import load_plant
@@ -55,8 +57,7 @@ def _run(args: argparse.Namespace) -> int:
             raise CaseError(f"--window-start {args.window_start} must be before the case's end "
                             f"({case.duration} s)")
         case = dataclasses.replace(case, window_start=args.window_start)
-    if args.max_iter < 1:
-        raise CaseError(f"--max-iter = {args.max_iter} must be a positive integer")
+    check_max_iter(args.max_iter)
     plant = load_plant(args.plant)
     profile = load_sensors(args.sensors)
     ctrl, gains, options = controller_and_gains(args.controller, args.gains, plant, args.derivatives, profile)

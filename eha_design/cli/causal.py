@@ -16,6 +16,7 @@ import json
 import sys
 from pathlib import Path
 
+from ..limits import MPC_HORIZON_MAX
 from .common import add_comparison_arguments, check_out_folder, controller_and_gains, float_list, write_comparison
 
 
@@ -47,8 +48,8 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--q-v", type=float_list, default=None, metavar="LIST",
                    help="velocity weights swept, comma-separated (default: eha_design.causal.Q_V_DEFAULT)")
     p.add_argument("--horizon", type=int, default=0, metavar="N",
-                   help="0: the LQ controller clipped at the limits (default); N >= 1: its MPC, an "
-                   "N-sample prediction within the bus voltage and the current limit, LQ cost-to-go at "
+                   help=f"0: the LQ controller clipped at the limits (default); N >= 1 (at most {MPC_HORIZON_MAX}): "
+                   "its MPC, an N-sample prediction within the bus voltage and the current limit, LQ cost-to-go at "
                    "the end (N = 50: about 13 s per setting on the 2 s of case 3)")
     p.add_argument("--out", type=Path, default=None, help="folder for causal.json, trajectory.csv, figures")
     p.set_defaults(func=_run)

@@ -72,12 +72,23 @@ def add_sensor_arguments(p: argparse.ArgumentParser, seed: bool = True) -> None:
                        help="seed of the sensor noise (default 0; recorded in the outputs)")
 
 
-def check_out_folder(out) -> None:
-    """``--out`` must be a folder or not exist yet (checked before anything runs)."""
-    from ..errors import CaseError
+def check_out_folder(out, option: str = "--out") -> None:
+    """The folder ``option`` = ``out`` can take the outputs (a writable folder, or a path whose
+    nearest existing parent is one): :func:`eha_design.io.check_output_folder`, checked
+    before anything runs. ``None`` (no output asked for) passes."""
+    from ..io import check_output_folder
 
-    if out is not None and out.exists() and not out.is_dir():
-        raise CaseError(f"--out {out} exists and is not a folder")
+    if out is not None:
+        check_output_folder(out, f"{option} {out}")
+
+
+def check_out_file(out, option: str = "--out") -> None:
+    """The file ``option`` = ``out`` can be written (not a folder, its folder writable or
+    creatable): :func:`eha_design.io.check_output_file`, checked before anything runs."""
+    from ..io import check_output_file
+
+    if out is not None:
+        check_output_file(out, f"{option} {out}")
 
 
 def write_comparison(out, json_name: str, result: dict, pair, case, plant, title: str) -> list[str]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -24,8 +25,11 @@ def add(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..derive import render_derivations
     from ..design import load_design
+    from .common import check_out_folder
 
-    docs = render_derivations(load_design(args.design))
+    design = load_design(args.design)
+    check_out_folder(Path(args.out))
+    docs = render_derivations(design)
     for path in docs.write(args.out):
         print(path)
     if not docs.holds:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import add_sensor_arguments, positive_float
+from .common import add_sensor_arguments, check_out_folder, positive_float
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -27,12 +27,10 @@ def add(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..errors import CaseError
     from ..report import write_report
     from ..sensors import load_sensors
 
-    if args.out.exists() and not args.out.is_dir():
-        raise CaseError(f"--out {args.out} exists and is not a folder")
+    check_out_folder(args.out)
     load_sensors(args.sensors)  # a bad profile is refused before anything runs
     r = write_report(args.out, retune=args.retune, duration=args.duration, export_c=not args.no_export,
                      progress=lambda s: print(s, flush=True), sensors=args.sensors)

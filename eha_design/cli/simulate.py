@@ -18,7 +18,9 @@ import sys
 import time
 from pathlib import Path
 
-from .common import add_sensor_arguments, controller_and_gains, finite_float, positive_float, write_png
+from ..limits import MAX_DURATION_S
+from .common import (add_sensor_arguments, check_out_file, check_out_folder, controller_and_gains, finite_float,
+                     positive_float, write_png)
 
 CONTROLLERS = ("vdc", "pid", "rsmc", "open-loop")
 FIGURES = ("error.png", "voltage_current.png", "pressure.png", "estimates.png")
@@ -40,8 +42,8 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--voltage", type=finite_float, default=20.0,
                    help="open-loop voltage step [V] (default 20)")
     p.add_argument("--duration", type=positive_float, default=None,
-                   help="simulated time [s] (open loop: default 0.5; with --case: cut the case "
-                   "to its first DURATION seconds)")
+                   help=f"simulated time [s] (open loop: default 0.5, at most {MAX_DURATION_S:g}; with --case: "
+                   "cut the case to its first DURATION seconds, at most the case's length)")
     p.add_argument("--plant", default=None,
                    help="plant TOML file or built-in name (default li2018)")
     p.add_argument("--gains", type=Path, default=None,
@@ -71,7 +73,7 @@ def _run_simulate(args: argparse.Namespace) -> int:
 def _run_open_loop(args: argparse.Namespace) -> int:
     from ..errors import CaseError
     from ..params import load_plant
-    from ..simulation import N_SUB_DEFAULT, simulate_open_loop
+    from ..simulation import N_SUB_DEFAULT, check_duration, simulate_open_loop
 
     if args.controller != "open-loop":
         raise CaseError(f"--controller {args.controller} needs --case N (1-5)")
@@ -83,6 +85,8 @@ def _run_open_loop(args: argparse.Namespace) -> int:
     n_sub = _n_sub(args.n_sub, N_SUB_DEFAULT)
     plant = load_plant(args.plant)
     duration = 0.5 if args.duration is None else args.duration
+    check_duration(duration)
+    check_out_file(args.csv, "--csv")
     traj = simulate_open_loop(plant, args.voltage, duration, n_sub=n_sub)
     if args.csv is not None:
         traj.write_csv(args.csv)
@@ -142,8 +146,7 @@ def _run_case(args: argparse.Namespace) -> int:
         ctrl, gains, _ = controller_and_gains(name, args.gains, plant, args.derivatives, profile)
         gvec = gains.vector(ctrl.gain_names)
     out = args.out if args.out is not None else Path("out") / f"case{case.number}_{name}"
-    if out.exists() and not out.is_dir():
-        raise CaseError(f"--out {out} exists and is not a folder")
+    check_out_folder(out)
 
     # --- run --------------------------------------------------------------------------------
     t0 = time.perf_counter()

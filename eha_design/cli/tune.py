@@ -6,7 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from .common import add_sensor_arguments, case_list, finite_float
+from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
+from .common import add_sensor_arguments, case_list, check_out_file, finite_float
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -21,9 +22,11 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--controller", choices=("vdc", "pid", "rsmc"), default="vdc")
     p.add_argument("--cases", type=case_list, default=(1, 2, 3, 4), help="cases in the objective (default 1,2,3,4)")
     p.add_argument("--plant", default=None, help="plant TOML file or built-in name (default li2018)")
-    p.add_argument("--robust", type=int, default=0, help="extra plant samples around the nominal (default 0)")
+    p.add_argument("--robust", type=int, default=0,
+                   help=f"extra plant samples around the nominal (default 0, at most {MAX_ROBUST})")
     p.add_argument("--seed", type=int, default=0, help="seed of the robust samples (default 0)")
-    p.add_argument("--max-iter", type=int, default=30, help="IPOPT iterations in all (default 30)")
+    p.add_argument("--max-iter", type=int, default=30,
+                   help=f"IPOPT iterations in all (default 30, at most {MAX_TUNE_ITER})")
     p.add_argument("--horizon", type=float, default=0.6,
                    help="optimisation horizon: each case cut to its first HORIZON s (default 0.6; 0 = full cases)")
     p.add_argument("--short-horizon", type=float, default=0.0,
@@ -37,7 +40,8 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-jit", action="store_true", help="do not compile the loop (slower)")
     add_sensor_arguments(p, seed=False)
     p.add_argument("--noise-seeds", type=int, default=2, metavar="K",
-                   help="noise realisations per case and plant while optimising (default 2)")
+                   help="noise realisations per case and plant while optimising "
+                   f"(default 2, at most {MAX_NOISE_SEEDS})")
     p.add_argument("--increment-weight", type=finite_float, default=0.2,
                    help="weight of the squared voltage increments (per 5 V) in the cost (default 0.2)")
     p.add_argument("--at-limit-max", type=finite_float, default=None,
@@ -68,8 +72,7 @@ def run(args: argparse.Namespace) -> int:
     start = load_gains(args.start) if args.start is not None else None
     if start is not None and start.controller != args.controller:
         raise GainsError(f"{args.start}: gains are for controller {start.controller!r}, not {args.controller!r}")
-    if args.out.exists() and args.out.is_dir():
-        raise GainsError(f"--out {args.out} is a folder; give a file name")
+    check_out_file(args.out)
     result = tune(cfg, plant, start, progress=lambda s: print(s, flush=True))
     print()
     print(validation_table(result, cfg))

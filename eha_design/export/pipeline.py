@@ -33,7 +33,7 @@ from typing import Mapping
 
 import casadi as ca
 
-from ..io import atomic_write_bytes
+from ..io import atomic_write_bytes, check_writable_folder
 from .spec import PREFIX, TOLERANCE, ExportError, ExportSpec
 from .vectors import U_FLOOR, VectorSet
 
@@ -128,17 +128,19 @@ def render_files(bundle, vectors: tuple[VectorSet, ...], target: str | None = No
 
 
 def check_target(out: str | Path) -> Path:
-    """``out`` as a Path if an export may be written there (:class:`ExportError` otherwise)."""
+    """``out`` as a Path if an export may be written there (:class:`ExportError` otherwise;
+    :class:`~eha_design.errors.OutputError` when its parent is not writable)."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ExportError(f"--out {out}: exists and is not a directory")
     if out.is_dir() and any(out.iterdir()):
         raise ExportError(f"--out {out}: directory exists and is not empty (choose another or remove it)")
     parent = out.resolve().parent
+    if parent.exists() and not parent.is_dir():
+        raise ExportError(f"--out {out}: {parent} is a file, not a folder")
     if not parent.is_dir():
         raise ExportError(f"--out {out}: parent directory {parent} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise ExportError(f"--out {out}: parent directory {parent} is not writable")
+    check_writable_folder(parent, f"--out {out}")
     return out
 
 

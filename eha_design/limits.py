@@ -1,0 +1,27 @@
+"""Upper bounds of the work one request may ask for.
+
+A typo (a duration in milliseconds, an extra zero on an iteration count) must be refused
+at once as bad input, not run for hours or exhaust the memory. Each bound sits well above
+what the documented uses need; the library's checks (simulation, tuning, bound, causal)
+and the CLI's ``--help`` texts read them from here. Nothing is imported: building the
+command line's parser must stay cheap.
+"""
+
+from __future__ import annotations
+
+#: Longest simulated time of one open-loop run [s]: 600 000 samples at the 10 kHz sample
+#: rate, a 45 MB trajectory (9 columns of float64) and a CSV of about 100 MB; the longest
+#: case lasts 4 s.
+MAX_DURATION_S = 60.0
+#: IPOPT iterations of one ``tune`` (all stages): the default is 30 and the shipped gains
+#: took fewer than 200; each iteration simulates every case, plant and noise seed.
+MAX_TUNE_ITER = 1000
+#: Extra plant samples of a robust ``tune``, and noise realisations per (case, plant): the
+#: work grows with their product (16 x 16 = 256 closed loops per case and iteration).
+MAX_ROBUST = 16
+MAX_NOISE_SEEDS = 16
+#: IPOPT iterations of ``bound``: the first 0.4 s of case 3 converges in 216 (about 3.3
+#: minutes on 2 cores); 2000 allows ten times that.
+MAX_BOUND_ITER = 2000
+#: Longest MPC prediction of ``causal`` [samples] (the condensed QP is dense in it).
+MPC_HORIZON_MAX = 500
