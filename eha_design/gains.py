@@ -67,6 +67,12 @@ class GainSpec:
     defaults : mapping
         ``name -> value`` for gains a file may omit (e.g. VDC's adaptation constants,
         which default to the design file's); all other gains are required.
+    below : tuple of (str, str)
+        Pairs ``(lo, hi)`` of gains where ``lo < hi`` must hold (VDC: the projection bounds
+        ``a_<p> < b_<p>`` of Definition 1); the exported code checks them too.
+    options : mapping
+        ``key -> allowed values`` of the gains file's ``options`` that choose how the
+        controller is built (VDC: ``derivatives``); other option keys are records only.
     """
 
     controller: str
@@ -75,6 +81,8 @@ class GainSpec:
     units: Mapping[str, str] = field(default_factory=dict)
     default_file: str | None = None
     defaults: Mapping[str, float] = field(default_factory=dict)
+    below: tuple[tuple[str, str], ...] = ()
+    options: Mapping[str, tuple] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not self.controller or not isinstance(self.controller, str):
@@ -99,12 +107,33 @@ class GainSpec:
             if k not in names:
                 raise GainsError(f"GainSpec {self.controller}: default for unknown gain {k!r}")
         object.__setattr__(self, "defaults", dict(self.defaults))
+        below = tuple((str(lo), str(hi)) for lo, hi in self.below)
+        for pair in below:
+            for k in pair:
+                if k not in names or self.rules[k] != "real":
+                    raise GainsError(f"GainSpec {self.controller}: below pair {pair!r}: {k!r} is not a "
+                                     "gain of rule 'real'")
+        object.__setattr__(self, "below", below)
+        object.__setattr__(self, "options", {k: tuple(v) for k, v in self.options.items()})
+
+    def check_set(self, origin: str, values: Mapping[str, float], options: Mapping[str, Any]) -> None:
+        """:class:`GainsError` unless the checked ``values`` keep every :attr:`below` pair in
+        order and ``options`` (a gains file's) hold allowed values of :attr:`options`."""
+        for lo, hi in self.below:
+            if not values[lo] < values[hi]:
+                raise GainsError(f"{origin}: gains.{lo} = {values[lo]!r} must be below gains.{hi} = "
+                                 f"{values[hi]!r} (bounds need {lo} < {hi})")
+        for key, allowed in self.options.items():
+            if key in options and options[key] not in allowed:
+                raise GainsError(f"{origin}: options.{key} = {options[key]!r} must be one of "
+                                 f"{', '.join(map(str, allowed))}")
 
     def check(self, origin: str, key: str, value: Any) -> float:
         """``value`` as a float if it is a valid value of gain ``key``, else :class:`GainsError`."""
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise GainsError(f"{origin}: gains.{key} = {value!r} is not a number")
-        raw, value = value, float(value)  # messages show the value as written
+        # messages show the value as written (a NumPy scalar as the float it is)
+        raw, value = (value if type(value) in (int, float) else float(value)), float(value)
         if not math.isfinite(value):
             raise GainsError(f"{origin}: gains.{key} = {raw!r} is not a finite number")
         rule = self.rules[key]
@@ -196,6 +225,7 @@ class GainSet:
             raise GainsError(f"{self.origin}: cases = {meta['cases']!r} must be a list of case numbers")
         if isinstance(meta.get("cost"), float) and not math.isfinite(meta["cost"]):
             raise GainsError(f"{self.origin}: cost = {meta['cost']!r} is not finite (use null)")
+        spec.check_set(self.origin, values, meta.get("options", {}))
         object.__setattr__(self, "values", values)
         object.__setattr__(self, "metadata", meta)
 

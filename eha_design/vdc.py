@@ -571,7 +571,11 @@ def _register() -> None:
     units = {"lambda": "1/s", "k1": "N*s/m", "k2": "m^3/(s*Pa)", "k3": "m^2", "k4": "N*m*s/rad",
              "k5": "m^3/rad", "k6": "V/A", "k7": "V*s/rad", "omega_f": "rad/s", "omega_p": "rad/s", "tau_ls": "s",
              **{f"gamma_{s.name}": "1/s" for s in der.design.subsystems}}
-    spec = GainSpec("vdc", names, rules, units, "vdc_default.json", design_defaults(der))
+    # Definition 1's projection bounds need a < b: the design file's rule
+    # (eha_design.design.DesignParameter), held for the gains that carry them.
+    below = tuple((p.a_sym.name, p.b_sym.name) for p in der.design.parameters)
+    spec = GainSpec("vdc", names, rules, units, "vdc_default.json", design_defaults(der), below,
+                    {"derivatives": DERIVATIVE_MODES})
     register_controller(ControllerEntry("vdc", vdc_controller, spec, design_gains,
                                         "adaptive Virtual Decomposition Control (the seed's method)"),
                         replace=True)

@@ -236,6 +236,31 @@ def test_init_rejections_and_step_before_init(clib, recording):
 
 
 @needs_gcc
+@pytest.mark.parametrize("swap", [True, False], ids=["a > b", "a = b"])
+def test_params_check_rejects_projection_bounds_out_of_order(clib, bundle, recording, swap):
+    """Every a_<p> < b_<p> pair of the gains file's rule is checked by the C params check too."""
+    pairs = bundle.spec.gains.spec.below
+    assert pairs and all(lo in bundle.controller.gain_names for lo, _ in pairs)
+    names = list(bundle.controller.gain_names)
+    y, r = _point(recording)
+    for lo, hi in pairs:
+        ctl = clib()
+        g = np.array(recording.vectors[0].g)
+        i, j = names.index(lo), names.index(hi)
+        g[i] = g[j] * (10.0 if g[j] > 0 else 0.1) if swap else g[j]
+        ctl.set_params(g=g)
+        assert ctl.init(y, r) == -3, (lo, hi)  # EHA_VDC_ERR_PARAMS
+
+
+def test_python_check_params_rejects_projection_bounds_out_of_order(py_dir, bundle):
+    m = _module(py_dir)
+    for lo, hi in bundle.spec.gains.spec.below:
+        p = m.default_params()
+        p.set_gain(lo, p.g[m.GAIN_NAMES.index(hi)] + 1.0)
+        assert m.check_params(p) == (m.ERR_PARAMS, hi)
+
+
+@needs_gcc
 def test_c_initial_state_and_retuned_step_equal_the_controller(clib, bundle):
     """At random points, and with gains changed at run time (no regeneration)."""
     ctrl, q = bundle.controller, bundle.q

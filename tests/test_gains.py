@@ -111,3 +111,28 @@ def test_gain_spec_rules_and_registration():
         GainSpec("x", ("a",), {"a": "positive"})
     with pytest.raises(GainsError, match="gains.a = 0 must be positive"):
         g.replace(a=0)  # a changed copy is validated again
+
+
+def test_projection_bounds_out_of_order_are_refused_at_load(tmp_path):
+    """Definition 1 needs a < b for every estimate: the vdc spec holds every a_<p>/b_<p> pair."""
+    from eha_design.design import derive, load_design
+
+    spec = default_gains("vdc").spec
+    params = derive(load_design()).design.parameters
+    assert set(spec.below) == {(f"a_{p.name}", f"b_{p.name}") for p in params}
+    data = default_gains("vdc").to_dict()
+    for a, b in ((100.0, 10.0), (10.0, 10.0)):
+        data["gains"].update(a_m_e=a, b_m_e=b)
+        f = _write(tmp_path, data)
+        with pytest.raises(GainsError) as exc:
+            load_gains(f)
+        msg = str(exc.value)
+        assert str(f) in msg and f"gains.a_m_e = {a!r}" in msg and f"gains.b_m_e = {b!r}" in msg
+
+
+def test_bad_options_derivatives_names_the_file(tmp_path):
+    data = default_gains("vdc").to_dict()
+    data["options"] = {"derivatives": "bogus"}
+    f = _write(tmp_path, data)
+    with pytest.raises(GainsError, match=f"{f}: options.derivatives = 'bogus' must be one of filter, exact"):
+        load_gains(f)

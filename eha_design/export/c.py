@@ -979,14 +979,17 @@ then exercises the fault behaviour.
 """
 
 
-def _relations_c(prefix: str, relations: Sequence[Sequence[str]], q_names: Sequence[str]) -> str:
+def _relations_c(prefix: str, relations: Sequence[Sequence[str]], names: Sequence[str], vector: str = "q") -> str:
+    """The checks of ``lo < hi`` relations between entries of ``p->q`` (plant) or ``p->g``
+    (gains); a failed one names its ``hi``."""
+    table = {"q": "plant_names", "g": "gain_names"}[vector]
     out = []
     for lo, op, hi in relations:
         if op != "<":
-            raise ExportError(f"unsupported plant relation {lo} {op} {hi}")
-        i, j = q_names.index(lo), q_names.index(hi)
-        out.append(f"    if (!(p->q[{i}] < p->q[{j}])) {{ /* {lo} < {hi} */\n"
-                   f"        if (what != NULL) *what = {prefix}_plant_names[{j}];\n"
+            raise ExportError(f"unsupported relation {lo} {op} {hi}")
+        i, j = names.index(lo), names.index(hi)
+        out.append(f"    if (!(p->{vector}[{i}] < p->{vector}[{j}])) {{ /* {lo} < {hi} */\n"
+                   f"        if (what != NULL) *what = {prefix}_{table}[{j}];\n"
                    f"        return {prefix.upper()}_ERR_PARAMS;\n    }}\n")
     return "".join(out)
 
@@ -1045,7 +1048,8 @@ def render(desc: Mapping, casadi_sources: Mapping[str, str]) -> dict[str, bytes]
         g_values=_doubles(desc["defaults"]["g"]), q_values=_doubles(desc["defaults"]["q"]),
         g_rules=", ".join(str(_RULE_CODE[x]) for x in desc["rules"]["g"]),
         q_rules=", ".join(str(_RULE_CODE[x]) for x in desc["rules"]["q"]),
-        relations=_relations_c(prefix, desc["relations"], sig["q"]),
+        relations=_relations_c(prefix, desc["relations"], sig["q"])
+        + _relations_c(prefix, desc.get("gain_relations", []), sig["g"], "g"),
     )
     vectors = [v["file"] for v in desc["vectors"]]
     makefile = _fill(_MAKEFILE, **common, vectors=" ".join(vectors), first_vector=vectors[0] if vectors else "",

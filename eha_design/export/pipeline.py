@@ -97,6 +97,8 @@ def describe(bundle, vectors: tuple[VectorSet, ...], target: str | None = None) 
         "rules": {"g": [bundle.gain_rules[n] for n in ctrl.gain_names],
                   "q": [bundle.plant_rules[n] for n in PARAMETER_NAMES]},
         "relations": [list(r) for r in PLANT_RELATIONS],
+        "gain_relations": [[lo, "<", hi] for lo, hi in spec.gains.spec.below
+                           if lo in ctrl.gain_names and hi in ctrl.gain_names],
         "functions": {role: _function_info(f) for role, f in bundle.functions.items()},
         "vectors": [{"file": f"{VECTOR_DIR}/{v.file_name}", "case": v.case, "samples": v.n_samples,
                      "sha256": hashlib.sha256(v.to_bytes()).hexdigest()} for v in vectors],

@@ -91,8 +91,9 @@ DEFAULT_Q = ${q_values}
 #: Sign rules: "pos" (> 0), "nonneg" (>= 0), "real" (finite).
 GAIN_RULES = ${g_rules}
 PLANT_RULES = ${q_rules}
-#: (a, b): plant parameter a must be below b.
+#: (a, b): plant parameter a must be below b; gain a below gain b.
 PLANT_RELATIONS = ${relations}
+GAIN_RELATIONS = ${gain_relations}
 
 OK = 0
 HELD = 1
@@ -145,9 +146,10 @@ def check_params(p):
         for name, v, rule in zip(names, values.tolist(), rules):
             if not _math.isfinite(v) or (rule == "pos" and not v > 0) or (rule == "nonneg" and not v >= 0):
                 return ERR_PARAMS, name
-    for a, b in PLANT_RELATIONS:
-        if not p.q[PLANT_NAMES.index(a)] < p.q[PLANT_NAMES.index(b)]:
-            return ERR_PARAMS, b
+    for names, values, relations in ((PLANT_NAMES, p.q, PLANT_RELATIONS), (GAIN_NAMES, p.g, GAIN_RELATIONS)):
+        for a, b in relations:
+            if not values[names.index(a)] < values[names.index(b)]:
+                return ERR_PARAMS, b
     return OK, None
 
 
@@ -438,6 +440,7 @@ def render(desc: Mapping, functions_source: str) -> dict[str, bytes]:
         g_values=_tuple(desc["defaults"]["g"], 3), q_values=_tuple(desc["defaults"]["q"], 3),
         g_rules=_tuple(desc["rules"]["g"], 8), q_rules=_tuple(desc["rules"]["q"], 8),
         relations=repr(tuple((a, b) for a, op, b in desc["relations"])),
+        gain_relations=repr(tuple((a, b) for a, op, b in desc.get("gain_relations", []))),
         functions=functions_source,
     )
     compile(module, f"{prefix}.py", "exec")  # a syntax error here is a bug of the printer

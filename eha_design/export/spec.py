@@ -97,10 +97,7 @@ class ExportSpec:
                 raise ExportError(f"derivatives = {self.derivatives!r} contradicts {self.gains.origin}, whose "
                                   f"gains were made for derivatives = {opts['derivatives']!r}")
             opts["derivatives"] = self.derivatives
-        opts.setdefault("derivatives", "filter")
-        if opts["derivatives"] not in DERIVATIVE_MODES:
-            raise ExportError(f"{self.gains.origin}: options.derivatives = {opts['derivatives']!r} must be one of "
-                              f"{', '.join(DERIVATIVE_MODES)}")
+        opts.setdefault("derivatives", "filter")  # a gains file's own value is checked by its GainSet
         cases = tuple(self.cases)
         if not cases:
             raise ExportError("cases = () must name at least one case")
