@@ -23,7 +23,6 @@ from __future__ import annotations
 import ast
 import math
 import re
-import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -33,7 +32,7 @@ import sympy as sp
 from sympy.parsing.sympy_parser import parse_expr
 
 from . import model
-from .errors import DesignError, read_input_text
+from .errors import DesignError, parse_input_text, read_input_text
 
 # --- symbols shared by every design --------------------------------------------------------
 #: Reference position and its first five time derivatives (a controller uses what it needs).
@@ -197,7 +196,7 @@ class Design:
 
 
 # --- parsing -----------------------------------------------------------------------------
-def _namespace(required_names: list[str], control_input: str, command: str) -> dict[str, sp.Basic]:
+def _namespace(required_names: list[str], control_input: str, command: str, source: str) -> dict[str, sp.Basic]:
     ns: dict[str, sp.Basic] = dict(_SAFE_FUNCTIONS)
     ns.update({n: s for n, s in model.P.items()})
     ns.update({n: s for n, s in zip(model.STATE_NAMES, model.STATE)})
@@ -208,7 +207,7 @@ def _namespace(required_names: list[str], control_input: str, command: str) -> d
         ns[r] = sp.Symbol(r, real=True)
         ns["d" + r] = sp.Symbol("d" + r, real=True)
     if control_input not in ns:
-        raise DesignError(f"control_input {control_input!r} is not a symbol of the plant model")
+        raise DesignError(f"{source}: control_input = {control_input!r} is not a symbol of the plant model")
     return ns
 
 
@@ -359,7 +358,7 @@ def parse_design(data: Mapping[str, Any], source: str = "<design>") -> Design:
     for key, val in (("command", command), ("control_input", control_input)):
         if not isinstance(val, str) or not _IDENT.match(val):
             raise DesignError(f"{source}: {key} must be an identifier, got {val!r}")
-    ns = _namespace(required_names, control_input, command)
+    ns = _namespace(required_names, control_input, command, source)
     rv_name = rv["name"]
     if rv_name != required_names[0]:
         raise DesignError(f"{source}: required_velocity.name {rv_name!r} must be the first subsystem's "
@@ -491,11 +490,7 @@ def load_design(spec: str | Path | None = None) -> Design:
         path = Path(spec)
         text = read_input_text(path, "design file", DesignError)
         source = str(path)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise DesignError(f"{source}: not valid TOML ({exc})") from None
-    return parse_design(data, source)
+    return parse_design(parse_input_text(text, source, "design file", DesignError), source)
 
 
 # --- derivation ----------------------------------------------------------------------------

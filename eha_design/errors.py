@@ -49,3 +49,30 @@ def read_input_text(path: str | Path, what: str, error: type[EHAInputError]) -> 
         raise error(f"{path}: cannot read {what} ({exc.strerror})") from None
     except UnicodeDecodeError:
         raise error(f"{path}: not a text file (the {what} must be UTF-8)") from None
+
+
+def parse_input_text(text: str, source: str | Path, what: str, error: type[EHAInputError],
+                     fmt: str = "toml"):
+    """``text`` of ``source`` parsed as ``fmt`` (``"toml"`` or ``"json"``), or ``error`` with a
+    one-line message naming the file: not valid (with the key of the offending line, when it
+    has one: tomllib's "Cannot overwrite a value" names only a line), or nested too deeply
+    to parse (Python's recursion limit; no input of this package nests more than a few
+    levels)."""
+    import json
+    import re
+    import tomllib
+
+    try:
+        return tomllib.loads(text) if fmt == "toml" else json.loads(text)
+    except RecursionError:
+        raise error(f"{source}: nested too deeply to be a {what}") from None
+    except json.JSONDecodeError as exc:
+        raise error(f"{source}: not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
+    except tomllib.TOMLDecodeError as exc:
+        where = re.search(r"at line (\d+)", str(exc))
+        lines = text.splitlines()
+        key = None
+        if where and 0 < int(where.group(1)) <= len(lines):
+            found = re.match(r"\s*([^=\[\]#\s][^=#]*?)\s*=", lines[int(where.group(1)) - 1])
+            key = found.group(1) if found else None
+        raise error(f"{source}: not valid TOML ({exc}" + (f"; key {key!r})" if key else ")")) from None

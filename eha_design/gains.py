@@ -28,7 +28,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from .errors import GainsError, read_input_text
+from .errors import GainsError, parse_input_text, read_input_text
 from .io import atomic_write_text
 
 #: Optional top-level keys of a gains file and the JSON types they accept.
@@ -298,11 +298,7 @@ def load_gains(path: str | Path) -> GainSet:
         names the file, the key and the value).
     """
     path = Path(path)
-    text = read_input_text(path, "gains file", GainsError)
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise GainsError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
+    data = parse_input_text(read_input_text(path, "gains file", GainsError), path, "gains file", GainsError, "json")
     return GainSet.from_dict(data, origin=str(path))
 
 

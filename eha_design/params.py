@@ -14,7 +14,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
 
-from .errors import ParameterError, read_input_text
+from .errors import ParameterError, parse_input_text, read_input_text
 
 #: name -> (sign rule, unit, description). Sign rules: "pos" (> 0), "nonneg" (>= 0),
 #: "real" (any finite number; checked by a relation, e.g. b_n < b_p).
@@ -143,11 +143,8 @@ class PlantParams:
     def from_toml(cls, path: str | Path) -> "PlantParams":
         """Read a plant TOML file (keys = symbol names, values in SI units)."""
         path = Path(path)
-        text = read_input_text(path, "plant file", ParameterError)
-        try:
-            data = tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise ParameterError(f"{path}: not valid TOML ({exc})") from None
+        data = parse_input_text(read_input_text(path, "plant file", ParameterError), path, "plant file",
+                                ParameterError)
         return cls.from_mapping(data, source=str(path))
 
     def as_dict(self) -> dict[str, float]:

@@ -33,7 +33,6 @@ width (variance ``q^2 / 12``) drawn from the second block of noise rows.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
@@ -43,7 +42,7 @@ import casadi as ca
 import numpy as np
 
 from .controller import MEASUREMENT_NAMES
-from .errors import EHAInputError, read_input_text
+from .errors import EHAInputError, parse_input_text, read_input_text
 
 SIGNALS = MEASUREMENT_NAMES
 #: Unit of each signal (and of its quantum, noise and bias).
@@ -224,12 +223,7 @@ def _toml_str(s: str) -> str:
 
 
 def _parse(text: str, name: str, origin: str) -> SensorProfile:
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise SensorError(f"{origin}: not valid TOML ({exc})") from None
-    except RecursionError:
-        raise SensorError(f"{origin}: nested too deeply to be a sensor profile") from None
+    data = parse_input_text(text, origin, "sensor profile", SensorError)
     return SensorProfile.from_mapping(data, name, origin)
 
 

@@ -667,7 +667,14 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
             say(f"  IPOPT stopped ({status}); restarting from the best point")
             solver = ca.nlpsol("tune", "ipopt", {"x": lg, "f": J, "g": g_}, {**solver_opts, "ipopt.max_iter": budget})
     cost_start_terms = np.asarray(f_terms(best[0])[0]).ravel()
-    cost_final_terms = np.asarray(f_terms(x)[0]).ravel()
+    final_c, final_g = (np.asarray(v).ravel() for v in f_terms(x))
+    cost_final_terms = final_c
+    # Gains that break the tuning's own limits are no result, whatever IPOPT's status (an
+    # absurd start, all gains 1e30, has a zero gradient: IPOPT stops at once, the start is
+    # "the best point", and its validation can look no worse than itself).
+    viol_final = float(np.max(np.maximum(final_g - 1.0, 0.0))) if final_g.size else 0.0
+    limit_problems = ([f"the gains break the tuning's limits (violation {viol_final:.3g} > {FEAS_TOL:g}; "
+                       f"IPOPT {status})"] if not viol_final <= FEAS_TOL else [])
 
     # Validation on the exact plant: the nominal one with fresh noise seeds, then fresh plants.
     g_final, g_begin = prob.as_written(b.gains_of(x)), prob.as_written(g0)
@@ -675,6 +682,7 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
     say(f"validating on the exact plant: {config.validation_seeds} fresh noise seed(s), "
         f"{config.validation_plants} fresh plant sample(s) ...")
     reports, problems = _validate(config, prob, plant, g_begin, g_final, cost_start_terms, cost_final_terms)
+    problems = limit_problems + problems
     wall = time.perf_counter() - t_start
     c0_mean = float(np.mean(cost_start_terms))
     c_mean = float(np.mean(cost_final_terms))

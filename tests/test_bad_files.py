@@ -183,3 +183,80 @@ def test_bounds_are_documented_where_they_are_stated():
         assert f"at most {value}" in action.help, (command, option)
         row = next(line for line in readme.splitlines() if line.startswith(f"| `{command} ") and option in line)
         assert f"{value}" in row.rsplit("` | ", 1)[1], (command, option)  # the description cell
+
+
+# --- absurd but well-formed input: one line naming the file and the key ----------------------
+def _vdc_gains_with(**changes):
+    import json
+
+    data = json.loads((ROOT / "eha_design" / "data" / "vdc_default.json").read_text())
+    for k, v in changes.items():
+        (data if k == "options" else data["gains"])[k] = v
+    return json.dumps(data)
+
+
+def _plant_with(**changes):
+    from eha_design import builtin_plant
+
+    return builtin_plant().replace(**changes).to_toml()
+
+
+#: class of bad input -> (file name, its text, arguments ({f}: the file), words the line must hold)
+ABSURD_FILES = {
+    "projection bounds a > b": (
+        "ab.json", _vdc_gains_with(a_m_e=100.0, b_m_e=10.0),
+        ["simulate", "--case", "1", "--controller", "vdc", "--gains", "{f}"],
+        ["gains.a_m_e = 100.0", "gains.b_m_e = 10.0"]),
+    "projection bounds a = b": (
+        "ab.json", _vdc_gains_with(a_m_e=10.0, b_m_e=10.0),
+        ["export", "--gains", "{f}", "--target", "c", "--out", "{tmp}/x"], ["gains.a_m_e = 10.0", "gains.b_m_e"]),
+    "bad options.derivatives": (
+        "opt.json", _vdc_gains_with(options={"derivatives": "bogus"}),
+        ["simulate", "--case", "1", "--controller", "vdc", "--gains", "{f}"], ["options.derivatives = 'bogus'"]),
+    "nested gains JSON": ("deep.json", "[" * 100_000, ["simulate", "--case", "1", "--controller", "pid",
+                                                       "--gains", "{f}"], ["nested too deeply", "gains file"]),
+    "nested plant TOML": ("deep.toml", "x = " + "[" * 100_000, ["simulate", "--case", "1", "--controller", "pid",
+                                                                "--plant", "{f}"], ["nested too deeply"]),
+    "nested design TOML": ("deep.toml", "x = " + "[" * 100_000, ["verify", "--design", "{f}"],
+                           ["nested too deeply", "design file"]),
+    "nested sensors TOML": ("deep.toml", "x = " + "[" * 100_000, ["simulate", "--case", "1", "--controller", "pid",
+                                                                  "--sensors", "{f}"], ["nested too deeply"]),
+    "duplicate plant key": ("dup.toml", _plant_with() + "m_e = 5.0\n",
+                            ["simulate", "--case", "1", "--controller", "pid", "--plant", "{f}"], ["key 'm_e'"]),
+    "bad control_input": (
+        "design.toml", (ROOT / "eha_design" / "data" / "design_eha5.toml").read_text().replace(
+            'control_input = "u_e"', 'control_input = "zz"'), ["verify", "--design", "{f}"],
+        ["control_input = 'zz'"]),
+}
+
+
+@pytest.mark.parametrize("kind", list(ABSURD_FILES))
+def test_absurd_input_file_gives_one_line_naming_file_and_key(tmp_path, capsys, no_work, kind):
+    name, text, args, words = ABSURD_FILES[kind]
+    f = tmp_path / name
+    f.write_text(text)
+    msg = _main_exit_2([a.format(f=f, tmp=tmp_path) for a in args], capsys)
+    assert str(f) in msg and all(w in msg for w in words), msg
+    assert sorted(p.name for p in tmp_path.iterdir()) == [name]
+
+
+@pytest.mark.parametrize("controller, change, key", [
+    ("pid", {"m_e": 1e12}, "m_e"),      # no crossover meets the margins
+    ("vdc", {"E_e": 1e300}, "E_e"),     # a derived starting gain underflows to 0
+    ("vdc", {"E_e": 1e-300}, "E_e"),    # ... or overflows (a RuntimeWarning inside)
+    ("rsmc", {"J_m": 1e300}, "J_m"),    # the linearisation is not finite
+])
+def test_absurd_plant_gives_one_line_naming_the_plant(tmp_path, controller, change, key):
+    """The starting-gain rules fail on such plants: one line (no warning lines, no
+    traceback) against the plant file and the key, not an internal gain."""
+    plant = tmp_path / "plant.toml"
+    plant.write_text(_plant_with(**change))
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "eha_design", "simulate", "--case", "1", "--controller", controller,
+                        "--plant", str(plant), "--out", str(out)], capture_output=True, text=True, timeout=600,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"eha-design: error: {plant}: "), lines
+    assert f"{key} = {change[key]!r}" in lines[0] and "<python>" not in lines[0] and "np.float64" not in lines[0]
+    assert not out.exists()

@@ -124,6 +124,29 @@ def test_cli_bad_start_file_exits_2(tmp_path):
     assert r.returncode == 2 and not out.exists()
 
 
+def test_cli_absurd_start_is_a_failed_result_and_keeps_out(tmp_path):
+    """All gains 1e30: the gradient is 0, IPOPT stops at the start, which breaks the
+    tuning's limits; that is no result (exit 1), whatever IPOPT's status, and --out keeps
+    the previous gains (measured before the fix: rsmc, "Invalid_Number_Detected", written)."""
+    start = tmp_path / "absurd.json"
+    data = json.loads(default_gains_text("rsmc"))
+    data["gains"] = {k: 1e30 for k in data["gains"]}
+    start.write_text(json.dumps(data))
+    out = tmp_path / "g.json"
+    out.write_text(default_gains_text("rsmc"))
+    r = _cli("--controller", "rsmc", "--cases", "1", "--max-iter", "3", "--horizon", "0.1", "--start", str(start),
+             "--out", str(out))
+    assert r.returncode == 1, r.stderr
+    assert "the gains break the tuning's limits" in r.stderr and "Traceback" not in r.stderr
+    assert out.read_text() == default_gains_text("rsmc")
+
+
+def default_gains_text(controller):
+    from pathlib import Path
+
+    return (Path(__file__).resolve().parents[1] / "eha_design" / "data" / f"{controller}_default.json").read_text()
+
+
 def test_cli_writes_gains(tmp_path):
     out = tmp_path / "g.json"
     r = _cli("--controller", "pid", "--cases", "1", "--max-iter", "1", "--horizon", "0.25",

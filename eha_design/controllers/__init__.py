@@ -16,7 +16,7 @@ import importlib
 from typing import Any
 
 from ..controller import SampledController
-from ..errors import ControllerError
+from ..errors import ControllerError, ParameterError
 from ..errors import GainsError
 from ..gains import GainSet, default_gains, register_gain_spec
 from ..params import PlantParams, builtin_plant
@@ -118,7 +118,40 @@ def starting_gains(name: str, plant: PlantParams | None = None) -> GainSet:
     entry = controller_entry(name)
     if plant is None or plant == builtin_plant() or entry.design_gains is None:
         return default_gains(name)
-    return entry.design_gains(plant)
+    return _design_for(name, entry, plant)
+
+
+def _design_for(name: str, entry: ControllerEntry, plant: PlantParams) -> GainSet:
+    """``entry.design_gains(plant)``, or :class:`ParameterError` naming the plant file when the
+    rule cannot make gains for it: a well-formed but absurd plant (``m_e = 1e12``, ``E_e =
+    1e300``) makes the rule fail inside (no crossover meets the margins, a linearisation
+    that overflows, a derived gain that over- or underflows to inf or 0). The numeric
+    warnings on the way say nothing the message does not, and are not shown."""
+    import warnings
+
+    import numpy as np
+
+    try:
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return entry.design_gains(plant)
+    except (ArithmeticError, ValueError, RuntimeError) as exc:  # GainsError, LinAlgError are ValueErrors
+        why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        why = why.removeprefix("<python>: ")
+        raise ParameterError(f"{plant.source}: the {name} starting-gain rule cannot make gains for this plant "
+                             f"({why}); {_furthest_from_reference(plant)}; give --gains FILE") from None
+
+
+def _furthest_from_reference(plant: PlantParams) -> str:
+    """The plant key furthest (in decades) from the built-in plant's, as words: the likely
+    culprit when a rule fails on a derived value."""
+    import math
+
+    ref = builtin_plant()
+    ratios = {k: abs(math.log10(abs(v) / abs(r))) for k, v in plant.as_dict().items()
+              for r in [getattr(ref, k)] if v != 0 and r != 0}
+    key = max(ratios, key=ratios.get)
+    return f"furthest from {ref.source}: {key} = {getattr(plant, key)!r} ({ref.source}: {getattr(ref, key)!r})"
 
 
 def shipped_gains(name: str, plant: PlantParams | None = None) -> GainSet:
