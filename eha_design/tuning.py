@@ -519,18 +519,45 @@ def check_cases_feasible(cases: Sequence[int], plants: Sequence[PlantParams]) ->
 #: with it off, 0.042 and 0.249 um. The optimised loop is built without it
 #: (``vdc_controller(composite=False)``).
 UNTUNED_OFF = ("gamma_",)
+#: How far [decades] a starting gain may lie from the starting-gain rule's for the plant. The
+#: tuner searches ``TuningConfig.decades`` (2) around its start, so from further away it
+#: cannot come back to gains of the rule's order; the shipped tuned gains lie within 0.9
+#: decades of the rule's. Measured: an all-1e30 rsmc start has a zero gradient, IPOPT stops
+#: at once ("Invalid_Number_Detected"), and the start validates no worse than itself, so it
+#: was written over the previous gains.
+START_DECADES_MAX = 6.0
+
+
+def check_start(config: TuningConfig, plant: PlantParams, start: GainSet) -> None:
+    """:class:`~eha_design.errors.GainsError` (bad input, before any work) unless ``start`` is
+    for ``config.controller`` and each positive gain lies within :data:`START_DECADES_MAX`
+    decades of the starting-gain rule's for ``plant``."""
+    if start.controller != config.controller:
+        raise GainsError(f"{start.origin}: gains are for controller {start.controller!r}, not "
+                         f"{config.controller!r}")
+    rule = starting_gains(config.controller, plant).values
+    for name, v in start.values.items():
+        r = rule.get(name, 0.0)
+        if start.spec.rules[name] != "pos" or not r > 0:
+            continue
+        decades = abs(math.log10(v / r))
+        if decades > START_DECADES_MAX:
+            raise GainsError(f"{start.origin}: gains.{name} = {v!r} lies {decades:.3g} decades from the "
+                             f"starting-gain rule's {r:.4g} for plant {plant.source} (at most "
+                             f"{START_DECADES_MAX:g}: the tuner searches {config.decades:g} decades around "
+                             "its start)")
 
 
 def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | None = None) -> TuningProblem:
     """The :class:`TuningProblem` of ``config`` on ``plant`` from ``start`` (default starting gains)."""
+    if start is not None:
+        check_start(config, plant, start)
     plants = [plant] + sample_plants(plant, config.robust, config.seed)
     check_cases_feasible(config.cases, plants)
     opts = {"derivatives": config.derivatives} if config.controller == "vdc" else {}
     profile = load_sensors(config.sensors)
     ctrl = get_controller(config.controller, sensors=profile, **opts)
     start = starting_gains(config.controller, plant) if start is None else start
-    if start.controller != config.controller:
-        raise GainsError(f"starting gains are for {start.controller!r}, not {config.controller!r}")
     g0 = np.asarray(start.vector(ctrl.gain_names), dtype=float)
     kept = {k: float(g0[k]) for k, n in enumerate(ctrl.gain_names) if n.startswith(UNTUNED_OFF)}
     g0[list(kept)] = 0.0
@@ -667,14 +694,7 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
             say(f"  IPOPT stopped ({status}); restarting from the best point")
             solver = ca.nlpsol("tune", "ipopt", {"x": lg, "f": J, "g": g_}, {**solver_opts, "ipopt.max_iter": budget})
     cost_start_terms = np.asarray(f_terms(best[0])[0]).ravel()
-    final_c, final_g = (np.asarray(v).ravel() for v in f_terms(x))
-    cost_final_terms = final_c
-    # Gains that break the tuning's own limits are no result, whatever IPOPT's status (an
-    # absurd start, all gains 1e30, has a zero gradient: IPOPT stops at once, the start is
-    # "the best point", and its validation can look no worse than itself).
-    viol_final = float(np.max(np.maximum(final_g - 1.0, 0.0))) if final_g.size else 0.0
-    limit_problems = ([f"the gains break the tuning's limits (violation {viol_final:.3g} > {FEAS_TOL:g}; "
-                       f"IPOPT {status})"] if not viol_final <= FEAS_TOL else [])
+    cost_final_terms = np.asarray(f_terms(x)[0]).ravel()
 
     # Validation on the exact plant: the nominal one with fresh noise seeds, then fresh plants.
     g_final, g_begin = prob.as_written(b.gains_of(x)), prob.as_written(g0)
@@ -682,7 +702,6 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
     say(f"validating on the exact plant: {config.validation_seeds} fresh noise seed(s), "
         f"{config.validation_plants} fresh plant sample(s) ...")
     reports, problems = _validate(config, prob, plant, g_begin, g_final, cost_start_terms, cost_final_terms)
-    problems = limit_problems + problems
     wall = time.perf_counter() - t_start
     c0_mean = float(np.mean(cost_start_terms))
     c_mean = float(np.mean(cost_final_terms))

@@ -124,21 +124,24 @@ def test_cli_bad_start_file_exits_2(tmp_path):
     assert r.returncode == 2 and not out.exists()
 
 
-def test_cli_absurd_start_is_a_failed_result_and_keeps_out(tmp_path):
-    """All gains 1e30: the gradient is 0, IPOPT stops at the start, which breaks the
-    tuning's limits; that is no result (exit 1), whatever IPOPT's status, and --out keeps
-    the previous gains (measured before the fix: rsmc, "Invalid_Number_Detected", written)."""
+@pytest.mark.parametrize("controller", ["rsmc", "pid"])
+def test_cli_absurd_start_is_bad_input_and_keeps_out(tmp_path, controller):
+    """All gains 1e30: the tuner, searching 2 decades around its start, cannot come back;
+    refused as bad input before anything is compiled (measured before: rsmc stopped IPOPT
+    at once, "Invalid_Number_Detected", and the start was written over --out)."""
     start = tmp_path / "absurd.json"
-    data = json.loads(default_gains_text("rsmc"))
+    data = json.loads(default_gains_text(controller))
     data["gains"] = {k: 1e30 for k in data["gains"]}
     start.write_text(json.dumps(data))
     out = tmp_path / "g.json"
-    out.write_text(default_gains_text("rsmc"))
-    r = _cli("--controller", "rsmc", "--cases", "1", "--max-iter", "3", "--horizon", "0.1", "--start", str(start),
+    out.write_text(default_gains_text(controller))
+    r = _cli("--controller", controller, "--cases", "1", "--max-iter", "3", "--horizon", "0.1", "--start", str(start),
              "--out", str(out))
-    assert r.returncode == 1, r.stderr
-    assert "the gains break the tuning's limits" in r.stderr and "Traceback" not in r.stderr
-    assert out.read_text() == default_gains_text("rsmc")
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "compiling" not in r.stdout, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"{start}: gains." in lines[0] and "= 1e+30 lies" in lines[0], lines
+    assert out.read_text() == default_gains_text(controller)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["absurd.json", "g.json"]
 
 
 def default_gains_text(controller):

@@ -54,10 +54,9 @@ def add(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..errors import GainsError
     from ..gains import load_gains
     from ..params import load_plant
-    from ..tuning import TuningConfig, tune
+    from ..tuning import TuningConfig, check_start, tune
 
     from ..sensors import load_sensors
 
@@ -70,8 +69,8 @@ def run(args: argparse.Namespace) -> int:
                        sensors=args.sensors, noise_seeds=args.noise_seeds, increment_weight=args.increment_weight,
                        **({} if args.at_limit_max is None else {"at_limit_max": args.at_limit_max}))
     start = load_gains(args.start) if args.start is not None else None
-    if start is not None and start.controller != args.controller:
-        raise GainsError(f"{args.start}: gains are for controller {start.controller!r}, not {args.controller!r}")
+    if start is not None:
+        check_start(cfg, plant, start)  # before anything is compiled
     check_out_file(args.out)
     result = tune(cfg, plant, start, progress=lambda s: print(s, flush=True))
     print()
