@@ -50,6 +50,7 @@ from .controller import SampledController
 from .controllers import get_controller, starting_gains
 from .errors import CaseError, GainsError, interrupted
 from .gains import ESTIMATOR_GAINS, GainSet, gain_spec
+from .limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
 from .params import PlantParams
 from .metrics import AT_LIMIT_FLAG, compute_metrics
 from .numeric import jit_function
@@ -205,11 +206,17 @@ class TuningConfig:
         object.__setattr__(self, "cases", tuple(int(c) for c in self.cases))
         for c in self.cases:
             get_case(c)  # validates the number
+        # the bounds of eha_design.limits: name -> (constant, value)
+        highs = {"robust": ("MAX_ROBUST", MAX_ROBUST), "max_iter": ("MAX_TUNE_ITER", MAX_TUNE_ITER),
+                 "noise_seeds": ("MAX_NOISE_SEEDS", MAX_NOISE_SEEDS)}
         for name in ("robust", "max_iter", "n_sub", "noise_seeds", "validation_seeds", "validation_plants"):
             v = getattr(self, name)
             low = 1 if name in ("max_iter", "n_sub", "noise_seeds") else 0
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
                 raise CaseError(f"{name} = {v!r} must be an integer >= {low}")
+            if name in highs and v > highs[name][1]:
+                raise CaseError(f"{name} = {v!r} must be at most {highs[name][1]} (eha_design.limits."
+                                f"{highs[name][0]})")
         if not (isinstance(self.at_limit_max, (int, float)) and 0 < self.at_limit_max <= 1):
             raise CaseError(f"at_limit_max = {self.at_limit_max!r} must be a fraction in (0, 1]")
         for name in ("short_horizon", "effort_weight", "decades", "increment_weight"):
@@ -512,18 +519,45 @@ def check_cases_feasible(cases: Sequence[int], plants: Sequence[PlantParams]) ->
 #: with it off, 0.042 and 0.249 um. The optimised loop is built without it
 #: (``vdc_controller(composite=False)``).
 UNTUNED_OFF = ("gamma_",)
+#: How far [decades] a starting gain may lie from the starting-gain rule's for the plant. The
+#: tuner searches ``TuningConfig.decades`` (2) around its start, so from further away it
+#: cannot come back to gains of the rule's order; the shipped tuned gains lie within 0.9
+#: decades of the rule's. Measured: an all-1e30 rsmc start has a zero gradient, IPOPT stops
+#: at once ("Invalid_Number_Detected"), and the start validates no worse than itself, so it
+#: was written over the previous gains.
+START_DECADES_MAX = 6.0
+
+
+def check_start(config: TuningConfig, plant: PlantParams, start: GainSet) -> None:
+    """:class:`~eha_design.errors.GainsError` (bad input, before any work) unless ``start`` is
+    for ``config.controller`` and each positive gain lies within :data:`START_DECADES_MAX`
+    decades of the starting-gain rule's for ``plant``."""
+    if start.controller != config.controller:
+        raise GainsError(f"{start.origin}: gains are for controller {start.controller!r}, not "
+                         f"{config.controller!r}")
+    rule = starting_gains(config.controller, plant).values
+    for name, v in start.values.items():
+        r = rule.get(name, 0.0)
+        if start.spec.rules[name] != "pos" or not r > 0:
+            continue
+        decades = abs(math.log10(v / r))
+        if decades > START_DECADES_MAX:
+            raise GainsError(f"{start.origin}: gains.{name} = {v!r} lies {decades:.3g} decades from the "
+                             f"starting-gain rule's {r:.4g} for plant {plant.source} (at most "
+                             f"{START_DECADES_MAX:g}: the tuner searches {config.decades:g} decades around "
+                             "its start)")
 
 
 def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | None = None) -> TuningProblem:
     """The :class:`TuningProblem` of ``config`` on ``plant`` from ``start`` (default starting gains)."""
+    if start is not None:
+        check_start(config, plant, start)
     plants = [plant] + sample_plants(plant, config.robust, config.seed)
     check_cases_feasible(config.cases, plants)
     opts = {"derivatives": config.derivatives} if config.controller == "vdc" else {}
     profile = load_sensors(config.sensors)
     ctrl = get_controller(config.controller, sensors=profile, **opts)
     start = starting_gains(config.controller, plant) if start is None else start
-    if start.controller != config.controller:
-        raise GainsError(f"starting gains are for {start.controller!r}, not {config.controller!r}")
     g0 = np.asarray(start.vector(ctrl.gain_names), dtype=float)
     kept = {k: float(g0[k]) for k, n in enumerate(ctrl.gain_names) if n.startswith(UNTUNED_OFF)}
     g0[list(kept)] = 0.0

@@ -124,6 +124,32 @@ def test_cli_bad_start_file_exits_2(tmp_path):
     assert r.returncode == 2 and not out.exists()
 
 
+@pytest.mark.parametrize("controller", ["rsmc", "pid"])
+def test_cli_absurd_start_is_bad_input_and_keeps_out(tmp_path, controller):
+    """All gains 1e30: the tuner, searching 2 decades around its start, cannot come back;
+    refused as bad input before anything is compiled (measured before: rsmc stopped IPOPT
+    at once, "Invalid_Number_Detected", and the start was written over --out)."""
+    start = tmp_path / "absurd.json"
+    data = json.loads(default_gains_text(controller))
+    data["gains"] = {k: 1e30 for k in data["gains"]}
+    start.write_text(json.dumps(data))
+    out = tmp_path / "g.json"
+    out.write_text(default_gains_text(controller))
+    r = _cli("--controller", controller, "--cases", "1", "--max-iter", "3", "--horizon", "0.1", "--start", str(start),
+             "--out", str(out))
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "compiling" not in r.stdout, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"{start}: gains." in lines[0] and "= 1e+30 lies" in lines[0], lines
+    assert out.read_text() == default_gains_text(controller)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["absurd.json", "g.json"]
+
+
+def default_gains_text(controller):
+    from pathlib import Path
+
+    return (Path(__file__).resolve().parents[1] / "eha_design" / "data" / f"{controller}_default.json").read_text()
+
+
 def test_cli_writes_gains(tmp_path):
     out = tmp_path / "g.json"
     r = _cli("--controller", "pid", "--cases", "1", "--max-iter", "1", "--horizon", "0.25",
