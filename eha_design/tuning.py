@@ -550,14 +550,16 @@ def check_start(config: TuningConfig, plant: PlantParams, start: GainSet) -> Non
 
 def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | None = None) -> TuningProblem:
     """The :class:`TuningProblem` of ``config`` on ``plant`` from ``start`` (default starting gains)."""
+    # the start first: a plant the starting-gain rule fails on is refused before any build
     if start is not None:
         check_start(config, plant, start)
+    else:
+        start = starting_gains(config.controller, plant)
     plants = [plant] + sample_plants(plant, config.robust, config.seed)
     check_cases_feasible(config.cases, plants)
     opts = {"derivatives": config.derivatives} if config.controller == "vdc" else {}
     profile = load_sensors(config.sensors)
     ctrl = get_controller(config.controller, sensors=profile, **opts)
-    start = starting_gains(config.controller, plant) if start is None else start
     g0 = np.asarray(start.vector(ctrl.gain_names), dtype=float)
     kept = {k: float(g0[k]) for k, n in enumerate(ctrl.gain_names) if n.startswith(UNTUNED_OFF)}
     g0[list(kept)] = 0.0
