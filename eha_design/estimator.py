@@ -43,6 +43,9 @@ from .numeric import plant_function
 #: discrete double pole at 0.9, fast beside the position loop's ~100 rad/s).
 OMEGA_V_DEFAULT = ESTIMATOR_GAINS["omega_v"][0]
 _IV = MEASUREMENT_NAMES.index("v_e")
+#: The observer's estimate as logged: not ``*_hat``, which names parameter estimates in logs
+#: (:data:`eha_design.metrics.ESTIMATE_SUFFIX`), and ``v_e`` is a signal, not a parameter.
+OBSERVED_LOG = "v_e_observed"
 _IX = MEASUREMENT_NAMES.index("x_e")
 
 
@@ -91,7 +94,7 @@ def with_velocity_observer(ctrl: SampledController) -> SampledController:
                                            ["y0", "r0", "g", "q"], ["c0"])
     return SampledController(
         name=ctrl.name, step=step, gain_names=ctrl.gain_names + ("omega_v",),
-        state_names=ctrl.state_names + ("x_hat", "v_hat"), log_names=ctrl.log_names + ("v_hat",),
+        state_names=ctrl.state_names + ("x_hat", "v_hat"), log_names=ctrl.log_names + (OBSERVED_LOG,),
         initial_state=initial_state, Ts=ctrl.Ts, options={**ctrl.options, "velocity": "observer"}, aux=aux)
 
 

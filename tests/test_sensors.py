@@ -173,7 +173,8 @@ def test_velocity_observer_tracks_the_piston():
     case = get_case(1).truncated(0.5)
     tr = simulate_closed_loop(ctrl, PLANT, case, starting_gains("vdc", PLANT).vector(ctrl.gain_names), jit=True)
     w = case.window
-    v, vh = tr.x[w, 1], tr.extra["v_hat"][w]
+    v, vh = tr.x[w, 1], tr.extra["v_e_observed"][w]
+    assert "v_e_observed" not in compute_metrics(tr, case, "vdc", PLANT).estimates  # a signal, not a parameter
     assert not tr.diverged
     assert np.sqrt(np.mean((vh - v) ** 2)) < 0.05 * np.sqrt(np.mean(v**2))
 
