@@ -403,7 +403,7 @@ class _Builder:
 def run_cost(track_ms, effort_ms, du_ms, cfg: TuningConfig, log10=np.log10):
     """The objective of one run: ``log10`` of the window's mean-square error relative to the
     reference's amplitude, plus ``effort_weight`` times the mean of ``(u/u_max)^2`` and
-    ``increment_weight`` times the window's mean ``du^2`` over :data:`DU_REF`\ ``^2``.
+    ``increment_weight`` times the window's mean ``du^2`` over the square of :data:`DU_REF`.
     The same formula in the optimisation (CasADi, ``log10=ca.log10``) and the validation."""
     return (log10(track_ms + TRACK_FLOOR) + cfg.effort_weight * effort_ms
             + cfg.increment_weight * du_ms / DU_REF**2)

@@ -65,6 +65,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("eha-design: interrupted", file=sys.stderr)
         return 130
+    except Exception:
+        # CasADi turns a KeyboardInterrupt raised inside its C++ (a callback's construction,
+        # a JIT compile) into a RuntimeError; after a noted interrupt it is the interrupt.
+        from ..errors import interrupted
+
+        if interrupted():
+            print("eha-design: interrupted", file=sys.stderr)
+            return 130
+        raise
 
 
 if __name__ == "__main__":  # pragma: no cover
