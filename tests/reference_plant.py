@@ -1,6 +1,6 @@
 """An independent, hand-written NumPy statement of the EHA plant, for reference solutions.
 
-Deliberately typed from the physics (not generated from eha_design.model), so that a
+Deliberately typed from the physics (not generated from eha_design.plant.model), so that a
 comparison against it checks the model, the bridge and the integrator together.
 """
 

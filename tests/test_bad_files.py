@@ -33,9 +33,9 @@ AS_ROOT = hasattr(os, "geteuid") and os.geteuid() == 0
 #: (the checker's write probe, not only os.access, decides there).
 READ_ONLY_SKIP = pytest.mark.skipif(AS_ROOT, reason="root writes into read-only folders")
 #: The work each command would start; the tests replace them so that reaching one fails.
-WORK = ("eha_design.simulation.simulate_closed_loop", "eha_design.simulation.simulate_open_loop",
-        "eha_design.tuning.tune", "eha_design.derive.render_derivations", "eha_design.report.write_report",
-        "eha_design.bound.tracking_bound", "eha_design.causal.causal_reference",
+WORK = ("eha_design.sim.simulation.simulate_closed_loop", "eha_design.sim.simulation.simulate_open_loop",
+        "eha_design.tuning.tuner.tune", "eha_design.vdc.documents.render_derivations", "eha_design.report.writer.write_report",
+        "eha_design.analysis.bound.tracking_bound", "eha_design.analysis.causal.causal_reference",
         "eha_design.export.consistent.make_consistent")
 
 

@@ -1,4 +1,4 @@
-"""The preview optimal-control bound (eha_design.bound) on a short piece of Case 3."""
+"""The preview optimal-control bound (eha_design.analysis.bound) on a short piece of Case 3."""
 
 from __future__ import annotations
 
@@ -7,13 +7,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from eha_design.bound import tracking_bound
-from eha_design.cases import get_case
+from eha_design.analysis.bound import tracking_bound
+from eha_design.sim.cases import get_case
 from eha_design.cli import main
 from eha_design.controllers import get_controller, shipped_gains
 from eha_design.errors import CaseError
-from eha_design.params import builtin_plant
-from eha_design.simulation import simulate_closed_loop
+from eha_design.plant.params import builtin_plant
+from eha_design.sim.simulation import simulate_closed_loop
 
 # 40 ms of Case 3 (the random load from t = 0), the window over its last 20 ms.
 DURATION, WINDOW = 0.04, 0.02

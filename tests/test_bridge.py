@@ -6,10 +6,10 @@ import sympy as sp
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from eha_design import model as m
-from eha_design.bridge import casadi_function
-from eha_design.numeric import plant_function
-from eha_design.params import builtin_plant
+from eha_design.plant import model as m
+from eha_design.numeric.bridge import casadi_function
+from eha_design.numeric.functions import plant_function
+from eha_design.plant.params import builtin_plant
 
 a, b = sp.symbols("a b", real=True)
 EXPRS = [

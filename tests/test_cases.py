@@ -8,8 +8,13 @@ from scipy import signal
 from scipy.linalg import expm
 
 from eha_design import CaseError, builtin_plant
-from eha_design.cases import (CASE3_LOAD_STD, CASE5_TRUE_PLANT_FACTORS, OMEGA_PREFILTER, get_case,
-                              random_load)
+from eha_design.sim.cases import (
+    CASE3_LOAD_STD,
+    CASE5_TRUE_PLANT_FACTORS,
+    OMEGA_PREFILTER,
+    get_case,
+    random_load,
+)
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 4, 5])

@@ -1,4 +1,4 @@
-"""The causal LQ reference (eha_design.causal): its pieces against independent statements,
+"""The causal LQ reference (eha_design.analysis.causal): its pieces against independent statements,
 and its sweep on a short piece of Case 3."""
 
 from __future__ import annotations
@@ -11,13 +11,14 @@ import numpy as np
 import pytest
 import sympy as sp
 
-from eha_design import causal, model
-from eha_design.cases import CASE3_LOAD_CUTOFF_HZ, get_case
+from eha_design.analysis import causal
+from eha_design.plant import model
+from eha_design.sim.cases import CASE3_LOAD_CUTOFF_HZ, get_case
 from eha_design.cli import main
 from eha_design.cli import causal as cli_causal
-from eha_design.design import REFERENCE
+from eha_design.vdc.design import REFERENCE
 from eha_design.errors import CaseError
-from eha_design.params import builtin_plant
+from eha_design.plant.params import builtin_plant
 
 
 def test_flat_inverse_solves_the_model():

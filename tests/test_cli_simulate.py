@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from eha_design import builtin_plant
-from eha_design.simulation import CSV_HEADER
+from eha_design.sim.simulation import CSV_HEADER
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -38,10 +38,10 @@ def test_case1_pid_writes_the_files(tmp_path):
     assert m["case"] == 1 and m["controller"] == "pid" and m["diverged"] is False
     assert m["sensors"] == "typical" and m["seed"] == 0 and m["sensor_profile"]["delay"] == 1
     # the same run through the library (the defaults: typical sensors, seed 0, shipped gains)
-    from eha_design.cases import get_case
+    from eha_design.sim.cases import get_case
     from eha_design.controllers import get_controller, shipped_gains
-    from eha_design.metrics import compute_metrics
-    from eha_design.simulation import simulate_closed_loop
+    from eha_design.sim.metrics import compute_metrics
+    from eha_design.sim.simulation import simulate_closed_loop
 
     case, plant = get_case(1), builtin_plant()
     ctrl = get_controller("pid", sensors="typical")
@@ -137,13 +137,13 @@ def test_registering_a_controller_needs_no_cli_change(monkeypatch, tmp_path):
     from eha_design import controllers
     from eha_design.cli import main
     from eha_design.controllers._entry import ControllerEntry
-    from eha_design.gains import GainSpec
+    from eha_design.controllers.gains import GainSpec
 
     entry = controllers.controller_entry("pid")
     fake = ControllerEntry("vdc", lambda derivatives=None: controllers.pid.pid_controller(),
                            GainSpec("vdc", entry.gain_spec.names, default_file="pid_default.json"))
     monkeypatch.setitem(controllers._REGISTRY, "vdc", fake)
-    import eha_design.gains as gains_mod
+    import eha_design.controllers.gains as gains_mod
 
     monkeypatch.setitem(gains_mod._SPECS, "vdc", fake.gain_spec)
     gfile = tmp_path / "g.json"

@@ -14,12 +14,12 @@ from scipy.integrate import solve_ivp
 
 import reference_plant
 from eha_design import CaseError, GainsError, builtin_plant
-from eha_design.cases import get_case
-from eha_design.controller import SampledController
+from eha_design.sim.cases import get_case
+from eha_design.controllers.base import SampledController
 from eha_design.controllers import get_controller, pid, rsmc, starting_gains
 from eha_design.controllers.open_loop import open_loop_controller
-from eha_design.metrics import compute_metrics
-from eha_design.simulation import closed_loop_function, simulate_closed_loop, simulate_open_loop
+from eha_design.sim.metrics import compute_metrics
+from eha_design.sim.simulation import closed_loop_function, simulate_closed_loop, simulate_open_loop
 
 PLANT = builtin_plant()
 
@@ -166,7 +166,7 @@ def test_pid_design_margins_and_full_loop_stability():
     controller's own CasADi Jacobian (not the design's hand-closed matrices) is stable."""
     import control
 
-    from eha_design.numeric import linearize_plant
+    from eha_design.numeric.functions import linearize_plant
 
     gains, report = pid.design_report(PLANT)
     assert [r["loop"] for r in report] == ["current", "speed", "position"]

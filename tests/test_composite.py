@@ -6,18 +6,18 @@ import numpy as np
 import pytest
 import sympy as sp
 
-from eha_design import model
-from eha_design.cases import Case, get_case
-from eha_design.design import derive, load_design
-from eha_design.gains import load_gains
-from eha_design.params import builtin_plant
-from eha_design.simulation import simulate_closed_loop
-from eha_design.vdc import true_parameter_values, vdc_controller
+from eha_design.plant import model
+from eha_design.sim.cases import Case, get_case
+from eha_design.vdc.design import derive, load_design
+from eha_design.controllers.gains import load_gains
+from eha_design.plant.params import builtin_plant
+from eha_design.sim.simulation import simulate_closed_loop
+from eha_design.controllers.vdc import true_parameter_values, vdc_controller
 
 DER = derive(load_design())
 PLANT = builtin_plant()
 SUBSYSTEMS = [s.name for s in DER.design.subsystems]
-#: The parameters the Case 5 reference excites (eha_design.excitation; B_e and K_vis only
+#: The parameters the Case 5 reference excites (eha_design.analysis.excitation; B_e and K_vis only
 #: as a sum, C_el below 1 % of its balance).
 EXCITED = ("m_e", "F_c", "F_sc", "C_h", "J_m", "B_m", "R_e")
 

@@ -1,4 +1,4 @@
-"""The derivation documents (eha_design.derive, ``eha-design derive``).
+"""The derivation documents (eha_design.vdc.documents, ``eha-design derive``).
 
 The committed ``derivations/*.md`` are regenerated into a temporary folder and compared
 as text: a change of the model, a design or the engine that is not followed by
@@ -15,10 +15,10 @@ import pytest
 import sympy as sp
 
 from eha_design.cli import main
-from eha_design.derive import DOCUMENT_NAMES, Notation, render_derivations
-from eha_design.design import load_design
-from eha_design.errata import compute_errata
-from eha_design.verification import verify
+from eha_design.vdc.documents import DOCUMENT_NAMES, Notation, render_derivations
+from eha_design.vdc.design import load_design
+from eha_design.vdc.errata import compute_errata
+from eha_design.vdc.verification import verify
 
 REPO = Path(__file__).resolve().parent.parent
 COMMITTED = REPO / "derivations"

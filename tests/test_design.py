@@ -10,8 +10,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
-from eha_design import DesignError, model, pfunction
-from eha_design.design import derive, load_design, parse_design
+from eha_design import DesignError
+from eha_design.plant import model
+from eha_design.vdc import pfunction
+from eha_design.vdc.design import derive, load_design, parse_design
 
 
 def _default_data():

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 
 from eha_design import builtin_plant
-from eha_design.cases import get_case
+from eha_design.sim.cases import get_case
 from eha_design.controllers import get_controller, shipped_gains
-from eha_design.design import derive, load_design
-from eha_design.excitation import ParameterExcitation, column_excitation, excitation_report
-from eha_design.simulation import simulate_closed_loop
+from eha_design.vdc.design import derive, load_design
+from eha_design.analysis.excitation import ParameterExcitation, column_excitation, excitation_report
+from eha_design.sim.simulation import simulate_closed_loop
 
 t = np.linspace(0, 4 * np.pi, 2000, endpoint=False)  # whole periods: rms(sin) = rms(cos)
 

@@ -1,6 +1,6 @@
 """The exported controller (C library, Python module) against the simulated one.
 
-Reference: the closed loops of :func:`eha_design.simulation.simulate_closed_loop` (Cases 1
+Reference: the closed loops of :func:`eha_design.sim.simulation.simulate_closed_loop` (Cases 1
 and 3, full length, default gains and plant) recorded as test vectors, and the CasADi
 controller itself. Tolerance 1e-9 on ``|du| / max(|u|, 1 V)`` and on each state relative to
 its range (:mod:`eha_design.export.vectors`); the export actually reproduces the bits,
@@ -25,8 +25,8 @@ from eha_design.export import c as cexp
 from eha_design.export import python as pyexp
 from eha_design.export.consistent import make_consistent
 from eha_design.export.vectors import VectorSet, record_vectors
-from eha_design.gains import load_gains
-from eha_design.params import builtin_plant
+from eha_design.controllers.gains import load_gains
+from eha_design.plant.params import builtin_plant
 
 ROOT = Path(__file__).resolve().parents[1]
 GAINS = ROOT / "eha_design" / "data" / "vdc_default.json"
@@ -289,10 +289,10 @@ def test_closed_loop_with_c_controller_gives_the_same_tracking(clib, bundle):
     relative."""
     import casadi as ca
 
-    from eha_design.cases import get_case
-    from eha_design.metrics import compute_metrics
-    from eha_design.sensors import initial_sensor_state, measure, noise_inputs
-    from eha_design.simulation import Trajectory, plant_sample_function, simulate_closed_loop
+    from eha_design.sim.cases import get_case
+    from eha_design.sim.metrics import compute_metrics
+    from eha_design.controllers.sensors import initial_sensor_state, measure, noise_inputs
+    from eha_design.sim.simulation import Trajectory, plant_sample_function, simulate_closed_loop
 
     case = get_case(1).truncated(0.3)
     plant = builtin_plant()
@@ -413,7 +413,7 @@ def test_write_tree_leaves_nothing_when_interrupted(tmp_path):
 
 @needs_gcc
 def test_bench_export_reports_every_variant():
-    from eha_design.export import bench_export
+    from eha_design.bench.export_step import bench_export
 
     t = bench_export(repeat=1, duration=0.02)
     assert set(t.per_variant) == {"C (-O2)", "CasADi from Python", "exported Python"}

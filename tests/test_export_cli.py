@@ -37,7 +37,7 @@ def test_malformed_gains_file(tmp_path, capsys):
 
 
 def test_gains_of_another_controller(tmp_path, capsys):
-    from eha_design.gains import default_gains
+    from eha_design.controllers.gains import default_gains
 
     f = default_gains("pid").write(tmp_path / "pid.json")
     _bad(tmp_path, capsys, ["--gains", str(f), "--target", "c"], "'pid'")
@@ -89,7 +89,7 @@ def test_export_with_check_in_exact_mode(tmp_path, capsys, target):
 def test_a_diverged_recording_is_a_failed_result_and_writes_nothing(tmp_path, capsys, monkeypatch):
     import dataclasses
 
-    from eha_design import simulation
+    from eha_design.sim import simulation
 
     real = simulation.simulate_closed_loop
 

@@ -95,7 +95,7 @@ def test_binary_op_matches_casadi_bit_for_bit(op):
 
 def test_every_op_of_the_vdc_is_printable_and_tested():
     from eha_design.export.consistent import initial_state_function
-    from eha_design.vdc import vdc_controller
+    from eha_design.controllers.vdc import vdc_controller
 
     used = set()
     for mode in ("filter", "exact"):
@@ -120,9 +120,9 @@ def test_constants_and_vector_arguments():
 def test_printed_vdc_step_and_initial_state_equal_casadi():
     """Random states and inputs in both derivative modes: identical outputs, every entry."""
     from eha_design.export.consistent import initial_state_function
-    from eha_design.gains import default_gains
-    from eha_design.params import builtin_plant
-    from eha_design.vdc import vdc_controller
+    from eha_design.controllers.gains import default_gains
+    from eha_design.plant.params import builtin_plant
+    from eha_design.controllers.vdc import vdc_controller
 
     rng = np.random.default_rng(7)
     q = np.array(builtin_plant().as_vector())

@@ -6,7 +6,7 @@ import pytest
 
 from eha_design import GainsError, builtin_plant
 from eha_design.controllers import pid, rsmc, starting_gains
-from eha_design.gains import GainSet, GainSpec, default_gains, load_gains, register_gain_spec
+from eha_design.controllers.gains import GainSet, GainSpec, default_gains, load_gains, register_gain_spec
 
 PID_GAINS = {"Kp_x": 80.0, "Ki_x": 2000.0, "Kp_w": 2.5, "Ki_w": 300.0, "Kp_i": 4.0, "Ki_i": 2500.0}
 
@@ -115,7 +115,7 @@ def test_gain_spec_rules_and_registration():
 
 def test_projection_bounds_out_of_order_are_refused_at_load(tmp_path):
     """Definition 1 needs a < b for every estimate: the vdc spec holds every a_<p>/b_<p> pair."""
-    from eha_design.design import derive, load_design
+    from eha_design.vdc.design import derive, load_design
 
     spec = default_gains("vdc").spec
     params = derive(load_design()).design.parameters

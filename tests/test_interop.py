@@ -1,4 +1,4 @@
-"""python-control interop: the plant and controllers as control systems (eha_design.interop).
+"""python-control interop: the plant and controllers as control systems (eha_design.analysis.interop).
 
 Each numerical test has an independent reference: the toolkit's own simulation engine
 for the closed loop, SciPy's LSODA on the continuous system against the RK4 engine for
@@ -16,10 +16,10 @@ import pytest
 from matplotlib.figure import Figure
 
 from eha_design import builtin_plant
-from eha_design.cases import get_case
+from eha_design.sim.cases import get_case
 from eha_design.controllers import get_controller, starting_gains
 from eha_design.errors import ControllerError, GainsError
-from eha_design.interop import (
+from eha_design.analysis.interop import (
     NOMINAL_PREFIX,
     closed_loop_system,
     controller_system,
@@ -28,10 +28,10 @@ from eha_design.interop import (
     plant_system,
     sampled_plant_system,
 )
-from eha_design.model import STATE_NAMES
-from eha_design.numeric import plant_function
-from eha_design.params import PARAMETER_NAMES
-from eha_design.simulation import simulate_closed_loop, simulate_open_loop
+from eha_design.plant.model import STATE_NAMES
+from eha_design.numeric.functions import plant_function
+from eha_design.plant.params import PARAMETER_NAMES
+from eha_design.sim.simulation import simulate_closed_loop, simulate_open_loop
 
 
 @pytest.fixture(scope="module")

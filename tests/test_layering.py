@@ -1,50 +1,152 @@
-"""DESIGN's direction of imports, held by a test: model <- design <- verification;
-numeric <- model, design; simulation <- numeric; tuning <- simulation; export <- numeric.
-SymPy stops at the bridge and the numeric layer; CasADi-side modules never import it."""
+"""The package layout's rules, held by a test (the rules are stated in each subpackage's
+docstring and in the README's layout table):
+
+* the pipeline's packages import only the packages before them (:data:`ALLOWED`);
+* ``plant/`` and ``vdc/`` never import CasADi; only ``numeric/`` imports both SymPy and CasADi;
+* below the bridge (simulation, tuning, analysis, export) nothing imports SymPy;
+* nothing imports ``cli/``; no module imports itself back through others (no circles).
+
+Every import counts, also one inside a function: a lazy import is still a dependency.
+"""
 
 import ast
 from pathlib import Path
 
+import pytest
+
 PKG = Path(__file__).resolve().parents[1] / "eha_design"
+
+#: Cross-cutting helpers every package may use; they import no package of the pipeline.
+UTILS = {"errors", "io", "limits"}
+#: package -> the packages it may import (besides itself and UTILS), in pipeline order.
+ALLOWED = {
+    "plant": set(),
+    "vdc": {"plant"},
+    "numeric": {"plant", "vdc"},
+    "controllers": {"plant", "vdc", "numeric"},
+    "sim": {"plant", "numeric", "controllers"},
+    "tuning": {"plant", "numeric", "controllers", "sim"},
+    "analysis": {"plant", "vdc", "numeric", "controllers", "sim"},
+    "export": {"plant", "vdc", "numeric", "controllers", "sim"},
+    "report": {"plant", "vdc", "numeric", "controllers", "sim", "tuning", "analysis", "export"},
+    "bench": {"plant", "vdc", "numeric", "controllers", "sim", "tuning", "analysis", "export"},
+    "cli": {"plant", "vdc", "numeric", "controllers", "sim", "tuning", "analysis", "export", "report", "bench"},
+    **{u: set() for u in UTILS},
+}
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(PKG.parent).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+MODULES = {_module_name(f): f for f in PKG.rglob("*.py")}
 
 
 def _imports(path: Path) -> set[str]:
+    """Absolute names of everything ``path`` imports (modules, and module.attribute for
+    ``from m import a``)."""
+    me = _module_name(path)
+    pkg = me if path.name == "__init__.py" else me.rsplit(".", 1)[0]
     out = set()
-    for node in ast.walk(ast.parse(path.read_text())):
+    tree = ast.parse(path.read_text())
+    # imports for annotations only (``if TYPE_CHECKING:``) are not run, so not dependencies
+    typing_only = {id(n) for node in ast.walk(tree) if isinstance(node, ast.If)
+                   and getattr(node.test, "id", getattr(node.test, "attr", None)) == "TYPE_CHECKING"
+                   for stmt in node.body for n in ast.walk(stmt)}
+    for node in ast.walk(tree):
+        if id(node) in typing_only:
+            continue
         if isinstance(node, ast.Import):
             out |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom):
-            mod = node.module or ""
-            out.add(("." * node.level) + mod)
-            out |= {("." * node.level) + (mod + "." if mod else "") + a.name for a in node.names}
+            if node.level:
+                base = pkg.split(".")[: len(pkg.split(".")) - (node.level - 1)]
+                mod = ".".join(base + ([node.module] if node.module else []))
+            else:
+                mod = node.module or ""
+            # ``from pkg import mod`` depends on pkg.mod, ``from mod import name`` on mod
+            out |= {f"{mod}.{a.name}" if f"{mod}.{a.name}" in MODULES else mod for a in node.names}
     return out
 
 
-def _uses(path: Path, *names: str) -> set[str]:
-    imps = _imports(path)
-    return {n for n in names if any(i == n or i.startswith(n + ".") or i.lstrip(".") == n.lstrip(".")
-                                    or i.lstrip(".").startswith(n.lstrip(".") + ".") for i in imps)}
+def _internal_deps(name: str) -> set[str]:
+    """The package's modules that ``name`` imports (an attribute import counts as its module)."""
+    deps = set()
+    for i in _imports(MODULES[name]):
+        while i and i not in MODULES:
+            i = i.rpartition(".")[0]
+        if i and i != name and i != "eha_design":
+            deps.add(i)
+    return deps
 
 
-def test_numeric_side_never_imports_sympy():
-    # Below the bridge: simulation, cases, metrics, tuning, controllers, export.
-    files = [PKG / f for f in ("simulation.py", "cases.py", "metrics.py", "tuning.py", "controller.py", "bound.py",
-                                    "causal.py")]
-    files += sorted((PKG / "controllers").glob("*.py")) + sorted((PKG / "export").glob("*.py"))
-    for f in files:
-        assert "sympy" not in {i.split(".")[0] for i in _imports(f)}, f
+def _package(name: str) -> str:
+    parts = name.split(".")
+    return parts[1] if len(parts) > 1 else ""
 
 
-def test_upstream_modules_do_not_import_downstream():
-    assert not _uses(PKG / "model.py", ".design", ".verification", ".numeric", ".simulation")
-    assert not _uses(PKG / "design.py", ".verification", ".numeric", ".simulation", ".tuning")
-    assert not _uses(PKG / "verification.py", ".numeric", ".simulation", ".tuning", ".export")
-    assert not _uses(PKG / "simulation.py", ".tuning", ".export", ".report", ".bound")
-    # The bound sits beside tuning: it optimises over the simulator, no controller inside.
-    assert not _uses(PKG / "bound.py", ".tuning", ".export", ".report", ".controllers", ".vdc")
-    # The causal reference builds its own controller on the numeric layer and the baselines'
-    # operating point; it does not tune, export or reach into the VDC.
-    assert not _uses(PKG / "causal.py", ".tuning", ".export", ".report", ".vdc", ".bound")
-    for f in PKG.rglob("*.py"):
-        if f.parent.name != "cli" and f.name != "__main__.py":
-            assert not any(i.lstrip(".").startswith("cli") for i in _imports(f)), f
+def _third_party(name: str) -> set[str]:
+    return {i.split(".")[0] for i in _imports(MODULES[name])}
+
+
+def test_every_module_sits_in_a_known_package():
+    unknown = {n for n in MODULES if _package(n) not in ALLOWED and n not in ("eha_design", "eha_design.__main__")}
+    assert not unknown, unknown
+
+
+@pytest.mark.parametrize("name", sorted(n for n in MODULES if _package(n) in ALLOWED))
+def test_packages_import_only_the_packages_before_them(name):
+    pkg = _package(name)
+    bad = {d for d in _internal_deps(name)
+           if _package(d) not in ALLOWED[pkg] | UTILS | {pkg}}
+    assert not bad, f"{name} ({pkg}/) imports {sorted(bad)}; {pkg}/ may import {sorted(ALLOWED[pkg])}"
+
+
+def test_plant_and_vdc_never_import_casadi():
+    for n in MODULES:
+        if _package(n) in ("plant", "vdc"):
+            assert "casadi" not in _third_party(n), n
+
+
+def test_only_numeric_imports_both_sympy_and_casadi():
+    both = {n for n in MODULES if {"sympy", "casadi"} <= _third_party(n)}
+    assert both and all(_package(n) == "numeric" for n in both), sorted(both)
+
+
+def test_nothing_below_the_bridge_imports_sympy():
+    for n in MODULES:
+        if _package(n) in ("controllers", "sim", "tuning", "analysis", "export"):
+            assert "sympy" not in _third_party(n), n
+
+
+def test_nothing_imports_the_cli():
+    for n in MODULES:
+        if _package(n) != "cli" and n != "eha_design.__main__":
+            assert not any(d.startswith("eha_design.cli") for d in _internal_deps(n)), n
+
+
+def test_no_import_circles():
+    # depth-first search over the module graph; a back edge is a circle
+    graph = {n: _internal_deps(n) - {"eha_design"} for n in MODULES}
+    state, cycles = {}, []
+
+    def visit(n, stack):
+        state[n] = 1
+        for d in sorted(graph[n]):
+            if state.get(d) == 1:
+                cycles.append(stack[stack.index(d):] + [d])
+            elif d not in state:
+                visit(d, stack + [d])
+        state[n] = 2
+
+    for n in sorted(graph):
+        if n not in state:
+            visit(n, [n])
+    assert not cycles, "\n".join(" -> ".join(c) for c in cycles)
+
+
+def test_the_graph_holds_known_edges():
+    # the graph the checks read is the real one (relative imports resolved): known edges are in it
+    assert "eha_design.plant.model" in _internal_deps("eha_design.numeric.functions")
+    assert "sympy" in _third_party("eha_design.plant.model")

@@ -7,7 +7,7 @@ import sympy as sp
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from eha_design import model as m
+from eha_design.plant import model as m
 
 u = sp.Symbol("u", real=True)
 

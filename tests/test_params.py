@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from eha_design import ParameterError, PlantParams, builtin_plant
-from eha_design.params import PARAMETER_NAMES
+from eha_design.plant.params import PARAMETER_NAMES
 
 
 def test_li2018_values():

@@ -9,13 +9,26 @@ import numpy as np
 import pytest
 
 from eha_design import builtin_plant
-from eha_design.cases import get_case
+from eha_design.sim.cases import get_case
 from eha_design.controllers import get_controller, starting_gains
-from eha_design.metrics import (AT_LIMIT_FLAG, HF_FLAG, OSC_AMPLITUDE, compute_metrics, effort_metrics,
-                                oscillation)
-from eha_design.sensors import (SIGNALS, SensorError, SensorProfile, SignalSensor, load_sensors, measure,
-                                noise_inputs)
-from eha_design.simulation import Trajectory, plant_sample_function, simulate_closed_loop
+from eha_design.sim.metrics import (
+    AT_LIMIT_FLAG,
+    HF_FLAG,
+    OSC_AMPLITUDE,
+    compute_metrics,
+    effort_metrics,
+    oscillation,
+)
+from eha_design.controllers.sensors import (
+    SIGNALS,
+    SensorError,
+    SensorProfile,
+    SignalSensor,
+    load_sensors,
+    measure,
+    noise_inputs,
+)
+from eha_design.sim.simulation import Trajectory, plant_sample_function, simulate_closed_loop
 
 PLANT = builtin_plant()
 

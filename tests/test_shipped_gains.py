@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 
 from eha_design import builtin_plant
-from eha_design.cases import get_case
+from eha_design.sim.cases import get_case
 from eha_design.controllers import get_controller, shipped_gains
-from eha_design.gains import builtin_gains
-from eha_design.metrics import compute_metrics
-from eha_design.simulation import simulate_closed_loop
+from eha_design.controllers.gains import builtin_gains
+from eha_design.sim.metrics import compute_metrics
+from eha_design.sim.simulation import simulate_closed_loop
 
 PLANT = builtin_plant()
 

@@ -9,7 +9,7 @@ from scipy.integrate import solve_ivp
 
 import reference_plant
 from eha_design import PlantParams, builtin_plant
-from eha_design.simulation import CSV_HEADER, simulate_open_loop
+from eha_design.sim.simulation import CSV_HEADER, simulate_open_loop
 
 
 def _radau(plant, voltage, t_eval):

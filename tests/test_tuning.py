@@ -9,8 +9,8 @@ import pytest
 
 from eha_design import CaseError, builtin_plant
 from eha_design.controllers import starting_gains
-from eha_design.gains import load_gains
-from eha_design.tuning import TuningConfig, build_problem, sample_plants, tune
+from eha_design.controllers.gains import load_gains
+from eha_design.tuning.tuner import TuningConfig, build_problem, sample_plants, tune
 
 PLANT = builtin_plant()
 # Small, fast problems: one case cut short, no compilation.
@@ -89,7 +89,7 @@ def test_robust_terms_run_each_plant():
     robust costs equal to the nominal one)."""
     import casadi as ca
 
-    from eha_design.tuning import _Builder
+    from eha_design.tuning.tuner import _Builder
 
     prob = build_problem(TuningConfig(controller="pid", robust=2, noise_seeds=1, **FAST), PLANT)
     costs = np.asarray(prob.terms_function(0.25)(prob.x0)[0]).ravel()
@@ -164,9 +164,9 @@ def test_cli_writes_gains(tmp_path):
 def test_cli_refuses_gains_that_validate_worse(tmp_path, monkeypatch, capsys):
     """Gains that validate worse than the start on a tuning case: exit 1, --out untouched,
     the result kept beside it; --allow-worse writes it."""
-    import eha_design.tuning as tuning_mod
+    import eha_design.tuning.tuner as tuning_mod
     from eha_design.cli import main
-    from eha_design.tuning import CaseReport, TuningResult
+    from eha_design.tuning.tuner import CaseReport, TuningResult
 
     g = starting_gains("pid", PLANT)
     worse = TuningResult("max_iter", "IPOPT max_iter", g, -10.0, -11.0,
@@ -216,7 +216,7 @@ def test_vdc_composite_update_is_held_off_while_tuning_and_written_back():
 def test_cli_notes_a_case_the_tuning_made_worse():
     """The tune command says which case validates worse than the start, and what to try."""
     from eha_design.cli.tune import validation_notes
-    from eha_design.tuning import CaseReport, TuningResult
+    from eha_design.tuning.tuner import CaseReport, TuningResult
     cases = (CaseReport(1, -11.0, -13.0, 4.6e-8, 1.6e-8), CaseReport(4, -9.7, -10.4, 1.89e-7, 4.59e-6),
              CaseReport(2, -9.0, -9.5, None, 1e-7))
     r = TuningResult("max_iter", "", None, -10.0, -11.0, cases, 11, 1.0)

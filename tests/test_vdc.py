@@ -5,11 +5,13 @@ import pytest
 import sympy as sp
 from scipy.linalg import expm
 
-from eha_design import model, pfunction
-from eha_design.design import REFERENCE, derive, load_design
-from eha_design.filters import filter_step
-from eha_design.params import PARAMETER_NAMES, builtin_plant
-from eha_design.vdc import LIMITS, current_limit_voltages, dead_zone_inverse, design_defaults, design_gains, vdc_controller
+from eha_design.plant import model
+from eha_design.vdc import pfunction
+from eha_design.vdc.design import REFERENCE, derive, load_design
+from eha_design.vdc.filters import filter_step
+from eha_design.plant.params import PARAMETER_NAMES, builtin_plant
+from eha_design.controllers.vdc import design_defaults, design_gains, vdc_controller
+from eha_design.numeric.vdc_step import LIMITS, current_limit_voltages, dead_zone_inverse
 
 DER = derive(load_design())
 PLANT = builtin_plant()
@@ -93,7 +95,7 @@ def test_generated_step_equals_the_symbolic_laws():
 def _estimated_plant(q, theta_hat):
     """The plant vector with each symbol the design's parameters define set from the
     estimates (E_e = V_e / (4 C_h), F_s = F_sc + F_c, the others directly)."""
-    from eha_design.design import parameter_coordinates
+    from eha_design.vdc.design import parameter_coordinates
     coords = parameter_coordinates(DER.design.parameters, "test")
     vals = {p.true: v for p, v in zip(DER.design.parameters, theta_hat)}
     vals |= {model.P[n]: q[k] for k, n in enumerate(PARAMETER_NAMES)}
@@ -111,7 +113,7 @@ def test_exact_rates_match_finite_differences():
     gd = _gains()
     g = np.array([gd[n] for n in ctrl.gain_names])
     q = np.array(PLANT.as_vector())
-    from eha_design.bridge import casadi_function
+    from eha_design.numeric.bridge import casadi_function
     chain = ctrl.aux["required_chain"]
     nominal = casadi_function("f", [("x", model.STATE), ("u", [model.u_e]), ("F_e", [model.F_e]), ("p", model.PARAMS)],
                               [("xdot", list(model.state_derivative(model.u_e)))])
@@ -169,8 +171,8 @@ def test_dead_zone_inverse(u_d):
 def test_estimates_respect_bounds_on_case5():
     """Over Case 5 each estimate stays within its bounds plus the P-function's margin,
     measured as the largest |s|/c the run produced (the correction dynamics)."""
-    from eha_design.cases import get_case
-    from eha_design.simulation import simulate_closed_loop
+    from eha_design.sim.cases import get_case
+    from eha_design.sim.simulation import simulate_closed_loop
 
     ctrl = vdc_controller()
     gd = _gains()

@@ -11,9 +11,9 @@ from importlib import resources
 import pytest
 import sympy as sp
 
-from eha_design.design import load_design, parse_design
-from eha_design.errata import compute_errata, load_printed
-from eha_design.verification import verify
+from eha_design.vdc.design import load_design, parse_design
+from eha_design.vdc.errata import compute_errata, load_printed
+from eha_design.vdc.verification import verify
 
 
 def _data(name="eha5"):

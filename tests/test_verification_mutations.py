@@ -13,10 +13,21 @@ from importlib import resources
 import pytest
 import sympy as sp
 
-from eha_design import deciding
-from eha_design.design import derive, load_design
-from eha_design.verification import (ADAPTATION, CHAIN, CLAIMED, DISSIPATION, FILTER_FORM, FILTER_STABLE,
-                                     LOWER, SIGNS, SMOOTHNESS, WEIGHTS, verify)
+from eha_design.vdc import deciding
+from eha_design.vdc.design import derive, load_design
+from eha_design.vdc.verification import (
+    ADAPTATION,
+    CHAIN,
+    CLAIMED,
+    DISSIPATION,
+    FILTER_FORM,
+    FILTER_STABLE,
+    LOWER,
+    SIGNS,
+    SMOOTHNESS,
+    WEIGHTS,
+    verify,
+)
 
 SOURCE = resources.files("eha_design").joinpath("data", "design_eha5.toml").read_text()
 RV = 'definition = "dx_ed + lambda*(x_ed - x_e)"'
@@ -191,7 +202,7 @@ def test_cli_budget_option(tmp_path):
 
 
 def test_a_mismatch_is_refuted_by_numbers_without_simplifying(monkeypatch):
-    from eha_design import model
+    from eha_design.plant import model
 
     def no_simplify(*a, **k):
         raise AssertionError("simplify was called on a refutable expression")

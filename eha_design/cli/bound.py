@@ -1,7 +1,7 @@
 """``eha-design bound``: the best tracking any controller could reach on a case.
 
 Runs a controller on the case (the start, and the figure the bound is compared with),
-then :func:`eha_design.bound.tracking_bound`. Prints both RMS errors over the window;
+then :func:`eha_design.analysis.bound.tracking_bound`. Prints both RMS errors over the window;
 with ``--out DIR`` writes ``bound.json``, ``trajectory.csv`` (the optimal command
 replayed on the exact plant) and ``error.png``/``voltage_current.png`` overlaying the
 controller and the optimum. Every input is checked before anything is written.
@@ -15,8 +15,13 @@ import sys
 from pathlib import Path
 
 from ..limits import MAX_BOUND_ITER
-from .common import (add_comparison_arguments, check_out_folder, controller_and_gains, positive_float,
-                     write_comparison)
+from .common import (
+    add_comparison_arguments,
+    check_out_folder,
+    controller_and_gains,
+    positive_float,
+    write_comparison,
+)
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -41,12 +46,12 @@ def add(sub: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ..bound import check_max_iter, tracking_bound
-    from ..cases import get_case
+    from ..analysis.bound import check_max_iter, tracking_bound
+    from ..sim.cases import get_case
     from ..errors import CaseError
-    from ..params import load_plant
-    from ..sensors import load_sensors
-    from ..simulation import simulate_closed_loop
+    from ..plant.params import load_plant
+    from ..controllers.sensors import load_sensors
+    from ..sim.simulation import simulate_closed_loop
 
     # --- every input first ----------------------------------------------------------------
     case = get_case(args.case)

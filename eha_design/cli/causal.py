@@ -1,7 +1,7 @@
 """``eha-design causal``: what a causal LQ (or MPC) controller that knows the plant (and the
 load's spectrum) reaches on a case, beside a controller of the toolkit.
 
-Runs :func:`eha_design.causal.causal_reference` (a sweep of the LQ weights) and the
+Runs :func:`eha_design.analysis.causal.causal_reference` (a sweep of the LQ weights) and the
 controller on the same case; prints each setting and both RMS errors over the window.
 With ``--out DIR`` writes ``causal.json``, ``trajectory.csv`` (the best setting's run) and
 ``error.png``/``voltage_current.png`` overlaying the controller and the LQ reference.
@@ -17,10 +17,16 @@ import sys
 from pathlib import Path
 
 from ..limits import MPC_HORIZON_MAX
-from .common import add_comparison_arguments, check_out_folder, controller_and_gains, float_list, write_comparison
+from .common import (
+    add_comparison_arguments,
+    check_out_folder,
+    controller_and_gains,
+    float_list,
+    write_comparison,
+)
 
 
-#: eha_design.causal.LOAD_MODELS, spelled here so that building the parser imports no
+#: eha_design.analysis.causal.LOAD_MODELS, spelled here so that building the parser imports no
 #: CasADi (a test holds the two equal).
 LOAD_MODELS = ("spectrum", "persistent")
 
@@ -43,10 +49,10 @@ def add(sub: argparse._SubParsersAction) -> None:
                    help="what the LQ knows of the load: its generating spectrum, or only that its "
                    "rate persists (what the VDC's exact rates assume); default spectrum")
     p.add_argument("--rho", type=float_list, default=None, metavar="LIST",
-                   help="voltage weights swept, comma-separated (default: eha_design.causal.RHO_DEFAULT, "
+                   help="voltage weights swept, comma-separated (default: eha_design.analysis.causal.RHO_DEFAULT, "
                    "printed when the command runs)")
     p.add_argument("--q-v", type=float_list, default=None, metavar="LIST",
-                   help="velocity weights swept, comma-separated (default: eha_design.causal.Q_V_DEFAULT)")
+                   help="velocity weights swept, comma-separated (default: eha_design.analysis.causal.Q_V_DEFAULT)")
     p.add_argument("--horizon", type=int, default=0, metavar="N",
                    help=f"0: the LQ controller clipped at the limits (default); N >= 1 (at most {MPC_HORIZON_MAX}): "
                    "its MPC, an N-sample prediction within the bus voltage and the current limit, LQ cost-to-go at "
@@ -64,13 +70,13 @@ def _um(v: float | None) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ..causal import Q_V_DEFAULT, RHO_DEFAULT, causal_reference, check_sweep
-    from ..cases import get_case
+    from ..analysis.causal import Q_V_DEFAULT, RHO_DEFAULT, causal_reference, check_sweep
+    from ..sim.cases import get_case
     from ..io import atomic_write_text
-    from ..metrics import compute_metrics
-    from ..params import load_plant
-    from ..sensors import load_sensors
-    from ..simulation import simulate_closed_loop
+    from ..sim.metrics import compute_metrics
+    from ..plant.params import load_plant
+    from ..controllers.sensors import load_sensors
+    from ..sim.simulation import simulate_closed_loop
 
     # --- every input first ----------------------------------------------------------------
     case = get_case(args.case)
@@ -83,7 +89,7 @@ def _run(args: argparse.Namespace) -> int:
     profile = load_sensors(args.sensors)
     ctrl, gains, options = controller_and_gains(args.controller, args.gains, plant, args.derivatives, profile)
     check_out_folder(args.out)
-    # The MPC form reads ideal sensors only (eha_design.causal.causal_reference).
+    # The MPC form reads ideal sensors only (eha_design.analysis.causal.causal_reference).
     ref_sensors = profile if args.horizon == 0 else load_sensors("ideal")
 
     # --- run --------------------------------------------------------------------------------

@@ -62,7 +62,7 @@ def add_comparison_arguments(p: argparse.ArgumentParser, compared: str) -> None:
 
 def add_sensor_arguments(p: argparse.ArgumentParser, seed: bool = True) -> None:
     """``--sensors NAME|FILE`` (default ``typical``) and, with ``seed``, ``--noise-seed``."""
-    from ..sensors import BUILTIN_PROFILES, DEFAULT_PROFILE
+    from ..controllers.sensors import BUILTIN_PROFILES, DEFAULT_PROFILE
 
     p.add_argument("--sensors", default=DEFAULT_PROFILE, metavar="NAME|FILE",
                    help=f"sensor profile: {', '.join(BUILTIN_PROFILES)} or a TOML file (default "
@@ -97,7 +97,7 @@ def write_comparison(out, json_name: str, result: dict, pair, case, plant, title
     ``json_name`` holding ``result``; each file atomically. Returns the names written."""
     import json
 
-    from .. import plots
+    from ..report import plots
     from ..io import atomic_write_text
 
     figures = {
@@ -123,7 +123,7 @@ def controller_and_gains(name: str, gains_path, plant, derivatives: str | None, 
     """
     from ..controllers import get_controller, shipped_gains
     from ..errors import GainsError
-    from ..gains import load_gains
+    from ..controllers.gains import load_gains
 
     if gains_path is not None:
         gains = load_gains(gains_path)

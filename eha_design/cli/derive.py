@@ -23,8 +23,8 @@ def add(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..derive import render_derivations
-    from ..design import load_design
+    from ..vdc.documents import render_derivations
+    from ..vdc.design import load_design
     from .common import check_out_folder
 
     design = load_design(args.design)

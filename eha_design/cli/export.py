@@ -39,8 +39,8 @@ def add(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..export import DEFAULT_CASES, ExportSpec, export
-    from ..gains import load_gains
-    from ..params import load_plant
+    from ..controllers.gains import load_gains
+    from ..plant.params import load_plant
 
     # Every input is read and checked before any work starts, so bad input writes nothing.
     spec = ExportSpec(load_gains(args.gains), load_plant(args.plant), target=args.target,

@@ -27,8 +27,8 @@ def add(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..report import write_report
-    from ..sensors import load_sensors
+    from ..report.writer import write_report
+    from ..controllers.sensors import load_sensors
 
     check_out_folder(args.out)
     load_sensors(args.sensors)  # a bad profile is refused before anything runs

@@ -19,8 +19,15 @@ import time
 from pathlib import Path
 
 from ..limits import MAX_DURATION_S
-from .common import (add_sensor_arguments, check_out_file, check_out_folder, controller_and_gains, finite_float,
-                     positive_float, write_png)
+from .common import (
+    add_sensor_arguments,
+    check_out_file,
+    check_out_folder,
+    controller_and_gains,
+    finite_float,
+    positive_float,
+    write_png,
+)
 
 CONTROLLERS = ("vdc", "pid", "rsmc", "open-loop")
 FIGURES = ("error.png", "voltage_current.png", "pressure.png", "estimates.png")
@@ -72,8 +79,8 @@ def _run_simulate(args: argparse.Namespace) -> int:
 
 def _run_open_loop(args: argparse.Namespace) -> int:
     from ..errors import CaseError
-    from ..params import load_plant
-    from ..simulation import N_SUB_DEFAULT, check_duration, simulate_open_loop
+    from ..plant.params import load_plant
+    from ..sim.simulation import N_SUB_DEFAULT, check_duration, simulate_open_loop
 
     if args.controller != "open-loop":
         raise CaseError(f"--controller {args.controller} needs --case N (1-5)")
@@ -113,15 +120,15 @@ def _n_sub(value: int | None, default: int) -> int:
 
 
 def _run_case(args: argparse.Namespace) -> int:
-    from ..cases import get_case
+    from ..sim.cases import get_case
     from ..controllers.open_loop import open_loop_controller
     from ..errors import CaseError, GainsError
-    from ..gains import GainSet
+    from ..controllers.gains import GainSet
     from ..io import atomic_write_text
-    from ..metrics import compute_metrics
-    from ..params import load_plant
-    from ..sensors import load_sensors
-    from ..simulation import N_SUB_DEFAULT, simulate_closed_loop
+    from ..sim.metrics import compute_metrics
+    from ..plant.params import load_plant
+    from ..controllers.sensors import load_sensors
+    from ..sim.simulation import N_SUB_DEFAULT, simulate_closed_loop
 
     # --- every input first: nothing is written before all of them are good ---------------
     case = get_case(args.case)
@@ -169,7 +176,7 @@ def _run_case(args: argparse.Namespace) -> int:
     }
 
     # --- outputs (each atomically) ----------------------------------------------------------
-    from .. import plots
+    from ..report import plots
 
     files = {"metrics.json": None, "trajectory.csv": None}
     figures = {

@@ -54,11 +54,11 @@ def add(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..gains import load_gains
-    from ..params import load_plant
-    from ..tuning import TuningConfig, check_start, tune
+    from ..controllers.gains import load_gains
+    from ..plant.params import load_plant
+    from ..tuning.tuner import TuningConfig, check_start, tune
 
-    from ..sensors import load_sensors
+    from ..controllers.sensors import load_sensors
 
     plant = load_plant(args.plant)
     load_sensors(args.sensors)  # a bad profile is refused before anything is compiled

@@ -8,7 +8,7 @@ import sys
 
 from .common import positive_float
 
-#: eha_design.deciding.DEFAULT_BUDGET (not imported here: the parser is built without SymPy;
+#: eha_design.vdc.deciding.DEFAULT_BUDGET (not imported here: the parser is built without SymPy;
 #: tests/test_verification.py holds the two equal).
 _DEFAULT_BUDGET_TEXT = "120"
 
@@ -32,11 +32,11 @@ def add(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..deciding import DEFAULT_BUDGET, Undecided, time_budget
-    from ..design import load_design
-    from ..errata import compute_errata
-    from ..report_verify import verification_dict, verification_text
-    from ..verification import verify
+    from ..vdc.deciding import DEFAULT_BUDGET, Undecided, time_budget
+    from ..vdc.design import load_design
+    from ..vdc.errata import compute_errata
+    from ..vdc.proof_report import verification_dict, verification_text
+    from ..vdc.verification import verify
 
     budget = DEFAULT_BUDGET if args.budget is None else args.budget
     design = load_design(args.design)

@@ -1,10 +1,10 @@
 """Registry of sampled controllers: one name -> one factory, its gains and its defaults.
 
-``get_controller(name, **options)`` builds a :class:`~eha_design.controller.SampledController`.
+``get_controller(name, **options)`` builds a :class:`~eha_design.controllers.base.SampledController`.
 The baselines (``pid``, ``rsmc``) register themselves when this package is imported; a
 controller living elsewhere registers with :func:`register_controller` when its module
 is imported, and :data:`PLUGIN_MODULES` names the module to import on first use (so
-``vdc`` works everywhere - CLI, tuning - as soon as ``eha_design.vdc`` registers it).
+``vdc`` works everywhere - CLI, tuning - as soon as ``eha_design.controllers.vdc`` registers it).
 
 The pattern follows ``scipy.integrate.solve_ivp``'s method table: one entry point, a
 small table, the work in the entries.
@@ -12,61 +12,21 @@ small table, the work in the entries.
 
 from __future__ import annotations
 
-import importlib
 from typing import Any
 
-from ..controller import SampledController
-from ..errors import ControllerError, ParameterError
-from ..errors import GainsError
-from ..gains import GainSet, default_gains, register_gain_spec
-from ..params import PlantParams, builtin_plant
+from ..errors import ControllerError, GainsError, ParameterError
+from ..plant.params import PlantParams, builtin_plant
 from ._entry import ControllerEntry
-
-
-_REGISTRY: dict[str, ControllerEntry] = {}
-
-#: Controllers that live outside this package: name -> module whose import registers it.
-PLUGIN_MODULES: dict[str, str] = {"vdc": "eha_design.vdc"}
-#: Names shown as choices on the command line (whether or not a plug-in is installed).
-KNOWN_NAMES: tuple[str, ...] = ("vdc", "pid", "rsmc")
-
-
-def register_controller(entry: ControllerEntry, replace: bool = False) -> None:
-    """Add ``entry`` to the registry (and its gain spec to :mod:`eha_design.gains`)."""
-    if entry.name in _REGISTRY and _REGISTRY[entry.name] is not entry and not replace:
-        raise ControllerError(f"controller {entry.name!r} is already registered")
-    register_gain_spec(entry.gain_spec, replace=replace)
-    _REGISTRY[entry.name] = entry
-
-
-def load_controller_module(name: str) -> None:
-    """Import the plug-in module that registers ``name``, if there is one and it exists."""
-    if name in _REGISTRY or name not in PLUGIN_MODULES:
-        return
-    module = PLUGIN_MODULES[name]
-    try:
-        importlib.import_module(module)
-    except ModuleNotFoundError as exc:
-        # Only "the plug-in is not installed" means unavailable; a broken plug-in must be loud.
-        if exc.name is None or not module.startswith(exc.name):
-            raise
-
-
-def available_controllers() -> tuple[str, ...]:
-    """Names of the controllers that can be built now (plug-ins loaded on the way)."""
-    for name in PLUGIN_MODULES:
-        load_controller_module(name)
-    return tuple(sorted(_REGISTRY))
-
-
-def controller_entry(name: str) -> ControllerEntry:
-    """The registry entry of ``name``; :class:`ControllerError` if it is not available."""
-    load_controller_module(name)
-    try:
-        return _REGISTRY[name]
-    except KeyError:
-        raise ControllerError(f"controller {name!r} is not available (available: "
-                              f"{', '.join(sorted(_REGISTRY))})") from None
+from .base import SampledController
+from .gains import GainSet, default_gains
+from .registry import (
+    KNOWN_NAMES,
+    PLUGIN_MODULES,
+    available_controllers,
+    controller_entry,
+    load_controller_module,
+    register_controller,
+)
 
 
 def get_controller(name: str, sensors: Any = None, **options: Any) -> SampledController:
@@ -75,9 +35,9 @@ def get_controller(name: str, sensors: Any = None, **options: Any) -> SampledCon
     Parameters
     ----------
     sensors : str, Path or SensorProfile, optional
-        The sensors it will run with (:func:`eha_design.sensors.load_sensors`: ``"typical"``,
+        The sensors it will run with (:func:`eha_design.controllers.sensors.load_sensors`: ``"typical"``,
         ``"ideal"`` or a file). A signal the controller reads that the profile does not
-        measure is estimated by a part of the controller (:mod:`eha_design.estimator`),
+        measure is estimated by a part of the controller (:mod:`eha_design.controllers.estimator`),
         and so is the voltage applied over the last sample when the profile's drive
         applies commands late; the simulations run it under this profile by default. ``None``: the controller
         of the proof, every state measured exactly (the ``ideal`` profile).
@@ -98,8 +58,8 @@ def get_controller(name: str, sensors: Any = None, **options: Any) -> SampledCon
         return ctrl
     from dataclasses import replace
 
-    from ..estimator import with_drive_delay, with_velocity_observer
-    from ..sensors import load_sensors
+    from .estimator import with_drive_delay, with_velocity_observer
+    from .sensors import load_sensors
 
     profile = load_sensors(sensors)
     ctrl = with_drive_delay(ctrl, profile.delay)
@@ -158,7 +118,7 @@ def shipped_gains(name: str, plant: PlantParams | None = None) -> GainSet:
     """The best gains the package ships for ``plant``: the tuned file
     ``data/<name>_tuned.json`` for the built-in ``li2018`` (made by the command in its
     ``source``), else :func:`starting_gains`."""
-    from ..gains import builtin_gains
+    from .gains import builtin_gains
 
     controller_entry(name)
     if plant is None or plant == builtin_plant():

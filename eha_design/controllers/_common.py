@@ -5,7 +5,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from ..params import PARAMETER_NAMES, PlantParams
+from ..plant.params import PARAMETER_NAMES, PlantParams
 
 #: Index of each plant parameter in the ``q`` / ``p`` vectors.
 PIDX = {n: k for k, n in enumerate(PARAMETER_NAMES)}

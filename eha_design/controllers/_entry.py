@@ -6,10 +6,10 @@ import inspect
 from dataclasses import dataclass
 from typing import Callable
 
-from ..controller import SampledController
+from .base import SampledController
 from ..errors import ControllerError
-from ..gains import GainSet, GainSpec
-from ..params import PlantParams
+from .gains import GainSet, GainSpec
+from ..plant.params import PlantParams
 
 
 @dataclass(frozen=True)
@@ -24,7 +24,7 @@ class ControllerEntry:
         ``factory(**options) -> SampledController``; its keyword parameters are the
         options the controller accepts (unknown options are errors).
     gain_spec : GainSpec
-        The controller's gain names and sign rules (registered with :mod:`eha_design.gains`).
+        The controller's gain names and sign rules (registered with :mod:`eha_design.controllers.gains`).
     design_gains : callable, optional
         ``design_gains(plant) -> GainSet``: the documented rule that makes starting
         gains for any plant. Without it, the default gains file serves every plant.

@@ -9,9 +9,9 @@ import math
 import casadi as ca
 import numpy as np
 
-from ..controller import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
+from .base import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
 from ..errors import ControllerError
-from ..params import PARAMETER_NAMES
+from ..plant.params import PARAMETER_NAMES
 
 
 def open_loop_controller(voltage: float, Ts: float = 1e-4) -> SampledController:

@@ -24,7 +24,7 @@ Gains (``pid`` gains files): ``Kp_x [1/s], Ki_x [1/s^2], Kp_w [A s/rad], Ki_w [A
 Kp_i [V/A], Ki_i [V/(A s)]``.
 
 Starting gains (:func:`design_gains`): loop shaping on the plant linearised by
-:func:`eha_design.numeric.linearize_plant` (CasADi Jacobian of the generated plant) at a
+:func:`eha_design.numeric.functions.linearize_plant` (CasADi Jacobian of the generated plant) at a
 piston velocity of ``V_OP`` and half the bus voltage, discretised with zero-order hold at
 ``Ts`` (python-control ``c2d``), with the decoupling feedforwards above closed around it.
 Inner to outer, each loop gets a PI with its zero a factor ``ZERO_RATIO`` below its
@@ -41,10 +41,10 @@ import math
 import casadi as ca
 import numpy as np
 
-from ..controller import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
-from ..gains import GainSet, GainSpec
-from ..numeric import linearize_plant
-from ..params import PARAMETER_NAMES, PlantParams
+from .base import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
+from .gains import GainSet, GainSpec
+from ..numeric.functions import linearize_plant
+from ..plant.params import PARAMETER_NAMES, PlantParams
 from ._entry import ControllerEntry
 from ._common import clamp, design_operating_point, frequency_response, loop_margins, qget
 

@@ -2,7 +2,7 @@ r"""Robust sliding-mode baseline (RSMC, the seed's comparison [4]/[6]) with a bo
 
 The design model is the plant linearised at a sliding operating point (piston velocity
 ``V_OP``, half the bus voltage): ``dx/dt = A(q) x + B(q) u + E(q) F_e``, with ``A, B, E``
-the CasADi Jacobians of the generated plant (:func:`eha_design.numeric.plant_jacobian_function`)
+the CasADi Jacobians of the generated plant (:func:`eha_design.numeric.functions.plant_jacobian_function`)
 evaluated *symbolically in the nominal parameters q* inside the controller, so the same
 controller serves any plant. What the linear model leaves out - the dead zone, friction
 away from its sliding slope, parameter errors - is what the robust term is for.
@@ -56,11 +56,11 @@ import math
 import casadi as ca
 import numpy as np
 
-from ..controller import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
+from .base import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
 from ..errors import ControllerError
-from ..gains import GainSet, GainSpec
-from ..numeric import linearize_plant, plant_function, plant_jacobian_function
-from ..params import PARAMETER_NAMES, PlantParams
+from .gains import GainSet, GainSpec
+from ..numeric.functions import linearize_plant, plant_function, plant_jacobian_function
+from ..plant.params import PARAMETER_NAMES, PlantParams
 from ._common import clamp, design_operating_point, qget, sat_unit
 from ._entry import ControllerEntry
 

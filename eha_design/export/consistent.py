@@ -6,7 +6,7 @@ controller's own ``step``: the same CasADi instruction list under a systematic n
 (``eha_vdc_step_casadi``), checked instruction by instruction, so nothing is retyped.
 
 The initial state (:meth:`SampledController.initial_state`) is NumPy code in
-:mod:`eha_design.vdc`; to run on the target for any first measurement it is composed here,
+:mod:`eha_design.controllers.vdc`; to run on the target for any first measurement it is composed here,
 once, as a CasADi function of the two functions that code calls (the nominal parameters
 ``theta(q)`` and the required-value chain), and checked against ``initial_state`` on the
 recorded first samples and on random points before anything is written.
@@ -19,8 +19,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from ..controller import SampledController
-from ..params import PARAMETER_INFO, PARAMETER_NAMES
+from ..controllers.base import SampledController
+from ..plant.params import PARAMETER_INFO, PARAMETER_NAMES
 from .spec import PREFIX, ExportError, ExportSpec
 
 #: Tolerance of the check that the composed initial-state function equals

@@ -40,7 +40,7 @@ from .vectors import U_FLOOR, VectorSet
 #: Units of the measurement and reference entries (the controller's signal names).
 Y_UNITS = {"x_e": "m", "v_e": "m/s", "P_e": "Pa", "w_e": "rad/s", "i_e": "A", "F_e": "N"}
 R_UNITS = {"x_ed": "m", "dx_ed": "m/s", "ddx_ed": "m/s^2", "d3x_ed": "m/s^3", "d4x_ed": "m/s^4", "d5x_ed": "m/s^5"}
-#: Relations between plant parameters that :class:`~eha_design.params.PlantParams` enforces
+#: Relations between plant parameters that :class:`~eha_design.plant.params.PlantParams` enforces
 #: besides the sign rules (the target checks them too).
 PLANT_RELATIONS = (("b_n", "<", "b_p"),)
 INTERFACE_FILE = f"{PREFIX}_interface.json"
@@ -71,8 +71,8 @@ def describe(bundle, vectors: tuple[VectorSet, ...], target: str | None = None) 
         Default ``bundle.spec.target``.
     """
     from .. import __version__
-    from ..controller import MEASUREMENT_NAMES, REFERENCE_NAMES
-    from ..params import PARAMETER_INFO, PARAMETER_NAMES
+    from ..controllers.base import MEASUREMENT_NAMES, REFERENCE_NAMES
+    from ..plant.params import PARAMETER_INFO, PARAMETER_NAMES
 
     ctrl, spec = bundle.controller, bundle.spec
     gain_units = spec.gains.spec.units

@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 from ..errors import EHAInputError
-from ..gains import GainSet
-from ..params import PlantParams
+from ..controllers.gains import GainSet
+from ..plant.params import PlantParams
 
 #: Export targets: a C99 library or one standalone NumPy module.
 TARGETS = ("c", "python")
@@ -57,7 +57,7 @@ class ExportSpec:
         Cut every case to its first ``duration`` seconds (short vectors for tests);
         ``None`` records the full cases.
     sensors : str, Path or SensorProfile
-        The sensors the controller is built for (:mod:`eha_design.sensors`): the exported
+        The sensors the controller is built for (:mod:`eha_design.controllers.sensors`): the exported
         step contains the estimators the profile needs (velocity observer, the drive's
         delay line), and the test vectors record the profile's readings. Default
         ``typical``: the controller as it will run on the actuator.
@@ -76,11 +76,11 @@ class ExportSpec:
     controller_options: Mapping[str, Any] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        from ..cases import CASE_NUMBERS
-        from ..vdc import DERIVATIVE_MODES
+        from ..sim.cases import CASE_NUMBERS
+        from ..controllers.vdc import DERIVATIVE_MODES
 
         if not isinstance(self.gains, GainSet):
-            raise ExportError(f"gains = {self.gains!r} is not a GainSet (load it with eha_design.gains.load_gains)")
+            raise ExportError(f"gains = {self.gains!r} is not a GainSet (load it with eha_design.controllers.gains.load_gains)")
         if self.gains.controller != CONTROLLER:
             raise ExportError(f"{self.gains.origin}: controller = {self.gains.controller!r}; the export "
                               f"generates the {CONTROLLER!r} controller only (give a gains file for {CONTROLLER!r})")
@@ -112,7 +112,7 @@ class ExportSpec:
                 raise ExportError(f"duration = {self.duration!r} must be a positive number of seconds or None")
         object.__setattr__(self, "cases", cases)
         object.__setattr__(self, "controller_options", dict(opts))
-        from ..sensors import load_sensors, noise_inputs
+        from ..controllers.sensors import load_sensors, noise_inputs
 
         object.__setattr__(self, "sensors", load_sensors(self.sensors))
         noise_inputs(0, self.seed)  # validates the seed

@@ -1,7 +1,7 @@
 """Test vectors: the simulated closed loop, recorded so that an exported controller can replay it.
 
 A vector file holds, for one case, every sample's measurement ``y``, reference ``r``, the
-simulated controller's command ``u`` (from :func:`eha_design.simulation.simulate_closed_loop`)
+simulated controller's command ``u`` (from :func:`eha_design.sim.simulation.simulate_closed_loop`)
 and its state ``c`` *before* that sample's step (the first row is the initial state), plus
 the gains ``g`` and nominal plant ``q`` of the run. An exported controller, started with
 ``init(y[0], r[0])`` and stepped with each ``(y[k], r[k])``, must reproduce ``u[k]`` and
@@ -171,7 +171,7 @@ class Recording:
 def record_vectors(bundle) -> Recording:
     """Simulate the cases of ``bundle.spec`` and record them (module docstring).
 
-    The simulated commands come from :func:`~eha_design.simulation.simulate_closed_loop`;
+    The simulated commands come from :func:`~eha_design.sim.simulation.simulate_closed_loop`;
     the states before each step from replaying the recorded measurements through the same
     ``controller.step`` (the simulation does not return them), which must reproduce the
     simulated commands to :data:`REPLAY_RTOL`.
@@ -181,8 +181,8 @@ def record_vectors(bundle) -> Recording:
     bundle : ControllerBundle
         From :func:`eha_design.export.consistent.make_consistent`.
     """
-    from ..cases import get_case
-    from ..simulation import simulate_closed_loop
+    from ..sim.cases import get_case
+    from ..sim.simulation import simulate_closed_loop
 
     spec, ctrl = bundle.spec, bundle.controller
     out, notes = [], []

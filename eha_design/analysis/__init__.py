@@ -1,0 +1,5 @@
+"""Analyses beside the controllers: the preview-optimal bound (:mod:`.bound`), the causal
+LQ reference (:mod:`.causal`), excitation of the estimates (:mod:`.excitation`) and
+python-control interoperability (:mod:`.interop`).
+
+Layering: imports :mod:`eha_design.sim` and everything below it; not tuning, export or report."""

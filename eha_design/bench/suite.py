@@ -1,0 +1,158 @@
+"""The benchmark suite of ``eha-design bench``: one function per pipeline step."""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import Callable
+
+from .timing import Timing, time_runs
+
+
+def bench_verify(repeat: int = 5) -> Timing:
+    """Full verification of the default design (derivation, proof, errata), SymPy cache cleared."""
+    import sympy as sp
+
+    from ..vdc.design import load_design
+    from ..vdc.errata import compute_errata
+    from ..vdc.verification import verify
+
+    def run() -> None:
+        compute_errata(verify(load_design()))
+
+    return time_runs("verify (default design, incl. errata)", run, repeat,
+                     setup=sp.core.cache.clear_cache, note="SymPy cache cleared before each run")
+
+
+def _jit(f):
+    from ..numeric.functions import jit_function
+
+    return jit_function(f, ("-O2",))
+
+
+def bench_simulate(repeat: int = 5) -> Timing:
+    """Closed-loop Case 1 (2 s, 20000 samples at 10 kHz) with VDC (exact derivatives, shipped
+    gains): CasADi VM, JIT-compiled loop (compile time reported apart), and a SciPy
+    ``solve_ivp`` + NumPy loop of the same controller and plant (timed on 0.02 s, scaled)."""
+    import numpy as np
+    from scipy.integrate import solve_ivp
+
+    from ..sim.cases import get_case
+    from ..controllers import get_controller
+    from ..controllers import shipped_gains
+    from ..numeric.functions import plant_function
+    from ..plant.params import builtin_plant
+    from ..sim.simulation import closed_loop_step_function, simulate_closed_loop
+
+    plant = builtin_plant()
+    gains = shipped_gains("vdc", plant)
+    ctrl = get_controller("vdc", derivatives=gains.metadata.get("options", {}).get("derivatives", "filter"))
+    case = get_case(1)
+    g = np.asarray(gains.vector(ctrl.gain_names))
+    q = np.asarray(plant.as_vector())
+    if simulate_closed_loop(ctrl, plant, case, g).diverged:  # also the warm-up (builds functions)
+        raise RuntimeError("the benchmark run diverged; the shipped gains do not fit this build")
+    t_vm = time_runs("vm", lambda: simulate_closed_loop(ctrl, plant, case, g), repeat)
+    t0 = time.perf_counter()
+    step = _jit(closed_loop_step_function(ctrl))
+    loop = step.mapaccum("cl", case.n_samples)
+    c0 = ctrl.initial_state(q, g, np.zeros(6), case.reference[0])
+    z0 = np.concatenate([case.x0, c0])
+    R, F = case.reference[:-1].T, case.F_load[None, :-1]
+    W = np.zeros((12, case.n_samples))  # the ideal profile reads no noise
+    loop(z0, R, F, F, W, g, q, q)
+    compile_s = time.perf_counter() - t0
+    t_jit = time_runs("jit", lambda: loop(z0, R, F, F, W, g, q, q), repeat)
+    # RK4 with 3 sub-steps changes Case 1's RMS error by 0.01 % against 10 (measured):
+    # the coarsest step that still tracks the stiff friction mode.
+    loop3 = _jit(closed_loop_step_function(ctrl, 3)).mapaccum("cl3", case.n_samples)
+    loop3(z0, R, F, F, W, g, q, q)
+    t_jit3 = time_runs("jit3", lambda: loop3(z0, R, F, F, W, g, q, q), repeat)
+    # SciPy: the plant by solve_ivp (RK45, rtol 1e-8) between samples, the controller per sample.
+    f = plant_function()
+    n = 200
+    def scipy_loop() -> None:
+        x, c = np.zeros(5), c0.copy()
+        for k in range(n):
+            u, c_next, _ = ctrl.step(c, np.append(x, case.F_load[k]), case.reference[k], g, q)
+            u = float(u)
+            sol = solve_ivp(lambda t, s: np.asarray(f(s, u, case.F_load[k], q)).ravel(), (0, case.Ts), x,
+                            rtol=1e-8, atol=1e-12)
+            x, c = sol.y[:, -1], np.asarray(c_next).ravel()
+    t_sp = time_runs("scipy", scipy_loop, max(1, repeat // 2))
+    sp_full = t_sp.median * case.n_samples / n
+    rt = case.duration
+    return Timing("simulate (VDC, Case 1, 2 s)", t_jit.runs,
+                  f"JIT-compiled loop {t_jit.median * 1e3:.1f} ms = {rt / t_jit.median:.0f}x real time "
+                  f"(n_sub 10; compile {compile_s:.1f} s, once); with n_sub 3 {t_jit3.median * 1e3:.1f} ms = "
+                  f"{rt / t_jit3.median:.0f}x; CasADi VM {t_vm.median:.2f} s = {rt / t_vm.median:.1f}x; "
+                  f"SciPy solve_ivp + NumPy loop ~{sp_full:.0f} s (measured on 0.02 s) = "
+                  f"{sp_full / t_jit.median:.0f}x slower than the JIT loop")
+
+
+def bench_export_step(repeat: int = 5) -> Timing:
+    """ns per controller step: exported C (-O2) beside the Python paths (eha_design.export)."""
+    from .export_step import bench_export
+
+    return bench_export(repeat=repeat)
+
+
+def bench_tune(repeat: int = 1) -> Timing:
+    """Tuning VDC over cases 1-4 with --robust 3 (IPOPT, exact gradients), then SciPy
+    Nelder-Mead on the same objective given the same wall time; the cost each reaches.
+
+    VDC runs with filter derivatives: with exact (model-based) derivatives the mismatched
+    robust plants chatter and the loop's sensitivities explode (start gradients up to 1e37
+    per decade, measured), so no gradient-based tuner can use them; in filter mode every
+    (case, plant) gradient is of order 1."""
+    import numpy as np
+    from scipy.optimize import minimize
+
+    from ..plant.params import builtin_plant
+    from ..tuning.tuner import TuningConfig, build_problem, tune
+
+    plant = builtin_plant()
+    cfg = TuningConfig(controller="vdc", cases=(1, 2, 3, 4), robust=3, max_iter=30, derivatives="filter")
+    runs = []
+    for k in range(repeat):
+        # Minutes per run: say where it stands (stderr, so the figures on stdout stay clean).
+        print(f"  tune run {k + 1}/{repeat} ...", file=sys.stderr, flush=True)
+        r = tune(cfg, plant)
+        runs.append(r.wall_time_s)
+        print(f"  tune run {k + 1}/{repeat}: {r.wall_time_s:.1f} s, cost {r.cost_start:.3f} -> {r.cost_final:.3f}",
+              file=sys.stderr, flush=True)
+    prob = build_problem(cfg, plant)
+    f = prob.terms_function(cfg.horizon)
+    budget = float(np.median(runs))
+    print(f"  Nelder-Mead for {budget:.0f} s ...", file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    best = [np.inf]
+
+    def obj(x: np.ndarray) -> float:
+        if time.perf_counter() - t0 > budget:
+            raise StopIteration
+        c, peak = (np.asarray(v).ravel() for v in f(np.clip(x, prob.lbx, prob.ubx)))
+        val = float(np.mean(c)) + 1e3 * max(0.0, float(peak[0]) - 1.0)
+        val = val if np.isfinite(val) else 1e9
+        best[0] = min(best[0], val if peak[0] <= 1.0 else np.inf)
+        return val
+
+    try:
+        minimize(obj, prob.x0, method="Nelder-Mead", options={"maxiter": 10**6})
+    except StopIteration:
+        pass
+    if r.ok:
+        gv = np.asarray(r.gains.vector(prob.controller.gain_names))
+        x_ipopt = np.log10(gv[[prob.controller.gain_names.index(n) for n in prob.names]])
+        c_ipopt = float(np.asarray(f(x_ipopt)[0]).mean())
+    else:
+        c_ipopt = float("nan")
+    return Timing("tune (VDC filter mode, cases 1-4, robust 3)", tuple(runs),
+                  f"IPOPT: status {r.status}, cost {r.cost_start:.3f} -> {c_ipopt:.3f} (mean log10 normalised MSE); "
+                  f"Nelder-Mead in the same {budget:.0f} s: best feasible cost {best[0]:.3f}")
+
+
+BENCHMARKS: dict[str, Callable[..., Timing]] = {
+    "verify": bench_verify, "simulate": bench_simulate, "export": bench_export_step, "tune": bench_tune}
+#: Benchmarks that run when none is named (tune takes minutes: ask for it by name).
+DEFAULT_BENCHMARKS = ("verify", "simulate", "export")

@@ -1,0 +1,150 @@
+"""Estimators of unmeasured signals, made part of the controller that needs them.
+
+Two things a controller cannot measure on a real EHA are estimated here: the piston
+velocity (:func:`with_velocity_observer`) and the voltage the drive actually applied
+over the last sample when the drive applies each command some samples late
+(:func:`with_drive_delay`).
+
+The piston velocity ``v_e`` has no sensor on a real EHA (:mod:`eha_design.controllers.sensors`,
+profile ``typical``), and the VDC's required velocity and friction feedforward use it.
+:func:`with_velocity_observer` wraps a controller so that it reads ``v_hat`` in place of
+``v_e``: a second-order observer of the piston driven by the position reading,
+
+    e       = x_m - x_hat
+    x_hat+  = x_hat + Ts (v_hat + 2 omega_v e)
+    v_hat+  = v_hat + Ts (a + omega_v^2 e) / (1 + Ts max(0, -da/dv)),
+
+where ``a`` is the piston's acceleration from the plant model (the second row of
+:func:`eha_design.numeric.functions.plant_function`, the smooth friction, at the measured
+pressure, load and the estimate itself) with the controller's nominal parameters ``q``.
+The model carries the acceleration, so the observer does not lag a moving piston; the
+position feedback removes the model's error. The velocity step is linearly implicit in
+the friction (one Newton step of backward Euler, with the exact CasADi derivative
+``da/dv``): near rest the friction's slope ``F_s / (beta m_e)`` is ~3e4 1/s, and forward
+Euler at 10 kHz multiplies the estimate's error by ``1 - 3`` per sample there (measured:
+gradients of 1e38 per decade through the tuner's loop on Case 2); the negative slope of
+the Stribeck band is left explicit, since dividing by it could vanish. Without friction
+the error dynamics are a double pole at ``1 - omega_v Ts`` (stable for ``omega_v Ts < 2``);
+``omega_v`` [rad/s] is a gain of the
+wrapped controller (every gains file may give it; default :data:`OMEGA_V_DEFAULT`), so the
+tuner tunes it with the rest and the export carries it.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from .base import MEASUREMENT_NAMES, SampledController, signals_read
+from .gains import ESTIMATOR_GAINS
+from ..numeric.functions import plant_function
+
+#: Default observer bandwidth [rad/s] (omega_v Ts = 0.1 at 10 kHz: a well-damped
+#: discrete double pole at 0.9, fast beside the position loop's ~100 rad/s).
+OMEGA_V_DEFAULT = ESTIMATOR_GAINS["omega_v"][0]
+_IV = MEASUREMENT_NAMES.index("v_e")
+#: The observer's estimate as logged: not ``*_hat``, which names parameter estimates in logs
+#: (:data:`eha_design.sim.metrics.ESTIMATE_SUFFIX`), and ``v_e`` is a signal, not a parameter.
+OBSERVED_LOG = "v_e_observed"
+_IX = MEASUREMENT_NAMES.index("x_e")
+
+
+def with_velocity_observer(ctrl: SampledController) -> SampledController:
+    """``ctrl`` reading the observer's ``v_hat`` instead of a measured ``v_e``.
+
+    A controller that does not read ``v_e`` (:func:`eha_design.controllers.base.signals_read`)
+    is returned unchanged: it needs no estimate.
+    """
+    if "v_e" not in signals_read(ctrl):
+        return ctrl
+    f = plant_function(True)
+    nc, ng = len(ctrl.state_names), len(ctrl.gain_names)
+    c = ca.SX.sym("c", nc + 2)
+    y = ca.SX.sym("y", len(MEASUREMENT_NAMES))
+    r = ca.SX.sym("r", ctrl.step.size1_in(2))
+    g = ca.SX.sym("g", ng + 1)
+    q = ca.SX.sym("q", ctrl.step.size1_in(4))
+    x_hat, v_hat, omega = c[nc], c[nc + 1], g[ng]
+    y_in = ca.vertcat(y[:_IV], v_hat, y[_IV + 1:])
+    u, c_next, log = ctrl.step(c[:nc], y_in, r, g[:ng], q)
+    e = y[_IX] - x_hat
+    a = f(ca.vertcat(x_hat, v_hat, y[2], y[3], y[4]), 0, y[5], q)[1]
+    damping = ca.fmax(0, -ca.jacobian(a, v_hat))
+    Ts = ctrl.Ts
+    x_next = x_hat + Ts * (v_hat + 2 * omega * e)
+    v_next = v_hat + Ts * (a + omega**2 * e) / (1 + Ts * damping)
+    step = ca.Function(f"{ctrl.name}_observed_step", [c, y, r, g, q],
+                       [u, ca.vertcat(c_next, x_next, v_next), ca.vertcat(log, v_hat)],
+                       ["c", "y", "r", "g", "q"], ["u", "c_next", "log"])
+
+    def initial_state(q0: np.ndarray, g0: np.ndarray, y0: np.ndarray, r0: np.ndarray) -> np.ndarray:
+        # The run starts at rest: the observer starts at the position reading, at zero velocity.
+        y0 = np.array(y0, dtype=float)
+        y0[_IV] = 0.0
+        inner = np.asarray(ctrl.initial_state(q0, np.asarray(g0)[:ng], y0, r0), dtype=float).ravel()
+        return np.concatenate([inner, [y0[_IX], 0.0]])
+
+    aux = {}
+    inner_init = ctrl.aux.get("initial_state")
+    if inner_init is not None:  # the same start as a CasADi function, for the export
+        y0s, r0s = ca.SX.sym("y0", y.numel()), ca.SX.sym("r0", r.numel())
+        y0r = ca.vertcat(y0s[:_IV], 0, y0s[_IV + 1:])
+        c0 = ca.vertcat(inner_init(y0r, r0s, g[:ng], q), y0s[_IX], 0)
+        aux["initial_state"] = ca.Function(f"{ctrl.name}_observed_initial_state", [y0s, r0s, g, q], [c0],
+                                           ["y0", "r0", "g", "q"], ["c0"])
+    return SampledController(
+        name=ctrl.name, step=step, gain_names=ctrl.gain_names + ("omega_v",),
+        state_names=ctrl.state_names + ("x_hat", "v_hat"), log_names=ctrl.log_names + (OBSERVED_LOG,),
+        initial_state=initial_state, Ts=ctrl.Ts, options={**ctrl.options, "velocity": "observer"}, aux=aux)
+
+
+#: The state in which a controller keeps the voltage applied over the last sample (the VDC's
+#: composite update integrates the electrical balance with it, its exact rates use it).
+APPLIED_STATE = "u_prev"
+
+
+def with_drive_delay(ctrl: SampledController, delay: int) -> SampledController:
+    """``ctrl`` told the truth about the drive: each command is applied ``delay`` samples late.
+
+    A controller that keeps the last applied voltage (a state named :data:`APPLIED_STATE`)
+    believes it is its own last command; with a computation delay that is the command of
+    ``delay`` samples before. The wrapper keeps the commands still in the drive's line and
+    writes the one applied over the coming sample into that state. Measured (VDC, Case 1,
+    typical sensors but exact current, starting gains): without it the electrical balance's
+    composite fit drove ``R_e`` to -87 ohm and ``K_e`` to 36 V s, and the piston to the stroke
+    end (29 mm RMS). A controller without that state is returned unchanged.
+    """
+    if delay <= 0 or APPLIED_STATE not in ctrl.state_names:
+        return ctrl
+    nc = len(ctrl.state_names)
+    j = ctrl.state_names.index(APPLIED_STATE)
+    c = ca.SX.sym("c", nc + delay)
+    y = ca.SX.sym("y", ctrl.step.size1_in(1))
+    r = ca.SX.sym("r", ctrl.step.size1_in(2))
+    g = ca.SX.sym("g", ctrl.step.size1_in(3))
+    q = ca.SX.sym("q", ctrl.step.size1_in(4))
+    line = c[nc:]
+    u, c_next, log = ctrl.step(c[:nc], y, r, g, q)
+    # applied over [t_k, t_k+1): the oldest command in the line (0 V before the first)
+    c_next = ca.vertcat(c_next[:j], line[0], c_next[j + 1:])
+    line_next = ca.vertcat(*[line[k] for k in range(1, delay)], u)
+    step = ca.Function(f"{ctrl.step.name()}_delayed", [c, y, r, g, q], [u, ca.vertcat(c_next, line_next), log],
+                       ["c", "y", "r", "g", "q"], ["u", "c_next", "log"])
+
+    def initial_state(q0: np.ndarray, g0: np.ndarray, y0: np.ndarray, r0: np.ndarray) -> np.ndarray:
+        inner = np.asarray(ctrl.initial_state(q0, g0, y0, r0), dtype=float).ravel()
+        inner[j] = 0.0  # the drive has applied nothing yet
+        return np.concatenate([inner, np.zeros(delay)])
+
+    aux = {}
+    inner_init = ctrl.aux.get("initial_state")
+    if inner_init is not None:  # the same start as a CasADi function, for the export
+        y0s, r0s = ca.SX.sym("y0", y.numel()), ca.SX.sym("r0", r.numel())
+        ci = inner_init(y0s, r0s, g, q)
+        c0 = ca.vertcat(ci[:j], 0, ci[j + 1:], ca.SX.zeros(delay))
+        aux["initial_state"] = ca.Function(f"{ctrl.name}_delayed_initial_state", [y0s, r0s, g, q], [c0],
+                                           ["y0", "r0", "g", "q"], ["c0"])
+    return SampledController(
+        name=ctrl.name, step=step, gain_names=ctrl.gain_names,
+        state_names=ctrl.state_names + tuple(f"u_line_{k}" for k in range(delay)), log_names=ctrl.log_names,
+        initial_state=initial_state, Ts=ctrl.Ts, options={**ctrl.options, "drive_delay": delay}, aux=aux)

@@ -1,0 +1,187 @@
+"""The adaptive VDC controller (the seed's method) in the controller registry.
+
+The step itself is generated from the symbolic laws in :mod:`eha_design.numeric.vdc_step`;
+this module holds what a user sets: the gains' defaults, the documented starting-gain rule
+(:func:`design_gains`), the factory :func:`vdc_controller` and its registration.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import ControllerError
+from ..numeric.vdc_step import DERIVATIVE_MODES, build_vdc_step, composite_state_names, gain_names
+from ..plant import model
+from ..plant.params import PlantParams
+from ..vdc.design import Derivation, Subsystem, derive, load_design
+from .base import SampledController
+
+
+#: Default command-filter bandwidth [rad/s].
+OMEGA_F_DEFAULT = 1000.0
+#: Default bandwidth of the prediction filter of the composite update [rad/s] ...
+OMEGA_P_DEFAULT = 200.0
+#: ... and its default rates gamma_<subsystem> [1/s]: 0 is the seed's gradient law alone.
+GAMMA_DEFAULT = 0.0
+#: Default forgetting time of the least-squares gain [s].
+TAU_LS_DEFAULT = 1.0
+
+
+def design_defaults(der: Derivation) -> dict[str, float]:
+    """The design file's adaptation constants, the default filter bandwidths, and the
+    composite update off (the seed's method)."""
+    out = {"omega_f": OMEGA_F_DEFAULT, "omega_p": OMEGA_P_DEFAULT, "tau_ls": TAU_LS_DEFAULT}
+    for p in der.design.parameters:
+        out.update({f"k_{p.name}": p.k, f"c_{p.name}": p.c, f"a_{p.name}": p.a, f"b_{p.name}": p.b})
+    out.update({f"gamma_{s.name}": GAMMA_DEFAULT for s in der.design.subsystems})
+    return out
+
+
+def vdc_controller(*, Ts: float = 1e-4, derivatives: str = "filter", design: str | None = None,
+                   dead_zone_compensation: bool = True, friction_velocity: str = "desired",
+                   composite: bool = True) -> SampledController:
+    """The adaptive VDC controller of ``design`` (default: the seed's ``eha5``).
+
+    Parameters
+    ----------
+    Ts : float
+        Sample period [s].
+    derivatives : {"filter", "exact"}
+        How the rates of the required values are formed (module docstring).
+    design : str, optional
+        Design file path or built-in name.
+    dead_zone_compensation : bool
+        Apply the smooth dead-zone inverse of the nominal model to ``u_ed``.
+    composite : bool
+        ``False`` builds the step without the composite update (its states are carried
+        unchanged, its gains ignored): the same loop as ``gamma = 0``, cheaper to
+        evaluate; the tuner optimises it (:data:`eha_design.tuning.tuner.UNTUNED_OFF`).
+    """
+    if derivatives not in DERIVATIVE_MODES:
+        raise ControllerError(f"derivatives = {derivatives!r} must be one of {', '.join(DERIVATIVE_MODES)}")
+    if not (np.isfinite(Ts) and Ts > 0):
+        raise ControllerError(f"Ts = {Ts!r} must be a positive number [s]")
+    if friction_velocity not in ("desired", "measured"):
+        raise ControllerError(f"friction_velocity = {friction_velocity!r} must be 'desired' or 'measured'")
+    der, b, step, chain, theta_fun, init = build_vdc_step(design, derivatives, float(Ts), bool(dead_zone_compensation),
+                                                  friction_velocity, bool(composite))
+    params = der.design.parameters
+
+    def initial_state(q: np.ndarray, g: np.ndarray, y0: np.ndarray, r0: np.ndarray) -> np.ndarray:
+        return np.asarray(init(y0, r0, g, q)).ravel()
+
+    state_names = tuple(f"{p.name}_hat" for p in params) + tuple(
+        n for s in der.design.subsystems[1:] for n in (f"{s.required}_f", f"d{s.required}_f")) + tuple(
+        f"{n}_prev" for n in model.STATE_NAMES) + tuple(
+        n for s in der.design.subsystems for n in composite_state_names(s)) + ("F_prev", "u_prev")
+    log_names = tuple(f"{p.name}_hat" for p in params) + tuple(
+        str(s.required) for s in der.design.subsystems[1:]) + (str(der.design.command),) + tuple(
+        f"s_{p.name}" for p in params) + tuple(f"Y_{p.name}" for p in params) + tuple(
+        f"eps_{s.name}" for s in der.design.subsystems)
+    return SampledController(name="vdc", step=step, gain_names=b.gnames, state_names=state_names,
+                             log_names=log_names, initial_state=initial_state, Ts=float(Ts),
+                             options={"derivatives": derivatives, "design": design or "eha5",
+                                      "dead_zone_compensation": bool(dead_zone_compensation),
+                                      "friction_velocity": friction_velocity, "composite": bool(composite)},
+                             aux={"initial_state": init, "required_chain": chain})
+
+
+def true_parameter_values(plant: PlantParams, design: str | None = None) -> dict[str, float]:
+    """The true values of the design's uncertain parameters for ``plant`` (for reports)."""
+    der, _, _, _, theta_fun, _ = build_vdc_step(design, "filter", 1e-4, True, "desired")
+    vals = np.asarray(theta_fun(plant.as_vector())).ravel()
+    return {f"{p.name}_hat": float(v) for p, v in zip(der.design.parameters, vals)}
+
+
+# --- registration: gains, starting gains, the controller registry ---------------------------
+#: Decay rates [1/s] of the four local loops used by :func:`design_gains`.
+DESIGN_RATES = {"k1": 100.0, "k2": 200.0, "k4": 400.0, "k6": 3000.0}
+DESIGN_LAMBDA = 100.0
+#: Rate cap of the composite update's least-squares gain in the starting gains [1/s].
+COMPOSITE_GAMMA = 3000.0
+
+
+def _involves_piston_velocity(s: Subsystem) -> bool:
+    """Whether the balance of ``s`` (its flow, inertia or dynamics) involves ``v_e``."""
+    return model.v_e == s.flow or model.v_e in (s.inertia.free_symbols | s.dynamics.free_symbols)
+
+
+def design_gains(plant: PlantParams, design: str | None = None):
+    """Starting gains for any plant, by a documented rule (not tuned).
+
+    * Stabilizing gains equal to the couplings they cancel, ``k3 = A_e``, ``k5 = V_p``,
+      ``k7 = K_m``: then the solved weights are all ``1/A_e`` and the error dynamics'
+      coupling is skew-symmetric, the "lossless" choice.
+    * Local gains from target decay rates of each subsystem's error,
+      ``k1 = m_e r1, k2 = V_e/(4 E_e) r2, k4 = J_m r3, k6 = L_e r4`` with
+      ``r = (100, 200, 400, 3000) 1/s`` (:data:`DESIGN_RATES`), slow to fast from the
+      load to the armature, the fastest still 3x below the 10 kHz sample rate's
+      Nyquist limit; ``lambda = 100 1/s``.
+    * Filter bandwidth and adaptation constants: the defaults (design file).
+    * The composite update on, ``gamma = COMPOSITE_GAMMA``, for every subsystem whose
+      balance does not involve the piston velocity ``v_e`` (the gain file default, 0, is
+      the seed's gradient law alone): scale-free, so one value serves any plant. Measured
+      on Case 5 with ideal sensors (filter derivatives, ``tau_ls = 1 s``): gamma = 1000
+      left K_vis at 96 % and C_h at 87 % of the way to its true value after 4 s, 3000
+      brought every excited estimate within 6 %, 10000 no closer (K_vis 108 %). But
+      ``v_e`` has no sensor on a real EHA (profile ``typical``): its observer estimate
+      (:mod:`eha_design.controllers.estimator`) comes from the nominal model, so fitting a balance
+      in ``v_e`` with it is circular, and the noisy pressure rate dominates the cylinder's.
+      Measured on Case 5, typical sensors, starting gains: with those updates on,
+      178 um RMS and the voltage at its limit 41 % of the time; off, 16.7 um and 0.07 %.
+    """
+    from .gains import GainSet
+
+    vals = {
+        "lambda": DESIGN_LAMBDA,
+        "k1": plant.m_e * DESIGN_RATES["k1"],
+        "k2": plant.V_e / (4 * plant.E_e) * DESIGN_RATES["k2"],
+        "k3": plant.A_e,
+        "k4": plant.J_m * DESIGN_RATES["k4"],
+        "k5": plant.V_p,
+        "k6": plant.L_e * DESIGN_RATES["k6"],
+        "k7": plant.K_m,
+        **{f"gamma_{s.name}": 0.0 if _involves_piston_velocity(s) else COMPOSITE_GAMMA
+           for s in load_design(design).subsystems},
+    }
+    # The design file's projection bounds and update gains are stated for li2018; for
+    # another plant each is scaled by the ratio of that plant's nominal parameter to
+    # li2018's (bounds linearly, update gains k ~ theta/rms(s) by the square), so that
+    # the bounds still bracket the nominal value.
+    from ..plant.params import builtin_plant
+
+    ref = builtin_plant()
+    if plant != ref:
+        der, _, _, _, theta_fun, _ = build_vdc_step(design, "filter", 1e-4, True, "desired")
+        th_p = np.asarray(theta_fun(plant.as_vector())).ravel()
+        th_r = np.asarray(theta_fun(ref.as_vector())).ravel()
+        for p, tp, tr in zip(der.design.parameters, th_p, th_r):
+            ratio = tp / tr if tr > 0 and tp > 0 else 1.0
+            vals.update({f"a_{p.name}": p.a * ratio, f"b_{p.name}": p.b * ratio,
+                         f"k_{p.name}": p.k * ratio**2})
+    return GainSet("vdc", vals, {"source": f"eha_design.controllers.vdc.design_gains rule on plant {plant.source}"})
+
+
+def _register() -> None:
+    from .registry import register_controller
+    from ._entry import ControllerEntry
+    from .gains import GainSpec
+
+    der = derive(load_design())
+    names = gain_names(der)
+    rules = {n: ("real" if n[:2] in ("a_", "b_") else "nonneg" if n.startswith("gamma_") else "pos")
+             for n in names}
+    units = {"lambda": "1/s", "k1": "N*s/m", "k2": "m^3/(s*Pa)", "k3": "m^2", "k4": "N*m*s/rad",
+             "k5": "m^3/rad", "k6": "V/A", "k7": "V*s/rad", "omega_f": "rad/s", "omega_p": "rad/s", "tau_ls": "s",
+             **{f"gamma_{s.name}": "1/s" for s in der.design.subsystems}}
+    # Definition 1's projection bounds need a < b: the design file's rule
+    # (eha_design.vdc.design.DesignParameter), held for the gains that carry them.
+    below = tuple((p.a_sym.name, p.b_sym.name) for p in der.design.parameters)
+    spec = GainSpec("vdc", names, rules, units, "vdc_default.json", design_defaults(der), below,
+                    {"derivatives": DERIVATIVE_MODES})
+    register_controller(ControllerEntry("vdc", vdc_controller, spec, design_gains,
+                                        "adaptive Virtual Decomposition Control (the seed's method)"),
+                        replace=True)
+
+
+_register()

@@ -1,0 +1,177 @@
+"""Numeric plant (and, later, controllers) generated from the SymPy model via the bridge.
+
+This module is where SymPy stops: it hands the model's expressions to
+:func:`eha_design.numeric.bridge.casadi_function` and returns CasADi ``Function`` objects.
+Plant parameters are an *input* ``p`` (ordered as :data:`~eha_design.plant.params.PARAMETER_NAMES`),
+so one compiled function serves every parameter set (robust tuning, run-time retuning).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import casadi as ca
+import sympy as sp
+
+from ..plant import model
+from .bridge import casadi_function
+
+
+@lru_cache(maxsize=None)
+def plant_function(smooth: bool = False) -> ca.Function:
+    """``eha_plant(x[5], u, F_e, p[26]) -> xdot[5]``: the full plant with dead zone and saturation.
+
+    ``x = (x_e, v_e, P_e, w_e, i_e)``, ``u`` the commanded voltage [V], ``F_e`` the load
+    force [N], ``p`` the plant parameters. ``smooth=True``: the tuning surrogate
+    (:func:`eha_design.plant.model.plant_rhs`), named ``eha_plant_smooth``.
+    """
+    return casadi_function(
+        "eha_plant_smooth" if smooth else "eha_plant",
+        [("x", model.STATE), ("u", [model.u_e]), ("F_e", [model.F_e]), ("p", model.PARAMS)],
+        [("xdot", list(model.plant_rhs(smooth)))],
+    )
+
+
+@lru_cache(maxsize=None)
+def applied_voltage_function() -> ca.Function:
+    """``eha_applied_voltage(u, p) -> u_a``: the armature voltage ``DZ(sat(u))``."""
+    return casadi_function(
+        "eha_applied_voltage",
+        [("u", [model.u_e]), ("p", model.PARAMS)],
+        [("u_a", [model.applied_voltage(model.u_e)])],
+    )
+
+
+@lru_cache(maxsize=None)
+def armature_plant_function() -> ca.Function:
+    """``eha_plant_armature(x, u_a, F_e, p) -> xdot``: the plant driven by its armature voltage.
+
+    The same model as :func:`plant_function` without the dead zone and the saturation:
+    the input is the voltage that reaches the armature (for optimal control over the
+    reachable voltages, :mod:`eha_design.analysis.bound`).
+    """
+    return casadi_function(
+        "eha_plant_armature",
+        [("x", model.STATE), ("u_a", [model.u_e]), ("F_e", [model.F_e]), ("p", model.PARAMS)],
+        [("xdot", list(model.state_derivative(model.u_e)))],
+    )
+
+
+@lru_cache(maxsize=None)
+def dead_zone_inverse_function() -> ca.Function:
+    """``eha_dead_zone_inverse(u_a, p) -> u``: the command that the dead zone turns into ``u_a``."""
+    u_a = sp.Symbol("u_a", real=True)  # not u_e: the inverse is solved for u_e
+    return casadi_function(
+        "eha_dead_zone_inverse",
+        [("u_a", [u_a]), ("p", model.PARAMS)],
+        [("u", [model.dead_zone_inverse(u_a)])],
+    )
+
+
+@lru_cache(maxsize=None)
+def plant_jacobian_function() -> ca.Function:
+    """``eha_plant_jac(x, u, F_e, p) -> (A, B, E)``: exact Jacobians of :func:`plant_function`.
+
+    ``A = d xdot/dx`` (5x5), ``B = d xdot/du`` (5x1), ``E = d xdot/dF_e`` (5x1), by CasADi's
+    algorithmic differentiation of the generated plant (no equation re-typed).
+    """
+    f = plant_function()
+    x = ca.SX.sym("x", f.size1_in(0))
+    u = ca.SX.sym("u")
+    F = ca.SX.sym("F_e")
+    p = ca.SX.sym("p", f.size1_in(3))
+    xdot = f(x, u, F, p)
+    return ca.Function("eha_plant_jac", [x, u, F, p],
+                       [ca.jacobian(xdot, x), ca.jacobian(xdot, u), ca.jacobian(xdot, F)],
+                       ["x", "u", "F_e", "p"], ["A", "B", "E"])
+
+
+@lru_cache(maxsize=None)
+def flat_feedforward_function() -> ca.Function:
+    """``eha_flat_feedforward(r[6], p) -> (x_d[5], u_d)``: :func:`eha_design.plant.model.flat_inverse`
+    of the reference ``r = (x_ed, dx_ed, ..., d5x_ed)`` without load: the states and the
+    armature voltage along which the nominal plant follows ``x_ed`` exactly."""
+    from ..vdc.design import REFERENCE
+
+    states, u = model.flat_inverse(tuple(REFERENCE), sp.Integer(0))
+    return casadi_function("eha_flat_feedforward", [("r", REFERENCE), ("p", model.PARAMS)],
+                           [("x_d", list(states)), ("u_d", [u])])
+
+
+@lru_cache(maxsize=None)
+def current_limit_function(Ts: float) -> ca.Function:
+    """``eha_current_limit(x[5], p) -> (u_lo, u_hi)``: the voltage window of
+    :func:`eha_design.plant.model.current_limit_voltages` at the sample period ``Ts``."""
+    lo, hi = model.current_limit_voltages(float(Ts))
+    return casadi_function("eha_current_limit", [("x", model.STATE), ("p", model.PARAMS)],
+                           [("u_lo", [lo]), ("u_hi", [hi])])
+
+
+def linearize_plant(p, x0=None, u0: float = 0.0, F0: float = 0.0):
+    """The plant linearised at an operating point: ``(A, B, E)`` as NumPy arrays.
+
+    Parameters
+    ----------
+    p : PlantParams or sequence of float
+        Plant parameters (a :class:`~eha_design.plant.params.PlantParams` or its ``as_vector()``).
+    x0 : array_like, shape (5,), optional
+        State ``(x_e, v_e, P_e, w_e, i_e)`` of the operating point; default at rest.
+    u0 : float
+        Commanded voltage [V]. Inside the dead zone ``B`` is zero; choose ``u0`` beyond the
+        break points for a control design.
+    F0 : float
+        Load force [N].
+
+    Returns
+    -------
+    A : ndarray, shape (5, 5)
+    B : ndarray, shape (5, 1)
+    E : ndarray, shape (5, 1)
+        ``d(dx)/dt = A dx + B du + E dF_e`` around the operating point (it need not be an
+        equilibrium: the Jacobian is what a loop-shaping design needs).
+    """
+    import numpy as np
+
+    pv = p.as_vector() if hasattr(p, "as_vector") else list(p)
+    x0 = np.zeros(5) if x0 is None else np.asarray(x0, dtype=float)
+    A, B, E = plant_jacobian_function()(x0, float(u0), float(F0), pv)
+    return np.array(A), np.array(B), np.array(E)
+
+
+_JIT_DIR: list[str] = []
+
+
+def _jit_dir() -> str:
+    """This process's private folder for JIT sources and libraries, removed at exit.
+
+    CasADi compiles more than the function handed to :func:`jit_function`: the derivative
+    functions the tuner's AD asks for later are compiled too, into the global temporary
+    working directory. So that directory is set once, for the whole process, to a private
+    folder; the CLI turns SIGTERM into a normal exit, so an interrupted run removes it too.
+    """
+    if not _JIT_DIR:
+        import atexit
+        import shutil
+        import tempfile
+
+        path = tempfile.mkdtemp(prefix="eha_design_jit_")
+        _JIT_DIR.append(path)
+        atexit.register(shutil.rmtree, path, True)
+        ca.GlobalOptions.setTempWorkDir(path + "/")
+    return _JIT_DIR[0]
+
+
+def jit_function(f: ca.Function, flags: tuple[str, ...] = ("-O1",)) -> ca.Function:
+    """``f`` compiled just in time by the system C compiler (CasADi's "shell" compiler).
+
+    The generated sources, objects and libraries go to a private temporary folder
+    (:func:`_jit_dir`), not to the caller's working directory (CasADi's default), and the
+    folder is removed when the process ends. Raises ``RuntimeError`` when no C compiler is
+    available; callers fall back to CasADi's virtual machine.
+    """
+    folder = _jit_dir()
+    # CasADi's own cleanup would race the folder's removal at exit (and warn): the folder goes whole.
+    return ca.Function(f.name() + "_jit", f.sx_in(), f.call(f.sx_in()), f.name_in(), f.name_out(),
+                       {"jit": True, "compiler": "shell", "jit_cleanup": False,
+                        "jit_options": {"flags": list(flags), "verbose": False, "directory": folder,
+                                        "cleanup": False}})

@@ -1,0 +1,193 @@
+"""Figures of closed-loop runs (matplotlib, Agg backend): returned, never shown.
+
+Only the command line imports this module; it computes nothing but what it draws.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")  # no windows, ever; must precede pyplot
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+from ..sim.metrics import ESTIMATE_SUFFIX  # noqa: E402
+from ..sim.simulation import Trajectory  # noqa: E402
+
+_LABELLED = Sequence[tuple[str, Trajectory]]
+
+
+def _as_list(trajs: Trajectory | _LABELLED) -> list[tuple[str, Trajectory]]:
+    if isinstance(trajs, Trajectory):
+        return [("", trajs)]
+    return list(trajs)
+
+
+def tracking_error_figure(trajs: Trajectory | _LABELLED, window_start: float | None = None,
+                          title: str = "") -> Figure:
+    """Position tracking error ``x_e - x_ed`` [um] vs time; several labelled runs overlay.
+
+    Parameters
+    ----------
+    trajs : Trajectory or sequence of (label, Trajectory)
+        The runs.
+    window_start : float, optional
+        Start of the metric window [s], shaded.
+    title : str
+        Figure title.
+    """
+    fig, (ax0, ax1) = plt.subplots(2, 1, sharex=True, figsize=(8, 6), constrained_layout=True)
+    for label, tr in _as_list(trajs):
+        ax0.plot(tr.t, tr.x[:, 0] * 1e3, label=f"x_e {label}".strip())
+        ax1.plot(tr.t, (tr.x[:, 0] - tr.x_ref) * 1e6, label=label or None, lw=0.8)
+    tr0 = _as_list(trajs)[0][1]
+    ax0.plot(tr0.t, tr0.x_ref * 1e3, "k--", lw=0.8, label="x_ed")
+    ax0.set_ylabel("position [mm]")
+    ax0.legend(loc="upper right", fontsize="small")
+    ax1.set_ylabel("error x_e - x_ed [um]")
+    ax1.set_xlabel("t [s]")
+    if window_start is not None:
+        for ax in (ax0, ax1):
+            ax.axvspan(tr0.t[0], window_start, color="0.9", zorder=0)
+        # the start-up transient would set the scale; show the window's error range
+        errs = [(tr.x[:, 0] - tr.x_ref)[tr.t >= window_start] * 1e6 for _, tr in _as_list(trajs)]
+        lim = max((float(np.max(np.abs(e))) for e in errs if e.size), default=0.0)
+        if np.isfinite(lim) and lim > 0:
+            ax1.set_ylim(-1.2 * lim, 1.2 * lim)
+    if any(label for label, _ in _as_list(trajs)):
+        ax1.legend(loc="upper right", fontsize="small")
+    fig.suptitle(title or "tracking error")
+    return fig
+
+
+#: Length of the zoomed view of the effort figures [s]: long enough to see the command's
+#: shape at 10 kHz (500 samples), short enough to see every sample-to-sample jump.
+ZOOM_S = 0.05
+
+
+def voltage_current_figure(trajs: Trajectory | _LABELLED, u_max: float | None = None,
+                           i_max: float | None = None, title: str = "", window_start: float | None = None,
+                           zoom: float = ZOOM_S) -> Figure:
+    """Commanded voltage [V] and motor current [A], one pair of axes per run, each run's whole
+    horizon on the left and a ``zoom``-second view on the right, with the limits if given.
+
+    Overlaid at 10 kHz, a chattering command becomes a solid block that hides the other
+    runs, so every run gets its own axes; the zoom (centred in the scored window, from
+    ``window_start`` to the end) shows what the drive sees sample by sample.
+    """
+    runs = _as_list(trajs)
+    n = len(runs)
+    fig, axes = plt.subplots(2 * n, 2, figsize=(11, 1.9 * 2 * n + 0.8), constrained_layout=True,
+                             squeeze=False, gridspec_kw={"width_ratios": [2, 1]})
+    t_all = runs[0][1].t
+    start = t_all[0] if window_start is None else window_start
+    mid = 0.5 * (start + t_all[-1])
+    z0, z1 = max(t_all[0], mid - zoom / 2), min(t_all[-1], mid + zoom / 2)
+    for k, (label, tr) in enumerate(runs):
+        pre = f"{label}: " if label else ""
+        for row, (sig, lim, name) in enumerate(((tr.u, u_max, "u [V]"), (tr.x[:, 4], i_max, "i_e [A]"))):
+            for col in (0, 1):
+                ax = axes[2 * k + row, col]
+                sel = slice(None) if col == 0 else (tr.t >= z0) & (tr.t <= z1)
+                ax.plot(tr.t[sel], sig[sel], lw=0.6 if col == 0 else 0.9, color=f"C{k}",
+                        drawstyle="steps-post" if col == 1 else "default")
+                if lim is not None:
+                    ax.axhline(lim, color="r", ls=":", lw=0.8)
+                    ax.axhline(-lim, color="r", ls=":", lw=0.8)
+                if col == 0:
+                    ax.set_ylabel(f"{pre}{name}", fontsize="small")
+                    if window_start is not None:
+                        ax.axvspan(t_all[0], window_start, color="0.9", zorder=0)
+                        ax.axvspan(z0, z1, color="y", alpha=0.3, zorder=0)
+    axes[0, 0].set_title("whole run (grey: start-up, yellow: the zoom)" if window_start is not None else "whole run",
+                         fontsize="small")
+    axes[0, 1].set_title(f"zoom: the {zoom * 1e3:g} ms of largest voltage steps (t = {z0:.3f} s)",
+                         fontsize="small")
+    axes[-1, 0].set_xlabel("t [s]")
+    axes[-1, 1].set_xlabel("t [s]")
+    fig.suptitle(title or "voltage and current")
+    return fig
+
+
+def _worst_stretch(tr: Trajectory, window_start: float | None, length: float) -> tuple[float, float]:
+    """``(t0, t1)``: the ``length`` seconds after ``window_start`` with the largest sum of
+    squared voltage increments (the whole run when it is shorter)."""
+    t = tr.t
+    start = t[0] if window_start is None else window_start
+    n = max(1, int(round(length / max(t[1] - t[0], 1e-12)))) if t.size > 1 else 1
+    idx = np.flatnonzero(t >= start)
+    if idx.size <= n + 1:
+        return float(t[0]), float(t[-1])
+    du2 = np.diff(np.nan_to_num(tr.u[idx[0]:])) ** 2
+    sums = np.convolve(du2, np.ones(n), "valid")
+    k = idx[0] + int(np.argmax(sums))
+    return float(t[k]), float(t[min(k + n, t.size - 1)])
+
+
+def pressure_figure(trajs: Trajectory | _LABELLED, P_max: float | None = None, title: str = "") -> Figure:
+    """Load pressure ``P_e`` [MPa] vs time (and the load force [kN] when there is one)."""
+    runs = _as_list(trajs)
+    loaded = any(np.any(tr.F_load != 0) for _, tr in runs)
+    fig, axes = plt.subplots(2 if loaded else 1, 1, sharex=True, figsize=(8, 6 if loaded else 3.5),
+                             constrained_layout=True, squeeze=False)
+    ax = axes[0, 0]
+    for label, tr in runs:
+        ax.plot(tr.t, tr.x[:, 2] / 1e6, lw=0.8, label=label or None)
+    if P_max is not None:
+        ax.axhline(P_max / 1e6, color="r", ls=":", lw=0.8)
+        ax.axhline(-P_max / 1e6, color="r", ls=":", lw=0.8)
+    ax.set_ylabel("P_e [MPa]")
+    if loaded:
+        axes[1, 0].plot(runs[0][1].t, runs[0][1].F_load / 1e3, "k", lw=0.6)
+        axes[1, 0].set_ylabel("F_e [kN]")
+    axes[-1, 0].set_xlabel("t [s]")
+    if any(label for label, _ in runs):
+        ax.legend(loc="upper right", fontsize="small")
+    fig.suptitle(title or "pressure")
+    return fig
+
+
+def estimate_names(traj: Trajectory) -> list[str]:
+    """The logged columns that are parameter estimates (``*_hat``)."""
+    return [k for k in traj.extra if k.endswith(ESTIMATE_SUFFIX)]
+
+
+def estimates_figure(traj: Trajectory, true_values: Mapping[str, float] | None = None,
+                     names: Sequence[str] | None = None, title: str = "") -> Figure:
+    """Each parameter estimate vs time in its own panel, with the true value if known.
+
+    Parameters
+    ----------
+    traj : Trajectory
+        A run whose ``extra`` holds ``<name>_hat`` columns.
+    true_values : mapping, optional
+        ``name -> true value``; matched by the estimate's name without ``_hat``.
+    names : sequence of str, optional
+        Columns to draw; default :func:`estimate_names`.
+    """
+    names = list(estimate_names(traj) if names is None else names)
+    if not names:
+        raise ValueError("the trajectory has no logged estimates to plot")
+    n = len(names)
+    cols = 2 if n > 1 else 1
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, sharex=True, figsize=(9, 1.8 * rows + 1),
+                             constrained_layout=True, squeeze=False)
+    true_values = dict(true_values or {})
+    for k, name in enumerate(names):
+        ax = axes[k // cols, k % cols]
+        ax.plot(traj.t, traj.extra[name], lw=0.9)
+        key = name[: -len(ESTIMATE_SUFFIX)] if name.endswith(ESTIMATE_SUFFIX) else name
+        if key in true_values:
+            ax.axhline(true_values[key], color="k", ls="--", lw=0.8)
+        ax.set_title(name, fontsize="small")
+    for k in range(n, rows * cols):
+        axes[k // cols, k % cols].set_visible(False)
+    for ax in axes[-1]:
+        ax.set_xlabel("t [s]")
+    fig.suptitle(title or "parameter estimates (dashed: true value)")
+    return fig

@@ -1,0 +1,850 @@
+"""Gain tuning with CasADi and IPOPT: exact gradients through the sampled-data simulation.
+
+The decision variables are ``log10`` of a controller's positive gains (a gain spanning
+decades is then as easy to move as one near 1). The objective is the tracking error
+over each case's metric window, normalised by the case's reference amplitude so that no
+case dominates, plus a small control-effort term, averaged over cases and plants.
+Constraints keep the peaks within the limits: ``|i_e| <= i_max`` and ``|P_e| <= P_max``
+over the whole (optimised) horizon, through one log-sum-exp smooth maximum of all peak
+ratios, an *upper* bound of the true peak (so a satisfied constraint is satisfied for the
+true peak too). ``|u_e| <= u_max`` holds by construction: every controller saturates its
+command at the bus voltage.
+
+Robustness of the tuner itself:
+
+* While optimising, the plant is the smooth surrogate of :func:`eha_design.plant.model.plant_rhs`
+  (rounded ``|v|``, dead zone and saturation); the result is validated on the exact plant.
+* A diverging trial (NaN or inf) makes IPOPT cut its step back; the start is chosen
+  among a few scalings of the starting gains as the best finite, feasible one; the
+  horizon can be continued from short to long (``short_horizon``, then ``horizon``).
+* Horizons are short by default (0.6 s of every case: the start-up, the metric window
+  from 0.2 s and a velocity reversal). Measured on VDC: over 1 s horizons the exact
+  gradient through the stick-slip friction becomes so large and erratic that IPOPT's
+  line search fails from the very first iterations (25 iterations, no progress), while
+  0.6 s horizons improve steadily; the validation runs the full cases.
+* Robust tuning (``robust > 0``) runs each plant sample as its own mapped simulation.
+  Exact-derivative VDC on mismatched plants chatters and its sensitivities explode (start
+  gradients up to 1e37 per decade, measured on cases 1-4 x 3 samples): the tuner reports a
+  start gradient above :data:`STEEP_GRADIENT`; filter-mode VDC has gradients of order 1
+  there and tunes well (``eha-design bench tune``).
+* The result is validated by :func:`eha_design.sim.simulation.simulate_closed_loop` on the
+  exact plant; a diverged or limit-violating validation is reported as ``infeasible`` and
+  no gains are returned.
+
+Everything is seeded: the robust plant samples come from ``numpy.random.default_rng(seed)``
+and IPOPT is deterministic, so the same configuration gives the same gains.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import casadi as ca
+import numpy as np
+
+from ..sim.cases import Case, get_case
+from ..controllers.base import SampledController
+from ..controllers import get_controller, starting_gains
+from ..errors import CaseError, GainsError, interrupted
+from ..controllers.gains import ESTIMATOR_GAINS, GainSet, gain_spec
+from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
+from ..plant.params import PlantParams
+from ..sim.metrics import AT_LIMIT_FLAG, compute_metrics
+from ..numeric.functions import jit_function
+from ..controllers.sensors import load_sensors, noise_inputs
+from ..sim.simulation import closed_loop_step_function, initial_loop_state, simulate_closed_loop
+
+#: Relative ranges of the robust plant samples (factor low, high; log-uniform), the
+#: parametric uncertainty of Case 5 made symmetric in the log. "F_c" moves the whole
+#: friction (F_c, F_s, K_vis) by one factor.
+ROBUST_RANGES: dict[str, tuple[float, float]] = {
+    "E_e": (0.6, 1 / 0.6), "C_el": (0.5, 2.0), "B_e": (0.5, 2.0), "J_m": (1 / 1.2, 1.2),
+    "B_m": (1 / 1.5, 1.5), "m_e": (1 / 1.3, 1.3), "F_c": (1 / 1.5, 1.5), "R_e": (1 / 1.2, 1.2),
+}
+#: Sharpness of the log-sum-exp peak: it over-estimates the peak by at most log(N)/BETA.
+LSE_BETA = 200.0
+#: Floor of the normalised mean-square error inside the log (1e-16: 2 nm on 20 mm).
+TRACK_FLOOR = 1e-16
+#: A trial whose error exceeds this fraction of the amplitude, or whose current or
+#: pressure exceeds this multiple of its limit, counts as diverged.
+ENVELOPE_ERROR = 0.5
+ENVELOPE_LIMIT = 3.0
+#: Constraint violation accepted as feasible (the smooth peaks are upper bounds already).
+FEAS_TOL = 1e-6
+#: IPOPT's initial quasi-Newton curvature (objective units per decade squared), at least;
+#: raised where the start's gradient is steeper so that IPOPT's first step is at most
+#: :data:`FIRST_STEP` decades (a gradient of 1e4 per decade, as on some mismatched plants,
+#: would otherwise jump to the box corner). Measured: at 0.1 decade the nominal VDC
+#: tuning (start gradient 56) ended at cost -8.81 instead of -9.1; 1 decade leaves every
+#: start gradient below 100 as it was.
+LBFGS_INIT = 100.0
+FIRST_STEP = 1.0
+#: A start gradient above this (per decade of a gain) is reported: measured on exact-mode VDC
+#: with robust plant samples, up to 1e37 (sensitivities growing exponentially along a
+#: chattering trajectory), against 0.6-2.4 for every (case, plant) in filter mode.
+STEEP_GRADIENT = 1e6
+#: How often a stage restarts IPOPT after a non-finite gradient.
+RESTARTS = 2
+#: The voltage increment [V] that costs ``increment_weight`` (the deployable controller's
+#: target: an RMS sample-to-sample change of 5 V at 10 kHz, 2 % of a 270 V bus).
+DU_REF = 5.0
+#: Smooth at-limit share: a logistic of ``(|u| - (1 - AT_LIMIT_BAND) u_max) / (AT_LIMIT_WIDTH u_max)``,
+#: about 1/2 at 98 % of the bus voltage and > 0.98 at the limit, where the saturated command sits.
+AT_LIMIT_BAND = 0.02
+AT_LIMIT_WIDTH = 0.005
+#: Noise seeds of the tuning runs and of the validation (disjoint, and neither is the
+#: seed 0 that ``simulate`` and ``report`` use by default).
+TUNE_SEED_BASE = 1000
+VALIDATION_SEED_BASE = 2000
+#: Scalings of the starting gains tried for a feasible start (log10 offsets).
+START_OFFSETS = (0.0, -0.3, 0.3, -0.6)
+
+
+def sample_plants(nominal: PlantParams, n: int, seed: int = 0) -> list[PlantParams]:
+    """``n`` plants drawn log-uniformly within :data:`ROBUST_RANGES` of ``nominal``."""
+    if n < 0:
+        raise CaseError(f"robust = {n} must be >= 0")
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        f = {name: float(np.exp(rng.uniform(np.log(lo), np.log(hi)))) for name, (lo, hi) in ROBUST_RANGES.items()}
+        changes = {name: getattr(nominal, name) * v for name, v in f.items() if name != "F_c"}
+        changes.update({n_: getattr(nominal, n_) * f["F_c"] for n_ in ("F_c", "F_s", "K_vis")})
+        out.append(nominal.replace(**changes, source=f"{nominal.source} robust sample {k + 1} (seed {seed})"))
+    return out
+
+
+@dataclass(frozen=True)
+class TuningConfig:
+    """What to tune, on what, with what budget.
+
+    Attributes
+    ----------
+    controller : str
+        ``"vdc"``, ``"pid"`` or ``"rsmc"``.
+    cases : tuple of int
+        Cases of :func:`eha_design.sim.cases.get_case` in the objective.
+    robust : int
+        Number of extra plant samples around the nominal one (:func:`sample_plants`).
+    seed : int
+        Seed of the plant samples.
+    max_iter : int
+        IPOPT iterations in all (split between the two continuation stages).
+    short_horizon : float
+        Horizon of the first stage [s]; ``0`` skips it.
+    horizon : float or None
+        Horizon of the final stage [s] (each case cut to it; ``None``: the full cases).
+        The validation always runs the full cases.
+    derivatives : str
+        VDC's ``derivatives`` option (ignored by the baselines).
+    tune_filter : bool
+        VDC: also tune the command-filter bandwidth ``omega_f``.
+    tune_adaptation : bool
+        VDC: also tune one common log-scale of all adaptation gains ``k_*``.
+    effort_weight : float
+        Weight of ``mean((u/u_max)^2)`` against ``log10`` of the normalised mean-square
+        tracking error (one unit = a tenfold error).
+    decades : float
+        Each log10 gain may move this far from its start.
+    n_sub : int
+        RK4 sub-steps per sample while optimising (5: h = 2e-5 s, inside RK4's stability
+        region for the stiffest mode; the validation uses the simulation default).
+    jit : bool
+        Compile the loop with the C compiler (much faster; falls back when unavailable).
+    sensors : str
+        Sensor profile of every tuning and validation run (:func:`eha_design.controllers.sensors.load_sensors`:
+        a built-in name or a file); the controller is built for it (with the estimators it needs).
+    noise_seeds : int
+        Noise realisations per (case, plant) while optimising (seeds ``TUNE_SEED_BASE + k``).
+    increment_weight : float
+        Weight of ``mean((du / DU_REF)^2)``, the voltage's sample-to-sample increments
+        against :data:`DU_REF` (one unit = a tenfold tracking error).
+    at_limit_max : float
+        Largest fraction of the metric window the command may spend at the bus voltage
+        (a smooth surrogate, :func:`_at_limit_share`, is constrained). Default: the share
+        above which :mod:`eha_design.sim.metrics` flags a run (Case 3's random load needs the
+        limit 1-2 % of the time with any gains tried, so a tighter bound on every case is
+        infeasible; the increment penalty keeps the smooth cases well below it).
+    validation_seeds : int
+        Fresh noise seeds of the validation on the nominal plant (``VALIDATION_SEED_BASE + k``).
+    validation_plants : int
+        Fresh plant samples (drawn with ``seed + 1``) of the held-out validation.
+    max_time : float
+        Wall-clock budget of IPOPT per stage [s] (IPOPT's ``max_wall_time``); a safety
+        net only: a run stopped by it depends on the machine's speed, one stopped by
+        ``max_iter`` does not.
+    """
+
+    controller: str = "vdc"
+    cases: tuple[int, ...] = (1, 2, 3, 4)
+    robust: int = 0
+    seed: int = 0
+    max_iter: int = 30
+    short_horizon: float = 0.0
+    horizon: float | None = 0.6
+    derivatives: str = "filter"
+    tune_filter: bool = False
+    tune_adaptation: bool = False
+    effort_weight: float = 0.1
+    decades: float = 2.0
+    n_sub: int = 5
+    jit: bool = True
+    max_time: float = 3600.0
+    sensors: str = "typical"
+    noise_seeds: int = 2
+    increment_weight: float = 0.2
+    at_limit_max: float = AT_LIMIT_FLAG
+    validation_seeds: int = 2
+    validation_plants: int = 2
+
+    def __post_init__(self) -> None:
+        if not self.cases:
+            raise CaseError("cases: at least one case is needed")
+        object.__setattr__(self, "cases", tuple(int(c) for c in self.cases))
+        for c in self.cases:
+            get_case(c)  # validates the number
+        # the bounds of eha_design.limits: name -> (constant, value)
+        highs = {"robust": ("MAX_ROBUST", MAX_ROBUST), "max_iter": ("MAX_TUNE_ITER", MAX_TUNE_ITER),
+                 "noise_seeds": ("MAX_NOISE_SEEDS", MAX_NOISE_SEEDS)}
+        for name in ("robust", "max_iter", "n_sub", "noise_seeds", "validation_seeds", "validation_plants"):
+            v = getattr(self, name)
+            low = 1 if name in ("max_iter", "n_sub", "noise_seeds") else 0
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
+                raise CaseError(f"{name} = {v!r} must be an integer >= {low}")
+            if name in highs and v > highs[name][1]:
+                raise CaseError(f"{name} = {v!r} must be at most {highs[name][1]} (eha_design.limits."
+                                f"{highs[name][0]})")
+        if not (isinstance(self.at_limit_max, (int, float)) and 0 < self.at_limit_max <= 1):
+            raise CaseError(f"at_limit_max = {self.at_limit_max!r} must be a fraction in (0, 1]")
+        for name in ("short_horizon", "effort_weight", "decades", "increment_weight"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise CaseError(f"{name} = {v!r} must be a finite number >= 0")
+        if self.decades <= 0:
+            raise CaseError(f"decades = {self.decades!r} must be positive")
+        if self.horizon is not None and not (math.isfinite(self.horizon) and self.horizon > 0):
+            raise CaseError(f"horizon = {self.horizon!r} must be a positive number of seconds or None")
+
+
+@dataclass(frozen=True)
+class CaseReport:
+    """Cost and validated figures of one case before and after tuning.
+
+    ``rms_*_m``, ``at_limit_*`` and ``du_rms_*_V`` are means over the validation's fresh
+    noise seeds on the nominal plant (``None``: a run diverged); ``held_out_*`` the same
+    figures of the tuned gains on fresh plant samples (the worst sample).
+    """
+
+    case: int
+    cost_before: float
+    cost_after: float
+    rms_before_m: float | None
+    rms_after_m: float | None
+    at_limit_before: float | None = None
+    at_limit_after: float | None = None
+    du_rms_before_V: float | None = None
+    du_rms_after_V: float | None = None
+    held_out_rms_m: float | None = None
+    held_out_at_limit: float | None = None
+    validation_cost_before: float | None = None
+    validation_cost_after: float | None = None
+
+    @property
+    def worse(self) -> bool:
+        """The tuned gains validate worse than the start: a divergence where the start did
+        not, or a higher validation cost (:func:`run_cost`, the objective the tuner
+        minimises, on the exact plant, the whole case and fresh noise seeds), or, without
+        validation costs, a larger RMS error."""
+        if self.rms_after_m is None:
+            return self.rms_before_m is not None
+        if self.rms_before_m is None:
+            return False
+        if self.validation_cost_before is not None and self.validation_cost_after is not None:
+            return self.validation_cost_after > self.validation_cost_before
+        return self.rms_after_m > self.rms_before_m
+
+
+@dataclass(frozen=True)
+class TuningResult:
+    """Outcome of :func:`tune`: status and message, the gains (only when valid), the record."""
+
+    status: str
+    message: str
+    gains: GainSet | None
+    cost_start: float
+    cost_final: float
+    cases: tuple[CaseReport, ...]
+    iterations: int
+    wall_time_s: float
+    history: tuple[tuple[int, float, float, float], ...] = field(default=())
+    #: The optimiser's gains whatever the validation said (``status`` ``infeasible`` keeps
+    #: them here, not in ``gains``), so that a failed run can still be examined.
+    candidate: GainSet | None = None
+
+    @property
+    def ok(self) -> bool:
+        """Whether valid gains were found (``gains`` is then not ``None``)."""
+        return self.gains is not None
+
+
+# --- problem construction -------------------------------------------------------------------
+def _compiled_step(controller: SampledController, n_sub: int, jit: bool) -> ca.Function:
+    step = closed_loop_step_function(controller, n_sub, smooth=True)
+    if not jit:
+        return step
+    try:
+        return jit_function(step)
+    except RuntimeError:  # no C compiler: the CasADi VM is slower but gives the same numbers
+        return step
+
+
+class _Builder:
+    """Assembles the NLP for a configuration (one instance per :func:`tune` call)."""
+
+    def __init__(self, config: TuningConfig, controller: SampledController, g_start: np.ndarray,
+                 tunable: list[int], adapt_idx: list[int], plants: list[PlantParams], nominal: PlantParams):
+        self.cfg, self.ctrl, self.g_start = config, controller, g_start
+        self.tunable, self.adapt_idx = tunable, adapt_idx
+        self.plants, self.nominal = plants, nominal
+        self.profile = controller.sensors
+        self.step = _compiled_step(controller, config.n_sub, config.jit)
+        self.nx = len(tunable) + (1 if adapt_idx else 0)
+
+    def gains_of(self, lg: ca.MX | np.ndarray):
+        """Full gain vector from the decision variables (log10 gains [, log10 adaptation scale])."""
+        n = len(self.tunable)
+        if isinstance(lg, np.ndarray):
+            g = self.g_start.copy()
+            g[self.tunable] = 10.0 ** lg[:n]
+            if self.adapt_idx:
+                g[self.adapt_idx] = self.g_start[self.adapt_idx] * 10.0 ** lg[n]
+            return g
+        parts = []
+        for k in range(len(self.g_start)):
+            if k in self.tunable:
+                parts.append(10 ** lg[self.tunable.index(k)])
+            elif self.adapt_idx and k in self.adapt_idx:
+                parts.append(self.g_start[k] * 10 ** lg[n])
+            else:
+                parts.append(ca.MX(self.g_start[k]))
+        return ca.vertcat(*parts)
+
+    def terms(self, lg: ca.MX, horizon: float | None) -> tuple[list[ca.MX], list[ca.MX]]:
+        """Cost per (case, plant, noise seed) and the smooth constraints (each must be <= 1):
+        the current and pressure peaks, and the share of the window at the bus voltage."""
+        g = self.gains_of(lg)
+        q = np.asarray(self.nominal.as_vector(), dtype=float)
+        seeds = [TUNE_SEED_BASE + k for k in range(self.cfg.noise_seeds)]
+        costs, cons = [], []
+        for cnum in self.cfg.cases:
+            case = get_case(cnum)
+            if horizon is not None and horizon < case.duration:
+                case = case.truncated(horizon)
+            N = case.n_samples
+            loop = self.step.mapaccum("cl", N)
+            R = ca.DM(case.reference[:N].T)
+            F = ca.DM(case.F_load[None, :N])
+            xref = ca.DM(case.reference[1:N + 1, 0]).T
+            A = float(np.max(np.abs(case.reference[:, 0])))
+            win_np = (case.t[1:N + 1] >= case.window_start - 0.5 * case.Ts).astype(float)
+            win = ca.DM(win_np).T
+            win_u = ca.DM((case.t[:N] >= case.window_start - 0.5 * case.Ts).astype(float)).T
+            nw = float(np.sum(win_np))
+            trues = [case.true_plant(plant) for plant in self.plants]
+            runs = [(t_, sd) for t_ in trues for sd in seeds]
+            P = ca.DM(np.column_stack([t_.as_vector() for t_, _ in runs]))
+            W = ca.DM(np.hstack([noise_inputs(N, sd) for _, sd in runs]))
+            z0 = ca.DM(self._z0(q, case, W[:, 0]))
+            # One run per (plant, seed) with the plant's parameters and the seed's noise held
+            # over the horizon; the runs of one case go side by side on the machine's cores,
+            # each map slot receiving its own column of P and its own N columns of W.
+            zs, rs, fs = ca.MX.sym("z0", z0.shape), ca.MX.sym("R", R.shape), ca.MX.sym("F", F.shape)
+            ws = ca.MX.sym("W", W.size1(), N)
+            gs, qs, ps = ca.MX.sym("g", g.shape), ca.MX.sym("q", q.size), ca.MX.sym("p", P.size1())
+            one = ca.Function("run_plant", [zs, rs, fs, ws, gs, qs, ps], loop(zs, rs, fs, fs, ws, gs, qs, ps)[:2])
+            run = one.map(len(runs), "thread", 2) if len(runs) > 1 else one
+            Zs, Us = run(z0, R, F, W, g, q, P)
+            for k, (true, _) in enumerate(runs):
+                Z, U = Zs[:, k * N:(k + 1) * N], Us[:, k * N:(k + 1) * N]
+                e = (Z[0, :] - xref) / A
+                # log of the normalised mean-square error: every case counts by its relative
+                # improvement, whatever its amplitude or how well it already tracks.
+                dU = U[:, 1:] - U[:, :-1]
+                cost = run_cost(ca.sum2(win * e**2) / nw, ca.sumsqr(U / true.u_max) / N,
+                                ca.sum2(win_u[:, 1:] * dU**2) / nw, self.cfg, ca.log10)
+                # Leaving the plausible envelope counts as divergence: NaN makes IPOPT cut
+                # its step back before the gradients become meaningless.
+                out = ca.logic_or(ca.logic_or(ca.mmax(ca.fabs(e)) > ENVELOPE_ERROR,
+                                              ca.mmax(ca.fabs(Z[4, :])) > ENVELOPE_LIMIT * true.i_max),
+                                  ca.mmax(ca.fabs(Z[2, :])) > ENVELOPE_LIMIT * true.P_max)
+                costs.append(ca.if_else(out, ca.DM.nan(), cost))
+                # The drive saturates u_e itself; the limits to respect are the plant's ...
+                cons.append(_lse(Z[4, :] / true.i_max))
+                cons.append(_lse(Z[2, :] / true.P_max))
+                # ... and a command that sits at the bus voltage is not deployable.
+                cons.append(_at_limit_share(U, win_u, nw, true.u_max) / self.cfg.at_limit_max)
+        return costs, cons
+
+    def _z0(self, q: np.ndarray, case: Case, w0) -> np.ndarray:
+        """The loop's initial state at the *starting* gains.
+
+        Controllers compute it in NumPy; held fixed while optimising it ignores how the
+        command filters' start (VDC, ``derivatives="filter"``) moves with the gains, a
+        start-up effect only. The validation simulates with the exact initial state.
+        """
+        # (the first run's noise: all runs of a case share one start, held fixed)
+        return initial_loop_state(self.ctrl, load_sensors(self.profile), case.x0, case.F_load[0],
+                                  case.reference[0], self.g_start, q, np.asarray(w0).ravel())
+
+
+def run_cost(track_ms, effort_ms, du_ms, cfg: TuningConfig, log10=np.log10):
+    """The objective of one run: ``log10`` of the window's mean-square error relative to the
+    reference's amplitude, plus ``effort_weight`` times the mean of ``(u/u_max)^2`` and
+    ``increment_weight`` times the window's mean ``du^2`` over the square of :data:`DU_REF`.
+    The same formula in the optimisation (CasADi, ``log10=ca.log10``) and the validation."""
+    return (log10(track_ms + TRACK_FLOOR) + cfg.effort_weight * effort_ms
+            + cfg.increment_weight * du_ms / DU_REF**2)
+
+
+def _at_limit_share(U: ca.MX, win: ca.DM, n: float, u_max: float) -> ca.MX:
+    """Smooth share of the window's commands at the bus voltage (see :data:`AT_LIMIT_BAND`)."""
+    z = (ca.fabs(U) - (1 - AT_LIMIT_BAND) * u_max) / (AT_LIMIT_WIDTH * u_max)
+    return ca.sum2(win / (1 + ca.exp(-z))) / n
+
+
+def _lse(z: ca.MX) -> ca.MX:
+    """Smooth upper bound of ``max |z|`` (log-sum-exp of ``|z|`` with the overflow-free shift)."""
+    a = ca.sqrt(z**2 + 1e-12)
+    m = ca.mmax(a)
+    return m + ca.log(ca.sum2(ca.exp(LSE_BETA * (a - m)))) / LSE_BETA
+
+
+# --- the tuner ------------------------------------------------------------------------------
+def _tunable_indices(controller: SampledController, config: TuningConfig) -> tuple[list[int], list[int]]:
+    spec = gain_spec(controller.name)
+    names = controller.gain_names
+    if controller.name == "vdc":
+        core = ["lambda", "k1", "k2", "k3", "k4", "k5", "k6", "k7"] + (["omega_f"] if config.tune_filter else [])
+        # The estimators a profile makes part of the controller are tuned with it.
+        core += [n for n in ESTIMATOR_GAINS if n in names]
+        tun = [names.index(n) for n in core]
+        adapt = [k for k, n in enumerate(names) if n.startswith("k_")] if config.tune_adaptation else []
+        return tun, adapt
+    return [k for k, n in enumerate(names) if spec.rules[n] == "pos"], []
+
+
+@dataclass(frozen=True)
+class TuningProblem:
+    """The optimisation problem of a configuration, ready to evaluate (no solver attached).
+
+    Attributes
+    ----------
+    controller : SampledController
+    g_start : ndarray
+        The full starting gain vector (``controller.gain_names`` order).
+    x0, lbx, ubx : ndarray
+        Start and bounds of the decision variables (log10 gains [, log10 adaptation scale]).
+    names : tuple of str
+        What each decision variable is.
+    plants : tuple of PlantParams
+        Nominal plant first, then the robust samples.
+    kept : dict
+        Gains held at zero while optimising and written back with their start value
+        (index -> value): VDC's composite update (:data:`UNTUNED_OFF`).
+    """
+
+    config: TuningConfig
+    controller: SampledController
+    g_start: np.ndarray
+    x0: np.ndarray
+    lbx: np.ndarray
+    ubx: np.ndarray
+    names: tuple[str, ...]
+    plants: tuple[PlantParams, ...]
+    builder: "_Builder"
+    kept: dict = field(default_factory=dict)
+
+    def gains(self, x: np.ndarray) -> np.ndarray:
+        """The full gain vector for decision variables ``x``."""
+        return self.builder.gains_of(np.asarray(x, dtype=float))
+
+    def as_written(self, g: np.ndarray) -> np.ndarray:
+        """A copy of the gain vector ``g`` with the :attr:`kept` gains at their start values:
+        the gains as validated and written."""
+        out = np.array(g, dtype=float)
+        out[list(self.kept)] = list(self.kept.values())
+        return out
+
+    def terms_function(self, horizon: float | None) -> ca.Function:
+        """``terms(lg) -> (costs[n_cases * n_plants], peak)``: each (case, plant) cost
+        (log10 normalised mean-square error + effort; NaN when diverged) and the smooth
+        maximum of all peak ratios (must be <= 1), with every case cut to ``horizon``."""
+        lg = ca.MX.sym("lg", self.builder.nx)
+        costs, cons = self.builder.terms(lg, horizon)
+        # One constraint, the smooth maximum of all peaks: its gradient costs one reverse
+        # sweep, where a row per peak would cost one sweep each.
+        return ca.Function("terms", [lg], [ca.vertcat(*costs), _lse(ca.horzcat(*cons))])
+
+
+def check_cases_feasible(cases: Sequence[int], plants: Sequence[PlantParams]) -> None:
+    """Raise :class:`CaseError` for a case whose load no gains can hold within the limits.
+
+    A necessary condition only: the piston must push back the largest load force
+    ``max |F_e|`` with at most ``A_e P_max`` (a static balance; the inertia and friction only
+    add to it). Checked before anything is compiled, so an impossible request is answered
+    in a second instead of after a whole tuning run.
+    """
+    for cnum in cases:
+        case = get_case(cnum)
+        F_max = float(np.max(np.abs(case.F_load)))
+        for plant in plants:
+            true = case.true_plant(plant)
+            cap = true.A_e * true.P_max
+            if F_max > cap:
+                rest = [c for c in cases if c != cnum]
+                raise CaseError(
+                    f"case {cnum}: its load reaches {F_max:.4g} N, more than plant {plant.source} can hold within its "
+                    f"pressure limit (A_e P_max = {cap:.4g} N), so no gains can keep |P_e| <= P_max"
+                    + (f"; leave the case out (--cases {','.join(map(str, rest))})" if rest else ""))
+
+
+#: Gains (name prefixes) switched off while optimising and written back unchanged: the
+#: composite update of VDC. On the tuning cases the estimates start at the values of the
+#: (nominal) plant, so there is nothing to identify and its least-squares steps only add
+#: jitter to the cost; measured (li2018, cases 1-4, exact derivatives, 30 iterations),
+#: validated with it on: tuned with it on, Case 1 0.047 um and Case 4 2.70 um; tuned
+#: with it off, 0.042 and 0.249 um. The optimised loop is built without it
+#: (``vdc_controller(composite=False)``).
+UNTUNED_OFF = ("gamma_",)
+#: How far [decades] a starting gain may lie from the starting-gain rule's for the plant. The
+#: tuner searches ``TuningConfig.decades`` (2) around its start, so from further away it
+#: cannot come back to gains of the rule's order; the shipped tuned gains lie within 0.9
+#: decades of the rule's. Measured: an all-1e30 rsmc start has a zero gradient, IPOPT stops
+#: at once ("Invalid_Number_Detected"), and the start validates no worse than itself, so it
+#: was written over the previous gains.
+START_DECADES_MAX = 6.0
+
+
+def check_start(config: TuningConfig, plant: PlantParams, start: GainSet) -> None:
+    """:class:`~eha_design.errors.GainsError` (bad input, before any work) unless ``start`` is
+    for ``config.controller`` and each positive gain lies within :data:`START_DECADES_MAX`
+    decades of the starting-gain rule's for ``plant``."""
+    if start.controller != config.controller:
+        raise GainsError(f"{start.origin}: gains are for controller {start.controller!r}, not "
+                         f"{config.controller!r}")
+    rule = starting_gains(config.controller, plant).values
+    for name, v in start.values.items():
+        r = rule.get(name, 0.0)
+        if start.spec.rules[name] != "pos" or not r > 0:
+            continue
+        decades = abs(math.log10(v / r))
+        if decades > START_DECADES_MAX:
+            raise GainsError(f"{start.origin}: gains.{name} = {v!r} lies {decades:.3g} decades from the "
+                             f"starting-gain rule's {r:.4g} for plant {plant.source} (at most "
+                             f"{START_DECADES_MAX:g}: the tuner searches {config.decades:g} decades around "
+                             "its start)")
+
+
+def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | None = None) -> TuningProblem:
+    """The :class:`TuningProblem` of ``config`` on ``plant`` from ``start`` (default starting gains)."""
+    # the start first: a plant the starting-gain rule fails on is refused before any build
+    if start is not None:
+        check_start(config, plant, start)
+    else:
+        start = starting_gains(config.controller, plant)
+    plants = [plant] + sample_plants(plant, config.robust, config.seed)
+    check_cases_feasible(config.cases, plants)
+    opts = {"derivatives": config.derivatives} if config.controller == "vdc" else {}
+    profile = load_sensors(config.sensors)
+    ctrl = get_controller(config.controller, sensors=profile, **opts)
+    g0 = np.asarray(start.vector(ctrl.gain_names), dtype=float)
+    kept = {k: float(g0[k]) for k, n in enumerate(ctrl.gain_names) if n.startswith(UNTUNED_OFF)}
+    g0[list(kept)] = 0.0
+    tun, adapt = _tunable_indices(ctrl, config)
+    # The optimised loop leaves the held-off update out of the graph (the same values,
+    # a cheaper step); the validation runs ``ctrl``, with it.
+    loop_ctrl = get_controller(config.controller, sensors=profile, **opts, composite=False) if kept else ctrl
+    b = _Builder(config, loop_ctrl, g0, tun, adapt, plants, plant)
+    x0 = np.concatenate([np.log10(g0[tun]), [0.0] if adapt else []])
+    names = tuple(ctrl.gain_names[k] for k in tun) + (("adaptation_scale",) if adapt else ())
+    return TuningProblem(config, ctrl, g0, x0, x0 - config.decades, x0 + config.decades, names,
+                         tuple(plants), b, kept)
+
+
+def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
+         progress: Callable[[str], None] | None = None) -> TuningResult:
+    """Tune ``config.controller`` on ``plant`` (see the module docstring).
+
+    Parameters
+    ----------
+    config : TuningConfig
+    plant : PlantParams
+        The nominal plant (the controller's model; the robust samples are drawn around it).
+    start : GainSet, optional
+        Starting gains; default the controller's starting gains for ``plant``.
+    progress : callable, optional
+        Receives one line per IPOPT iteration and per stage.
+
+    Returns
+    -------
+    TuningResult
+        ``status`` is IPOPT's outcome (``converged`` / ``max_iter`` / ...) when the
+        validated result is finite and within the limits, else ``infeasible`` (and
+        ``gains`` is ``None``).
+    """
+    say = progress or (lambda s: None)
+    t_start = time.perf_counter()
+    say(f"tuning {config.controller} on cases {', '.join(map(str, config.cases))} x "
+        f"{1 + config.robust} plant(s); compiling the loop ...")
+    prob = build_problem(config, plant, start)
+    ctrl, g0, b = prob.controller, prob.g_start, prob.builder
+    x0, lbx, ubx = prob.x0, prob.lbx, prob.ubx
+    say(f"  {len(x0)} variables: {', '.join(prob.names)}")
+    if any(prob.kept.values()):
+        say(f"  held off while optimising, validated and written as started: "
+            f"{', '.join(f'{ctrl.gain_names[k]} = {v:g}' for k, v in prob.kept.items())}")
+    history: list[tuple[int, float, float, float]] = []
+    terms_function = prob.terms_function
+
+    stages = ([(config.short_horizon, max(1, (2 * config.max_iter) // 3))] if config.short_horizon > 0 else [])
+    stages.append((config.horizon, None))
+    f_first = terms_function(stages[0][0])
+
+    # A finite start with the least limit violation among a few scalings.
+    best = None
+    for off in START_OFFSETS:
+        xs = np.clip(x0 + off, lbx, ubx)
+        c, g_ = (np.asarray(v).ravel() for v in f_first(xs))
+        viol = float(np.max(np.maximum(g_ - 1.0, 0.0))) if g_.size else 0.0
+        cost = float(np.mean(c))
+        ok = bool(np.isfinite(cost) and np.all(np.isfinite(g_)))
+        say(f"  start x{10 ** off:.2g}: cost {cost:.4g}, limit violation {viol:.3g}" + ("" if ok else " (diverged)"))
+        if ok and (best is None or (viol, cost) < (best[1], best[2])):
+            best = (xs, viol, cost)
+        if ok and viol <= FEAS_TOL and off == 0.0:
+            break  # the given start is feasible: keep it
+    if best is None:
+        return TuningResult("infeasible", "every starting point diverged", None, math.nan, math.nan, (), 0,
+                            time.perf_counter() - t_start)
+    x = best[0]
+    iters_left, total_iter, status = config.max_iter, 0, "not run"
+    f_terms = f_first
+    for k_stage, (hz, budget) in enumerate(stages):
+        if k_stage > 0:
+            f_terms = terms_function(hz)
+        budget = iters_left if budget is None else min(budget, iters_left)
+        lg = ca.MX.sym("lg", b.nx)
+        c, g_ = f_terms(lg)
+        J = ca.sum1(c) / c.numel()
+        label = f"{hz:g} s horizons" if hz is not None else "full horizons"
+        say(f"stage {k_stage + 1}/{len(stages)} ({label}), {budget} iterations at most")
+        cb = _Progress(b.nx, g_.numel(), say, history, t_start)
+        grad0 = np.asarray(ca.Function("dJ", [lg], [ca.gradient(J, lg)])(x)).ravel()
+        g_inf = float(np.max(np.abs(grad0))) if np.all(np.isfinite(grad0)) else 0.0
+        lbfgs_init = max(LBFGS_INIT, g_inf / FIRST_STEP)
+        say(f"  start gradient {g_inf:.3g} per decade (max); first step scale {lbfgs_init:.3g}")
+        if g_inf > STEEP_GRADIENT:
+            say(f"  warning: the gradient exceeds {STEEP_GRADIENT:.0e} per decade: the loop's sensitivities "
+                "explode on some (case, plant) (a chattering, chaotic trajectory); the gradient says little "
+                "there" + (" - for VDC on mismatched plants try --derivatives filter" if
+                            config.controller == "vdc" and config.derivatives == "exact" else ""))
+        solver_opts = {
+            "ipopt.max_iter": budget, "ipopt.print_level": 0, "print_time": False,
+            "ipopt.max_wall_time": float(config.max_time),
+            "ipopt.hessian_approximation": "limited-memory", "ipopt.tol": 1e-6,
+            "ipopt.acceptable_tol": 1e-4, "ipopt.mu_strategy": "monotone",
+            # A small barrier parameter: the peak constraint sits near its bound at good
+            # gains, and a large barrier would trade tracking for peak margin.
+            "ipopt.mu_init": 1e-6,
+            # No restoration phase: with feasible iterates it is entered only after a
+            # failed line search (a cliff into divergence), and then walks away from the
+            # good region; the stage ends instead and restarts from the best point.
+            "ipopt.max_resto_iter": 0,
+            # Fewer function evaluations per rejected trial (each is a full simulation).
+            "ipopt.max_soc": 0, "ipopt.alpha_red_factor": 0.2,
+            "ipopt.nlp_scaling_method": "none", "iteration_callback": cb, "error_on_fail": False,
+            # NaN is our divergence signal, answered by a shorter step: not worth a warning.
+            "show_eval_warnings": False,
+            "ipopt.sb": "yes",
+            # A first quasi-Newton step of at most ~1 decade (gradient / lbfgs_init) instead
+            # of the identity's "gradient-sized" jump: the landscape is rugged far from the start.
+            "ipopt.limited_memory_initialization": "constant", "ipopt.limited_memory_init_val": lbfgs_init}
+        solver = ca.nlpsol("tune", "ipopt", {"x": lg, "f": J, "g": g_}, solver_opts)
+        for _ in range(RESTARTS + 1):
+            solver(x0=x, lbx=lbx, ubx=ubx, lbg=-np.inf, ubg=1.0)
+            if cb.interrupted or interrupted():
+                raise KeyboardInterrupt
+            st = solver.stats()
+            status = {"Solve_Succeeded": "converged", "Solved_To_Acceptable_Level": "converged",
+                      "Maximum_Iterations_Exceeded": "max_iter",
+                  "Maximum_WallTime_Exceeded": "max_time"}.get(st["return_status"], st["return_status"])
+            # IPOPT returns its last iterate; the best feasible one it visited is kept.
+            if cb.best is not None:
+                x = cb.best
+            n_it = int(st.get("iter_count", 0))
+            total_iter += n_it
+            budget -= n_it
+            iters_left = max(1, iters_left - n_it)
+            if status in ("converged", "max_iter", "max_time") or budget < 2:
+                break
+            # A trial whose gradient is not finite (a near-divergent simulation) ends
+            # IPOPT's run; restart it from the best point with what is left of the budget.
+            say(f"  IPOPT stopped ({status}); restarting from the best point")
+            solver = ca.nlpsol("tune", "ipopt", {"x": lg, "f": J, "g": g_}, {**solver_opts, "ipopt.max_iter": budget})
+    cost_start_terms = np.asarray(f_terms(best[0])[0]).ravel()
+    cost_final_terms = np.asarray(f_terms(x)[0]).ravel()
+
+    # Validation on the exact plant: the nominal one with fresh noise seeds, then fresh plants.
+    g_final, g_begin = prob.as_written(b.gains_of(x)), prob.as_written(g0)
+    names = ctrl.gain_names
+    say(f"validating on the exact plant: {config.validation_seeds} fresh noise seed(s), "
+        f"{config.validation_plants} fresh plant sample(s) ...")
+    reports, problems = _validate(config, prob, plant, g_begin, g_final, cost_start_terms, cost_final_terms)
+    wall = time.perf_counter() - t_start
+    c0_mean = float(np.mean(cost_start_terms))
+    c_mean = float(np.mean(cost_final_terms))
+    meta = {
+        "source": f"eha-design tune --controller {config.controller} --cases {','.join(map(str, config.cases))}"
+                  f" --robust {config.robust} --seed {config.seed} --max-iter {config.max_iter}"
+                  + (f" --derivatives {config.derivatives}" if config.controller == "vdc" else "")
+                  + (" --tune-filter" if config.tune_filter else "") + (" --tune-adaptation" if config.tune_adaptation else "")
+                  + (f" --horizon {config.horizon:g}" if config.horizon not in (None, TuningConfig.horizon) else "")
+                  + (" --horizon 0" if config.horizon is None else "")
+                  + (f" --short-horizon {config.short_horizon:g}" if config.short_horizon else "")
+                  + (f" --plant {plant.source}" if plant.source != "li2018" else "")
+                  + f" --sensors {config.sensors}"
+                  + (f" --noise-seeds {config.noise_seeds}" if config.noise_seeds != TuningConfig.noise_seeds else "")
+                  + (f" --increment-weight {config.increment_weight:g}"
+                     if config.increment_weight != TuningConfig.increment_weight else "")
+                  + (f" --at-limit-max {config.at_limit_max:g}" if config.at_limit_max != TuningConfig.at_limit_max else ""),
+        "cases": list(config.cases), "plant": plant.source, "seed": int(config.seed), "cost": c_mean,
+        "status": status,
+        "options": {"derivatives": config.derivatives, "robust": config.robust, "max_iter": config.max_iter,
+                    "iterations": total_iter, "cost_start": c0_mean, "sensors": ctrl.sensors.name,
+                    "noise_seeds": config.noise_seeds, "increment_weight": config.increment_weight,
+                    "at_limit_max": config.at_limit_max},
+    }
+    if config.controller != "vdc":
+        meta["options"].pop("derivatives")
+    gains = GainSet(config.controller, dict(zip(names, map(float, g_final))), meta)
+    if problems:
+        return TuningResult("infeasible", "; ".join(problems), None, c0_mean, c_mean, tuple(reports),
+                            total_iter, wall, tuple(history),
+                            gains.with_metadata(status="infeasible: " + "; ".join(problems)))
+    return TuningResult(status, f"IPOPT {status} after {total_iter} iterations", gains, c0_mean, c_mean,
+                        tuple(reports), total_iter, wall, tuple(history), gains)
+
+
+def _validation_figures(ctrl: SampledController, plant: PlantParams, case: Case, g: np.ndarray,
+                        seeds: Sequence[int], config: TuningConfig) -> tuple:
+    """Mean RMS error, at-limit share, RMS voltage increment and :func:`run_cost` over
+    ``seeds`` (``None`` when a run diverged), and the runs."""
+    from ..sim.metrics import effort_metrics
+
+    runs = [simulate_closed_loop(ctrl, plant, case, g, seed=sd, jit=config.jit) for sd in seeds]
+    if any(r.diverged for r in runs):
+        return None, None, None, None, runs
+    u_max = case.true_plant(plant).u_max
+    rms = [compute_metrics(r, case).rms_error_m for r in runs]
+    eff = [effort_metrics(r, case, u_max) for r in runs]
+    A = float(np.max(np.abs(case.reference[:, 0])))
+    costs = [run_cost((rm / A) ** 2, float(np.mean((r.u / u_max) ** 2)), e["du_rms_V"] ** 2, config)
+             for rm, r, e in zip(rms, runs, eff)]
+    return (float(np.mean(rms)), float(np.mean([e["at_limit_fraction"] for e in eff])),
+            float(np.mean([e["du_rms_V"] for e in eff])), float(np.mean(costs)), runs)
+
+
+def _validate(config: TuningConfig, prob: TuningProblem, plant: PlantParams, g_begin: np.ndarray,
+              g_final: np.ndarray, cost_start_terms: np.ndarray, cost_final_terms: np.ndarray):
+    """Case by case on the exact plant: the start and the tuned gains on fresh noise seeds of
+    the nominal plant, and the tuned gains on fresh plant samples; what violates a limit."""
+    ctrl = prob.controller
+    seeds = [VALIDATION_SEED_BASE + k for k in range(max(1, config.validation_seeds))]
+    held_out = sample_plants(plant, config.validation_plants, config.seed + 1)
+    per_case = len(prob.plants) * config.noise_seeds
+    reports, problems = [], []
+    for k, cnum in enumerate(config.cases):
+        case = get_case(cnum)
+        rb, lb, db, cb, _ = _validation_figures(ctrl, plant, case, g_begin, seeds, config)
+        ra, la, da, ca_, after = _validation_figures(ctrl, plant, case, g_final, seeds, config)
+        h_rms, h_lim = [], []
+        for hp in held_out:
+            r_, l_, _, _, _ = _validation_figures(ctrl, hp, case, g_final, seeds[:1], config)
+            h_rms.append(math.inf if r_ is None else r_)
+            h_lim.append(math.inf if l_ is None else l_)
+        idx = k * per_case  # the nominal plant's first seed's term of this case
+        reports.append(CaseReport(cnum, float(cost_start_terms[idx]), float(cost_final_terms[idx]), rb, ra,
+                                  lb, la, db, da,
+                                  None if not h_rms or not np.isfinite(max(h_rms)) else max(h_rms),
+                                  None if not h_lim or not np.isfinite(max(h_lim)) else max(h_lim), cb, ca_))
+        if ra is None:
+            bad = next(r for r in after if r.diverged)
+            problems.append(f"case {cnum} diverged on the exact plant ({bad.message})")
+            continue
+        true = case.true_plant(plant)
+        for r in after:
+            if np.max(np.abs(r.x[:, 4])) > true.i_max * (1 + 1e-9):
+                problems.append(f"case {cnum}: peak current {np.max(np.abs(r.x[:, 4])):.4g} A > i_max (seed {r.seed})")
+            if np.max(np.abs(r.x[:, 2])) > true.P_max * (1 + 1e-9):
+                problems.append(f"case {cnum}: peak pressure {np.max(np.abs(r.x[:, 2])):.4g} Pa > P_max (seed {r.seed})")
+    return reports, problems
+
+
+class _Progress(ca.Callback):
+    """IPOPT iteration callback: a progress line per iteration, and the best feasible iterate."""
+
+    def __init__(self, nx: int, ng: int, say: Callable[[str], None], history: list, t0: float):
+        ca.Callback.__init__(self)
+        self.nx, self.ng, self.say, self.history, self.t0 = nx, ng, say, history, t0
+        self.it = 0
+        self.best: np.ndarray | None = None
+        self.best_f = math.inf
+        self.interrupted = False
+        self.construct("tune_progress", {})
+
+    def get_n_in(self) -> int:
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i: int) -> str:
+        return "ret"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        n = ca.nlpsol_out(i)
+        if n == "f":
+            return ca.Sparsity.scalar()
+        if n in ("x", "lam_x"):
+            return ca.Sparsity.dense(self.nx)
+        if n in ("g", "lam_g"):
+            return ca.Sparsity.dense(self.ng)
+        return ca.Sparsity(0, 0)
+
+    def eval(self, arg: Sequence) -> list:
+        # Ctrl-C or SIGTERM (which the CLI turns into KeyboardInterrupt) lands here, inside
+        # IPOPT, which would swallow it: ask IPOPT to stop (a non-zero return) and say so.
+        try:
+            return self._eval(arg)
+        except KeyboardInterrupt:
+            self.interrupted = True
+            return [1]
+
+    def _eval(self, arg: Sequence) -> list:
+        d = dict(zip(ca.nlpsol_out(), arg))
+        f = float(d["f"])
+        g = np.asarray(d["g"]).ravel()
+        viol = float(np.max(np.maximum(g - 1.0, 0.0))) if g.size else 0.0
+        el = time.perf_counter() - self.t0
+        self.history.append((self.it, f, viol, el))
+        if viol <= FEAS_TOL and np.isfinite(f) and f < self.best_f:
+            self.best_f, self.best = f, np.asarray(d["x"]).ravel().copy()
+        self.say(f"  iter {self.it:3d}  cost {f:.5g}  limit violation {viol:.3g}  {el:6.1f} s")
+        self.it += 1
+        return [0]
