@@ -11,7 +11,8 @@ from eha_design.vdc.design import REFERENCE, derive, load_design
 from eha_design.vdc.filters import filter_step
 from eha_design.plant.params import PARAMETER_NAMES, builtin_plant
 from eha_design.controllers.vdc import design_defaults, design_gains, vdc_controller
-from eha_design.numeric.vdc_step import LIMITS, current_limit_voltages, dead_zone_inverse
+from eha_design.numeric.vdc_step import LIMITS, dead_zone_inverse
+from eha_design.plant.drive import current_limit_voltages
 
 DER = derive(load_design())
 PLANT = builtin_plant()

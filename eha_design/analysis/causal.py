@@ -20,7 +20,7 @@ plus the discrete LQ state feedback of the deviation and the load states, for th
 ``sum((e_x/1 um)^2 + q_v (e_v/1 mm/s)^2 + rho ((u - u_d)/u_max)^2)``, on the plant and the load
 model discretised with zero-order hold at ``Ts``; then the exact dead-zone inverse, the
 bus voltage and the drive's current protection (the VDC's:
-:func:`eha_design.plant.model.current_limit_voltages`). It runs on the exact nonlinear plant
+:func:`eha_design.plant.drive.current_limit_voltages`). It runs on the exact nonlinear plant
 through :func:`eha_design.sim.simulation.simulate_closed_loop`.
 
 LQ is the optimal causal controller of the *linear, unconstrained* problem with Gaussian
@@ -278,7 +278,7 @@ def simulate_mpc(plant: PlantParams, case: "Case", design: LQDesign, horizon: in
     met), that sample takes the clipped LQ move; the count is in the message and in the
     ``qp_fallback`` column. The reference is not previewed: ``u_d`` is the present one.
     """
-    from ..plant.model import CURRENT_LIMIT_FRACTION
+    from ..plant.drive import CURRENT_LIMIT_FRACTION
     from ..sim.simulation import divergence_check, plant_sample_function
 
     qp = mpc_problem(design, horizon)

@@ -43,6 +43,16 @@ def frequency_response(Ad: np.ndarray, Bd: np.ndarray, Cd: np.ndarray, w: float,
     return complex((Cd @ np.linalg.solve(z * np.eye(n) - Ad, Bd)).item())
 
 
+def frequency_responses(Ad: np.ndarray, Bd: np.ndarray, Cd: np.ndarray, w: np.ndarray, Ts: float) -> np.ndarray:
+    """:func:`frequency_response` on a grid of frequencies, as one batched solve (a margin
+    check evaluates thousands of points; one solve per point in Python cost ~1 s each)."""
+    z = np.exp(1j * np.asarray(w, dtype=float) * Ts)
+    n = Ad.shape[0]
+    M = z[:, None, None] * np.eye(n) - Ad
+    X = np.linalg.solve(M, np.broadcast_to(Bd.astype(complex), (len(z),) + Bd.shape))
+    return (Cd @ X)[:, 0, 0]
+
+
 def loop_margins(Ad: np.ndarray, Bd: np.ndarray, Cd: np.ndarray, Cz, Ts: float) -> tuple[float, float]:
     """Gain margin (ratio) and phase margin [deg] of the discrete loop ``Cz(z) G(z)``.
 
@@ -65,7 +75,7 @@ def loop_margins(Ad: np.ndarray, Bd: np.ndarray, Cd: np.ndarray, Cz, Ts: float) 
             grid.append(wn * (1 + np.linspace(-0.05, 0.05, 201)))
     w = np.unique(np.concatenate(grid))
     w = w[w < w_nyq]
-    L = np.array([frequency_response(Ad, Bd, Cd, wk, Ts) * Cz(np.exp(1j * wk * Ts)) for wk in w])
+    L = frequency_responses(Ad, Bd, Cd, w, Ts) * np.array([Cz(z) for z in np.exp(1j * w * Ts)])
     mag = np.abs(L)
     phase = np.degrees(np.unwrap(np.angle(L)))
     # unwrap starts at the first point; put the low-frequency phase in (-360, 0]

@@ -11,10 +11,11 @@ import numpy as np
 
 from .base import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
 from ..errors import ControllerError
+from ..plant.drive import TS_DEFAULT
 from ..plant.params import PARAMETER_NAMES
 
 
-def open_loop_controller(voltage: float, Ts: float = 1e-4) -> SampledController:
+def open_loop_controller(voltage: float, Ts: float = TS_DEFAULT) -> SampledController:
     """``u = voltage`` at every sample [V], whatever the measurements."""
     if not math.isfinite(voltage):
         raise ControllerError(f"open-loop: voltage = {voltage!r} is not a finite number [V]")

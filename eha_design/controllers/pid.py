@@ -43,22 +43,20 @@ import numpy as np
 
 from .base import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
 from .gains import GainSet, GainSpec
-from ..numeric.functions import linearize_plant
+from ..numeric.functions import balance_inputs_function, linearize_plant
+from ..plant.drive import BASELINE_CURRENT_FRACTION, TS_DEFAULT
+from ..plant.model import STATE_NAMES as PLANT_STATES
 from ..plant.params import PARAMETER_NAMES, PlantParams
 from ._entry import ControllerEntry
 from ._common import clamp, design_operating_point, frequency_response, loop_margins, qget
 
-TS_DEFAULT = 1e-4
 GAIN_NAMES = ("Kp_x", "Ki_x", "Kp_w", "Ki_w", "Kp_i", "Ki_i")
 GAIN_UNITS = {"Kp_x": "1/s", "Ki_x": "1/s^2", "Kp_w": "A*s/rad", "Ki_w": "A/rad",
               "Kp_i": "V/A", "Ki_i": "V/(A*s)"}
 STATE_NAMES = ("I_x", "I_w", "I_i")
 LOG_NAMES = ("w_ref", "i_ref")
-#: The current reference is limited to this fraction of ``i_max``: ``i_max`` is the
-#: drive's hard limit, not a set point, and the PI current loop overshoots its reference
-#: when the limit reverses within a few milliseconds at start-up (measured: 147 A peak for
-#: a +-127.5 A reference on cases 4 and 5 of the default plant).
-I_LIMIT_FRACTION = 0.85
+#: The required current's clamp, a fraction of i_max (:mod:`eha_design.plant.drive`).
+I_LIMIT_FRACTION = BASELINE_CURRENT_FRACTION
 
 # --- design rule constants ----------------------------------------------------------------
 #: Piston velocity of the linearisation [m/s]: the order of the cases' peak velocities.
@@ -82,28 +80,36 @@ def _step_function(Ts: float) -> ca.Function:
     x_e, _v_e, P_e, w_e, i_e, _F_e = (y[k] for k in range(6))
     I_x, I_w, I_i = c[0], c[1], c[2]
     Kp_x, Ki_x, Kp_w, Ki_w, Kp_i, Ki_i = (g[k] for k in range(6))
-    A_e, V_p, C_el = qget(q, "A_e"), qget(q, "V_p"), qget(q, "C_el")
-    J_m, B_m, K_m = qget(q, "J_m"), qget(q, "B_m"), qget(q, "K_m")
-    K_e, R_e = qget(q, "K_e"), qget(q, "R_e")
+    A_e, V_p, K_e = qget(q, "A_e"), qget(q, "V_p"), qget(q, "K_e")
     u_max, i_max = qget(q, "u_max"), qget(q, "i_max")
+    # The feedforwards: each balance of the model solved for its input (no equation typed here).
+    balance_input = balance_inputs_function()
 
-    # position loop -> motor speed reference
+    def solved(k: int, x: ca.SX, rate: ca.SX) -> ca.SX:
+        rates = [0, 0, 0]
+        rates[k] = rate
+        return balance_input(x, ca.vertcat(*rates), q)[k]
+
+    # position loop -> motor speed reference: the fluid balance at rest (dP_e = 0) for the
+    # commanded piston velocity, with the leakage at the measured pressure
     e_x = r[0] - x_e
     v_c = r[1] + Kp_x * e_x + I_x
-    w_raw = (A_e * v_c + C_el * P_e) / V_p
+    w_raw = solved(0, ca.vertcat(x_e, v_c, P_e, w_e, i_e), 0)
     w_max = u_max / K_e
     w_ref = clamp(w_raw, -w_max, w_max)
 
-    # speed loop -> current reference
+    # speed loop -> current reference: the rotor balance at the reference's acceleration
+    # (dw = (A_e/V_p) ddx_ed) and speed, against the measured pump load torque
     e_w = w_ref - w_e
-    i_ff = (J_m * (A_e / V_p) * r[2] + B_m * w_ref + V_p * P_e) / K_m
+    i_ff = solved(1, ca.vertcat(x_e, v_c, P_e, w_ref, i_e), (A_e / V_p) * r[2])
     i_raw = i_ff + Kp_w * e_w + I_w
     i_lim = I_LIMIT_FRACTION * i_max
     i_ref = clamp(i_raw, -i_lim, i_lim)
 
-    # current loop -> voltage
+    # current loop -> voltage: the armature balance at a steady current (back-EMF
+    # decoupling and the resistive drop)
     e_i = i_ref - i_e
-    u_raw = K_e * w_e + R_e * i_ref + Kp_i * e_i + I_i
+    u_raw = solved(2, ca.vertcat(x_e, v_c, P_e, w_e, i_ref), 0) + Kp_i * e_i + I_i
     u = clamp(u_raw, -u_max, u_max)
 
     # Anti-windup by conditional integration: an integrator holds while a limit at or
@@ -170,6 +176,17 @@ def _shape_pi(Ad, Bd, Cd, w_c: float, Ts: float, what: str) -> tuple[float, floa
     raise RuntimeError(f"pid design: no crossover of the {what} loop meets the margins")
 
 
+def _feedforward_coefficients(plant: PlantParams) -> dict[tuple[str, str], float]:
+    """``(input, state) -> d input / d state`` of the feedforwards (:func:`_step_function`'s
+    balances solved for their inputs; affine, so one Jacobian holds everywhere): the
+    decoupling the linear design closes around the plant."""
+    ff = balance_inputs_function()
+    x, rates = ca.SX.sym("x", 5), ca.SX.sym("rates", 3)
+    jac = ca.Function("ff_jac", [x, rates], [ca.jacobian(ca.vertcat(*ff(x, rates, plant.as_vector())), x)])
+    J = np.asarray(jac(np.zeros(5), np.zeros(3)))
+    return {(n, s): float(J[k, j]) for k, n in enumerate(("w_e", "i_e", "u")) for j, s in enumerate(PLANT_STATES)}
+
+
 def design_report(plant: PlantParams, Ts: float = TS_DEFAULT) -> tuple[dict[str, float], list[dict]]:
     """Gains by the module's loop-shaping rule and, per loop, crossover and margins."""
     import control
@@ -183,25 +200,26 @@ def design_report(plant: PlantParams, Ts: float = TS_DEFAULT) -> tuple[dict[str,
     report = []
 
     # current loop: back-EMF decoupling u = u' + K_e w closed around the plant
-    A1 = Ad + Bd * plant.K_e @ e[[iw]]
+    ff = _feedforward_coefficients(plant)
+    A1 = Ad + Bd * ff['u', 'w_e'] @ e[[iw]]
     Kp_i, Ki_i, rep = _shape_pi(A1, Bd, e[[ii]], W_CURRENT, Ts, "current")
     report.append(rep)
     # closed current loop, input i_ref (feedforward R_e i_ref included), states [x; I_i]
     A2 = np.block([[A1 - Bd * Kp_i @ e[[ii]], Bd], [-Ts * Ki_i * e[[ii]], np.ones((1, 1))]])
-    B2 = np.vstack([Bd * (Kp_i + plant.R_e), [[Ts * Ki_i]]])
+    B2 = np.vstack([Bd * (Kp_i + ff['u', 'i_e']), [[Ts * Ki_i]]])
     E2 = np.hstack([np.eye(5), np.zeros((5, 1))])
     # pump-torque feedforward i_ref = i' + V_p P / K_m, closed
-    A2 = A2 + B2 * (plant.V_p / plant.K_m) @ e[[iP]] @ E2
+    A2 = A2 + B2 * ff['i_e', 'P_e'] @ e[[iP]] @ E2
     Kp_w, Ki_w, rep = _shape_pi(A2, B2, e[[iw]] @ E2, rep["w_c"] / LOOP_RATIO, Ts, "speed")
     report.append(rep)
     # closed speed loop, input w_ref, states [x; I_i; I_w]
     Cw = e[[iw]] @ E2
     A3 = np.block([[A2 - B2 * Kp_w @ Cw, B2], [-Ts * Ki_w * Cw, np.ones((1, 1))]])
-    B3 = np.vstack([B2 * (Kp_w + plant.B_m / plant.K_m), [[Ts * Ki_w]]])
+    B3 = np.vstack([B2 * (Kp_w + ff['i_e', 'w_e']), [[Ts * Ki_w]]])
     E3 = np.hstack([E2, np.zeros((5, 1))])
     # leakage feedforward w_ref = (A_e v' + C_el P)/V_p, closed; loop input v'
-    A3 = A3 + B3 * (plant.C_el / plant.V_p) @ e[[iP]] @ E3
-    B3v = B3 * (plant.A_e / plant.V_p)
+    A3 = A3 + B3 * ff['w_e', 'P_e'] @ e[[iP]] @ E3
+    B3v = B3 * ff['w_e', 'v_e']
     Kp_x, Ki_x, rep = _shape_pi(A3, B3v, e[[ix]] @ E3, rep["w_c"] / LOOP_RATIO, Ts, "position")
     report.append(rep)
     gains = {"Kp_x": Kp_x, "Ki_x": Ki_x, "Kp_w": Kp_w, "Ki_w": Ki_w, "Kp_i": Kp_i, "Ki_i": Ki_i}

@@ -59,12 +59,12 @@ import numpy as np
 from .base import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
 from ..errors import ControllerError
 from .gains import GainSet, GainSpec
-from ..numeric.functions import linearize_plant, plant_function, plant_jacobian_function
+from ..numeric.functions import current_limit_function, linearize_plant, plant_function, plant_jacobian_function
+from ..plant.drive import BASELINE_CURRENT_FRACTION, TS_DEFAULT
 from ..plant.params import PARAMETER_NAMES, PlantParams
 from ._common import clamp, design_operating_point, qget, sat_unit
 from ._entry import ControllerEntry
 
-TS_DEFAULT = 1e-4
 GAIN_NAMES = ("lambda_s", "zeta_h", "omega_h", "k_s", "eta", "phi")
 GAIN_UNITS = {"lambda_s": "rad/s", "zeta_h": "-", "omega_h": "rad/s", "k_s": "1/s",
               "eta": "m/s", "phi": "m"}
@@ -73,8 +73,8 @@ LOG_NAMES = ("s", "u_ff")
 
 #: Piston velocity of the linearisation [m/s] (as the PID design).
 V_OP = 0.1
-#: Current limit as a fraction of i_max (as the PID) and the limiter's bandwidth [rad/s].
-I_LIMIT_FRACTION = 0.85
+#: Current limit as a fraction of i_max (:mod:`eha_design.plant.drive`, as the PID) and the limiter's bandwidth [rad/s].
+I_LIMIT_FRACTION = BASELINE_CURRENT_FRACTION
 W_LIMIT = 2500.0
 
 
@@ -166,13 +166,10 @@ def _laws(c, y, r, g, q, Ts: float) -> dict:
     # equivalent control on the linear model: ds/dt = S Abar xi + S Bbar (u - u_ff)
     u_raw = u_ff - (ca.mtimes(ca.mtimes(S, Abar), xi) + k_s * s + eta * sat_unit(s / phi)) / SB
 
-    # limits: current limiter (proportional, around the back-EMF and resistive drop), bus
-    R_e, K_e, L_e = qget(q, "R_e"), qget(q, "K_e"), qget(q, "L_e")
-    i_lim = I_LIMIT_FRACTION * qget(q, "i_max")
+    # limits: a current limiter (the drive's protection law of the model, with this
+    # controller's fraction and the limiter's bandwidth), then the bus
+    u_lo, u_hi = current_limit_function(Ts, I_LIMIT_FRACTION, 1.0 / W_LIMIT)(x, q)
     u_max = qget(q, "u_max")
-    w_e, i_e = x[3], x[4]
-    u_hi = R_e * i_e + K_e * w_e + L_e * W_LIMIT * (i_lim - i_e)
-    u_lo = R_e * i_e + K_e * w_e + L_e * W_LIMIT * (-i_lim - i_e)
     u = clamp(clamp(u_raw, u_lo, u_hi), -u_max, u_max)
 
     # integral with conditional integration: u falls as z grows when S_z/SB > 0

@@ -12,6 +12,7 @@ import numpy as np
 from ..errors import ControllerError
 from ..numeric.vdc_step import DERIVATIVE_MODES, build_vdc_step, composite_state_names, gain_names
 from ..plant import model
+from ..plant.drive import TS_DEFAULT
 from ..plant.params import PlantParams
 from ..vdc.design import Derivation, Subsystem, derive, load_design
 from .base import SampledController
@@ -37,7 +38,7 @@ def design_defaults(der: Derivation) -> dict[str, float]:
     return out
 
 
-def vdc_controller(*, Ts: float = 1e-4, derivatives: str = "filter", design: str | None = None,
+def vdc_controller(*, Ts: float = TS_DEFAULT, derivatives: str = "filter", design: str | None = None,
                    dead_zone_compensation: bool = True, friction_velocity: str = "desired",
                    composite: bool = True) -> SampledController:
     """The adaptive VDC controller of ``design`` (default: the seed's ``eha5``).
@@ -88,7 +89,7 @@ def vdc_controller(*, Ts: float = 1e-4, derivatives: str = "filter", design: str
 
 def true_parameter_values(plant: PlantParams, design: str | None = None) -> dict[str, float]:
     """The true values of the design's uncertain parameters for ``plant`` (for reports)."""
-    der, _, _, _, theta_fun, _ = build_vdc_step(design, "filter", 1e-4, True, "desired")
+    der, _, _, _, theta_fun, _ = build_vdc_step(design, "filter", TS_DEFAULT, True, "desired")
     vals = np.asarray(theta_fun(plant.as_vector())).ravel()
     return {f"{p.name}_hat": float(v) for p, v in zip(der.design.parameters, vals)}
 
@@ -152,7 +153,7 @@ def design_gains(plant: PlantParams, design: str | None = None):
 
     ref = builtin_plant()
     if plant != ref:
-        der, _, _, _, theta_fun, _ = build_vdc_step(design, "filter", 1e-4, True, "desired")
+        der, _, _, _, theta_fun, _ = build_vdc_step(design, "filter", TS_DEFAULT, True, "desired")
         th_p = np.asarray(theta_fun(plant.as_vector())).ravel()
         th_r = np.asarray(theta_fun(ref.as_vector())).ravel()
         for p, tp, tr in zip(der.design.parameters, th_p, th_r):

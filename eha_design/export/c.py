@@ -1058,7 +1058,7 @@ def render(desc: Mapping, casadi_sources: Mapping[str, str]) -> dict[str, bytes]
         _README, **common, strict=" ".join(STRICT_FLAGS),
         vector_list=", ".join(f"case {v['case']}: {v['samples']} samples" for v in desc["vectors"]),
         y_names=", ".join(sig["y"]), r_names=", ".join(sig["r"]), g_names=", ".join(sig["g"][:9]) + ", then "
-        "k_, c_, a_, b_ (adaptation gain, leakage, lower and upper bound) of each estimate",
+        "k_, c_, a_, b_ (adaptation gain, projection return gain, lower and upper bound) of each estimate",
         q_names=", ".join(sig["q"]), c_names=", ".join(sig["c"]), log_names=", ".join(sig["log"]),
     )
     files = {

@@ -100,7 +100,7 @@ def check_dense(f: ca.Function) -> None:
             raise ExportError(f"{f.name()}: output {f.name_out(k)} is not a dense column")
 
 
-def initial_state_function(ctrl: SampledController, name: str, design: str | None = None) -> ca.Function:
+def initial_state_function(ctrl: SampledController, name: str) -> ca.Function:
     """``name(y0, r0, g, q) -> c0``: the function behind :meth:`ctrl.initial_state`, renamed.
 
     The controller generates it (``ctrl.aux["initial_state"]``); the export only renames
@@ -112,8 +112,6 @@ def initial_state_function(ctrl: SampledController, name: str, design: str | Non
         A VDC controller.
     name : str
         Name of the function.
-    design : str, optional
-        Unused (kept for callers); the controller carries its own function.
     """
     f = ctrl.aux.get("initial_state")
     if f is None:
@@ -155,7 +153,7 @@ def make_consistent(spec: ExportSpec) -> ControllerBundle:
             if not n.isidentifier() or not n.isascii():
                 raise ExportError(f"signal name {n!r} is not a C identifier; cannot name its index macro")
     step = renamed(ctrl.step, f"{PREFIX}_step_casadi")
-    init = initial_state_function(ctrl, f"{PREFIX}_initial_state_casadi", spec.controller_options.get("design"))
+    init = initial_state_function(ctrl, f"{PREFIX}_initial_state_casadi")
     check_dense(init)
     spec_rules = spec.gains.spec.rules
     bundle = ControllerBundle(spec, ctrl, g, q, step, init, {n: spec_rules[n] for n in ctrl.gain_names},

@@ -10,7 +10,10 @@ the gains ``g`` and nominal plant ``q`` of the run. An exported controller, star
 Format (version 1), chosen to be read by twenty lines of C99 or one ``numpy.frombuffer``:
 one ASCII header line::
 
-    EHAVDC-VECTORS 1 case 1 samples 20001 ny 6 nr 6 ng 65 nq 26 nc 21
+    EHAVDC-VECTORS 1 case 1 samples 20001 ny 6 nr 6 ng <ng> nq 26 nc <nc>
+
+(``ng``, ``nc``: the exported controller's gain and state counts, which depend on the
+design and the sensors it was built for.)
 
 then IEEE-754 binary64 numbers, little-endian, with no padding: ``g[ng]``, ``q[nq]``,
 ``c_scale[nc]``, then ``samples`` records ``y[ny] r[nr] u c[nc]``. ``c_scale[j]`` is the

@@ -13,7 +13,7 @@ from functools import lru_cache
 import casadi as ca
 import sympy as sp
 
-from ..plant import model
+from ..plant import drive, model
 from .bridge import casadi_function
 
 
@@ -99,12 +99,28 @@ def flat_feedforward_function() -> ca.Function:
 
 
 @lru_cache(maxsize=None)
-def current_limit_function(Ts: float) -> ca.Function:
+def current_limit_function(Ts: float, fraction: float = drive.CURRENT_LIMIT_FRACTION,
+                           tau: float | None = None) -> ca.Function:
     """``eha_current_limit(x[5], p) -> (u_lo, u_hi)``: the voltage window of
-    :func:`eha_design.plant.model.current_limit_voltages` at the sample period ``Ts``."""
-    lo, hi = model.current_limit_voltages(float(Ts))
+    :func:`eha_design.plant.drive.current_limit_voltages` at the sample period ``Ts`` (the
+    drive's protection; a controller's own limiter passes its ``fraction`` and ``tau``)."""
+    lo, hi = drive.current_limit_voltages(float(Ts), fraction, tau)
     return casadi_function("eha_current_limit", [("x", model.STATE), ("p", model.PARAMS)],
                            [("u_lo", [lo]), ("u_hi", [hi])])
+
+
+@lru_cache(maxsize=None)
+def balance_inputs_function() -> ca.Function:
+    """``eha_balance_inputs(x[5], rates[3], p) -> (w_e, i_e, u)``: the fluid, rotor and
+    armature balances of :func:`eha_design.plant.model.balances`, each solved for its input
+    (:func:`eha_design.plant.model.solve_balance`) at the given rates ``(dP_e, dw_e, di_e)``
+    of its flow and the states ``x``: the decoupling feedforwards of a cascade controller."""
+    rates = sp.symbols("dP_e dw_e di_e", real=True)
+    outs = [model.solve_balance(model.balance(flow), input_, rate)
+            for (flow, input_), rate in zip(((model.P_e, model.w_e), (model.w_e, model.i_e), (model.i_e, model.u_e)),
+                                            rates)]
+    return casadi_function("eha_balance_inputs", [("x", model.STATE), ("rates", list(rates)), ("p", model.PARAMS)],
+                           [("w_e", [outs[0]]), ("i_e", [outs[1]]), ("u", [outs[2]])])
 
 
 def linearize_plant(p, x0=None, u0: float = 0.0, F0: float = 0.0):

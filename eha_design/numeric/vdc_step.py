@@ -46,7 +46,8 @@ import numpy as np
 import sympy as sp
 
 from ..errors import ControllerError
-from ..plant import model
+from ..plant import drive, model
+from ..plant.drive import current_limit_voltages
 from ..plant.model import MEASUREMENT_NAMES, REFERENCE_NAMES
 from ..plant.params import PARAMETER_NAMES
 from ..vdc import pfunction
@@ -64,10 +65,9 @@ POWER_TAU = 1.0
 #: Width of the smooth blend between the two branches of the dead-zone inverse [V].
 DZ_BLEND = 0.05
 DERIVATIVE_MODES = ("filter", "exact")
-#: Required values clamped to a fraction of the plant's limits (flow -> (limit, fraction)):
-#: the headroom lets the inner loops overshoot their clamped reference (measured: the
-#: current overshoots a clamped i_ed by 10-50 A at start-up) without crossing the limit.
-LIMITS = {model.i_e: ("i_max", 0.8), model.P_e: ("P_max", 0.9)}
+#: Required values clamped to a fraction of the plant's limits (flow -> (limit, fraction)),
+#: the headroom of :mod:`eha_design.plant.drive`.
+LIMITS = {model.i_e: ("i_max", drive.VDC_CURRENT_FRACTION), model.P_e: ("P_max", drive.VDC_PRESSURE_FRACTION)}
 
 def composite_state_names(s: Subsystem) -> tuple[str, ...]:
     """The composite update's states of subsystem ``s``, in their order: the filtered
@@ -115,13 +115,6 @@ def dead_zone_inverse(u_d: sp.Expr) -> sp.Expr:
     inv_p, inv_n = model.dead_zone_branch_inverses(u_d)
     sigma = (1 + sp.tanh(u_d / DZ_BLEND)) / 2
     return sigma * inv_p + (1 - sigma) * inv_n
-
-
-# The drive's current protection is part of the model (used by every controller that runs
-# behind it); re-exported here, where the VDC applies it.
-CURRENT_LIMIT_FRACTION = model.CURRENT_LIMIT_FRACTION
-CURRENT_LIMIT_SAMPLES = model.CURRENT_LIMIT_SAMPLES
-current_limit_voltages = model.current_limit_voltages
 
 
 class _Builder:

@@ -225,37 +225,29 @@ def flat_inverse(y: tuple[sp.Symbol, ...], F: sp.Expr = F_e) -> tuple[tuple[sp.E
     desired: dict[sp.Symbol, sp.Expr] = {x_e: y[0], v_e: y[1], F_e: F}
     nexts = (P_e, w_e, i_e, u)
     for b, nxt in zip(balances(u), nexts):
-        # Each balance is affine in the next flow: solve it as such (sp.solve would
-        # simplify the friction's growing derivatives for minutes).
-        residual = b.rhs.subs(desired) - b.inertia * d(desired[b.flow])
-        gain = sp.diff(residual, nxt)
-        if gain == 0 or gain.has(nxt):
-            raise ValueError(f"flat inverse: the {b.name} balance is not affine in {nxt}")
-        desired[nxt] = -residual.subs(nxt, 0) / gain
+        desired[nxt] = solve_balance(b, nxt, d(desired[b.flow]), desired)
     return tuple(desired[s] for s in STATE), desired[u]
 
 
-# --- the drive's current protection ------------------------------------------------------------
-#: The current limiter keeps |i_e| below this fraction of i_max ...
-CURRENT_LIMIT_FRACTION = 0.95
-#: ... reaching it no faster than in this many sample periods.
-CURRENT_LIMIT_SAMPLES = 2
+#: The input of each balance: the flow of the next one (the voltage for the armature).
+BALANCE_INPUTS = {v_e: P_e, P_e: w_e, w_e: i_e}
 
 
-def current_limit_voltages(Ts: float) -> tuple[sp.Expr, sp.Expr]:
-    """The voltage window that keeps the armature current within the drive's limit.
+def solve_balance(b: Balance, input_: sp.Expr, rate: sp.Expr, values: dict | None = None) -> sp.Expr:
+    """The value of ``input_`` that gives ``b``'s flow the rate ``rate``:
+    ``inertia * rate = rhs`` solved for ``input_``, with ``values`` substituted first.
 
-    The armature balance, solved for the voltage at which
-    ``di_e/dt = (+-i_lim - i_e) / tau`` (``i_lim = CURRENT_LIMIT_FRACTION i_max``,
-    ``tau = CURRENT_LIMIT_SAMPLES Ts``), bounds the command: the current approaches the
-    limit at most exponentially and never crosses it in the nominal model. This is the
-    drive's protection layer, under every controller that uses it (the VDC, whose
-    stabilizing term ``k7 e3`` would otherwise push the current past a clamped ``i_ed``
-    when the motor speed lags far behind ``w_ed``; the LQ reference of
-    :mod:`eha_design.analysis.causal`).
-    """
-    arm = next(b for b in balances(u_e) if b.flow == i_e)
-    i_lim = CURRENT_LIMIT_FRACTION * P["i_max"]
-    tau = CURRENT_LIMIT_SAMPLES * Ts
-    solve = lambda di: sp.solve(sp.Eq(arm.inertia * di, arm.rhs), u_e)[0]  # noqa: E731
-    return solve((-i_lim - i_e) / tau), solve((i_lim - i_e) / tau)
+    Every feedforward of the toolkit is this one step (the flat inverse, the PID's
+    decoupling, the drive's current protection), so no balance is typed twice. Each balance
+    is affine in its input: solved as such (``sp.solve`` would simplify the friction's
+    growing derivatives for minutes)."""
+    residual = b.rhs.subs(values or {}) - b.inertia * rate
+    gain = sp.diff(residual, input_)
+    if gain == 0 or gain.has(input_):
+        raise ValueError(f"the {b.name} balance is not affine in {input_}")
+    return -residual.subs(input_, 0) / gain
+
+
+def balance(flow: sp.Symbol, u: sp.Expr = u_e) -> Balance:
+    """The balance of :func:`balances` whose flow is ``flow``."""
+    return next(b for b in balances(u) if b.flow == flow)

@@ -34,10 +34,9 @@ from typing import Mapping
 import numpy as np
 
 from ..errors import CaseError
+from ..plant.drive import TS_DEFAULT
 from ..plant.params import PARAMETER_NAMES, PlantParams
 
-#: Sample period of every case [s] (10 kHz, seed Section V and the controllers' rate).
-TS_CASES = 1e-4
 #: Bandwidth of the Case 2 prefilter: six real poles at ``-OMEGA_PREFILTER`` [rad/s].
 #: Its mean delay is ``6/omega_f = 0.15 s``, the peak desired velocity 0.07 m/s for the
 #: 10 mm step; the -3 dB bandwidth is ``omega_f sqrt(2^(1/6) - 1) = 14 rad/s``.
@@ -233,35 +232,35 @@ def random_load(n: int, Ts: float, std: float = CASE3_LOAD_STD,
 
 # --- the cases ------------------------------------------------------------------------------
 def _case1() -> Case:
-    t = np.arange(int(round(2.0 / TS_CASES)) + 1) * TS_CASES
-    return Case(1, "x_ed = 0.02 sin(2 pi t) m, no load, 2 s", TS_CASES,
+    t = np.arange(int(round(2.0 / TS_DEFAULT)) + 1) * TS_DEFAULT
+    return Case(1, "x_ed = 0.02 sin(2 pi t) m, no load, 2 s", TS_DEFAULT,
                 sinusoid_reference(t, [(0.02, 1.0)]), np.zeros(len(t)), WINDOW_START_DEFAULT)
 
 
 def _case2() -> Case:
-    t = np.arange(int(round(1.0 / TS_CASES)) + 1) * TS_CASES
+    t = np.arange(int(round(1.0 / TS_DEFAULT)) + 1) * TS_DEFAULT
     return Case(2, f"10 mm step at 0.1 s through 6 poles at -{OMEGA_PREFILTER:g} rad/s, 1 s",
-                TS_CASES, prefiltered_step(t, 0.01, 0.1, OMEGA_PREFILTER), np.zeros(len(t)),
+                TS_DEFAULT, prefiltered_step(t, 0.01, 0.1, OMEGA_PREFILTER), np.zeros(len(t)),
                 WINDOW_START_DEFAULT)
 
 
 def _case3() -> Case:
     c1 = _case1()
-    F = random_load(c1.n_samples + 1, TS_CASES)
-    return Case(3, "case 1 with a random load (10 kN std, 20 Hz low-pass, seed 0), 2 s", TS_CASES,
+    F = random_load(c1.n_samples + 1, TS_DEFAULT)
+    return Case(3, "case 1 with a random load (10 kN std, 20 Hz low-pass, seed 0), 2 s", TS_DEFAULT,
                 c1.reference, F, WINDOW_START_DEFAULT)
 
 
 def _case4() -> Case:
-    t = np.arange(int(round(2.0 / TS_CASES)) + 1) * TS_CASES
-    return Case(4, "x_ed = 0.01 sin(4 pi t) m, no load, 2 s", TS_CASES,
+    t = np.arange(int(round(2.0 / TS_DEFAULT)) + 1) * TS_DEFAULT
+    return Case(4, "x_ed = 0.01 sin(4 pi t) m, no load, 2 s", TS_DEFAULT,
                 sinusoid_reference(t, [(0.01, 2.0)]), np.zeros(len(t)), WINDOW_START_DEFAULT)
 
 
 def _case5() -> Case:
-    t = np.arange(int(round(4.0 / TS_CASES)) + 1) * TS_CASES
+    t = np.arange(int(round(4.0 / TS_DEFAULT)) + 1) * TS_DEFAULT
     ref = sinusoid_reference(t, [(0.01, 0.5), (0.005, 1.3), (0.002, 3.1)])
-    return Case(5, "three sinusoids, perturbed true plant (E_e x0.6, C_el x2, ...), 4 s", TS_CASES,
+    return Case(5, "three sinusoids, perturbed true plant (E_e x0.6, C_el x2, ...), 4 s", TS_DEFAULT,
                 ref, np.zeros(len(t)), 2.0, CASE5_TRUE_PLANT_FACTORS)
 
 

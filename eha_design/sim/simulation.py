@@ -29,6 +29,7 @@ from ..errors import CaseError, ControllerError, GainsError
 from ..io import atomic_write_text
 from ..limits import MAX_DURATION_S
 from ..numeric.functions import plant_function
+from ..plant.drive import TS_DEFAULT
 from ..plant.params import PlantParams
 from ..controllers.sensors import (
     NOISE_ROWS,
@@ -43,8 +44,6 @@ if TYPE_CHECKING:  # imported for annotations only: simulation does not depend o
     from .cases import Case
     from ..controllers.base import SampledController
 
-#: Default sample period of the controllers [s] (10 kHz).
-TS_DEFAULT = 1e-4
 #: Default RK4 sub-steps per sample period.
 N_SUB_DEFAULT = 10
 

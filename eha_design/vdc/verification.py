@@ -473,7 +473,6 @@ def verify(design: Design, derivation: Derivation | None = None,
             rate = sp.expand(rate.subs(to_errors).subs(hat_to_T))
             parts = _classify(rate, e, k, set(T_syms.values()), {p.kappa for p in design.parameters})
             zero, other = is_zero(parts["other"])
-            other = sp.Integer(0) if zero else other
             rates.append(SubsystemRate(s.name, law.accompanying, rate, parts["outgoing"],
                                        parts["stabilizing"], parts["local"], parts["adaptation"], other))
             pf.add(name, zero, f"= {parts['outgoing']} + {parts['stabilizing']} + {parts['local']} + adaptation"
