@@ -125,7 +125,7 @@ def test_vdc_unavailable_is_an_input_error(monkeypatch):
     from eha_design.errors import ControllerError, EHAInputError
 
     monkeypatch.setitem(controllers.PLUGIN_MODULES, "vdc", "eha_design._no_such_vdc_module")
-    monkeypatch.delitem(controllers._REGISTRY, "vdc", raising=False)
+    monkeypatch.delitem(controllers.registry._REGISTRY, "vdc", raising=False)
     with pytest.raises(ControllerError) as exc:
         controllers.get_controller("vdc")
     assert isinstance(exc.value, EHAInputError)
@@ -142,7 +142,7 @@ def test_registering_a_controller_needs_no_cli_change(monkeypatch, tmp_path):
     entry = controllers.controller_entry("pid")
     fake = ControllerEntry("vdc", lambda derivatives=None: controllers.pid.pid_controller(),
                            GainSpec("vdc", entry.gain_spec.names, default_file="pid_default.json"))
-    monkeypatch.setitem(controllers._REGISTRY, "vdc", fake)
+    monkeypatch.setitem(controllers.registry._REGISTRY, "vdc", fake)
     import eha_design.controllers.gains as gains_mod
 
     monkeypatch.setitem(gains_mod._SPECS, "vdc", fake.gain_spec)
@@ -159,7 +159,7 @@ def test_only_the_cli_imports_plots():
     imports plots, the report or the CLI."""
     pkg = ROOT / "eha_design"
     for f in pkg.rglob("*.py"):
-        if f.parent.name == "cli" or f.name in ("plots.py", "report.py", "__main__.py"):
+        if f.parent.name in ("cli", "report") or f.name == "__main__.py":
             continue
         text = f.read_text()
         assert "import plots" not in text and ".plots" not in text, f
