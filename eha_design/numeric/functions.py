@@ -138,40 +138,15 @@ def linearize_plant(p, x0=None, u0: float = 0.0, F0: float = 0.0):
     return np.array(A), np.array(B), np.array(E)
 
 
-_JIT_DIR: list[str] = []
+def jit_function(f: ca.Function, flags: tuple[str, ...] = ("-O1",), derivatives: bool = False) -> ca.Function:
+    """``f`` compiled just in time by the system C compiler, through the on-disk cache
+    (:func:`eha_design.numeric.cache.compiled`: a second run loads the library at once).
 
-
-def _jit_dir() -> str:
-    """This process's private folder for JIT sources and libraries, removed at exit.
-
-    CasADi compiles more than the function handed to :func:`jit_function`: the derivative
-    functions the tuner's AD asks for later are compiled too, into the global temporary
-    working directory. So that directory is set once, for the whole process, to a private
-    folder; the CLI turns SIGTERM into a normal exit, so an interrupted run removes it too.
+    ``derivatives``: the library carries ``f``'s first derivatives too (the tuner's
+    gradients). Nothing goes to the caller's working directory or ``$TMPDIR``. Raises
+    ``RuntimeError`` when no C compiler is available; callers fall back to CasADi's
+    virtual machine (the same numbers, slower).
     """
-    if not _JIT_DIR:
-        import atexit
-        import shutil
-        import tempfile
+    from .cache import compiled
 
-        path = tempfile.mkdtemp(prefix="eha_design_jit_")
-        _JIT_DIR.append(path)
-        atexit.register(shutil.rmtree, path, True)
-        ca.GlobalOptions.setTempWorkDir(path + "/")
-    return _JIT_DIR[0]
-
-
-def jit_function(f: ca.Function, flags: tuple[str, ...] = ("-O1",)) -> ca.Function:
-    """``f`` compiled just in time by the system C compiler (CasADi's "shell" compiler).
-
-    The generated sources, objects and libraries go to a private temporary folder
-    (:func:`_jit_dir`), not to the caller's working directory (CasADi's default), and the
-    folder is removed when the process ends. Raises ``RuntimeError`` when no C compiler is
-    available; callers fall back to CasADi's virtual machine.
-    """
-    folder = _jit_dir()
-    # CasADi's own cleanup would race the folder's removal at exit (and warn): the folder goes whole.
-    return ca.Function(f.name() + "_jit", f.sx_in(), f.call(f.sx_in()), f.name_in(), f.name_out(),
-                       {"jit": True, "compiler": "shell", "jit_cleanup": False,
-                        "jit_options": {"flags": list(flags), "verbose": False, "directory": folder,
-                                        "cleanup": False}})
+    return compiled(f, tuple(flags), derivatives)

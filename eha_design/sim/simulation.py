@@ -308,13 +308,11 @@ def closed_loop_function(
 
 
 _COMPILED: dict = {}
-#: Runs longer than this many samples are compiled when ``jit=None`` (measured, filter-mode
-#: VDC under typical sensors: ~5 s to compile, ~0.3 ms per sample in the VM).
-JIT_MIN_SAMPLES = 10000
-#: Samples per evaluation of the accumulated loop: building ``mapaccum`` over a whole case
-#: costs more than running it (measured, filter-mode VDC: 0.4 s for 2 000 samples, 10 s for
-#: 20 000), so runs go through one accumulated chunk, called chunk after chunk.
-CHUNK = 1000
+#: Samples per evaluation of the accumulated loop: building ``mapaccum`` costs more than
+#: running it, and superlinearly in its length (measured, loop step of the shipped VDC:
+#: 0.015 s for 100 samples, 0.32 s for 1 000), so runs go through one short accumulated
+#: chunk, called chunk after chunk (200 calls of a 100-sample chunk cost microseconds each).
+CHUNK = 100
 _CHUNKED: dict = {}
 
 
@@ -322,17 +320,54 @@ def run_chunked(step: ca.Function, z0: np.ndarray, *columns_and_rest) -> tuple[n
     """``step``'s loop from ``z0``: like ``step.mapaccum(N)`` on the per-sample inputs (the
     leading arguments with ``N`` columns: reference, loads, noise) and the broadcast ones
     (``g, q, p``), evaluated in chunks of :data:`CHUNK` samples. The same arithmetic, sample
-    by sample, as the whole accumulation; the last chunk is padded and its tail dropped."""
+    by sample, as the whole accumulation; the last chunk is padded and its tail dropped.
+
+    The chunk reads and writes NumPy memory in place (:meth:`casadi.Function.buffer`):
+    converting CasADi's outputs to NumPy cost more than the compiled loop itself."""
     n_cols = step.n_in() - 4  # z, then the per-sample inputs, then g, q, p
     cols = [np.atleast_2d(np.asarray(a, dtype=float)) for a in columns_and_rest[:n_cols]]
-    rest = columns_and_rest[n_cols:]
+    rest = [np.asarray(a, dtype=float) for a in columns_and_rest[n_cols:]]
     N = cols[0].shape[1]
     hit = _CHUNKED.get(id(step))
     if hit is None or hit[0] is not step:
         hit = _CHUNKED[id(step)] = (step, step.mapaccum("closed_loop_chunk", CHUNK))
     run = hit[1]
+    z = np.asarray(z0, dtype=float).ravel()
+    # one flat, column-major buffer per argument and result, bound to the function once
+    args = [np.empty(run.nnz_in(i)) for i in range(run.n_in())]
+    res = [np.empty(run.nnz_out(i)) for i in range(run.n_out())]
+    # the broadcast inputs repeated per sample, once, as CasADi repeats them for a matrix call
+    fixed = [z] + [None] * n_cols + [np.tile(r.ravel(order="F"), CHUNK if r.size * CHUNK == a.size else 1)
+                                     for r, a in zip(rest, args[1 + n_cols:])]
+    if any(not run.sparsity_out(i).is_dense() for i in range(run.n_out())) or any(
+            v is not None and v.size != a.size for v, a in zip(fixed, args)):
+        return _run_chunked_dm(run, z, cols, rest, step.n_out())
+    buf, evaluate = run.buffer()
+    for i, (a, v) in enumerate(zip(args, fixed)):
+        if v is not None:
+            a[:] = v
+        buf.set_arg(i, memoryview(a))
+    for i, r in enumerate(res):
+        buf.set_res(i, memoryview(r))
+    views = [r.reshape((run.size1_out(i), CHUNK), order="F") for i, r in enumerate(res)]
+    col_views = [args[1 + j].reshape((c.shape[0], CHUNK), order="F") for j, c in enumerate(cols)]
     outs: list[list[np.ndarray]] = [[] for _ in range(step.n_out())]
-    z = np.asarray(z0, dtype=float)
+    for k0 in range(0, N, CHUNK):
+        k1 = min(k0 + CHUNK, N)
+        for v, c in zip(col_views, cols):
+            v[:, :k1 - k0] = c[:, k0:k1]
+            v[:, k1 - k0:] = c[:, k1 - 1:k1]  # padding as np.pad's "edge"
+        evaluate()
+        for o, v in zip(outs, views):
+            o.append(v[:, :k1 - k0].copy())
+        args[0][:] = views[0][:, k1 - k0 - 1]
+    return tuple(np.hstack(o) for o in outs)
+
+
+def _run_chunked_dm(run: ca.Function, z: np.ndarray, cols: list, rest: list, n_out: int) -> tuple[np.ndarray, ...]:
+    """:func:`run_chunked` through CasADi's matrices (a sparse output or a broadcast input)."""
+    N = cols[0].shape[1]
+    outs: list[list[np.ndarray]] = [[] for _ in range(n_out)]
     for k0 in range(0, N, CHUNK):
         k1 = min(k0 + CHUNK, N)
         chunk = [np.pad(c[:, k0:k1], ((0, 0), (0, CHUNK - (k1 - k0))), mode="edge") for c in cols]
@@ -345,7 +380,10 @@ def run_chunked(step: ca.Function, z0: np.ndarray, *columns_and_rest) -> tuple[n
 
 def compiled_loop_step(controller: "SampledController", n_sub: int = N_SUB_DEFAULT,
                        sensors: "SensorProfile | None" = None) -> ca.Function:
-    """:func:`closed_loop_step_function` compiled just in time (kept for this process)."""
+    """:func:`closed_loop_step_function` compiled by the C compiler (through the on-disk
+    cache, :mod:`eha_design.numeric.cache`; kept for this process). Without a compiler
+    (or when compiling fails) the loop runs in CasADi's VM, the same numbers slower, and
+    a one-line note says so."""
     from ..numeric.functions import jit_function
 
     profile = _profile(controller, sensors)
@@ -355,10 +393,22 @@ def compiled_loop_step(controller: "SampledController", n_sub: int = N_SUB_DEFAU
         step = closed_loop_step_function(controller, n_sub, sensors=profile)
         try:
             step = jit_function(step)
-        except RuntimeError:  # no C compiler: the VM gives the same numbers, slower
-            pass
+        except RuntimeError as exc:
+            _note_vm(str(exc).splitlines()[0] if str(exc) else "no C compiler")
         hit = _COMPILED[key] = (controller.step, step)
     return hit[1]
+
+
+_NOTED: set = set()
+
+
+def _note_vm(why: str) -> None:
+    import sys
+
+    if why not in _NOTED:
+        _NOTED.add(why)
+        print(f"eha-design: note: the loop runs in CasADi's virtual machine ({why}): the same numbers, slower",
+              file=sys.stderr)
 
 
 def _profile(controller: "SampledController", sensors) -> "SensorProfile":
@@ -419,7 +469,7 @@ def simulate_closed_loop(
     F_meas: np.ndarray | None = None,
     sensors: "str | Path | SensorProfile | None" = None,
     seed: int = 0,
-    jit: bool | None = False,
+    jit: bool | None = None,
 ) -> Trajectory:
     """Run ``controller`` against the plant on ``case``; a diverged run is data, not an error.
 
@@ -448,10 +498,10 @@ def simulate_closed_loop(
     seed : int
         Seed of the sensor noise (:func:`eha_design.controllers.sensors.noise_inputs`).
     jit : bool or None
-        Run the loop compiled by the C compiler (:func:`compiled_loop_step`): the same
-        arithmetic, several times faster; falls back to CasADi's VM without a compiler.
-        ``None``: compile when the run is longer than :data:`JIT_MIN_SAMPLES` (a compile
-        costs seconds, a short run in the VM less).
+        ``None`` or ``True`` (the default): run the loop compiled by the C compiler
+        (:func:`compiled_loop_step`, cached on disk, so the compile is paid once per
+        machine): the same arithmetic, many times faster; falls back to CasADi's VM with a
+        note without a compiler. ``False``: CasADi's VM.
 
     Returns
     -------
@@ -484,9 +534,7 @@ def simulate_closed_loop(
     z0 = initial_loop_state(controller, profile, x0, F_m[0], R[0], g, q, W[:, 0])
     # N + 1 controller samples: the command at t_N is not applied (its plant step is
     # dropped); it completes the columns and shows the last log.
-    if jit is None:
-        jit = N + 1 > JIT_MIN_SAMPLES
-    step = (compiled_loop_step(controller, n_sub, profile) if jit
+    step = (compiled_loop_step(controller, n_sub, profile) if jit is None or jit
             else closed_loop_step_function(controller, n_sub, sensors=profile))
     Z, U, LOG, Y = run_chunked(step, z0, R[:N + 1].T, F_true[None, :N + 1], F_m[None, :N + 1], W, g, q, p)
     Z, u, logs = Z[:, :N], U.reshape(-1), LOG

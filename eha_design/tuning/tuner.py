@@ -296,7 +296,8 @@ def _compiled_step(controller: SampledController, n_sub: int, jit: bool) -> ca.F
     if not jit:
         return step
     try:
-        return jit_function(step)
+        # with its first derivatives in the library: IPOPT's gradients call them
+        return jit_function(step, derivatives=True)
     except RuntimeError:  # no C compiler: the CasADi VM is slower but gives the same numbers
         return step
 
