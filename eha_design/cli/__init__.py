@@ -57,6 +57,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         # (SIGINT too, also where a parent started us with SIGINT ignored, as a background job)
         signal.signal(signal.SIGTERM, _terminate)
         signal.signal(signal.SIGINT, _terminate)
+    if getattr(args, "no_cache", False):
+        from ..numeric.cache import disable
+
+        disable()
     try:
         return int(args.func(args))
     except EHAInputError as exc:

@@ -14,6 +14,9 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("which", nargs="*", default=[], metavar="NAME",
                    help=f"benchmarks to run: {', '.join(BENCHMARKS)} (default: all but tune)")
     p.add_argument("--repeat", type=int, default=5, help="runs per benchmark (default 5)")
+    from .common import add_cache_argument
+
+    add_cache_argument(p)
     p.set_defaults(func=run)
 
 

@@ -42,6 +42,9 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-iter", type=int, default=300,
                    help=f"IPOPT iterations (default 300, at most {MAX_BOUND_ITER})")
     p.add_argument("--out", type=Path, default=None, help="folder for bound.json, trajectory.csv, figures")
+    from .common import add_cache_argument
+
+    add_cache_argument(p)
     p.set_defaults(func=_run)
 
 

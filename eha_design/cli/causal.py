@@ -58,6 +58,9 @@ def add(sub: argparse._SubParsersAction) -> None:
                    "its MPC, an N-sample prediction within the bus voltage and the current limit, LQ cost-to-go at "
                    "the end (N = 50: about 13 s per setting on the 2 s of case 3)")
     p.add_argument("--out", type=Path, default=None, help="folder for causal.json, trajectory.csv, figures")
+    from .common import add_cache_argument
+
+    add_cache_argument(p)
     p.set_defaults(func=_run)
 
 

@@ -72,6 +72,14 @@ def add_sensor_arguments(p: argparse.ArgumentParser, seed: bool = True) -> None:
                        help="seed of the sensor noise (default 0; recorded in the outputs)")
 
 
+def add_cache_argument(p: argparse.ArgumentParser) -> None:
+    """``--no-cache``: compile and build without the on-disk cache (:mod:`eha_design.numeric.cache`;
+    also ``EHA_DESIGN_NO_CACHE=1``). Read by :func:`eha_design.cli.main`."""
+    p.add_argument("--no-cache", action="store_true",
+                   help="do not read or write the cache of compiled code and built controllers "
+                   "(compile into a temporary folder, removed at once)")
+
+
 def check_out_folder(out, option: str = "--out") -> None:
     """The folder ``option`` = ``out`` can take the outputs (a writable folder, or a path whose
     nearest existing parent is one): :func:`eha_design.io.check_output_folder`, checked

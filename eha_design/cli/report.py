@@ -23,6 +23,9 @@ def add(sub: argparse._SubParsersAction) -> None:
                    help="cut every case to its first DURATION seconds (a quick look)")
     p.add_argument("--no-export", action="store_true", help="skip the C export and its check")
     add_sensor_arguments(p, seed=False)
+    from .common import add_cache_argument
+
+    add_cache_argument(p)
     p.set_defaults(func=run)
 
 

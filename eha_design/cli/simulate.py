@@ -68,6 +68,9 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--csv", type=Path, default=None,
                    help="open loop without --case: write the trajectory here "
                    "(t,x,v,P,w,i,u,x_ref,F_load; SI units)")
+    from .common import add_cache_argument
+
+    add_cache_argument(p)
     p.set_defaults(func=_run_simulate)
 
 

@@ -50,6 +50,9 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--allow-worse", action="store_true",
                    help="write the gains even when they validate worse than the start on a tuning case")
     p.add_argument("--out", type=Path, required=True, help="gains JSON file to write")
+    from .common import add_cache_argument
+
+    add_cache_argument(p)
     p.set_defaults(func=run)
 
 

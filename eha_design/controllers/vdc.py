@@ -9,12 +9,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from typing import TYPE_CHECKING
+
 from ..errors import ControllerError
-from ..numeric.vdc_step import DERIVATIVE_MODES, build_vdc_step, composite_state_names, gain_names
-from ..plant import model
+from ..numeric.vdc_stored import DERIVATIVE_MODES, vdc_functions
 from ..plant.params import PlantParams
-from ..vdc.design import Derivation, Subsystem, derive, load_design
 from .base import SampledController
+
+if TYPE_CHECKING:  # annotations only: the derivation (SymPy) is imported where it is used
+    from ..vdc.design import Derivation, Subsystem
 
 
 #: Default command-filter bandwidth [rad/s].
@@ -27,13 +30,18 @@ GAMMA_DEFAULT = 0.0
 TAU_LS_DEFAULT = 1.0
 
 
-def design_defaults(der: Derivation) -> dict[str, float]:
+def design_defaults(der: "Derivation") -> dict[str, float]:
     """The design file's adaptation constants, the default filter bandwidths, and the
     composite update off (the seed's method)."""
+    return _defaults([(p.name, p.k, p.c, p.a, p.b) for p in der.design.parameters],
+                     [s.name for s in der.design.subsystems])
+
+
+def _defaults(parameters, subsystems) -> dict[str, float]:
     out = {"omega_f": OMEGA_F_DEFAULT, "omega_p": OMEGA_P_DEFAULT, "tau_ls": TAU_LS_DEFAULT}
-    for p in der.design.parameters:
-        out.update({f"k_{p.name}": p.k, f"c_{p.name}": p.c, f"a_{p.name}": p.a, f"b_{p.name}": p.b})
-    out.update({f"gamma_{s.name}": GAMMA_DEFAULT for s in der.design.subsystems})
+    for name, k, c, a, b in parameters:
+        out.update({f"k_{name}": k, f"c_{name}": c, f"a_{name}": a, f"b_{name}": b})
+    out.update({f"gamma_{s}": GAMMA_DEFAULT for s in subsystems})
     return out
 
 
@@ -63,34 +71,33 @@ def vdc_controller(*, Ts: float = 1e-4, derivatives: str = "filter", design: str
         raise ControllerError(f"Ts = {Ts!r} must be a positive number [s]")
     if friction_velocity not in ("desired", "measured"):
         raise ControllerError(f"friction_velocity = {friction_velocity!r} must be 'desired' or 'measured'")
-    der, b, step, chain, theta_fun, init = build_vdc_step(design, derivatives, float(Ts), bool(dead_zone_compensation),
-                                                  friction_velocity, bool(composite))
-    params = der.design.parameters
+    # from the on-disk cache when it holds this build (no SymPy then), else derived and stored
+    fns = vdc_functions(design, derivatives, float(Ts), bool(dead_zone_compensation), friction_velocity,
+                        bool(composite))
+    init, names = fns["init"], fns["names"]
 
     def initial_state(q: np.ndarray, g: np.ndarray, y0: np.ndarray, r0: np.ndarray) -> np.ndarray:
         return np.asarray(init(y0, r0, g, q)).ravel()
 
-    state_names = tuple(f"{p.name}_hat" for p in params) + tuple(
-        n for s in der.design.subsystems[1:] for n in (f"{s.required}_f", f"d{s.required}_f")) + tuple(
-        f"{n}_prev" for n in model.STATE_NAMES) + tuple(
-        n for s in der.design.subsystems for n in composite_state_names(s)) + ("F_prev", "u_prev")
-    log_names = tuple(f"{p.name}_hat" for p in params) + tuple(
-        str(s.required) for s in der.design.subsystems[1:]) + (str(der.design.command),) + tuple(
-        f"s_{p.name}" for p in params) + tuple(f"Y_{p.name}" for p in params) + tuple(
-        f"eps_{s.name}" for s in der.design.subsystems)
-    return SampledController(name="vdc", step=step, gain_names=b.gnames, state_names=state_names,
-                             log_names=log_names, initial_state=initial_state, Ts=float(Ts),
+    return SampledController(name="vdc", step=fns["step"], gain_names=tuple(names["gains"]),
+                             state_names=tuple(names["states"]), log_names=tuple(names["logs"]),
+                             initial_state=initial_state, Ts=float(Ts),
                              options={"derivatives": derivatives, "design": design or "eha5",
                                       "dead_zone_compensation": bool(dead_zone_compensation),
                                       "friction_velocity": friction_velocity, "composite": bool(composite)},
-                             aux={"initial_state": init, "required_chain": chain})
+                             aux={"initial_state": init, "required_chain": fns["chain"]})
+
+
+def _reference_build(design: str | None) -> dict:
+    """The filter-mode build that reports and the starting-gain rule read the design from."""
+    return vdc_functions(design, "filter", 1e-4, True, "desired")
 
 
 def true_parameter_values(plant: PlantParams, design: str | None = None) -> dict[str, float]:
     """The true values of the design's uncertain parameters for ``plant`` (for reports)."""
-    der, _, _, _, theta_fun, _ = build_vdc_step(design, "filter", 1e-4, True, "desired")
-    vals = np.asarray(theta_fun(plant.as_vector())).ravel()
-    return {f"{p.name}_hat": float(v) for p, v in zip(der.design.parameters, vals)}
+    fns = _reference_build(design)
+    vals = np.asarray(fns["theta"](plant.as_vector())).ravel()
+    return {f"{p[0]}_hat": float(v) for p, v in zip(fns["names"]["parameters"], vals)}
 
 
 # --- registration: gains, starting gains, the controller registry ---------------------------
@@ -101,8 +108,10 @@ DESIGN_LAMBDA = 100.0
 COMPOSITE_GAMMA = 3000.0
 
 
-def _involves_piston_velocity(s: Subsystem) -> bool:
+def _involves_piston_velocity(s: "Subsystem") -> bool:
     """Whether the balance of ``s`` (its flow, inertia or dynamics) involves ``v_e``."""
+    from ..plant import model
+
     return model.v_e == s.flow or model.v_e in (s.inertia.free_symbols | s.dynamics.free_symbols)
 
 
@@ -130,6 +139,7 @@ def design_gains(plant: PlantParams, design: str | None = None):
       Measured on Case 5, typical sensors, starting gains: with those updates on,
       178 um RMS and the voltage at its limit 41 % of the time; off, 16.7 um and 0.07 %.
     """
+    from ..vdc.design import load_design
     from .gains import GainSet
 
     vals = {
@@ -152,10 +162,10 @@ def design_gains(plant: PlantParams, design: str | None = None):
 
     ref = builtin_plant()
     if plant != ref:
-        der, _, _, _, theta_fun, _ = build_vdc_step(design, "filter", 1e-4, True, "desired")
-        th_p = np.asarray(theta_fun(plant.as_vector())).ravel()
-        th_r = np.asarray(theta_fun(ref.as_vector())).ravel()
-        for p, tp, tr in zip(der.design.parameters, th_p, th_r):
+        fns = _reference_build(design)
+        th_p = np.asarray(fns["theta"](plant.as_vector())).ravel()
+        th_r = np.asarray(fns["theta"](ref.as_vector())).ravel()
+        for p, tp, tr in zip(load_design(design).parameters, th_p, th_r):
             ratio = tp / tr if tr > 0 and tp > 0 else 1.0
             vals.update({f"a_{p.name}": p.a * ratio, f"b_{p.name}": p.b * ratio,
                          f"k_{p.name}": p.k * ratio**2})
@@ -167,17 +177,19 @@ def _register() -> None:
     from ._entry import ControllerEntry
     from .gains import GainSpec
 
-    der = derive(load_design())
-    names = gain_names(der)
+    # the names from the stored build of the default design: registering derives nothing
+    info = _reference_build(None)["names"]
+    names = tuple(info["gains"])
     rules = {n: ("real" if n[:2] in ("a_", "b_") else "nonneg" if n.startswith("gamma_") else "pos")
              for n in names}
     units = {"lambda": "1/s", "k1": "N*s/m", "k2": "m^3/(s*Pa)", "k3": "m^2", "k4": "N*m*s/rad",
              "k5": "m^3/rad", "k6": "V/A", "k7": "V*s/rad", "omega_f": "rad/s", "omega_p": "rad/s", "tau_ls": "s",
-             **{f"gamma_{s.name}": "1/s" for s in der.design.subsystems}}
+             **{f"gamma_{s}": "1/s" for s in info["subsystems"]}}
     # Definition 1's projection bounds need a < b: the design file's rule
     # (eha_design.vdc.design.DesignParameter), held for the gains that carry them.
-    below = tuple((p.a_sym.name, p.b_sym.name) for p in der.design.parameters)
-    spec = GainSpec("vdc", names, rules, units, "vdc_default.json", design_defaults(der), below,
+    below = tuple((p[5], p[6]) for p in info["parameters"])
+    defaults = _defaults([p[:5] for p in info["parameters"]], info["subsystems"])
+    spec = GainSpec("vdc", names, rules, units, "vdc_default.json", defaults, below,
                     {"derivatives": DERIVATIVE_MODES})
     register_controller(ControllerEntry("vdc", vdc_controller, spec, design_gains,
                                         "adaptive Virtual Decomposition Control (the seed's method)"),

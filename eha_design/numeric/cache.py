@@ -54,8 +54,8 @@ def enabled() -> bool:
     return not _state["disabled"] and os.environ.get(ENV_OFF, "").strip() in ("", "0")
 
 
-def _warn(message: str) -> None:
-    if message not in _state["warned"]:
+def _warn(message: str, once: bool = False) -> None:
+    if not (once and message in _state["warned"]):
         _state["warned"].add(message)
         print(f"eha-design: warning: {message}", file=sys.stderr)
 
@@ -76,7 +76,7 @@ def cache_root() -> Path | None:
         os.close(fd)
         os.unlink(probe)
     except OSError as exc:
-        _warn(f"cache folder {root} is not usable ({exc.strerror or exc}); running without the cache")
+        _warn(f"cache folder {root} is not usable ({exc.strerror or exc}); running without the cache", once=True)
         return None
     return root
 

@@ -53,6 +53,7 @@ from ..vdc import pfunction
 from ..vdc.design import REFERENCE, Derivation, Subsystem, derive, load_design, parameter_coordinates
 from ..vdc.filters import filter_step
 from .bridge import casadi_function, to_casadi
+from .vdc_stored import DERIVATIVE_MODES  # noqa: F401  (re-exported: the modes the builder knows)
 
 
 #: The feedback gains of the laws (seed Table I names) and the command-filter bandwidth.
@@ -63,7 +64,6 @@ NORM_FLOOR = 1e-30
 POWER_TAU = 1.0
 #: Width of the smooth blend between the two branches of the dead-zone inverse [V].
 DZ_BLEND = 0.05
-DERIVATIVE_MODES = ("filter", "exact")
 #: Required values clamped to a fraction of the plant's limits (flow -> (limit, fraction)):
 #: the headroom lets the inner loops overshoot their clamped reference (measured: the
 #: current overshoots a clamped i_ed by 10-50 A at start-up) without crossing the limit.

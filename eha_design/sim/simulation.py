@@ -137,8 +137,11 @@ class Trajectory:
         names = list(CSV_HEADER) + list(self.extra)
         cols = [self.t, *self.x.T, self.u, self.x_ref, self.F_load, *self.extra.values()]
         data = np.column_stack(cols)
+        # one %-format per row ("%.10g" prints what f"{v:.10g}" prints): a formatting call
+        # per value cost more than the compiled run
+        row = ",".join(["%.10g"] * data.shape[1])
         lines = [",".join(names)]
-        lines += [",".join(f"{v:.10g}" for v in row) for row in data]
+        lines += [row % tuple(r) for r in data.tolist()]
         return "\n".join(lines) + "\n"
 
     def write_csv(self, path: str | Path) -> Path:

@@ -1,0 +1,70 @@
+"""The VDC step's functions and names, from the on-disk cache or built (and stored).
+
+Building the step (:func:`eha_design.numeric.vdc_step.build_vdc_step`: the SymPy derivation,
+then the CasADi construction) costs seconds, the same seconds for the same inputs. Its
+functions are stored serialised (:func:`eha_design.numeric.cache.stored`), keyed by the
+design file's text, the options, the package sources that generate them (``numeric/``,
+``vdc/``, ``plant/``, the built-in designs) and the CasADi and SymPy versions: a change to
+any of them is another entry. A hit imports neither SymPy nor the derivation.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from importlib import metadata, resources
+from pathlib import Path
+
+#: How the rates of the required values are formed (:mod:`eha_design.numeric.vdc_step`).
+DERIVATIVE_MODES = ("filter", "exact")
+#: The package files the stored functions are generated from (relative to the package).
+SOURCES = ("numeric/*.py", "vdc/*.py", "plant/*.py", "data/design_*.toml")
+
+
+def _design_text(design: str | None) -> str | None:
+    """The design file's text, or ``None`` when it cannot be read (then the build says why)."""
+    if design is None or design in ("eha5", "eha3"):
+        name = design or "eha5"
+        return resources.files("eha_design").joinpath("data", f"design_{name}.toml").read_text("utf-8")
+    try:
+        return Path(design).read_text("utf-8")
+    except (OSError, UnicodeDecodeError):
+        return None
+
+
+@lru_cache(maxsize=None)
+def vdc_functions(design: str | None, mode: str, Ts: float, dead_zone_comp: bool, friction_velocity: str,
+                  composite: bool = True) -> dict:
+    """``{"step", "chain", "theta", "init"}`` (CasADi functions, as
+    :func:`~eha_design.numeric.vdc_step.build_vdc_step` builds them) and ``"names"``: the gain,
+    state and log names and the design's parameters (``name, k, c, a, b``) and subsystems."""
+    args = (design, mode, float(Ts), bool(dead_zone_comp), friction_velocity, bool(composite))
+    text = _design_text(design)
+    if text is None:
+        return _build(*args)
+    from .cache import source_digest, stored
+
+    return stored("vdc", [text, repr(args[1:]), source_digest(*SOURCES), metadata.version("sympy")],
+                  lambda: _build(*args))
+
+
+def _build(design, mode, Ts, dead_zone_comp, friction_velocity, composite) -> dict:
+    from ..plant import model
+    from .vdc_step import build_vdc_step, composite_state_names
+
+    der, b, step, chain, theta_fun, init = build_vdc_step(design, mode, Ts, dead_zone_comp, friction_velocity,
+                                                          composite)
+    d = der.design
+    params = d.parameters
+    state_names = tuple(f"{p.name}_hat" for p in params) + tuple(
+        n for s in d.subsystems[1:] for n in (f"{s.required}_f", f"d{s.required}_f")) + tuple(
+        f"{n}_prev" for n in model.STATE_NAMES) + tuple(
+        n for s in d.subsystems for n in composite_state_names(s)) + ("F_prev", "u_prev")
+    log_names = tuple(f"{p.name}_hat" for p in params) + tuple(
+        str(s.required) for s in d.subsystems[1:]) + (str(d.command),) + tuple(
+        f"s_{p.name}" for p in params) + tuple(f"Y_{p.name}" for p in params) + tuple(
+        f"eps_{s.name}" for s in d.subsystems)
+    names = {"gains": list(b.gnames), "states": list(state_names), "logs": list(log_names),
+             "parameters": [[p.name, float(p.k), float(p.c), float(p.a), float(p.b), p.a_sym.name, p.b_sym.name]
+                            for p in params],
+             "subsystems": [s.name for s in d.subsystems]}
+    return {"step": step, "chain": chain, "theta": theta_fun, "init": init, "names": names}
