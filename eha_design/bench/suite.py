@@ -50,9 +50,9 @@ def bench_simulate(repeat: int = 5) -> Timing:
     case = get_case(1)
     g = np.asarray(gains.vector(ctrl.gain_names))
     q = np.asarray(plant.as_vector())
-    if simulate_closed_loop(ctrl, plant, case, g).diverged:  # also the warm-up (builds functions)
+    if simulate_closed_loop(ctrl, plant, case, g, jit=False).diverged:  # also the warm-up (builds functions)
         raise RuntimeError("the benchmark run diverged; the shipped gains do not fit this build")
-    t_vm = time_runs("vm", lambda: simulate_closed_loop(ctrl, plant, case, g), repeat)
+    t_vm = time_runs("vm", lambda: simulate_closed_loop(ctrl, plant, case, g, jit=False), repeat)
     t0 = time.perf_counter()
     step = _jit(closed_loop_step_function(ctrl))
     loop = step.mapaccum("cl", case.n_samples)
@@ -152,7 +152,78 @@ def bench_tune(repeat: int = 1) -> Timing:
                   f"Nelder-Mead in the same {budget:.0f} s: best feasible cost {best[0]:.3f}")
 
 
+def bench_cache(repeat: int = 3) -> Timing:
+    """The on-disk cache: compiling the shipped VDC's closed-loop step cold (a fresh cache
+    folder each run) against loading it from the cache, and the controller's construction
+    built against stored."""
+    import os
+    import shutil
+    import tempfile
+
+    from ..controllers import get_controller, shipped_gains
+    from ..numeric import vdc_step, vdc_stored
+    from ..numeric.cache import ENV_DIR, compiled
+    from ..sim.simulation import closed_loop_step_function
+
+    gains = shipped_gains("vdc")
+    mode = gains.metadata.get("options", {}).get("derivatives", "filter")
+    folder = tempfile.mkdtemp(prefix="eha_design_bench_cache_")
+    before = os.environ.get(ENV_DIR)
+    os.environ[ENV_DIR] = folder
+    try:
+        def fresh_controller():
+            vdc_stored.vdc_functions.cache_clear()
+            vdc_step.build_vdc_step.cache_clear()
+            return get_controller("vdc", sensors="typical", derivatives=mode)
+
+        def empty_cache():
+            shutil.rmtree(folder, ignore_errors=True)
+            vdc_stored.vdc_functions.cache_clear()
+            vdc_step.build_vdc_step.cache_clear()
+
+        t_build = time_runs("build", fresh_controller, repeat, setup=empty_cache)
+        t_stored = time_runs("stored", fresh_controller, repeat, setup=vdc_stored.vdc_functions.cache_clear)
+        step = closed_loop_step_function(fresh_controller())
+        t_cold = time_runs("cold", lambda: compiled(step), repeat, setup=lambda: shutil.rmtree(folder + "/jit", True))
+        t_hit = time_runs("cached", lambda: compiled(step), repeat)
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+        if before is None:
+            os.environ.pop(ENV_DIR, None)
+        else:
+            os.environ[ENV_DIR] = before
+    return Timing("cache (shipped VDC, typical sensors)", t_hit.runs,
+                  f"loop step compiled cold {t_cold.median:.2f} s, from the cache {t_hit.median * 1e3:.0f} ms "
+                  f"(C generation and hashing included); controller built {t_build.median:.2f} s, "
+                  f"stored {t_stored.median * 1e3:.0f} ms")
+
+
+def bench_simulate_command(repeat: int = 3) -> Timing:
+    """``eha-design simulate --case 1 --controller vdc`` from the shell, files included: the
+    first run fills the cache (reported apart), the timed runs find it warm."""
+    import os
+    import subprocess
+    import tempfile
+
+    out = tempfile.mkdtemp(prefix="eha_design_bench_sim_")
+    cmd = [sys.executable, "-m", "eha_design", "simulate", "--case", "1", "--controller", "vdc", "--out", out]
+
+    def run() -> None:
+        subprocess.run(cmd, check=True, capture_output=True, env=os.environ.copy())
+
+    try:
+        first = time_runs("first", run, 1)
+        warm = time_runs("warm", run, repeat)
+    finally:
+        import shutil
+
+        shutil.rmtree(out, ignore_errors=True)
+    return Timing("simulate command (Case 1, VDC, warm cache, files included)", warm.runs,
+                  f"first run (fills the cache if it was empty) {first.median:.2f} s")
+
+
 BENCHMARKS: dict[str, Callable[..., Timing]] = {
-    "verify": bench_verify, "simulate": bench_simulate, "export": bench_export_step, "tune": bench_tune}
+    "verify": bench_verify, "simulate": bench_simulate, "export": bench_export_step, "tune": bench_tune,
+    "cache": bench_cache, "simulate-command": bench_simulate_command}
 #: Benchmarks that run when none is named (tune takes minutes: ask for it by name).
 DEFAULT_BENCHMARKS = ("verify", "simulate", "export")

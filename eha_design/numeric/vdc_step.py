@@ -53,7 +53,6 @@ from ..vdc import pfunction
 from ..vdc.design import REFERENCE, Derivation, Subsystem, derive, load_design, parameter_coordinates
 from ..vdc.filters import filter_step
 from .bridge import casadi_function, to_casadi
-from .vdc_stored import DERIVATIVE_MODES  # noqa: F401  (re-exported: the modes the builder knows)
 
 
 #: The feedback gains of the laws (seed Table I names) and the command-filter bandwidth.
