@@ -165,12 +165,13 @@ def bench_cache(repeat: int = 3) -> Timing:
     from ..numeric.cache import ENV_DIR, compiled
     from ..sim.simulation import closed_loop_step_function
 
-    gains = shipped_gains("vdc")
-    mode = gains.metadata.get("options", {}).get("derivatives", "filter")
     folder = tempfile.mkdtemp(prefix="eha_design_bench_cache_")
     before = os.environ.get(ENV_DIR)
-    os.environ[ENV_DIR] = folder
+    os.environ[ENV_DIR] = folder  # before anything builds (registering the VDC reads the cache)
     try:
+        gains = shipped_gains("vdc")
+        mode = gains.metadata.get("options", {}).get("derivatives", "filter")
+
         def fresh_controller():
             vdc_stored.vdc_functions.cache_clear()
             vdc_step.build_vdc_step.cache_clear()
