@@ -64,7 +64,6 @@ NORM_FLOOR = 1e-30
 POWER_TAU = 1.0
 #: Width of the smooth blend between the two branches of the dead-zone inverse [V].
 DZ_BLEND = 0.05
-DERIVATIVE_MODES = ("filter", "exact")
 #: Required values clamped to a fraction of the plant's limits (flow -> (limit, fraction)),
 #: the headroom of :mod:`eha_design.plant.drive`.
 LIMITS = {model.i_e: ("i_max", drive.VDC_CURRENT_FRACTION), model.P_e: ("P_max", drive.VDC_PRESSURE_FRACTION)}
