@@ -148,11 +148,12 @@ def write_png(path, fig) -> None:
     """Save a matplotlib figure as PNG atomically and close it."""
     import io
 
-    import matplotlib.pyplot as plt
-
     from ..io import atomic_write_bytes
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
+    if getattr(fig.canvas, "manager", None) is not None:  # a pyplot figure: release it
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)
     atomic_write_bytes(path, buf.getvalue())

@@ -27,7 +27,7 @@ from typing import Any, Callable
 import casadi as ca
 import numpy as np
 
-from ..plant.model import MEASUREMENT_NAMES, REFERENCE_NAMES
+from ..plant.signals import MEASUREMENT_NAMES, REFERENCE_NAMES
 
 
 @dataclass(frozen=True)

@@ -45,7 +45,7 @@ from .base import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
 from .gains import GainSet, GainSpec
 from ..numeric.functions import balance_inputs_function, linearize_plant
 from ..plant.drive import BASELINE_CURRENT_FRACTION, TS_DEFAULT
-from ..plant.model import STATE_NAMES as PLANT_STATES
+from ..plant.signals import STATE_NAMES as PLANT_STATES
 from ..plant.params import PARAMETER_NAMES, PlantParams
 from ._entry import ControllerEntry
 from ._common import clamp, design_operating_point, frequency_response, loop_margins, qget

@@ -8,16 +8,41 @@ so one compiled function serves every parameter set (robust tuning, run-time ret
 
 from __future__ import annotations
 
+import functools
 from functools import lru_cache
+from importlib import metadata
 
 import casadi as ca
-import sympy as sp
 
-from ..plant import drive, model
-from .bridge import casadi_function
+from ..plant import drive
 
 
-@lru_cache(maxsize=None)
+def _casadi_function(*args, **kwargs):
+    from .bridge import casadi_function
+
+    return casadi_function(*args, **kwargs)
+
+
+def generated(build):
+    """Memoise a generator of CasADi functions from the SymPy model, in memory and on disk
+    (:func:`eha_design.numeric.cache.stored`, keyed by its arguments, the package sources
+    that generate it and the SymPy version): a warm start neither imports SymPy nor walks an
+    expression tree. The builders import SymPy and the model themselves, for that reason."""
+
+    @lru_cache(maxsize=None)
+    @functools.wraps(build)
+    def wrapper(*args, **kwargs):
+        from .cache import source_digest, stored
+        from .vdc_stored import SOURCES
+
+        key = [build.__name__, repr(args), repr(sorted(kwargs.items())), source_digest(*SOURCES),
+               metadata.version("sympy")]
+        return stored("function", key, lambda: {"f": build(*args, **kwargs)})["f"]
+
+    return wrapper
+
+
+@generated
 def plant_function(smooth: bool = False) -> ca.Function:
     """``eha_plant(x[5], u, F_e, p[26]) -> xdot[5]``: the full plant with dead zone and saturation.
 
@@ -25,24 +50,26 @@ def plant_function(smooth: bool = False) -> ca.Function:
     force [N], ``p`` the plant parameters. ``smooth=True``: the tuning surrogate
     (:func:`eha_design.plant.model.plant_rhs`), named ``eha_plant_smooth``.
     """
-    return casadi_function(
+    from ..plant import model
+    return _casadi_function(
         "eha_plant_smooth" if smooth else "eha_plant",
         [("x", model.STATE), ("u", [model.u_e]), ("F_e", [model.F_e]), ("p", model.PARAMS)],
         [("xdot", list(model.plant_rhs(smooth)))],
     )
 
 
-@lru_cache(maxsize=None)
+@generated
 def applied_voltage_function() -> ca.Function:
     """``eha_applied_voltage(u, p) -> u_a``: the armature voltage ``DZ(sat(u))``."""
-    return casadi_function(
+    from ..plant import model
+    return _casadi_function(
         "eha_applied_voltage",
         [("u", [model.u_e]), ("p", model.PARAMS)],
         [("u_a", [model.applied_voltage(model.u_e)])],
     )
 
 
-@lru_cache(maxsize=None)
+@generated
 def armature_plant_function() -> ca.Function:
     """``eha_plant_armature(x, u_a, F_e, p) -> xdot``: the plant driven by its armature voltage.
 
@@ -50,18 +77,22 @@ def armature_plant_function() -> ca.Function:
     the input is the voltage that reaches the armature (for optimal control over the
     reachable voltages, :mod:`eha_design.analysis.bound`).
     """
-    return casadi_function(
+    from ..plant import model
+    return _casadi_function(
         "eha_plant_armature",
         [("x", model.STATE), ("u_a", [model.u_e]), ("F_e", [model.F_e]), ("p", model.PARAMS)],
         [("xdot", list(model.state_derivative(model.u_e)))],
     )
 
 
-@lru_cache(maxsize=None)
+@generated
 def dead_zone_inverse_function() -> ca.Function:
     """``eha_dead_zone_inverse(u_a, p) -> u``: the command that the dead zone turns into ``u_a``."""
+    import sympy as sp  # noqa: F401
+
+    from ..plant import model
     u_a = sp.Symbol("u_a", real=True)  # not u_e: the inverse is solved for u_e
-    return casadi_function(
+    return _casadi_function(
         "eha_dead_zone_inverse",
         [("u_a", [u_a]), ("p", model.PARAMS)],
         [("u", [model.dead_zone_inverse(u_a)])],
@@ -86,40 +117,47 @@ def plant_jacobian_function() -> ca.Function:
                        ["x", "u", "F_e", "p"], ["A", "B", "E"])
 
 
-@lru_cache(maxsize=None)
+@generated
 def flat_feedforward_function() -> ca.Function:
     """``eha_flat_feedforward(r[6], p) -> (x_d[5], u_d)``: :func:`eha_design.plant.model.flat_inverse`
     of the reference ``r = (x_ed, dx_ed, ..., d5x_ed)`` without load: the states and the
     armature voltage along which the nominal plant follows ``x_ed`` exactly."""
+    import sympy as sp  # noqa: F401
+
+    from ..plant import model
     from ..vdc.design import REFERENCE
 
     states, u = model.flat_inverse(tuple(REFERENCE), sp.Integer(0))
-    return casadi_function("eha_flat_feedforward", [("r", REFERENCE), ("p", model.PARAMS)],
+    return _casadi_function("eha_flat_feedforward", [("r", REFERENCE), ("p", model.PARAMS)],
                            [("x_d", list(states)), ("u_d", [u])])
 
 
-@lru_cache(maxsize=None)
+@generated
 def current_limit_function(Ts: float, fraction: float = drive.CURRENT_LIMIT_FRACTION,
                            tau: float | None = None) -> ca.Function:
     """``eha_current_limit(x[5], p) -> (u_lo, u_hi)``: the voltage window of
     :func:`eha_design.plant.drive.current_limit_voltages` at the sample period ``Ts`` (the
     drive's protection; a controller's own limiter passes its ``fraction`` and ``tau``)."""
+    from ..plant import model
     lo, hi = drive.current_limit_voltages(float(Ts), fraction, tau)
-    return casadi_function("eha_current_limit", [("x", model.STATE), ("p", model.PARAMS)],
+    return _casadi_function("eha_current_limit", [("x", model.STATE), ("p", model.PARAMS)],
                            [("u_lo", [lo]), ("u_hi", [hi])])
 
 
-@lru_cache(maxsize=None)
+@generated
 def balance_inputs_function() -> ca.Function:
     """``eha_balance_inputs(x[5], rates[3], p) -> (w_e, i_e, u)``: the fluid, rotor and
     armature balances of :func:`eha_design.plant.model.balances`, each solved for its input
     (:func:`eha_design.plant.model.solve_balance`) at the given rates ``(dP_e, dw_e, di_e)``
     of its flow and the states ``x``: the decoupling feedforwards of a cascade controller."""
+    import sympy as sp  # noqa: F401
+
+    from ..plant import model
     rates = sp.symbols("dP_e dw_e di_e", real=True)
     outs = [model.solve_balance(model.balance(flow), input_, rate)
             for (flow, input_), rate in zip(((model.P_e, model.w_e), (model.w_e, model.i_e), (model.i_e, model.u_e)),
                                             rates)]
-    return casadi_function("eha_balance_inputs", [("x", model.STATE), ("rates", list(rates)), ("p", model.PARAMS)],
+    return _casadi_function("eha_balance_inputs", [("x", model.STATE), ("rates", list(rates)), ("p", model.PARAMS)],
                            [("w_e", [outs[0]]), ("i_e", [outs[1]]), ("u", [outs[2]])])
 
 

@@ -48,7 +48,7 @@ import sympy as sp
 from ..errors import ControllerError
 from ..plant import drive, model
 from ..plant.drive import current_limit_voltages
-from ..plant.model import MEASUREMENT_NAMES, REFERENCE_NAMES
+from ..plant.signals import MEASUREMENT_NAMES, REFERENCE_NAMES
 from ..plant.params import PARAMETER_NAMES
 from ..vdc import pfunction
 from ..vdc.design import REFERENCE, Derivation, Subsystem, derive, load_design, parameter_coordinates

@@ -11,9 +11,11 @@ reference without reaching the protection.
 
 from __future__ import annotations
 
-import sympy as sp
+from typing import TYPE_CHECKING
 
-from .model import P, balance, i_e, solve_balance, u_e
+if TYPE_CHECKING:  # annotations only
+    import sympy as sp
+
 
 #: The sample period of the drive and of every case [s] (10 kHz).
 TS_DEFAULT = 1e-4
@@ -38,6 +40,10 @@ def current_limit_voltages(Ts: float, fraction: float = CURRENT_LIMIT_FRACTION,
     when the motor speed lags far behind ``w_ed``; the LQ reference of
     :mod:`eha_design.analysis.causal`).
     """
+    import sympy as sp  # here only: the drive's constants serve the numeric side without SymPy
+
+    from .model import P, balance, i_e, solve_balance, u_e
+
     arm = balance(i_e)
     i_lim = fraction * P["i_max"]
     tau = CURRENT_LIMIT_SAMPLES * Ts if tau is None else tau

@@ -30,18 +30,14 @@ from dataclasses import dataclass
 import sympy as sp
 
 from .params import PARAMETER_INFO, PARAMETER_NAMES
+from .signals import STATE_NAMES
 
 t = sp.Symbol("t", real=True)
 
 # --- states, input, disturbance -------------------------------------------------------
-x_e, v_e, P_e, w_e, i_e = sp.symbols("x_e v_e P_e w_e i_e", real=True)
+x_e, v_e, P_e, w_e, i_e = sp.symbols(" ".join(STATE_NAMES), real=True)
 u_e, F_e = sp.symbols("u_e F_e", real=True)
 STATE = (x_e, v_e, P_e, w_e, i_e)
-STATE_NAMES = ("x_e", "v_e", "P_e", "w_e", "i_e")
-#: What a sampled controller reads each sample (``y``): the state and the load cell's force ...
-MEASUREMENT_NAMES = STATE_NAMES + ("F_e",)
-#: ... and the reference it follows (``r``): ``x_ed`` and its first five time derivatives.
-REFERENCE_NAMES = ("x_ed", "dx_ed", "ddx_ed", "d3x_ed", "d4x_ed", "d5x_ed")
 
 
 def _param_symbol(name: str) -> sp.Symbol:

@@ -1,22 +1,54 @@
 """Figures of closed-loop runs (matplotlib, Agg backend): returned, never shown.
 
 Only the command line imports this module; it computes nothing but what it draws.
+
+Drawing is kept cheap, since ``simulate`` writes its figures on every run: figures are
+plain :class:`~matplotlib.figure.Figure` objects (no pyplot, no figure manager), laid out
+with fixed margins rather than the constrained-layout engine (which measured every tick
+label: ~1 s per figure), and a long trace is drawn as its min/max envelope over at most
+:data:`MAX_POINTS` bins - the pixels the full trace would cover, peaks included.
 """
 
 from __future__ import annotations
 
 from typing import Mapping, Sequence
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")  # no windows, ever; must precede pyplot
+from ..sim.metrics import ESTIMATE_SUFFIX
+from ..sim.simulation import Trajectory
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
+#: Bins of a drawn trace: a 1000-pixel-wide axes shows no more.
+MAX_POINTS = 2000
 
-from ..sim.metrics import ESTIMATE_SUFFIX  # noqa: E402
-from ..sim.simulation import Trajectory  # noqa: E402
+
+def envelope(t: np.ndarray, y: np.ndarray, n: int = MAX_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """``(t, y)`` reduced to the minimum and the maximum of ``y`` in each of ``n`` bins
+    (in time order within a bin), or unchanged when it is short: the line drawn through
+    them covers the same pixels as the full trace."""
+    t, y = np.asarray(t), np.asarray(y)
+    m = len(y) // n
+    if m < 2:
+        return t, y
+    k = n * m
+    tb, yb = t[:k].reshape(n, m), y[:k].reshape(n, m)
+    lo, hi = np.argmin(yb, axis=1), np.argmax(yb, axis=1)
+    first, second = np.minimum(lo, hi), np.maximum(lo, hi)
+    rows = np.arange(n)
+    ti = np.stack([tb[rows, first], tb[rows, second]], axis=1).ravel()
+    yi = np.stack([yb[rows, first], yb[rows, second]], axis=1).ravel()
+    return np.concatenate([ti, t[k:]]), np.concatenate([yi, y[k:]])
+
+
+def _subplots(rows: int, cols: int, figsize: tuple[float, float], **kw):
+    """A figure and its axes grid, with fixed margins (see the module docstring)."""
+    fig = Figure(figsize=figsize)
+    axes = fig.subplots(rows, cols, **kw)
+    h_in = figsize[1]
+    fig.subplots_adjust(left=0.1 if cols == 1 else 0.08, right=0.97, top=1 - 0.8 / h_in, bottom=0.5 / h_in,
+                        hspace=0.45 if rows > 1 else 0.2, wspace=0.28)
+    return fig, axes
 
 _LABELLED = Sequence[tuple[str, Trajectory]]
 
@@ -40,12 +72,12 @@ def tracking_error_figure(trajs: Trajectory | _LABELLED, window_start: float | N
     title : str
         Figure title.
     """
-    fig, (ax0, ax1) = plt.subplots(2, 1, sharex=True, figsize=(8, 6), constrained_layout=True)
+    fig, (ax0, ax1) = _subplots(2, 1, (8, 6), sharex=True)
     for label, tr in _as_list(trajs):
-        ax0.plot(tr.t, tr.x[:, 0] * 1e3, label=f"x_e {label}".strip())
-        ax1.plot(tr.t, (tr.x[:, 0] - tr.x_ref) * 1e6, label=label or None, lw=0.8)
+        ax0.plot(*envelope(tr.t, tr.x[:, 0] * 1e3), label=f"x_e {label}".strip())
+        ax1.plot(*envelope(tr.t, (tr.x[:, 0] - tr.x_ref) * 1e6), label=label or None, lw=0.8)
     tr0 = _as_list(trajs)[0][1]
-    ax0.plot(tr0.t, tr0.x_ref * 1e3, "k--", lw=0.8, label="x_ed")
+    ax0.plot(*envelope(tr0.t, tr0.x_ref * 1e3), "k--", lw=0.8, label="x_ed")
     ax0.set_ylabel("position [mm]")
     ax0.legend(loc="upper right", fontsize="small")
     ax1.set_ylabel("error x_e - x_ed [um]")
@@ -81,7 +113,7 @@ def voltage_current_figure(trajs: Trajectory | _LABELLED, u_max: float | None = 
     """
     runs = _as_list(trajs)
     n = len(runs)
-    fig, axes = plt.subplots(2 * n, 2, figsize=(11, 1.9 * 2 * n + 0.8), constrained_layout=True,
+    fig, axes = _subplots(2 * n, 2, (11, 1.9 * 2 * n + 0.8),
                              squeeze=False, gridspec_kw={"width_ratios": [2, 1]})
     t_all = runs[0][1].t
     start = t_all[0] if window_start is None else window_start
@@ -93,7 +125,7 @@ def voltage_current_figure(trajs: Trajectory | _LABELLED, u_max: float | None = 
             for col in (0, 1):
                 ax = axes[2 * k + row, col]
                 sel = slice(None) if col == 0 else (tr.t >= z0) & (tr.t <= z1)
-                ax.plot(tr.t[sel], sig[sel], lw=0.6 if col == 0 else 0.9, color=f"C{k}",
+                ax.plot(*envelope(tr.t[sel], sig[sel]), lw=0.6 if col == 0 else 0.9, color=f"C{k}",
                         drawstyle="steps-post" if col == 1 else "default")
                 if lim is not None:
                     ax.axhline(lim, color="r", ls=":", lw=0.8)
@@ -132,17 +164,16 @@ def pressure_figure(trajs: Trajectory | _LABELLED, P_max: float | None = None, t
     """Load pressure ``P_e`` [MPa] vs time (and the load force [kN] when there is one)."""
     runs = _as_list(trajs)
     loaded = any(np.any(tr.F_load != 0) for _, tr in runs)
-    fig, axes = plt.subplots(2 if loaded else 1, 1, sharex=True, figsize=(8, 6 if loaded else 3.5),
-                             constrained_layout=True, squeeze=False)
+    fig, axes = _subplots(2 if loaded else 1, 1, (8, 6 if loaded else 3.5), sharex=True, squeeze=False)
     ax = axes[0, 0]
     for label, tr in runs:
-        ax.plot(tr.t, tr.x[:, 2] / 1e6, lw=0.8, label=label or None)
+        ax.plot(*envelope(tr.t, tr.x[:, 2] / 1e6), lw=0.8, label=label or None)
     if P_max is not None:
         ax.axhline(P_max / 1e6, color="r", ls=":", lw=0.8)
         ax.axhline(-P_max / 1e6, color="r", ls=":", lw=0.8)
     ax.set_ylabel("P_e [MPa]")
     if loaded:
-        axes[1, 0].plot(runs[0][1].t, runs[0][1].F_load / 1e3, "k", lw=0.6)
+        axes[1, 0].plot(*envelope(runs[0][1].t, runs[0][1].F_load / 1e3), "k", lw=0.6)
         axes[1, 0].set_ylabel("F_e [kN]")
     axes[-1, 0].set_xlabel("t [s]")
     if any(label for label, _ in runs):
@@ -175,12 +206,11 @@ def estimates_figure(traj: Trajectory, true_values: Mapping[str, float] | None =
     n = len(names)
     cols = 2 if n > 1 else 1
     rows = (n + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, sharex=True, figsize=(9, 1.8 * rows + 1),
-                             constrained_layout=True, squeeze=False)
+    fig, axes = _subplots(rows, cols, (9, 1.8 * rows + 1), sharex=True, squeeze=False)
     true_values = dict(true_values or {})
     for k, name in enumerate(names):
         ax = axes[k // cols, k % cols]
-        ax.plot(traj.t, traj.extra[name], lw=0.9)
+        ax.plot(*envelope(traj.t, traj.extra[name]), lw=0.9)
         key = name[: -len(ESTIMATE_SUFFIX)] if name.endswith(ESTIMATE_SUFFIX) else name
         if key in true_values:
             ax.axhline(true_values[key], color="k", ls="--", lw=0.8)

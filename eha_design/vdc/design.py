@@ -32,11 +32,12 @@ import sympy as sp
 from sympy.parsing.sympy_parser import parse_expr
 
 from ..plant import model
+from ..plant.signals import REFERENCE_NAMES
 from ..errors import DesignError, parse_input_text, read_input_text
 
 # --- symbols shared by every design --------------------------------------------------------
 #: Reference position and its first five time derivatives (a controller uses what it needs).
-REFERENCE = sp.symbols(" ".join(model.REFERENCE_NAMES), real=True)
+REFERENCE = sp.symbols(" ".join(REFERENCE_NAMES), real=True)
 x_ed, dx_ed, ddx_ed, d3x_ed, d4x_ed, d5x_ed = REFERENCE
 
 #: Time derivative of the symbols whose derivative is known exactly: the reference chain
