@@ -63,10 +63,6 @@ def loop_margins(Ad: np.ndarray, Bd: np.ndarray, Cd: np.ndarray, Cz, Ts: float) 
     refined around ``Ad``'s lightly damped modes, where a resonance could hide between
     grid points. ``Cz`` is a callable ``z -> complex`` (the controller's response).
     """
-    import warnings
-
-    import control
-
     w_nyq = np.pi / Ts
     grid = [np.logspace(-1, np.log10(w_nyq), 4000)[:-1]]
     for lam in np.linalg.eigvals(Ad):
@@ -80,9 +76,35 @@ def loop_margins(Ad: np.ndarray, Bd: np.ndarray, Cd: np.ndarray, Cz, Ts: float) 
     phase = np.degrees(np.unwrap(np.angle(L)))
     # unwrap starts at the first point; put the low-frequency phase in (-360, 0]
     phase -= 360.0 * np.ceil(phase[0] / 360.0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        gm, pm, _, _ = control.margin(mag, phase, w)
-    gm = float("inf") if gm is None or not np.isfinite(gm) else float(gm)
-    pm = float("inf") if pm is None or not np.isfinite(pm) else float(pm)
+    return margins_from_response(mag, phase)
+
+
+def _crossings(f: np.ndarray) -> np.ndarray:
+    """Fractional indices where the sampled ``f`` changes sign (linear interpolation)."""
+    k = np.flatnonzero(np.sign(f[:-1]) * np.sign(f[1:]) < 0)
+    return k + f[k] / (f[k] - f[k + 1])
+
+
+def _at(x: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """``x`` at fractional indices ``s``."""
+    k = np.minimum(np.floor(s).astype(int), len(x) - 2)
+    return x[k] + (s - k) * (x[k + 1] - x[k])
+
+
+def margins_from_response(mag: np.ndarray, phase_deg: np.ndarray) -> tuple[float, float]:
+    """Gain margin (ratio) and phase margin [deg] of a loop sampled on a dense frequency grid:
+    the smallest over every crossing of ``|L| = 1`` of ``180 + phase`` (wrapped to
+    (-180, 180]), and over every crossing of ``phase = -180 (mod 360)`` of ``1/|L|``; ``inf``
+    where there is no crossing. Crossings are interpolated linearly between grid points
+    (log magnitude), which on the grids of :func:`loop_margins` agrees with a spline to far
+    below the 0.1 deg the designs report; python-control's FRD margin spent seconds per call
+    in spline root finding."""
+    logm = np.log(mag)
+    s_gc = _crossings(logm)
+    pm = float(np.min((_at(phase_deg, s_gc) + 180.0 + 180.0) % 360.0 - 180.0)) if s_gc.size else float("inf")
+    gms = []
+    for k in range(int(np.floor(np.min(phase_deg) / 360.0)) - 1, int(np.ceil(np.max(phase_deg) / 360.0)) + 1):
+        s_pc = _crossings(phase_deg - (-180.0 + 360.0 * k))
+        gms += list(np.exp(-_at(logm, s_pc)))
+    gm = float(min(gms)) if gms else float("inf")
     return gm, pm

@@ -116,9 +116,8 @@ def voltage_current_figure(trajs: Trajectory | _LABELLED, u_max: float | None = 
     fig, axes = _subplots(2 * n, 2, (11, 1.9 * 2 * n + 0.8),
                              squeeze=False, gridspec_kw={"width_ratios": [2, 1]})
     t_all = runs[0][1].t
-    start = t_all[0] if window_start is None else window_start
-    mid = 0.5 * (start + t_all[-1])
-    z0, z1 = max(t_all[0], mid - zoom / 2), min(t_all[-1], mid + zoom / 2)
+    # the zoom: the stretch of the scored window where some run steps its voltage hardest
+    z0, z1 = max((_worst_stretch(tr, window_start, zoom) for _, tr in runs), key=lambda s: s[2])[:2]
     for k, (label, tr) in enumerate(runs):
         pre = f"{label}: " if label else ""
         for row, (sig, lim, name) in enumerate(((tr.u, u_max, "u [V]"), (tr.x[:, 4], i_max, "i_e [A]"))):
@@ -145,19 +144,20 @@ def voltage_current_figure(trajs: Trajectory | _LABELLED, u_max: float | None = 
     return fig
 
 
-def _worst_stretch(tr: Trajectory, window_start: float | None, length: float) -> tuple[float, float]:
-    """``(t0, t1)``: the ``length`` seconds after ``window_start`` with the largest sum of
-    squared voltage increments (the whole run when it is shorter)."""
+def _worst_stretch(tr: Trajectory, window_start: float | None, length: float) -> tuple[float, float, float]:
+    """``(t0, t1, sum)``: the ``length`` seconds after ``window_start`` with the largest sum of
+    squared voltage increments, and that sum (the whole run when it is shorter)."""
     t = tr.t
     start = t[0] if window_start is None else window_start
     n = max(1, int(round(length / max(t[1] - t[0], 1e-12)))) if t.size > 1 else 1
     idx = np.flatnonzero(t >= start)
     if idx.size <= n + 1:
-        return float(t[0]), float(t[-1])
+        return float(t[0]), float(t[-1]), float(np.sum(np.diff(np.nan_to_num(tr.u)) ** 2))
     du2 = np.diff(np.nan_to_num(tr.u[idx[0]:])) ** 2
     sums = np.convolve(du2, np.ones(n), "valid")
-    k = idx[0] + int(np.argmax(sums))
-    return float(t[k]), float(t[min(k + n, t.size - 1)])
+    j = int(np.argmax(sums))
+    k = idx[0] + j
+    return float(t[k]), float(t[min(k + n, t.size - 1)]), float(sums[j])
 
 
 def pressure_figure(trajs: Trajectory | _LABELLED, P_max: float | None = None, title: str = "") -> Figure:
