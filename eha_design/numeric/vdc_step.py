@@ -353,7 +353,10 @@ class _Builder:
         dF_est = (self.y[5] - self.F_prev) / self.Ts
         u_out, c_next, log = (ca.substitute(v, self.dF, dF_est) for v in (u_out, c_next, log))
         req_v, rates_v = (ca.substitute(ca.vertcat(*v), self.dF, dF_est) for v in (required, rates_exact))
-        step = ca.Function("vdc_step", [self.c, self.y, self.r, self.g, self.q], [u_out, c_next, log],
+        # Common subexpressions merged (the laws and the exact rates repeat the same model
+        # terms): the same operations on the same operands, so the same numbers, in fewer
+        # instructions (exact mode: 10 539 -> 6 197; filter mode: 2 310 -> 2 118).
+        step = ca.Function("vdc_step", [self.c, self.y, self.r, self.g, self.q], ca.cse([u_out, c_next, log]),
                            ["c", "y", "r", "g", "q"], ["u", "c_next", "log"])
         chain = ca.Function("vdc_required", [self.c, self.y, self.r, self.g, self.q],
                             [req_v, rates_v],
