@@ -186,7 +186,7 @@ class SensorProfile:
     # --- files ----------------------------------------------------------------------------
     def to_toml(self) -> str:
         """TOML text that :func:`load_sensors` reads back to an equal profile."""
-        lines = [f"# sensor profile {self.name}"]
+        lines = [f"# sensor profile {_toml_str(self.name)[1:-1]}"]  # escaped: a newline would end the comment
         if self.description:
             lines.append(f"description = {_toml_str(self.description)}")
         lines.append(f"delay = {self.delay}  # samples between measurement and applied voltage")
@@ -219,7 +219,10 @@ def _unit(signal: str, f: str) -> str:
 
 
 def _toml_str(s: str) -> str:
-    return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    """``s`` as a TOML basic string: quote and backslash escaped, and the control
+    characters, which TOML does not allow unescaped in a string (a newline ends it)."""
+    s = s.replace("\\", "\\\\").replace('"', '\\"')
+    return '"' + "".join(f"\\u{ord(ch):04x}" if ord(ch) < 0x20 or ord(ch) == 0x7F else ch for ch in s) + '"'
 
 
 def _parse(text: str, name: str, origin: str) -> SensorProfile:

@@ -164,7 +164,10 @@ class PlantParams:
 
     def to_toml(self) -> str:
         """TOML text that :meth:`from_toml` reads back to an equal object."""
-        lines = [f"# EHA plant parameters ({self.source}), SI units"]
+        # The source is a comment: a control character (a newline above all) would end it
+        # and put the rest of the name into the TOML, so those are written escaped.
+        source = "".join(f"\\x{ord(ch):02x}" if ord(ch) < 0x20 or ord(ch) == 0x7F else ch for ch in self.source)
+        lines = [f"# EHA plant parameters ({source}), SI units"]
         for n in PARAMETER_NAMES:
             _, unit, what = PARAMETER_INFO[n]
             lines.append(f"{n} = {getattr(self, n)!r}  # {what} [{unit}]")
