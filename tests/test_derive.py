@@ -1,9 +1,25 @@
 """The derivation documents (eha_design.vdc.documents, ``eha-design derive``).
 
-The committed ``derivations/*.md`` are regenerated into a temporary folder and compared
-as text: a change of the model, a design or the engine that is not followed by
+The committed ``derivations/*.md`` are regenerated into a temporary folder and compared:
+a change of the model, a design or the engine that is not followed by
 ``eha-design derive --out derivations/`` fails here. The content checks compare the
 documents with the engine's objects (verify(), compute_errata()), not with typed answers.
+
+SymPy's printers (LaTeX, str) write every formula of the documents, and their output
+changes between SymPy releases (term order, spacing, brackets) without any change of the
+mathematics. Two measures keep that from failing the suite for the wrong reason:
+
+* ``pyproject.toml`` pins SymPy below the next minor release (``<1.15``): the committed
+  documents, and the proof's exact simplifications, are those of the tested series.
+* The staleness check is split. The part that does not depend on the printers (the prose,
+  the headings, the tables' rows, every number outside a formula: each document with its
+  formulas and code spans masked and its whitespace normalised) runs on every SymPy. The
+  byte-for-byte comparison, which is also a check of the formulas, runs on the SymPy series
+  the documents were rendered with (:data:`RENDERED_WITH`) and is skipped, saying why, on
+  another. Parsing the LaTeX back into expressions was the alternative; SymPy's LaTeX
+  parser needs ANTLR and is not complete, so it would trade a printer dependence for a
+  parser one. The formulas' content is checked on every SymPy by the content tests below,
+  which compare the documents with the expressions the renderer is given.
 """
 
 from __future__ import annotations
@@ -34,13 +50,52 @@ def docs(result):
     return render_derivations(result.design, result)
 
 
-def test_committed_derivations_are_up_to_date(tmp_path):
-    assert main(["derive", "--out", str(tmp_path)]) == 0
-    written = sorted(p.name for p in tmp_path.iterdir())
+#: The SymPy series (major.minor) the committed documents were rendered with.
+RENDERED_WITH = "1.14"
+
+_DISPLAY = re.compile(r"^\$\$\n.*?\n\$\$$", re.M | re.S)
+_INLINE = re.compile(r"\$[^$\n]+\$")
+_CODE = re.compile(r"`[^`\n]*`")
+
+
+def _without_formulas(text: str) -> str:
+    """``text`` with every formula and code span masked and whitespace normalised: what a
+    new SymPy printer cannot change."""
+    text = _DISPLAY.sub("<display formula>", text)
+    text = _INLINE.sub("<formula>", text)
+    text = _CODE.sub("`code`", text)
+    return "\n".join(" ".join(line.split()) for line in text.splitlines()).strip()
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    out = tmp_path_factory.mktemp("derivations")
+    assert main(["derive", "--out", str(out)]) == 0
+    return out
+
+
+def _stale(rendered, same) -> list[str]:
+    return [n for n in DOCUMENT_NAMES
+            if not (COMMITTED / n).exists()
+            or not same((COMMITTED / n).read_text(encoding="utf-8"), (rendered / n).read_text(encoding="utf-8"))]
+
+
+def test_committed_derivations_are_up_to_date_outside_the_formulas(rendered):
+    written = sorted(p.name for p in rendered.iterdir())
     assert written == sorted(DOCUMENT_NAMES)  # nothing else, no temporary files left over
-    stale = [n for n in DOCUMENT_NAMES
-             if not (COMMITTED / n).exists()
-             or (COMMITTED / n).read_text(encoding="utf-8") != (tmp_path / n).read_text(encoding="utf-8")]
+    masked = _without_formulas((COMMITTED / "model.md").read_text(encoding="utf-8"))
+    assert "<formula>" in masked and "<display formula>" in masked and "$" not in masked  # the mask bites
+    stale = _stale(rendered, lambda a, b: _without_formulas(a) == _without_formulas(b))
+    assert not stale, (f"derivations/{', '.join(stale)} out of date: run "
+                       "`eha-design derive --out derivations/` and commit the result")
+
+
+def test_committed_derivations_are_up_to_date(rendered):
+    series = ".".join(sp.__version__.split(".")[:2])
+    if series != RENDERED_WITH:
+        pytest.skip(f"SymPy {sp.__version__} prints formulas differently from SymPy {RENDERED_WITH}, with "
+                    "which derivations/ were rendered; the printer-independent check ran")
+    stale = _stale(rendered, lambda a, b: a == b)
     assert not stale, (f"derivations/{', '.join(stale)} out of date: run "
                        "`eha-design derive --out derivations/` and commit the result")
 
@@ -100,7 +155,13 @@ def test_errata_table_against_the_seed(docs, result):
 def test_model_document_has_the_corrected_balances_and_corrections(docs):
     text = docs.text("model.md")
     # the corrected torque balance J_m dw_e/dt = K_m i_e - B_m w_e - V_p P_e, from the model
-    assert r"J_{m} \dot{\omega}_{e} = - B_{m} \omega_{e} + K_{m} i_{e} - P_{e} V_{p}" in text
+    # (compared as an expression, and then as the line the renderer prints for it)
+    from eha_design.plant import model as m
+
+    rotor = next(b for b in m.balances(sp.Symbol("u_a", real=True)) if b.flow == m.w_e)
+    assert sp.expand(rotor.rhs - (m.K_m * m.i_e - m.B_m * m.w_e - m.V_p * m.P_e)) == 0 and rotor.inertia == m.J_m
+    nt = Notation.for_design(load_design())
+    assert f"{nt.latex(rotor.inertia)} {nt.name('dw_e')} = {nt.latex(rotor.rhs)}" in text
     corrections = text.split("## Corrections against the seed")[1].split("## Parameters")[0]
     assert "| (1), line 2 |" in corrections and "| (2) |" in corrections
     assert "| (28) |" not in corrections  # only the model's equations (1)-(4) belong here
