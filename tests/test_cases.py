@@ -8,6 +8,7 @@ from scipy import signal
 from scipy.linalg import expm
 
 from eha_design import CaseError, builtin_plant
+from eha_design.plant.drive import TS_DEFAULT
 from eha_design.sim.cases import (
     CASE3_LOAD_STD,
     CASE5_TRUE_PLANT_FACTORS,
@@ -42,12 +43,13 @@ def test_reference_derivatives_match_finite_differences(n):
 
 def test_case1_is_the_seed_sinusoid():
     case = get_case(1)
-    assert case.Ts == 1e-4 and case.n_samples == 20000 and case.duration == pytest.approx(2.0)
+    assert case.Ts == TS_DEFAULT and case.n_samples == round(2.0 / TS_DEFAULT) and case.duration == pytest.approx(2.0)
     t = case.t
     assert np.allclose(case.reference[:, 0], 0.02 * np.sin(2 * np.pi * t), atol=1e-15)
     assert case.reference[0, 1] == pytest.approx(0.02 * 2 * np.pi)
     assert np.all(case.F_load == 0)
-    assert int(np.argmax(case.window)) == 2000 and case.window.sum() == 18001
+    start = round(0.2 / TS_DEFAULT)  # the window opens at 0.2 s
+    assert int(np.argmax(case.window)) == start and case.window.sum() == case.n_samples + 1 - start
 
 
 def test_case2_prefilter_against_matrix_exponential():

@@ -49,7 +49,7 @@ def test_case1_pid_writes_the_files(tmp_path):
                           plant)
     assert m["rms_error_m"] == pytest.approx(lib.rms_error_m, rel=1e-9)
     assert m["du_rms_V"] == pytest.approx(lib.du_rms_V, rel=1e-9) and m["status"] == lib.status
-    assert m["peak_voltage_V"] <= 270.0 and m["peak_current_A"] <= 150.0
+    assert m["peak_voltage_V"] <= plant.u_max and m["peak_current_A"] <= plant.i_max
     assert m["gains_origin"].endswith("pid_tuned.json")  # the default: shipped tuned gains
     lines = (out / "trajectory.csv").read_text().splitlines()
     assert lines[0] == ",".join(CSV_HEADER + ("w_ref", "i_ref"))

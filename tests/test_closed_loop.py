@@ -179,7 +179,7 @@ def test_pid_design_margins_and_full_loop_stability():
     J = ca.Function("J", [c, y], [ca.jacobian(u, ca.vertcat(c, y)), ca.jacobian(cn, ca.vertcat(c, y))])
     Ju, Jc = (np.array(m) for m in J(np.zeros(3), np.zeros(6)))  # zero error: inside all limits
     A, B, _ = linearize_plant(PLANT, [0, 0.1, 0, 0, 0], 0.5 * PLANT.u_max)
-    sysd = control.c2d(control.ss(A, B, np.eye(5), np.zeros((5, 1))), 1e-4, "zoh")
+    sysd = control.c2d(control.ss(A, B, np.eye(5), np.zeros((5, 1))), ctrl.Ts, "zoh")
     Ad, Bd = np.asarray(sysd.A), np.asarray(sysd.B)
     Acl = np.block([[Jc[:, :3], Jc[:, 3:8]], [Bd @ Ju[:, :3], Ad + Bd @ Ju[:, 3:8]]])
     assert np.max(np.abs(np.linalg.eigvals(Acl))) < 1.0
@@ -187,6 +187,12 @@ def test_pid_design_margins_and_full_loop_stability():
 
 def test_rsmc_design_checks():
     gains, info = rsmc.design_report(PLANT)
-    assert gains["omega_h"] == pytest.approx(3476, rel=1e-3)  # the 553 Hz piston mode
+    # The piston mode, from the parameters: the oil column's stiffness 4 E_e/V_e between the
+    # load mass (A_e^2/m_e) and the motor rotor seen through the pump (V_p^2/J_m); the
+    # design takes it from the eigenvalues of the linearised plant, which damping and the
+    # armature circuit move from this undamped closed form by far less than 1e-3.
+    p = PLANT
+    omega_closed_form = np.sqrt(4 * p.E_e / p.V_e * (p.A_e**2 / p.m_e + p.V_p**2 / p.J_m))
+    assert gains["omega_h"] == pytest.approx(omega_closed_form, rel=1e-3)
     assert info["rho_sliding"] < 1 and info["rho_stuck"] < 1
     assert info["rho_stribeck"] > 1  # the documented weakness, measured: keep it visible

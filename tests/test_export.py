@@ -26,6 +26,7 @@ from eha_design.export import python as pyexp
 from eha_design.export.consistent import make_consistent
 from eha_design.export.vectors import VectorSet, record_vectors
 from eha_design.controllers.gains import load_gains
+from eha_design.plant.drive import TS_DEFAULT
 from eha_design.plant.params import builtin_plant
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -229,9 +230,9 @@ def test_init_rejections_and_step_before_init(clib, recording):
     ctl.set_params(g=g)
     assert ctl.init(y, r) == -3  # EHA_VDC_ERR_PARAMS
     ctl.set_params(g=np.array(recording.vectors[0].g))
-    ctl.params.Ts = 2e-4  # the period is fixed at generation
+    ctl.params.Ts = 2 * TS_DEFAULT  # the period is fixed at generation
     assert ctl.init(y, r) == -3
-    ctl.params.Ts = 1e-4
+    ctl.params.Ts = TS_DEFAULT
     assert ctl.init(y, r) == 0 and ctl.state.initialized != 0
 
 
@@ -384,7 +385,7 @@ def test_interface_json_names_every_file_and_digest(c_dir, py_dir):
         assert all((d / f).is_file() for f in desc["files"])
         for v in desc["vectors"]:
             assert hashlib.sha256((d / v["file"]).read_bytes()).hexdigest() == v["sha256"]
-        assert desc["sizes"]["nc"] == len(desc["signals"]["c"]) and desc["controller"]["Ts"] == 1e-4
+        assert desc["sizes"]["nc"] == len(desc["signals"]["c"]) and desc["controller"]["Ts"] == TS_DEFAULT
         assert desc["functions"]["step"]["name"] == "eha_vdc_step_casadi"
 
 
