@@ -88,9 +88,11 @@ def dead_zone_branch_inverses(u_d: sp.Expr) -> tuple[sp.Expr, sp.Expr]:
 
 
 def dead_zone_inverse(u_d: sp.Expr) -> sp.Expr:
-    """The exact right inverse of :func:`dead_zone`: ``DZ(inverse(u_d)) == u_d`` (``0`` for ``u_d = 0``)."""
+    """The exact right inverse of :func:`dead_zone`: ``DZ(inverse(u_d)) == u_d``; for
+    ``u_d = 0`` the middle of the band ``(b_n + b_p)/2`` (``0`` for a band symmetric about
+    0; a literal 0 missed the band when it does not contain 0, e.g. ``b_n = 1, b_p = 2``)."""
     inv_p, inv_n = dead_zone_branch_inverses(u_d)
-    return sp.Piecewise((inv_p, u_d > 0), (inv_n, u_d < 0), (0, True))
+    return sp.Piecewise((inv_p, u_d > 0), (inv_n, u_d < 0), ((b_p + b_n) / 2, True))
 
 
 def saturation(u: sp.Expr) -> sp.Expr:
