@@ -328,7 +328,7 @@ def controllers():
 def test_state_log_and_gain_layouts(controllers, name, sensors):
     from eha_design.controllers import shipped_gains
     from eha_design.plant.params import builtin_plant
-    from eha_design.plant.model import MEASUREMENT_NAMES, REFERENCE_NAMES
+    from eha_design.plant.signals import MEASUREMENT_NAMES, REFERENCE_NAMES
 
     ctrl = controllers[(name, sensors)]
     f = ctrl.step

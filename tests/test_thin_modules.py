@@ -156,15 +156,20 @@ def test_tracking_error_figure(plots):
 
 
 @pytest.mark.parametrize("runs", [1, 3])
-def test_voltage_current_figure_has_two_rows_per_run_and_a_centred_zoom(plots, runs):
+def test_voltage_current_figure_zooms_on_the_largest_voltage_steps(plots, runs):
     case, tr = _small_run()
-    fig = plots.voltage_current_figure([(f"r{k}", tr) for k in range(runs)], u_max=PLANT.u_max,
-                                       i_max=PLANT.i_max, window_start=case.window_start, zoom=0.01)
+    # one run chatters (+-100 V sample to sample) over 1 ms well inside the window
+    burst = (case.t >= 0.030) & (case.t < 0.031)
+    u = tr.u.copy()
+    u[burst] += 100.0 * (-1.0) ** np.arange(int(burst.sum()))
+    noisy = _traj(case, u, tr.x[:, 4])
+    labelled = [(f"r{k}", tr) for k in range(runs - 1)] + [("chattering", noisy)]
+    fig = plots.voltage_current_figure(labelled, u_max=PLANT.u_max, i_max=PLANT.i_max,
+                                       window_start=case.window_start, zoom=0.005)
     assert len(fig.axes) == 4 * runs
-    zoom_ax = fig.axes[1]  # row 0, right column
-    x = zoom_ax.lines[0].get_xdata()
-    mid = 0.5 * (case.window_start + case.t[-1])
-    assert x.min() >= mid - 0.005 - 1e-12 and x.max() <= mid + 0.005 + 1e-12 and x.size > 1
+    x = fig.axes[1].lines[0].get_xdata()  # row 0, right column: the zoom
+    assert x.size > 1 and x.max() - x.min() <= 0.005 + 1e-12
+    assert x.min() <= case.t[burst][0] and x.max() >= case.t[burst][-1]  # the burst is in view
 
 
 @pytest.mark.parametrize("loaded, n_axes", [(False, 1), (True, 2)])
