@@ -28,18 +28,16 @@ def _gains(plant=PLANT):
 
 def _random_point(rng, ctrl, g):
     """A random controller state and measurement within the drive's limits."""
-    nth = len(DER.design.parameters)
-    c = np.zeros(len(ctrl.state_names))
-    for k, p in enumerate(DER.design.parameters):
-        c[k] = rng.uniform(p.a, p.b)
-    nf = 2 * (len(DER.design.subsystems) - 1)  # command filters (then the composite's states)
-    c[nth:nth + nf] = rng.normal(size=nf) * np.array([1e5, 1e5, 5, 500, 2, 200])
-    c[-1] = rng.uniform(-50, 50)
+    lay = ctrl.aux["layouts"]["c"]
+    c = np.zeros(lay.size)
+    c[lay.slice("theta_hat")] = [rng.uniform(p.a, p.b) for p in DER.design.parameters]
+    c[lay.slice("filters")] = rng.normal(size=6) * np.array([1e5, 1e5, 5, 500, 2, 200])
+    c[lay.index("u_prev")] = rng.uniform(-50, 50)
     y = rng.normal(size=6) * [0.01, 0.005, 1e5, 5, 1, 500]
     r = rng.normal(size=6) * [0.01, 0.005, 0.05, 0.5, 5, 50]
     y[0] = r[0] + 1e-5 * rng.normal()  # tracking: lambda (x_ed - x_e) stays moderate
-    c[-2] = y[5]  # the load was the same a sample ago (its rate is tested apart)
-    c[nth + nf:nth + nf + 5] = y[:5]  # the previous measurement (the composite update's)
+    c[lay.index("F_prev")] = y[5]  # the load was the same a sample ago (its rate is tested apart)
+    c[lay.slice("y_prev")] = y[:5]  # the previous measurement (the composite update's)
     return c, y, r
 
 
@@ -50,7 +48,7 @@ def test_generated_step_equals_the_symbolic_laws():
     g = np.array([gd[n] for n in ctrl.gain_names])
     q = np.array(PLANT.as_vector())
     rng = np.random.default_rng(3)
-    nth = len(DER.design.parameters)
+    lc, llog = ctrl.aux["layouts"]["c"], ctrl.aux["layouts"]["log"]
     checked = held = 0
     for _ in range(30):
         c, y, r = _random_point(rng, ctrl, g)
@@ -58,7 +56,8 @@ def test_generated_step_equals_the_symbolic_laws():
         vals = {s: y[k] for k, s in enumerate(model.STATE)} | {model.F_e: y[5]}
         vals |= {s: r[k] for k, s in enumerate(REFERENCE)}
         vals |= {model.P[n]: q[k] for k, n in enumerate(PARAMETER_NAMES)}
-        vals |= {p.hat: c[k] for k, p in enumerate(DER.design.parameters)}
+        theta, theta_next = c[lc.slice("theta_hat")], c_next[lc.slice("theta_hat")]
+        vals |= {p.hat: theta[k] for k, p in enumerate(DER.design.parameters)}
         vals |= {s: gd[s.name] for s in DER.design.gains}
         d = DER.design
         vals[d.required_velocity] = float(DER.definitions[d.required_velocity].subs(vals))
@@ -66,7 +65,7 @@ def test_generated_step_equals_the_symbolic_laws():
         req, upd = [], []
         for level, (s, law) in enumerate(zip(d.subsystems, DER.laws)):
             if level > 0:
-                vals[s.d_required] = c[nth + 2 * (level - 1) + 1]  # the filter's rate
+                vals[s.d_required] = c[lc.index(f"d{s.required}_f")]  # the filter's rate
             upd += [float(e.subs(vals)) for e in law.update]
             vals[s.next_required] = float(law.next_required.subs(vals))
             req.append(vals[s.next_required])
@@ -74,7 +73,7 @@ def test_generated_step_equals_the_symbolic_laws():
             continue  # the drive's clamp is active: not the bare law
         checked += 1
         want = np.array(req)
-        got = log[nth:nth + 4]
+        got = np.concatenate([log[llog.slice("required")], log[llog.slice("u_ed")]])  # req: ..., u_ed
         np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12 * np.abs(want).max())
         pv = {model.P[n]: q[j] for j, n in enumerate(PARAMETER_NAMES)}
         u_d = float(dead_zone_inverse(sp.Float(req[3])).subs(pv))
@@ -85,11 +84,11 @@ def test_generated_step_equals_the_symbolic_laws():
         limited = want_u != u_d
         held += limited
         for k, p in enumerate(DER.design.parameters):
-            sym = dict(zip(sp.symbols("P s k a b c Ts"), [c[k], upd[k], gd[f"k_{p.name}"], gd[f"a_{p.name}"],
+            sym = dict(zip(sp.symbols("P s k a b c Ts"), [theta[k], upd[k], gd[f"k_{p.name}"], gd[f"a_{p.name}"],
                                                            gd[f"b_{p.name}"], gd[f"c_{p.name}"], ctrl.Ts]))
             P_, s_, k_, a_, b_, c_, T_ = sp.symbols("P s k a b c Ts")
-            want_th = c[k] if limited else float(pfunction.discrete_step(P_, s_, k_, a_, b_, c_, T_).subs(sym))
-            assert c_next[k] == pytest.approx(want_th, rel=1e-10, abs=1e-12 * abs(p.b - p.a))
+            want_th = theta[k] if limited else float(pfunction.discrete_step(P_, s_, k_, a_, b_, c_, T_).subs(sym))
+            assert theta_next[k] == pytest.approx(want_th, rel=1e-10, abs=1e-12 * abs(p.b - p.a))
     assert checked >= 10 and 0 < held < checked  # both branches exercised
 
 
@@ -119,7 +118,8 @@ def test_exact_rates_match_finite_differences():
     nominal = casadi_function("f", [("x", model.STATE), ("u", [model.u_e]), ("F_e", [model.F_e]), ("p", model.PARAMS)],
                               [("xdot", list(model.state_derivative(model.u_e)))])
     rng = np.random.default_rng(0)
-    nth = len(DER.design.parameters)
+    lc = ctrl.aux["layouts"]["c"]
+    hats = lc.slice("theta_hat")
     for _ in range(5):
         c, y, r = _random_point(rng, ctrl, g)
         y[1] = 0.05 + abs(y[1])  # away from the friction's kink at v = 0
@@ -129,16 +129,16 @@ def test_exact_rates_match_finite_differences():
         _, _, log = ctrl.step(c, y, r, g, q)
         logv = np.asarray(log).ravel()
         s = np.array([logv[ctrl.log_names.index(f"s_{p.name}")] for p in DER.design.parameters])
-        th_rate = np.array([float(pfunction.rate(sp.Float(c[k]), sp.Float(s[k]), gd[f"k_{p.name}"], gd[f"a_{p.name}"],
+        th_rate = np.array([float(pfunction.rate(sp.Float(c[hats][k]), sp.Float(s[k]), gd[f"k_{p.name}"], gd[f"a_{p.name}"],
                                                  gd[f"b_{p.name}"], gd[f"c_{p.name}"]))
                             for k, p in enumerate(DER.design.parameters)])
         # along the controller's model: the estimates in place of the plant symbols
-        xdot = np.asarray(nominal(y[:5], c[-1], y[5], _estimated_plant(q, c[:nth]))).ravel()
+        xdot = np.asarray(nominal(y[:5], c[lc.index("u_prev")], y[5], _estimated_plant(q, c[hats]))).ravel()
         h = 1e-7
 
         def at(sign):
             cc = c.copy()
-            cc[:nth] += sign * h * th_rate
+            cc[hats] += sign * h * th_rate
             yy = y.copy()
             yy[:5] += sign * h * xdot
             rr = r + sign * h * np.append(r[1:], 0.0)

@@ -58,7 +58,10 @@ class SampledController:
     aux : dict
         Further generated CasADi functions by name, for the export and the tests; VDC
         has ``"initial_state"`` ``(y0, r0, g, q) -> c0`` (what :attr:`initial_state`
-        evaluates) and ``"required_chain"`` ``(c, y, r, g, q) -> (required, rates)``.
+        evaluates), ``"required_chain"`` ``(c, y, r, g, q) -> (required, rates)`` and
+        ``"layouts"``: the :class:`~eha_design.numeric.layout.Layout` of ``"c"``, ``"log"``
+        and ``"g"`` (their names are :attr:`state_names`, :attr:`log_names`,
+        :attr:`gain_names`). A wrapper that changes a vector drops them.
     """
 
     name: str

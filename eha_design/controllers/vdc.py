@@ -12,7 +12,7 @@ import numpy as np
 from typing import TYPE_CHECKING
 
 from ..errors import ControllerError
-from ..numeric.vdc_stored import DERIVATIVE_MODES, vdc_functions
+from ..numeric.vdc_stored import DERIVATIVE_MODES, vdc_functions, vdc_layouts
 from ..plant.drive import TS_DEFAULT
 from ..plant.params import PlantParams
 from .base import SampledController
@@ -75,18 +75,18 @@ def vdc_controller(*, Ts: float = TS_DEFAULT, derivatives: str = "filter", desig
     # from the on-disk cache when it holds this build (no SymPy then), else derived and stored
     fns = vdc_functions(design, derivatives, float(Ts), bool(dead_zone_compensation), friction_velocity,
                         bool(composite))
-    init, names = fns["init"], fns["names"]
+    init, layouts = fns["init"], vdc_layouts(fns)
 
     def initial_state(q: np.ndarray, g: np.ndarray, y0: np.ndarray, r0: np.ndarray) -> np.ndarray:
         return np.asarray(init(y0, r0, g, q)).ravel()
 
-    return SampledController(name="vdc", step=fns["step"], gain_names=tuple(names["gains"]),
-                             state_names=tuple(names["states"]), log_names=tuple(names["logs"]),
+    return SampledController(name="vdc", step=fns["step"], gain_names=layouts["g"].names,
+                             state_names=layouts["c"].names, log_names=layouts["log"].names,
                              initial_state=initial_state, Ts=float(Ts),
                              options={"derivatives": derivatives, "design": design or "eha5",
                                       "dead_zone_compensation": bool(dead_zone_compensation),
                                       "friction_velocity": friction_velocity, "composite": bool(composite)},
-                             aux={"initial_state": init, "required_chain": fns["chain"]})
+                             aux={"initial_state": init, "required_chain": fns["chain"], "layouts": layouts})
 
 
 def _reference_build(design: str | None) -> dict:
@@ -179,8 +179,8 @@ def _register() -> None:
     from .gains import GainSpec
 
     # the names from the stored build of the default design: registering derives nothing
-    info = _reference_build(None)["names"]
-    names = tuple(info["gains"])
+    ref = _reference_build(None)
+    info, names = ref["names"], vdc_layouts(ref)["g"].names
     rules = {n: ("real" if n[:2] in ("a_", "b_") else "nonneg" if n.startswith("gamma_") else "pos")
              for n in names}
     units = {"lambda": "1/s", "k1": "N*s/m", "k2": "m^3/(s*Pa)", "k3": "m^2", "k4": "N*m*s/rad",

@@ -26,7 +26,7 @@ Rates of the required values (``dP_ed``, ``dw_ed``, ``di_ed``), two ways
 Adaptation: each estimate follows its P-function (Definition 1) driven by ``s = e_i Y_i``,
 except while the voltage is limited or a required value is clamped: then that part
 holds (conditional adaptation), since the errors are not the proof's. Beyond the seed,
-a composite update (:meth:`_Builder.composite`, gains ``gamma_<subsystem>``, off at 0)
+a composite update (:func:`_composite_update`, gains ``gamma_<subsystem>``, off at 0)
 adds a least-squares fit of each subsystem's sampled balance, which holds whatever the
 command. The step logs the
 estimates, the required values, ``u_ed``, every ``s_*`` and every regressor entry ``Y_*``
@@ -39,6 +39,7 @@ does not have to catch up with a jump it would otherwise see at the first sample
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import casadi as ca
@@ -54,6 +55,7 @@ from ..vdc import pfunction
 from ..vdc.design import REFERENCE, Derivation, Subsystem, derive, load_design, parameter_coordinates
 from ..vdc.filters import filter_step
 from .bridge import casadi_function, to_casadi
+from .layout import Layout
 
 
 #: The feedback gains of the laws (seed Table I names) and the command-filter bandwidth.
@@ -94,15 +96,45 @@ def _sym_from_upper(v: list, n: int) -> ca.SX:
     return G
 
 
-def gain_names(der: Derivation) -> tuple[str, ...]:
-    """``lambda, k1..k7, omega_f``, ``k_, c_, a_, b_`` of every uncertain parameter, then
-    the composite update's ``omega_p``, ``tau_ls`` and ``gamma_<subsystem>``."""
-    names = list(CORE_GAINS)
-    for p in der.design.parameters:
-        names += [f"k_{p.name}", f"c_{p.name}", f"a_{p.name}", f"b_{p.name}"]
-    names += ["omega_p", "tau_ls"]
-    names += [f"gamma_{s.name}" for s in der.design.subsystems]
-    return tuple(names)
+def vdc_layouts(der: Derivation) -> dict[str, Layout]:
+    """The layouts of the step's state ``"c"``, its ``"log"`` and its gains ``"g"``.
+
+    * ``c``: the estimates ``theta_hat``; the command filters (value and rate of each
+      required value but the first); the previous measurement ``y_prev`` and, per
+      subsystem, ``composite_<name>`` (:func:`composite_state_names`), the composite
+      update's; the previous load ``F_prev`` and voltage ``u_prev``.
+    * ``log``: the estimates, the required values, ``u_ed``, every ``s_*``, every
+      regressor entry ``Y_*``, the prediction errors ``eps_<subsystem>``.
+    * ``g``: ``core`` (:data:`CORE_GAINS`), ``adaptation`` (``k_, c_, a_, b_`` of every
+      uncertain parameter), ``composite`` (``omega_p``, ``tau_ls``, ``gamma_<subsystem>``).
+    """
+    d = der.design
+    ps, levels = d.parameters, d.subsystems[1:]  # levels: the required values with a rate
+    hats = [f"{p.name}_hat" for p in ps]
+    c = Layout([("theta_hat", hats),
+                ("filters", [n for s in levels for n in (f"{s.required}_f", f"d{s.required}_f")]),
+                ("y_prev", [f"{n}_prev" for n in model.STATE_NAMES]),
+                *[(f"composite_{s.name}", composite_state_names(s)) for s in d.subsystems],
+                ("F_prev", ["F_prev"]), ("u_prev", ["u_prev"])])
+    log = Layout([("theta_hat", hats), ("required", [str(s.required) for s in levels]),
+                  ("u_ed", [str(d.command)]), ("s", [f"s_{p.name}" for p in ps]),
+                  ("Y", [f"Y_{p.name}" for p in ps]), ("eps", [f"eps_{s.name}" for s in d.subsystems])])
+    g = Layout([("core", CORE_GAINS),
+                ("adaptation", [f"{x}_{p.name}" for p in ps for x in "kcab"]),
+                ("composite", ["omega_p", "tau_ls", *(f"gamma_{s.name}" for s in d.subsystems)])])
+    return {"c": c, "log": log, "g": g}
+
+
+def _stack(layout: Layout, parts: dict[str, list]) -> ca.SX:
+    """The vector of ``layout`` from each block's entries (scalars or vectors), checked
+    against the block's size so that no block can shift the ones after it."""
+    out = []
+    for block, elems in layout.blocks:
+        n = sum(int(ca.SX(v).numel()) for v in parts[block])
+        if n != len(elems):
+            raise ControllerError(f"layout block {block!r}: {n} entries, expected {len(elems)}")
+        out += parts[block]
+    return ca.vertcat(*out)
 
 
 def dead_zone_inverse(u_d: sp.Expr) -> sp.Expr:
@@ -117,36 +149,31 @@ def dead_zone_inverse(u_d: sp.Expr) -> sp.Expr:
 
 
 class _Builder:
-    """Assembles the step function from the derivation (one instance per build)."""
+    """One build's options and symbol table: the step's CasADi inputs ``c, y, r, g, q``
+    (laid out by :func:`vdc_layouts`) and the map from the derivation's symbols to them."""
 
     def __init__(self, der: Derivation, mode: str, Ts: float, dead_zone_comp: bool, friction_velocity: str,
                  composite: bool):
         self.der, self.mode, self.Ts, self.dzc = der, mode, Ts, dead_zone_comp
         self.fv, self.with_composite = friction_velocity, composite
-        d = der.design
-        self.params = d.parameters
-        self.gnames = gain_names(der)
-        self.levels = d.subsystems[1:]  # subsystems whose required value needs a rate
-        self.nth = len(self.params)
-        self.nf = 2 * len(self.levels)
-        # Composite update: the previous measurement, then each subsystem's
-        # composite_state_names.
-        self.off_y = self.nth + self.nf
-        self.off_p = self.off_y + len(model.STATE)
-        self.np_ = sum(len(composite_state_names(s)) for s in d.subsystems)
-        self.nc = self.off_p + self.np_ + 2
-        self.c = ca.SX.sym("c", self.nc)
+        self.params = der.design.parameters
+        self.layouts = vdc_layouts(der)
+        lc = self.layouts["c"]
+        self.c = ca.SX.sym("c", lc.size)
         self.y = ca.SX.sym("y", len(MEASUREMENT_NAMES))
         self.r = ca.SX.sym("r", len(REFERENCE_NAMES))
-        self.g = ca.SX.sym("g", len(self.gnames))
+        self.g = ca.SX.sym("g", self.layouts["g"].size)
         self.q = ca.SX.sym("q", len(PARAMETER_NAMES))
-        self.theta_hat = self.c[: self.nth]
-        self.u_prev = self.c[self.nc - 1]
-        self.F_prev = self.c[self.nc - 2]
+        self.theta_hat = self.c[lc.slice("theta_hat")]
+        self.u_prev = self.c[lc.index("u_prev")]
+        self.F_prev = self.c[lc.index("F_prev")]
         # The load's rate enters the exact rates as a placeholder, replaced at the end by
         # the backward difference of the measured load: differentiating through that
         # difference again would turn it into a (noisy) second difference.
         self.dF = ca.SX.sym("dF_e")
+        self.table = self._symbol_table()
+
+    def _symbol_table(self) -> dict[sp.Symbol, ca.SX]:
         t: dict[sp.Symbol, ca.SX] = {}
         for k, s in enumerate(model.STATE):
             t[s] = self.y[k]
@@ -157,14 +184,17 @@ class _Builder:
             t[model.P[n]] = self.q[k]
         for k, p in enumerate(self.params):
             t[p.hat] = self.theta_hat[k]
-        gsym = {n: k for k, n in enumerate(self.gnames)}
-        for s in d.gains:
-            t[s] = self.g[gsym[s.name]]
-        self.gidx = gsym
-        self.table = t
+        for s in self.der.design.gains:
+            t[s] = self.G(s.name)
+        return t
 
     def G(self, name: str) -> ca.SX:
-        return self.g[self.gidx[name]]
+        """The gain ``name``."""
+        return self.g[self.layouts["g"].index(name)]
+
+    def C(self, name: str) -> ca.SX:
+        """The state entry ``name``."""
+        return self.c[self.layouts["c"].index(name)]
 
     def T(self, expr: sp.Expr) -> ca.SX:
         return to_casadi([self.compensation_form(expr)], self.table)[0]
@@ -177,191 +207,260 @@ class _Builder:
         return expr.replace(lambda e: isinstance(e, (sp.tanh, sp.exp, sp.Abs)) and e.has(model.v_e),
                             lambda e: e.subs(model.v_e, REFERENCE[1]))
 
-    def composite(self) -> tuple[list, list, list]:
-        """The prediction-error part of the update (composite adaptation), per parameter.
+    def composite_states(self, s: Subsystem) -> list:
+        lc = self.layouts["c"]
+        sl = lc.slice(f"composite_{s.name}")
+        return [self.c[k] for k in range(sl.start, sl.stop)]
 
-        Each subsystem's balance along the measured flow, ``Y_p theta + known_p = input``
-        (:attr:`eha_design.vdc.design.SubsystemLaw.prediction`), is integrated over the last
-        sample period: the flow's rate as ``(flow_k - flow_{k-1}) / Ts``, the other terms
-        by the trapezoid rule, the voltage and the load as held (zero-order hold), so the
-        identity holds to O(Ts^2) with no differentiation of a measurement. Both sides
-        pass the same low-pass (bandwidth ``omega_p``), which keeps the identity exact;
-        the prediction error ``eps = phi theta_hat - b`` then vanishes at the true
-        parameters whatever the tracking error. In coordinates relative to each
-        parameter's scale (its nominal value), ``psi = phi * scale``, and normalised by the
-        regressor's running power, a least-squares step with forgetting time ``tau_ls``
-        drives ``eps`` to zero along every excited direction, whatever the units of the
-        subsystem; ``gamma`` caps the gain (and 0 switches the update off). Returns the
-        steps in the units of the P-function's ``s`` (divided by ``Ts k``), the next
-        composite states, and ``eps`` per subsystem.
-        """
-        d = self.der.design
-        if not self.with_composite:  # the same state layout, carried unchanged
-            return ([ca.SX(0)] * self.nth, [self.c[self.off_p + m] for m in range(self.np_)],
-                    [ca.SX(0)] * len(d.subsystems))
-        yp = self.c[self.off_y: self.off_p]
-        common: dict = {model.P[n]: self.q[k] for k, n in enumerate(PARAMETER_NAMES)}
-        u_applied = to_casadi([model.applied_voltage(model.u_e)], {**common, model.u_e: self.u_prev})[0]
-        common.update({model.u_e: u_applied, model.F_e: self.F_prev})
-        now = {s: self.y[k] for k, s in enumerate(model.STATE)}
-        prev = {s: yp[k] for k, s in enumerate(model.STATE)}
-        alpha = ca.exp(-self.G("omega_p") * self.Ts)
-        s_comp, p_next, eps_all = [], [], []
-        off = self.off_p
-        for s, law in zip(d.subsystems, self.der.laws):
-            pr, n = law.prediction, len(s.parameters)
-            j = model.STATE.index(s.flow)
-            dflow = (self.y[j] - yp[j]) / self.Ts
-            exprs = list(pr.Y) + [s.input - pr.known]
-            a_now = to_casadi(exprs, {**common, **now, s.d_flow: dflow})
-            a_prev = to_casadi(exprs, {**common, **prev, s.d_flow: dflow})
-            filt = [alpha * self.c[off + m] + (1 - alpha) * (a_now[m] + a_prev[m]) / 2 for m in range(n + 1)]
-            phi, b = filt[:n], filt[n]
-            power = self.c[off + n + 1]
-            th = [self.theta_hat[self.params.index(p)] for p in s.parameters]
-            eps = sum((f * h for f, h in zip(phi, th)), ca.SX(0)) - b
-            eps_all.append(eps)
-            scale = []
-            for p in s.parameters:
-                nom = ca.fabs(self.T(p.theta))
-                half_range = (self.G(f"b_{p.name}") - self.G(f"a_{p.name}")) / 2
-                scale.append(ca.if_else(nom > 0, nom, half_range))
-            psi = [f * sc for f, sc in zip(phi, scale)]
-            psi2 = sum((v * v for v in psi), ca.SX(0))
-            # Normalised by the running mean of ||psi||^2 (plus the instant value, which
-            # bounds the step per sample): every sample weighs alike, so the estimates go
-            # to the least-squares fit of the balance; normalising by the instant value
-            # alone would weigh the near-rest samples most, where the friction's steep
-            # tanh makes the sampled balance least exact.
-            a_pow = float(np.exp(-self.Ts / POWER_TAU))
-            power_next = a_pow * power + (1 - a_pow) * psi2
-            m2 = power_next + psi2 + NORM_FLOOR
-            psi_v = ca.vertcat(*psi)
-            # Least squares with exponential forgetting (information R_k = mu R_{k-1} +
-            # Ts psi psi^T, gain Gamma = R^-1 by Sherman-Morrison): along every excited
-            # direction the error decays at 1/tau_ls, however correlated the columns (a
-            # gradient law crawls along the weak ones: friction F_c vs K_vis). The gain's
-            # trace is capped at n gamma, so an unexcited direction (B_e vs K_vis) cannot
-            # wind it up; gamma = 0 keeps it at zero: the seed's law alone.
-            Gm = _sym_from_upper([self.c[off + n + 2 + k] for k in range(len(_upper_pairs(n)))], n)
-            mu = ca.exp(-self.Ts / self.G("tau_ls"))
-            # (with the normalised regressor psi / m, m^2 = the running power + ||psi||^2)
-            Gp = ca.mtimes(Gm, psi_v)
-            G_next = (Gm - self.Ts * ca.mtimes(Gp, Gp.T) / (mu * m2 + self.Ts * ca.dot(psi_v, Gp))) / mu
-            gamma = self.G(f"gamma_{s.name}")
-            # (fmax: with gamma = 0 the gain is 0 and no 0/0 arises, even in a branch not taken)
-            G_next = G_next * ca.fmin(1, n * gamma / ca.fmax(ca.trace(G_next), NORM_FLOOR))
-            dvartheta = -self.Ts * ca.mtimes(G_next, psi_v) * eps / m2
-            p_next += filt + [power_next] + _upper(G_next, n)
-            off += len(composite_state_names(s))
-            for k, (p, sc) in enumerate(zip(s.parameters, scale)):
-                s_comp.append(dvartheta[k] * sc / (self.Ts * self.G(f"k_{p.name}")))
-        return s_comp, p_next, eps_all
 
-    def build(self) -> tuple[ca.Function, ca.Function]:
-        d, der = self.der.design, self.der
-        t = self.table
-        s_comp, p_next, eps_log = self.composite()
-        # The controller's own model of the plant: the current estimates where the design
-        # has a parameter (E_e from C_h = V_e/(4 E_e), F_s from F_sc + F_c, ...), nominal
-        # values elsewhere, the last applied voltage. Along the nominal model instead, the
-        # rates contradict the laws (which use the estimates) once the estimates have
-        # converged: measured on Case 5 with the composite update, RMS 67 um instead of 16.
-        t_model = dict(t)
-        t_model[model.u_e] = self.u_prev
-        coords = parameter_coordinates(d.parameters, f"{d.source}: the controller's model")
-        estimated = [e.subs(coords).subs({p.true: p.hat for p in d.parameters})
-                     for e in model.state_derivative(model.u_e)]
-        xdot = ca.vertcat(*to_casadi(estimated, t_model))
-        ydot = ca.vertcat(xdot, self.dF)
-        rdot = ca.vertcat(self.r[1:], 0)
+def _composite_update(b: _Builder) -> tuple[list, list[list], list]:
+    """The prediction-error part of the update (composite adaptation), per parameter.
 
-        t[d.required_velocity] = self.T(der.definitions[d.required_velocity])
-        t[d.subsystems[0].d_required] = self.T(der.definitions[d.subsystems[0].d_required])
-        theta_next, theta_held, theta_rate, updates = [], [], [], []
-        # The P-function's rate and sampled step, once, in placeholder symbols.
-        P_sym = sp.Symbol("P_", real=True)
-        s_sym, *constants = sp.symbols("s_ k_ a_ b_ c_")
-        rate = pfunction.rate(P_sym, s_sym, *constants)
-        step = pfunction.discrete_step(P_sym, s_sym, *constants, sp.Float(self.Ts))
-        required, rates_exact = [], []
-        clamped = []  # the drive-limit clamps of the required values, active or not
-        regressors = []  # Y_i entries, logged for excitation analysis (eha_design.analysis.excitation)
-        k_th = 0
-        for level, (s, law) in enumerate(zip(d.subsystems, der.laws)):
-            if level > 0:
-                r_i = t[s.required]
-                # Exact rate: along the model, the reference and the adaptation so far.
-                th = self.theta_hat[:k_th]
-                dr = ca.jtimes(r_i, self.y, ydot) + ca.jtimes(r_i, self.r, rdot)
-                if k_th:
-                    dr += ca.jtimes(r_i, th, ca.vertcat(*theta_rate))
-                rates_exact.append(dr)
-                if self.mode == "exact":
-                    t[s.d_required] = dr
-                else:
-                    t[s.d_required] = self.c[self.nth + 2 * (level - 1) + 1]
-            # Adaptation of this subsystem's parameters (Definition 1).
-            for p, upd, y_k in zip(s.parameters, law.update, law.regressor.Y):
-                s_sx = self.T(upd)
-                updates.append(s_sx)
-                regressors.append(self.T(y_k))
-                P = self.theta_hat[k_th]
-                vals = {P_sym: P, **{sym: self.G(f"{x}_{p.name}") for x, sym in zip("kabc", constants)}}
-                s_all = s_sx + s_comp[k_th]
-                theta_rate.append(to_casadi([rate], {**vals, s_sym: s_all})[0])
-                theta_next.append(to_casadi([step], {**vals, s_sym: s_all})[0])
-                # While the loop is limited only the prediction part (valid whatever the
-                # command) adapts; with gamma = 0 the estimate holds.
-                theta_held.append(to_casadi([step], {**vals, s_sym: s_comp[k_th]})[0])
-                k_th += 1
-            nxt = self.T(law.next_required)
-            nxt_flow = d.subsystems[level + 1].flow if level + 1 < len(d.subsystems) else None
-            if nxt_flow in LIMITS:
-                # The drive's limits: a required current (pressure) beyond a fraction of
-                # i_max (P_max) is clamped, as a real drive does; while a clamp is active
-                # the proof's assumption of an exact required value does not hold.
-                lim_name, frac = LIMITS[nxt_flow]
-                lim = frac * self.q[PARAMETER_NAMES.index(lim_name)]
-                clamped.append(ca.fabs(nxt) > lim)
-                nxt = ca.fmin(ca.fmax(nxt, -lim), lim)
-            t[s.next_required] = nxt
-            if level < len(d.subsystems) - 1:
-                required.append(nxt)
-        u_ed = t[d.command]
-        u_cmd = self.T(dead_zone_inverse(d.command)) if self.dzc else u_ed
-        u_max = self.q[PARAMETER_NAMES.index("u_max")]
-        u_lo, u_hi = (self.T(e) for e in current_limit_voltages(self.Ts))
-        u_out = ca.fmin(ca.fmax(u_cmd, ca.fmax(-u_max, u_lo)), ca.fmin(u_max, u_hi))
-        # Conditional adaptation: while the voltage saturates or a required value is
-        # clamped, the errors e_i are not those of the proof (the required values are not
-        # applied) and integrating them winds the estimates away from the plant; only the
-        # composite part adapts then (the P-function's bounds are unaffected).
-        limited = ca.logic_or(ca.fabs(u_out - u_cmd) > 0, _any(clamped))
-        theta_next = [ca.if_else(limited, th, tn) for th, tn in zip(theta_held, theta_next)]
+    Each subsystem's balance along the measured flow, ``Y_p theta + known_p = input``
+    (:attr:`eha_design.vdc.design.SubsystemLaw.prediction`), is integrated over the last
+    sample period: the flow's rate as ``(flow_k - flow_{k-1}) / Ts``, the other terms
+    by the trapezoid rule, the voltage and the load as held (zero-order hold), so the
+    identity holds to O(Ts^2) with no differentiation of a measurement. Both sides
+    pass the same low-pass (bandwidth ``omega_p``), which keeps the identity exact;
+    the prediction error ``eps = phi theta_hat - b`` then vanishes at the true
+    parameters whatever the tracking error. Returns the steps in the units of the
+    P-function's ``s`` (divided by ``Ts k``), the next composite states per subsystem, and
+    ``eps`` per subsystem (:func:`_composite_subsystem`: the least-squares step).
+    """
+    d = b.der.design
+    if not b.with_composite:  # the same state layout, carried unchanged
+        return ([ca.SX(0)] * len(b.params), [b.composite_states(s) for s in d.subsystems],
+                [ca.SX(0)] * len(d.subsystems))
+    yp = b.c[b.layouts["c"].slice("y_prev")]
+    common: dict = {model.P[n]: b.q[k] for k, n in enumerate(PARAMETER_NAMES)}
+    u_applied = to_casadi([model.applied_voltage(model.u_e)], {**common, model.u_e: b.u_prev})[0]
+    common.update({model.u_e: u_applied, model.F_e: b.F_prev})
+    now = {s: b.y[k] for k, s in enumerate(model.STATE)}
+    prev = {s: yp[k] for k, s in enumerate(model.STATE)}
+    alpha = ca.exp(-b.G("omega_p") * b.Ts)
+    s_comp, p_next, eps_all = [], [], []
+    for s, law in zip(d.subsystems, b.der.laws):
+        j = model.STATE.index(s.flow)
+        dflow = (b.y[j] - yp[j]) / b.Ts
+        exprs = list(law.prediction.Y) + [s.input - law.prediction.known]
+        a_now = to_casadi(exprs, {**common, **now, s.d_flow: dflow})
+        a_prev = to_casadi(exprs, {**common, **prev, s.d_flow: dflow})
+        steps, nxt, eps = _composite_subsystem(b, s, a_now, a_prev, alpha)
+        s_comp += steps
+        p_next.append(nxt)
+        eps_all.append(eps)
+    return s_comp, p_next, eps_all
 
-        # Command filters: driven by the unfiltered required values.
-        f_next = []
-        for j, r_i in enumerate(required):
-            x0, dx0 = self.c[self.nth + 2 * j], self.c[self.nth + 2 * j + 1]
-            xs, dxs = sp.symbols("xs dxs", real=True)
-            rs, ws = sp.symbols("rs ws", real=True)
-            nx, ndx = filter_step(xs, dxs, rs, ws, sp.Float(self.Ts))
-            f_next += to_casadi([nx, ndx], {xs: x0, dxs: dx0, rs: r_i, ws: self.G("omega_f")})
-        c_next = ca.vertcat(*theta_next, *f_next, self.y[:5], *p_next, self.y[5], u_out)
-        log = ca.vertcat(self.theta_hat, *required, u_ed, *updates, *regressors, *eps_log)
-        dF_est = (self.y[5] - self.F_prev) / self.Ts
-        u_out, c_next, log = (ca.substitute(v, self.dF, dF_est) for v in (u_out, c_next, log))
-        req_v, rates_v = (ca.substitute(ca.vertcat(*v), self.dF, dF_est) for v in (required, rates_exact))
-        # Common subexpressions merged (the laws and the exact rates repeat the same model
-        # terms): the same operations on the same operands, so the same numbers, in fewer
-        # instructions (exact mode: 10 539 -> 6 197; filter mode: 2 310 -> 2 118).
-        step = ca.Function("vdc_step", [self.c, self.y, self.r, self.g, self.q], ca.cse([u_out, c_next, log]),
-                           ["c", "y", "r", "g", "q"], ["u", "c_next", "log"])
-        chain = ca.Function("vdc_required", [self.c, self.y, self.r, self.g, self.q],
-                            [req_v, rates_v],
-                            ["c", "y", "r", "g", "q"], ["required", "rates"])
-        return step, chain
+
+def _composite_subsystem(b: _Builder, s: Subsystem, a_now: list, a_prev: list, alpha: ca.SX) -> tuple[list, list, ca.SX]:
+    """One subsystem's filtered balance and least-squares step: ``(steps, next states, eps)``.
+
+    In coordinates relative to each parameter's scale (its nominal value),
+    ``psi = phi * scale``, and normalised by the regressor's running power, a
+    least-squares step with forgetting time ``tau_ls`` drives ``eps`` to zero along every
+    excited direction, whatever the units of the subsystem; ``gamma`` caps the gain (and
+    0 switches the update off).
+    """
+    state = b.composite_states(s)
+    n = len(s.parameters)
+    filt = [alpha * state[m] + (1 - alpha) * (a_now[m] + a_prev[m]) / 2 for m in range(n + 1)]
+    phi, b_ = filt[:n], filt[n]
+    power = state[n + 1]
+    th = [b.theta_hat[b.params.index(p)] for p in s.parameters]
+    eps = sum((f * h for f, h in zip(phi, th)), ca.SX(0)) - b_
+    scale = []
+    for p in s.parameters:
+        nom = ca.fabs(b.T(p.theta))
+        half_range = (b.G(f"b_{p.name}") - b.G(f"a_{p.name}")) / 2
+        scale.append(ca.if_else(nom > 0, nom, half_range))
+    psi = [f * sc for f, sc in zip(phi, scale)]
+    psi2 = sum((v * v for v in psi), ca.SX(0))
+    # Normalised by the running mean of ||psi||^2 (plus the instant value, which
+    # bounds the step per sample): every sample weighs alike, so the estimates go
+    # to the least-squares fit of the balance; normalising by the instant value
+    # alone would weigh the near-rest samples most, where the friction's steep
+    # tanh makes the sampled balance least exact.
+    a_pow = float(np.exp(-b.Ts / POWER_TAU))
+    power_next = a_pow * power + (1 - a_pow) * psi2
+    m2 = power_next + psi2 + NORM_FLOOR
+    psi_v = ca.vertcat(*psi)
+    # Least squares with exponential forgetting (information R_k = mu R_{k-1} +
+    # Ts psi psi^T, gain Gamma = R^-1 by Sherman-Morrison): along every excited
+    # direction the error decays at 1/tau_ls, however correlated the columns (a
+    # gradient law crawls along the weak ones: friction F_c vs K_vis). The gain's
+    # trace is capped at n gamma, so an unexcited direction (B_e vs K_vis) cannot
+    # wind it up; gamma = 0 keeps it at zero: the seed's law alone.
+    Gm = _sym_from_upper(state[n + 2:], n)
+    mu = ca.exp(-b.Ts / b.G("tau_ls"))
+    # (with the normalised regressor psi / m, m^2 = the running power + ||psi||^2)
+    Gp = ca.mtimes(Gm, psi_v)
+    G_next = (Gm - b.Ts * ca.mtimes(Gp, Gp.T) / (mu * m2 + b.Ts * ca.dot(psi_v, Gp))) / mu
+    gamma = b.G(f"gamma_{s.name}")
+    # (fmax: with gamma = 0 the gain is 0 and no 0/0 arises, even in a branch not taken)
+    G_next = G_next * ca.fmin(1, n * gamma / ca.fmax(ca.trace(G_next), NORM_FLOOR))
+    dvartheta = -b.Ts * ca.mtimes(G_next, psi_v) * eps / m2
+    steps = [dvartheta[k] * sc / (b.Ts * b.G(f"k_{p.name}")) for k, (p, sc) in enumerate(zip(s.parameters, scale))]
+    return steps, filt + [power_next] + _upper(G_next, n), eps
+
+
+def _model_rates(b: _Builder) -> tuple[ca.SX, ca.SX]:
+    """The rates of the measurement and the reference the exact rates differentiate along.
+
+    The controller's own model of the plant: the current estimates where the design
+    has a parameter (E_e from C_h = V_e/(4 E_e), F_s from F_sc + F_c, ...), nominal
+    values elsewhere, the last applied voltage. Along the nominal model instead, the
+    rates contradict the laws (which use the estimates) once the estimates have
+    converged: measured on Case 5 with the composite update, RMS 67 um instead of 16.
+    """
+    d = b.der.design
+    t_model = dict(b.table)
+    t_model[model.u_e] = b.u_prev
+    coords = parameter_coordinates(d.parameters, f"{d.source}: the controller's model")
+    estimated = [e.subs(coords).subs({p.true: p.hat for p in d.parameters})
+                 for e in model.state_derivative(model.u_e)]
+    xdot = ca.vertcat(*to_casadi(estimated, t_model))
+    return ca.vertcat(xdot, b.dF), ca.vertcat(b.r[1:], 0)
+
+
+@dataclass
+class _Laws:
+    """The laws of every subsystem, from the load to the motor voltage."""
+    required: list = field(default_factory=list)  # the required values handed down (clamped)
+    rates_exact: list = field(default_factory=list)  # their total time derivatives
+    clamped: list = field(default_factory=list)  # the drive-limit clamps, active or not
+    updates: list = field(default_factory=list)  # s of each estimate (the seed's laws)
+    regressors: list = field(default_factory=list)  # Y_i entries (eha_design.analysis.excitation)
+    theta_next: list = field(default_factory=list)  # the estimates' next values ...
+    theta_held: list = field(default_factory=list)  # ... and while the loop is limited
+    theta_rate: list = field(default_factory=list)  # their rates (for the exact rates)
+
+
+class _PStep:
+    """The P-function's rate and sampled step (Definition 1), once, in placeholder symbols."""
+
+    def __init__(self, Ts: float):
+        self.P = sp.Symbol("P_", real=True)
+        self.s, *self.constants = sp.symbols("s_ k_ a_ b_ c_")
+        self.rate = pfunction.rate(self.P, self.s, *self.constants)
+        self.step = pfunction.discrete_step(self.P, self.s, *self.constants, sp.Float(Ts))
+
+
+def _subsystem_laws(b: _Builder, s_comp: list, ydot: ca.SX, rdot: ca.SX) -> _Laws:
+    """Runs the subsystems from the load down, each handing its required value to the
+    next, and fills in the table the rates, updates and required values."""
+    d, der, t = b.der.design, b.der, b.table
+    t[d.required_velocity] = b.T(der.definitions[d.required_velocity])
+    t[d.subsystems[0].d_required] = b.T(der.definitions[d.subsystems[0].d_required])
+    pf = _PStep(b.Ts)
+    out = _Laws()
+    k_th = 0
+    for level, (s, law) in enumerate(zip(d.subsystems, der.laws)):
+        if level > 0:
+            t[s.d_required] = _required_rate(b, s, k_th, out, ydot, rdot)
+        for p, upd, y_k in zip(s.parameters, law.update, law.regressor.Y):
+            _adapt(b, pf, k_th, p, upd, y_k, s_comp[k_th], out)
+            k_th += 1
+        nxt = b.T(law.next_required)
+        nxt_flow = d.subsystems[level + 1].flow if level + 1 < len(d.subsystems) else None
+        if nxt_flow in LIMITS:
+            nxt = _clamp(b, nxt, nxt_flow, out)
+        t[s.next_required] = nxt
+        if level < len(d.subsystems) - 1:
+            out.required.append(nxt)
+    return out
+
+
+def _required_rate(b: _Builder, s: Subsystem, k_th: int, out: _Laws, ydot: ca.SX, rdot: ca.SX) -> ca.SX:
+    """The rate of ``s``'s required value: the exact one (along the model, the reference
+    and the adaptation so far) is always formed, for the chain; the filter's in filter mode."""
+    r_i = b.table[s.required]
+    th = b.theta_hat[:k_th]
+    dr = ca.jtimes(r_i, b.y, ydot) + ca.jtimes(r_i, b.r, rdot)
+    if k_th:
+        dr += ca.jtimes(r_i, th, ca.vertcat(*out.theta_rate))
+    out.rates_exact.append(dr)
+    return dr if b.mode == "exact" else b.C(f"d{s.required}_f")
+
+
+def _adapt(b: _Builder, pf: _PStep, k: int, p, upd: sp.Expr, y_k: sp.Expr, s_comp: ca.SX, out: _Laws) -> None:
+    """The adaptation of estimate ``k`` (Definition 1), driven by the seed's ``s`` plus the
+    composite step."""
+    s_sx = b.T(upd)
+    out.updates.append(s_sx)
+    out.regressors.append(b.T(y_k))
+    vals = {pf.P: b.theta_hat[k], **{sym: b.G(f"{x}_{p.name}") for x, sym in zip("kabc", pf.constants)}}
+    s_all = s_sx + s_comp
+    out.theta_rate.append(to_casadi([pf.rate], {**vals, pf.s: s_all})[0])
+    out.theta_next.append(to_casadi([pf.step], {**vals, pf.s: s_all})[0])
+    # While the loop is limited only the prediction part (valid whatever the
+    # command) adapts; with gamma = 0 the estimate holds.
+    out.theta_held.append(to_casadi([pf.step], {**vals, pf.s: s_comp})[0])
+
+
+def _clamp(b: _Builder, nxt: ca.SX, flow: sp.Symbol, out: _Laws) -> ca.SX:
+    """The drive's limits: a required current (pressure) beyond a fraction of i_max
+    (P_max) is clamped, as a real drive does; while a clamp is active the proof's
+    assumption of an exact required value does not hold."""
+    lim_name, frac = LIMITS[flow]
+    lim = frac * b.q[PARAMETER_NAMES.index(lim_name)]
+    out.clamped.append(ca.fabs(nxt) > lim)
+    return ca.fmin(ca.fmax(nxt, -lim), lim)
+
+
+def _voltage(b: _Builder) -> tuple[ca.SX, ca.SX, ca.SX]:
+    """``(u_ed, the dead-zone compensated command, the applied voltage)``: the latter
+    within ``u_max`` and the current limit."""
+    u_ed = b.table[b.der.design.command]
+    u_cmd = b.T(dead_zone_inverse(b.der.design.command)) if b.dzc else u_ed
+    u_max = b.q[PARAMETER_NAMES.index("u_max")]
+    u_lo, u_hi = (b.T(e) for e in current_limit_voltages(b.Ts))
+    return u_ed, u_cmd, ca.fmin(ca.fmax(u_cmd, ca.fmax(-u_max, u_lo)), ca.fmin(u_max, u_hi))
+
+
+def _filters_next(b: _Builder, required: list) -> list:
+    """The command filters' next states, driven by the unfiltered required values."""
+    levels = b.der.design.subsystems[1:]
+    f_next = []
+    for s, r_i in zip(levels, required):
+        x0, dx0 = b.C(f"{s.required}_f"), b.C(f"d{s.required}_f")
+        xs, dxs = sp.symbols("xs dxs", real=True)
+        rs, ws = sp.symbols("rs ws", real=True)
+        nx, ndx = filter_step(xs, dxs, rs, ws, sp.Float(b.Ts))
+        f_next += to_casadi([nx, ndx], {xs: x0, dxs: dx0, rs: r_i, ws: b.G("omega_f")})
+    return f_next
+
+
+def _build(b: _Builder) -> tuple[ca.Function, ca.Function]:
+    """``vdc_step(c, y, r, g, q) -> (u, c_next, log)`` and ``vdc_required(c, y, r, g, q) ->
+    (required, rates)``."""
+    d = b.der.design
+    s_comp, p_next, eps_log = _composite_update(b)
+    ydot, rdot = _model_rates(b)
+    laws = _subsystem_laws(b, s_comp, ydot, rdot)
+    u_ed, u_cmd, u_out = _voltage(b)
+    # Conditional adaptation: while the voltage saturates or a required value is
+    # clamped, the errors e_i are not those of the proof (the required values are not
+    # applied) and integrating them winds the estimates away from the plant; only the
+    # composite part adapts then (the P-function's bounds are unaffected).
+    limited = ca.logic_or(ca.fabs(u_out - u_cmd) > 0, _any(laws.clamped))
+    theta_next = [ca.if_else(limited, th, tn) for th, tn in zip(laws.theta_held, laws.theta_next)]
+    f_next = _filters_next(b, laws.required)
+    c_next = _stack(b.layouts["c"], {
+        "theta_hat": theta_next, "filters": f_next, "y_prev": [b.y[:5]],
+        **{f"composite_{s.name}": p for s, p in zip(d.subsystems, p_next)}, "F_prev": [b.y[5]], "u_prev": [u_out]})
+    log = _stack(b.layouts["log"], {"theta_hat": [b.theta_hat], "required": laws.required, "u_ed": [u_ed],
+                                    "s": laws.updates, "Y": laws.regressors, "eps": eps_log})
+    dF_est = (b.y[5] - b.F_prev) / b.Ts
+    u_out, c_next, log = (ca.substitute(v, b.dF, dF_est) for v in (u_out, c_next, log))
+    req_v, rates_v = (ca.substitute(ca.vertcat(*v), b.dF, dF_est) for v in (laws.required, laws.rates_exact))
+    # Common subexpressions merged (the laws and the exact rates repeat the same model
+    # terms): the same operations on the same operands, so the same numbers, in fewer
+    # instructions (exact mode: 10 539 -> 6 197; filter mode: 2 310 -> 2 118).
+    step = ca.Function("vdc_step", [b.c, b.y, b.r, b.g, b.q], ca.cse([u_out, c_next, log]),
+                       ["c", "y", "r", "g", "q"], ["u", "c_next", "log"])
+    chain = ca.Function("vdc_required", [b.c, b.y, b.r, b.g, b.q], [req_v, rates_v],
+                        ["c", "y", "r", "g", "q"], ["required", "rates"])
+    return step, chain
 
 
 def _any(flags: list) -> ca.SX:
@@ -379,33 +478,34 @@ def build_vdc_step(design_spec: str | None, mode: str, Ts: float, dead_zone_comp
         raise ControllerError(f"design {der.design.name!r}: the VDC controller drives the motor voltage; "
                               f"its control input is {der.design.control_input}")
     b = _Builder(der, mode, Ts, dead_zone_comp, friction_velocity, composite)
-    step, chain = b.build()
+    step, chain = _build(b)
     theta_fun = casadi_function("vdc_theta_nominal", [("q", model.PARAMS)],
                                 [("theta", [p.theta for p in der.design.parameters])])
     init = _initial_state_function(b, chain, theta_fun)
     return der, b, step, chain, theta_fun, init
 
 
-def _initial_state_function(b: "_Builder", chain: ca.Function, theta_fun: ca.Function) -> ca.Function:
+def _initial_state_function(b: _Builder, chain: ca.Function, theta_fun: ca.Function) -> ca.Function:
     """``vdc_initial_state(y0, r0, g, q) -> c0``.
 
     The estimates start at the nominal parameters clipped to their bounds; the filters
     at the exact required values and rates at ``t = 0`` (evaluated with those estimates,
     zero filter states and no previous voltage).
     """
+    lc, lg = b.layouts["c"], b.layouts["g"]
     y0, r0 = ca.SX.sym("y0", b.y.numel()), ca.SX.sym("r0", b.r.numel())
     g, q = ca.SX.sym("g", b.g.numel()), ca.SX.sym("q", b.q.numel())
-    lo = ca.vertcat(*[g[b.gidx[f"a_{p.name}"]] for p in b.params])
-    hi = ca.vertcat(*[g[b.gidx[f"b_{p.name}"]] for p in b.params])
+    lo = ca.vertcat(*[g[lg.index(f"a_{p.name}")] for p in b.params])
+    hi = ca.vertcat(*[g[lg.index(f"b_{p.name}")] for p in b.params])
     th = ca.fmin(ca.fmax(theta_fun(q), lo), hi)
-    comp0 = []
+    rest = {"y_prev": [y0[:5]], "F_prev": [y0[5]], "u_prev": [0]}
     for s in b.der.design.subsystems:
         n = len(s.parameters)
-        comp0 += [0] * (n + 2) + _upper(g[b.gidx[f"gamma_{s.name}"]] * ca.SX.eye(n), n)
-    rest = (y0[:5], *comp0, y0[5], 0)
-    req, rates = chain(ca.vertcat(th, ca.DM.zeros(b.nf), *rest), y0, r0, g, q)
-    filt = [v for j in range(b.nf // 2) for v in (req[j], rates[j])]
+        rest[f"composite_{s.name}"] = [0] * (n + 2) + _upper(g[lg.index(f"gamma_{s.name}")] * ca.SX.eye(n), n)
+    nf = len(lc.block_names("filters"))
+    req, rates = chain(_stack(lc, {"theta_hat": [th], "filters": [ca.DM.zeros(nf)], **rest}), y0, r0, g, q)
+    filt = [v for j in range(nf // 2) for v in (req[j], rates[j])]
     # The prediction filters start at rest: a first sample the plant did not spend at
     # y0 (a non-equilibrium start) enters them once, weighted by 1 - exp(-omega_p Ts).
-    c0 = ca.densify(ca.vertcat(th, *filt, *rest))
+    c0 = ca.densify(_stack(lc, {"theta_hat": [th], "filters": filt, **rest}))
     return ca.Function("vdc_initial_state", [y0, r0, g, q], [c0], ["y0", "r0", "g", "q"], ["c0"])

@@ -35,8 +35,10 @@ def _design_text(design: str | None) -> str | None:
 def vdc_functions(design: str | None, mode: str, Ts: float, dead_zone_comp: bool, friction_velocity: str,
                   composite: bool = True) -> dict:
     """``{"step", "chain", "theta", "init"}`` (CasADi functions, as
-    :func:`~eha_design.numeric.vdc_step.build_vdc_step` builds them) and ``"names"``: the gain,
-    state and log names and the design's parameters (``name, k, c, a, b``) and subsystems."""
+    :func:`~eha_design.numeric.vdc_step.build_vdc_step` builds them) and ``"names"``: the
+    layouts of the gain, state and log vectors (``"layouts"``, as
+    :meth:`~eha_design.numeric.layout.Layout.to_json`; read them with :func:`vdc_layouts`),
+    the design's parameters (``name, k, c, a, b``) and subsystems."""
     args = (design, mode, float(Ts), bool(dead_zone_comp), friction_velocity, bool(composite))
     text = _design_text(design)
     if text is None:
@@ -48,23 +50,21 @@ def vdc_functions(design: str | None, mode: str, Ts: float, dead_zone_comp: bool
 
 
 def _build(design, mode, Ts, dead_zone_comp, friction_velocity, composite) -> dict:
-    from ..plant import model
-    from .vdc_step import build_vdc_step, composite_state_names
+    from .vdc_step import build_vdc_step
 
     der, b, step, chain, theta_fun, init = build_vdc_step(design, mode, Ts, dead_zone_comp, friction_velocity,
                                                           composite)
     d = der.design
-    params = d.parameters
-    state_names = tuple(f"{p.name}_hat" for p in params) + tuple(
-        n for s in d.subsystems[1:] for n in (f"{s.required}_f", f"d{s.required}_f")) + tuple(
-        f"{n}_prev" for n in model.STATE_NAMES) + tuple(
-        n for s in d.subsystems for n in composite_state_names(s)) + ("F_prev", "u_prev")
-    log_names = tuple(f"{p.name}_hat" for p in params) + tuple(
-        str(s.required) for s in d.subsystems[1:]) + (str(d.command),) + tuple(
-        f"s_{p.name}" for p in params) + tuple(f"Y_{p.name}" for p in params) + tuple(
-        f"eps_{s.name}" for s in d.subsystems)
-    names = {"gains": list(b.gnames), "states": list(state_names), "logs": list(log_names),
+    names = {"layouts": {k: lay.to_json() for k, lay in b.layouts.items()},
              "parameters": [[p.name, float(p.k), float(p.c), float(p.a), float(p.b), p.a_sym.name, p.b_sym.name]
-                            for p in params],
+                            for p in d.parameters],
              "subsystems": [s.name for s in d.subsystems]}
     return {"step": step, "chain": chain, "theta": theta_fun, "init": init, "names": names}
+
+
+def vdc_layouts(fns: dict) -> dict:
+    """The layouts (:class:`~eha_design.numeric.layout.Layout`) of the state ``"c"``, the
+    ``"log"`` and the gains ``"g"`` of a :func:`vdc_functions` entry (no SymPy)."""
+    from .layout import Layout
+
+    return {k: Layout.from_json(v) for k, v in fns["names"]["layouts"].items()}
