@@ -601,24 +601,58 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
     say(f"tuning {config.controller} on cases {', '.join(map(str, config.cases))} x "
         f"{1 + config.robust} plant(s); compiling the loop ...")
     prob = build_problem(config, plant, start)
-    ctrl, g0, b = prob.controller, prob.g_start, prob.builder
-    x0, lbx, ubx = prob.x0, prob.lbx, prob.ubx
-    say(f"  {len(x0)} variables: {', '.join(prob.names)}")
+    ctrl = prob.controller
+    say(f"  {len(prob.x0)} variables: {', '.join(prob.names)}")
     if any(prob.kept.values()):
         say(f"  held off while optimising, validated and written as started: "
             f"{', '.join(f'{ctrl.gain_names[k]} = {v:g}' for k, v in prob.kept.items())}")
     history: list[tuple[int, float, float, float]] = []
-    terms_function = prob.terms_function
-
     stages = ([(config.short_horizon, max(1, (2 * config.max_iter) // 3))] if config.short_horizon > 0 else [])
     stages.append((config.horizon, None))
-    f_first = terms_function(stages[0][0])
+    f_terms = prob.terms_function(stages[0][0])
+    x_start = _choose_start(prob, f_terms, say)
+    if x_start is None:
+        return TuningResult("infeasible", "every starting point diverged", None, math.nan, math.nan, (), 0,
+                            time.perf_counter() - t_start)
+    x = x_start
+    iters_left, total_iter, status = config.max_iter, 0, "not run"
+    for k_stage, (hz, budget) in enumerate(stages):
+        if k_stage > 0:
+            f_terms = prob.terms_function(hz)
+        budget = iters_left if budget is None else min(budget, iters_left)
+        label = f"{hz:g} s horizons" if hz is not None else "full horizons"
+        say(f"stage {k_stage + 1}/{len(stages)} ({label}), {budget} iterations at most")
+        x, status, used = _run_stage(prob, f_terms, x, budget, history, t_start, say)
+        total_iter += used
+        iters_left = max(1, iters_left - used)
+    cost_start_terms = np.asarray(f_terms(x_start)[0]).ravel()
+    cost_final_terms = np.asarray(f_terms(x)[0]).ravel()
 
-    # A finite start with the least limit violation among a few scalings.
+    # Validation on the exact plant: the nominal one with fresh noise seeds, then fresh plants.
+    g_final, g_begin = prob.as_written(prob.builder.gains_of(x)), prob.as_written(prob.g_start)
+    say(f"validating on the exact plant: {config.validation_seeds} fresh noise seed(s), "
+        f"{config.validation_plants} fresh plant sample(s) ...")
+    reports, problems = _validate(config, prob, plant, g_begin, g_final, cost_start_terms, cost_final_terms)
+    wall = time.perf_counter() - t_start
+    c0_mean = float(np.mean(cost_start_terms))
+    c_mean = float(np.mean(cost_final_terms))
+    meta = _gains_metadata(config, plant, ctrl, status, total_iter, c0_mean, c_mean)
+    gains = GainSet(config.controller, dict(zip(ctrl.gain_names, map(float, g_final))), meta)
+    if problems:
+        return TuningResult("infeasible", "; ".join(problems), None, c0_mean, c_mean, tuple(reports),
+                            total_iter, wall, tuple(history),
+                            gains.with_metadata(status="infeasible: " + "; ".join(problems)))
+    return TuningResult(status, f"IPOPT {status} after {total_iter} iterations", gains, c0_mean, c_mean,
+                        tuple(reports), total_iter, wall, tuple(history), gains)
+
+
+def _choose_start(prob: TuningProblem, f_terms: ca.Function, say) -> np.ndarray | None:
+    """A finite start with the least limit violation among a few scalings
+    (:data:`START_OFFSETS`); the given start when it is feasible; ``None`` when all diverge."""
     best = None
     for off in START_OFFSETS:
-        xs = np.clip(x0 + off, lbx, ubx)
-        c, g_ = (np.asarray(v).ravel() for v in f_first(xs))
+        xs = np.clip(prob.x0 + off, prob.lbx, prob.ubx)
+        c, g_ = (np.asarray(v).ravel() for v in f_terms(xs))
         viol = float(np.max(np.maximum(g_ - 1.0, 0.0))) if g_.size else 0.0
         cost = float(np.mean(c))
         ok = bool(np.isfinite(cost) and np.all(np.isfinite(g_)))
@@ -627,100 +661,107 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
             best = (xs, viol, cost)
         if ok and viol <= FEAS_TOL and off == 0.0:
             break  # the given start is feasible: keep it
-    if best is None:
-        return TuningResult("infeasible", "every starting point diverged", None, math.nan, math.nan, (), 0,
-                            time.perf_counter() - t_start)
-    x = best[0]
-    iters_left, total_iter, status = config.max_iter, 0, "not run"
-    f_terms = f_first
-    for k_stage, (hz, budget) in enumerate(stages):
-        if k_stage > 0:
-            f_terms = terms_function(hz)
-        budget = iters_left if budget is None else min(budget, iters_left)
-        lg = ca.MX.sym("lg", b.nx)
-        c, g_ = f_terms(lg)
-        J = ca.sum1(c) / c.numel()
-        label = f"{hz:g} s horizons" if hz is not None else "full horizons"
-        say(f"stage {k_stage + 1}/{len(stages)} ({label}), {budget} iterations at most")
-        cb = _Progress(b.nx, g_.numel(), say, history, t_start)
-        grad0 = np.asarray(ca.Function("dJ", [lg], [ca.gradient(J, lg)])(x)).ravel()
-        g_inf = float(np.max(np.abs(grad0))) if np.all(np.isfinite(grad0)) else 0.0
-        lbfgs_init = max(LBFGS_INIT, g_inf / FIRST_STEP)
-        say(f"  start gradient {g_inf:.3g} per decade (max); first step scale {lbfgs_init:.3g}")
-        if g_inf > STEEP_GRADIENT:
-            say(f"  warning: the gradient exceeds {STEEP_GRADIENT:.0e} per decade: the loop's sensitivities "
-                "explode on some (case, plant) (a chattering, chaotic trajectory); the gradient says little "
-                "there" + (" - for VDC on mismatched plants try --derivatives filter" if
-                            config.controller == "vdc" and config.derivatives == "exact" else ""))
-        solver_opts = {
-            "ipopt.max_iter": budget, "ipopt.print_level": 0, "print_time": False,
-            "ipopt.max_wall_time": float(config.max_time),
-            "ipopt.hessian_approximation": "limited-memory", "ipopt.tol": 1e-6,
-            "ipopt.acceptable_tol": 1e-4, "ipopt.mu_strategy": "monotone",
-            # A small barrier parameter: the peak constraint sits near its bound at good
-            # gains, and a large barrier would trade tracking for peak margin.
-            "ipopt.mu_init": 1e-6,
-            # No restoration phase: with feasible iterates it is entered only after a
-            # failed line search (a cliff into divergence), and then walks away from the
-            # good region; the stage ends instead and restarts from the best point.
-            "ipopt.max_resto_iter": 0,
-            # Fewer function evaluations per rejected trial (each is a full simulation).
-            "ipopt.max_soc": 0, "ipopt.alpha_red_factor": 0.2,
-            "ipopt.nlp_scaling_method": "none", "iteration_callback": cb, "error_on_fail": False,
-            # NaN is our divergence signal, answered by a shorter step: not worth a warning.
-            "show_eval_warnings": False,
-            "ipopt.sb": "yes",
-            # A first quasi-Newton step of at most ~1 decade (gradient / lbfgs_init) instead
-            # of the identity's "gradient-sized" jump: the landscape is rugged far from the start.
-            "ipopt.limited_memory_initialization": "constant", "ipopt.limited_memory_init_val": lbfgs_init}
-        solver = ca.nlpsol("tune", "ipopt", {"x": lg, "f": J, "g": g_}, solver_opts)
-        for _ in range(RESTARTS + 1):
-            solver(x0=x, lbx=lbx, ubx=ubx, lbg=-np.inf, ubg=1.0)
-            if cb.interrupted or interrupted():
-                raise KeyboardInterrupt
-            st = solver.stats()
-            status = {"Solve_Succeeded": "converged", "Solved_To_Acceptable_Level": "converged",
-                      "Maximum_Iterations_Exceeded": "max_iter",
-                  "Maximum_WallTime_Exceeded": "max_time"}.get(st["return_status"], st["return_status"])
-            # IPOPT returns its last iterate; the best feasible one it visited is kept.
-            if cb.best is not None:
-                x = cb.best
-            n_it = int(st.get("iter_count", 0))
-            total_iter += n_it
-            budget -= n_it
-            iters_left = max(1, iters_left - n_it)
-            if status in ("converged", "max_iter", "max_time") or budget < 2:
-                break
-            # A trial whose gradient is not finite (a near-divergent simulation) ends
-            # IPOPT's run; restart it from the best point with what is left of the budget.
-            say(f"  IPOPT stopped ({status}); restarting from the best point")
-            solver = ca.nlpsol("tune", "ipopt", {"x": lg, "f": J, "g": g_}, {**solver_opts, "ipopt.max_iter": budget})
-    cost_start_terms = np.asarray(f_terms(best[0])[0]).ravel()
-    cost_final_terms = np.asarray(f_terms(x)[0]).ravel()
+    return None if best is None else best[0]
 
-    # Validation on the exact plant: the nominal one with fresh noise seeds, then fresh plants.
-    g_final, g_begin = prob.as_written(b.gains_of(x)), prob.as_written(g0)
-    names = ctrl.gain_names
-    say(f"validating on the exact plant: {config.validation_seeds} fresh noise seed(s), "
-        f"{config.validation_plants} fresh plant sample(s) ...")
-    reports, problems = _validate(config, prob, plant, g_begin, g_final, cost_start_terms, cost_final_terms)
-    wall = time.perf_counter() - t_start
-    c0_mean = float(np.mean(cost_start_terms))
-    c_mean = float(np.mean(cost_final_terms))
+
+def _solver_options(config: TuningConfig, budget: int, cb, lbfgs_init: float) -> dict:
+    """IPOPT's options for one stage (why each: in the comments)."""
+    return {
+        "ipopt.max_iter": budget, "ipopt.print_level": 0, "print_time": False,
+        "ipopt.max_wall_time": float(config.max_time),
+        "ipopt.hessian_approximation": "limited-memory", "ipopt.tol": 1e-6,
+        "ipopt.acceptable_tol": 1e-4, "ipopt.mu_strategy": "monotone",
+        # A small barrier parameter: the peak constraint sits near its bound at good
+        # gains, and a large barrier would trade tracking for peak margin.
+        "ipopt.mu_init": 1e-6,
+        # No restoration phase: with feasible iterates it is entered only after a
+        # failed line search (a cliff into divergence), and then walks away from the
+        # good region; the stage ends instead and restarts from the best point.
+        "ipopt.max_resto_iter": 0,
+        # Fewer function evaluations per rejected trial (each is a full simulation).
+        "ipopt.max_soc": 0, "ipopt.alpha_red_factor": 0.2,
+        "ipopt.nlp_scaling_method": "none", "iteration_callback": cb, "error_on_fail": False,
+        # NaN is our divergence signal, answered by a shorter step: not worth a warning.
+        "show_eval_warnings": False,
+        "ipopt.sb": "yes",
+        # A first quasi-Newton step of at most ~1 decade (gradient / lbfgs_init) instead
+        # of the identity's "gradient-sized" jump: the landscape is rugged far from the start.
+        "ipopt.limited_memory_initialization": "constant", "ipopt.limited_memory_init_val": lbfgs_init}
+
+
+def _first_step_scale(J: ca.MX, lg: ca.MX, x: np.ndarray, config: TuningConfig, say) -> float:
+    """L-BFGS's initial scale from the start's gradient (a first step of ~1 decade), with
+    a warning when the gradient is too steep to mean much."""
+    grad0 = np.asarray(ca.Function("dJ", [lg], [ca.gradient(J, lg)])(x)).ravel()
+    g_inf = float(np.max(np.abs(grad0))) if np.all(np.isfinite(grad0)) else 0.0
+    lbfgs_init = max(LBFGS_INIT, g_inf / FIRST_STEP)
+    say(f"  start gradient {g_inf:.3g} per decade (max); first step scale {lbfgs_init:.3g}")
+    if g_inf > STEEP_GRADIENT:
+        say(f"  warning: the gradient exceeds {STEEP_GRADIENT:.0e} per decade: the loop's sensitivities "
+            "explode on some (case, plant) (a chattering, chaotic trajectory); the gradient says little "
+            "there" + (" - for VDC on mismatched plants try --derivatives filter" if
+                        config.controller == "vdc" and config.derivatives == "exact" else ""))
+    return lbfgs_init
+
+
+def _run_stage(prob: TuningProblem, f_terms: ca.Function, x: np.ndarray, budget: int, history: list,
+               t_start: float, say) -> tuple[np.ndarray, str, int]:
+    """One stage of IPOPT from ``x`` with at most ``budget`` iterations, restarted from the
+    best point after a failed run: ``(best x, status, iterations used)``; a progress line
+    per iteration (and a ``history`` entry)."""
+    config = prob.config
+    lg = ca.MX.sym("lg", prob.builder.nx)
+    c, g_ = f_terms(lg)
+    J = ca.sum1(c) / c.numel()
+    cb = _Progress(prob.builder.nx, g_.numel(), say, history, t_start)
+    solver_opts = _solver_options(config, budget, cb, _first_step_scale(J, lg, x, config, say))
+    solver = ca.nlpsol("tune", "ipopt", {"x": lg, "f": J, "g": g_}, solver_opts)
+    used, status = 0, "not run"
+    for _ in range(RESTARTS + 1):
+        solver(x0=x, lbx=prob.lbx, ubx=prob.ubx, lbg=-np.inf, ubg=1.0)
+        if cb.interrupted or interrupted():
+            raise KeyboardInterrupt
+        st = solver.stats()
+        status = {"Solve_Succeeded": "converged", "Solved_To_Acceptable_Level": "converged",
+                  "Maximum_Iterations_Exceeded": "max_iter",
+                  "Maximum_WallTime_Exceeded": "max_time"}.get(st["return_status"], st["return_status"])
+        # IPOPT returns its last iterate; the best feasible one it visited is kept.
+        if cb.best is not None:
+            x = cb.best
+        n_it = int(st.get("iter_count", 0))
+        used += n_it
+        budget -= n_it
+        if status in ("converged", "max_iter", "max_time") or budget < 2:
+            break
+        # A trial whose gradient is not finite (a near-divergent simulation) ends
+        # IPOPT's run; restart it from the best point with what is left of the budget.
+        say(f"  IPOPT stopped ({status}); restarting from the best point")
+        solver = ca.nlpsol("tune", "ipopt", {"x": lg, "f": J, "g": g_}, {**solver_opts, "ipopt.max_iter": budget})
+    return x, status, used
+
+
+def _tune_command(config: TuningConfig, plant: PlantParams) -> str:
+    """The ``eha-design tune`` command line that reproduces ``config`` (the gains' source)."""
+    return (f"eha-design tune --controller {config.controller} --cases {','.join(map(str, config.cases))}"
+            f" --robust {config.robust} --seed {config.seed} --max-iter {config.max_iter}"
+            + (f" --derivatives {config.derivatives}" if config.controller == "vdc" else "")
+            + (" --tune-filter" if config.tune_filter else "") + (" --tune-adaptation" if config.tune_adaptation else "")
+            + (f" --horizon {config.horizon:g}" if config.horizon not in (None, TuningConfig.horizon) else "")
+            + (" --horizon 0" if config.horizon is None else "")
+            + (f" --short-horizon {config.short_horizon:g}" if config.short_horizon else "")
+            + (f" --plant {plant.source}" if plant.source != "li2018" else "")
+            + f" --sensors {config.sensors}"
+            + (f" --noise-seeds {config.noise_seeds}" if config.noise_seeds != TuningConfig.noise_seeds else "")
+            + (f" --increment-weight {config.increment_weight:g}"
+               if config.increment_weight != TuningConfig.increment_weight else "")
+            + (f" --at-limit-max {config.at_limit_max:g}" if config.at_limit_max != TuningConfig.at_limit_max else ""))
+
+
+def _gains_metadata(config: TuningConfig, plant: PlantParams, ctrl: SampledController, status: str,
+                    total_iter: int, c0_mean: float, c_mean: float) -> dict:
+    """The metadata written with the tuned gains."""
     meta = {
-        "source": f"eha-design tune --controller {config.controller} --cases {','.join(map(str, config.cases))}"
-                  f" --robust {config.robust} --seed {config.seed} --max-iter {config.max_iter}"
-                  + (f" --derivatives {config.derivatives}" if config.controller == "vdc" else "")
-                  + (" --tune-filter" if config.tune_filter else "") + (" --tune-adaptation" if config.tune_adaptation else "")
-                  + (f" --horizon {config.horizon:g}" if config.horizon not in (None, TuningConfig.horizon) else "")
-                  + (" --horizon 0" if config.horizon is None else "")
-                  + (f" --short-horizon {config.short_horizon:g}" if config.short_horizon else "")
-                  + (f" --plant {plant.source}" if plant.source != "li2018" else "")
-                  + f" --sensors {config.sensors}"
-                  + (f" --noise-seeds {config.noise_seeds}" if config.noise_seeds != TuningConfig.noise_seeds else "")
-                  + (f" --increment-weight {config.increment_weight:g}"
-                     if config.increment_weight != TuningConfig.increment_weight else "")
-                  + (f" --at-limit-max {config.at_limit_max:g}" if config.at_limit_max != TuningConfig.at_limit_max else ""),
+        "source": _tune_command(config, plant),
         "cases": list(config.cases), "plant": plant.source, "seed": int(config.seed), "cost": c_mean,
         "status": status,
         "options": {"derivatives": config.derivatives, "robust": config.robust, "max_iter": config.max_iter,
@@ -730,13 +771,7 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
     }
     if config.controller != "vdc":
         meta["options"].pop("derivatives")
-    gains = GainSet(config.controller, dict(zip(names, map(float, g_final))), meta)
-    if problems:
-        return TuningResult("infeasible", "; ".join(problems), None, c0_mean, c_mean, tuple(reports),
-                            total_iter, wall, tuple(history),
-                            gains.with_metadata(status="infeasible: " + "; ".join(problems)))
-    return TuningResult(status, f"IPOPT {status} after {total_iter} iterations", gains, c0_mean, c_mean,
-                        tuple(reports), total_iter, wall, tuple(history), gains)
+    return meta
 
 
 def _validation_figures(ctrl: SampledController, plant: PlantParams, case: Case, g: np.ndarray,
