@@ -406,21 +406,32 @@ def verify(design: Design, derivation: Derivation | None = None,
     ``holds=False`` and the reasons in ``failures``, not an exception.
     """
     pf = _Proof(budget)
-    subs = design.subsystems
-    n = len(subs)
+    n = len(design.subsystems)
     e = [sp.Symbol(f"e{k + 1}", real=True) for k in range(n + 1)]
-    der_box: list[Derivation] = [derivation] if derivation is not None else []
-
-    # 0. The laws themselves (regressors are solved, which simplifies).
-    if not der_box:
-        pf.step("derivation", lambda: der_box.append(derive(design)))
-    if not der_box:
+    der = derivation if derivation is not None else _derivation_stage(pf, design)
+    if der is None:
         return _result(pf, design, None, e)
-    der = der_box[0]
-
-    # 1. The design's balances are the plant's: random points first, then simplification.
     rate_of = dict(zip(model.STATE, model.state_derivative(design.control_input)))
-    for s in subs:
+    _balance_stage(pf, design, rate_of)
+    _regressor_stage(pf, der)
+    rates, T_syms = _rates_stage(pf, design, der, e, rate_of)
+    weights, flows, dissipation, totals, cases = _lyapunov_stage(pf, design, der, rates, e, T_syms)
+    filt, ref_orders, nonsmooth, chain = _side_conditions(pf, design, der)
+    claimed_ok = _claimed_stage(pf, design, weights)
+    return _result(pf, design, der, e, rates, weights, flows, dissipation, totals, cases, claimed_ok,
+                   filt, ref_orders, nonsmooth, chain)
+
+
+def _derivation_stage(pf: _Proof, design: Design) -> Derivation | None:
+    """0. The laws themselves (regressors are solved, which simplifies); ``None`` if that fails."""
+    der_box: list[Derivation] = []
+    pf.step("derivation", lambda: der_box.append(derive(design)))
+    return der_box[0] if der_box else None
+
+
+def _balance_stage(pf: _Proof, design: Design, rate_of: dict) -> None:
+    """1. The design's balances are the plant's: random points first, then simplification."""
+    for s in design.subsystems:
         name = f"balance of {s.name}"
 
         def balance(s=s, name=name):
@@ -433,8 +444,10 @@ def verify(design: Design, derivation: Derivation | None = None,
                        f"the model has the additional term(s) {diff}")
         pf.step(name, balance)
 
-    # 2. Regressor identities Y theta + known == model terms; every parameter used; every
-    # other plant parameter in the laws declared known.
+
+def _regressor_stage(pf: _Proof, der: Derivation) -> None:
+    """2. Regressor identities Y theta + known == model terms; every parameter used; every
+    other plant parameter in the laws declared known."""
     for law in der.laws:
         s = law.subsystem
         name = f"regressor of {s.name}"
@@ -450,8 +463,13 @@ def verify(design: Design, derivation: Derivation | None = None,
         pf.step(name, regressor)
         _known_parameters(pf, law)
 
-    # 3. dv_i/dt along the closed loop, with the PLANT's dynamics, in error coordinates.
-    plant_rate = rate_of
+
+def _rates_stage(pf: _Proof, design: Design, der: Derivation, e: list, plant_rate: dict
+                 ) -> tuple[list[SubsystemRate], dict]:
+    """3. dv_i/dt along the closed loop, with the PLANT's dynamics, in error coordinates,
+    split into the VDC form; stops at the first subsystem whose form fails. Returns the
+    rates and the symbols ``T_<p>`` of the estimation errors."""
+    subs, n = design.subsystems, len(design.subsystems)
     to_errors = {s.required: s.flow + e[k] for k, s in enumerate(subs)}
     to_errors[design.command] = design.control_input + e[n]
     T_syms = {p.name: sp.Symbol(f"T_{p.name}", real=True) for p in design.parameters}
@@ -480,15 +498,19 @@ def verify(design: Design, derivation: Derivation | None = None,
                    None if zero else f"dv_{k + 1}/dt of '{s.name}' has terms outside the VDC form: {other}")
         if not pf.step(name, form):
             break
-    complete = len(rates) == n
+    return rates, T_syms
 
-    # 4.-6. Weights, dissipation, lower bound, total, adaptation cases.
+
+def _lyapunov_stage(pf: _Proof, design: Design, der: Derivation, rates: list, e: list, T_syms: dict) -> tuple:
+    """4.-6. Weights, dissipation, lower bound, total, adaptation cases; each needs every
+    dv_i/dt. Returns ``(weights, flows, dissipation, totals, cases)``."""
+    n = len(design.subsystems)
     weights: list[sp.Expr | None] = [None] * n
     flows: list[PowerFlow] = []
     dissipation: list[sp.Expr] = []
     totals = {"total": sp.Integer(0), "residual": sp.Integer(0)}
     cases: list[dict] = []
-    if complete:
+    if len(rates) == n:
         pf.step(WEIGHTS, lambda: _weights(pf, design, rates, e, weights, flows))
         if all(w is not None for w in weights):
             pf.step(TOTAL, lambda: _total(pf, design, der, rates, e, weights, dissipation, totals))
@@ -500,32 +522,36 @@ def verify(design: Design, derivation: Derivation | None = None,
         undone = pf.failed("form of dv_*") or ("form of dv_i/dt",)
         for name in (WEIGHTS, LOWER, DISSIPATION, TOTAL, BOUNDARY, ADAPTATION):
             pf.add(name, False, "needs every dv_i/dt", rests_on=undone)
+    return weights, flows, dissipation, totals, cases
 
-    # 7. The required-velocity filter: e1 -> 0 must give x_e -> x_ed.
+
+def _side_conditions(pf: _Proof, design: Design, der: Derivation) -> tuple:
+    """7. The required-velocity filter (e1 -> 0 must give x_e -> x_ed), 8. reference
+    smoothness, 9. signs and divisors, 10. the boundedness chain. Returns ``(filter,
+    reference orders, non-smooth functions, chain)``."""
     filt_box: list[RequiredVelocityFilter] = []
     pf.step(FILTER_FORM, lambda: _filter(pf, design, filt_box))
     filt = filt_box[0] if filt_box else None
-
-    # 8. Reference smoothness, 9. signs and divisors, 10. the boundedness chain.
     orders_box: list[tuple] = []
     pf.step(SMOOTHNESS, lambda: orders_box.append(_smoothness(pf, design, der)))
     ref_orders, nonsmooth = orders_box[0] if orders_box else ((), {})
     pf.step(SIGNS, lambda: _signs(pf, design))
     chain: list[tuple[str, str]] = []
     pf.step(CHAIN, lambda: _chain(pf, design, der, chain))
+    return filt, ref_orders, nonsmooth, chain
 
-    # 11. The claimed weights (a published proof's), if given: equal up to a positive scale?
-    claimed_ok = None
-    if design.claimed_weights is not None and all(w is not None for w in weights):
-        cw = design.claimed_weights
-        claimed_ok = all(is_zero(cw[k] * weights[0] - weights[k] * cw[0])[0] for k in range(n))
-        pf.add(CLAIMED, claimed_ok,
-               "equal to the derived ones up to scale" if claimed_ok else
-               "differ from the derived ones: " + ", ".join(f"w{k + 1}: claimed {c}, derived {d}"
-                                                            for k, (c, d) in enumerate(zip(cw, weights))))
 
-    return _result(pf, design, der, e, rates, weights, flows, dissipation, totals, cases, claimed_ok,
-                   filt, ref_orders, nonsmooth, chain)
+def _claimed_stage(pf: _Proof, design: Design, weights: list) -> bool | None:
+    """11. The claimed weights (a published proof's), if given: equal up to a positive scale?"""
+    if design.claimed_weights is None or not all(w is not None for w in weights):
+        return None
+    cw = design.claimed_weights
+    claimed_ok = all(is_zero(cw[k] * weights[0] - weights[k] * cw[0])[0] for k in range(len(weights)))
+    pf.add(CLAIMED, claimed_ok,
+           "equal to the derived ones up to scale" if claimed_ok else
+           "differ from the derived ones: " + ", ".join(f"w{k + 1}: claimed {c}, derived {d}"
+                                                        for k, (c, d) in enumerate(zip(cw, weights))))
+    return claimed_ok
 
 
 def _known_parameters(pf: _Proof, law) -> None:
