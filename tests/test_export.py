@@ -386,6 +386,16 @@ def test_interface_json_names_every_file_and_digest(c_dir, py_dir):
             assert hashlib.sha256((d / v["file"]).read_bytes()).hexdigest() == v["sha256"]
         assert desc["sizes"]["nc"] == len(desc["signals"]["c"]) and desc["controller"]["Ts"] == 1e-4
         assert desc["functions"]["step"]["name"] == "eha_vdc_step_casadi"
+        # the blocks of each vector tile it, in order (eha_design.numeric.layout)
+        for key in ("c", "log", "g"):
+            blocks = desc["layouts"][key]
+            assert [b[1] for b in blocks] == [0] + [b[2] for b in blocks[:-1]]
+            assert blocks[-1][2] == len(desc["signals"][key])
+        c_names = desc["signals"]["c"]
+        theta = next(b for b in desc["layouts"]["c"] if b[0] == "theta_hat")
+        assert all(n.endswith("_hat") for n in c_names[theta[1]:theta[2]])
+    header = (c_dir / "eha_vdc.h").read_text()
+    assert "#define EHA_VDC_C_BLOCK_theta_hat 0\n" in header and "#define EHA_VDC_C_BLOCK_observer " in header
 
 
 def test_vector_file_round_trip_and_rejection(recording):

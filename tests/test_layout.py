@@ -63,6 +63,20 @@ def test_vdc_layouts_are_the_controller_names_and_the_step_sizes():
                                                                            for s in d.subsystems]
 
 
+def test_wrapped_vdc_appends_blocks_for_the_observer_and_the_delay_line():
+    """The typical profile's VDC (velocity observer, drive delay): its layouts are still its
+    names, with the wrappers' entries as blocks of their own at the end."""
+    from eha_design.controllers import get_controller
+
+    ctrl = get_controller("vdc", sensors="typical")
+    lay = ctrl.aux["layouts"]
+    assert (lay["c"].names, lay["log"].names, lay["g"].names) == (ctrl.state_names, ctrl.log_names,
+                                                                  ctrl.gain_names)
+    assert [b for b, _ in lay["c"].blocks[-2:]] == ["drive_delay", "observer"]  # the delay wraps inside
+    assert lay["c"].block_names("observer") == ("x_hat", "v_hat") and lay["g"].blocks[-1][0] == "observer"
+    assert lay["c"].size == ctrl.step.size1_in(0) and lay["log"].size == ctrl.step.size1_out(2)
+
+
 def test_vdc_initial_state_fills_each_block():
     """c0 by block: the estimates at the clipped nominal values, the previous measurement
     y0, the previous load F_e(0), no previous voltage, each composite gain gamma * I."""

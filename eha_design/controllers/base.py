@@ -61,7 +61,8 @@ class SampledController:
         evaluates), ``"required_chain"`` ``(c, y, r, g, q) -> (required, rates)`` and
         ``"layouts"``: the :class:`~eha_design.numeric.layout.Layout` of ``"c"``, ``"log"``
         and ``"g"`` (their names are :attr:`state_names`, :attr:`log_names`,
-        :attr:`gain_names`). A wrapper that changes a vector drops them.
+        :attr:`gain_names`); a wrapper that adds entries appends a block
+        (:mod:`eha_design.controllers.estimator`).
     """
 
     name: str

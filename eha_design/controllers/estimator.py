@@ -92,6 +92,11 @@ def with_velocity_observer(ctrl: SampledController) -> SampledController:
         c0 = ca.vertcat(inner_init(y0r, r0s, g[:ng], q), y0s[_IX], 0)
         aux["initial_state"] = ca.Function(f"{ctrl.name}_observed_initial_state", [y0s, r0s, g, q], [c0],
                                            ["y0", "r0", "g", "q"], ["c0"])
+    if "layouts" in ctrl.aux:
+        lay = ctrl.aux["layouts"]
+        aux["layouts"] = {"c": lay["c"].extended("observer", ("x_hat", "v_hat")),
+                          "log": lay["log"].extended("observer", (OBSERVED_LOG,)),
+                          "g": lay["g"].extended("observer", ("omega_v",))}
     return SampledController(
         name=ctrl.name, step=step, gain_names=ctrl.gain_names + ("omega_v",),
         state_names=ctrl.state_names + ("x_hat", "v_hat"), log_names=ctrl.log_names + (OBSERVED_LOG,),
@@ -144,7 +149,10 @@ def with_drive_delay(ctrl: SampledController, delay: int) -> SampledController:
         c0 = ca.vertcat(ci[:j], 0, ci[j + 1:], ca.SX.zeros(delay))
         aux["initial_state"] = ca.Function(f"{ctrl.name}_delayed_initial_state", [y0s, r0s, g, q], [c0],
                                            ["y0", "r0", "g", "q"], ["c0"])
+    line_names = tuple(f"u_line_{k}" for k in range(delay))
+    if "layouts" in ctrl.aux:
+        aux["layouts"] = {**ctrl.aux["layouts"], "c": ctrl.aux["layouts"]["c"].extended("drive_delay", line_names)}
     return SampledController(
         name=ctrl.name, step=step, gain_names=ctrl.gain_names,
-        state_names=ctrl.state_names + tuple(f"u_line_{k}" for k in range(delay)), log_names=ctrl.log_names,
+        state_names=ctrl.state_names + line_names, log_names=ctrl.log_names,
         initial_state=initial_state, Ts=ctrl.Ts, options={**ctrl.options, "drive_delay": delay}, aux=aux)

@@ -98,6 +98,14 @@ def _index_macros(upper: str, kind: str, names: Sequence[str], notes: Sequence[s
     return "\n".join(lines)
 
 
+def _block_macros(upper: str, kind: str, blocks: Sequence) -> str:
+    """``<P>_<KIND>_BLOCK_<block>`` (first index) and ``..._N`` (size) of each block of a
+    layout (``[[block, start, stop], ...]``, :func:`eha_design.export.pipeline.describe`)."""
+    lines = [f"#define {upper}_{kind}_BLOCK_{b} {start}\n#define {upper}_{kind}_BLOCK_{b}_N {stop - start}"
+             for b, start, stop in blocks]
+    return ("\n" + "\n".join(lines)) if lines else ""
+
+
 def _name_table(name: str, size_macro: str, names: Sequence[str], len_macro: str) -> str:
     # Arrays of characters, not of pointers: no relocations, so the tables are plain
     # read-only data (no writable section at all in the object file).
@@ -166,7 +174,7 @@ extern "C" {
 #define ${PREFIX}_NR ${nr}    /* reference r: x_ed and its first five derivatives */
 #define ${PREFIX}_NG ${ng}   /* gains g (seed Table I names, adaptation constants k_ c_ a_ b_) */
 #define ${PREFIX}_NQ ${nq}   /* nominal plant parameters q */
-#define ${PREFIX}_NC ${nc}   /* controller state c: estimates, command filters, last command */
+#define ${PREFIX}_NC ${nc}   /* controller state c: ${c_summary} */
 #define ${PREFIX}_NLOG ${nlog} /* logged signals of the last valid step */
 #define ${PREFIX}_NAME_LEN ${name_len} /* size of each entry of the name tables */
 /* Sample period [s]. The CasADi step function has it built in (the discrete adaptation and
@@ -1007,6 +1015,7 @@ def render(desc: Mapping, casadi_sources: Mapping[str, str]) -> dict[str, bytes]
     prefix = desc["prefix"]
     P = prefix.upper()
     sig, sz = desc["signals"], desc["sizes"]
+    layouts = desc.get("layouts", {})
     fun = desc["functions"]
     base = CASADI_BASENAME.format(prefix=prefix)
     if set(casadi_sources) != {f"{base}.c", f"{base}.h"}:
@@ -1040,8 +1049,10 @@ def render(desc: Mapping, casadi_sources: Mapping[str, str]) -> dict[str, bytes]
         r_macros=_index_macros(P, "R", sig["r"], [units["r"].get(n, "") for n in sig["r"]]),
         g_macros=_index_macros(P, "G", sig["g"], [units["g"].get(n, "") for n in sig["g"]]),
         q_macros=_index_macros(P, "Q", sig["q"], [units["q"].get(n, "") for n in sig["q"]]),
-        c_macros=_index_macros(P, "C", sig["c"]),
-        log_macros=_index_macros(P, "LOG", sig["log"]),
+        c_macros=_index_macros(P, "C", sig["c"]) + _block_macros(P, "C", layouts.get("c", [])),
+        log_macros=_index_macros(P, "LOG", sig["log"]) + _block_macros(P, "LOG", layouts.get("log", [])),
+        c_summary=", ".join(f"{b} [{stop - start}]" for b, start, stop in layouts["c"]) if "c" in layouts
+        else "see the state names",
     )
     source = _fill(
         _SOURCE, **common, **tables, **work,

@@ -90,6 +90,9 @@ def describe(bundle, vectors: tuple[VectorSet, ...], target: str | None = None) 
                   "nq": len(PARAMETER_NAMES), "nc": len(ctrl.state_names), "nlog": len(ctrl.log_names)},
         "signals": {"y": list(MEASUREMENT_NAMES), "r": list(REFERENCE_NAMES), "g": list(ctrl.gain_names),
                     "q": list(PARAMETER_NAMES), "c": list(ctrl.state_names), "log": list(ctrl.log_names)},
+        # the blocks of c, log and g (eha_design.numeric.layout), when the controller has them
+        "layouts": {k: [[b, lay.slice(b).start, lay.slice(b).stop] for b, _ in lay.blocks]
+                    for k, lay in ctrl.aux.get("layouts", {}).items()},
         "units": {"y": dict(Y_UNITS), "r": dict(R_UNITS), "g": {n: gain_units[n] for n in ctrl.gain_names
                                                                if n in gain_units},
                   "q": {n: f"{PARAMETER_INFO[n][2]} [{PARAMETER_INFO[n][1]}]" for n in PARAMETER_NAMES}},

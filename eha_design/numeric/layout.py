@@ -57,6 +57,10 @@ class Layout:
         """The element names of ``block``."""
         return self.names[self.slice(block)]
 
+    def extended(self, block: str, names: Sequence[str]) -> "Layout":
+        """This layout with ``block`` appended (a wrapper that adds states, gains or logs)."""
+        return Layout(self.blocks + ((block, tuple(names)),))
+
     def to_json(self) -> list:
         """``[[block, [element, ...]], ...]``, what :meth:`from_json` reads."""
         return [[b, list(e)] for b, e in self.blocks]
