@@ -346,8 +346,8 @@ class _PStep:
 
 
 def _subsystem_laws(b: _Builder, s_comp: list, ydot: ca.SX, rdot: ca.SX) -> _Laws:
-    """Runs the subsystems from the load down, each handing its required value to the
-    next, and fills in the table the rates, updates and required values."""
+    """The subsystems from the load down, each handing its required value to the next;
+    each required value and its rate enter the symbol table as they are formed."""
     d, der, t = b.der.design, b.der, b.table
     t[d.required_velocity] = b.T(der.definitions[d.required_velocity])
     t[d.subsystems[0].d_required] = b.T(der.definitions[d.subsystems[0].d_required])
