@@ -52,6 +52,16 @@ CASE5_TRUE_PLANT_FACTORS: dict[str, float] = {
     "E_e": 0.6, "C_el": 2.0, "B_e": 2.0, "J_m": 1.2, "B_m": 1.5, "m_e": 1.3,
     "F_c": 1.5, "F_s": 1.5, "K_vis": 1.5, "R_e": 1.2,
 }
+#: Parameters that move together by one factor: the friction law's three forces (a worn or
+#: cold seal changes them at once).
+FRICTION_GROUP: tuple[str, ...] = ("F_c", "F_s", "K_vis")
+#: Relative ranges (factor low, high) of an uncertain plant: the parametric uncertainty of
+#: Case 5 made symmetric in the log; "F_c" stands for the whole :data:`FRICTION_GROUP`.
+#: Robust tuning draws from it (log-uniform), and so does a Monte-Carlo campaign by default.
+ROBUST_RANGES: dict[str, tuple[float, float]] = {
+    name: (min(f, 1 / f), max(f, 1 / f)) for name, f in CASE5_TRUE_PLANT_FACTORS.items()
+    if name not in FRICTION_GROUP[1:]
+}
 #: Start of the metric window of cases 1-4 [s] (see the module docstring).
 WINDOW_START_DEFAULT = 0.2
 

@@ -45,7 +45,9 @@ from typing import Callable, Sequence
 import casadi as ca
 import numpy as np
 
-from ..sim.cases import Case, get_case
+# ROBUST_RANGES: the relative ranges of the robust plant samples (log-uniform), stated with
+# Case 5 whose uncertainty they are; "F_c" moves the whole FRICTION_GROUP by one factor.
+from ..sim.cases import FRICTION_GROUP, ROBUST_RANGES, Case, get_case
 from ..controllers.base import SampledController
 from ..controllers import get_controller, starting_gains
 from ..errors import CaseError, GainsError, interrupted
@@ -57,13 +59,6 @@ from ..numeric.functions import jit_function
 from ..controllers.sensors import load_sensors, noise_inputs
 from ..sim.simulation import closed_loop_step_function, initial_loop_state, simulate_closed_loop
 
-#: Relative ranges of the robust plant samples (factor low, high; log-uniform), the
-#: parametric uncertainty of Case 5 made symmetric in the log. "F_c" moves the whole
-#: friction (F_c, F_s, K_vis) by one factor.
-ROBUST_RANGES: dict[str, tuple[float, float]] = {
-    "E_e": (0.6, 1 / 0.6), "C_el": (0.5, 2.0), "B_e": (0.5, 2.0), "J_m": (1 / 1.2, 1.2),
-    "B_m": (1 / 1.5, 1.5), "m_e": (1 / 1.3, 1.3), "F_c": (1 / 1.5, 1.5), "R_e": (1 / 1.2, 1.2),
-}
 #: Sharpness of the log-sum-exp peak: it over-estimates the peak by at most log(N)/BETA.
 LSE_BETA = 200.0
 #: Floor of the normalised mean-square error inside the log (1e-16: 2 nm on 20 mm).
@@ -112,7 +107,7 @@ def sample_plants(nominal: PlantParams, n: int, seed: int = 0) -> list[PlantPara
     for k in range(n):
         f = {name: float(np.exp(rng.uniform(np.log(lo), np.log(hi)))) for name, (lo, hi) in ROBUST_RANGES.items()}
         changes = {name: getattr(nominal, name) * v for name, v in f.items() if name != "F_c"}
-        changes.update({n_: getattr(nominal, n_) * f["F_c"] for n_ in ("F_c", "F_s", "K_vis")})
+        changes.update({n_: getattr(nominal, n_) * f["F_c"] for n_ in FRICTION_GROUP})
         out.append(nominal.replace(**changes, source=f"{nominal.source} robust sample {k + 1} (seed {seed})"))
     return out
 
