@@ -90,6 +90,8 @@ def simulate_batch(
     sensors=None,
     jit: bool | None = None,
     size: int | None = None,
+    readings: bool = True,
+    logs: Sequence[str] | None = None,
 ) -> list[Trajectory]:
     """:func:`~eha_design.sim.simulation.simulate_closed_loop` of ``controller`` on ``case``
     for each ``(plants_true[b], seeds[b])``, all runs in one batch.
@@ -102,6 +104,11 @@ def simulate_batch(
     fewer runs are padded with copies of the last, whose results are dropped, so that a
     campaign's last, shorter chunk reuses the compiled function. ``jit=None``: compile
     when the batch's samples exceed :data:`~eha_design.sim.simulation.JIT_MIN_SAMPLES`.
+
+    Memory: a campaign needs neither the readings nor most logs (150 rows per run-sample
+    for VDC under typical sensors, 380 MB for a batch of 8 on Case 5); ``readings=False``
+    leaves ``readings`` ``None`` and ``logs`` names the log columns kept in ``extra``
+    (default all). Every log is still checked to be finite, as in :func:`simulate_closed_loop`.
     """
     n_runs = len(plants_true)
     if n_runs == 0 or len(seeds) != n_runs:
@@ -129,36 +136,42 @@ def simulate_batch(
                           for b in pad])
 
     # Chunk after chunk as run_chunked does; the last chunk is padded and its tail dropped.
-    outs: list[list[np.ndarray]] = [[] for _ in range(f.n_out())]
+    # Kept per chunk: the plant's states, the command, the logs asked for, the readings if asked.
+    keep_logs = [k for k, name in enumerate(controller.log_names) if logs is None or name in logs]
+    X, U, LOG, Y = [], [], [], []
+    log_bad = np.zeros((len(controller.log_names), B), dtype=bool)
     z = Z0
     for k0 in range(0, N + 1, CHUNK):
         n = min(k0 + CHUNK, N + 1) - k0
         cols = [np.pad(a[:, k0:k0 + n], ((0, 0), (0, CHUNK - n)), mode="edge") for a in (R, F, F)]
         w = np.pad(W[:, k0:k0 + n, :], ((0, 0), (0, CHUNK - n), (0, 0)), mode="edge").reshape(W.shape[0], -1)
-        res = [np.asarray(r).reshape(-1, CHUNK, B)[:, :n, :] for r in f(z, *cols, w, g, q, P)]
-        for o, r in zip(outs, res):
-            o.append(r)
-        z = res[0][:, n - 1, :]
-    Z, U, LOG, Y = (np.concatenate(o, axis=1) for o in outs)  # each: rows x (N+1) x B
+        z_k, u_k, log_k, y_k = (np.asarray(r).reshape(-1, CHUNK, B)[:, :n, :] for r in f(z, *cols, w, g, q, P))
+        X.append(z_k[:5])
+        U.append(u_k[0])
+        LOG.append(log_k[keep_logs])
+        log_bad |= ~np.all(np.isfinite(log_k), axis=1)
+        if readings:
+            Y.append(y_k)
+        z = z_k[:, n - 1, :]
+    X, U, LOG = (np.concatenate(a, axis=-2) for a in (X, U, LOG))  # (rows,) x (N+1) x B
+    Y = np.concatenate(Y, axis=1) if readings else None
 
     nc = len(controller.state_names)
     trajs = []
     for b in range(n_runs):
-        x = np.vstack([x0, Z[:5, :N, b].T])
-        u = U[0, :, b]
-        logs = LOG[:, :, b] if LOG.size else np.zeros((0, N + 1))
+        x = np.vstack([x0, X[:, :N, b].T])
+        u = U[:, b]
         reason = divergence_check(x, plants_true[b])
         if not reason and not np.all(np.isfinite(u)):
             reason = f"controller output not finite at sample {int(np.argmax(~np.isfinite(u)))}"
-        if not reason and logs.size and not np.all(np.isfinite(logs)):
-            bad = int(np.argmax(~np.all(np.isfinite(logs), axis=1)))
-            reason = f"controller log {controller.log_names[bad]!r} not finite"
+        if not reason and log_bad[:, b].any():
+            reason = f"controller log {controller.log_names[int(np.argmax(log_bad[:, b]))]!r} not finite"
         trajs.append(Trajectory(
             t=case.t.copy(), x=x, u=u.copy(), x_ref=np.array(R[0]), F_load=np.array(case.F_load),
             status="diverged" if reason else "ok",
             message=reason or f"case {case.number}, controller {controller.name}, {N} samples, "
                               f"n_sub = {n_sub}, sensors {profile.name}",
-            extra={name: logs[k].copy() for k, name in enumerate(controller.log_names)},
-            sensors=profile.name, seed=int(seeds[b]), readings=Y[:, :, b].T.copy(),
-            c0=Z0[5:5 + nc, b].copy()))
+            extra={controller.log_names[k]: LOG[j, :, b].copy() for j, k in enumerate(keep_logs)},
+            sensors=profile.name, seed=int(seeds[b]),
+            readings=Y[:, :, b].T.copy() if readings else None, c0=Z0[5:5 + nc, b].copy()))
     return trajs
