@@ -15,7 +15,8 @@ from ..errors import EHAInputError
 
 #: One module per subcommand (``eha_design.cli.<name>``), each exposing ``add(subparsers)``;
 #: the modules import the heavy packages (SymPy, CasADi) only when their command runs.
-SUBCOMMANDS = ("report", "verify", "derive", "simulate", "bench", "export", "tune", "bound", "causal")
+SUBCOMMANDS = ("report", "verify", "derive", "simulate", "bench", "export", "tune", "bound", "causal",
+               "montecarlo")
 
 
 def _commands() -> list[Callable[[argparse._SubParsersAction], None]]:
