@@ -179,45 +179,63 @@ def test_unwritable_out_exit_2(tmp_path, capsys):
 
 # --- the command on Dask ----------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def local_run(tmp_path_factory):
-    """One campaign through the command on its own local cluster (2 workers)."""
-    out = tmp_path_factory.mktemp("mc") / "local"
-    assert main([*CLI_ARGS, "--out", str(out)]) == 0
+def reference(pid, tmp_path_factory):
+    """The command's campaign (CLI_ARGS) run by the library in this process: its folder."""
+    out = tmp_path_factory.mktemp("mc") / "reference"
+    c = _campaign(pid, seed=3)
+    r = mc.run_campaign(c, out)
+    (out / "results.csv").write_text(mc.table_text(r.columns, r.rows))
     return out
 
 
+@pytest.fixture(scope="module")
+def local_run(reference, tmp_path_factory):
+    """The command on its own local cluster, into a copy of the reference campaign whose
+    second chunk is lost (an interrupted campaign): (folder, stdout, stderr, first chunk's mtime)."""
+    out = tmp_path_factory.mktemp("mc") / "local"
+    shutil.copytree(reference, out)
+    (out / "chunks" / "chunk_00001.csv").unlink()
+    (out / "results.csv").unlink()
+    kept = (out / "chunks" / "chunk_00000.csv").stat().st_mtime_ns
+    import contextlib
+    import io
+
+    # (capsys is function-scoped: a module fixture captures by hand)
+    so, se = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(so), contextlib.redirect_stderr(se):
+        status = main([*CLI_ARGS, "--out", str(out), "--workers", "1"])
+    assert status == 0, se.getvalue()
+    return out, so.getvalue(), se.getvalue(), kept
+
+
+def test_restart_computes_only_the_missing_chunk(reference, local_run):
+    out, stdout, stderr, kept = local_run
+    assert "1 of 2 chunks already finished" in stderr and "(2 computed now" in stdout
+    assert "a local cluster of 1 workers" in stderr
+    assert (out / "chunks" / "chunk_00000.csv").stat().st_mtime_ns == kept
+    # the chunk computed on the cluster completes the table as the uninterrupted run has it
+    assert (out / "results.csv").read_text() == (reference / "results.csv").read_text()
+
+
 def test_command_writes_the_outputs(local_run):
-    rows = mc.read_table(local_run / "results.csv")
+    out = local_run[0]
+    rows = mc.read_table(out / "results.csv")
     assert [r["sample"] for r in rows] == [0, 1, 2, 3]
-    s = json.loads((local_run / "summary.json").read_text())
+    s = json.loads((out / "summary.json").read_text())
     assert s["samples"] == 4 and sum(s["status_counts"].values()) == 4
     rms = sorted(r["rms_error_m"] for r in rows)
     assert s["rms_error_m"]["max"] == rms[-1] and rms[0] <= s["rms_error_m"]["q05"] <= s["rms_error_m"]["q95"]
     for p in s["campaign"]["spread"]:
-        assert (local_run / f"rms_vs_{p}.png").stat().st_size > 1000
-    assert (local_run / "hist_rms.png").stat().st_size > 1000
-    assert "Failure probability" in (local_run / "report.md").read_text()
-    assert sorted(p.name for p in (local_run / "chunks").iterdir()) == ["chunk_00000.csv", "chunk_00001.csv"]
-    assert not [p for p in local_run.rglob("*.tmp")]
+        assert (out / f"rms_vs_{p}.png").stat().st_size > 1000
+    assert (out / "hist_rms.png").stat().st_size > 1000
+    assert "Failure probability" in (out / "report.md").read_text()
+    assert sorted(p.name for p in (out / "chunks").iterdir()) == ["chunk_00000.csv", "chunk_00001.csv"]
+    assert not [p for p in out.rglob("*.tmp")]
 
 
-def test_restart_computes_only_the_missing_chunk(local_run, tmp_path, capsys):
-    out = tmp_path / "again"
-    shutil.copytree(local_run, out)
-    (out / "chunks" / "chunk_00001.csv").unlink()
-    (out / "results.csv").unlink()
-    kept = (out / "chunks" / "chunk_00000.csv").stat().st_mtime_ns
-    capsys.readouterr()
-    assert main([*CLI_ARGS, "--out", str(out), "--workers", "1"]) == 0
-    cap = capsys.readouterr()
-    assert "1 of 2 chunks already finished" in cap.err and "(2 computed now" in cap.out
-    assert (out / "chunks" / "chunk_00000.csv").stat().st_mtime_ns == kept
-    assert (out / "results.csv").read_text() == (local_run / "results.csv").read_text()
-
-
-def test_other_arguments_into_the_same_folder_are_refused(local_run, tmp_path, capsys):
+def test_other_arguments_into_the_same_folder_are_refused(reference, tmp_path, capsys):
     out = tmp_path / "other"
-    shutil.copytree(local_run, out)
+    shutil.copytree(reference, out)
     before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
     assert main([*[a if a != "3" else "4" for a in CLI_ARGS], "--out", str(out)]) == 2  # --seed 4
     err = capsys.readouterr().err.strip().splitlines()
@@ -237,7 +255,7 @@ def _dask(*args) -> subprocess.Popen:
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
 
 
-def test_scheduler_and_worker_started_by_hand_give_the_same_table(local_run, tmp_path):
+def test_scheduler_and_worker_started_by_hand_give_the_same_table(reference, tmp_path, capsys):
     port = _free_port()
     address = f"tcp://127.0.0.1:{port}"
     procs = []
@@ -245,12 +263,9 @@ def test_scheduler_and_worker_started_by_hand_give_the_same_table(local_run, tmp
         procs.append(_dask("scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"))
         procs.append(_dask("worker", address, "--nthreads", "1", "--nworkers", "1", "--no-dashboard"))
         out = tmp_path / "sched"
-        env = {**os.environ, "PYTHONPATH": str(ROOT)}
-        r = subprocess.run([sys.executable, "-m", "eha_design", *CLI_ARGS, "--scheduler", address, "--out", str(out)],
-                           env=env, capture_output=True, text=True, timeout=300)
-        assert r.returncode == 0, r.stderr
-        assert f"scheduler {address}" in r.stderr
-        assert (out / "results.csv").read_text() == (local_run / "results.csv").read_text()
+        assert main([*CLI_ARGS, "--scheduler", address, "--out", str(out)]) == 0
+        assert f"scheduler {address}" in capsys.readouterr().err
+        assert (out / "results.csv").read_text() == (reference / "results.csv").read_text()
     finally:
         for p in reversed(procs):
             p.terminate()

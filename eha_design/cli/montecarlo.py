@@ -114,6 +114,7 @@ def _run(args: argparse.Namespace) -> int:
     summary = summarise(campaign, result.rows)
     summary["timing"] = {"elapsed_s": round(elapsed, 3), "computed_runs": result.computed,
                          "runs_per_s": round(result.runs_per_s, 4) if result.computed else None,
+                         "worker_cpu_s": round(result.cpu_s, 3),
                          "where": where}
     atomic_write_text(out / "results.csv", table_text(result.columns, result.rows))
     title = f"case {case.number}, {args.controller}, {args.samples} samples"

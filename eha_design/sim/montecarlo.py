@@ -301,9 +301,16 @@ def _failed(exc: BaseException) -> dict[str, Any]:
                                                 "message": f"{type(exc).__name__}: {exc}".splitlines()[0]}
 
 
-def run_chunk(campaign: Campaign, k: int) -> list[dict[str, Any]]:
-    """The rows of chunk ``k`` (runs on a worker): one batch of closed loops; a sample whose
-    plant cannot be built, or whose run raises, is a ``failed`` row."""
+def run_chunk(campaign: Campaign, k: int) -> tuple[list[dict[str, Any]], float]:
+    """The rows of chunk ``k`` (runs on a worker) and the worker's CPU time for them [s]: one
+    batch of closed loops; a sample whose plant cannot be built, or whose run raises, is a
+    ``failed`` row. (CPU time beside wall time: on a shared machine the wall time measures
+    the neighbours too.)"""
+    cpu0 = time.process_time()
+    return _chunk_rows(campaign, k), time.process_time() - cpu0
+
+
+def _chunk_rows(campaign: Campaign, k: int) -> list[dict[str, Any]]:
     from .batch import simulate_batch
     from .simulation import simulate_closed_loop
 
@@ -437,6 +444,7 @@ class CampaignResult:
     columns: list[str]
     computed: int  # samples run by this call (the rest came from finished chunks)
     elapsed_s: float
+    cpu_s: float = 0.0  # the workers' CPU time for them (their controller build and compile included)
 
     @property
     def runs_per_s(self) -> float:
@@ -461,10 +469,12 @@ def run_campaign(campaign: Campaign, out: str | Path, client=None,
     if progress and done:
         progress(f"{len(done)} of {len(chunks)} chunks already finished in {out / 'chunks'}; "
                  f"running {len(pending)}")
-    t0, computed = time.perf_counter(), 0
+    t0, computed, cpu = time.perf_counter(), 0, 0.0
 
-    def finished(k: int, rows: list[dict[str, Any]]) -> None:
-        nonlocal n_done, computed
+    def finished(k: int, result: tuple[list[dict[str, Any]], float]) -> None:
+        nonlocal n_done, computed, cpu
+        rows, cpu_k = result
+        cpu += cpu_k
         atomic_write_text(chunk_path(out, k), table_text(columns(campaign, rows), rows))
         done[k] = rows
         n_done += len(rows)
@@ -474,8 +484,8 @@ def run_campaign(campaign: Campaign, out: str | Path, client=None,
             bad = sum(r["status"] != "ok" for r in rows_all)
             failed = sum(r["status"] in ("diverged", STATUS_FAILED) for r in rows_all)
             rate = computed / (time.perf_counter() - t0)
-            progress(f"chunk {k + 1}/{len(chunks)}: {n_done}/{campaign.samples} runs, {rate:.2f} runs/s, "
-                     f"{bad} not ok ({failed} diverged or failed)")
+            progress(f"chunk {k + 1}/{len(chunks)}: {n_done}/{campaign.samples} runs, {rate:.2f} runs/s "
+                     f"({computed / cpu:.2f} per worker CPU-second), {bad} not ok ({failed} diverged or failed)")
 
     if client is None:
         for k in pending:
@@ -492,7 +502,7 @@ def run_campaign(campaign: Campaign, out: str | Path, client=None,
         finally:
             client.cancel(list(futures))
     rows = [r for k in range(len(chunks)) for r in done[k]]
-    return CampaignResult(rows, columns(campaign, rows), computed, time.perf_counter() - t0)
+    return CampaignResult(rows, columns(campaign, rows), computed, time.perf_counter() - t0, cpu)
 
 
 @contextmanager
@@ -514,7 +524,8 @@ def dask_client(scheduler: str | None = None, workers: int = 2) -> Iterator[Any]
             client.close()
         return
     cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                           dashboard_address=None, silence_logs=logging.ERROR)
+                           dashboard_address=None, scheduler_kwargs={"dashboard": False},
+                           silence_logs=logging.ERROR)
     try:
         with Client(cluster) as client:
             yield client
