@@ -152,7 +152,57 @@ def bench_tune(repeat: int = 1) -> Timing:
                   f"Nelder-Mead in the same {budget:.0f} s: best feasible cost {best[0]:.3f}")
 
 
+def bench_montecarlo(repeat: int = 1, samples: int = 32, duration: float | None = None) -> Timing:
+    """Monte-Carlo throughput: campaigns of ``samples`` runs of Case 1 (2 s; ``duration`` cuts
+    it) with VDC (shipped gains, typical sensors, default spread) on a local Dask cluster of 1
+    and of 2 workers, each cluster warmed first (every worker builds the controller and
+    compiles its batch once: timed apart); runs/s of the warm cluster, the median of
+    ``repeat`` campaigns (fresh seeds), and the speed-up of 2 workers over 1."""
+    import tempfile
+
+    from ..controllers import get_controller, shipped_gains
+    from ..controllers.sensors import load_sensors
+    from ..plant.params import builtin_plant
+    from ..sim.cases import get_case
+    from ..sim.montecarlo import Campaign, dask_client, default_spread, run_campaign
+
+    plant = builtin_plant()
+    gains = shipped_gains("vdc", plant)
+    opts = {"derivatives": gains.metadata.get("options", {}).get("derivatives", "filter")}
+    profile = load_sensors("typical")
+    names = get_controller("vdc", sensors=profile, **opts).gain_names
+    case = get_case(1) if duration is None else get_case(1).truncated(duration)
+    chunk = 8
+
+    def campaign(n: int, seed: int) -> Campaign:
+        return Campaign(case, "vdc", dict(zip(names, gains.vector(names))), profile, plant, default_spread(plant),
+                        n, seed=seed, chunk=chunk, options=opts, jit=True)
+
+    repeat = max(1, min(repeat, 3))  # each repeat is a whole campaign per cluster
+    rate, notes, runs = {}, [], []
+    for workers in (1, 2):
+        with tempfile.TemporaryDirectory() as tmp, dask_client(None, workers) as client:
+            t0 = time.perf_counter()
+            run_campaign(campaign(workers * chunk, 10_000 + workers), f"{tmp}/warm", client)  # a chunk per worker
+            warm = time.perf_counter() - t0
+            times, cpu = [], []
+            for k in range(repeat):
+                r = run_campaign(campaign(samples, k), f"{tmp}/run{k}", client)
+                times.append(r.elapsed_s)
+                cpu.append(r.cpu_s)
+            runs += times
+            med = sorted(times)[len(times) // 2]
+            rate[workers] = samples / med
+            notes.append(f"{workers} worker{'s' if workers > 1 else ''}: {rate[workers]:.2f} runs/s "
+                         f"({samples / (sum(cpu) / len(cpu)):.2f} per worker CPU-second; warm-up {warm:.0f} s)")
+    label = f"{case.duration:g} s" if duration is not None else "2 s"
+    return Timing(f"montecarlo (VDC, Case 1 {label}, {samples} runs, chunks of {chunk})", tuple(runs),
+                  "; ".join(notes) + f"; speed-up 2 vs 1 worker {rate[2] / rate[1]:.2f}x; "
+                  f"1000 runs would take {1000 / rate[2]:.0f} s on 2 workers (warm)")
+
+
 BENCHMARKS: dict[str, Callable[..., Timing]] = {
-    "verify": bench_verify, "simulate": bench_simulate, "export": bench_export_step, "tune": bench_tune}
-#: Benchmarks that run when none is named (tune takes minutes: ask for it by name).
+    "verify": bench_verify, "simulate": bench_simulate, "export": bench_export_step, "tune": bench_tune,
+    "montecarlo": bench_montecarlo}
+#: Benchmarks that run when none is named (tune and montecarlo take minutes: ask for them by name).
 DEFAULT_BENCHMARKS = ("verify", "simulate", "export")

@@ -524,7 +524,7 @@ def dask_client(scheduler: str | None = None, workers: int = 2) -> Iterator[Any]
             client.close()
         return
     cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                           dashboard_address=None, scheduler_kwargs={"dashboard": False},
+                           dashboard_address="127.0.0.1:0",  # a free port: no clash with other clusters
                            silence_logs=logging.ERROR)
     try:
         with Client(cluster) as client:
