@@ -420,6 +420,9 @@ def check_campaign_folder(campaign: Campaign, out: Path) -> bool:
     when it holds another one, naming the first argument that differs. Writes nothing."""
     path = Path(out) / "campaign.json"
     if not path.exists():
+        chunks = Path(out) / "chunks"
+        if chunks.is_dir() and any(chunks.iterdir()):  # chunks of an unknown campaign: not ours to mix in
+            raise OutputError(f"{out}: holds chunks/ but no campaign.json; give another --out or remove it")
         return False
     try:
         old = json.loads(path.read_text(encoding="utf-8"))
