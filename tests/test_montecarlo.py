@@ -275,3 +275,19 @@ def test_scheduler_and_worker_started_by_hand_give_the_same_table(reference, tmp
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
+
+
+def test_an_interrupted_campaign_keeps_its_finished_chunks_and_completes(pid, reference, tmp_path):
+    out = tmp_path / "interrupted"
+    c = _campaign(pid, seed=3)
+
+    def interrupt(line):  # Ctrl-C as the first chunk is reported
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        mc.run_campaign(c, out, progress=interrupt)
+    assert sorted(p.name for p in out.rglob("*") if p.is_file()) == ["campaign.json", "chunk_00000.csv"]
+    lines = []
+    r = mc.run_campaign(c, out, progress=lines.append)
+    assert r.computed == 2 and lines[0].startswith("1 of 2 chunks already finished")
+    assert mc.table_text(r.columns, r.rows) == (reference / "results.csv").read_text()
