@@ -48,33 +48,52 @@ _BATCHED: dict = {}
 
 
 def batch_chunk_function(controller: "SampledController", size: int, n_sub: int = N_SUB_DEFAULT,
-                         sensors=None, jit: bool = True) -> ca.Function:
-    """``chunk(Z0[nz x B], R[6 x C], F_true[1 x C], F_meas[1 x C], W[12 x B C], g, q, P[np x B])
-    -> (Z[nz x B C], U[1 x B C], LOG, Y)``: :data:`CHUNK` samples of ``size`` runs (kept for
-    this process). Column ``k B + b`` of a per-sample output is run ``b`` at sample ``k``.
+                         sensors=None, jit: bool = True, readings: bool = True,
+                         full_logs: bool = True) -> ca.Function:
+    """``chunk(Z0[nz x B], R[6 x C], F_true, F_meas[1 x C], W[12 x B C], g, q, P[np x B], mask[1 x C],
+    last[1 x C]) -> (z_end[nz x B], X[5 x B C], U[1 x B C], log_bad[nl x B], log_last[nl x B], LOG, Y)``:
+    :data:`CHUNK` samples of ``size`` runs (kept for this process). Column ``k B + b`` of a
+    per-sample output is run ``b`` at sample ``k``; ``z_end`` is the state after the chunk.
+
+    Only what a run's record needs leaves the function: the plant's states, the command,
+    per log the count of non-finite values over the samples where ``mask`` is 1 and its value
+    where ``last`` is 1, the logs whole (``LOG[nl x B C]``) when ``full_logs`` and the readings
+    when ``readings``. (Copying CasADi's output
+    matrices into NumPy costs more than the loop itself: measured, 8.6 s of a 13.9 s chunk of
+    8 VDC runs when the controller's 92 states and 51 logs left it whole.)
 
     ``jit``: compiled by the C compiler (several seconds once; falls back to CasADi's
     virtual machine without a compiler, the same numbers)."""
     from ..numeric.functions import _jit_dir
 
     profile = _profile(controller, sensors)
-    key = (id(controller.step), int(size), int(n_sub), repr(profile.to_dict()), bool(jit))
+    key = (id(controller.step), int(size), int(n_sub), repr(profile.to_dict()), bool(jit), bool(readings),
+           bool(full_logs))
     hit = _BATCHED.get(key)
     if hit is not None and hit[0] is controller.step:
         return hit[1]
+    B = int(size)
     step = closed_loop_step_function(controller, n_sub, sensors=profile)
-    mapped = step.map("loop_batch", "serial", int(size), _SHARED_INPUTS, []) if size > 1 else step
+    mapped = step.map("loop_batch", "serial", B, _SHARED_INPUTS, []) if B > 1 else step
     acc = mapped.mapaccum("loop_batch_chunk", CHUNK)
-    f = acc
+    args = acc.mx_in()
+    mask, last = ca.MX.sym("mask", 1, CHUNK), ca.MX.sym("last", 1, CHUNK)
+    Z, U, LOG, Y = acc(*args)
+    nl = LOG.size1()
+    by_run = ca.reshape(LOG, nl * B, CHUNK)  # row l + nl b: log l of run b, one column per sample
+    # |v| < inf is 0 exactly for inf and NaN; a one-hot row picks a value exactly (v 1 + 0 + ...)
+    bad = ca.reshape(ca.mtimes(1 - (ca.fabs(by_run) < ca.inf), mask.T), nl, B)
+    final = ca.reshape(ca.mtimes(by_run, last.T), nl, B)
+    outs = [Z[:, (CHUNK - 1) * B:], Z[:5, :], U, bad, final] + ([LOG] if full_logs else []) + ([Y] if readings else [])
+    names = ["z_end", "X", "U", "log_bad", "log_last"] + (["LOG"] if full_logs else []) + (["Y"] if readings else [])
+    opts = {}
     if jit:
-        args = acc.mx_in()
-        try:
-            f = ca.Function("loop_batch_chunk_jit", args, acc(*args), acc.name_in(), acc.name_out(),
-                            {"jit": True, "compiler": "shell", "jit_cleanup": False,
-                             "jit_options": {"flags": ["-O1"], "verbose": False, "directory": _jit_dir(),
-                                             "cleanup": False}})
-        except RuntimeError:  # no C compiler: the VM gives the same numbers, slower
-            f = acc
+        opts = {"jit": True, "compiler": "shell", "jit_cleanup": False,
+                "jit_options": {"flags": ["-O1"], "verbose": False, "directory": _jit_dir(), "cleanup": False}}
+    try:
+        f = ca.Function("loop_batch_chunk", [*args, mask, last], outs, [*acc.name_in(), "mask", "last"], names, opts)
+    except RuntimeError:  # no C compiler: the VM gives the same numbers, slower
+        f = ca.Function("loop_batch_chunk", [*args, mask, last], outs, [*acc.name_in(), "mask", "last"], names)
     _BATCHED[key] = (controller.step, f)
     return f
 
@@ -91,7 +110,7 @@ def simulate_batch(
     jit: bool | None = None,
     size: int | None = None,
     readings: bool = True,
-    logs: Sequence[str] | None = None,
+    logs: str = "full",
 ) -> list[Trajectory]:
     """:func:`~eha_design.sim.simulation.simulate_closed_loop` of ``controller`` on ``case``
     for each ``(plants_true[b], seeds[b])``, all runs in one batch.
@@ -105,10 +124,10 @@ def simulate_batch(
     campaign's last, shorter chunk reuses the compiled function. ``jit=None``: compile
     when the batch's samples exceed :data:`~eha_design.sim.simulation.JIT_MIN_SAMPLES`.
 
-    Memory: a campaign needs neither the readings nor most logs (150 rows per run-sample
-    for VDC under typical sensors, 380 MB for a batch of 8 on Case 5); ``readings=False``
-    leaves ``readings`` ``None`` and ``logs`` names the log columns kept in ``extra``
-    (default all). Every log is still checked to be finite, as in :func:`simulate_closed_loop`.
+    What a campaign needs is less than a run's whole record: ``readings=False`` leaves
+    ``readings`` ``None``, and ``logs="final"`` keeps of each log column its value at
+    ``t_N`` only (``extra[name]`` of length 1; the metrics read the estimates' final values).
+    Every log is checked to be finite over the run either way, as in :func:`simulate_closed_loop`.
     """
     n_runs = len(plants_true)
     if n_runs == 0 or len(seeds) != n_runs:
@@ -125,7 +144,9 @@ def simulate_batch(
     N = case.n_samples
     if jit is None:
         jit = B * (N + 1) > JIT_MIN_SAMPLES
-    f = batch_chunk_function(controller, B, n_sub, profile, bool(jit))
+    if logs not in ("full", "final"):
+        raise CaseError(f"logs = {logs!r} must be 'full' or 'final'")
+    f = batch_chunk_function(controller, B, n_sub, profile, bool(jit), readings, logs == "full")
 
     pad = list(range(n_runs)) + [n_runs - 1] * (B - n_runs)
     P = np.column_stack([np.asarray(plants_true[b].as_vector(), dtype=float) for b in pad])
@@ -135,25 +156,29 @@ def simulate_batch(
     Z0 = np.column_stack([initial_loop_state(controller, profile, x0, F[0, 0], R[:, 0], g, q, W[:, 0, b])
                           for b in pad])
 
-    # Chunk after chunk as run_chunked does; the last chunk is padded and its tail dropped.
-    # Kept per chunk: the plant's states, the command, the logs asked for, the readings if asked.
-    keep_logs = [k for k, name in enumerate(controller.log_names) if logs is None or name in logs]
+    # Chunk after chunk as run_chunked does; the last chunk is padded (mask 0) and its tail dropped.
+    nl = len(controller.log_names)
     X, U, LOG, Y = [], [], [], []
-    log_bad = np.zeros((len(controller.log_names), B), dtype=bool)
+    log_bad, log_last = np.zeros((nl, B)), np.zeros((nl, B))
     z = Z0
     for k0 in range(0, N + 1, CHUNK):
         n = min(k0 + CHUNK, N + 1) - k0
         cols = [np.pad(a[:, k0:k0 + n], ((0, 0), (0, CHUNK - n)), mode="edge") for a in (R, F, F)]
         w = np.pad(W[:, k0:k0 + n, :], ((0, 0), (0, CHUNK - n), (0, 0)), mode="edge").reshape(W.shape[0], -1)
-        z_k, u_k, log_k, y_k = (np.asarray(r).reshape(-1, CHUNK, B)[:, :n, :] for r in f(z, *cols, w, g, q, P))
-        X.append(z_k[:5])
-        U.append(u_k[0])
-        LOG.append(log_k[keep_logs])
-        log_bad |= ~np.all(np.isfinite(log_k), axis=1)
+        mask = (np.arange(CHUNK) < n).astype(float)[None, :]
+        last = (np.arange(CHUNK) == n - 1).astype(float)[None, :]
+        res = [np.asarray(r) for r in f(z, *cols, w, g, q, P, mask, last)]
+        z, x_k, u_k, bad_k, log_last = res[:5]
+        X.append(x_k.reshape(5, CHUNK, B)[:, :n])
+        U.append(u_k.reshape(CHUNK, B)[:n])
+        log_bad += bad_k.reshape(nl, B)
+        if logs == "full":
+            LOG.append(res[5].reshape(nl, CHUNK, B)[:, :n])
         if readings:
-            Y.append(y_k)
-        z = z_k[:, n - 1, :]
-    X, U, LOG = (np.concatenate(a, axis=-2) for a in (X, U, LOG))  # (rows,) x (N+1) x B
+            Y.append(res[-1].reshape(-1, CHUNK, B)[:, :n])
+    log_last = log_last.reshape(nl, B)
+    X, U = np.concatenate(X, axis=1), np.concatenate(U, axis=0)  # 5 x (N+1) x B, (N+1) x B
+    LOG = np.concatenate(LOG, axis=1) if logs == "full" else log_last[:, None, :]
     Y = np.concatenate(Y, axis=1) if readings else None
 
     nc = len(controller.state_names)
@@ -164,14 +189,14 @@ def simulate_batch(
         reason = divergence_check(x, plants_true[b])
         if not reason and not np.all(np.isfinite(u)):
             reason = f"controller output not finite at sample {int(np.argmax(~np.isfinite(u)))}"
-        if not reason and log_bad[:, b].any():
+        if not reason and log_bad[:, b].any():  # the first log, in order, with a non-finite value
             reason = f"controller log {controller.log_names[int(np.argmax(log_bad[:, b]))]!r} not finite"
         trajs.append(Trajectory(
             t=case.t.copy(), x=x, u=u.copy(), x_ref=np.array(R[0]), F_load=np.array(case.F_load),
             status="diverged" if reason else "ok",
             message=reason or f"case {case.number}, controller {controller.name}, {N} samples, "
                               f"n_sub = {n_sub}, sensors {profile.name}",
-            extra={controller.log_names[k]: LOG[j, :, b].copy() for j, k in enumerate(keep_logs)},
+            extra={name: LOG[k, :, b].copy() for k, name in enumerate(controller.log_names)},
             sensors=profile.name, seed=int(seeds[b]),
             readings=Y[:, :, b].T.copy() if readings else None, c0=Z0[5:5 + nc, b].copy()))
     return trajs

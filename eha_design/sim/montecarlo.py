@@ -330,7 +330,7 @@ def _chunk_rows(campaign: Campaign, k: int) -> list[dict[str, Any]]:
         try:
             trajs = simulate_batch(ctrl, [p for _, p in runs], campaign.case, gains, campaign.nominal,
                                    [r["noise_seed"] for r, _ in runs], campaign.n_sub, campaign.sensors,
-                                   campaign.jit, size=campaign.chunk, readings=False)
+                                   campaign.jit, size=campaign.chunk, readings=False, logs="final")
         except Exception:  # one run's exception must not take the others: run them one by one
             trajs = None
         case = campaign.case
