@@ -68,13 +68,20 @@ def test_batch_runs_are_the_single_runs(pid):
     case = get_case(5).truncated(DURATION)  # the true plant given as is, the case's factors not on top
     plants = [case.true_plant(plant), plant.replace(m_e=plant.m_e * 1.2)]
     batch = simulate_batch(ctrl, plants, case, list(gains.values()), plant, [3, 4], size=3, jit=False)
+    lean = simulate_batch(ctrl, plants, case, list(gains.values()), plant, [3, 4], size=3, jit=False,
+                          readings=False, logs="final")
     free = mc._without_true_plant(case)
-    for traj, p, seed in zip(batch, plants, [3, 4]):
+    for traj, small, p, seed in zip(batch, lean, plants, [3, 4]):
         one = simulate_closed_loop(ctrl, p, free, list(gains.values()), plant_nominal=plant, seed=seed, jit=False)
-        assert traj.status == one.status == "ok"
+        assert traj.status == one.status == small.status == "ok"
         np.testing.assert_array_equal(traj.x, one.x)
         np.testing.assert_array_equal(traj.u, one.u)
         np.testing.assert_array_equal(traj.readings, one.readings)
+        assert one.extra and all(np.array_equal(traj.extra[k], v) for k, v in one.extra.items())
+        # the campaign's lean record: the same states and command, each log's final value
+        np.testing.assert_array_equal(small.x, one.x)
+        np.testing.assert_array_equal(small.u, one.u)
+        assert small.readings is None and {k: v[-1] for k, v in one.extra.items()} == {k: v[0] for k, v in small.extra.items()}
     assert not np.array_equal(batch[0].x, batch[1].x)
 
 
