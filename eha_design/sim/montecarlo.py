@@ -526,9 +526,14 @@ def dask_client(scheduler: str | None = None, workers: int = 2) -> Iterator[Any]
         finally:
             client.close()
         return
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                           dashboard_address="127.0.0.1:0",  # a free port: no clash with other clusters
-                           silence_logs=logging.ERROR)
+    import dask
+
+    # The workers' statistical profiler samples every thread every 10 ms: measured, 15 % more
+    # CPU per run (0.49 s against 0.42 s of a Case 1 VDC run); nobody reads it here.
+    with dask.config.set({"distributed.worker.profile.enabled": False}):
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                               dashboard_address="127.0.0.1:0",  # a free port: no clash with other clusters
+                               silence_logs=logging.ERROR)
     try:
         with Client(cluster) as client:
             yield client
