@@ -6,9 +6,11 @@ per-sample loop step (:func:`~eha_design.sim.simulation.closed_loop_step_functio
 ``map``-ped over the ``B`` runs (``r, F, g, q`` broadcast), accumulated over
 :data:`~eha_design.sim.simulation.CHUNK` samples by ``mapaccum``, and that whole chunk is
 compiled as one C function: one call advances all runs by a thousand samples, so the
-Python and CasADi call overhead per run-sample vanishes (measured on filter-mode VDC,
-Case 1: 1.04 s per run through :func:`simulate_closed_loop` with ``jit=True``, 0.42 s per
-run in batches of 8, on a loaded 2-core machine).
+Python and CasADi call overhead per run-sample vanishes, and only what a run's record needs
+is copied out (:func:`batch_chunk_function`). Measured on filter-mode VDC under typical
+sensors, Case 1 (20 001 samples), on a loaded 2-core machine: 1.04 s per run through
+:func:`simulate_closed_loop` with ``jit=True``; 0.23 s of CPU per run in a batch of 8 once
+compiled (1.6 s of a chunk's 1.9 s in the compiled loop itself, ~10 us per run-sample).
 
 Each run in a batch does the arithmetic of its own :func:`simulate_closed_loop`, in the
 same order (``map`` evaluates the step once per run): the trajectories are the same
