@@ -161,7 +161,7 @@ def simulate_batch(
     # Chunk after chunk as run_chunked does; the last chunk is padded (mask 0) and its tail dropped.
     nl = len(controller.log_names)
     X, U, LOG, Y = [], [], [], []
-    log_bad, log_last = np.zeros((nl, B)), np.zeros((nl, B))
+    log_bad = np.zeros((nl, B))
     z = Z0
     for k0 in range(0, N + 1, CHUNK):
         n = min(k0 + CHUNK, N + 1) - k0
