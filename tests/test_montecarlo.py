@@ -131,6 +131,7 @@ def test_wilson_interval():
     assert lo == 0.0 and 0.1 < hi < 0.2  # rule of three: ~3/20
     lo, hi = mc.wilson_interval(10, 20)
     assert lo < 0.5 < hi and abs((lo + hi) / 2 - 0.5) < 1e-12
+    assert mc.wilson_interval(0, 1000)[0] == 0.0 and mc.wilson_interval(1000, 1000)[1] == 1.0
     lo, hi = mc.wilson_interval(5, 1000)
     assert lo < 0.005 < hi and hi - lo < 0.01
 
