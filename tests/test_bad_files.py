@@ -178,7 +178,10 @@ def test_bounds_are_documented_where_they_are_stated():
                                    ("tune", "--robust", limits.MAX_ROBUST),
                                    ("tune", "--noise-seeds", limits.MAX_NOISE_SEEDS),
                                    ("bound", "--max-iter", limits.MAX_BOUND_ITER),
-                                   ("causal", "--horizon", limits.MPC_HORIZON_MAX)]:
+                                   ("causal", "--horizon", limits.MPC_HORIZON_MAX),
+                                   ("montecarlo", "--samples", limits.MAX_MC_SAMPLES),
+                                   ("montecarlo", "--workers", limits.MAX_MC_WORKERS),
+                                   ("montecarlo", "--chunk", limits.MAX_MC_CHUNK)]:
         action = next(a for a in sub[command]._actions if option in a.option_strings)
         assert f"at most {value}" in action.help, (command, option)
         row = next(line for line in readme.splitlines() if line.startswith(f"| `{command} ") and option in line)
