@@ -150,3 +150,12 @@ def test_the_graph_holds_known_edges():
     # the graph the checks read is the real one (relative imports resolved): known edges are in it
     assert "eha_design.plant.model" in _internal_deps("eha_design.numeric.functions")
     assert "sympy" in _third_party("eha_design.plant.model")
+
+
+def test_every_package_folder_is_a_regular_package():
+    # a folder without __init__.py imports from a checkout (namespace package) but is left
+    # out of the installed wheel: `pip install .` then lacks it (report/ once was, its
+    # __init__.py ignored by git)
+    folders = {f.parent for f in PKG.rglob("*.py")}
+    missing = sorted(str(d.relative_to(PKG)) for d in folders if not (d / "__init__.py").is_file())
+    assert not missing, missing

@@ -30,7 +30,6 @@ from ..errors import CaseError
 from ..plant.params import PlantParams
 from .simulation import (
     CHUNK,
-    JIT_MIN_SAMPLES,
     N_SUB_DEFAULT,
     Trajectory,
     _gain_vector,
@@ -66,7 +65,7 @@ def batch_chunk_function(controller: "SampledController", size: int, n_sub: int 
 
     ``jit``: compiled by the C compiler (several seconds once; falls back to CasADi's
     virtual machine without a compiler, the same numbers)."""
-    from ..numeric.functions import _jit_dir
+    from ..numeric.functions import jit_function
 
     profile = _profile(controller, sensors)
     key = (id(controller.step), int(size), int(n_sub), repr(profile.to_dict()), bool(jit), bool(readings),
@@ -88,14 +87,12 @@ def batch_chunk_function(controller: "SampledController", size: int, n_sub: int 
     final = ca.reshape(ca.mtimes(by_run, last.T), nl, B)
     outs = [Z[:, (CHUNK - 1) * B:], Z[:5, :], U, bad, final] + ([LOG] if full_logs else []) + ([Y] if readings else [])
     names = ["z_end", "X", "U", "log_bad", "log_last"] + (["LOG"] if full_logs else []) + (["Y"] if readings else [])
-    opts = {}
+    f = ca.Function("loop_batch_chunk", [*args, mask, last], outs, [*acc.name_in(), "mask", "last"], names)
     if jit:
-        opts = {"jit": True, "compiler": "shell", "jit_cleanup": False,
-                "jit_options": {"flags": ["-O1"], "verbose": False, "directory": _jit_dir(), "cleanup": False}}
-    try:
-        f = ca.Function("loop_batch_chunk", [*args, mask, last], outs, [*acc.name_in(), "mask", "last"], names, opts)
-    except RuntimeError:  # no C compiler: the VM gives the same numbers, slower
-        f = ca.Function("loop_batch_chunk", [*args, mask, last], outs, [*acc.name_in(), "mask", "last"], names)
+        try:  # through the on-disk cache: each worker of a campaign compiles it at most once
+            f = jit_function(f)
+        except RuntimeError:  # no C compiler: the VM gives the same numbers, slower
+            pass
     _BATCHED[key] = (controller.step, f)
     return f
 
@@ -123,8 +120,8 @@ def simulate_batch(
 
     ``size``: the batch the compiled function is built for (default ``len(plants_true)``);
     fewer runs are padded with copies of the last, whose results are dropped, so that a
-    campaign's last, shorter chunk reuses the compiled function. ``jit=None``: compile
-    when the batch's samples exceed :data:`~eha_design.sim.simulation.JIT_MIN_SAMPLES`.
+    campaign's last, shorter chunk reuses the compiled function. ``jit=None``: compiled
+    (as :func:`simulate_closed_loop`).
 
     What a campaign needs is less than a run's whole record: ``readings=False`` leaves
     ``readings`` ``None``, and ``logs="final"`` keeps of each log column its value at
@@ -145,7 +142,7 @@ def simulate_batch(
     q = np.asarray(plant_nominal.as_vector(), dtype=float)
     N = case.n_samples
     if jit is None:
-        jit = B * (N + 1) > JIT_MIN_SAMPLES
+        jit = True
     if logs not in ("full", "final"):
         raise CaseError(f"logs = {logs!r} must be 'full' or 'final'")
     f = batch_chunk_function(controller, B, n_sub, profile, bool(jit), readings, logs == "full")

@@ -40,7 +40,11 @@ from ..limits import MAX_MC_CHUNK, MAX_MC_SAMPLES
 from ..plant.params import PARAMETER_INFO, PARAMETER_NAMES, PlantParams
 from .cases import FRICTION_GROUP, ROBUST_RANGES, Case
 from .metrics import METRIC_UNITS, compute_metrics
-from .simulation import JIT_MIN_SAMPLES, N_SUB_DEFAULT
+from .simulation import N_SUB_DEFAULT
+
+#: A campaign of fewer run-samples than this runs in CasADi's VM: compiling its batch (once,
+#: then from the on-disk cache) would cost more than it saves.
+JIT_MIN_SAMPLES = 10000
 
 DISTRIBUTIONS = ("uniform", "loguniform", "normal")
 #: Keys a spread file's table may hold, per distribution (besides ``dist`` and ``together``).
@@ -226,7 +230,7 @@ class Campaign:
 
     ``gains``: the gain values by name; ``options``: the controller's build options;
     ``chunk``: samples per task (and per vectorised batch); ``jit``: compile the batch
-    (``None``: when the campaign's samples exceed :data:`~eha_design.sim.simulation.JIT_MIN_SAMPLES`).
+    (``None``: when the campaign's samples exceed :data:`JIT_MIN_SAMPLES`).
     """
 
     case: Case
