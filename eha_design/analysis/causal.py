@@ -55,6 +55,7 @@ from ..numeric.functions import (
     dead_zone_inverse_function,
     flat_feedforward_function,
     linearize_plant,
+    zoh,
 )
 from ..plant.params import PARAMETER_NAMES, PlantParams
 from ..sim.simulation import Trajectory, simulate_closed_loop
@@ -167,8 +168,7 @@ def lq_design(plant: PlantParams, Ts: float, rho: float, q_v: float = 0.0,
     A, B, E = linearize_plant(plant, x_op, u_op)
     Ac = np.block([[A, E @ np.array([[1.0, 0.0]])], [np.zeros((2, 5)), A_F]])
     Bc = np.vstack([B, np.zeros((2, 1))])
-    M = linalg.expm(np.block([[Ac, Bc], [np.zeros((1, 8))]]) * Ts)  # ZOH of the voltage
-    Ad, Bd = M[:7, :7], M[:7, 7:]
+    Ad, Bd = zoh(Ac, Bc, Ts)  # the voltage held over a sample
     Q = np.diag([POSITION_UNIT ** -2, q_v * VELOCITY_UNIT ** -2, 0, 0, 0, 0, 0])
     R = np.array([[rho / plant.u_max ** 2]])
     S = linalg.solve_discrete_are(Ad, Bd, Q, R)

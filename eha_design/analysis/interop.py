@@ -50,7 +50,7 @@ import numpy as np
 from ..controllers.base import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
 from ..errors import ControllerError, GainsError, ParameterError
 from ..plant.model import STATE_NAMES
-from ..numeric.functions import plant_function, plant_jacobian_function
+from ..numeric.functions import plant_function, plant_jacobian_function, zoh
 from ..plant.params import PARAMETER_NAMES, PlantParams, builtin_plant
 from ..sim.simulation import N_SUB_DEFAULT, TS_DEFAULT, plant_sample_function
 
@@ -483,8 +483,9 @@ def loop_analysis(controller: SampledController | str = "pid", plant: PlantParam
     plant = builtin_plant() if plant is None else plant
     Ts = float(ctrl.Ts)
     x_op, u_op = _common.design_operating_point(plant, pid.V_OP if v_op is None else float(v_op))
-    G = control.c2d(linearize(plant, x_op, u_op), Ts, "zoh")
-    Ad, Bd = np.asarray(G.A), np.asarray(G.B)[:, :1]  # u_e column; F_e is a disturbance
+    G = linearize(plant, x_op, u_op)
+    Ad, Bd = zoh(G.A, G.B, Ts)
+    Bd = Bd[:, :1]  # u_e column; F_e is a disturbance
     K = linearize_controller(ctrl, gains, plant)
     Ac, Bc, Cc, Dc = (np.asarray(M) for M in (K.A, K.B, K.C, K.D))
     Bcx, Dcx = Bc[:, :5], Dc[:, :5]  # the controller sees the plant's states; F_e is not fed back

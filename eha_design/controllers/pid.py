@@ -26,7 +26,7 @@ Kp_i [V/A], Ki_i [V/(A s)]``.
 Starting gains (:func:`design_gains`): loop shaping on the plant linearised by
 :func:`eha_design.numeric.functions.linearize_plant` (CasADi Jacobian of the generated plant) at a
 piston velocity of ``V_OP`` and half the bus voltage, discretised with zero-order hold at
-``Ts`` (python-control ``c2d``), with the decoupling feedforwards above closed around it.
+``Ts`` (:func:`eha_design.numeric.functions.zoh`), with the decoupling feedforwards above closed around it.
 Inner to outer, each loop gets a PI with its zero a factor ``ZERO_RATIO`` below its
 crossover ``w_c``, ``Kp`` such that ``|L(e^{j w_c Ts})| = 1``; the crossovers are
 ``W_CURRENT`` (set by the 10 kHz sampling), then ``/LOOP_RATIO`` per loop. Each loop is
@@ -43,7 +43,7 @@ import numpy as np
 
 from .base import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
 from .gains import GainSet, GainSpec
-from ..numeric.functions import balance_inputs_function, linearize_plant
+from ..numeric.functions import balance_inputs_function, linearize_plant, zoh
 from ..plant.drive import BASELINE_CURRENT_FRACTION, TS_DEFAULT
 from ..plant.signals import STATE_NAMES as PLANT_STATES
 from ..plant.params import PARAMETER_NAMES, PlantParams
@@ -189,12 +189,10 @@ def _feedforward_coefficients(plant: PlantParams) -> dict[tuple[str, str], float
 
 def design_report(plant: PlantParams, Ts: float = TS_DEFAULT) -> tuple[dict[str, float], list[dict]]:
     """Gains by the module's loop-shaping rule and, per loop, crossover and margins."""
-    import control
 
     x_op, u_op = design_operating_point(plant, V_OP)
     A, B, _ = linearize_plant(plant, x_op, u_op)
-    sysd = control.c2d(control.ss(A, B, np.eye(5), np.zeros((5, 1))), Ts, "zoh")
-    Ad, Bd = np.asarray(sysd.A), np.asarray(sysd.B)
+    Ad, Bd = zoh(A, B, Ts)
     e = np.eye(5)
     ix, iP, iw, ii = 0, 2, 3, 4
     report = []

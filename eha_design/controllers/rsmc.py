@@ -59,7 +59,7 @@ import numpy as np
 from .base import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
 from ..errors import ControllerError
 from .gains import GainSet, GainSpec
-from ..numeric.functions import current_limit_function, linearize_plant, plant_function, plant_jacobian_function
+from ..numeric.functions import current_limit_function, linearize_plant, plant_function, plant_jacobian_function, zoh
 from ..plant.drive import BASELINE_CURRENT_FRACTION, TS_DEFAULT
 from ..plant.params import PARAMETER_NAMES, PlantParams
 from ._common import clamp, design_operating_point, qget, sat_unit
@@ -254,7 +254,6 @@ def closed_loop_spectral_radius(plant: PlantParams, gains, v_lin: float, Ts: flo
     is the stuck piston (the tanh friction's steep slope), ``0 < v_lin < alpha`` the
     Stribeck band where the open-loop piston mode is unstable.
     """
-    import control
 
     q = ca.DM(plant.as_vector())
     g = ca.DM(gains)
@@ -271,8 +270,7 @@ def closed_loop_spectral_radius(plant: PlantParams, gains, v_lin: float, Ts: flo
     # A does not depend on u; B is taken beyond the dead zone (its slope), where the
     # loop has authority (inside it the loop is open by construction, not unstable)
     A, B, _ = linearize_plant(plant, x_ref, 0.5 * plant.u_max)
-    sysd = control.c2d(control.ss(A, B, np.eye(5), np.zeros((5, 1))), Ts, "zoh")
-    Ad, Bd = np.asarray(sysd.A), np.asarray(sysd.B)
+    Ad, Bd = zoh(A, B, Ts)
     Acl = np.zeros((6, 6))
     Acl[0, :] = Jc[0, :6]
     Acl[1:, 0:1] = Bd * Ju[0, 0]

@@ -161,6 +161,21 @@ def balance_inputs_function() -> ca.Function:
                            [("w_e", [outs[0]]), ("i_e", [outs[1]]), ("u", [outs[2]])])
 
 
+def zoh(A, B, Ts: float):
+    """``(Ad, Bd)``: the continuous ``dx/dt = A x + B u`` sampled at ``Ts`` with the input held
+    (zero-order hold), from one matrix exponential of ``[[A, B], [0, 0]] Ts`` - the same
+    computation as ``scipy.signal.cont2discrete`` (and so ``control.c2d``), done once here
+    for every design that discretises the linearised plant."""
+    import numpy as np
+    from scipy import linalg
+
+    A, B = np.atleast_2d(np.asarray(A, dtype=float)), np.asarray(B, dtype=float)
+    B = B.reshape(A.shape[0], -1)
+    n, m = B.shape
+    M = linalg.expm(np.block([[A, B], [np.zeros((m, n + m))]]) * Ts)
+    return M[:n, :n], M[:n, n:]
+
+
 def linearize_plant(p, x0=None, u0: float = 0.0, F0: float = 0.0):
     """The plant linearised at an operating point: ``(A, B, E)`` as NumPy arrays.
 
