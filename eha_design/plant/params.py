@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
@@ -175,6 +175,12 @@ class PlantParams:
 
 
 BUILTIN_PLANTS = ("li2018",)
+
+
+# The dataclass restates PARAMETER_INFO's names as typed fields (for readers, IDEs and type
+# checkers); the two lists must agree, in order, or nothing may run.
+if tuple(f.name for f in fields(PlantParams) if f.name != "source") != PARAMETER_NAMES:
+    raise RuntimeError("PlantParams' fields differ from PARAMETER_INFO's names")
 
 
 def builtin_plant(name: str = "li2018") -> PlantParams:
