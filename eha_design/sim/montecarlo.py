@@ -517,6 +517,8 @@ def dask_client(scheduler: str | None = None, workers: int = 2) -> Iterator[Any]
     """A Dask client: to the scheduler at ``scheduler``, or to a ``LocalCluster`` of
     ``workers`` single-threaded processes (one closed-loop batch per core), closed on exit."""
     import logging
+    import shutil
+    import tempfile
 
     from distributed import Client, LocalCluster
 
@@ -534,15 +536,21 @@ def dask_client(scheduler: str | None = None, workers: int = 2) -> Iterator[Any]
 
     # The workers' statistical profiler samples every thread every 10 ms: measured, 15 % more
     # CPU per run (0.49 s against 0.42 s of a Case 1 VDC run); nobody reads it here.
-    with dask.config.set({"distributed.worker.profile.enabled": False}):
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                               dashboard_address="127.0.0.1:0",  # a free port: no clash with other clusters
-                               silence_logs=logging.ERROR)
+    # The workers' scratch space (lock files, spills) in a private folder removed on exit,
+    # finished or interrupted, instead of Dask's shared $TMPDIR/dask-scratch-space.
+    scratch = tempfile.mkdtemp(prefix="eha_design_dask_")
     try:
-        with Client(cluster) as client:
-            yield client
+        with dask.config.set({"distributed.worker.profile.enabled": False, "temporary-directory": scratch}):
+            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                   dashboard_address="127.0.0.1:0",  # a free port: no clash with other clusters
+                                   silence_logs=logging.ERROR, local_directory=scratch)
+        try:
+            with Client(cluster) as client:
+                yield client
+        finally:
+            cluster.close()
     finally:
-        cluster.close()
+        shutil.rmtree(scratch, ignore_errors=True)
 
 
 # --- summary --------------------------------------------------------------------------------
