@@ -65,8 +65,6 @@ def batch_chunk_function(controller: "SampledController", size: int, n_sub: int 
 
     ``jit``: compiled by the C compiler (several seconds once; falls back to CasADi's
     virtual machine without a compiler, the same numbers)."""
-    from ..numeric.functions import jit_function
-
     profile = _profile(controller, sensors)
     key = (id(controller.step), int(size), int(n_sub), repr(profile.to_dict()), bool(jit), bool(readings),
            bool(full_logs))
@@ -87,12 +85,27 @@ def batch_chunk_function(controller: "SampledController", size: int, n_sub: int 
     final = ca.reshape(ca.mtimes(by_run, last.T), nl, B)
     outs = [Z[:, (CHUNK - 1) * B:], Z[:5, :], U, bad, final] + ([LOG] if full_logs else []) + ([Y] if readings else [])
     names = ["z_end", "X", "U", "log_bad", "log_last"] + (["LOG"] if full_logs else []) + (["Y"] if readings else [])
-    f = ca.Function("loop_batch_chunk", [*args, mask, last], outs, [*acc.name_in(), "mask", "last"], names)
+    # Compiled by CasADi's own JIT in this process's private folder, not through the on-disk
+    # cache: the cache's spot check (a fixed input, 1e-9 agreement) fails on a chunk of a
+    # hundred closed-loop samples, whose arbitrary start diverges and amplifies last-bit
+    # differences; measured, every worker then rebuilt the entry (194 s each).
+    f = None
     if jit:
-        try:  # through the on-disk cache: each worker of a campaign compiles it at most once
-            f = jit_function(f)
+        import shutil
+        import tempfile
+
+        folder = tempfile.mkdtemp(prefix="eha_design_batch_jit_")
+        opts = {"jit": True, "compiler": "shell", "jit_cleanup": False,
+                "jit_options": {"flags": ["-O1"], "verbose": False, "directory": folder, "cleanup": False}}
+        try:
+            f = ca.Function("loop_batch_chunk", [*args, mask, last], outs, [*acc.name_in(), "mask", "last"],
+                            names, opts)
         except RuntimeError:  # no C compiler: the VM gives the same numbers, slower
-            pass
+            f = None
+        finally:
+            shutil.rmtree(folder, ignore_errors=True)  # a loaded library needs no file
+    if f is None:
+        f = ca.Function("loop_batch_chunk", [*args, mask, last], outs, [*acc.name_in(), "mask", "last"], names)
     _BATCHED[key] = (controller.step, f)
     return f
 
