@@ -208,6 +208,11 @@ def compiled(f: ca.Function, flags: tuple[str, ...] = ("-O1",), derivatives: boo
 
     ``derivatives``: the library holds ``f``'s first forward and reverse derivatives too
     (what gradients through it call). Raises ``RuntimeError`` without a C compiler.
+
+    Meant for per-sample functions (a loop step, a controller step): the load check compares
+    ``f`` and the library on one fixed input to 1e-9, and a chunk of many closed-loop samples
+    started there diverges and amplifies last-bit differences past it (measured on the
+    Monte-Carlo batch, which therefore compiles with CasADi's own JIT, :mod:`eha_design.sim.batch`).
     """
     cc = compiler()
     if cc is None:
