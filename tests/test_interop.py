@@ -42,7 +42,7 @@ def plant():
 def test_plant_system_signals_and_params(plant):
     sys = plant_system(plant)
     assert isinstance(sys, control.NonlinearIOSystem)
-    assert sys.isctime() and sys.dt == 0
+    assert sys.dt == 0  # continuous time
     assert sys.state_labels == list(STATE_NAMES) == sys.output_labels
     assert sys.input_labels == ["u_e", "F_e"]
     assert set(sys.params) == set(PARAMETER_NAMES)
