@@ -189,7 +189,6 @@ def _feedforward_coefficients(plant: PlantParams) -> dict[tuple[str, str], float
 
 def design_report(plant: PlantParams, Ts: float = TS_DEFAULT) -> tuple[dict[str, float], list[dict]]:
     """Gains by the module's loop-shaping rule and, per loop, crossover and margins."""
-
     x_op, u_op = design_operating_point(plant, V_OP)
     A, B, _ = linearize_plant(plant, x_op, u_op)
     Ad, Bd = zoh(A, B, Ts)
@@ -199,25 +198,25 @@ def design_report(plant: PlantParams, Ts: float = TS_DEFAULT) -> tuple[dict[str,
 
     # current loop: back-EMF decoupling u = u' + K_e w closed around the plant
     ff = _feedforward_coefficients(plant)
-    A1 = Ad + Bd * ff['u', 'w_e'] @ e[[iw]]
+    A1 = Ad + Bd * ff["u", "w_e"] @ e[[iw]]
     Kp_i, Ki_i, rep = _shape_pi(A1, Bd, e[[ii]], W_CURRENT, Ts, "current")
     report.append(rep)
     # closed current loop, input i_ref (feedforward R_e i_ref included), states [x; I_i]
     A2 = np.block([[A1 - Bd * Kp_i @ e[[ii]], Bd], [-Ts * Ki_i * e[[ii]], np.ones((1, 1))]])
-    B2 = np.vstack([Bd * (Kp_i + ff['u', 'i_e']), [[Ts * Ki_i]]])
+    B2 = np.vstack([Bd * (Kp_i + ff["u", "i_e"]), [[Ts * Ki_i]]])
     E2 = np.hstack([np.eye(5), np.zeros((5, 1))])
     # pump-torque feedforward i_ref = i' + V_p P / K_m, closed
-    A2 = A2 + B2 * ff['i_e', 'P_e'] @ e[[iP]] @ E2
+    A2 = A2 + B2 * ff["i_e", "P_e"] @ e[[iP]] @ E2
     Kp_w, Ki_w, rep = _shape_pi(A2, B2, e[[iw]] @ E2, rep["w_c"] / LOOP_RATIO, Ts, "speed")
     report.append(rep)
     # closed speed loop, input w_ref, states [x; I_i; I_w]
     Cw = e[[iw]] @ E2
     A3 = np.block([[A2 - B2 * Kp_w @ Cw, B2], [-Ts * Ki_w * Cw, np.ones((1, 1))]])
-    B3 = np.vstack([B2 * (Kp_w + ff['i_e', 'w_e']), [[Ts * Ki_w]]])
+    B3 = np.vstack([B2 * (Kp_w + ff["i_e", "w_e"]), [[Ts * Ki_w]]])
     E3 = np.hstack([E2, np.zeros((5, 1))])
     # leakage feedforward w_ref = (A_e v' + C_el P)/V_p, closed; loop input v'
-    A3 = A3 + B3 * ff['w_e', 'P_e'] @ e[[iP]] @ E3
-    B3v = B3 * ff['w_e', 'v_e']
+    A3 = A3 + B3 * ff["w_e", "P_e"] @ e[[iP]] @ E3
+    B3v = B3 * ff["w_e", "v_e"]
     Kp_x, Ki_x, rep = _shape_pi(A3, B3v, e[[ix]] @ E3, rep["w_c"] / LOOP_RATIO, Ts, "position")
     report.append(rep)
     gains = {"Kp_x": Kp_x, "Ki_x": Ki_x, "Kp_w": Kp_w, "Ki_w": Ki_w, "Kp_i": Kp_i, "Ki_i": Ki_i}

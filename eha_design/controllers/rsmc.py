@@ -254,7 +254,6 @@ def closed_loop_spectral_radius(plant: PlantParams, gains, v_lin: float, Ts: flo
     is the stuck piston (the tanh friction's steep slope), ``0 < v_lin < alpha`` the
     Stribeck band where the open-loop piston mode is unstable.
     """
-
     q = ca.DM(plant.as_vector())
     g = ca.DM(gains)
     r0 = ca.DM([0.0, v_lin, 0.0, 0.0, 0.0, 0.0])

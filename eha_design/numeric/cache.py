@@ -276,6 +276,20 @@ def _sweep(tmp_root: Path) -> None:
 
 
 # --- serialised functions -------------------------------------------------------------------
+#: The package files the stored functions are generated from (relative to the package).
+GENERATING_SOURCES = ("numeric/*.py", "vdc/*.py", "plant/*.py", "data/design_*.toml")
+
+
+@lru_cache(maxsize=None)
+def generator_digest() -> str:
+    """The part of every stored function's key that names what generated it: a hash of
+    :data:`GENERATING_SOURCES` and the SymPy version (read once per process: a process's
+    sources do not change under it)."""
+    from importlib import metadata
+
+    return source_digest(*GENERATING_SOURCES) + "-sympy" + metadata.version("sympy")
+
+
 def source_digest(*patterns: str) -> str:
     """A hash of the package's files matching ``patterns`` (relative to the package folder):
     part of a key when those files generate what is stored."""

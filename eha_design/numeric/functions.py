@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import functools
 from functools import lru_cache
-from importlib import metadata
 
 import casadi as ca
 
@@ -32,11 +31,9 @@ def generated(build):
     @lru_cache(maxsize=None)
     @functools.wraps(build)
     def wrapper(*args, **kwargs):
-        from .cache import source_digest, stored
-        from .vdc_stored import SOURCES
+        from .cache import generator_digest, stored
 
-        key = [build.__name__, repr(args), repr(sorted(kwargs.items())), source_digest(*SOURCES),
-               metadata.version("sympy")]
+        key = [build.__name__, repr(args), repr(sorted(kwargs.items())), generator_digest()]
         return stored("function", key, lambda: {"f": build(*args, **kwargs)})["f"]
 
     return wrapper

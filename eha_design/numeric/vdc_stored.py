@@ -11,13 +11,11 @@ any of them is another entry. A hit imports neither SymPy nor the derivation.
 from __future__ import annotations
 
 from functools import lru_cache
-from importlib import metadata, resources
+from importlib import resources
 from pathlib import Path
 
 #: How the rates of the required values are formed (:mod:`eha_design.numeric.vdc_step`).
 DERIVATIVE_MODES = ("filter", "exact")
-#: The package files the stored functions are generated from (relative to the package).
-SOURCES = ("numeric/*.py", "vdc/*.py", "plant/*.py", "data/design_*.toml")
 
 
 def _design_text(design: str | None) -> str | None:
@@ -43,9 +41,9 @@ def vdc_functions(design: str | None, mode: str, Ts: float, dead_zone_comp: bool
     text = _design_text(design)
     if text is None:
         return _build(*args)
-    from .cache import source_digest, stored
+    from .cache import generator_digest, stored
 
-    return stored("vdc", [text, repr(args[1:]), source_digest(*SOURCES), metadata.version("sympy")],
+    return stored("vdc", [text, repr(args[1:]), generator_digest()],
                   lambda: _build(*args))
 
 
