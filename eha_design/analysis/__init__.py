@@ -1,5 +1,6 @@
 """Analyses beside the controllers: the preview-optimal bound (:mod:`.bound`), the causal
-LQ reference (:mod:`.causal`), excitation of the estimates (:mod:`.excitation`) and
-python-control interoperability (:mod:`.interop`).
+LQ reference (:mod:`.causal`), excitation of the estimates (:mod:`.excitation`), the
+friction-undamped piston mode (:mod:`.piston_mode`) and python-control interoperability
+(:mod:`.interop`).
 
 Layering: imports :mod:`eha_design.sim` and everything below it; not tuning, export or report."""

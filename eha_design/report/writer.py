@@ -103,6 +103,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
         md += _comparison_section(runs)
         refs = _causal_refs(runs)
         md += _causal_section(runs, refs)
+        md += _piston_mode_section(runs)
         md += _figures_section(runs, refs, tmp)
         export_ok = None
         if export_c:
@@ -389,6 +390,32 @@ def _causal_section(runs: _Runner, refs: dict) -> list[str]:
         md.append(f"| causal LQ, {lm} load model (rho {b.rho:g}, q_v {b.q_v:g}) | {_fmt(b.rms_m, 1e6)} | "
                   f"{(pid3 / b.rms_m) if pid3 else float('nan'):.2f} |")
     md.append("")
+    return md
+
+
+def _piston_mode_section(runs: _Runner) -> list[str]:
+    """Why every controller's error bursts after a reversal: the friction-undamped piston mode."""
+    from ..analysis.piston_mode import piston_mode_sweep
+
+    md = ["### Why the error bursts after every velocity reversal", "",
+          "Every controller's error shows a burst at the piston mode's frequency after each "
+          "reversal. The plant itself is unstable there: on the friction law's falling Stribeck "
+          "branch, the load's damping is negative. The plant linearised at each piston speed "
+          "(`eha_design.analysis.piston_mode`) gives:", ""]
+    for label, plant in (("nominal plant", runs.plant), ("Case 5 true plant", runs.cases[5].true_plant(runs.plant))):
+        s = piston_mode_sweep(plant)
+        md.append(f"- {label} (`{plant.source}`): {s.summary()}.")
+        if s.band is not None:
+            most = plant.u_max / s.volts_per_um
+            seen = (f"the pressure sensor's noise ({runs.profile.name}) is "
+                    f"{runs.profile.signals['P_e'].noise / 1e3:g} kPa" if "P_e" in runs.profile.measured
+                    else "the pressure is not measured")
+            md.append(f"  Within the {plant.u_max:g} V bus the drive damps at most about {most:.2g} um of "
+                      f"that oscillation, while {seen}.")
+    md += ["", "So part of every controller's error here is beyond what the drive can damp within "
+           "the bus voltage, seen through these sensors (an estimate from the linearised plant). "
+           "The causal LQ tracker, which knows the plant, shows the same bursts "
+           "(`eha-design causal --case 1`).", ""]
     return md
 
 

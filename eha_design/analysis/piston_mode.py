@@ -1,0 +1,134 @@
+"""The piston mode against velocity: where the friction's falling Stribeck branch undamps it.
+
+The load mass on the oil spring of the cylinder is the plant's piston mode (about 550 Hz on
+li2018). Its damping is the slope of the friction law, ``dF_f/dv``, plus ``B_e``. That
+slope is negative on the Stribeck branch, between the tanh smoothing velocity ``beta``
+and a few ``alpha``, and it can outweigh every other damping term. Then the mode grows
+after every velocity reversal, whatever the controller does. Every controller's error
+shows this as a burst at the mode frequency after each reversal.
+
+The controller can act on the mode only through the motor and the pump, whose flow at
+the mode frequency is small. This module measures both facts from the linearised plant
+(:func:`eha_design.numeric.functions.linearize_plant`):
+
+* the growth rate of the fastest plant mode at each piston velocity;
+* the band of velocities where it grows;
+* what damping it costs: the friction's most negative slope ``c`` takes a damping force
+  ``|c| omega X`` on an oscillation of amplitude ``X``, that is a pressure
+  ``|c| omega X / A_e``; the drive builds pressure at the mode frequency through the
+  motor and pump alone (the piston held), at ``|P_e / u_e|`` pascal per volt.
+
+A user reads from it how much of the tracking error no controller within the bus voltage
+can remove, and can compare another actuator.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..plant.params import PlantParams
+
+__all__ = ["PistonModePoint", "PistonModeSweep", "piston_mode_sweep", "DEFAULT_VELOCITIES"]
+
+#: Piston velocities of the sweep [m/s]: from well inside the tanh smoothing to beyond the
+#: Stribeck branch of li2018 (beta = 1 mm/s, alpha = 10 mm/s), log-spaced.
+DEFAULT_VELOCITIES = tuple(float(v) for v in np.logspace(-4, np.log10(0.3), 61))
+
+
+@dataclass(frozen=True)
+class PistonModePoint:
+    """The plant linearised at piston velocity ``v`` [m/s]."""
+
+    v: float
+    friction_slope: float  # dF_f/dv [N s/m]
+    growth_rate: float     # largest real part of the modes other than the position integrator [1/s]
+    frequency_hz: float    # that mode's frequency [Hz] (0 for a real mode)
+
+
+@dataclass(frozen=True)
+class PistonModeSweep:
+    """A velocity sweep of the plant's fastest mode (:func:`piston_mode_sweep`)."""
+
+    plant: str
+    points: tuple[PistonModePoint, ...]
+    A_e: float                # piston area [m^2]
+    pressure_per_volt: float  # |P_e / u_e| at the fastest mode's frequency, piston held [Pa/V]
+
+    @property
+    def growing(self) -> tuple[PistonModePoint, ...]:
+        """The points where a mode grows (growth rate > 0)."""
+        return tuple(p for p in self.points if p.growth_rate > 0)
+
+    @property
+    def band(self) -> tuple[float, float] | None:
+        """``(v_low, v_high)``: the lowest and highest swept velocities where a mode grows."""
+        g = self.growing
+        return (g[0].v, g[-1].v) if g else None
+
+    @property
+    def fastest(self) -> PistonModePoint:
+        """The point of largest growth rate."""
+        return max(self.points, key=lambda p: p.growth_rate)
+
+    @property
+    def steepest_fall(self) -> PistonModePoint:
+        """The point of most negative friction slope."""
+        return min(self.points, key=lambda p: p.friction_slope)
+
+    @property
+    def pressure_per_um(self) -> float:
+        """Pressure amplitude [Pa] that damps 1 um of oscillation at the fastest mode's
+        frequency against the steepest friction fall, ``|c| omega 1e-6 / A_e``."""
+        c = min(self.steepest_fall.friction_slope, 0.0)
+        return abs(c) * 2 * np.pi * self.fastest.frequency_hz * 1e-6 / self.A_e
+
+    @property
+    def volts_per_um(self) -> float:
+        """Command amplitude [V] at the mode frequency that builds :attr:`pressure_per_um`."""
+        return self.pressure_per_um / self.pressure_per_volt
+
+    def summary(self) -> str:
+        """One sentence: the band, the fastest growth and what damping a micrometre costs."""
+        if self.band is None:
+            return (f"no mode grows at any swept velocity "
+                    f"({self.points[0].v:g} to {self.points[-1].v:g} m/s)")
+        lo, hi = self.band
+        f = self.fastest
+        return (f"a mode grows for piston speeds {lo * 1e3:.3g} to {hi * 1e3:.3g} mm/s "
+                f"(the friction's falling branch); fastest at {f.v * 1e3:.3g} mm/s, growth rate "
+                f"{f.growth_rate:.3g} 1/s at {f.frequency_hz:.0f} Hz; damping 1 um of it takes "
+                f"{self.pressure_per_um / 1e3:.3g} kPa of pressure, about {self.volts_per_um:.0f} V "
+                f"of command at that frequency")
+
+
+def piston_mode_sweep(plant: PlantParams, velocities=DEFAULT_VELOCITIES) -> PistonModeSweep:
+    """The plant's fastest mode at each piston velocity in ``velocities`` [m/s].
+
+    The plant is linearised at rest pressure, speed and current, at velocity ``v``, with a
+    command beyond the dead zone (where its slope is ``m_p``). The position is a pure
+    integrator of the velocity. Its zero eigenvalue says nothing of the damping, so the
+    modes are those of the velocity, pressure, speed and current block.
+    """
+    from ..numeric.functions import linearize_plant
+
+    v = np.asarray(velocities, dtype=float)
+    if v.ndim != 1 or v.size == 0 or not np.all(np.isfinite(v)) or np.any(v < 0):
+        raise ValueError("velocities must be a non-empty list of finite speeds >= 0 [m/s]")
+    u_op = float(plant.b_p) + 1.0  # 1 V beyond the positive break point
+    points = []
+    for vk in np.sort(v):
+        A, B, _ = linearize_plant(plant, x0=[0.0, vk, 0.0, 0.0, 0.0], u0=u_op)
+        ev = np.linalg.eigvals(A[1:, 1:])
+        lam = ev[np.argmax(ev.real)]
+        points.append(PistonModePoint(
+            v=float(vk),
+            friction_slope=float(-A[1, 1] * plant.m_e - plant.B_e),  # m dv/dt = ... - B_e v - F_f(v)
+            growth_rate=float(lam.real),
+            frequency_hz=float(abs(lam.imag) / (2 * np.pi)),
+        ))
+    fastest = max(points, key=lambda p: p.growth_rate)
+    # The drive's own pressure authority: the (P_e, w_e, i_e) block with the piston held.
+    w = 2 * np.pi * fastest.frequency_hz
+    G = np.linalg.solve(1j * w * np.eye(3) - A[2:, 2:], B[2:])
+    return PistonModeSweep(plant.source, tuple(points), float(plant.A_e), float(abs(G[0, 0])))
