@@ -235,3 +235,30 @@ def test_noise_seeds_are_runs_of_their_own():
     ideal = build_problem(TuningConfig(controller="pid", noise_seeds=3, sensors="ideal", **FAST), PLANT)
     same = np.asarray(ideal.terms_function(0.25)(ideal.x0)[0]).ravel()
     assert len(set(same.round(12))) == 1  # without noise the seeds are the same run
+
+
+def test_a_stage_with_no_feasible_iterate_keeps_the_least_violating_one_not_the_start():
+    """A robust VDC tune once reported 30 iterations and wrote the start gains: no iterate
+    met FEAS_TOL, so the stage fell back to its starting point. The callback keeps the
+    least violating iterate (ties by cost) for that case."""
+    import casadi as ca
+
+    from eha_design.tuning.tuner import FEAS_TOL, _Progress
+
+    cb = _Progress(2, 1, lambda s: None, [], 0.0)
+    names = ca.nlpsol_out()
+
+    def iterate(x, f, g):
+        d = {"x": np.array(x, float), "f": f, "g": np.array([g], float)}
+        cb._eval([d.get(n, np.zeros(0)) for n in names])
+
+    iterate([0.0, 0.0], -5.0, 1.08)     # the start, infeasible
+    iterate([1.0, 0.0], -7.0, 1.0 + 3e-5)
+    iterate([2.0, 0.0], -7.5, 1.002)
+    iterate([3.0, 0.0], -6.0, 1.0 + 3e-5)  # as little violation, worse cost
+    assert cb.best is None
+    x, note = cb.kept()
+    assert list(x) == [1.0, 0.0] and "least violating" in note and "3e-05" in note
+    iterate([4.0, 0.0], -6.5, 1.0 + FEAS_TOL / 2)  # feasible: it is the best
+    x, note = cb.kept()
+    assert list(x) == [4.0, 0.0] and note == ""

@@ -720,9 +720,15 @@ def _run_stage(prob: TuningProblem, f_terms: ca.Function, x: np.ndarray, budget:
         status = {"Solve_Succeeded": "converged", "Solved_To_Acceptable_Level": "converged",
                   "Maximum_Iterations_Exceeded": "max_iter",
                   "Maximum_WallTime_Exceeded": "max_time"}.get(st["return_status"], st["return_status"])
-        # IPOPT returns its last iterate; the best feasible one it visited is kept.
-        if cb.best is not None:
-            x = cb.best
+        # IPOPT returns its last iterate; the best feasible one it visited is kept. When
+        # none met FEAS_TOL (an infeasible start that IPOPT approaches from outside), the
+        # least violating one is kept, never silently the start: the validation then
+        # judges its real limits.
+        kept, note = cb.kept()
+        if kept is not None:
+            x = kept
+        if note:
+            say(note)
         n_it = int(st.get("iter_count", 0))
         used += n_it
         budget -= n_it
@@ -825,7 +831,8 @@ def _validate(config: TuningConfig, prob: TuningProblem, plant: PlantParams, g_b
 
 
 class _Progress(ca.Callback):
-    """IPOPT iteration callback: a progress line per iteration, and the best feasible iterate."""
+    """IPOPT iteration callback: a progress line per iteration, the best feasible iterate,
+    and the least violating one (for a stage in which none is feasible)."""
 
     def __init__(self, nx: int, ng: int, say: Callable[[str], None], history: list, t0: float):
         ca.Callback.__init__(self)
@@ -833,8 +840,19 @@ class _Progress(ca.Callback):
         self.it = 0
         self.best: np.ndarray | None = None
         self.best_f = math.inf
+        self.least: tuple[float, float, np.ndarray] | None = None  # (violation, cost, x)
         self.interrupted = False
         self.construct("tune_progress", {})
+
+    def kept(self) -> tuple[np.ndarray | None, str]:
+        """The iterate a stage ends with: the best feasible one, else the least violating
+        one (with a note saying so); ``None`` before any iteration."""
+        if self.best is not None:
+            return self.best, ""
+        if self.least is not None:
+            return self.least[2], (f"  no iterate met the limits to {FEAS_TOL:g}; kept the least violating "
+                                   f"one (violation {self.least[0]:.3g}, cost {self.least[1]:.5g})")
+        return None, ""
 
     def get_n_in(self) -> int:
         return ca.nlpsol_n_out()
@@ -876,6 +894,8 @@ class _Progress(ca.Callback):
         self.history.append((self.it, f, viol, el))
         if viol <= FEAS_TOL and np.isfinite(f) and f < self.best_f:
             self.best_f, self.best = f, np.asarray(d["x"]).ravel().copy()
+        if np.isfinite(f) and (self.least is None or (viol, f) < self.least[:2]):
+            self.least = (viol, f, np.asarray(d["x"]).ravel().copy())
         self.say(f"  iter {self.it:3d}  cost {f:.5g}  limit violation {viol:.3g}  {el:6.1f} s")
         self.it += 1
         return [0]
