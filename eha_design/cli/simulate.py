@@ -59,8 +59,12 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--derivatives", choices=("filter", "exact"), default=None,
                    help="VDC: how the required signals' derivatives are formed (ignored by pid, rsmc)")
     add_sensor_arguments(p)
+    p.add_argument("--integrator", default=None, metavar="NAME",
+                   help="the plant's integrator between samples: rk4 (default) or a linearly implicit "
+                   "Rosenbrock method ros2, ros3, ros3p (exact Jacobian; cheaper, less accurate at the "
+                   "default steps: see eha_design.sim.simulation)")
     p.add_argument("--n-sub", type=int, default=None, metavar="N",
-                   help="RK4 sub-steps per sample period (default 10)")
+                   help="integration steps per sample period (default 10)")
     p.add_argument("--out", type=Path, default=None,
                    help="output folder with --case (default out/case<N>_<controller>)")
     p.add_argument("--json", action="store_true",
@@ -83,7 +87,7 @@ def _run_simulate(args: argparse.Namespace) -> int:
 def _run_open_loop(args: argparse.Namespace) -> int:
     from ..errors import CaseError
     from ..plant.params import load_plant
-    from ..sim.simulation import N_SUB_DEFAULT, check_duration, simulate_open_loop
+    from ..sim.simulation import check_duration, simulate_open_loop
 
     if args.controller != "open-loop":
         raise CaseError(f"--controller {args.controller} needs --case N (1-5)")
@@ -92,12 +96,12 @@ def _run_open_loop(args: argparse.Namespace) -> int:
             raise CaseError(f"--{opt} needs --case N")
     if args.json:
         raise CaseError("--json needs --case N")
-    n_sub = _n_sub(args.n_sub, N_SUB_DEFAULT)
+    integrator, n_sub = _integration(args)
     plant = load_plant(args.plant)
     duration = 0.5 if args.duration is None else args.duration
     check_duration(duration)
     check_out_file(args.csv, "--csv")
-    traj = simulate_open_loop(plant, args.voltage, duration, n_sub=n_sub)
+    traj = simulate_open_loop(plant, args.voltage, duration, n_sub=n_sub, integrator=integrator)
     if args.csv is not None:
         traj.write_csv(args.csv)
     x = traj.x[-1]
@@ -122,6 +126,17 @@ def _n_sub(value: int | None, default: int) -> int:
     return value
 
 
+def _integration(args: argparse.Namespace) -> tuple[str, int]:
+    """``(integrator, n_sub)`` of ``--integrator`` and ``--n-sub``, checked (CaseError, exit 2)."""
+    from ..errors import CaseError
+    from ..sim.simulation import INTEGRATOR_DEFAULT, INTEGRATORS, N_SUB_DEFAULT
+
+    integrator = INTEGRATOR_DEFAULT if args.integrator is None else args.integrator
+    if integrator not in INTEGRATORS:
+        raise CaseError(f"--integrator {integrator!r} is not known (known: {', '.join(INTEGRATORS)})")
+    return integrator, _n_sub(args.n_sub, N_SUB_DEFAULT)
+
+
 def _run_case(args: argparse.Namespace) -> int:
     from ..sim.cases import get_case
     from ..controllers.open_loop import open_loop_controller
@@ -131,7 +146,7 @@ def _run_case(args: argparse.Namespace) -> int:
     from ..sim.metrics import compute_metrics
     from ..plant.params import load_plant
     from ..controllers.sensors import load_sensors
-    from ..sim.simulation import N_SUB_DEFAULT, simulate_closed_loop
+    from ..sim.simulation import INTEGRATOR_DEFAULT, simulate_closed_loop
 
     # --- every input first: nothing is written before all of them are good ---------------
     case = get_case(args.case)
@@ -140,7 +155,7 @@ def _run_case(args: argparse.Namespace) -> int:
     if args.csv is not None:
         raise CaseError("--csv is for open loop without --case; with --case the trajectory "
                         "goes to --out DIR/trajectory.csv")
-    n_sub = _n_sub(args.n_sub, N_SUB_DEFAULT)
+    integrator, n_sub = _integration(args)
     plant = load_plant(args.plant)
     profile = load_sensors(args.sensors)
     if args.noise_seed < 0:
@@ -161,7 +176,7 @@ def _run_case(args: argparse.Namespace) -> int:
     # --- run --------------------------------------------------------------------------------
     t0 = time.perf_counter()
     traj = simulate_closed_loop(ctrl, plant, case, gvec, n_sub=n_sub, sensors=profile,
-                                seed=args.noise_seed, jit=None)
+                                seed=args.noise_seed, jit=None, integrator=integrator)
     elapsed = time.perf_counter() - t0
     metrics = compute_metrics(traj, case, name, case.true_plant(plant))
     report = {
@@ -171,6 +186,7 @@ def _run_case(args: argparse.Namespace) -> int:
         "duration_s": case.duration,
         "Ts_s": case.Ts,
         "n_sub": n_sub,
+        **({} if integrator == INTEGRATOR_DEFAULT else {"integrator": integrator}),
         "sensor_profile": profile.to_dict(),
         "controller_options": dict(ctrl.options),
         "gains": dict(gains.values) if isinstance(gains, GainSet) else {},

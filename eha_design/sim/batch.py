@@ -30,10 +30,13 @@ from ..errors import CaseError
 from ..plant.params import PlantParams
 from .simulation import (
     CHUNK,
+    INTEGRATOR_DEFAULT,
     N_SUB_DEFAULT,
     Trajectory,
     _gain_vector,
+    _integration_words,
     _profile,
+    check_integrator,
     closed_loop_step_function,
     divergence_check,
     initial_loop_state,
@@ -50,7 +53,7 @@ _BATCHED: dict = {}
 
 def batch_chunk_function(controller: "SampledController", size: int, n_sub: int = N_SUB_DEFAULT,
                          sensors=None, jit: bool = True, readings: bool = True,
-                         full_logs: bool = True) -> ca.Function:
+                         full_logs: bool = True, integrator: str = INTEGRATOR_DEFAULT) -> ca.Function:
     """``chunk(Z0[nz x B], R[6 x C], F_true, F_meas[1 x C], W[12 x B C], g, q, P[np x B], mask[1 x C],
     last[1 x C]) -> (z_end[nz x B], X[5 x B C], U[1 x B C], log_bad[nl x B], log_last[nl x B], LOG, Y)``:
     :data:`CHUNK` samples of ``size`` runs (kept for this process). Column ``k B + b`` of a
@@ -64,15 +67,17 @@ def batch_chunk_function(controller: "SampledController", size: int, n_sub: int 
     8 VDC runs when the controller's 92 states and 51 logs left it whole.)
 
     ``jit``: compiled by the C compiler (several seconds once; falls back to CasADi's
-    virtual machine without a compiler, the same numbers)."""
+    virtual machine without a compiler, the same numbers). ``integrator``, ``n_sub``: the
+    plant's integration between samples (:func:`~eha_design.sim.simulation.plant_sample_function`)."""
     profile = _profile(controller, sensors)
-    key = (id(controller.step), int(size), int(n_sub), repr(profile.to_dict()), bool(jit), bool(readings),
+    integrator, n_sub = check_integrator(integrator, n_sub)
+    key = (id(controller.step), int(size), n_sub, integrator, repr(profile.to_dict()), bool(jit), bool(readings),
            bool(full_logs))
     hit = _BATCHED.get(key)
     if hit is not None and hit[0] is controller.step:
         return hit[1]
     B = int(size)
-    step = closed_loop_step_function(controller, n_sub, sensors=profile)
+    step = closed_loop_step_function(controller, n_sub, sensors=profile, integrator=integrator)
     mapped = step.map("loop_batch", "serial", B, _SHARED_INPUTS, []) if B > 1 else step
     acc = mapped.mapaccum("loop_batch_chunk", CHUNK)
     args = acc.mx_in()
@@ -123,6 +128,7 @@ def simulate_batch(
     size: int | None = None,
     readings: bool = True,
     logs: str = "full",
+    integrator: str = INTEGRATOR_DEFAULT,
 ) -> list[Trajectory]:
     """:func:`~eha_design.sim.simulation.simulate_closed_loop` of ``controller`` on ``case``
     for each ``(plants_true[b], seeds[b])``, all runs in one batch.
@@ -140,6 +146,8 @@ def simulate_batch(
     ``readings`` ``None``, and ``logs="final"`` keeps of each log column its value at
     ``t_N`` only (``extra[name]`` of length 1; the metrics read the estimates' final values).
     Every log is checked to be finite over the run either way, as in :func:`simulate_closed_loop`.
+
+    ``integrator``, ``n_sub``: as :func:`simulate_closed_loop`'s.
     """
     n_runs = len(plants_true)
     if n_runs == 0 or len(seeds) != n_runs:
@@ -158,7 +166,8 @@ def simulate_batch(
         jit = True
     if logs not in ("full", "final"):
         raise CaseError(f"logs = {logs!r} must be 'full' or 'final'")
-    f = batch_chunk_function(controller, B, n_sub, profile, bool(jit), readings, logs == "full")
+    integrator, n_sub = check_integrator(integrator, n_sub)
+    f = batch_chunk_function(controller, B, n_sub, profile, bool(jit), readings, logs == "full", integrator)
 
     pad = list(range(n_runs)) + [n_runs - 1] * (B - n_runs)
     P = np.column_stack([np.asarray(plants_true[b].as_vector(), dtype=float) for b in pad])
@@ -207,7 +216,7 @@ def simulate_batch(
             t=case.t.copy(), x=x, u=u.copy(), x_ref=np.array(R[0]), F_load=np.array(case.F_load),
             status="diverged" if reason else "ok",
             message=reason or f"case {case.number}, controller {controller.name}, {N} samples, "
-                              f"n_sub = {n_sub}, sensors {profile.name}",
+                              f"{_integration_words(integrator, n_sub)}, sensors {profile.name}",
             extra={name: LOG[k, :, b].copy() for k, name in enumerate(controller.log_names)},
             sensors=profile.name, seed=int(seeds[b]),
             readings=Y[:, :, b].T.copy() if readings else None, c0=Z0[5:5 + nc, b].copy()))

@@ -1,6 +1,6 @@
 """Sampled-data simulation of the EHA plant: one engine for open and closed loop.
 
-The plant is integrated between samples by the classical fourth-order Runge-Kutta
+The plant is integrated between samples, by default, by the classical fourth-order Runge-Kutta
 scheme with ``n_sub`` fixed sub-steps per sample period ``Ts``; the input is held
 constant over a sample (zero-order hold). The per-sample map is a CasADi ``Function``
 (``mapaccum`` over the horizon), so the same object is evaluated here, differentiated
@@ -47,6 +47,9 @@ if TYPE_CHECKING:  # imported for annotations only: simulation does not depend o
 #: Default RK4 sub-steps per sample period.
 N_SUB_DEFAULT = 10
 
+#: The default integrator (the shipped numbers are computed with it).
+INTEGRATOR_DEFAULT = "rk4"
+
 CSV_HEADER = ("t", "x", "v", "P", "w", "i", "u", "x_ref", "F_load")
 
 
@@ -72,13 +75,170 @@ def rk4_step(f: ca.Function, h: float, n_sub: int) -> ca.Function:
     return ca.Function("plant_sample", [x, u, F, p], [xk], ["x", "u", "F_e", "p"], ["x_next"])
 
 
+# --- Rosenbrock methods ---------------------------------------------------------------------
+@dataclass(frozen=True)
+class RosenbrockTableau:
+    """An ``s``-stage Rosenbrock method in the transformed variables of Hairer & Wanner,
+    *Solving ODEs II*, 2nd ed., Sec. IV.7, eq. (7.25) (the form KPP's and RODAS's codes use).
+    For the autonomous ``y' = f(y)`` (the input and the load are held over a sample) one
+    step of size ``h`` from ``y`` with ``J = f'(y)`` is
+
+        (I/(h gamma) - J) U_i = f(y + sum_{j<i} a_ij U_j) + sum_{j<i} (c_ij/h) U_j,
+        y_next = y + sum_i m_i U_i.
+
+    ``new_f[i]`` False: stage ``i`` reuses the previous stage's ``f`` (its ``a_i.`` row
+    equals the previous one). One factorisation of ``I/(h gamma) - J`` serves every stage.
+    """
+
+    name: str
+    order: int
+    gamma: float
+    a: tuple[tuple[float, ...], ...]  # a[i][j], j < i (row 0 empty)
+    c: tuple[tuple[float, ...], ...]  # c[i][j], j < i
+    m: tuple[float, ...]
+    new_f: tuple[bool, ...]
+    source: str
+
+
+_G2 = 1.0 + 1.0 / math.sqrt(2.0)
+#: ROS2: 2 stages, order 2 for any Jacobian (a W-method), L-stable. Verwer, Spee, Blom,
+#: Hundsdorfer, "A second-order Rosenbrock method applied to photochemical dispersion
+#: problems", SIAM J. Sci. Comput. 20 (1999) 1456-1480, with gamma = 1 + 1/sqrt(2); in the
+#: transformed variables as in Sandu et al. (1997, below) and KPP.
+ROS2 = RosenbrockTableau(
+    "ros2", 2, _G2, a=((), (1.0 / _G2,)), c=((), (-2.0 / _G2,)),
+    m=(3.0 / (2.0 * _G2), 1.0 / (2.0 * _G2)), new_f=(True, True),
+    source="Verwer et al., SIAM J. Sci. Comput. 20 (1999)")
+#: ROS3: 3 stages, 2 evaluations of f, order 3, L-stable. Sandu, Verwer, Blom, Spee,
+#: Carmichael, Potra, "Benchmarking stiff ODE solvers for atmospheric chemistry problems
+#: II: Rosenbrock solvers", Atmos. Environ. 31 (1997) 3459-3472, Table (ROS3); the
+#: coefficients as KPP prints them.
+ROS3 = RosenbrockTableau(
+    "ros3", 3, 0.43586652150845899941601945119356,
+    a=((), (1.0,), (1.0, 0.0)),
+    c=((), (-0.10156171083877702091975600115545e+01,),
+       (0.40759956452537699824805835358067e+01, 0.92076794298330791242156818474003e+01)),
+    m=(1.0, 0.61697947043828245592553615689730e+01, -0.42772256543218573326238373806514),
+    new_f=(True, True, False),
+    source="Sandu et al., Atmos. Environ. 31 (1997)")
+#: ROS3P: 3 stages, order 3 (also for parabolic PDEs), A-stable but not L-stable
+#: (|R(inf)| = 0.73). Lang & Verwer, "ROS3P - an accurate third-order Rosenbrock solver
+#: designed for parabolic problems", BIT 41 (2001) 731-738, gamma = 1/2 + sqrt(3)/6.
+ROS3P = RosenbrockTableau(
+    "ros3p", 3, 0.5 + math.sqrt(3.0) / 6.0,
+    a=((), (1.267949192431123,), (1.267949192431123, 0.0)),
+    c=((), (-1.607695154586736,), (-3.464101615137755, -1.732050807568877)),
+    m=(2.0, 0.5773502691896258, 0.4226497308103742),
+    new_f=(True, True, False),
+    source="Lang & Verwer, BIT 41 (2001)")
+
+ROSENBROCK = {t.name: t for t in (ROS2, ROS3, ROS3P)}
+#: The integrators of the plant between samples, with their classical order.
+INTEGRATORS = {"rk4": 4, **{t.name: t.order for t in ROSENBROCK.values()}}
+
+
+def _lu_factor(G: ca.SX) -> tuple[list, list]:
+    """Gaussian elimination of the square SX matrix ``G`` without pivoting, entry by entry:
+    ``(L, U)`` as lists of rows of SX scalars. SX drops products with structural zeros, so
+    the elimination costs what ``G``'s sparsity costs (here: the plant's Jacobian is
+    tridiagonal in ``(v, P, w, i)`` plus ``x' = v``).
+
+    No pivoting is safe for ``G = I/(h gamma) - J`` of this plant: the diagonal of ``-J`` is
+    non-negative except the friction slope, which ``1/(h gamma)`` dominates at the step sizes
+    used, and every coupling pair ``J_kl J_lk`` is negative (a pressure pushes the piston, the
+    piston compresses the oil, ...), so each pivot is at least its diagonal entry."""
+    n = G.size1()
+    A = [[G[i, j] for j in range(n)] for i in range(n)]
+    L = [[ca.SX(1.0) if i == j else ca.SX(0.0) for j in range(n)] for i in range(n)]
+    for k in range(n):
+        for i in range(k + 1, n):
+            if A[i][k].is_zero():
+                continue
+            L[i][k] = A[i][k] / A[k][k]
+            for j in range(k + 1, n):
+                if not A[k][j].is_zero():
+                    A[i][j] = A[i][j] - L[i][k] * A[k][j]
+            A[i][k] = ca.SX(0.0)
+    return L, A
+
+
+def _lu_solve(L: list, U: list, b: ca.SX) -> ca.SX:
+    """``G^-1 b`` from :func:`_lu_factor`'s factors: forward, then back substitution."""
+    n = len(L)
+    y = [b[i] for i in range(n)]
+    for i in range(n):
+        for j in range(i):
+            if not L[i][j].is_zero():
+                y[i] = y[i] - L[i][j] * y[j]
+    for i in reversed(range(n)):
+        for j in range(i + 1, n):
+            if not U[i][j].is_zero():
+                y[i] = y[i] - U[i][j] * y[j]
+        y[i] = y[i] / U[i][i]
+    return ca.vertcat(*y)
+
+
+def rosenbrock_step(f: ca.Function, h: float, n_sub: int, tableau: RosenbrockTableau = ROS2) -> ca.Function:
+    """``plant_sample(x, u, F_e, p) -> x_next``: ``n_sub`` steps of size ``h/n_sub`` of the
+    Rosenbrock method ``tableau`` (:class:`RosenbrockTableau`), with the exact Jacobian
+    ``J = df/dx`` (CasADi's algorithmic differentiation of ``f``) at the start of each step
+    and the linear systems solved inside the expression graph (:func:`_lu_factor`).
+
+    The same signature as :func:`rk4_step`; the friction's ``|v|`` has the derivative
+    ``sign(v)`` (0 at ``v = 0``, where its factor ``tanh(v/beta)`` vanishes), so ``J`` is
+    finite everywhere, the friction slope at rest being ``F_s/beta``.
+    """
+    nx = f.size1_in(0)
+    x = ca.SX.sym("x", nx)
+    u = ca.SX.sym("u")
+    F = ca.SX.sym("F_e")
+    p = ca.SX.sym("p", f.size1_in(3))
+    xs = ca.SX.sym("xs", nx)
+    fx = f(xs, u, F, p)
+    rhs_jac = ca.Function("rhs_jac", [xs, u, F, p], [fx, ca.jacobian(fx, xs)])
+    dt = h / n_sub
+    g = tableau.gamma
+    s = len(tableau.m)
+    xk = x
+    for _ in range(n_sub):
+        f0, J = rhs_jac(xk, u, F, p)
+        L, U = _lu_factor(ca.SX.eye(nx) / (dt * g) - J)
+        stages: list[ca.SX] = []
+        fi = f0
+        for i in range(s):
+            if i > 0 and tableau.new_f[i]:
+                fi = f(xk + sum((tableau.a[i][j] * stages[j] for j in range(i) if tableau.a[i][j]), ca.SX.zeros(nx)),
+                       u, F, p)
+            b = fi + sum((tableau.c[i][j] / dt * stages[j] for j in range(i)), ca.SX.zeros(nx))
+            stages.append(_lu_solve(L, U, b))
+        xk = xk + sum((tableau.m[i] * stages[i] for i in range(s)), ca.SX.zeros(nx))
+    return ca.Function("plant_sample", [x, u, F, p], [xk], ["x", "u", "F_e", "p"], ["x_next"])
+
+
+def check_integrator(integrator: str, n_sub) -> tuple[str, int]:
+    """``(integrator, n_sub)`` checked, or :class:`~eha_design.errors.CaseError` (one line):
+    an integrator of :data:`INTEGRATORS`, a positive integer of steps per sample."""
+    if not isinstance(integrator, str) or integrator not in INTEGRATORS:
+        raise CaseError(f"unknown integrator {integrator!r} (known: {', '.join(INTEGRATORS)})")
+    if isinstance(n_sub, bool) or not (isinstance(n_sub, (int, np.integer)) and n_sub >= 1):
+        raise CaseError(f"n_sub = {n_sub!r} must be a positive integer")
+    return integrator, int(n_sub)
+
+
 @lru_cache(maxsize=None)
-def plant_sample_function(Ts: float = TS_DEFAULT, n_sub: int = N_SUB_DEFAULT, smooth: bool = False) -> ca.Function:
+def plant_sample_function(Ts: float = TS_DEFAULT, n_sub: int = N_SUB_DEFAULT, smooth: bool = False,
+                          integrator: str = INTEGRATOR_DEFAULT) -> ca.Function:
     """The plant advanced by one sample period with zero-order-held input (cached).
 
     ``smooth=True``: the tuning surrogate (:func:`eha_design.numeric.functions.plant_function`).
+    ``integrator``: ``"rk4"`` (:func:`rk4_step`, the default) or a Rosenbrock method of
+    :data:`ROSENBROCK` (:func:`rosenbrock_step`), ``n_sub`` steps per sample either way.
     """
-    return rk4_step(plant_function(smooth), Ts, n_sub)
+    integrator, n_sub = check_integrator(integrator, n_sub)
+    f = plant_function(smooth)
+    if integrator == "rk4":
+        return rk4_step(f, Ts, n_sub)
+    return rosenbrock_step(f, Ts, n_sub, ROSENBROCK[integrator])
 
 
 @dataclass(frozen=True)
@@ -190,6 +350,7 @@ def simulate_open_loop(
     Ts: float = TS_DEFAULT,
     n_sub: int = N_SUB_DEFAULT,
     x0: np.ndarray | None = None,
+    integrator: str = INTEGRATOR_DEFAULT,
 ) -> Trajectory:
     """Apply a constant commanded voltage from ``t = 0`` to the plant at rest.
 
@@ -202,15 +363,18 @@ def simulate_open_loop(
     duration : float
         Simulated time [s].
     Ts, n_sub : float, int
-        Sample period [s] and RK4 sub-steps per sample.
+        Sample period [s] and integration steps per sample.
     x0 : ndarray, optional
         Initial state; default at rest.
+    integrator : str
+        The plant's integrator between samples (:data:`INTEGRATORS`; default RK4).
     """
     if not np.isfinite(voltage):
         raise CaseError(f"voltage = {voltage!r} is not a finite number [V]")
     n = check_duration(duration, Ts)
     x0 = np.zeros(5) if x0 is None else np.asarray(x0, dtype=float)
-    step = plant_sample_function(float(Ts), int(n_sub))
+    integrator, n_sub = check_integrator(integrator, n_sub)
+    step = plant_sample_function(float(Ts), n_sub, False, integrator)
     traj = step.mapaccum("plant_traj", n)
     X = np.asarray(traj(x0, np.full((1, n), float(voltage)), np.zeros((1, n)), plant.as_vector()))
     x = np.vstack([x0, X.T])
@@ -231,6 +395,7 @@ def simulate_open_loop(
 def closed_loop_step_function(
     controller: "SampledController", n_sub: int = N_SUB_DEFAULT, Ts: float | None = None,
     smooth: bool = False, sensors: "SensorProfile | None" = None,
+    integrator: str = INTEGRATOR_DEFAULT, plant_step: ca.Function | None = None,
 ) -> ca.Function:
     """``loop_step(z, r, F_true, F_meas, w, g, q, p) -> (z_next, u, log, y)``: one closed-loop sample.
 
@@ -250,17 +415,25 @@ def closed_loop_step_function(
     controller : SampledController
         The controller; its ``step`` is called symbolically.
     n_sub : int
-        RK4 sub-steps per sample.
+        Integration steps per sample.
     Ts : float, optional
         Sample period [s]; default ``controller.Ts``.
     smooth : bool
         Use the smooth surrogate plant and quantiser (tuning); the default is the exact plant.
     sensors : SensorProfile, optional
         Default: the controller's own (``controller.sensors``), else ideal.
+    integrator : str
+        The plant's integrator between samples (:data:`INTEGRATORS`; default RK4).
+    plant_step : casadi.Function, optional
+        Replaces the plant's per-sample map ``(x, u, F_e, p) -> x_next``
+        (:func:`plant_sample_function` of ``n_sub``, ``smooth``, ``integrator``): a reference
+        solution advances the plant itself (``tests/reference_loop.py``).
     """
     profile = _profile(controller, sensors)
     Ts = float(controller.Ts if Ts is None else Ts)
-    plant_step = plant_sample_function(Ts, int(n_sub), bool(smooth))
+    if plant_step is None:
+        integrator, n_sub = check_integrator(integrator, n_sub)
+        plant_step = plant_sample_function(Ts, n_sub, bool(smooth), integrator)
     nc = len(controller.state_names)
     ng = len(controller.gain_names)
     npar = plant_step.size1_in(3)
@@ -298,6 +471,7 @@ def closed_loop_step_function(
 def closed_loop_function(
     controller: "SampledController", n_samples: int, n_sub: int = N_SUB_DEFAULT,
     Ts: float | None = None, smooth: bool = False, sensors: "SensorProfile | None" = None,
+    integrator: str = INTEGRATOR_DEFAULT,
 ) -> ca.Function:
     """``closed_loop(z0, R[6xN], F_true[1xN], F_meas[1xN], W[12xN], g, q, p) -> (Z[nz x N], U[1xN], LOG[nl x N], Y[6xN])``.
 
@@ -305,7 +479,7 @@ def closed_loop_function(
     column ``k`` of ``Z`` is the state at sample ``k+1``, column ``k`` of ``U``/``LOG``
     the controller's output at sample ``k``. ``g``, ``q``, ``p`` are broadcast.
     """
-    return closed_loop_step_function(controller, n_sub, Ts, smooth, sensors).mapaccum(
+    return closed_loop_step_function(controller, n_sub, Ts, smooth, sensors, integrator).mapaccum(
         "closed_loop", int(n_samples))
 
 
@@ -381,7 +555,8 @@ def _run_chunked_dm(run: ca.Function, z: np.ndarray, cols: list, rest: list, n_o
 
 
 def compiled_loop_step(controller: "SampledController", n_sub: int = N_SUB_DEFAULT,
-                       sensors: "SensorProfile | None" = None) -> ca.Function:
+                       sensors: "SensorProfile | None" = None,
+                       integrator: str = INTEGRATOR_DEFAULT) -> ca.Function:
     """:func:`closed_loop_step_function` compiled by the C compiler (through the on-disk
     cache, :mod:`eha_design.numeric.cache`; kept for this process). Without a compiler
     (or when compiling fails) the loop runs in CasADi's VM, the same numbers slower, and
@@ -389,16 +564,23 @@ def compiled_loop_step(controller: "SampledController", n_sub: int = N_SUB_DEFAU
     from ..numeric.functions import jit_function
 
     profile = _profile(controller, sensors)
-    key = (id(controller.step), int(n_sub), repr(profile.to_dict()))
+    integrator, n_sub = check_integrator(integrator, n_sub)
+    key = (id(controller.step), n_sub, integrator, repr(profile.to_dict()))
     hit = _COMPILED.get(key)
     if hit is None or hit[0] is not controller.step:
-        step = closed_loop_step_function(controller, n_sub, sensors=profile)
+        step = closed_loop_step_function(controller, n_sub, sensors=profile, integrator=integrator)
         try:
             step = jit_function(step)
         except RuntimeError as exc:
             _note_vm(str(exc).splitlines()[0] if str(exc) else "no C compiler")
         hit = _COMPILED[key] = (controller.step, step)
     return hit[1]
+
+
+def _integration_words(integrator: str, n_sub: int) -> str:
+    """How a run's message names its integration: ``n_sub = 10`` for the default RK4 (the
+    message the shipped runs print), else ``ros2 x 1``."""
+    return f"n_sub = {n_sub}" if integrator == INTEGRATOR_DEFAULT else f"{integrator} x {n_sub}"
 
 
 _NOTED: set = set()
@@ -472,6 +654,7 @@ def simulate_closed_loop(
     sensors: "str | Path | SensorProfile | None" = None,
     seed: int = 0,
     jit: bool | None = None,
+    integrator: str = INTEGRATOR_DEFAULT,
 ) -> Trajectory:
     """Run ``controller`` against the plant on ``case``; a diverged run is data, not an error.
 
@@ -490,7 +673,7 @@ def simulate_closed_loop(
         What the controller believes (its ``q``); default ``plant_true`` before the case's
         modification.
     n_sub : int
-        RK4 sub-steps per sample period.
+        Integration steps per sample period.
     F_meas : ndarray, shape (N+1,), optional
         The load force at the load cell; default the true one (its reading then passes
         the profile's load-cell model).
@@ -504,6 +687,9 @@ def simulate_closed_loop(
         (:func:`compiled_loop_step`, cached on disk, so the compile is paid once per
         machine): the same arithmetic, many times faster; falls back to CasADi's VM with a
         note without a compiler. ``False``: CasADi's VM.
+    integrator : str
+        The plant's integrator between samples (:data:`INTEGRATORS`): ``"rk4"`` (the
+        default) or a Rosenbrock method (:data:`ROSENBROCK`).
 
     Returns
     -------
@@ -516,8 +702,7 @@ def simulate_closed_loop(
     if not math.isclose(controller.Ts, case.Ts, rel_tol=1e-9):
         raise CaseError(f"controller {controller.name!r} runs at Ts = {controller.Ts!r} s, "
                         f"case {case.number} at Ts = {case.Ts!r} s")
-    if not (isinstance(n_sub, (int, np.integer)) and n_sub >= 1):
-        raise CaseError(f"n_sub = {n_sub!r} must be a positive integer")
+    integrator, n_sub = check_integrator(integrator, n_sub)
     profile = _profile(controller, sensors)
     g = _gain_vector(controller, gains)
     nominal = plant_true if plant_nominal is None else plant_nominal
@@ -536,8 +721,8 @@ def simulate_closed_loop(
     z0 = initial_loop_state(controller, profile, x0, F_m[0], R[0], g, q, W[:, 0])
     # N + 1 controller samples: the command at t_N is not applied (its plant step is
     # dropped); it completes the columns and shows the last log.
-    step = (compiled_loop_step(controller, n_sub, profile) if jit is None or jit
-            else closed_loop_step_function(controller, n_sub, sensors=profile))
+    step = (compiled_loop_step(controller, n_sub, profile, integrator) if jit is None or jit
+            else closed_loop_step_function(controller, n_sub, sensors=profile, integrator=integrator))
     Z, U, LOG, Y = run_chunked(step, z0, R[:N + 1].T, F_true[None, :N + 1], F_m[None, :N + 1], W, g, q, p)
     Z, u, logs = Z[:, :N], U.reshape(-1), LOG
     x = np.vstack([x0, Z[:5].T])
@@ -559,7 +744,7 @@ def simulate_closed_loop(
         F_load=np.array(F_true),
         status="diverged" if reason else "ok",
         message=reason or f"case {case.number}, controller {controller.name}, {N} samples, "
-                          f"n_sub = {n_sub}, sensors {profile.name}",
+                          f"{_integration_words(integrator, n_sub)}, sensors {profile.name}",
         extra=extra,
         sensors=profile.name,
         seed=int(seed),
