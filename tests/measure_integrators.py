@@ -9,8 +9,10 @@ the reference (:mod:`reference_loop`: the package's controller and sensors, the 
 plant integrated between samples by DOP853 at rtol 1e-10) over Cases 1-5 with VDC and PID
 on li2018 and Cases 1, 2, 4 on the small EHA (tests/data/small_eha.toml): of the metrics
 (relative) and of the states (relative to each state's range). Ideal sensors by default
-(``--sensors typical``: the quantisers amplify any difference, see ``--help``), noise seed 0. The references are computed once (minutes each) and kept in ``--refs``.
-Asserts nothing; not collected by pytest.
+(``--sensors typical``: the quantisers amplify any difference, see ``--help``), noise seed
+0. And the open loop (20 V from rest for 0.2 s on both plants) against Radau at rtol 1e-10.
+The references are computed once (minutes each) and kept in ``--refs``. Asserts nothing;
+not collected by pytest.
 """
 
 import argparse
@@ -35,6 +37,7 @@ from eha_design.sim.simulation import (  # noqa: E402
     plant_sample_function,
     run_chunked,
     simulate_closed_loop,
+    simulate_open_loop,
 )
 
 METHODS = [("rk4", 10), ("rk4", 5), ("rk4", 3), ("ros2", 1), ("ros2", 2), ("ros3", 1), ("ros3", 2),
@@ -53,6 +56,23 @@ def runs(quick: bool):
                 if quick:
                     case = case.truncated(min(case.duration, case.window_start + 0.1))
                 yield plant, label, case, name
+
+
+def open_loop_reference(plant, voltage, duration, Ts=1e-4):
+    """The exact plant (the CasADi plant function, evaluated numerically) from rest under
+    ``voltage``, by SciPy's Radau at rtol 1e-10, at the sample instants."""
+    from scipy.integrate import solve_ivp
+
+    from eha_design.numeric.functions import plant_function, plant_jacobian_function
+
+    f, jac, pv = plant_function(False), plant_jacobian_function(), np.asarray(plant.as_vector())
+    n = int(round(duration / Ts))
+    scale = np.array([plant.stroke, 0.1, plant.P_max / 10, 100.0, 10.0])
+    sol = solve_ivp(lambda t, s: np.asarray(f(s, voltage, 0.0, pv)).ravel(), (0, n * Ts), np.zeros(5),
+                    method="Radau", rtol=1e-10, atol=1e-13 * scale, t_eval=np.arange(n + 1) * Ts,
+                    jac=lambda t, s: np.asarray(jac(s, voltage, 0.0, pv)[0]))
+    assert sol.status == 0, sol.message
+    return sol.y.T
 
 
 def deviation(tr, ref_x, ref_u, case, plant, name):
@@ -107,6 +127,15 @@ def main() -> int:
         cost[(integ, n_sub)] = (statistics.median(times) / (case.n_samples + 1) * 1e6, n_pl, n_loop)
         print(f"cost {integ} x {n_sub}: {cost[(integ, n_sub)][0]:.2f} us/sample", file=sys.stderr, flush=True)
 
+    # --- open loop: 20 V from rest for 0.2 s, against Radau at rtol 1e-10 ---------------------
+    open_dev = {}
+    for plant, label in ((li, "li2018"), (PlantParams.from_toml(SMALL), "small")):
+        ref = open_loop_reference(plant, 20.0, 0.2)
+        for integ, n_sub in METHODS:
+            tr = simulate_open_loop(plant, 20.0, 0.2, n_sub=n_sub, integrator=integ)
+            dev = float(np.max(np.max(np.abs(tr.x - ref), axis=0) / np.ptp(ref, axis=0)))
+            open_dev[(integ, n_sub)] = max(open_dev.get((integ, n_sub), 0.0), dev)
+
     # --- accuracy ------------------------------------------------------------------------------
     worst = {m: [0.0, 0.0, ""] for m in METHODS}
     lines = []
@@ -140,12 +169,14 @@ def main() -> int:
     cost = cost or {m: (np.nan, 0, 0) for m in METHODS}
     base = cost[("rk4", 10)][0]
     print(f"{'integrator':12s} {'us/sample':>10s} {'vs rk4x10':>9s} {'instr plant':>11s} {'instr loop':>10s} "
-          f"{'max metric dev':>14s} {'max state dev':>13s}  worst run")
+          f"{'open loop':>10s} {'max metric dev':>14s} {'max state dev':>13s}  worst run (metrics)")
     for m in METHODS:
         us, n_pl, n_loop = cost[m]
         dm, ds, tag = worst[m]
         print(f"{m[0] + ' x ' + str(m[1]):12s} {us:10.2f} {base / us:8.2f}x {n_pl:11d} {n_loop:10d} "
-              f"{dm * 100:13.4f}% {ds:13.2e}  {tag}")
+              f"{open_dev[m]:10.1e} {dm * 100:13.4f}% {ds:13.2e}  {tag}")
+    print("open loop: max state deviation (of range), 20 V from rest for 0.2 s, li2018 and small, vs Radau "
+          "rtol 1e-10; metric dev: relative, over " + ", ".join(METRICS) + "; state dev: of each state's range")
     return 0
 
 

@@ -11,6 +11,20 @@ zero velocity, ``F_s / (beta m_e)`` ~ 5e4 1/s, and the 553 Hz piston mode; RK4 w
 ``h = 1e-5 s`` (the default: ``Ts = 1e-4``, ``n_sub = 10``) keeps ``|h lambda| <= 0.5``,
 well inside RK4's stability region (2.78), and matches a tight-tolerance implicit
 reference to better than 1e-4 relative (``tests/test_simulation.py``).
+
+Integrators (``integrator=``, :data:`INTEGRATORS`). Besides RK4, three linearly implicit
+Rosenbrock methods (:class:`RosenbrockTableau`: ROS2, ROS3, ROS3P) with the exact Jacobian,
+L-stable or A-stable, so the friction's stiffness bounds neither their step nor their
+stability. They are options, not the default: measured against an independent reference
+(``tests/measure_integrators.py``: Cases 1-5 with VDC and PID on li2018 and 1, 2, 4 on the
+small EHA, ideal sensors), none meets the accuracy targets (metrics within 0.1 %, states
+within 1e-4 of their range) at one or two steps per sample (ROS3 x 2, the best, misses by
+up to ~40x on the metrics), while RK4 x 10 and x 5 meet them. The binding limit at
+``Ts = 1e-4`` is accuracy, not stability: the lightly damped piston mode (553 Hz,
+``omega Ts = 0.35``, damping ~1 %) accumulates a low-order method's phase error over many
+periods, and the friction's slope changes thirty-fold within a few mm/s of velocity, so a
+Jacobian frozen over a step represents it poorly. RK4 needs ``n_sub >= 2`` for stability
+(``5e4 h <= 2.78``) but ~5 for the accuracy targets.
 """
 
 from __future__ import annotations
@@ -143,9 +157,16 @@ def _lu_factor(G: ca.SX) -> tuple[list, list]:
     the elimination costs what ``G``'s sparsity costs (here: the plant's Jacobian is
     tridiagonal in ``(v, P, w, i)`` plus ``x' = v``).
 
+    Cheaper and more accurate here than ``ca.solve`` on SX (measured on ROS3 x 1: 294
+    instructions against 928, the latter refactoring per stage; and ``ca.solve``'s symbolic
+    QR loses ~1e-3 relative on this ``G``, whose entries span 16 decades in SI units, where
+    elimination agrees with LAPACK to rounding: elimination is invariant under the diagonal
+    scaling that units are).
+
     No pivoting is safe for ``G = I/(h gamma) - J`` of this plant: the diagonal of ``-J`` is
-    non-negative except the friction slope, which ``1/(h gamma)`` dominates at the step sizes
-    used, and every coupling pair ``J_kl J_lk`` is negative (a pressure pushes the piston, the
+    non-negative except the friction slope (negative in the Stribeck drop), which
+    ``1/(h gamma)`` dominates at the step sizes used (were it not so, ``G`` itself would be
+    near singular, which pivoting does not cure), and every coupling pair ``J_kl J_lk`` is negative (a pressure pushes the piston, the
     piston compresses the oil, ...), so each pivot is at least its diagonal entry."""
     n = G.size1()
     A = [[G[i, j] for j in range(n)] for i in range(n)]
