@@ -3,7 +3,8 @@
     PYTHONPATH=. python3 tests/measure_integrators.py [--refs DIR] [--quick]
 
 Prints one table: per integrator x steps per sample, the compiled closed loop's cost
-(VDC, Case 1, typical sensors, 2 s: median of 3 runs, us per sample), the instruction
+(VDC, Case 1, typical sensors, 2 s: median of ``--repeat`` runs, round-robin over the
+methods, us per sample), the instruction
 counts of the plant's per-sample map and of the loop step, and the largest deviation from
 the reference (:mod:`reference_loop`: the package's controller and sensors, the hand-written
 plant integrated between samples by DOP853 at rtol 1e-10) over Cases 1-5 with VDC and PID
@@ -97,6 +98,7 @@ def main() -> int:
                     help="sensor profile of the accuracy runs (default ideal: the typical profile's "
                     "quantisers turn any last-bit difference into a quantum's, whatever the integrator)")
     ap.add_argument("--no-cost", action="store_true", help="skip the timing")
+    ap.add_argument("--cost-only", action="store_true", help="only the timing")
     args = ap.parse_args()
     args.refs.mkdir(parents=True, exist_ok=True)
     li = builtin_plant()
@@ -105,27 +107,34 @@ def main() -> int:
     ctrl, gains, _ = controller_and_gains("vdc", None, li, None, "typical")
     case = get_case(1)
     g = np.asarray(gains.vector(ctrl.gain_names))
-    cost = {}
-    for integ, n_sub in ([] if args.no_cost else METHODS):
-        step = compiled_loop_step(ctrl, n_sub, "typical", integ)
-        tr = simulate_closed_loop(ctrl, li, case, g, n_sub=n_sub, sensors="typical", integrator=integ)  # warm
-        R, F = case.reference.T, case.F_load[None, :]
-        from eha_design.controllers.sensors import load_sensors, noise_inputs
-        from eha_design.sim.simulation import initial_loop_state
+    from eha_design.controllers.sensors import load_sensors, noise_inputs
+    from eha_design.sim.simulation import initial_loop_state
 
-        W = noise_inputs(case.n_samples + 1, 0)
-        q = np.asarray(li.as_vector())
-        z0 = initial_loop_state(ctrl, load_sensors("typical"),
-                                case.x0, F[0, 0], R[:, 0], g, q, W[:, 0])
-        times = []
-        for _ in range(args.repeat):
+    R, F = case.reference.T, case.F_load[None, :]
+    W = noise_inputs(case.n_samples + 1, 0)
+    q = np.asarray(li.as_vector())
+    z0 = initial_loop_state(ctrl, load_sensors("typical"), case.x0, F[0, 0], R[:, 0], g, q, W[:, 0])
+    methods = [] if args.no_cost else METHODS
+    steps = {m: compiled_loop_step(ctrl, m[1], "typical", m[0]) for m in methods}
+    for step in steps.values():  # warm: the chunked accumulation is built on first use
+        run_chunked(step, z0, R, F, F, W, g, q, q)
+    times = {m: [] for m in methods}
+    for _ in range(args.repeat):  # round-robin: a change of the machine's load hits every method
+        for m in methods:
             t0 = time.perf_counter()
-            run_chunked(step, z0, R, F, F, W, g, q, q)
-            times.append(time.perf_counter() - t0)
+            run_chunked(steps[m], z0, R, F, F, W, g, q, q)
+            times[m].append(time.perf_counter() - t0)
+    cost = {}
+    for integ, n_sub in methods:
         n_pl = plant_sample_function(case.Ts, n_sub, False, integ).n_instructions()
         n_loop = closed_loop_step_function(ctrl, n_sub, sensors="typical", integrator=integ).n_instructions()
-        cost[(integ, n_sub)] = (statistics.median(times) / (case.n_samples + 1) * 1e6, n_pl, n_loop)
+        cost[(integ, n_sub)] = (statistics.median(times[(integ, n_sub)]) / (case.n_samples + 1) * 1e6, n_pl, n_loop)
         print(f"cost {integ} x {n_sub}: {cost[(integ, n_sub)][0]:.2f} us/sample", file=sys.stderr, flush=True)
+    if args.cost_only:
+        for m in methods:
+            print(f"{m[0] + ' x ' + str(m[1]):12s} {cost[m][0]:10.2f} us/sample {cost[('rk4', 10)][0] / cost[m][0]:6.2f}x "
+                  f"instructions plant {cost[m][1]}, loop {cost[m][2]}")
+        return 0
 
     # --- open loop: 20 V from rest for 0.2 s, against Radau at rtol 1e-10 ---------------------
     open_dev = {}
