@@ -119,8 +119,9 @@ METRICS = ("rms_error_m", "max_abs_error_m", "peak_voltage_V", "peak_current_A",
 
 @pytest.mark.parametrize("integrator,n_sub", [
     ("rk4", 10), ("rk4", 5),
-    pytest.param("ros3", 2, marks=pytest.mark.xfail(strict=True, reason="measured: metrics off by up to 4 %, "
-                                                    "states by 1e-2 of range (accuracy, not stability)")),
+    pytest.param("ros3", 2, marks=pytest.mark.xfail(strict=True, raises=AssertionError,
+                                                    reason="measured: metrics off by up to 3 %, states by up "
+                                                    "to 5e-2 of range (accuracy, not stability)")),
 ])
 @pytest.mark.parametrize("name", ["vdc", "pid"])
 def test_closed_loop_matches_reference(name, integrator, n_sub, references):
