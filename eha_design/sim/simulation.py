@@ -18,12 +18,16 @@ L-stable or A-stable, so the friction's stiffness bounds neither their step nor 
 stability. They are options, not the default: measured against an independent reference
 (``tests/measure_integrators.py``: Cases 1-5 with VDC and PID on li2018 and 1, 2, 4 on the
 small EHA, ideal sensors), none meets the accuracy targets (metrics within 0.1 %, states
-within 1e-4 of their range) at one or two steps per sample (ROS3 x 2, the best, misses by
-up to ~40x on the metrics), while RK4 x 10 and x 5 meet them. The binding limit at
-``Ts = 1e-4`` is accuracy, not stability: the lightly damped piston mode (553 Hz,
-``omega Ts = 0.35``, damping ~1 %) accumulates a low-order method's phase error over many
-periods, and the friction's slope changes thirty-fold within a few mm/s of velocity, so a
-Jacobian frozen over a step represents it poorly. RK4 needs ``n_sub >= 2`` for stability
+within 1e-4 of their range) at one or two steps per sample (ROS3 x 2, the best, is off by
+up to 2.8 % on the metrics and 4.7e-2 on the states), while RK4 x 10 and x 5 meet them
+(3e-6 % and 0.005 %; 5e-6 and 9e-5). Nor would a cheaper plant pay much: the loop without
+any plant (VDC, typical sensors) has 2228 of the 4887 instructions of the loop with RK4 x 10
+and ~60 % of its time (measured; ROS3 x 1 costs 1.8x less than RK4 x 10 in all). The binding
+limit at ``Ts = 1e-4`` is accuracy, not stability: the lightly damped piston mode (553 Hz,
+``omega Ts = 0.35``, damped ~1 % by the viscous friction) accumulates a low-order method's
+phase error over many periods, and the friction's slope ``dF_f/dv`` goes from 1.5e6 N s/m
+at rest through -3e4 (the Stribeck drop, ~5 mm/s) to 2e3 at 5 cm/s, so a Jacobian frozen
+over a step represents it poorly. RK4 needs ``n_sub >= 2`` for stability
 (``5e4 h <= 2.78``) but ~5 for the accuracy targets.
 """
 
