@@ -708,7 +708,7 @@ def _smoothness(pf: _Proof, design: Design, der) -> tuple:
     need = rates.get("x_ed", 0)
     per_law = tuple((str(r), o.get("x_ed", 0)) for r, o in laws)
     detail = ("x_ed derivatives taken: " + ", ".join(f"{r}: {k}" for r, k in per_law)
-              + f"; the rates the proof uses (" + ", ".join(f"d{s.required}" for s in design.subsystems)
+              + "; the rates the proof uses (" + ", ".join(f"d{s.required}" for s in design.subsystems)
               + f") need x_ed up to order {need}" + (f" and F_e up to order {rates['F_e']}" if "F_e" in rates else "")
               + f"; the reference chain has {available}")
     pf.add(SMOOTHNESS, need <= available, detail + ("" if need <= available else
