@@ -31,6 +31,7 @@ import argparse
 import dataclasses
 import fnmatch
 import hashlib
+import itertools
 import json
 import os
 import re
@@ -751,7 +752,7 @@ def features(tree: Path, env: dict) -> dict[str, set[str]]:
         feats = {}
         for cmd in COMMANDS:
             h = subprocess.run([sys.executable, "-m", "eha_design", cmd, "--help"], capture_output=True, text=True,
-                               env=env, timeout=120)
+                               env=env, timeout=120, cwd=env["TMPDIR"])
             if h.returncode == 0:
                 feats[cmd] = set(re.findall(r"(--[a-z][a-z0-9-]*)", h.stdout))
         if "verify" not in feats:  # not a tree of eha_design: never report its cases as n/a
@@ -787,20 +788,22 @@ def snapshot(root: Path) -> dict[str, str]:
     return out
 
 
-def session_processes(sid: int) -> list[tuple[int, str]]:
-    """Processes of session ``sid`` (what a run started and left behind)."""
+def run_processes(marker: str) -> list[tuple[int, str]]:
+    """Processes whose environment holds ``EHA_BATTERY_RUN=marker``: the run and everything it
+    started, also what moved to a session or process group of its own, or was orphaned."""
+    tag = f"EHA_BATTERY_RUN={marker}".encode()
     out = []
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():
             continue
         try:
+            if tag not in (d / "environ").read_bytes().split(b"\0"):
+                continue
             stat = (d / "stat").read_text()
         except OSError:
             continue
-        name = stat[stat.index("(") + 1:stat.rindex(")")]
-        fields = stat[stat.rindex(")") + 2:].split()
-        if len(fields) > 3 and int(fields[3]) == sid and fields[0] != "Z":
-            out.append((int(d.name), name))
+        if stat[stat.rindex(")") + 2:].split()[0] != "Z":
+            out.append((int(d.name), stat[stat.index("(") + 1:stat.rindex(")")]))
     return out
 
 
@@ -815,7 +818,8 @@ def _env(tree: Path, cache: Path, tmp: Path) -> dict:
     return env
 
 
-def _interrupt_when(cond: str, p: subprocess.Popen, stdout: list[str], cwd: Path, tmp: Path, t0: float) -> bool:
+def _interrupt_when(cond: str, p: subprocess.Popen, stdout: list[str], cwd: Path, tmp: Path, t0: float,
+                    marker: str) -> bool:
     kind, _, arg = cond.partition(":")
     if kind == "stdout":
         return any(arg in line for line in stdout)
@@ -823,14 +827,19 @@ def _interrupt_when(cond: str, p: subprocess.Popen, stdout: list[str], cwd: Path
         root = cwd if kind == "cwd" else tmp
         return any(fnmatch.fnmatch(str(q.relative_to(root)), arg) for q in root.rglob("*"))
     if kind == "child":
-        return any(n == arg for pid, n in session_processes(p.pid) if pid != p.pid)
+        return any(n == arg for pid, n in run_processes(marker) if pid != p.pid)
     if kind == "delay":
         return time.monotonic() - t0 >= float(arg)
     raise ValueError(cond)
 
 
+_RUNS = itertools.count()
+
+
 def _run(argv, cwd, env, timeout, interrupt=None, tmp=None):
     """(returncode or None on timeout, stdout, stderr, leftover processes, note)."""
+    marker = f"{os.getpid()}-{next(_RUNS)}"
+    env = {**env, "EHA_BATTERY_RUN": marker}
     p = subprocess.Popen([sys.executable, "-u", "-m", "eha_design", *argv], cwd=cwd, env=env, stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, errors="replace", start_new_session=True)
     out, err = [], []
@@ -844,7 +853,7 @@ def _run(argv, cwd, env, timeout, interrupt=None, tmp=None):
     try:
         if interrupt is not None:
             while p.poll() is None and time.monotonic() - t0 < timeout:
-                if any(_interrupt_when(c, p, out, cwd, tmp, t0) for c in interrupt.when):
+                if any(_interrupt_when(c, p, out, cwd, tmp, t0, marker) for c in interrupt.when):
                     time.sleep(interrupt.grace_s)
                     if p.poll() is None:
                         p.send_signal(interrupt.sig)
@@ -859,14 +868,15 @@ def _run(argv, cwd, env, timeout, interrupt=None, tmp=None):
         rc = None
     leftovers = []
     if rc is None:
-        try:
-            os.killpg(p.pid, _signal.SIGKILL)
-        except ProcessLookupError:
-            pass
+        for pid, _ in run_processes(marker):  # ours: started by this run
+            try:
+                os.kill(pid, _signal.SIGKILL)
+            except ProcessLookupError:
+                pass
         p.wait()
     else:
         time.sleep(0.2)
-        leftovers = [(pid, n) for pid, n in session_processes(p.pid) if pid != p.pid]
+        leftovers = [(pid, n) for pid, n in run_processes(marker) if pid != p.pid]
         for pid, _ in leftovers:  # ours: started by this run
             try:
                 os.kill(pid, _signal.SIGKILL)
@@ -903,7 +913,7 @@ def run_case(case: Case, tree: Path, cache: Path) -> dict:
     ro_dirs = []
     try:
         env = _env(tree, base / "cache" if case.fresh_cache else cache, tmp)
-        missing = missing_feature(case, features(tree, _env(tree, cache, tmp)))
+        missing = missing_feature(case, features(tree, _env(tree, cache, tmp)))  # (cwd: tmp)
         if missing:
             result.update(status="n/a", failures=[], note=missing)
             return result
