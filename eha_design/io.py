@@ -102,3 +102,39 @@ def check_output_file(path: str | Path, what: str) -> Path:
         raise OutputError(f"{what}: is a folder; give a file name")
     _check_parent_chain(path, what)
     return path
+
+
+class ToolProcess:
+    """A compiler (or another tool that starts children of its own) run in a process group
+    of its own: ``with ToolProcess(cmd, **popen_kwargs) as proc: out, err = proc.communicate()``.
+
+    When the block is left while the group may still run (an interrupt, an error), the whole
+    group is stopped, SIGTERM first (gcc's driver removes its temporary files and ends its
+    cc1, as and ld), SIGKILL if it lingers. Killing only the driver left its cc1 and as
+    running, still writing, after the command had ended. (In its own group the tool does not
+    see the terminal's Ctrl-C; the KeyboardInterrupt of this process stops it here.)"""
+
+    def __init__(self, cmd, **kwargs):
+        import subprocess
+
+        self.proc = subprocess.Popen(cmd, start_new_session=True, **kwargs)
+
+    def __enter__(self):
+        return self.proc
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        import signal
+        import subprocess
+
+        if exc_type is None and self.proc.poll() is not None:
+            return  # it ended of itself, and its children with it
+        try:
+            os.killpg(self.proc.pid, signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                pass
+            os.killpg(self.proc.pid, signal.SIGKILL)  # whatever of the group is left
+        except ProcessLookupError:  # the group has ended
+            pass
+        self.proc.wait()

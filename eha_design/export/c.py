@@ -38,6 +38,7 @@ from typing import Mapping, Sequence
 
 import casadi as ca
 
+from ..io import ToolProcess
 from .tmpl import template
 from .spec import PREFIX, ExportError
 from .vectors import CheckResult, parse_check_output
@@ -296,9 +297,12 @@ def compile_program(directory: str | Path, program: str = "check", *, cc: str | 
         out = output or f"{prefix}_{program}"
         src = [f"{program}.c", f"{prefix}.c"]
         cmd = [compiler, *flags, *extra, *src, "-lm", "-o", out]
-    proc = subprocess.run(cmd, cwd=directory, capture_output=True, text=True)
-    return BuildResult(proc.returncode == 0, tuple(cmd), proc.stderr + proc.stdout,
-                       directory / out if proc.returncode == 0 else None)
+    # an interrupt stops the compiler's whole process group (cc1, as, ld too, not only the driver)
+    with ToolProcess(cmd, cwd=directory, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as proc:
+        stdout, stderr = proc.communicate()
+    # absolute: run_check runs it from another folder (a relative --out broke `export --check`)
+    return BuildResult(proc.returncode == 0, tuple(cmd), stderr + stdout,
+                       (directory / out).resolve() if proc.returncode == 0 else None)
 
 
 def run_check(executable: str | Path, vectors: Sequence[str | Path], cwd: str | Path | None = None,

@@ -33,6 +33,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from ..io import ToolProcess
+
 ENV_DIR = "EHA_DESIGN_CACHE_DIR"
 ENV_OFF = "EHA_DESIGN_NO_CACHE"
 #: A compile that takes longer than this [s] is announced on stderr (and its end too).
@@ -172,10 +174,10 @@ def _compile(src_text: str, folder: Path, label: str, n_instr: int | None, flags
     cmd = [cc, *flags, "-pipe", "-fPIC", "-shared", str(src), "-o", str(lib), "-lm"]
     t0 = time.perf_counter()
     COMPILES[0] += 1
-    proc = subprocess.Popen(cmd, cwd=folder, env={**os.environ, "TMPDIR": str(folder)},
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     announced = False
-    try:
+    # an interrupt stops the compiler's whole process group (cc1 and as too, not only gcc)
+    with ToolProcess(cmd, cwd=folder, env={**os.environ, "TMPDIR": str(folder)},
+                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as proc:
         try:
             out, err = proc.communicate(timeout=PROGRESS_AFTER_S)
         except subprocess.TimeoutExpired:
@@ -183,10 +185,6 @@ def _compile(src_text: str, folder: Path, label: str, n_instr: int | None, flags
             print(f"compiling {label}{size} ...", file=sys.stderr, flush=True)
             announced = True
             out, err = proc.communicate()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     if proc.returncode != 0:
         raise RuntimeError(f"compiling {label} failed: {err.strip()[-2000:]}")
     if announced:
