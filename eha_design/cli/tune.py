@@ -57,6 +57,7 @@ def add(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..controllers import starting_gains
     from ..controllers.gains import load_gains
     from ..plant.params import load_plant
     from ..tuning.tuner import TuningConfig, check_start, tune
@@ -74,6 +75,8 @@ def run(args: argparse.Namespace) -> int:
     start = load_gains(args.start) if args.start is not None else None
     if start is not None:
         check_start(cfg, plant, start)  # before anything is compiled
+    else:  # a plant the starting-gain rule fails on (m_e = 1e12): refused before the tuner starts
+        starting_gains(cfg.controller, plant)
     check_out_file(args.out)
     result = tune(cfg, plant, start, progress=lambda s: print(s, flush=True))
     print()
