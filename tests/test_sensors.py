@@ -72,6 +72,23 @@ def test_bad_profiles_exit_2_with_one_line(tmp_path, capsys, text, words):
     assert not (tmp_path / "o").exists()  # nothing written
 
 
+@pytest.mark.parametrize("controller, signal", [("pid", "x_e"), ("vdc", "i_e"), ("rsmc", "P_e")])
+def test_a_profile_without_a_signal_the_controller_reads_is_refused_naming_its_file(tmp_path, capsys, controller,
+                                                                                  signal):
+    """Only v_e has an estimator: without another signal the controller reads, the profile is
+    refused at once, one line naming the file and the key (once an API hint, no file)."""
+    from eha_design.cli import main
+
+    f = tmp_path / "s.toml"
+    f.write_text(f"[{signal}]\nmeasured = false\n")
+    rc = main(["simulate", "--case", "1", "--controller", controller, "--duration", "0.01", "--sensors", str(f),
+               "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "\n" not in err and err.startswith(f"eha-design: error: {f}: {signal}.measured = false")
+    assert f"controller {controller!r} reads" in err and "get_controller" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.toml"]
+
+
 def test_unknown_builtin_name_is_refused():
     with pytest.raises(SensorError, match="not a built-in profile"):
         load_sensors("typicall")

@@ -65,6 +65,16 @@ def get_controller(name: str, sensors: Any = None, **options: Any) -> SampledCon
     ctrl = with_drive_delay(ctrl, profile.delay)
     if "v_e" in profile.unmeasured:
         ctrl = with_velocity_observer(ctrl)
+    from .base import signals_read
+    from .sensors import SensorError
+
+    # the observer stands in for v_e only: a profile without another signal the controller
+    # reads is refused here, naming the profile's file (not later, by the loop, in API words)
+    missing = [n for n in profile.unmeasured if n in signals_read(ctrl)]
+    if missing:
+        raise SensorError(f"{profile.origin}: {missing[0]}.measured = false, but controller {name!r} reads "
+                          f"{', '.join(missing)} and nothing estimates it (only v_e has an estimator, the "
+                          "velocity observer)")
     return replace(ctrl, sensors=profile, options={**ctrl.options, "sensors": profile.name})
 
 
