@@ -70,13 +70,16 @@ def test_output_directory_not_empty_is_left_alone(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("target", ["c", "python"])
-def test_export_with_check_in_exact_mode(tmp_path, capsys, target):
-    """A short recording (0.05 s) of the exact-derivative controller, built and replayed."""
+def test_export_with_check_in_exact_mode(tmp_path, capsys, monkeypatch, target):
+    """A short recording (0.05 s) of the exact-derivative controller, built and replayed.
+    ``--out`` relative, as a user types it (the C check program was once run by a path
+    relative to the folder it runs in: a traceback)."""
     if target == "c" and shutil.which("cc") is None and shutil.which("gcc") is None:
         pytest.skip("no C compiler")
+    monkeypatch.chdir(tmp_path)
     out = tmp_path / "lib"
     status = main(["export", "--gains", str(GAINS), "--target", target, "--derivatives", "exact",
-                   "--duration", "0.05", "--out", str(out), "--check"])
+                   "--duration", "0.05", "--out", "lib", "--check"])
     text = capsys.readouterr()
     assert status == 0, text.err
     assert "replay: command deviation" in text.out
