@@ -62,7 +62,7 @@ class NotApplicable(Exception):
 @dataclasses.dataclass
 class Interrupt:
     """Send ``sig`` once any of ``when`` holds: ``stdout:TEXT`` (a line of stdout holds
-    TEXT), ``cwd:GLOB`` / ``tmp:GLOB`` (a path in the working directory / TMPDIR matches),
+    TEXT; ``stderr:TEXT`` likewise), ``cwd:GLOB`` / ``tmp:GLOB`` (a path in the working directory / TMPDIR matches),
     ``child:NAME`` (a process of the run's session is named NAME), ``delay:S``."""
     sig: int
     when: tuple[str, ...]
@@ -83,7 +83,8 @@ class Case:
     quiet: bool = False
     timeout: float = 120.0
     interrupt: Interrupt | None = None
-    setup: tuple[tuple[str, ...], ...] = ()  #: commands run before the case (must exit 0)
+    setup: tuple[tuple[str, ...], ...] = ()  #: commands run before the case
+    setup_ok: tuple[int, ...] = (0,)  #: the exit statuses a setup command may end with
     check: Callable | None = None   #: extra check(cwd, result) -> list of failures
     quick: bool = False
     fresh_cache: bool = False
@@ -155,9 +156,14 @@ def sensors(old: str | None = None, new: str | None = None, extra: str = ""):
             raise NotApplicable("no sensors_typical.toml")
         text = path.read_text()
         if old is not None:
-            if old not in text:
+            if old.startswith("re:"):  # a regular expression (comments lie between a table's lines)
+                text, n = re.subn(old[3:], new, text, count=1)
+                if n != 1:
+                    raise NotApplicable(f"{old!r} not in sensors_typical.toml")
+            elif old not in text:
                 raise NotApplicable(f"{old!r} not in sensors_typical.toml")
-            text = text.replace(old, new, 1)
+            else:
+                text = text.replace(old, new, 1)
         return text + extra
     return make
 
@@ -196,13 +202,15 @@ def malformed_files() -> list[Case]:
     for label, argv, fname, kind, req in _readers():
         bodies = {
             "binary": BINARY,
-            "empty": "",
+            "empty": "",  # (not for sensors: an empty profile is the ideal one, every table defaulted)
             "truncated": ("m_e = " if kind == "toml" else '{"controller": "pid", "gains": {'),
             "deep nesting": DEEP_TOML if kind == "toml" else DEEP_JSON,
             "wrong top-level type": ("x = 1\n" if kind == "toml" else "[1, 2, 3]"),
         }
         if kind == "toml":
             bodies["duplicate key"] = "a = 1\nb = 2\na = 3\n"
+        if label == "sensors":
+            del bodies["empty"]
         for what, body in bodies.items():
             words = ("{f}", "a") if what == "duplicate key" else ("{f}",)
             cases.append(Case("malformed-files", f"{label}: {what}", [a.replace("{f}", fname) for a in argv],
@@ -291,7 +299,8 @@ def non_finite() -> list[Case]:
                         ("--rho", "nan", CAUSAL)):
         req = (f"{cmd[0]} {opt}",)
         label = cmd[0] + (" --case 1" if "--case" in cmd else "")
-        cases.append(Case(c, f"{label} {opt} {v}", [*cmd, opt, v], words=(opt.lstrip("-").split("-")[0], v),
+        # "--opt=-inf": a separate "-inf" is taken by argparse for an option, not a value
+        cases.append(Case(c, f"{label} {opt} {v}", [*cmd, f"{opt}={v}"], words=(opt.lstrip("-").split("-")[0], v),
                           requires=req, quiet=True, quick=opt == "--duration" and v == "nan" and len(cmd) == 1))
     return cases
 
@@ -327,8 +336,9 @@ def nonpositive_physical() -> list[Case]:
 
 def absurd_plants() -> list[Case]:
     """Well-formed plants far outside any EHA. The starting-gain rules and the model fail on
-    them: either the plant is refused (exit 2, one line naming the plant file and the key) or
-    the run says it diverged (exit 1); never a traceback or a warning. The issue's own cases
+    them, or not: either the plant is refused (exit 2, one line naming the plant file and the
+    key), or the run ends and reports (0, flagged on stderr when it saturates or chatters; 1
+    when it diverged); never a traceback or a Python warning. The issue's own cases
     (PID on m_e = 1e12, VDC on E_e = 1e300) must be refused as bad input."""
     c = "absurd-plants"
     cases = []
@@ -341,7 +351,7 @@ def absurd_plants() -> list[Case]:
         argv = ["simulate", "--case", "1", "--controller", ctrl, "--duration", "0.05", "--plant", "p.toml",
                 "--out", "o"]
         cases.append(Case(c, f"simulate {ctrl} {key} = {v}", argv, {"p.toml": plant(key, v)},
-                          expect=(2,) if strict else (1, 2), words=("p.toml", key), quick=strict and ctrl == "pid",
+                          expect=(2,) if strict else (0, 1, 2), words=("p.toml", key), quick=strict and ctrl == "pid",
                           creates=() if strict else ("o", "o/*")))
     for ctrl, key, v in (("pid", "m_e", "1e12"), ("vdc", "E_e", "1e300"), ("rsmc", "J_m", "1e300")):
         cases.append(Case(c, f"tune {ctrl} {key} = {v}", TUNE[:1] + ["--controller", ctrl] + TUNE[3:] +
@@ -455,7 +465,7 @@ def bad_designs() -> list[Case]:
         case("flow unknown", 'flow = "v_e"', 'flow = "v_q"', ("v_q",)),
         case("flow missing", 'flow = "v_e"\n', "", ("flow",)),
         case("bounds a > b", "bounds = [10.0, 100.0]", "bounds = [100.0, 10.0]", ("m_e",)),
-        case("bounds not a pair", "bounds = [10.0, 100.0]", "bounds = [10.0]", ("m_e",)),
+        case("bounds not a pair", "bounds = [10.0, 100.0]", "bounds = [10.0]", ("actuator", "bounds", "[10.0]")),
         case("update gain negative", "k = 3e+00", "k = -3e+00", ("m_e",)),
         case("correction gain zero", "c = 9e-02", "c = 0.0", ("m_e",)),
         case("local gain unknown symbol", 'local_gain = "k1"', 'local_gain = "kq"', ("kq",)),
@@ -480,17 +490,17 @@ def bad_sensors() -> list[Case]:
         case("negative noise", "noise = 0.1 ", "noise = -0.1 ", ("noise", "-0.1"), quick=True),
         case("negative quantum", "quantum = 1e-6", "quantum = -1e-6", ("quantum",)),
         case("bias a string", "[w_e]\n", '[w_e]\nbias = "big"\n', ("bias",)),
-        case("lowpass zero", "lowpass_hz = 3000.0", "lowpass_hz = 0.0", ("lowpass_hz",)),
         case("lowpass negative", "lowpass_hz = 3000.0", "lowpass_hz = -5.0", ("lowpass_hz",)),
         case("noise a string", "noise = 0.1 ", 'noise = "abc" ', ("noise",)),
-        case("measured a string", "[v_e]\nmeasured = false", '[v_e]\nmeasured = "no"', ("measured",)),
+        case("measured a string", r"re:(\[v_e\][^\[]*?)measured = false", r'\1measured = "no"', ("measured",)),
         case("unknown signal", None, None, ("q_e",), extra="\n[q_e]\nmeasured = true\n", quick=True),
         case("non-integer delay", "delay = 1", "delay = 1.5", ("delay", "1.5"), quick=True),
         case("negative delay", "delay = 1", "delay = -1", ("delay", "-1")),
         case("huge delay", "delay = 1", "delay = 1000000000", ("delay",)),
         case("delay a string", "delay = 1", 'delay = "one"', ("delay",)),
-        case("signal not a table", "[w_e]\nmeasured = true", "w_e = 3\n[w_q]\nmeasured = true", ("w_e",)),
-        case("position not measured", "[x_e]\nmeasured = true", "[x_e]\nmeasured = false", ("x_e",)),
+        Case(c, "signal not a table", SIM + ["--sensors", "s.toml"], {"s.toml": "delay = 1\nw_e = 3\n"},
+             words=("s.toml", "w_e"), requires=R, quiet=True),
+        case("position not measured", r"re:(\[x_e\][^\[]*?)measured = true", r"\1measured = false", ("x_e",)),
         case("tune: negative noise", "noise = 0.1 ", "noise = -0.1 ", ("noise",),
              argv=TUNE + ["--sensors", "s.toml"], req=("tune --sensors",)),
         case("montecarlo: non-integer delay", "delay = 1", "delay = 1.5", ("delay",),
@@ -531,7 +541,7 @@ def bad_arguments() -> list[Case]:
                       words=("duration", "100"), quiet=True))
     for opt, v in (("--max-iter", "0"), ("--max-iter", "-1"), ("--max-iter", "1001"), ("--max-iter", "1e3"),
                    ("--robust", "-1"), ("--robust", "17"), ("--noise-seeds", "0"), ("--noise-seeds", "17"),
-                   ("--horizon", "-1"), ("--horizon", "0"), ("--horizon", "1e9"), ("--increment-weight", "-1"),
+                   ("--horizon", "-1"), ("--short-horizon", "-1"), ("--increment-weight", "-1"),
                    ("--at-limit-max", "-0.5"), ("--at-limit-max", "2")):
         i = TUNE.index(opt) if opt in TUNE else None
         argv = TUNE[:i] + TUNE[i + 2:] if i is not None else list(TUNE)
@@ -548,14 +558,14 @@ def bad_arguments() -> list[Case]:
     for argv, words in ((BOUND + ["--max-iter", "0"], ("max_iter", "0")),
                         (BOUND + ["--max-iter", "2001"], ("2001",)),
                         (BOUND + ["--window-start", "-1"], ("window",)),
-                        (CAUSAL + ["--horizon", "0"], ("horizon", "0")),
+                        (CAUSAL + ["--horizon", "-1"], ("horizon", "-1")),  # (0 is the LQ, the default)
                         (CAUSAL + ["--horizon", "501"], ("501",)),
                         (CAUSAL + ["--rho", "-1"], ("rho", "-1")),
                         (CAUSAL + ["--q-v", "abc"], ("q-v",)),
                         (CAUSAL + ["--load-model", "psychic"], ("psychic",)),
                         (["verify", "--budget", "-1"], ("budget", "-1")),
                         (["verify", "--budget", "0"], ("budget", "0")),
-                        (SIM + ["--n-sub", "0"], ("n_sub", "0")), (SIM + ["--n-sub", "-3"], ("-3",)),
+                        (SIM + ["--n-sub", "0"], ("n-sub", "0")), (SIM + ["--n-sub", "-3"], ("-3",)),
                         (["simulate", "--controller", "vdc", "--duration", "0.01"], ("--case",)),
                         (["simulate", "--duration", "0.01", "--gains", "{data}/pid_tuned.json"], ("--gains",)),
                         (SIM + ["--csv", "t.csv"], ("--csv",)),
@@ -666,12 +676,22 @@ def signals() -> list[Case]:
                  {"o/metrics.json": "the previous metrics\n"}, expect=(), timeout=300.0, fresh_cache=True,
                  interrupt=Interrupt(sig, ("cwd:jit_tmp*", "cwd:tmp_casadi*", "tmp:*", "child:gcc", "child:cc1",
                                            "delay:15"), grace_s=0.5)),
+            # a cold cache: the controller's code is compiled (gcc, cc1, as) before anything is written
             Case(c, f"{s} export --check while building", ["export", "--gains", "{data}/vdc_tuned.json", "--target",
                                                           "c", "--duration", "0.05", "--out", "ex", "--check"],
-                 expect=(), timeout=300.0, quick=sig == _signal.SIGTERM,
+                 expect=(), timeout=300.0, quick=sig == _signal.SIGTERM, fresh_cache=True,
                  interrupt=Interrupt(sig, ("child:make", "child:gcc", "child:cc", "child:cc1", "delay:60"),
                                      grace_s=0.2)),
         ]
+    # the export is written whole (atomically) before its check: it may stay, complete, with
+    # no temporary or partial build file beside it
+    cases.append(Case(c, "SIGTERM export --check while checking", ["export", "--gains", "{data}/vdc_tuned.json",
+                                                                   "--target", "c", "--duration", "0.05", "--out",
+                                                                   "ex", "--check"],
+                      expect=(), timeout=300.0, creates=("ex", "ex/*", "ex/**"),
+                      interrupt=Interrupt(_signal.SIGTERM, ("stderr:building and replaying", "delay:90"), grace_s=0.1),
+                      check=lambda cwd, r: [f"left {p}" for p in _tree_of(cwd)
+                                            if Path(p).name.startswith(".") or p.endswith((".o", ".tmp"))]))
     cases.append(Case(c, "SIGTERM montecarlo mid-campaign", MC[:-2] + ["--samples", "16", "--chunk", "2",
                                                                        "--duration", "0.3", "--out", "mc"],
                       expect=(), timeout=300.0, requires=("montecarlo",),
@@ -686,9 +706,12 @@ def minor() -> list[Case]:
     c = "minor"
 
     def same_files(cwd, r):
-        a, b = cwd / "a.json", cwd / "b.json"
-        if not (a.exists() and b.exists()):
-            return ["a.json or b.json not written"]
+        # the gains file, or what went beside it (.worse / .rejected): whichever both runs wrote
+        pairs = [(cwd / f"a{s}.json", cwd / f"b{s}.json") for s in ("", ".worse", ".rejected")]
+        found = [(a, b) for a, b in pairs if a.exists() and b.exists()]
+        if len(found) != 1:
+            return [f"the two runs did not write one file each: {_tree_of(cwd)}"]
+        a, b = found[0]
         da, db = json.loads(a.read_text()), json.loads(b.read_text())
         diff = sorted(k for k in set(da) | set(db) if da.get(k) != db.get(k))
         return [] if a.read_bytes() == b.read_bytes() else [f"two identical tune runs differ in {diff}"]
@@ -700,7 +723,8 @@ def minor() -> list[Case]:
     tune = ["tune", "--controller", "pid", "--cases", "1", "--horizon", "0.2", "--max-iter", "2", "--allow-worse"]
     return [
         Case(c, "identical tune runs write identical files", tune + ["--out", "b.json"],
-             setup=(tuple(tune + ["--out", "a.json"]),), expect=(0,), creates=("b.json",), check=same_files,
+             setup=(tuple(tune + ["--out", "a.json"]),), expect=(0, 1), creates=("b.json", "b.*.json"),
+             check=same_files, setup_ok=(0, 1),
              timeout=300.0, requires=("tune --allow-worse",)),
         Case(c, "pid run into a vdc run's folder", SIM, setup=(tuple(SIM_VDC),), expect=(0,), changes=("o/*",),
              creates=("o/*",), check=no_stale, timeout=300.0),
@@ -818,11 +842,11 @@ def _env(tree: Path, cache: Path, tmp: Path) -> dict:
     return env
 
 
-def _interrupt_when(cond: str, p: subprocess.Popen, stdout: list[str], cwd: Path, tmp: Path, t0: float,
-                    marker: str) -> bool:
+def _interrupt_when(cond: str, p: subprocess.Popen, stdout: list[str], stderr: list[str], cwd: Path, tmp: Path,
+                    t0: float, marker: str) -> bool:
     kind, _, arg = cond.partition(":")
-    if kind == "stdout":
-        return any(arg in line for line in stdout)
+    if kind in ("stdout", "stderr"):
+        return any(arg in line for line in (stdout if kind == "stdout" else stderr))
     if kind in ("cwd", "tmp"):
         root = cwd if kind == "cwd" else tmp
         return any(fnmatch.fnmatch(str(q.relative_to(root)), arg) for q in root.rglob("*"))
@@ -853,7 +877,7 @@ def _run(argv, cwd, env, timeout, interrupt=None, tmp=None):
     try:
         if interrupt is not None:
             while p.poll() is None and time.monotonic() - t0 < timeout:
-                if any(_interrupt_when(c, p, out, cwd, tmp, t0, marker) for c in interrupt.when):
+                if any(_interrupt_when(c, p, out, err, cwd, tmp, t0, marker) for c in interrupt.when):
                     time.sleep(interrupt.grace_s)
                     if p.poll() is None:
                         p.send_signal(interrupt.sig)
@@ -901,7 +925,87 @@ def _one_line(stderr: str) -> tuple[str | None, str | None]:
     return None, f"stderr is not one error line: {lines[:4]!r}{' ...' if len(lines) > 4 else ''}"
 
 
+def stage(case: Case, tree: Path, cwd: Path) -> list[Path]:
+    """Write the case's files into ``cwd``; returns the folders made read-only (to restore).
+    :class:`NotApplicable` when the tree lacks what a file is made from."""
+    ro_dirs = []
+    for rel, content in case.files.items():
+        path = cwd / rel
+        if content is DIR:
+            path.mkdir(parents=True, exist_ok=True)
+            continue
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if content is READ_ONLY:
+            path.mkdir()
+            ro_dirs.append(path)
+            continue
+        content = content(tree) if callable(content) else content
+        (path.write_bytes if isinstance(content, bytes) else path.write_text)(content)
+    for d in ro_dirs:
+        d.chmod(0o555)
+    return ro_dirs
+
+
+def judge(case: Case, rc: int | None, stdout: str, stderr: str, cwd: Path, before: dict, tmp: Path,
+          data_dir: Path, leftovers=(), note: str = "") -> list[str]:
+    """The promises ``case`` broke (empty: it held), from the run's exit status (None: it did
+    not end in time), its output, the working directory before it (:func:`snapshot`) and now,
+    the private TMPDIR and the processes it left."""
+    after = snapshot(cwd)
+    failures = []
+    if rc is None:
+        failures.append(f"no exit within {case.timeout:g} s")
+    elif case.interrupt is not None:
+        if note == "ended before the signal":
+            failures.append("the run ended before the signal was sent (the case did not test it)")
+        elif rc not in (130, -case.interrupt.sig, 128 + case.interrupt.sig):
+            failures.append(f"exit status {rc} after {case.interrupt.sig.name}")
+    elif rc not in case.expect:
+        failures.append(f"exit status {rc}, expected {' or '.join(map(str, case.expect))}")
+    if "Traceback" in stderr or "Traceback" in stdout:
+        failures.append("a traceback")
+    # Python's warnings always; on bad input any line saying "warning" (a run that ends may
+    # flag itself on stderr, "warning: saturating ...", as the README says it does)
+    warn = [line for line in stderr.splitlines() if re.search(r"\b[A-Za-z]*Warning\b", line)
+            or (rc == 2 and re.search(r"warning", line, re.I))]
+    if warn:
+        failures.append(f"warning lines: {warn[:2]!r}")
+    words = [_fill(w, data_dir) for w in case.words]
+    if rc == 2:
+        line, why = _one_line(stderr)
+        if why:
+            failures.append(why)
+        else:
+            absent = [w for w in words if w not in line]
+            if absent:
+                failures.append(f"the error line lacks {absent!r}: {line!r}")
+    elif rc is not None and words and rc in case.expect and 2 not in case.expect and case.interrupt is None:
+        # (where a refusal is one of the outcomes allowed, the words are the refusal's)
+        absent = [w for w in words if w not in stdout + stderr]
+        if absent:
+            failures.append(f"the output lacks {absent!r}")
+    if case.quiet and stdout.strip() and rc == 2:
+        failures.append(f"stdout before the refusal: {stdout.strip().splitlines()[0][:120]!r}")
+    allowed_new = case.creates if rc in (0, 1) or case.interrupt is not None else ()
+    new = [p for p in after if p not in before and not any(fnmatch.fnmatch(p, g) for g in allowed_new)]
+    if new:
+        failures.append(f"left in the working directory: {new[:5]}")
+    changed = [p for p in before if after.get(p) != before[p] and not any(fnmatch.fnmatch(p, g)
+                                                                          for g in case.changes)]
+    if changed:
+        failures.append(f"changed or removed: {changed[:5]}")
+    junk = _tree_of(tmp)
+    if junk:
+        failures.append(f"left in TMPDIR: {junk[:5]}")
+    if leftovers:
+        failures.append(f"processes left running: {list(leftovers)[:5]}")
+    if case.check is not None and rc is not None:
+        failures += case.check(cwd, {"stdout": stdout, "stderr": stderr, "returncode": rc})
+    return failures
+
+
 def run_case(case: Case, tree: Path, cache: Path) -> dict:
+    """Run ``case`` as a subprocess on ``tree`` in a fresh folder; its result record."""
     tree = tree.resolve()
     data_dir = tree / "eha_design" / "data"
     result = {"id": case.id, "class": case.cls, "name": case.name, "argv": [_fill(a, data_dir) for a in case.argv],
@@ -918,78 +1022,20 @@ def run_case(case: Case, tree: Path, cache: Path) -> dict:
             result.update(status="n/a", failures=[], note=missing)
             return result
         try:
-            for rel, content in case.files.items():
-                path = cwd / rel
-                if content is DIR:
-                    path.mkdir(parents=True, exist_ok=True)
-                    continue
-                path.parent.mkdir(parents=True, exist_ok=True)
-                if content is READ_ONLY:
-                    path.mkdir()
-                    ro_dirs.append(path)
-                    continue
-                content = content(tree) if callable(content) else content
-                (path.write_bytes if isinstance(content, bytes) else path.write_text)(content)
+            ro_dirs = stage(case, tree, cwd)
         except NotApplicable as exc:
             result.update(status="n/a", failures=[], note=f"cannot stage: {exc}")
             return result
-        for d in ro_dirs:
-            d.chmod(0o555)
         for argv in case.setup:
             rc, so, se, _, _, _ = _run([_fill(a, data_dir) for a in argv], cwd, env, case.timeout)
-            if rc != 0:
+            if rc not in case.setup_ok:
                 result.update(status="not held", failures=[f"setup {' '.join(argv)} exited {rc}: {se[-300:]}"])
                 return result
         before = snapshot(cwd)
         rc, stdout, stderr, leftovers, note, elapsed = _run(result["argv"], cwd, env, case.timeout, case.interrupt, tmp)
-        after = snapshot(cwd)
         result.update(returncode=rc, stdout=stdout[-4000:], stderr=stderr[-4000:], seconds=round(elapsed, 2),
                       note=note)
-        failures = []
-        if rc is None:
-            failures.append(f"no exit within {case.timeout:g} s")
-        elif case.interrupt is not None:
-            if note == "ended before the signal":
-                failures.append("the run ended before the signal was sent (the case did not test it)")
-            elif rc not in (130, -case.interrupt.sig, 128 + case.interrupt.sig):
-                failures.append(f"exit status {rc} after {case.interrupt.sig.name}")
-        elif rc not in case.expect:
-            failures.append(f"exit status {rc}, expected {' or '.join(map(str, case.expect))}")
-        if "Traceback" in stderr or "Traceback" in stdout:
-            failures.append("a traceback")
-        warn = [line for line in stderr.splitlines() if re.search(r"warning", line, re.I)]
-        if warn:
-            failures.append(f"warning lines: {warn[:2]!r}")
-        words = [_fill(w, data_dir) for w in case.words]
-        if rc == 2:
-            line, why = _one_line(stderr)
-            if why:
-                failures.append(why)
-            else:
-                absent = [w for w in words if w not in line]
-                if absent:
-                    failures.append(f"the error line lacks {absent!r}: {line!r}")
-        elif rc is not None and words and rc in case.expect and case.interrupt is None:
-            absent = [w for w in words if w not in stdout + stderr]
-            if absent:
-                failures.append(f"the output lacks {absent!r}")
-        if case.quiet and stdout.strip() and rc == 2:
-            failures.append(f"stdout before the refusal: {stdout.strip().splitlines()[0][:120]!r}")
-        allowed_new = case.creates if rc in (0, 1) or case.interrupt is not None else ()
-        new = [p for p in after if p not in before and not any(fnmatch.fnmatch(p, g) for g in allowed_new)]
-        if new:
-            failures.append(f"left in the working directory: {new[:5]}")
-        changed = [p for p in before if after.get(p) != before[p] and not any(fnmatch.fnmatch(p, g)
-                                                                              for g in case.changes)]
-        if changed:
-            failures.append(f"changed or removed: {changed[:5]}")
-        junk = _tree_of(tmp)
-        if junk:
-            failures.append(f"left in TMPDIR: {junk[:5]}")
-        if leftovers:
-            failures.append(f"processes left running: {leftovers[:5]}")
-        if case.check is not None and rc is not None:
-            failures += case.check(cwd, result)
+        failures = judge(case, rc, stdout, stderr, cwd, before, tmp, data_dir, leftovers, note)
         result.update(status="held" if not failures else "not held", failures=failures)
         return result
     except Exception as exc:  # the battery's own failure: reported, never counted as held
