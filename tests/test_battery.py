@@ -3,8 +3,8 @@
 The cases and the promises checked (:func:`battery.judge`: exit status, the one error line
 naming file, key and value, no traceback, no warning, the working directory and TMPDIR
 unchanged, the previous result byte for byte) are the battery's own, imported from the
-tool. Cases that only read input run in-process through :func:`eha_design.cli.main`; the
-signal and two-run cases need processes of their own and run as the battery runs them.
+tool. Cases run in-process through :func:`eha_design.cli.main`; the signal cases need
+processes of their own and run as the battery runs them.
 The whole battery: ``python3 tools/battery.py --jobs 2`` (minutes).
 """
 
@@ -55,8 +55,8 @@ HANDFUL = {
     "signals": ["SIGTERM export --check while building", "SIGINT report while writing"],
     "minor": ["pid run into a vdc run's folder"],
 }
-#: Cases that need a process of their own (a signal, a run before the case).
-SUBPROCESS = {"signals", "minor"}
+#: Cases that need a process of their own (a signal sent mid-run).
+SUBPROCESS = {"signals"}
 
 
 def _cases(cls):
@@ -78,6 +78,8 @@ def _in_process(case, tmp_path, capsys, monkeypatch):
         monkeypatch.chdir(work)
         monkeypatch.setattr(tempfile, "tempdir", str(tmp))
         monkeypatch.setenv("TMPDIR", str(tmp))
+        for argv in case.setup:  # the earlier run the case builds on
+            assert main([battery._fill(a, DATA) for a in argv]) in case.setup_ok, argv
         before = battery.snapshot(work)
         capsys.readouterr()
         with warnings.catch_warnings(record=True) as caught:
