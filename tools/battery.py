@@ -555,7 +555,7 @@ def bad_arguments() -> list[Case]:
         argv = MC[:i] + MC[i + 2:] if i is not None else list(MC)
         cases.append(Case(c, f"montecarlo {opt} {v}", argv + [opt, v], words=(opt.lstrip("-"), v),
                           requires=(f"montecarlo {opt}",), quiet=True, quick=(opt, v) == ("--samples", "100001")))
-    for argv, words in ((BOUND + ["--max-iter", "0"], ("max_iter", "0")),
+    for argv, words in ((BOUND + ["--max-iter", "0"], ("max", "iter", "0")),  # (max_iter or --max-iter)
                         (BOUND + ["--max-iter", "2001"], ("2001",)),
                         (BOUND + ["--window-start", "-1"], ("window",)),
                         (CAUSAL + ["--horizon", "-1"], ("horizon", "-1")),  # (0 is the LQ, the default)
