@@ -164,3 +164,23 @@ def test_only_the_cli_imports_plots():
         text = f.read_text()
         assert "import plots" not in text and ".plots" not in text, f
         assert ".report import" not in text and "from .cli" not in text and "from ..cli" not in text, f
+
+
+def test_reproducible_runs_write_byte_identical_files(tmp_path):
+    """Identical commands, identical files: with --reproducible no timing goes into a file
+    (it is still printed); without it metrics.json carries elapsed_s."""
+    args = ("--case", 2, "--controller", "pid", "--duration", 0.05)
+    outs = []
+    for k in range(2):
+        out = tmp_path / f"run{k}"
+        r = _cli(*args, "--reproducible", "--out", out)
+        assert r.returncode == 0, r.stderr
+        assert " s)" in r.stdout.splitlines()[0]  # the run's time, printed
+        outs.append(out)
+    names = sorted(p.name for p in outs[0].iterdir())
+    assert names == sorted(p.name for p in outs[1].iterdir()) and "metrics.json" in names
+    for n in names:
+        assert (outs[0] / n).read_bytes() == (outs[1] / n).read_bytes(), n
+    assert "elapsed_s" not in json.loads((outs[0] / "metrics.json").read_text())
+    r = _cli(*args, "--out", tmp_path / "timed")
+    assert r.returncode == 0 and "elapsed_s" in json.loads((tmp_path / "timed" / "metrics.json").read_text())

@@ -42,9 +42,10 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-iter", type=int, default=300,
                    help=f"IPOPT iterations (default 300, at most {MAX_BOUND_ITER})")
     p.add_argument("--out", type=Path, default=None, help="folder for bound.json, trajectory.csv, figures")
-    from .common import add_cache_argument
+    from .common import add_cache_argument, add_reproducible_argument
 
     add_cache_argument(p)
+    add_reproducible_argument(p)
     p.set_defaults(func=_run)
 
 
@@ -100,7 +101,7 @@ def _run(args: argparse.Namespace) -> int:
             "status": b.status, "message": b.message,
             "rms_error_m": b.rms_m, "controller_rms_error_m": b.guess_rms_m,
             "replay_deviation_m": b.replay_deviation_m, "at_limit_fraction": b.at_limit_fraction,
-            "iterations": b.iterations, "wall_s": round(b.wall_s, 3),
+            "iterations": b.iterations, **({} if args.reproducible else {"wall_s": round(b.wall_s, 3)}),
         }
         written = write_comparison(args.out, "bound.json", result, [(label, run), ("preview optimum", b.trajectory)],
                                    case, plant, f"case {case.number}: {label} vs preview optimum")

@@ -58,9 +58,10 @@ def add(sub: argparse._SubParsersAction) -> None:
                    "its MPC, an N-sample prediction within the bus voltage and the current limit, LQ cost-to-go at "
                    "the end (N = 50: about 13 s per setting on the 2 s of case 3)")
     p.add_argument("--out", type=Path, default=None, help="folder for causal.json, trajectory.csv, figures")
-    from .common import add_cache_argument
+    from .common import add_cache_argument, add_reproducible_argument
 
     add_cache_argument(p)
+    add_reproducible_argument(p)
     p.set_defaults(func=_run)
 
 
@@ -129,7 +130,8 @@ def _run(args: argparse.Namespace) -> int:
             "controller_rms_error_m": m.rms_error_m, "sensors": profile.to_dict(),
             "reference_sensors": ref_sensors.name, "noise_seed": args.noise_seed,
             "best": dataclasses.asdict(best) if best is not None else None,
-            "runs": [dataclasses.asdict(r) for r in ref.runs], "wall_s": round(ref.wall_s, 3),
+            "runs": [dataclasses.asdict(r) for r in ref.runs],
+            **({} if args.reproducible else {"wall_s": round(ref.wall_s, 3)}),
         }
         if best is not None:
             pair = [(label, run), (f"{kind}, {args.load_model} (rho {best.rho:g}, q_v {best.q_v:g})", ref.trajectory)]

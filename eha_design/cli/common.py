@@ -80,6 +80,14 @@ def add_cache_argument(p: argparse.ArgumentParser) -> None:
                    "(compile into a temporary folder, removed at once)")
 
 
+def add_reproducible_argument(p: argparse.ArgumentParser) -> None:
+    """``--reproducible``: the files written carry no timing, so identical commands write
+    byte-identical files (the timings are still printed)."""
+    p.add_argument("--reproducible", action="store_true",
+                   help="leave the timings out of the files written (identical commands then "
+                   "write byte-identical files; the timings are still printed)")
+
+
 def check_out_folder(out, option: str = "--out") -> None:
     """The folder ``option`` = ``out`` can take the outputs (a writable folder, or a path whose
     nearest existing parent is one): :func:`eha_design.io.check_output_folder`, checked

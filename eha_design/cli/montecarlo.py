@@ -16,7 +16,8 @@ import time
 from pathlib import Path
 
 from ..limits import MAX_MC_CHUNK, MAX_MC_SAMPLES, MAX_MC_WORKERS
-from .common import add_sensor_arguments, check_out_folder, controller_and_gains, positive_float, write_png
+from .common import (add_reproducible_argument, add_sensor_arguments, check_out_folder, controller_and_gains,
+                     positive_float, write_png)
 
 CONTROLLERS = ("vdc", "pid", "rsmc")
 
@@ -44,6 +45,7 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--spread", type=Path, default=None, metavar="FILE",
                    help="TOML of distributions per plant parameter (default: the Case 5 ranges)")
     add_sensor_arguments(p, seed=False)
+    add_reproducible_argument(p)
     p.add_argument("--seed", type=int, default=0, metavar="K",
                    help="seed of the campaign: sample i draws from SeedSequence([K, i]) (default 0)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
@@ -112,10 +114,11 @@ def _run(args: argparse.Namespace) -> int:
 
     out = args.out
     summary = summarise(campaign, result.rows)
-    summary["timing"] = {"elapsed_s": round(elapsed, 3), "computed_runs": result.computed,
-                         "runs_per_s": round(result.runs_per_s, 4) if result.computed else None,
-                         "worker_cpu_s": round(result.cpu_s, 3),
-                         "where": where}
+    if not args.reproducible:
+        summary["timing"] = {"elapsed_s": round(elapsed, 3), "computed_runs": result.computed,
+                             "runs_per_s": round(result.runs_per_s, 4) if result.computed else None,
+                             "worker_cpu_s": round(result.cpu_s, 3),
+                             "where": where}
     atomic_write_text(out / "results.csv", table_text(result.columns, result.rows))
     title = f"case {case.number}, {args.controller}, {args.samples} samples"
     figures = {"hist_rms.png": figs.rms_histogram(result.rows, title)}
@@ -123,7 +126,8 @@ def _run(args: argparse.Namespace) -> int:
         figures[f"rms_vs_{p}.png"] = figs.rms_against(result.rows, p, getattr(plant, p), title)
     for name, fig in figures.items():
         write_png(out / name, fig)
-    atomic_write_text(out / "report.md", figs.markdown_section(summary, list(figures), elapsed))
+    atomic_write_text(out / "report.md", figs.markdown_section(summary, list(figures),
+                                                                None if args.reproducible else elapsed))
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
 
     fp, dp = summary["failure_probability"], summary["divergence_probability"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import add_sensor_arguments, check_out_folder, positive_float
+from .common import add_reproducible_argument, add_sensor_arguments, check_out_folder, positive_float
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -23,6 +23,7 @@ def add(sub: argparse._SubParsersAction) -> None:
                    help="cut every case to its first DURATION seconds (a quick look)")
     p.add_argument("--no-export", action="store_true", help="skip the C export and its check")
     add_sensor_arguments(p, seed=False)
+    add_reproducible_argument(p)
     from .common import add_cache_argument
 
     add_cache_argument(p)
@@ -36,6 +37,7 @@ def run(args: argparse.Namespace) -> int:
     check_out_folder(args.out)
     load_sensors(args.sensors)  # a bad profile is refused before anything runs
     r = write_report(args.out, retune=args.retune, duration=args.duration, export_c=not args.no_export,
-                     progress=lambda s: print(s, flush=True), sensors=args.sensors)
+                     progress=lambda s: print(s, flush=True), sensors=args.sensors,
+                     timings=not args.reproducible)
     print(r.message)
     return 0 if r.proof_holds and r.export_passed in (True, None) else 1

@@ -72,9 +72,10 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--csv", type=Path, default=None,
                    help="open loop without --case: write the trajectory here "
                    "(t,x,v,P,w,i,u,x_ref,F_load; SI units)")
-    from .common import add_cache_argument
+    from .common import add_cache_argument, add_reproducible_argument
 
     add_cache_argument(p)
+    add_reproducible_argument(p)
     p.set_defaults(func=_run_simulate)
 
 
@@ -191,7 +192,7 @@ def _run_case(args: argparse.Namespace) -> int:
         "controller_options": dict(ctrl.options),
         "gains": dict(gains.values) if isinstance(gains, GainSet) else {},
         "gains_origin": gains.origin if isinstance(gains, GainSet) else None,
-        "elapsed_s": round(elapsed, 3),
+        **({} if args.reproducible else {"elapsed_s": round(elapsed, 3)}),
     }
 
     # --- outputs (each atomically) ----------------------------------------------------------
@@ -229,7 +230,7 @@ def _run_case(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(report))
     else:
-        print(_table(report))
+        print(_table(report, elapsed))
     if metrics.diverged:
         print(f"diverged: {metrics.message}", file=sys.stderr)
         return 1
@@ -242,9 +243,9 @@ def _fmt(v: float | None, scale: float, unit: str, digits: int = 4) -> str:
     return "-" if v is None else f"{v * scale:.{digits}g} {unit}"
 
 
-def _table(r: dict) -> str:
+def _table(r: dict, elapsed: float) -> str:
     lines = [f"case {r['case']}, controller {r['controller']}, plant {r['plant']}, sensors {r['sensors']} "
-             f"(noise seed {r['seed']}): {r['status']} ({r['message']}; {r['elapsed_s']:.2f} s)"]
+             f"(noise seed {r['seed']}): {r['status']} ({r['message']}; {elapsed:.2f} s)"]
     win = f"t >= {r['window_start_s']:g} s"
     rows = [
         ("rms error", _fmt(r["rms_error_m"], 1e6, "um"), win),
