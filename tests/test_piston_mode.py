@@ -52,3 +52,22 @@ def test_no_stribeck_drop_no_growth():
 def test_bad_velocities_are_refused(bad):
     with pytest.raises(ValueError, match="velocities"):
         piston_mode_sweep(builtin_plant(), bad)
+
+
+def test_cli_prints_the_sweep_and_refuses_a_bad_plant(tmp_path, capsys):
+    import json
+
+    from eha_design.cli import main
+
+    assert main(["piston-mode"]) == 0
+    out = capsys.readouterr().out
+    assert "grows for piston speeds" in out and "dF_f/dv" in out
+    assert main(["piston-mode", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    s = piston_mode_sweep(builtin_plant())
+    assert d["band_m_per_s"] == list(s.band) and d["volts_per_um"] == s.volts_per_um
+    bad = tmp_path / "p.toml"
+    bad.write_text(builtin_plant().to_toml().replace("m_e = 30.0", "m_e = -30.0"))
+    assert main(["piston-mode", "--plant", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "m_e" in err[0] and "p.toml" in err[0]

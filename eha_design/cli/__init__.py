@@ -16,13 +16,13 @@ from ..errors import EHAInputError
 #: One module per subcommand (``eha_design.cli.<name>``), each exposing ``add(subparsers)``;
 #: the modules import the heavy packages (SymPy, CasADi) only when their command runs.
 SUBCOMMANDS = ("report", "verify", "derive", "simulate", "bench", "export", "tune", "bound", "causal",
-               "montecarlo")
+               "montecarlo", "piston-mode")
 
 
 def _commands() -> list[Callable[[argparse._SubParsersAction], None]]:
     import importlib
 
-    return [importlib.import_module(f"{__name__}.{name}").add for name in SUBCOMMANDS]
+    return [importlib.import_module(f"{__name__}.{name.replace('-', '_')}").add for name in SUBCOMMANDS]
 
 
 def build_parser() -> argparse.ArgumentParser:

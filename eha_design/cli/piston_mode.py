@@ -1,0 +1,50 @@
+"""``eha-design piston-mode``: where an actuator's friction undamps its piston mode."""
+
+from __future__ import annotations
+
+import argparse
+
+#: Piston speeds of the printed table [m/s] (the sweep itself is finer).
+TABLE_VELOCITIES = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.03, 0.05, 0.1, 0.2)
+
+
+def add(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "piston-mode",
+        help="where the friction's Stribeck branch undamps the piston mode, and what damping it costs",
+        description="Linearise the plant at a sweep of piston speeds and report the fastest mode's "
+        "growth rate and frequency, the band of speeds where it grows (the friction law's falling "
+        "Stribeck branch), and the pressure and command voltage that damp 1 um of it "
+        "(eha_design.analysis.piston_mode). A growing mode bursts after every velocity reversal, "
+        "whatever the controller. Exit 0; 2 on bad input.",
+    )
+    p.add_argument("--plant", default=None, metavar="FILE", help="plant TOML (default: li2018)")
+    p.add_argument("--json", action="store_true", help="print the sweep as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    from dataclasses import asdict
+
+    from ..analysis.piston_mode import piston_mode_sweep
+    from ..plant.params import load_plant
+
+    plant = load_plant(args.plant)
+    s = piston_mode_sweep(plant)
+    if args.json:
+        print(json.dumps({"plant": s.plant, "band_m_per_s": s.band, "fastest": asdict(s.fastest),
+                          "pressure_per_volt_Pa_per_V": s.pressure_per_volt,
+                          "pressure_per_um_Pa": s.pressure_per_um, "volts_per_um": s.volts_per_um,
+                          "points": [asdict(q) for q in s.points]}, indent=2))
+        return 0
+    table = piston_mode_sweep(plant, TABLE_VELOCITIES)
+    print(f"plant {s.plant}: the fastest mode of the plant linearised at each piston speed")
+    print(f"  {'v [mm/s]':>9}  {'dF_f/dv [N s/m]':>15}  {'growth [1/s]':>12}  {'f [Hz]':>7}")
+    for q in table.points:
+        print(f"  {q.v * 1e3:9.3g}  {q.friction_slope:15.4g}  {q.growth_rate:12.4g}  {q.frequency_hz:7.1f}")
+    print(s.summary())
+    if s.band is not None:
+        print(f"within the {plant.u_max:g} V bus the drive damps at most about "
+              f"{plant.u_max / s.volts_per_um:.2g} um of it")
+    return 0
