@@ -30,6 +30,13 @@ def test_report_quick(tmp_path):
     # Case 3 beside both causal LQ references, each with a number (not "diverged")
     for lm in ("spectrum", "persistent"):
         assert re.search(rf"\| causal LQ, {lm} load model \(rho [0-9.]+, q_v [0-9.]+\) \| [0-9.]+ \|", md), lm
+    # why the error bursts: the piston-mode section, with the sweep's numbers for both plants
+    from eha_design.analysis.piston_mode import piston_mode_sweep
+    from eha_design.plant.params import builtin_plant
+
+    assert "### Why the error bursts after every velocity reversal" in md
+    assert piston_mode_sweep(builtin_plant()).summary() in md
+    assert md.count("a mode grows for piston speeds") == 2  # nominal and Case 5 true plant
     # an interrupted or failed run must not touch an existing report: here a second run replaces it whole
     before = (out / "report.md").stat().st_mtime_ns
     r2 = subprocess.run([sys.executable, "-m", "eha_design", "report", "--out", str(out), "--duration", "0.21",
