@@ -181,6 +181,10 @@ def test_reproducible_runs_write_byte_identical_files(tmp_path):
     assert names == sorted(p.name for p in outs[1].iterdir()) and "metrics.json" in names
     for n in names:
         assert (outs[0] / n).read_bytes() == (outs[1] / n).read_bytes(), n
-    assert "elapsed_s" not in json.loads((outs[0] / "metrics.json").read_text())
+    # without the flag the same run writes the same metrics plus its one timing field
     r = _cli(*args, "--out", tmp_path / "timed")
-    assert r.returncode == 0 and "elapsed_s" in json.loads((tmp_path / "timed" / "metrics.json").read_text())
+    assert r.returncode == 0, r.stderr
+    timed = json.loads((tmp_path / "timed" / "metrics.json").read_text())
+    untimed = json.loads((outs[0] / "metrics.json").read_text())
+    assert set(timed) - set(untimed) == {"elapsed_s"} and set(untimed) <= set(timed)
+    assert {k: timed[k] for k in untimed} == untimed
