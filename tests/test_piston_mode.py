@@ -35,6 +35,7 @@ def test_the_damping_cost_follows_from_the_slope_and_the_pressure_authority(li20
     w = 2 * math.pi * s.fastest.frequency_hz
     assert s.pressure_per_um == pytest.approx(-c * w * 1e-6 / s.A_e, rel=1e-12)
     assert s.volts_per_um == pytest.approx(s.pressure_per_um / s.pressure_per_volt, rel=1e-12)
+    assert s.damped_at_most_m == pytest.approx(1e-6 * builtin_plant().u_max / s.volts_per_um, rel=1e-12)
     # The pump's authority falls with frequency: higher at 10 Hz than at the mode.
     slow = piston_mode_sweep(dataclasses.replace(builtin_plant(), E_e=builtin_plant().E_e * 1e-4))
     assert slow.fastest.frequency_hz < s.fastest.frequency_hz / 50

@@ -53,6 +53,7 @@ class PistonModeSweep:
     plant: str
     points: tuple[PistonModePoint, ...]
     A_e: float                # piston area [m^2]
+    u_max: float              # bus voltage [V]
     pressure_per_volt: float  # |P_e / u_e| at the fastest mode's frequency, piston held [Pa/V]
 
     @property
@@ -88,6 +89,12 @@ class PistonModeSweep:
         """Command amplitude [V] at the mode frequency that builds :attr:`pressure_per_um`."""
         return self.pressure_per_um / self.pressure_per_volt
 
+    @property
+    def damped_at_most_m(self) -> float:
+        """The largest oscillation amplitude [m] the bus voltage can damp, ``u_max`` over
+        :attr:`volts_per_um` (per micrometre)."""
+        return 1e-6 * self.u_max / self.volts_per_um
+
     def summary(self) -> str:
         """One sentence: the band, the fastest growth and what damping a micrometre costs."""
         if self.band is None:
@@ -99,7 +106,8 @@ class PistonModeSweep:
                 f"(the friction's falling branch); fastest at {f.v * 1e3:.3g} mm/s, growth rate "
                 f"{f.growth_rate:.3g} 1/s at {f.frequency_hz:.0f} Hz; damping 1 um of it takes "
                 f"{self.pressure_per_um / 1e3:.3g} kPa of pressure, about {self.volts_per_um:.0f} V "
-                f"of command at that frequency")
+                f"of command at that frequency; within the {self.u_max:g} V bus the drive damps at most "
+                f"about {self.damped_at_most_m * 1e6:.2g} um of it")
 
 
 def piston_mode_sweep(plant: PlantParams, velocities=DEFAULT_VELOCITIES) -> PistonModeSweep:
@@ -131,4 +139,4 @@ def piston_mode_sweep(plant: PlantParams, velocities=DEFAULT_VELOCITIES) -> Pist
     # The drive's own pressure authority: the (P_e, w_e, i_e) block with the piston held.
     w = 2 * np.pi * fastest.frequency_hz
     G = np.linalg.solve(1j * w * np.eye(3) - A[2:, 2:], B[2:])
-    return PistonModeSweep(plant.source, tuple(points), float(plant.A_e), float(abs(G[0, 0])))
+    return PistonModeSweep(plant.source, tuple(points), float(plant.A_e), float(plant.u_max), float(abs(G[0, 0])))

@@ -36,6 +36,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({"plant": s.plant, "band_m_per_s": s.band, "fastest": asdict(s.fastest),
                           "pressure_per_volt_Pa_per_V": s.pressure_per_volt,
                           "pressure_per_um_Pa": s.pressure_per_um, "volts_per_um": s.volts_per_um,
+                          "damped_at_most_m": s.damped_at_most_m,
                           "points": [asdict(q) for q in s.points]}, indent=2))
         return 0
     table = piston_mode_sweep(plant, TABLE_VELOCITIES)
@@ -44,7 +45,4 @@ def run(args: argparse.Namespace) -> int:
     for q in table.points:
         print(f"  {q.v * 1e3:9.3g}  {q.friction_slope:15.4g}  {q.growth_rate:12.4g}  {q.frequency_hz:7.1f}")
     print(s.summary())
-    if s.band is not None:
-        print(f"within the {plant.u_max:g} V bus the drive damps at most about "
-              f"{plant.u_max / s.volts_per_um:.2g} um of it")
     return 0

@@ -408,12 +408,9 @@ def _piston_mode_section(runs: _Runner) -> list[str]:
         s = piston_mode_sweep(plant)
         md.append(f"- {label} (`{plant.source}`): {s.summary()}.")
         if s.band is not None:
-            most = plant.u_max / s.volts_per_um
-            seen = (f"the pressure sensor's noise ({runs.profile.name}) is "
-                    f"{runs.profile.signals['P_e'].noise / 1e3:g} kPa" if "P_e" in runs.profile.measured
-                    else "the pressure is not measured")
-            md.append(f"  Within the {plant.u_max:g} V bus the drive damps at most about {most:.2g} um of "
-                      f"that oscillation, while {seen}.")
+            md.append(f"  The pressure sensor's noise ({runs.profile.name}) is "
+                      f"{runs.profile.signals['P_e'].noise / 1e3:g} kPa." if "P_e" in runs.profile.measured
+                      else "  The pressure is not measured.")
     md += ["", "So part of every controller's error here is beyond what the drive can damp within "
            "the bus voltage, seen through these sensors (an estimate from the linearised plant). "
            "The causal LQ tracker, which knows the plant, shows the same bursts "
