@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from eha_design.controllers.estimator import OBSERVER_STATES
 from eha_design.numeric.layout import Layout
 from eha_design.plant import model
 
@@ -73,7 +74,7 @@ def test_wrapped_vdc_appends_blocks_for_the_observer_and_the_delay_line():
     assert (lay["c"].names, lay["log"].names, lay["g"].names) == (ctrl.state_names, ctrl.log_names,
                                                                   ctrl.gain_names)
     assert [b for b, _ in lay["c"].blocks[-2:]] == ["drive_delay", "observer"]  # the delay wraps inside
-    assert lay["c"].block_names("observer") == ("x_hat", "v_hat") and lay["g"].blocks[-1][0] == "observer"
+    assert lay["c"].block_names("observer") == OBSERVER_STATES and lay["g"].blocks[-1][0] == "observer"
     assert lay["c"].size == ctrl.step.size1_in(0) and lay["log"].size == ctrl.step.size1_out(2)
 
 

@@ -10,7 +10,9 @@ import pytest
 
 from eha_design import builtin_plant
 from eha_design.sim.cases import get_case
-from eha_design.controllers import get_controller, starting_gains
+from eha_design.controllers import get_controller, shipped_gains, starting_gains
+from eha_design.controllers.estimator import OBSERVER_STATES
+
 from eha_design.sim.metrics import (
     AT_LIMIT_FLAG,
     HF_FLAG,
@@ -199,7 +201,7 @@ def test_velocity_observer_tracks_the_piston():
     prof = dataclasses.replace(load_sensors("ideal"),
                                signals={**load_sensors("ideal").signals, "v_e": SignalSensor(measured=False)})
     ctrl = get_controller("vdc", sensors=prof)
-    assert ctrl.state_names[-2:] == ("x_hat", "v_hat") and ctrl.gain_names[-1] == "omega_v"
+    assert ctrl.state_names[-3:] == OBSERVER_STATES and ctrl.gain_names[-1] == "omega_v"
     case = get_case(1).truncated(0.5)
     tr = simulate_closed_loop(ctrl, PLANT, case, starting_gains("vdc", PLANT).vector(ctrl.gain_names), jit=True)
     w = case.window
@@ -272,3 +274,23 @@ def test_a_limit_cycle_of_the_current_is_flagged():
     # below the amplitude threshold: not flagged
     small = 0.5 * OSC_AMPLITUDE * PLANT.i_max * np.sin(2 * np.pi * 40.0 * t)
     assert oscillation(_traj(np.zeros(t.size), small, x_ref), case, PLANT.i_max) is None
+
+
+def test_velocity_observer_is_unbiased_on_a_mismatched_actuator():
+    """Case 5's true actuator differs from the nominal one the observer's model uses (m_e x 1.3,
+    F_c x 1.5, ...): the extended state d_hat takes up the model's error, so v_hat has no bias,
+    where a constant acceleration error d would leave 2 d / omega_v with x_hat and v_hat alone."""
+    prof = dataclasses.replace(load_sensors("ideal"),
+                               signals={**load_sensors("ideal").signals, "v_e": SignalSensor(measured=False)})
+    ctrl = get_controller("vdc", sensors=prof, derivatives="filter")
+    case = get_case(5).truncated(1.0)
+    g = shipped_gains("vdc").vector(ctrl.gain_names)
+    tr = simulate_closed_loop(ctrl, PLANT, case, g, jit=True)
+    assert not tr.diverged
+    w = case.t >= 0.5
+    v, vh = tr.x[w, 1], tr.extra["v_e_observed"][w]
+    rms_v = np.sqrt(np.mean(v**2))
+    # measured: bias 0.08 % and RMS error 26 % of the velocity's RMS (the friction's error at
+    # each reversal, taken up within ~3/omega_v); the two-state observer: 5.9 % and 133 %
+    assert abs(np.mean(vh - v)) < 0.01 * rms_v
+    assert np.sqrt(np.mean((vh - v) ** 2)) < 0.5 * rms_v

@@ -262,3 +262,35 @@ def test_a_stage_with_no_feasible_iterate_keeps_the_least_violating_one_not_the_
     iterate([4.0, 0.0], -6.5, 1.0 + FEAS_TOL / 2)  # feasible: it is the best
     x, note = cb.kept()
     assert list(x) == [4.0, 0.0] and note == ""
+
+
+def test_chatter_term_measures_the_command_above_the_cutoff():
+    """The tuner's chatter surrogate on constructed commands: a tone well above the cutoff
+    keeps its mean square a^2/2, one well below it is removed, and the window counts."""
+    import casadi as ca
+
+    from eha_design.sim.metrics import HF_CUTOFF_HZ
+    from eha_design.tuning.tuner import hf_mean_square
+
+    Ts, N = 1e-4, 6000
+    t = np.arange(N) * Ts
+    ones = ca.DM.ones(1, N)
+
+    def ms(u, win=ones):
+        return float(hf_mean_square(ca.DM(u).T, win, Ts))
+
+    high = 20.0 * np.sin(2 * np.pi * 4 * HF_CUTOFF_HZ * t)
+    low = 20.0 * np.sin(2 * np.pi * HF_CUTOFF_HZ / 25 * t)
+    assert ms(high) == pytest.approx(200.0, rel=0.05)
+    assert ms(low) < 1e-2 * 200.0
+    assert ms(np.full(N, 130.0)) == pytest.approx(0.0, abs=1e-20)
+    # only the window's samples count: chatter outside it costs nothing
+    half = np.where(t < 0.3, high, 0.0)
+    late = ca.DM((t >= 0.3).astype(float)).T
+    assert ms(half, late) < 1e-3 * ms(half)
+    # and it enters the objective with the weight, relative to the flag level
+    cfg = TuningConfig(hf_weight=2.0)
+    from eha_design.tuning.tuner import run_cost
+    assert run_cost(1e-6, 0.0, 0.0, cfg, hf_rel_ms=0.5) - run_cost(1e-6, 0.0, 0.0, cfg) == pytest.approx(1.0)
+    with pytest.raises(CaseError, match="hf_weight"):
+        TuningConfig(hf_weight=-1.0)

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
+from ..tuning.weights import DU_REF, HF_WEIGHT, INCREMENT_WEIGHT
 from .common import add_sensor_arguments, case_list, check_out_file, finite_float
 
 
@@ -42,8 +43,12 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--noise-seeds", type=int, default=2, metavar="K",
                    help="noise realisations per case and plant while optimising "
                    f"(default 2, at most {MAX_NOISE_SEEDS})")
-    p.add_argument("--increment-weight", type=finite_float, default=0.2,
-                   help="weight of the squared voltage increments (per 5 V) in the cost (default 0.2)")
+    p.add_argument("--increment-weight", type=finite_float, default=None,
+                   help=f"weight of the squared voltage increments (per {DU_REF:g} V) in the cost "
+                   f"(default {INCREMENT_WEIGHT:g})")
+    p.add_argument("--hf-weight", type=finite_float, default=None,
+                   help="weight of the chatter term, the command's mean square above the chatter cutoff "
+                   f"relative to the level flagged as chattering (default {HF_WEIGHT:g})")
     p.add_argument("--at-limit-max", type=finite_float, default=None,
                    help="largest share of the scored window at the voltage limit (default 0.02, the share "
                    "above which a run is flagged)")
@@ -70,8 +75,10 @@ def run(args: argparse.Namespace) -> int:
                        max_iter=args.max_iter, horizon=None if args.horizon == 0 else args.horizon,
                        short_horizon=args.short_horizon, derivatives=args.derivatives,
                        tune_filter=args.tune_filter, tune_adaptation=args.tune_adaptation, jit=not args.no_jit,
-                       sensors=args.sensors, noise_seeds=args.noise_seeds, increment_weight=args.increment_weight,
-                       **({} if args.at_limit_max is None else {"at_limit_max": args.at_limit_max}))
+                       sensors=args.sensors, noise_seeds=args.noise_seeds,
+                       **{k: v for k, v in (("increment_weight", args.increment_weight),
+                                            ("hf_weight", args.hf_weight),
+                                            ("at_limit_max", args.at_limit_max)) if v is not None})
     start = load_gains(args.start) if args.start is not None else None
     if start is not None:
         check_start(cfg, plant, start)  # before anything is compiled

@@ -8,26 +8,30 @@ over the last sample when the drive applies each command some samples late
 The piston velocity ``v_e`` has no sensor on a real EHA (:mod:`eha_design.controllers.sensors`,
 profile ``typical``), and the VDC's required velocity and friction feedforward use it.
 :func:`with_velocity_observer` wraps a controller so that it reads ``v_hat`` in place of
-``v_e``: a second-order observer of the piston driven by the position reading,
+``v_e``: an extended-state observer of the piston driven by the position reading,
 
     e       = x_m - x_hat
-    x_hat+  = x_hat + Ts (v_hat + 2 omega_v e)
-    v_hat+  = v_hat + Ts (a + omega_v^2 e) / (1 + Ts max(0, -da/dv)),
+    x_hat+  = x_hat + Ts (v_hat + 3 omega_v e)
+    v_hat+  = v_hat + Ts (a + d_hat + 3 omega_v^2 e) / (1 + Ts max(0, -da/dv))
+    d_hat+  = d_hat + Ts omega_v^3 e,
 
 where ``a`` is the piston's acceleration from the plant model (the second row of
 :func:`eha_design.numeric.functions.plant_function`, the smooth friction, at the measured
 pressure, load and the estimate itself) with the controller's nominal parameters ``q``.
-The model carries the acceleration, so the observer does not lag a moving piston; the
-position feedback removes the model's error. The velocity step is linearly implicit in
-the friction (one Newton step of backward Euler, with the exact CasADi derivative
+The model carries the acceleration, so the observer does not lag a moving piston; ``d_hat``
+takes up what the model gets wrong. Why the third state: with ``x_hat`` and ``v_hat`` alone a
+constant model error ``d`` of the acceleration leaves a velocity error ``2 d / omega_v``;
+Case 5's true actuator (m_e x 1.3, F_c x 1.5) is ~16 m/s^2 off, i.e. a bias of ~30 mm/s.
+Measured on the VDC's Case 5 under ``typical`` sensors: 15.2 um RMS with the two-state
+observer, 6.0 um with the velocity measured exactly. The velocity step is linearly implicit
+in the friction (one Newton step of backward Euler, with the exact CasADi derivative
 ``da/dv``): near rest the friction's slope ``F_s / (beta m_e)`` is ~3e4 1/s, and forward
 Euler at 10 kHz multiplies the estimate's error by ``1 - 3`` per sample there (measured:
 gradients of 1e38 per decade through the tuner's loop on Case 2); the negative slope of
 the Stribeck band is left explicit, since dividing by it could vanish. Without friction
-the error dynamics are a double pole at ``1 - omega_v Ts`` (stable for ``omega_v Ts < 2``);
-``omega_v`` [rad/s] is a gain of the
-wrapped controller (every gains file may give it; default :data:`OMEGA_V_DEFAULT`), so the
-tuner tunes it with the rest and the export carries it.
+the error dynamics are a triple pole at ``1 - omega_v Ts``; ``omega_v`` [rad/s] is a gain of
+the wrapped controller (every gains file may give it; default :data:`OMEGA_V_DEFAULT`), so
+the tuner tunes it with the rest and the export carries it.
 """
 
 from __future__ import annotations
@@ -47,6 +51,8 @@ _IV = MEASUREMENT_NAMES.index("v_e")
 #: (:data:`eha_design.sim.metrics.ESTIMATE_SUFFIX`), and ``v_e`` is a signal, not a parameter.
 OBSERVED_LOG = "v_e_observed"
 _IX = MEASUREMENT_NAMES.index("x_e")
+#: The observer's states: position, velocity and the model's acceleration error [m/s^2].
+OBSERVER_STATES = ("x_hat", "v_hat", "d_hat")
 
 
 def with_velocity_observer(ctrl: SampledController) -> SampledController:
@@ -59,47 +65,50 @@ def with_velocity_observer(ctrl: SampledController) -> SampledController:
         return ctrl
     f = plant_function(True)
     nc, ng = len(ctrl.state_names), len(ctrl.gain_names)
-    c = ca.SX.sym("c", nc + 2)
+    c = ca.SX.sym("c", nc + len(OBSERVER_STATES))
     y = ca.SX.sym("y", len(MEASUREMENT_NAMES))
     r = ca.SX.sym("r", ctrl.step.size1_in(2))
     g = ca.SX.sym("g", ng + 1)
     q = ca.SX.sym("q", ctrl.step.size1_in(4))
-    x_hat, v_hat, omega = c[nc], c[nc + 1], g[ng]
+    x_hat, v_hat, d_hat, omega = c[nc], c[nc + 1], c[nc + 2], g[ng]
     y_in = ca.vertcat(y[:_IV], v_hat, y[_IV + 1:])
     u, c_next, log = ctrl.step(c[:nc], y_in, r, g[:ng], q)
     e = y[_IX] - x_hat
     a = f(ca.vertcat(x_hat, v_hat, y[2], y[3], y[4]), 0, y[5], q)[1]
     damping = ca.fmax(0, -ca.jacobian(a, v_hat))
     Ts = ctrl.Ts
-    x_next = x_hat + Ts * (v_hat + 2 * omega * e)
-    v_next = v_hat + Ts * (a + omega**2 * e) / (1 + Ts * damping)
+    # gains of (s + omega)^3: the error's triple pole at -omega_v
+    x_next = x_hat + Ts * (v_hat + 3 * omega * e)
+    v_next = v_hat + Ts * (a + d_hat + 3 * omega**2 * e) / (1 + Ts * damping)
+    d_next = d_hat + Ts * omega**3 * e
     step = ca.Function(f"{ctrl.name}_observed_step", [c, y, r, g, q],
-                       [u, ca.vertcat(c_next, x_next, v_next), ca.vertcat(log, v_hat)],
+                       [u, ca.vertcat(c_next, x_next, v_next, d_next), ca.vertcat(log, v_hat)],
                        ["c", "y", "r", "g", "q"], ["u", "c_next", "log"])
 
     def initial_state(q0: np.ndarray, g0: np.ndarray, y0: np.ndarray, r0: np.ndarray) -> np.ndarray:
-        # The run starts at rest: the observer starts at the position reading, at zero velocity.
+        # The run starts at rest: the observer starts at the position reading, at zero velocity
+        # and with no model error.
         y0 = np.array(y0, dtype=float)
         y0[_IV] = 0.0
         inner = np.asarray(ctrl.initial_state(q0, np.asarray(g0)[:ng], y0, r0), dtype=float).ravel()
-        return np.concatenate([inner, [y0[_IX], 0.0]])
+        return np.concatenate([inner, [y0[_IX], 0.0, 0.0]])
 
     aux = {}
     inner_init = ctrl.aux.get("initial_state")
     if inner_init is not None:  # the same start as a CasADi function, for the export
         y0s, r0s = ca.SX.sym("y0", y.numel()), ca.SX.sym("r0", r.numel())
         y0r = ca.vertcat(y0s[:_IV], 0, y0s[_IV + 1:])
-        c0 = ca.vertcat(inner_init(y0r, r0s, g[:ng], q), y0s[_IX], 0)
+        c0 = ca.vertcat(inner_init(y0r, r0s, g[:ng], q), y0s[_IX], 0, 0)
         aux["initial_state"] = ca.Function(f"{ctrl.name}_observed_initial_state", [y0s, r0s, g, q], [c0],
                                            ["y0", "r0", "g", "q"], ["c0"])
     if "layouts" in ctrl.aux:
         lay = ctrl.aux["layouts"]
-        aux["layouts"] = {"c": lay["c"].extended("observer", ("x_hat", "v_hat")),
+        aux["layouts"] = {"c": lay["c"].extended("observer", OBSERVER_STATES),
                           "log": lay["log"].extended("observer", (OBSERVED_LOG,)),
                           "g": lay["g"].extended("observer", ("omega_v",))}
     return SampledController(
         name=ctrl.name, step=step, gain_names=ctrl.gain_names + ("omega_v",),
-        state_names=ctrl.state_names + ("x_hat", "v_hat"), log_names=ctrl.log_names + (OBSERVED_LOG,),
+        state_names=ctrl.state_names + OBSERVER_STATES, log_names=ctrl.log_names + (OBSERVED_LOG,),
         initial_state=initial_state, Ts=ctrl.Ts, options={**ctrl.options, "velocity": "observer"}, aux=aux)
 
 

@@ -54,8 +54,9 @@ from ..errors import CaseError, GainsError, interrupted
 from ..controllers.gains import ESTIMATOR_GAINS, GainSet, gain_spec
 from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
 from ..plant.params import PlantParams
-from ..sim.metrics import AT_LIMIT_FLAG, compute_metrics
+from ..sim.metrics import AT_LIMIT_FLAG, HF_CUTOFF_HZ, HF_FLAG, compute_metrics
 from ..numeric.functions import jit_function
+from .weights import DU_REF, HF_WEIGHT, INCREMENT_WEIGHT
 from ..controllers.sensors import load_sensors, noise_inputs
 from ..sim.simulation import closed_loop_step_function, initial_loop_state, simulate_closed_loop
 
@@ -83,9 +84,12 @@ FIRST_STEP = 1.0
 STEEP_GRADIENT = 1e6
 #: How often a stage restarts IPOPT after a non-finite gradient.
 RESTARTS = 2
-#: The voltage increment [V] that costs ``increment_weight`` (the deployable controller's
-#: target: an RMS sample-to-sample change of 5 V at 10 kHz, 2 % of a 270 V bus).
-DU_REF = 5.0
+#: The chatter term: the mean square of the command's part above :data:`HF_CUTOFF_HZ`,
+#: against the RMS above which :mod:`eha_design.sim.metrics` flags a run as chattering
+#: (``HF_FLAG`` u_max), so a run at the flag costs ``hf_weight``. The part above the cutoff
+#: is ``u`` minus its centred moving average over one period of the cutoff: zero phase,
+#: smooth, and a plain sum of shifted copies (an FFT of 6000-sample runs is not in the
+#: graph). Its RMS is 1.1-1.2x the periodogram's on the shipped VDC's Case 5.
 #: Smooth at-limit share: a logistic of ``(|u| - (1 - AT_LIMIT_BAND) u_max) / (AT_LIMIT_WIDTH u_max)``,
 #: about 1/2 at 98 % of the bus voltage and > 0.98 at the limit, where the saturated command sits.
 AT_LIMIT_BAND = 0.02
@@ -157,6 +161,9 @@ class TuningConfig:
     increment_weight : float
         Weight of ``mean((du / DU_REF)^2)``, the voltage's sample-to-sample increments
         against :data:`DU_REF` (one unit = a tenfold tracking error).
+    hf_weight : float
+        Weight of the chatter term, the mean square of the command above the chatter cutoff
+        over its flag level (:func:`hf_mean_square`; a run at the flag costs ``hf_weight``).
     at_limit_max : float
         Largest fraction of the metric window the command may spend at the bus voltage
         (a smooth surrogate, :func:`_at_limit_share`, is constrained). Default: the share
@@ -190,7 +197,8 @@ class TuningConfig:
     max_time: float = 3600.0
     sensors: str = "typical"
     noise_seeds: int = 2
-    increment_weight: float = 0.2
+    increment_weight: float = INCREMENT_WEIGHT
+    hf_weight: float = HF_WEIGHT
     at_limit_max: float = AT_LIMIT_FLAG
     validation_seeds: int = 2
     validation_plants: int = 2
@@ -214,7 +222,7 @@ class TuningConfig:
                                 f"{highs[name][0]})")
         if not (isinstance(self.at_limit_max, (int, float)) and 0 < self.at_limit_max <= 1):
             raise CaseError(f"at_limit_max = {self.at_limit_max!r} must be a fraction in (0, 1]")
-        for name in ("short_horizon", "effort_weight", "decades", "increment_weight"):
+        for name in ("short_horizon", "effort_weight", "decades", "increment_weight", "hf_weight"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise CaseError(f"{name} = {v!r} must be a finite number >= 0")
@@ -370,7 +378,8 @@ class _Builder:
                 # improvement, whatever its amplitude or how well it already tracks.
                 dU = U[:, 1:] - U[:, :-1]
                 cost = run_cost(ca.sum2(win * e**2) / nw, ca.sumsqr(U / true.u_max) / N,
-                                ca.sum2(win_u[:, 1:] * dU**2) / nw, self.cfg, ca.log10)
+                                ca.sum2(win_u[:, 1:] * dU**2) / nw, self.cfg, ca.log10,
+                                hf_mean_square(U, win_u, case.Ts) / (HF_FLAG * true.u_max) ** 2)
                 # Leaving the plausible envelope counts as divergence: NaN makes IPOPT cut
                 # its step back before the gradients become meaningless.
                 out = ca.logic_or(ca.logic_or(ca.mmax(ca.fabs(e)) > ENVELOPE_ERROR,
@@ -396,13 +405,29 @@ class _Builder:
                                   case.reference[0], self.g_start, q, np.asarray(w0).ravel())
 
 
-def run_cost(track_ms, effort_ms, du_ms, cfg: TuningConfig, log10=np.log10):
+def run_cost(track_ms, effort_ms, du_ms, cfg: TuningConfig, log10=np.log10, hf_rel_ms=0.0):
     """The objective of one run: ``log10`` of the window's mean-square error relative to the
-    reference's amplitude, plus ``effort_weight`` times the mean of ``(u/u_max)^2`` and
-    ``increment_weight`` times the window's mean ``du^2`` over the square of :data:`DU_REF`.
+    reference's amplitude, plus ``effort_weight`` times the mean of ``(u/u_max)^2``,
+    ``increment_weight`` times the window's mean ``du^2`` over the square of :data:`DU_REF`,
+    and ``hf_weight`` times the chatter's mean square relative to its flag level.
     The same formula in the optimisation (CasADi, ``log10=ca.log10``) and the validation."""
     return (log10(track_ms + TRACK_FLOOR) + cfg.effort_weight * effort_ms
-            + cfg.increment_weight * du_ms / DU_REF**2)
+            + cfg.increment_weight * du_ms / DU_REF**2 + cfg.hf_weight * hf_rel_ms)
+
+
+def hf_mean_square(U, win, Ts: float):
+    """Mean over the window ``win`` (a 0/1 row) of the square of the command row ``U`` minus
+    its centred moving average over one period of :data:`HF_CUTOFF_HZ`: the chatter
+    surrogate of the tuner (CasADi MX or DM rows; the window's ends lose half a period)."""
+    M = 2 * int(round(0.5 / (HF_CUTOFF_HZ * Ts))) + 1
+    N = U.shape[1]
+    if N <= M:
+        return ca.DM(0.0)
+    h = M // 2
+    avg = sum(U[:, j:N - M + 1 + j] for j in range(M)) / M
+    w = win[:, h:N - h]
+    n = ca.sum2(w)
+    return ca.sum2(w * (U[:, h:N - h] - avg) ** 2) / ca.fmax(n, 1)
 
 
 def _at_limit_share(U: ca.MX, win: ca.DM, n: float, u_max: float) -> ca.MX:
@@ -755,6 +780,7 @@ def _tune_command(config: TuningConfig, plant: PlantParams) -> str:
             + (f" --noise-seeds {config.noise_seeds}" if config.noise_seeds != TuningConfig.noise_seeds else "")
             + (f" --increment-weight {config.increment_weight:g}"
                if config.increment_weight != TuningConfig.increment_weight else "")
+            + (f" --hf-weight {config.hf_weight:g}" if config.hf_weight != TuningConfig.hf_weight else "")
             + (f" --at-limit-max {config.at_limit_max:g}" if config.at_limit_max != TuningConfig.at_limit_max else ""))
 
 
@@ -768,7 +794,7 @@ def _gains_metadata(config: TuningConfig, plant: PlantParams, ctrl: SampledContr
         "options": {"derivatives": config.derivatives, "robust": config.robust, "max_iter": config.max_iter,
                     "iterations": total_iter, "cost_start": c0_mean, "sensors": ctrl.sensors.name,
                     "noise_seeds": config.noise_seeds, "increment_weight": config.increment_weight,
-                    "at_limit_max": config.at_limit_max},
+                    "hf_weight": config.hf_weight, "at_limit_max": config.at_limit_max},
     }
     if config.controller != "vdc":
         meta["options"].pop("derivatives")
@@ -788,7 +814,9 @@ def _validation_figures(ctrl: SampledController, plant: PlantParams, case: Case,
     rms = [compute_metrics(r, case).rms_error_m for r in runs]
     eff = [effort_metrics(r, case, u_max) for r in runs]
     A = float(np.max(np.abs(case.reference[:, 0])))
-    costs = [run_cost((rm / A) ** 2, float(np.mean((r.u / u_max) ** 2)), e["du_rms_V"] ** 2, config)
+    win = ca.DM(case.window.astype(float)).T
+    costs = [run_cost((rm / A) ** 2, float(np.mean((r.u / u_max) ** 2)), e["du_rms_V"] ** 2, config,
+                      hf_rel_ms=float(hf_mean_square(ca.DM(r.u).T, win, case.Ts)) / (HF_FLAG * u_max) ** 2)
              for rm, r, e in zip(rms, runs, eff)]
     return (float(np.mean(rms)), float(np.mean([e["at_limit_fraction"] for e in eff])),
             float(np.mean([e["du_rms_V"] for e in eff])), float(np.mean(costs)), runs)
