@@ -5,7 +5,7 @@ Only the command line imports this module; it computes nothing but what it draws
 Drawing is kept cheap, since ``simulate`` writes its figures on every run: figures are
 plain :class:`~matplotlib.figure.Figure` objects (no pyplot, no figure manager), laid out
 with fixed margins rather than the constrained-layout engine (which measured every tick
-label: ~1 s per figure), and a long trace is drawn as its min/max envelope over at most
+label: ~1 s per figure), titles sit at a fixed height, and a long trace is drawn as its min/max envelope over at most
 :data:`MAX_POINTS` bins - the pixels the full trace would cover, peaks included.
 """
 
@@ -21,6 +21,12 @@ from ..sim.simulation import Trajectory
 
 #: Bins of a drawn trace: a 1000-pixel-wide axes shows no more.
 MAX_POINTS = 2000
+#: Axes titles at a fixed height: matplotlib otherwise places each one above its tick labels
+#: by measuring them (``_update_title_position``: a quarter of simulate's figure time).
+TITLE_Y = 1.0
+#: Value ticks of a parameter-estimate panel (each tick is a few artists to build and draw;
+#: the 14 small panels of the VDC with the default ~8 each: half of that figure's drawing, profiled).
+ESTIMATE_TICKS = 4
 
 
 def envelope(t: np.ndarray, y: np.ndarray, n: int = MAX_POINTS) -> tuple[np.ndarray, np.ndarray]:
@@ -135,9 +141,9 @@ def voltage_current_figure(trajs: Trajectory | _LABELLED, u_max: float | None = 
                         ax.axvspan(t_all[0], window_start, color="0.9", zorder=0)
                         ax.axvspan(z0, z1, color="y", alpha=0.3, zorder=0)
     axes[0, 0].set_title("whole run (grey: start-up, yellow: the zoom)" if window_start is not None else "whole run",
-                         fontsize="small")
+                         fontsize="small", y=TITLE_Y)
     axes[0, 1].set_title(f"zoom: the {zoom * 1e3:g} ms of largest voltage steps (t = {z0:.3f} s)",
-                         fontsize="small")
+                         fontsize="small", y=TITLE_Y)
     axes[-1, 0].set_xlabel("t [s]")
     axes[-1, 1].set_xlabel("t [s]")
     fig.suptitle(title or "voltage and current")
@@ -214,7 +220,8 @@ def estimates_figure(traj: Trajectory, true_values: Mapping[str, float] | None =
         key = name[: -len(ESTIMATE_SUFFIX)] if name.endswith(ESTIMATE_SUFFIX) else name
         if key in true_values:
             ax.axhline(true_values[key], color="k", ls="--", lw=0.8)
-        ax.set_title(name, fontsize="small")
+        ax.set_title(name, fontsize="small", y=TITLE_Y, loc="right")  # clear of the offset text
+        ax.locator_params(axis="y", nbins=ESTIMATE_TICKS)
     for k in range(n, rows * cols):
         axes[k // cols, k % cols].set_visible(False)
     for ax in axes[-1]:
