@@ -294,3 +294,22 @@ def test_chatter_term_measures_the_command_above_the_cutoff():
     assert run_cost(1e-6, 0.0, 0.0, cfg, hf_rel_ms=0.5) - run_cost(1e-6, 0.0, 0.0, cfg) == pytest.approx(1.0)
     with pytest.raises(CaseError, match="hf_weight"):
         TuningConfig(hf_weight=-1.0)
+    for bad in (0.0, -0.5, float("nan")):
+        with pytest.raises(CaseError, match="hf_max"):
+            TuningConfig(hf_max=bad)
+    # the gains' recorded command gives the chatter options back
+    from eha_design.tuning.tuner import _tune_command
+    cmd = _tune_command(TuningConfig(hf_weight=0.5, hf_max=0.7), builtin_plant())
+    assert "--hf-weight 0.5" in cmd and "--hf-max 0.7" in cmd
+    assert "--hf" not in _tune_command(TuningConfig(), builtin_plant())
+
+
+def test_chatter_constraint_enters_the_peak():
+    """``hf_max``: each run's chatter over its allowed level is one more ratio in the smooth
+    peak that must stay <= 1 (a tight bound makes the same start infeasible, none leaves the
+    peak to the current, pressure and at-limit ratios)."""
+    free = build_problem(TuningConfig(controller="pid", noise_seeds=1, **FAST), PLANT)
+    tight = build_problem(TuningConfig(controller="pid", noise_seeds=1, hf_max=1e-3, **FAST), PLANT)
+    peak_free = float(free.terms_function(0.25)(free.x0)[1])
+    peak_tight = float(tight.terms_function(0.25)(tight.x0)[1])
+    assert peak_free < 1 < peak_tight

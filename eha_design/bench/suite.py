@@ -25,9 +25,11 @@ def bench_verify(repeat: int = 5) -> Timing:
 
 
 def _jit(f):
+    """``f`` compiled as the simulation compiles its loop step."""
+    from ..numeric.cache import FORWARD_FLAGS
     from ..numeric.functions import jit_function
 
-    return jit_function(f, ("-O2",))
+    return jit_function(f, FORWARD_FLAGS)
 
 
 def bench_simulate(repeat: int = 5) -> Timing:

@@ -49,6 +49,9 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--hf-weight", type=finite_float, default=None,
                    help="weight of the chatter term, the command's mean square above the chatter cutoff "
                    f"relative to the level flagged as chattering (default {HF_WEIGHT:g})")
+    p.add_argument("--hf-max", type=finite_float, default=None,
+                   help="constrain the command's RMS above the chatter cutoff to this fraction of the level "
+                   "flagged as chattering (default: no constraint)")
     p.add_argument("--at-limit-max", type=finite_float, default=None,
                    help="largest share of the scored window at the voltage limit (default 0.02, the share "
                    "above which a run is flagged)")
@@ -77,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
                        tune_filter=args.tune_filter, tune_adaptation=args.tune_adaptation, jit=not args.no_jit,
                        sensors=args.sensors, noise_seeds=args.noise_seeds,
                        **{k: v for k, v in (("increment_weight", args.increment_weight),
-                                            ("hf_weight", args.hf_weight),
+                                            ("hf_weight", args.hf_weight), ("hf_max", args.hf_max),
                                             ("at_limit_max", args.at_limit_max)) if v is not None})
     start = load_gains(args.start) if args.start is not None else None
     if start is not None:

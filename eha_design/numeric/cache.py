@@ -35,6 +35,13 @@ import numpy as np
 
 from ..io import ToolProcess
 
+#: Compiler flags of a library that carries derivatives (the tuner's loop): its code is many
+#: times the function's, and higher optimisation multiplies a compile that is minutes long.
+FLAGS = ("-O1",)
+#: Compiler flags of a forward-only per-sample function (the simulation's loop step); no
+#: -ffast-math and no -march, so the arithmetic is IEEE-exact like at -O1 (bit-identical runs).
+FORWARD_FLAGS = ("-O3",)
+
 ENV_DIR = "EHA_DESIGN_CACHE_DIR"
 ENV_OFF = "EHA_DESIGN_NO_CACHE"
 #: A compile that takes longer than this [s] is announced on stderr (and its end too).
@@ -200,7 +207,7 @@ def _instructions(f: ca.Function) -> int | None:
         return None
 
 
-def compiled(f: ca.Function, flags: tuple[str, ...] = ("-O1",), derivatives: bool = False) -> ca.Function:
+def compiled(f: ca.Function, flags: tuple[str, ...] = FLAGS, derivatives: bool = False) -> ca.Function:
     """``f`` compiled by the C compiler and loaded as a :func:`casadi.external` (the same code,
     so the same numbers as ``f`` in CasADi's virtual machine), from the cache when it holds it.
 

@@ -204,7 +204,7 @@ def linearize_plant(p, x0=None, u0: float = 0.0, F0: float = 0.0):
     return np.array(A), np.array(B), np.array(E)
 
 
-def jit_function(f: ca.Function, flags: tuple[str, ...] = ("-O1",), derivatives: bool = False) -> ca.Function:
+def jit_function(f: ca.Function, flags: tuple[str, ...] | None = None, derivatives: bool = False) -> ca.Function:
     """``f`` compiled just in time by the system C compiler, through the on-disk cache
     (:func:`eha_design.numeric.cache.compiled`: a second run loads the library at once).
 
@@ -213,6 +213,6 @@ def jit_function(f: ca.Function, flags: tuple[str, ...] = ("-O1",), derivatives:
     ``RuntimeError`` when no C compiler is available; callers fall back to CasADi's
     virtual machine (the same numbers, slower).
     """
-    from .cache import compiled
+    from .cache import FLAGS, compiled
 
-    return compiled(f, tuple(flags), derivatives)
+    return compiled(f, FLAGS if flags is None else tuple(flags), derivatives)

@@ -99,9 +99,11 @@ def batch_chunk_function(controller: "SampledController", size: int, n_sub: int 
         import shutil
         import tempfile
 
+        from ..numeric.cache import FLAGS  # a long compile: not the forward-only -O3
+
         folder = tempfile.mkdtemp(prefix="eha_design_batch_jit_")
         opts = {"jit": True, "compiler": "shell", "jit_cleanup": False,
-                "jit_options": {"flags": ["-O1"], "verbose": False, "directory": folder, "cleanup": False}}
+                "jit_options": {"flags": list(FLAGS), "verbose": False, "directory": folder, "cleanup": False}}
         try:
             f = ca.Function("loop_batch_chunk", [*args, mask, last], outs, [*acc.name_in(), "mask", "last"],
                             names, opts)

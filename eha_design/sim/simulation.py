@@ -586,6 +586,7 @@ def compiled_loop_step(controller: "SampledController", n_sub: int = N_SUB_DEFAU
     cache, :mod:`eha_design.numeric.cache`; kept for this process). Without a compiler
     (or when compiling fails) the loop runs in CasADi's VM, the same numbers slower, and
     a one-line note says so."""
+    from ..numeric.cache import FORWARD_FLAGS
     from ..numeric.functions import jit_function
 
     profile = _profile(controller, sensors)
@@ -595,7 +596,7 @@ def compiled_loop_step(controller: "SampledController", n_sub: int = N_SUB_DEFAU
     if hit is None or hit[0] is not controller.step:
         step = closed_loop_step_function(controller, n_sub, sensors=profile, integrator=integrator)
         try:
-            step = jit_function(step)
+            step = jit_function(step, FORWARD_FLAGS)
         except RuntimeError as exc:
             _note_vm(str(exc).splitlines()[0] if str(exc) else "no C compiler")
         hit = _COMPILED[key] = (controller.step, step)

@@ -164,6 +164,11 @@ class TuningConfig:
     hf_weight : float
         Weight of the chatter term, the mean square of the command above the chatter cutoff
         over its flag level (:func:`hf_mean_square`; a run at the flag costs ``hf_weight``).
+    hf_max : float or None
+        Largest RMS of the command above the chatter cutoff, as a fraction of the level
+        flagged as chattering (a constraint on :func:`hf_mean_square`, each run; ``None``:
+        no constraint). Below 1 to leave a margin for fresh noise seeds and plants, and for
+        the surrogate reading 1.1-1.2x the periodogram.
     at_limit_max : float
         Largest fraction of the metric window the command may spend at the bus voltage
         (a smooth surrogate, :func:`_at_limit_share`, is constrained). Default: the share
@@ -199,6 +204,7 @@ class TuningConfig:
     noise_seeds: int = 2
     increment_weight: float = INCREMENT_WEIGHT
     hf_weight: float = HF_WEIGHT
+    hf_max: float | None = None
     at_limit_max: float = AT_LIMIT_FLAG
     validation_seeds: int = 2
     validation_plants: int = 2
@@ -220,6 +226,9 @@ class TuningConfig:
             if name in highs and v > highs[name][1]:
                 raise CaseError(f"{name} = {v!r} must be at most {highs[name][1]} (eha_design.limits."
                                 f"{highs[name][0]})")
+        if self.hf_max is not None and not (isinstance(self.hf_max, (int, float)) and math.isfinite(self.hf_max)
+                                            and self.hf_max > 0):
+            raise CaseError(f"hf_max = {self.hf_max!r} must be a positive fraction of the chatter flag")
         if not (isinstance(self.at_limit_max, (int, float)) and 0 < self.at_limit_max <= 1):
             raise CaseError(f"at_limit_max = {self.at_limit_max!r} must be a fraction in (0, 1]")
         for name in ("short_horizon", "effort_weight", "decades", "increment_weight", "hf_weight"):
@@ -377,9 +386,9 @@ class _Builder:
                 # log of the normalised mean-square error: every case counts by its relative
                 # improvement, whatever its amplitude or how well it already tracks.
                 dU = U[:, 1:] - U[:, :-1]
+                hf_rel = hf_mean_square(U, win_u, case.Ts) / (HF_FLAG * true.u_max) ** 2
                 cost = run_cost(ca.sum2(win * e**2) / nw, ca.sumsqr(U / true.u_max) / N,
-                                ca.sum2(win_u[:, 1:] * dU**2) / nw, self.cfg, ca.log10,
-                                hf_mean_square(U, win_u, case.Ts) / (HF_FLAG * true.u_max) ** 2)
+                                ca.sum2(win_u[:, 1:] * dU**2) / nw, self.cfg, ca.log10, hf_rel)
                 # Leaving the plausible envelope counts as divergence: NaN makes IPOPT cut
                 # its step back before the gradients become meaningless.
                 out = ca.logic_or(ca.logic_or(ca.mmax(ca.fabs(e)) > ENVELOPE_ERROR,
@@ -391,6 +400,8 @@ class _Builder:
                 cons.append(_lse(Z[2, :] / true.P_max))
                 # ... and a command that sits at the bus voltage is not deployable.
                 cons.append(_at_limit_share(U, win_u, nw, true.u_max) / self.cfg.at_limit_max)
+                if self.cfg.hf_max is not None:  # ... nor one that chatters
+                    cons.append(hf_rel / self.cfg.hf_max**2)
         return costs, cons
 
     def _z0(self, q: np.ndarray, case: Case, w0) -> np.ndarray:
@@ -781,6 +792,7 @@ def _tune_command(config: TuningConfig, plant: PlantParams) -> str:
             + (f" --increment-weight {config.increment_weight:g}"
                if config.increment_weight != TuningConfig.increment_weight else "")
             + (f" --hf-weight {config.hf_weight:g}" if config.hf_weight != TuningConfig.hf_weight else "")
+            + (f" --hf-max {config.hf_max:g}" if config.hf_max is not None else "")
             + (f" --at-limit-max {config.at_limit_max:g}" if config.at_limit_max != TuningConfig.at_limit_max else ""))
 
 
@@ -794,7 +806,7 @@ def _gains_metadata(config: TuningConfig, plant: PlantParams, ctrl: SampledContr
         "options": {"derivatives": config.derivatives, "robust": config.robust, "max_iter": config.max_iter,
                     "iterations": total_iter, "cost_start": c0_mean, "sensors": ctrl.sensors.name,
                     "noise_seeds": config.noise_seeds, "increment_weight": config.increment_weight,
-                    "hf_weight": config.hf_weight, "at_limit_max": config.at_limit_max},
+                    "hf_weight": config.hf_weight, "hf_max": config.hf_max, "at_limit_max": config.at_limit_max},
     }
     if config.controller != "vdc":
         meta["options"].pop("derivatives")
