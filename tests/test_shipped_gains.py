@@ -10,6 +10,7 @@ from eha_design.controllers import get_controller, shipped_gains
 from eha_design.controllers.gains import builtin_gains
 from eha_design.sim.metrics import compute_metrics
 from eha_design.sim.simulation import simulate_closed_loop
+from eha_design.tuning.defaults import CASES
 
 PLANT = builtin_plant()
 
@@ -19,7 +20,9 @@ def test_tuned_files_record_their_command(name):
     g = shipped_gains(name, PLANT)
     assert g.origin.endswith(f"{name}_tuned.json")
     assert g.metadata["source"].startswith(f"eha-design tune --controller {name}")
-    assert g.metadata["plant"] == "li2018" and g.metadata["cases"] == [1, 2, 3, 4]
+    # tuned on the tuner's default cases for the controller, so `tune --controller C` remakes them
+    assert g.metadata["plant"] == "li2018" and g.metadata["cases"] == list(CASES[name])
+    assert f"--cases {','.join(map(str, CASES[name]))} " in g.metadata["source"]
 
 
 def _run(gains, case, derivatives=None, sensors="typical"):
@@ -53,3 +56,16 @@ def test_vdc_case1_under_typical_sensors():
     assert tuned.peak_current_A <= PLANT.i_max and tuned.peak_pressure_Pa <= PLANT.P_max
     assert tuned.peak_voltage_V <= PLANT.u_max + 1e-9
     assert np.isfinite(tuned.max_abs_error_m)
+
+
+def test_vdc_case5_under_typical_sensors_is_clean():
+    """Case 5 (the mismatched actuator, last 2 s) is where the earlier shipped VDC chattered
+    (27 V RMS above the cutoff, 15.2 um): the shipped gains, tuned with Case 5 in the
+    objective and the extended-state velocity observer, run clean there (measured: 7.97 um,
+    5.4 V above the cutoff)."""
+    case = get_case(5)
+    g = shipped_gains("vdc", PLANT)
+    m = _run(g, case, g.metadata["options"]["derivatives"])
+    assert m.status == "ok", m.message
+    assert m.rms_error_m <= 10e-6 and m.at_limit_fraction <= 0.005
+    assert m.peak_current_A <= PLANT.i_max and m.peak_pressure_Pa <= PLANT.P_max

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
-from ..tuning.weights import DU_REF, HF_WEIGHT, INCREMENT_WEIGHT
+from ..tuning.defaults import CASES, DU_REF, HF_WEIGHT, INCREMENT_WEIGHT
 from .common import add_sensor_arguments, case_list, check_out_file, finite_float
 
 
@@ -21,7 +21,9 @@ def add(sub: argparse._SubParsersAction) -> None:
         "no valid gains were found, 2 on bad input.",
     )
     p.add_argument("--controller", choices=("vdc", "pid", "rsmc"), default="vdc")
-    p.add_argument("--cases", type=case_list, default=(1, 2, 3, 4), help="cases in the objective (default 1,2,3,4)")
+    p.add_argument("--cases", type=case_list, default=None,
+                   help="cases in the objective (default: those of the shipped gains, "
+                   + "; ".join(f"{c} {','.join(map(str, v))}" for c, v in CASES.items()) + ")")
     p.add_argument("--plant", default=None, help="plant TOML file or built-in name (default li2018)")
     p.add_argument("--robust", type=int, default=0,
                    help=f"extra plant samples around the nominal (default 0, at most {MAX_ROBUST})")

@@ -169,8 +169,10 @@ def _gains(retune: bool, plant, sensors: str, profile, tmp: Path, say) -> dict:
 
     gains = {}
     for name in CONTROLLERS:
-        say(f"tuning {name} (cases 1-4, sensors {profile.name}, 30 iterations) ...")
-        r = tune(TuningConfig(controller=name, sensors=sensors), plant, progress=lambda s: say("  " + s))
+        cfg = TuningConfig(controller=name, sensors=sensors)
+        say(f"tuning {name} (cases {','.join(map(str, cfg.cases))}, sensors {profile.name}, "
+            f"{cfg.max_iter} iterations) ...")
+        r = tune(cfg, plant, progress=lambda s: say("  " + s))
         if r.gains is None:
             raise RuntimeError(f"tuning {name} found no valid gains: {r.message}")
         r.gains.write(tmp / f"{name}_tuned.json")

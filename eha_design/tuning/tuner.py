@@ -56,7 +56,7 @@ from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
 from ..plant.params import PlantParams
 from ..sim.metrics import AT_LIMIT_FLAG, HF_CUTOFF_HZ, HF_FLAG, compute_metrics
 from ..numeric.functions import jit_function
-from .weights import DU_REF, HF_WEIGHT, INCREMENT_WEIGHT
+from .defaults import CASES, DU_REF, HF_WEIGHT, INCREMENT_WEIGHT
 from ..controllers.sensors import load_sensors, noise_inputs
 from ..sim.simulation import closed_loop_step_function, initial_loop_state, simulate_closed_loop
 
@@ -124,8 +124,9 @@ class TuningConfig:
     ----------
     controller : str
         ``"vdc"``, ``"pid"`` or ``"rsmc"``.
-    cases : tuple of int
-        Cases of :func:`eha_design.sim.cases.get_case` in the objective.
+    cases : tuple of int or None
+        Cases of :func:`eha_design.sim.cases.get_case` in the objective (``None``: the
+        controller's default, :data:`eha_design.tuning.defaults.CASES`).
     robust : int
         Number of extra plant samples around the nominal one (:func:`sample_plants`).
     seed : int
@@ -186,7 +187,7 @@ class TuningConfig:
     """
 
     controller: str = "vdc"
-    cases: tuple[int, ...] = (1, 2, 3, 4)
+    cases: tuple[int, ...] | None = None
     robust: int = 0
     seed: int = 0
     max_iter: int = 30
@@ -210,6 +211,8 @@ class TuningConfig:
     validation_plants: int = 2
 
     def __post_init__(self) -> None:
+        if self.cases is None:
+            object.__setattr__(self, "cases", CASES.get(self.controller, CASES["vdc"]))
         if not self.cases:
             raise CaseError("cases: at least one case is needed")
         object.__setattr__(self, "cases", tuple(int(c) for c in self.cases))
@@ -422,8 +425,10 @@ def run_cost(track_ms, effort_ms, du_ms, cfg: TuningConfig, log10=np.log10, hf_r
     ``increment_weight`` times the window's mean ``du^2`` over the square of :data:`DU_REF`,
     and ``hf_weight`` times the chatter's mean square relative to its flag level.
     The same formula in the optimisation (CasADi, ``log10=ca.log10``) and the validation."""
-    return (log10(track_ms + TRACK_FLOOR) + cfg.effort_weight * effort_ms
-            + cfg.increment_weight * du_ms / DU_REF**2 + cfg.hf_weight * hf_rel_ms)
+    cost = (log10(track_ms + TRACK_FLOOR) + cfg.effort_weight * effort_ms
+            + cfg.increment_weight * du_ms / DU_REF**2)
+    # (without the term, not times 0: 0 * inf would make a finite cost NaN)
+    return cost + cfg.hf_weight * hf_rel_ms if cfg.hf_weight else cost
 
 
 def hf_mean_square(U, win, Ts: float):
