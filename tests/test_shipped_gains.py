@@ -61,8 +61,8 @@ def test_vdc_case1_under_typical_sensors():
 def test_vdc_case5_under_typical_sensors_is_clean():
     """Case 5 (the mismatched actuator, last 2 s) is where the earlier shipped VDC chattered
     (27 V RMS above the cutoff, 15.2 um): the shipped gains, tuned with Case 5 in the
-    objective and the extended-state velocity observer, run clean there (measured: 7.97 um,
-    5.4 V above the cutoff)."""
+    objective and the extended-state velocity observer, run clean there (measured: 6.44 um,
+    12.7 V above the cutoff against the flag's 13.5 V)."""
     case = get_case(5)
     g = shipped_gains("vdc", PLANT)
     m = _run(g, case, g.metadata["options"]["derivatives"])

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
-from ..tuning.defaults import CASES, DU_REF, HF_WEIGHT, INCREMENT_WEIGHT
+from ..tuning.defaults import CASES, DU_REF, HF_WEIGHT, INCREMENT_WEIGHT, TUNE_ADAPTATION
 from .common import add_sensor_arguments, case_list, check_out_file, finite_float
 
 
@@ -38,7 +38,9 @@ def add(sub: argparse._SubParsersAction) -> None:
                    help="VDC: how the required values' rates are formed (default filter: exact "
                    "derivatives differentiate the sensors' noise and chatter)")
     p.add_argument("--tune-filter", action="store_true", help="VDC: also tune the command-filter bandwidth")
-    p.add_argument("--tune-adaptation", action="store_true", help="VDC: also tune a common scale of the adaptation gains")
+    p.add_argument("--tune-adaptation", action=argparse.BooleanOptionalAction, default=None,
+                   help="VDC: also tune a common scale of the adaptation gains (default: "
+                   + ", ".join(f"{c} {'yes' if v else 'no'}" for c, v in TUNE_ADAPTATION.items()) + ")")
     p.add_argument("--start", type=Path, default=None, help="starting gains file (default: the starting gains)")
     p.add_argument("--no-jit", action="store_true", help="do not compile the loop (slower)")
     add_sensor_arguments(p, seed=False)

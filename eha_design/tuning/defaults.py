@@ -17,3 +17,7 @@ HF_WEIGHT = 0.0
 #: (0.79 um against 0.62) and the RSMC's held-out plants sat at the voltage limit up to 72 %
 #: of the time, so theirs stay Cases 1-4.
 CASES = {"vdc": (1, 2, 3, 4, 5), "pid": (1, 2, 3, 4), "rsmc": (1, 2, 3, 4)}
+#: Whether the VDC's tuning also scales its adaptation gains (one common log-scale), as its
+#: shipped gains were made. Measured on Cases 1-5 under ``typical`` sensors, seed 0: with it
+#: 2.97 / 2.14 / 10.9 / 3.05 / 6.44 um, without it 3.02 / 5.60 / 12.1 / 3.21 / 7.97 um.
+TUNE_ADAPTATION = {"vdc": True}

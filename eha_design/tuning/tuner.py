@@ -56,7 +56,7 @@ from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
 from ..plant.params import PlantParams
 from ..sim.metrics import AT_LIMIT_FLAG, HF_CUTOFF_HZ, HF_FLAG, compute_metrics
 from ..numeric.functions import jit_function
-from .defaults import CASES, DU_REF, HF_WEIGHT, INCREMENT_WEIGHT
+from .defaults import CASES, DU_REF, HF_WEIGHT, INCREMENT_WEIGHT, TUNE_ADAPTATION
 from ..controllers.sensors import load_sensors, noise_inputs
 from ..sim.simulation import closed_loop_step_function, initial_loop_state, simulate_closed_loop
 
@@ -142,8 +142,9 @@ class TuningConfig:
         VDC's ``derivatives`` option (ignored by the baselines).
     tune_filter : bool
         VDC: also tune the command-filter bandwidth ``omega_f``.
-    tune_adaptation : bool
-        VDC: also tune one common log-scale of all adaptation gains ``k_*``.
+    tune_adaptation : bool or None
+        VDC: also tune one common log-scale of all adaptation gains ``k_*`` (``None``: the
+        controller's default, :data:`eha_design.tuning.defaults.TUNE_ADAPTATION`).
     effort_weight : float
         Weight of ``mean((u/u_max)^2)`` against ``log10`` of the normalised mean-square
         tracking error (one unit = a tenfold error).
@@ -195,7 +196,7 @@ class TuningConfig:
     horizon: float | None = 0.6
     derivatives: str = "filter"
     tune_filter: bool = False
-    tune_adaptation: bool = False
+    tune_adaptation: bool | None = None
     effort_weight: float = 0.1
     decades: float = 2.0
     n_sub: int = 5
@@ -213,6 +214,8 @@ class TuningConfig:
     def __post_init__(self) -> None:
         if self.cases is None:
             object.__setattr__(self, "cases", CASES.get(self.controller, CASES["vdc"]))
+        if self.tune_adaptation is None:
+            object.__setattr__(self, "tune_adaptation", TUNE_ADAPTATION.get(self.controller, False))
         if not self.cases:
             raise CaseError("cases: at least one case is needed")
         object.__setattr__(self, "cases", tuple(int(c) for c in self.cases))
@@ -787,7 +790,9 @@ def _tune_command(config: TuningConfig, plant: PlantParams) -> str:
     return (f"eha-design tune --controller {config.controller} --cases {','.join(map(str, config.cases))}"
             f" --robust {config.robust} --seed {config.seed} --max-iter {config.max_iter}"
             + (f" --derivatives {config.derivatives}" if config.controller == "vdc" else "")
-            + (" --tune-filter" if config.tune_filter else "") + (" --tune-adaptation" if config.tune_adaptation else "")
+            + (" --tune-filter" if config.tune_filter else "")
+            + ((" --tune-adaptation" if config.tune_adaptation else " --no-tune-adaptation")
+               if config.controller == "vdc" else "")
             + (f" --horizon {config.horizon:g}" if config.horizon not in (None, TuningConfig.horizon) else "")
             + (" --horizon 0" if config.horizon is None else "")
             + (f" --short-horizon {config.short_horizon:g}" if config.short_horizon else "")
