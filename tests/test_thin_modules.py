@@ -185,7 +185,7 @@ def test_estimates_figure_one_panel_per_estimate(plots, n):
     _, tr = _small_run(extra=extra)
     fig = plots.estimates_figure(tr, true_values={"p0": 0.5})
     assert len(_visible_axes(fig)) == n
-    assert [ax.get_title() for ax in _visible_axes(fig)] == [f"p{k}_hat" for k in range(n)]
+    assert [ax.get_title(loc="right") for ax in _visible_axes(fig)] == [f"p{k}_hat" for k in range(n)]
     assert len(_visible_axes(fig)[0].lines) == 2  # the estimate and its true value
     with pytest.raises(ValueError):
         plots.estimates_figure(_small_run()[1])
