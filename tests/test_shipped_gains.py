@@ -69,3 +69,13 @@ def test_vdc_case5_under_typical_sensors_is_clean():
     assert m.status == "ok", m.message
     assert m.rms_error_m <= 10e-6 and m.at_limit_fraction <= 0.005
     assert m.peak_current_A <= PLANT.i_max and m.peak_pressure_Pa <= PLANT.P_max
+
+
+@pytest.mark.parametrize("name", ["vdc", "pid", "rsmc"])
+def test_the_default_tuning_is_the_shipped_recipe(name):
+    """``tune --controller C`` with no other option (and ``report --retune``) is the command
+    recorded in C's shipped file (``--allow-worse`` only lets a file be written)."""
+    from eha_design.tuning.tuner import TuningConfig, _tune_command
+
+    recorded = shipped_gains(name, PLANT).metadata["source"].replace(" --allow-worse", "")
+    assert _tune_command(TuningConfig(controller=name), PLANT) == recorded
