@@ -188,3 +188,17 @@ def test_reproducible_runs_write_byte_identical_files(tmp_path):
     untimed = json.loads((outs[0] / "metrics.json").read_text())
     assert set(timed) - set(untimed) == {"elapsed_s"} and set(untimed) <= set(timed)
     assert {k: timed[k] for k in untimed} == untimed
+
+
+def test_no_figures_writes_the_data_only_and_removes_older_figures(tmp_path):
+    """``--no-figures``: metrics.json and trajectory.csv, which list only themselves; a figure
+    of an earlier run in the folder does not survive beside the new data."""
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "error.png").write_bytes(b"an earlier run")
+    r = _cli("--case", 2, "--controller", "pid", "--duration", 0.05, "--no-figures", "--out", out)
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["metrics.json", "trajectory.csv"]
+    assert json.loads((out / "metrics.json").read_text())["files"] == ["metrics.json", "trajectory.csv"]
+    bad = _cli("--no-figures")  # open loop: nothing to leave out
+    assert bad.returncode == 2 and "--no-figures needs --case" in bad.stderr

@@ -6,7 +6,7 @@ Without ``--case`` (the original behaviour): a voltage step ``--voltage`` for
 With ``--case N``: the controller runs the case and the command writes, in ``--out``
 (default ``out/case<N>_<controller>``), ``metrics.json``, ``trajectory.csv`` and the
 figures ``error.png``, ``voltage_current.png``, ``pressure.png`` (and ``estimates.png``
-when the controller logs parameter estimates). Every input is checked before anything
+when the controller logs parameter estimates; none with ``--no-figures``). Every input is checked before anything
 is written, and every file is written atomically.
 """
 
@@ -69,6 +69,9 @@ def add(sub: argparse._SubParsersAction) -> None:
                    help="output folder with --case (default out/case<N>_<controller>)")
     p.add_argument("--json", action="store_true",
                    help="with --case: print one JSON object instead of the table")
+    p.add_argument("--no-figures", action="store_true",
+                   help="with --case: write metrics.json and trajectory.csv only (drawing the figures "
+                   "is most of the command's time; figures of an earlier run in --out are removed)")
     p.add_argument("--csv", type=Path, default=None,
                    help="open loop without --case: write the trajectory here "
                    "(t,x,v,P,w,i,u,x_ref,F_load; SI units)")
@@ -95,8 +98,9 @@ def _run_open_loop(args: argparse.Namespace) -> int:
     for opt in ("gains", "derivatives", "out"):
         if getattr(args, opt) is not None:
             raise CaseError(f"--{opt} needs --case N")
-    if args.json:
-        raise CaseError("--json needs --case N")
+    for flag, given in (("--json", args.json), ("--no-figures", args.no_figures)):
+        if given:
+            raise CaseError(f"{flag} needs --case N")
     integrator, n_sub = _integration(args)
     plant = load_plant(args.plant)
     duration = 0.5 if args.duration is None else args.duration
@@ -136,6 +140,25 @@ def _integration(args: argparse.Namespace) -> tuple[str, int]:
     if integrator not in INTEGRATORS:
         raise CaseError(f"--integrator {integrator!r} is not known (known: {', '.join(INTEGRATORS)})")
     return integrator, _n_sub(args.n_sub, N_SUB_DEFAULT)
+
+
+def _figures(traj, case, name: str, plant, profile) -> dict:
+    """The run's figures by file name (:data:`FIGURES`; estimates only when it logged some)."""
+    from ..report import plots
+
+    figures = {
+        "error.png": plots.tracking_error_figure(traj, case.window_start,
+                                                 f"case {case.number}, {name}: tracking error"),
+        "voltage_current.png": plots.voltage_current_figure(traj, plant.u_max, plant.i_max,
+                                                            f"case {case.number}, {name}, sensors {profile.name}",
+                                                            window_start=case.window_start),
+        "pressure.png": plots.pressure_figure(traj, plant.P_max, f"case {case.number}, {name}"),
+    }
+    if plots.estimate_names(traj):
+        figures["estimates.png"] = plots.estimates_figure(
+            traj, case.true_plant(plant).as_dict(), title=f"case {case.number}, {name}: estimates "
+            "(dashed: true value)")
+    return figures
 
 
 def _run_case(args: argparse.Namespace) -> int:
@@ -196,27 +219,15 @@ def _run_case(args: argparse.Namespace) -> int:
     }
 
     # --- outputs (each atomically) ----------------------------------------------------------
-    from ..report import plots
-
     files = {"metrics.json": None, "trajectory.csv": None}
-    figures = {
-        "error.png": plots.tracking_error_figure(traj, case.window_start,
-                                                 f"case {case.number}, {name}: tracking error"),
-        "voltage_current.png": plots.voltage_current_figure(traj, plant.u_max, plant.i_max,
-                                                            f"case {case.number}, {name}, sensors {profile.name}",
-                                                            window_start=case.window_start),
-        "pressure.png": plots.pressure_figure(traj, plant.P_max, f"case {case.number}, {name}"),
-    }
-    if plots.estimate_names(traj):
-        figures["estimates.png"] = plots.estimates_figure(
-            traj, case.true_plant(plant).as_dict(), title=f"case {case.number}, {name}: estimates "
-            "(dashed: true value)")
+    figures = {} if args.no_figures else _figures(traj, case, name, plant, profile)
     written = []
     report["files"] = sorted(list(files) + list(figures))
     # A figure this run does not make must not survive from an earlier run in the folder.
-    stale = out / "estimates.png"
-    if "estimates.png" not in figures and stale.is_file():
-        stale.unlink()
+    for fname in FIGURES:
+        stale = out / fname
+        if fname not in figures and stale.is_file():
+            stale.unlink()
     atomic_write_text(out / "trajectory.csv", traj.to_csv_text())
     written.append("trajectory.csv")
     for fname, fig in figures.items():
