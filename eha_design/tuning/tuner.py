@@ -392,7 +392,7 @@ class _Builder:
                 # log of the normalised mean-square error: every case counts by its relative
                 # improvement, whatever its amplitude or how well it already tracks.
                 dU = U[:, 1:] - U[:, :-1]
-                hf_rel = hf_mean_square(U, win_u, case.Ts) / (HF_FLAG * true.u_max) ** 2
+                hf_rel = hf_relative(U, win_u, case.Ts, true.u_max)
                 cost = run_cost(ca.sum2(win * e**2) / nw, ca.sumsqr(U / true.u_max) / N,
                                 ca.sum2(win_u[:, 1:] * dU**2) / nw, self.cfg, ca.log10, hf_rel)
                 # Leaving the plausible envelope counts as divergence: NaN makes IPOPT cut
@@ -447,6 +447,12 @@ def hf_mean_square(U, win, Ts: float):
     w = win[:, h:N - h]
     n = ca.sum2(w)
     return ca.sum2(w * (U[:, h:N - h] - avg) ** 2) / ca.fmax(n, 1)
+
+
+def hf_relative(U, win, Ts: float, u_max: float):
+    """:func:`hf_mean_square` over the square of the chattering flag's level
+    (``HF_FLAG u_max``): the chatter term's and the chatter constraint's quantity."""
+    return hf_mean_square(U, win, Ts) / (HF_FLAG * u_max) ** 2
 
 
 def _at_limit_share(U: ca.MX, win: ca.DM, n: float, u_max: float) -> ca.MX:
@@ -837,8 +843,9 @@ def _validation_figures(ctrl: SampledController, plant: PlantParams, case: Case,
     eff = [effort_metrics(r, case, u_max) for r in runs]
     A = float(np.max(np.abs(case.reference[:, 0])))
     win = ca.DM(case.window.astype(float)).T
+    # (the chatter term only where it is weighted: run_cost leaves it out at weight 0)
     costs = [run_cost((rm / A) ** 2, float(np.mean((r.u / u_max) ** 2)), e["du_rms_V"] ** 2, config,
-                      hf_rel_ms=float(hf_mean_square(ca.DM(r.u).T, win, case.Ts)) / (HF_FLAG * u_max) ** 2)
+                      hf_rel_ms=float(hf_relative(ca.DM(r.u).T, win, case.Ts, u_max)) if config.hf_weight else 0.0)
              for rm, r, e in zip(rms, runs, eff)]
     return (float(np.mean(rms)), float(np.mean([e["at_limit_fraction"] for e in eff])),
             float(np.mean([e["du_rms_V"] for e in eff])), float(np.mean(costs)), runs)
