@@ -7,10 +7,10 @@ per-sample loop step (:func:`~eha_design.sim.simulation.closed_loop_step_functio
 :data:`~eha_design.sim.simulation.CHUNK` samples by ``mapaccum``, and that whole chunk is
 compiled as one C function: one call advances all runs by a thousand samples, so the
 Python and CasADi call overhead per run-sample vanishes, and only what a run's record needs
-is copied out (:func:`batch_chunk_function`). Measured on filter-mode VDC under typical
-sensors, Case 1 (20 001 samples), on a loaded 2-core machine: 1.04 s per run through
-:func:`simulate_closed_loop` with ``jit=True``; 0.23 s of CPU per run in a batch of 8 once
-compiled (1.6 s of a chunk's 1.9 s in the compiled loop itself, ~10 us per run-sample).
+is copied out (:func:`batch_chunk_function`); the chunk reads and writes NumPy memory in
+place. Measured on filter-mode VDC under typical sensors, Case 1 (20 001 samples), 2-core
+machine: 0.125 s of CPU per run in a batch of 8 (about 6 us per run-sample), against 0.25 s
+when the chunk's arguments and results went through CasADi's matrices.
 
 Each run in a batch does the arithmetic of its own :func:`simulate_closed_loop`, in the
 same order (``map`` evaluates the step once per run): the trajectories are the same
@@ -180,25 +180,49 @@ def simulate_batch(
                           for b in pad])
 
     # Chunk after chunk as run_chunked does; the last chunk is padded (mask 0) and its tail dropped.
+    # The chunk reads and writes NumPy memory in place (Function.buffer), as run_chunked does:
+    # converting the arguments and results through CasADi's matrices cost more than the
+    # compiled chunk itself (measured, one run per batch: 2.8 ms a call against 0.57 ms).
     nl = len(controller.log_names)
     X, U, LOG, Y = [], [], [], []
     log_bad = np.zeros((nl, B))
-    z = Z0
+    buf, evaluate = f.buffer()
+    views = []
+    for i in range(f.n_in()):
+        if not f.sparsity_in(i).is_dense():  # pragma: no cover - every input is a dense matrix
+            raise RuntimeError(f"batch chunk input {f.name_in(i)!r} is not dense")
+        a = np.empty(f.nnz_in(i))
+        buf.set_arg(i, memoryview(a))
+        views.append(a.reshape(f.size_in(i), order="F"))
+    out = []
+    for i in range(f.n_out()):
+        r = np.empty(f.nnz_out(i))
+        buf.set_res(i, memoryview(r))
+        out.append(r.reshape(f.size_out(i), order="F"))
+    z_in, r_in, ft_in, fm_in, w_in, g_in, q_in, p_in, mask_in, last_in = views
+    # the broadcast inputs, repeated per sample once, as CasADi repeats them for a matrix call
+    g_in[:] = g[:, None]
+    q_in[:] = q[:, None]
+    p_in[:] = np.tile(P, (1, CHUNK))
+    z_in[:] = Z0
     for k0 in range(0, N + 1, CHUNK):
         n = min(k0 + CHUNK, N + 1) - k0
-        cols = [np.pad(a[:, k0:k0 + n], ((0, 0), (0, CHUNK - n)), mode="edge") for a in (R, F, F)]
-        w = np.pad(W[:, k0:k0 + n, :], ((0, 0), (0, CHUNK - n), (0, 0)), mode="edge").reshape(W.shape[0], -1)
-        mask = (np.arange(CHUNK) < n).astype(float)[None, :]
-        last = (np.arange(CHUNK) == n - 1).astype(float)[None, :]
-        res = [np.asarray(r) for r in f(z, *cols, w, g, q, P, mask, last)]
-        z, x_k, u_k, bad_k, log_last = res[:5]
-        X.append(x_k.reshape(5, CHUNK, B)[:, :n])
-        U.append(u_k.reshape(CHUNK, B)[:n])
+        for v, a in zip((r_in, ft_in, fm_in), (R, F, F)):
+            v[:, :n] = a[:, k0:k0 + n]
+            v[:, n:] = a[:, k0 + n - 1:k0 + n]  # padding as np.pad's "edge"
+        w_in[:] = np.pad(W[:, k0:k0 + n, :], ((0, 0), (0, CHUNK - n), (0, 0)), mode="edge").reshape(W.shape[0], -1)
+        mask_in[:] = (np.arange(CHUNK) < n)[None, :]
+        last_in[:] = (np.arange(CHUNK) == n - 1)[None, :]
+        evaluate()
+        z_end, x_k, u_k, bad_k, log_last = out[:5]
+        z_in[:] = z_end
+        X.append(x_k.reshape(5, CHUNK, B)[:, :n].copy())  # a view of the buffer: the next chunk overwrites it
+        U.append(u_k.reshape(CHUNK, B)[:n].copy())
         log_bad += bad_k.reshape(nl, B)
         if logs == "full":
-            LOG.append(res[5].reshape(nl, CHUNK, B)[:, :n])
+            LOG.append(out[5].reshape(nl, CHUNK, B)[:, :n].copy())
         if readings:
-            Y.append(res[-1].reshape(-1, CHUNK, B)[:, :n])
+            Y.append(out[-1].reshape(-1, CHUNK, B)[:, :n].copy())
     log_last = log_last.reshape(nl, B)
     X, U = np.concatenate(X, axis=1), np.concatenate(U, axis=0)  # 5 x (N+1) x B, (N+1) x B
     LOG = np.concatenate(LOG, axis=1) if logs == "full" else log_last[:, None, :]
