@@ -97,6 +97,40 @@ def test_other_flags_or_other_code_are_other_entries(cache_dir):
     assert sorted(json.loads((e / "meta.json").read_text())["flags"] for e in entries) == [["-O1"], ["-O1"], ["-O2"]]
 
 
+def _step():
+    """A small accumulating step ``(z, u) -> z_next`` with a second output, as the loop step."""
+    z, u = ca.SX.sym("z", 2), ca.SX.sym("u")
+    z_next = ca.vertcat(z[0] + 1e-2 * z[1], z[1] - 1e-2 * (ca.sin(z[0]) + 0.1 * z[1]) + 1e-2 * u)
+    return ca.Function("cache_step", [z, u], [z_next, z[0] ** 2], ["z", "u"], ["z_next", "e"])
+
+
+@pytest.mark.parametrize("use_cache", [True, False])
+def test_a_chunk_and_its_step_share_one_library_and_equal_the_uncompiled_loop(cache_dir, monkeypatch, use_cache):
+    if not use_cache:
+        monkeypatch.setenv(cache.ENV_OFF, "1")
+    step = _step()
+    n0 = cache.COMPILES[0]
+    lib_step, lib_chunk = cache.compiled_chunk(step, 7)
+    assert cache.COMPILES[0] == n0 + 1  # one compile for both
+    assert lib_chunk.name() == "cache_step_chunk"
+    z0, U = np.array([0.3, -0.1]), np.linspace(-1.0, 1.0, 7)[None, :]
+    want = step.mapaccum("want", 7)(z0, U)
+    got = lib_chunk(z0, U)
+    for a, b in zip(got, want):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    assert np.array_equal(np.asarray(lib_step(z0, 0.5)[0]), np.asarray(step(z0, 0.5)[0]))
+    if use_cache:
+        [entry] = _entries(cache_dir)
+        assert json.loads((entry / "meta.json").read_text())["companions"] == ["cache_step_chunk"]
+        again = cache.compiled_chunk(step, 7)
+        assert cache.COMPILES[0] == n0 + 1  # a hit, the chunk included
+        assert np.array_equal(np.asarray(again[1](z0, U)[0]), np.asarray(want[0]))
+        cache.compiled_chunk(step, 8)  # another length is another library
+        assert len(_entries(cache_dir)) == 2
+    else:
+        assert not cache_dir.exists()
+
+
 def test_derivatives_through_a_cached_library_are_the_functions(cache_dir):
     f = _f()
     lib = cache.compiled(f, derivatives=True)

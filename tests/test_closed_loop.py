@@ -196,3 +196,24 @@ def test_rsmc_design_checks():
     assert gains["omega_h"] == pytest.approx(omega_closed_form, rel=1e-3)
     assert info["rho_sliding"] < 1 and info["rho_stuck"] < 1
     assert info["rho_stribeck"] > 1  # the documented weakness, measured: keep it visible
+
+
+def test_the_compiled_loop_is_the_virtual_machines_loop_to_the_bit():
+    """simulate_closed_loop's default path (the step and its 100-sample chunk compiled into one
+    library, the loop in C) gives the VM's numbers exactly, over several chunks and a padded tail."""
+    from eha_design.controllers import get_controller, shipped_gains
+    from eha_design.plant.params import builtin_plant
+    from eha_design.sim.cases import get_case
+    from eha_design.sim.simulation import simulate_closed_loop
+
+    plant = builtin_plant()
+    ctrl = get_controller("vdc", sensors="typical", derivatives="filter")
+    gains = shipped_gains("vdc", plant)
+    case = get_case(5).truncated(0.0355)  # 355 samples: 3 whole chunks and a padded one
+    fast = simulate_closed_loop(ctrl, plant, case, gains, seed=3)
+    vm = simulate_closed_loop(ctrl, plant, case, gains, seed=3, jit=False)
+    assert fast.status == vm.status == "ok"
+    assert np.array_equal(fast.x, vm.x) and np.array_equal(fast.u, vm.u)
+    assert all(np.array_equal(fast.extra[k], vm.extra[k]) for k in vm.extra)
+    assert np.array_equal(fast.readings, vm.readings)
+    assert np.max(np.abs(fast.x[:, 0])) > 1e-4  # the piston moved: a real comparison

@@ -24,18 +24,11 @@ def bench_verify(repeat: int = 5) -> Timing:
                      setup=sp.core.cache.clear_cache, note="SymPy cache cleared before each run")
 
 
-def _jit(f):
-    """``f`` compiled as the simulation compiles its loop step."""
-    from ..numeric.cache import FORWARD_FLAGS
-    from ..numeric.functions import jit_function
-
-    return jit_function(f, FORWARD_FLAGS)
-
-
 def bench_simulate(repeat: int = 5) -> Timing:
-    """Closed-loop Case 1 (2 s, 20000 samples at 10 kHz) with VDC (exact derivatives, shipped
-    gains): CasADi VM, JIT-compiled loop (compile time reported apart), and a SciPy
-    ``solve_ivp`` + NumPy loop of the same controller and plant (timed on 0.02 s, scaled)."""
+    """Closed-loop Case 1 (2 s, 20000 samples at 10 kHz) with VDC (shipped gains, ideal
+    sensors): :func:`simulate_closed_loop` in CasADi's VM and compiled (its default; the
+    first run, which compiles or loads the cache, reported apart), and a SciPy ``solve_ivp``
+    + NumPy loop of the same controller and plant (timed on 0.02 s, scaled)."""
     import numpy as np
     from scipy.integrate import solve_ivp
 
@@ -44,7 +37,7 @@ def bench_simulate(repeat: int = 5) -> Timing:
     from ..controllers import shipped_gains
     from ..numeric.functions import plant_function
     from ..plant.params import builtin_plant
-    from ..sim.simulation import closed_loop_step_function, simulate_closed_loop
+    from ..sim.simulation import simulate_closed_loop
 
     plant = builtin_plant()
     gains = shipped_gains("vdc", plant)
@@ -55,21 +48,16 @@ def bench_simulate(repeat: int = 5) -> Timing:
     if simulate_closed_loop(ctrl, plant, case, g, jit=False).diverged:  # also the warm-up (builds functions)
         raise RuntimeError("the benchmark run diverged; the shipped gains do not fit this build")
     t_vm = time_runs("vm", lambda: simulate_closed_loop(ctrl, plant, case, g, jit=False), repeat)
+    # What simulate runs: the step and its chunk compiled (from the cache once filled).
     t0 = time.perf_counter()
-    step = _jit(closed_loop_step_function(ctrl))
-    loop = step.mapaccum("cl", case.n_samples)
-    c0 = ctrl.initial_state(q, g, np.zeros(6), case.reference[0])
-    z0 = np.concatenate([case.x0, c0])
-    R, F = case.reference[:-1].T, case.F_load[None, :-1]
-    W = np.zeros((12, case.n_samples))  # the ideal profile reads no noise
-    loop(z0, R, F, F, W, g, q, q)
+    simulate_closed_loop(ctrl, plant, case, g)
     compile_s = time.perf_counter() - t0
-    t_jit = time_runs("jit", lambda: loop(z0, R, F, F, W, g, q, q), repeat)
+    t_jit = time_runs("jit", lambda: simulate_closed_loop(ctrl, plant, case, g), repeat)
     # RK4 with 3 sub-steps changes Case 1's RMS error by 0.01 % against 10 (measured):
     # the coarsest step that still tracks the stiff friction mode.
-    loop3 = _jit(closed_loop_step_function(ctrl, 3)).mapaccum("cl3", case.n_samples)
-    loop3(z0, R, F, F, W, g, q, q)
-    t_jit3 = time_runs("jit3", lambda: loop3(z0, R, F, F, W, g, q, q), repeat)
+    simulate_closed_loop(ctrl, plant, case, g, n_sub=3)
+    t_jit3 = time_runs("jit3", lambda: simulate_closed_loop(ctrl, plant, case, g, n_sub=3), repeat)
+    c0 = ctrl.initial_state(q, g, np.zeros(6), case.reference[0])
     # SciPy: the plant by solve_ivp (RK45, rtol 1e-8) between samples, the controller per sample.
     f = plant_function()
     n = 200
@@ -86,7 +74,7 @@ def bench_simulate(repeat: int = 5) -> Timing:
     rt = case.duration
     return Timing("simulate (VDC, Case 1, 2 s)", t_jit.runs,
                   f"JIT-compiled loop {t_jit.median * 1e3:.1f} ms = {rt / t_jit.median:.0f}x real time "
-                  f"(n_sub 10; compile {compile_s:.1f} s, once); with n_sub 3 {t_jit3.median * 1e3:.1f} ms = "
+                  f"(n_sub 10; first run, compile or cache load included, {compile_s:.1f} s); with n_sub 3 {t_jit3.median * 1e3:.1f} ms = "
                   f"{rt / t_jit3.median:.0f}x; CasADi VM {t_vm.median:.2f} s = {rt / t_vm.median:.1f}x; "
                   f"SciPy solve_ivp + NumPy loop ~{sp_full:.0f} s (measured on 0.02 s) = "
                   f"{sp_full / t_jit.median:.0f}x slower than the JIT loop")
@@ -97,6 +85,13 @@ def bench_export_step(repeat: int = 5) -> Timing:
     from .export_step import bench_export
 
     return bench_export(repeat=repeat)
+
+
+def bench_loop(repeat: int = 5) -> Timing:
+    """simulate's closed loop per sample beside its C floor (controller + plant step)."""
+    from .loop_floor import bench_loop as run
+
+    return run(repeat=repeat)
 
 
 def bench_tune(repeat: int = 1) -> Timing:
@@ -274,6 +269,6 @@ def bench_montecarlo(repeat: int = 1, samples: int = 32, duration: float | None 
 
 BENCHMARKS: dict[str, Callable[..., Timing]] = {
     "verify": bench_verify, "simulate": bench_simulate, "export": bench_export_step, "tune": bench_tune,
-    "cache": bench_cache, "simulate-command": bench_simulate_command, "montecarlo": bench_montecarlo}
+    "loop": bench_loop, "cache": bench_cache, "simulate-command": bench_simulate_command, "montecarlo": bench_montecarlo}
 #: Benchmarks that run when none is named (tune and montecarlo take minutes: ask for them by name).
-DEFAULT_BENCHMARKS = ("verify", "simulate", "export")
+DEFAULT_BENCHMARKS = ("verify", "simulate", "loop", "export")

@@ -93,10 +93,18 @@ def signals_read(controller: SampledController) -> tuple[str, ...]:
     a sensor it actually uses. A step that only evaluates as MX is taken to read all.
     """
     f = controller.step
+    hit = _READ.get(id(f))
+    if hit is not None and hit[0] is f:
+        return hit[1]
     try:
         args = [ca.SX.sym(f"a{k}", f.sparsity_in(k)) for k in range(f.n_in())]
         out = ca.vertcat(*[ca.vec(o) for o in f.call(args)])
     except (RuntimeError, NotImplementedError):
         return MEASUREMENT_NAMES
     y = args[1]
-    return tuple(n for k, n in enumerate(MEASUREMENT_NAMES) if ca.depends_on(out, y[k]))
+    read = tuple(n for k, n in enumerate(MEASUREMENT_NAMES) if ca.depends_on(out, y[k]))
+    _READ[id(f)] = (f, read)  # every run asks (its profile is checked): ~8 ms a time
+    return read
+
+
+_READ: dict = {}

@@ -110,15 +110,18 @@ def _compiler_id(cc: str) -> str:
     return f"{cc} {out.splitlines()[0] if out else '?'}"
 
 
-def generated_code(f: ca.Function, derivatives: bool = False) -> str:
+def generated_code(f: ca.Function, derivatives: bool = False, companions: tuple = ()) -> str:
     """The C code of ``f`` (with its Jacobian sparsity, so a loaded library tells CasADi the
     same structure as ``f``; with ``derivatives`` also its first forward and reverse
-    derivatives, which the tuner's gradients call)."""
+    derivatives, which the tuner's gradients call), and of each of ``companions``: functions
+    built on ``f`` (a loop over it) that live in the same library."""
     cg = ca.CodeGenerator(f"{f.name()}.c", {"with_header": False})
     cg.add(f, True)
     if derivatives:
         cg.add(f.forward(1))
         cg.add(f.reverse(1))
+    for c in companions:
+        cg.add(c)
     return cg.dump()
 
 
@@ -151,8 +154,9 @@ def _remove(path: Path) -> None:
     shutil.rmtree(path, ignore_errors=True)
 
 
-def _load_entry(entry: Path, f: ca.Function) -> ca.Function | None:
-    """The entry's function, or ``None`` (missing, or bad: then removed)."""
+def _load_entry(entry: Path, f: ca.Function, companions: tuple = ()) -> list[ca.Function] | None:
+    """The entry's functions (``f``'s, then its companions'), or ``None`` (missing, or bad:
+    then removed)."""
     if not entry.is_dir():
         return None
     try:
@@ -163,7 +167,7 @@ def _load_entry(entry: Path, f: ca.Function) -> ca.Function | None:
         fn = ca.external(meta["name"], str(lib))
         if not _agrees(fn, f):
             raise ValueError("spot check failed")
-        return fn
+        return [fn] + [ca.external(c.name(), str(lib)) for c in companions]
     except (OSError, ValueError, KeyError, TypeError, RuntimeError) as exc:
         _warn(f"cache entry {entry.name} is corrupt or stale ({exc}); rebuilding it")
         _remove(entry)
@@ -218,11 +222,27 @@ def compiled(f: ca.Function, flags: tuple[str, ...] = FLAGS, derivatives: bool =
     ``f`` and the library on one fixed input to 1e-9, and a chunk of many closed-loop samples
     started there diverges and amplifies last-bit differences past it (measured on the
     Monte-Carlo batch, which therefore compiles with CasADi's own JIT, :mod:`eha_design.sim.batch`).
+    A loop over such a function goes in the same library: :func:`compiled_chunk`.
     """
+    return _compiled(f, flags, derivatives)[0]
+
+
+def compiled_chunk(step: ca.Function, n: int, flags: tuple[str, ...] = FLAGS) -> tuple[ca.Function, ca.Function]:
+    """``step`` and ``step.mapaccum(n)`` (named ``<step>_chunk``) compiled into one library,
+    as :func:`compiled`. The loop over ``n`` samples then runs in C, where CasADi's virtual
+    machine calling the compiled step sample after sample costs about as much as the step
+    itself (measured: 6.1 us a sample against 3.1 us for the step in C, closed-loop VDC). The
+    load check is the step's: the chunk calls that same code."""
+    chunk = step.mapaccum(f"{step.name()}_chunk", int(n))
+    fn, loop = _compiled(step, flags, False, (chunk,))
+    return fn, loop
+
+
+def _compiled(f: ca.Function, flags: tuple[str, ...], derivatives: bool, companions: tuple = ()) -> list[ca.Function]:
     cc = compiler()
     if cc is None:
         raise RuntimeError("no C compiler found (set CC)")
-    code = generated_code(f, derivatives)
+    code = generated_code(f, derivatives, companions)
     key = hashlib.sha256("\0".join([code, _compiler_id(cc), " ".join(flags), ca.__version__,
                                     sys.platform]).encode()).hexdigest()[:32]
     label = f"{f.name()}_{key[:8]}"
@@ -232,11 +252,12 @@ def compiled(f: ca.Function, flags: tuple[str, ...] = FLAGS, derivatives: bool =
         # library needs no file).
         folder = Path(tempfile.mkdtemp(prefix="eha_design_jit_"))
         try:
-            return _checked(ca.external(f.name(), str(_compile(code, folder, label, _instructions(f), flags))), f)
+            lib = str(_compile(code, folder, label, _instructions(f), flags))
+            return [_checked(ca.external(f.name(), lib), f)] + [ca.external(c.name(), lib) for c in companions]
         finally:
             _remove(folder)
     entry = root / "jit" / f"{f.name()}-{key}"
-    hit = _load_entry(entry, f)
+    hit = _load_entry(entry, f, companions)
     if hit is not None:
         return hit
     tmp_root = root / "tmp"
@@ -248,7 +269,8 @@ def compiled(f: ca.Function, flags: tuple[str, ...] = FLAGS, derivatives: bool =
         build.mkdir()
         lib = _compile(code, build, label, _instructions(f), flags)
         meta = {"name": f.name(), "sha256": _sha256_file(lib), "flags": list(flags), "casadi": ca.__version__,
-                "compiler": _compiler_id(cc), "derivatives": derivatives, "instructions": _instructions(f)}
+                "compiler": _compiler_id(cc), "derivatives": derivatives, "instructions": _instructions(f),
+                "companions": [c.name() for c in companions]}
         (build / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
         entry.parent.mkdir(exist_ok=True)
         try:
@@ -257,7 +279,7 @@ def compiled(f: ca.Function, flags: tuple[str, ...] = FLAGS, derivatives: bool =
             pass  # another process put the same entry in place first: it is used below
     finally:
         _remove(folder)
-    hit = _load_entry(entry, f)
+    hit = _load_entry(entry, f, companions)
     if hit is None:
         raise RuntimeError(f"the cache entry {entry} just built does not load")
     return hit

@@ -517,14 +517,16 @@ CHUNK = 100
 _CHUNKED: dict = {}
 
 
-def run_chunked(step: ca.Function, z0: np.ndarray, *columns_and_rest) -> tuple[np.ndarray, ...]:
+def run_chunked(step: ca.Function, z0: np.ndarray, *columns_and_rest, z_rows: int | None = None) -> tuple[np.ndarray, ...]:
     """``step``'s loop from ``z0``: like ``step.mapaccum(N)`` on the per-sample inputs (the
     leading arguments with ``N`` columns: reference, loads, noise) and the broadcast ones
     (``g, q, p``), evaluated in chunks of :data:`CHUNK` samples. The same arithmetic, sample
     by sample, as the whole accumulation; the last chunk is padded and its tail dropped.
 
     The chunk reads and writes NumPy memory in place (:meth:`casadi.Function.buffer`):
-    converting CasADi's outputs to NumPy cost more than the compiled loop itself."""
+    converting CasADi's outputs to NumPy cost more than the compiled loop itself.
+    ``z_rows``: keep only the first rows of the state output (a run's record needs the
+    plant's 5, not the controller's and sensors' ~90: copying them out cost ~10 ms a run)."""
     n_cols = step.n_in() - 4  # z, then the per-sample inputs, then g, q, p
     cols = [np.atleast_2d(np.asarray(a, dtype=float)) for a in columns_and_rest[:n_cols]]
     rest = [np.asarray(a, dtype=float) for a in columns_and_rest[n_cols:]]
@@ -542,7 +544,8 @@ def run_chunked(step: ca.Function, z0: np.ndarray, *columns_and_rest) -> tuple[n
                                      for r, a in zip(rest, args[1 + n_cols:])]
     if any(not run.sparsity_out(i).is_dense() for i in range(run.n_out())) or any(
             v is not None and v.size != a.size for v, a in zip(fixed, args)):
-        return _run_chunked_dm(run, z, cols, rest, step.n_out())
+        out = _run_chunked_dm(run, z, cols, rest, step.n_out())
+        return out if z_rows is None else (out[0][:z_rows], *out[1:])
     buf, evaluate = run.buffer()
     for i, (a, v) in enumerate(zip(args, fixed)):
         if v is not None:
@@ -552,7 +555,10 @@ def run_chunked(step: ca.Function, z0: np.ndarray, *columns_and_rest) -> tuple[n
         buf.set_res(i, memoryview(r))
     views = [r.reshape((run.size1_out(i), CHUNK), order="F") for i, r in enumerate(res)]
     col_views = [args[1 + j].reshape((c.shape[0], CHUNK), order="F") for j, c in enumerate(cols)]
-    outs: list[list[np.ndarray]] = [[] for _ in range(step.n_out())]
+    z_end = views[0]
+    if z_rows is not None:
+        views[0] = views[0][:z_rows]
+    outs = [np.empty((v.shape[0], N)) for v in views]  # written in place, chunk after chunk
     for k0 in range(0, N, CHUNK):
         k1 = min(k0 + CHUNK, N)
         for v, c in zip(col_views, cols):
@@ -560,9 +566,9 @@ def run_chunked(step: ca.Function, z0: np.ndarray, *columns_and_rest) -> tuple[n
             v[:, k1 - k0:] = c[:, k1 - 1:k1]  # padding as np.pad's "edge"
         evaluate()
         for o, v in zip(outs, views):
-            o.append(v[:, :k1 - k0].copy())
-        args[0][:] = views[0][:, k1 - k0 - 1]
-    return tuple(np.hstack(o) for o in outs)
+            o[:, k0:k1] = v[:, :k1 - k0]
+        args[0][:] = z_end[:, k1 - k0 - 1]
+    return tuple(outs)
 
 
 def _run_chunked_dm(run: ca.Function, z: np.ndarray, cols: list, rest: list, n_out: int) -> tuple[np.ndarray, ...]:
@@ -586,8 +592,7 @@ def compiled_loop_step(controller: "SampledController", n_sub: int = N_SUB_DEFAU
     cache, :mod:`eha_design.numeric.cache`; kept for this process). Without a compiler
     (or when compiling fails) the loop runs in CasADi's VM, the same numbers slower, and
     a one-line note says so."""
-    from ..numeric.cache import FORWARD_FLAGS
-    from ..numeric.functions import jit_function
+    from ..numeric.cache import FORWARD_FLAGS, compiled_chunk
 
     profile = _profile(controller, sensors)
     integrator, n_sub = check_integrator(integrator, n_sub)
@@ -596,7 +601,9 @@ def compiled_loop_step(controller: "SampledController", n_sub: int = N_SUB_DEFAU
     if hit is None or hit[0] is not controller.step:
         step = closed_loop_step_function(controller, n_sub, sensors=profile, integrator=integrator)
         try:
-            step = jit_function(step, FORWARD_FLAGS)
+            # the step and its CHUNK-sample loop in one library: run_chunked then loops in C
+            step, chunk = compiled_chunk(step, CHUNK, FORWARD_FLAGS)
+            _CHUNKED[id(step)] = (step, chunk)
         except RuntimeError as exc:
             _note_vm(str(exc).splitlines()[0] if str(exc) else "no C compiler")
         hit = _COMPILED[key] = (controller.step, step)
@@ -749,7 +756,7 @@ def simulate_closed_loop(
     # dropped); it completes the columns and shows the last log.
     step = (compiled_loop_step(controller, n_sub, profile, integrator) if jit is None or jit
             else closed_loop_step_function(controller, n_sub, sensors=profile, integrator=integrator))
-    Z, U, LOG, Y = run_chunked(step, z0, R[:N + 1].T, F_true[None, :N + 1], F_m[None, :N + 1], W, g, q, p)
+    Z, U, LOG, Y = run_chunked(step, z0, R[:N + 1].T, F_true[None, :N + 1], F_m[None, :N + 1], W, g, q, p, z_rows=5)
     Z, u, logs = Z[:, :N], U.reshape(-1), LOG
     x = np.vstack([x0, Z[:5].T])
     if not logs.size:
