@@ -38,7 +38,8 @@ def _per_step(fn, n_steps: int, repeat: int) -> tuple[float, ...]:
 
 
 def bench_export(repeat: int = 5, duration: float = 0.2, cc: str | None = None) -> StepTiming:
-    """Time one controller step: compiled C (-O2, timed in C), CasADi from Python, exported Python.
+    """Time one controller step: compiled C (-O2, timed in C), CasADi from Python, exported Python;
+    and the exact-derivative controller's C step.
 
     The C library is exported to a temporary directory with Case 1 cut to ``duration``
     seconds as its vectors; its ``bench.c`` replays them (at least 2e5 steps per run) and
@@ -65,22 +66,31 @@ def bench_export(repeat: int = 5, duration: float = 0.2, cc: str | None = None) 
     from ..export.spec import ExportSpec
     from ..export.vectors import record_vectors
 
-    spec = ExportSpec(default_gains("vdc"), builtin_plant(), "c", cases=(1,), duration=duration)
-    bundle = make_consistent(spec)
-    vec = record_vectors(bundle).vectors[0]
     per: dict[str, tuple[float, ...]] = {}
     notes = []
-    with tempfile.TemporaryDirectory(prefix="eha_bench_") as tmp:
-        out_c = write_tree(render_files(bundle, (vec,), "c"), Path(tmp, "c"))
+
+    def c_runs(bundle, vec, folder: Path, label: str) -> None:
+        out_c = write_tree(render_files(bundle, (vec,), "c"), folder)
         built = c.compile_program(out_c, "bench", cc=cc)
         if built.ok:
             proc = subprocess.run([str(built.executable), f"vectors/{vec.file_name}", str(repeat)], cwd=out_c,
                                   capture_output=True, text=True, check=True)
             runs_line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("RUNS"))
-            per["C (-O2)"] = tuple(float(w) * 1e-9 for w in runs_line.split()[1:])
-            notes.append(f"C: {' '.join(c.STRICT_FLAGS)}, {built.command[0]}")
+            per[label] = tuple(float(w) * 1e-9 for w in runs_line.split()[1:])
+            if not notes:
+                notes.append(f"C: {' '.join(c.STRICT_FLAGS)}, {built.command[0]}")
         else:
-            notes.append(f"C not built: {built.output.strip().splitlines()[:1]}")
+            notes.append(f"{label} not built: {built.output.strip().splitlines()[:1]}")
+
+    spec = ExportSpec(default_gains("vdc"), builtin_plant(), "c", cases=(1,), duration=duration)
+    bundle = make_consistent(spec)
+    vec = record_vectors(bundle).vectors[0]
+    with tempfile.TemporaryDirectory(prefix="eha_bench_") as tmp:
+        c_runs(bundle, vec, Path(tmp, "c"), "C (-O2)")
+        # the exact-derivative controller (the seed's method), C only
+        exact = make_consistent(ExportSpec(default_gains("vdc"), builtin_plant(), "c", cases=(1,),
+                                           duration=duration, derivatives="exact"))
+        c_runs(exact, record_vectors(exact).vectors[0], Path(tmp, "c_exact"), "C exact derivatives (-O2)")
 
         ctrl, g, q = bundle.controller, bundle.g, bundle.q
         n = min(vec.n_samples, 2000)

@@ -375,9 +375,14 @@ def _required_rate(b: _Builder, s: Subsystem, k_th: int, out: _Laws, ydot: ca.SX
     and the adaptation so far) is always formed, for the chain; the filter's in filter mode."""
     r_i = b.table[s.required]
     th = b.theta_hat[:k_th]
-    dr = ca.jtimes(r_i, b.y, ydot) + ca.jtimes(r_i, b.r, rdot)
+    # One forward sweep along all that moves (measurement, reference, estimates so far):
+    # three sweeps, one per argument, each repeated the partials of the shared terms
+    # (exact-mode step 6 197 -> 4 827 instructions; the same rates to ~1e-13 of their range,
+    # measured on recorded runs: only the order of the sums differs).
+    args, seeds = [b.y, b.r], [ydot, rdot]
     if k_th:
-        dr += ca.jtimes(r_i, th, ca.vertcat(*out.theta_rate))
+        args, seeds = args + [th], seeds + [ca.vertcat(*out.theta_rate)]
+    dr = ca.jtimes(r_i, ca.vertcat(*args), ca.vertcat(*seeds))
     out.rates_exact.append(dr)
     return dr if b.mode == "exact" else b.C(f"d{s.required}_f")
 
@@ -455,7 +460,8 @@ def _build(b: _Builder) -> tuple[ca.Function, ca.Function]:
     req_v, rates_v = (ca.substitute(ca.vertcat(*v), b.dF, dF_est) for v in (laws.required, laws.rates_exact))
     # Common subexpressions merged (the laws and the exact rates repeat the same model
     # terms): the same operations on the same operands, so the same numbers, in fewer
-    # instructions (exact mode: 10 539 -> 6 197; filter mode: 2 310 -> 2 118).
+    # instructions (exact mode: 10 539 -> 6 197; filter mode: 2 310 -> 2 118). The exact
+    # rates' single forward sweep (_required_rate) then took exact mode to 4 827.
     step = ca.Function("vdc_step", [b.c, b.y, b.r, b.g, b.q], ca.cse([u_out, c_next, log]),
                        ["c", "y", "r", "g", "q"], ["u", "c_next", "log"])
     chain = ca.Function("vdc_required", [b.c, b.y, b.r, b.g, b.q], [req_v, rates_v],
