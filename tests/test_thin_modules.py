@@ -178,17 +178,42 @@ def test_pressure_figure_adds_the_load_axes_when_there_is_a_load(plots, loaded, 
     assert len(plots.pressure_figure(tr, P_max=PLANT.P_max).axes) == n_axes
 
 
-@pytest.mark.parametrize("n", [1, 3, 4])
-def test_estimates_figure_one_panel_per_estimate(plots, n):
-    extra = {f"p{k}_hat": np.linspace(0, 1, 401) for k in range(n)}
+@pytest.mark.parametrize("n, panels", [(1, 1), (5, 1), (7, 2)])
+def test_estimates_figure_draws_each_estimate_over_its_true_value(plots, n, panels):
+    extra = {f"p{k}_hat": np.linspace(1.0, 2.0, 401) for k in range(n)}
     extra["s_p0"] = np.zeros(401)  # not an estimate
     _, tr = _small_run(extra=extra)
     fig = plots.estimates_figure(tr, true_values={"p0": 0.5})
-    assert len(_visible_axes(fig)) == n
-    assert [ax.get_title(loc="right") for ax in _visible_axes(fig)] == [f"p{k}_hat" for k in range(n)]
-    assert len(_visible_axes(fig)[0].lines) == 2  # the estimate and its true value
+    axes = _visible_axes(fig)
+    assert len(axes) == panels  # ESTIMATES_PER_PANEL (5) to a panel by default
+    lines = {ln.get_label(): ln for ax in axes for ln in ax.lines}
+    # over its true value where known, else over its start
+    assert np.allclose(lines["p0"].get_ydata()[[0, -1]], [2.0, 4.0])
+    if n > 1:
+        assert np.allclose(lines["p1 (/start)"].get_ydata()[[0, -1]], [1.0, 2.0])
+    assert sum(len(ax.lines) for ax in axes) == n + panels  # the estimates and a line at 1 per panel
     with pytest.raises(ValueError):
         plots.estimates_figure(_small_run()[1])
+
+
+def test_estimates_figure_puts_each_group_in_its_panel(plots):
+    extra = {f"p{k}_hat": np.full(401, 3.0) for k in range(4)}
+    _, tr = _small_run(extra=extra)
+    fig = plots.estimates_figure(tr, {f"p{k}": 3.0 for k in range(4)},
+                                 groups=[("first", ["p0_hat", "p2_hat"]), ("second", ["p1_hat", "absent_hat"])])
+    axes = _visible_axes(fig)
+    assert [ax.get_title(loc="right") for ax in axes] == ["first", "second", "other"]  # p3 is in no group
+    assert [[ln.get_label() for ln in ax.lines[1:]] for ax in axes] == [["p0", "p2"], ["p1"], ["p3"]]
+    assert all(np.allclose(ln.get_ydata(), 1.0) for ax in axes for ln in ax.lines)
+
+
+def test_the_vdc_tells_its_estimates_by_subsystem():
+    from eha_design.controllers import get_controller
+
+    ctrl = get_controller("vdc", sensors="typical")
+    groups = ctrl.aux["estimate_groups"]
+    assert [n for _, names in groups for n in names] == [n for n in ctrl.log_names if n.endswith("_hat")]
+    assert [s for s, _ in groups] == ["actuator", "cylinder", "motor_torque", "motor_electrical"]
 
 
 # --- errata ---------------------------------------------------------------------------------------

@@ -142,10 +142,11 @@ def _integration(args: argparse.Namespace) -> tuple[str, int]:
     return integrator, _n_sub(args.n_sub, N_SUB_DEFAULT)
 
 
-def _figures(traj, case, name: str, plant, profile) -> dict:
+def _figures(traj, case, name: str, plant, profile, groups=None, options: dict | None = None) -> dict:
     """The run's figures by file name (:data:`FIGURES`; estimates only when it logged some)."""
     from ..report import plots
 
+    options = options or {}
     figures = {
         "error.png": plots.tracking_error_figure(traj, case.window_start,
                                                  f"case {case.number}, {name}: tracking error"),
@@ -155,9 +156,16 @@ def _figures(traj, case, name: str, plant, profile) -> dict:
         "pressure.png": plots.pressure_figure(traj, plant.P_max, f"case {case.number}, {name}"),
     }
     if plots.estimate_names(traj):
+        true = case.true_plant(plant)
+        if name == "vdc":  # the design's theta are expressions of the plant's parameters
+            from ..controllers.vdc import true_parameter_values
+
+            values = {k[:-len("_hat")]: v for k, v in true_parameter_values(true, options.get("design")).items()}
+        else:
+            values = true.as_dict()
         figures["estimates.png"] = plots.estimates_figure(
-            traj, case.true_plant(plant).as_dict(), title=f"case {case.number}, {name}: estimates "
-            "(dashed: true value)")
+            traj, values, groups=groups,
+            title=f"case {case.number}, {name}: estimates over their true values")
     return figures
 
 
@@ -220,7 +228,8 @@ def _run_case(args: argparse.Namespace) -> int:
 
     # --- outputs (each atomically) ----------------------------------------------------------
     files = {"metrics.json": None, "trajectory.csv": None}
-    figures = {} if args.no_figures else _figures(traj, case, name, plant, profile)
+    figures = {} if args.no_figures else _figures(traj, case, name, plant, profile,
+                                                        ctrl.aux.get("estimate_groups"), ctrl.options)
     written = []
     report["files"] = sorted(list(files) + list(figures))
     # A figure this run does not make must not survive from an earlier run in the folder.

@@ -62,7 +62,9 @@ class SampledController:
         ``"layouts"``: the :class:`~eha_design.numeric.layout.Layout` of ``"c"``, ``"log"``
         and ``"g"`` (their names are :attr:`state_names`, :attr:`log_names`,
         :attr:`gain_names`); a wrapper that adds entries appends a block
-        (:mod:`eha_design.controllers.estimator`).
+        (:mod:`eha_design.controllers.estimator`); ``"estimate_groups"``: ``(subsystem,
+        estimate log names)`` pairs, the design's parameters by subsystem (the estimates
+        figure's panels).
     """
 
     name: str

@@ -93,7 +93,7 @@ def with_velocity_observer(ctrl: SampledController) -> SampledController:
         inner = np.asarray(ctrl.initial_state(q0, np.asarray(g0)[:ng], y0, r0), dtype=float).ravel()
         return np.concatenate([inner, [y0[_IX], 0.0, 0.0]])
 
-    aux = {}
+    aux = {k: ctrl.aux[k] for k in ("estimate_groups",) if k in ctrl.aux}  # what the wrapper leaves as is
     inner_init = ctrl.aux.get("initial_state")
     if inner_init is not None:  # the same start as a CasADi function, for the export
         y0s, r0s = ca.SX.sym("y0", y.numel()), ca.SX.sym("r0", r.numel())
@@ -150,7 +150,7 @@ def with_drive_delay(ctrl: SampledController, delay: int) -> SampledController:
         inner[j] = 0.0  # the drive has applied nothing yet
         return np.concatenate([inner, np.zeros(delay)])
 
-    aux = {}
+    aux = {k: ctrl.aux[k] for k in ("estimate_groups",) if k in ctrl.aux}  # what the wrapper leaves as is
     inner_init = ctrl.aux.get("initial_state")
     if inner_init is not None:  # the same start as a CasADi function, for the export
         y0s, r0s = ca.SX.sym("y0", y.numel()), ca.SX.sym("r0", r.numel())

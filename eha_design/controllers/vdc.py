@@ -86,7 +86,10 @@ def vdc_controller(*, Ts: float = TS_DEFAULT, derivatives: str = "filter", desig
                              options={"derivatives": derivatives, "design": design or "eha5",
                                       "dead_zone_compensation": bool(dead_zone_compensation),
                                       "friction_velocity": friction_velocity, "composite": bool(composite)},
-                             aux={"initial_state": init, "required_chain": fns["chain"], "layouts": layouts})
+                             aux={"initial_state": init, "required_chain": fns["chain"], "layouts": layouts,
+                                  # the estimates of each subsystem (the estimates figure's panels)
+                                  "estimate_groups": tuple((s, tuple(f"{p}_hat" for p in ps))
+                                                           for s, ps in fns["names"]["subsystem_parameters"])})
 
 
 def _reference_build(design: str | None) -> dict:

@@ -56,7 +56,8 @@ def _build(design, mode, Ts, dead_zone_comp, friction_velocity, composite) -> di
     names = {"layouts": {k: lay.to_json() for k, lay in b.layouts.items()},
              "parameters": [[p.name, float(p.k), float(p.c), float(p.a), float(p.b), p.a_sym.name, p.b_sym.name]
                             for p in d.parameters],
-             "subsystems": [s.name for s in d.subsystems]}
+             "subsystems": [s.name for s in d.subsystems],
+             "subsystem_parameters": [[s.name, [p.name for p in s.parameters]] for s in d.subsystems]}
     return {"step": step, "chain": chain, "theta": theta_fun, "init": init, "names": names}
 
 

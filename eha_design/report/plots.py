@@ -193,9 +193,21 @@ def estimate_names(traj: Trajectory) -> list[str]:
     return [k for k in traj.extra if k.endswith(ESTIMATE_SUFFIX)]
 
 
+#: Estimates per panel when no grouping is given (enough lines to tell apart by colour).
+ESTIMATES_PER_PANEL = 5
+#: The band drawn around 1 on the estimate panels: the issue's "within 10 % of the true value".
+ESTIMATE_BAND = 0.10
+
+
 def estimates_figure(traj: Trajectory, true_values: Mapping[str, float] | None = None,
-                     names: Sequence[str] | None = None, title: str = "") -> Figure:
-    """Each parameter estimate vs time in its own panel, with the true value if known.
+                     names: Sequence[str] | None = None, title: str = "",
+                     groups: Sequence[tuple[str, Sequence[str]]] | None = None) -> Figure:
+    """Every parameter estimate over time as a fraction of its true value (of its start where
+    the true value is not known or is 0), one panel per group, with a band of
+    +-:data:`ESTIMATE_BAND` around 1: converged estimates lie in the band.
+
+    Fourteen estimates of different units and magnitudes are then read on one scale, and a
+    panel per subsystem (not per estimate) keeps the figure a few axes to draw.
 
     Parameters
     ----------
@@ -205,26 +217,37 @@ def estimates_figure(traj: Trajectory, true_values: Mapping[str, float] | None =
         ``name -> true value``; matched by the estimate's name without ``_hat``.
     names : sequence of str, optional
         Columns to draw; default :func:`estimate_names`.
+    groups : sequence of (label, names), optional
+        Panels and the estimate columns in each (a VDC controller's subsystems,
+        ``controller.aux["estimate_groups"]``); default: :data:`ESTIMATES_PER_PANEL`
+        estimates per panel in log order. Estimates in no group go to a last panel.
     """
     names = list(estimate_names(traj) if names is None else names)
     if not names:
         raise ValueError("the trajectory has no logged estimates to plot")
-    n = len(names)
-    cols = 2 if n > 1 else 1
-    rows = (n + cols - 1) // cols
-    fig, axes = _subplots(rows, cols, (9, 1.8 * rows + 1), sharex=True, squeeze=False)
+    panels = [(label, [n for n in members if n in names]) for label, members in (groups or ())]
+    panels = [(label, members) for label, members in panels if members]
+    grouped = {n for _, members in panels for n in members}
+    rest = [n for n in names if n not in grouped]
+    step = ESTIMATES_PER_PANEL
+    panels += [("estimates" if not panels else "other", rest[k:k + step]) for k in range(0, len(rest), step)]
     true_values = dict(true_values or {})
-    for k, name in enumerate(names):
-        ax = axes[k // cols, k % cols]
-        ax.plot(*envelope(traj.t, traj.extra[name]), lw=0.9)
-        key = name[: -len(ESTIMATE_SUFFIX)] if name.endswith(ESTIMATE_SUFFIX) else name
-        if key in true_values:
-            ax.axhline(true_values[key], color="k", ls="--", lw=0.8)
-        ax.set_title(name, fontsize="small", y=TITLE_Y, loc="right")  # clear of the offset text
+    fig, axes = _subplots(len(panels), 1, (9, 1.9 * len(panels) + 1), sharex=True, squeeze=False)
+    for ax, (label, members) in zip(axes[:, 0], panels):
+        ax.axhspan(1 - ESTIMATE_BAND, 1 + ESTIMATE_BAND, color="0.9", zorder=0)
+        ax.axhline(1.0, color="k", ls="--", lw=0.8)
+        for name in members:
+            v = np.asarray(traj.extra[name], dtype=float)
+            key = name[: -len(ESTIMATE_SUFFIX)] if name.endswith(ESTIMATE_SUFFIX) else name
+            ref, of = true_values.get(key), "true"
+            if ref is None or not np.isfinite(ref) or ref == 0:
+                ref, of = (v[0], "start") if v.size and np.isfinite(v[0]) and v[0] != 0 else (1.0, "abs")
+            ax.plot(*envelope(traj.t, v / ref), lw=0.9, label=key if of == "true" else f"{key} (/{of})")
+        ax.set_title(label, fontsize="small", y=TITLE_Y, loc="right")
+        ax.set_ylabel("estimate / true")
         ax.locator_params(axis="y", nbins=ESTIMATE_TICKS)
-    for k in range(n, rows * cols):
-        axes[k // cols, k % cols].set_visible(False)
-    for ax in axes[-1]:
-        ax.set_xlabel("t [s]")
-    fig.suptitle(title or "parameter estimates (dashed: true value)")
+        ax.legend(loc="center left", bbox_to_anchor=(1.005, 0.5), fontsize="small", frameon=False)
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.subplots_adjust(right=0.82)  # the legends sit right of the axes
+    fig.suptitle(title or f"parameter estimates over their true values (band: +-{ESTIMATE_BAND:.0%})")
     return fig

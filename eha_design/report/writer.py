@@ -453,8 +453,9 @@ def _figures_section(runs: _Runner, refs: dict, tmp: Path) -> list[str]:
     true5 = {k[: -len("_hat")]: v for k, v in
              true_parameter_values(get_case(5).true_plant(plant)).items()}
     # Case 5 is the uncertain plant: the estimates of the run meant for it.
-    f3 = _fig_save(plots.estimates_figure(trajs[("vdc", 5)], true5,
-                                          title=f"Case 5: {LABELS['vdc']}, estimates (true values dashed)"),
+    groups = next((c.aux.get("estimate_groups") for k, c in runs.built.items() if k[0] == "vdc"), None)
+    f3 = _fig_save(plots.estimates_figure(trajs[("vdc", 5)], true5, groups=groups,
+                                          title=f"Case 5: {LABELS['vdc']}, estimates over their true values"),
                    tmp / "case5_estimates.png")
     md += [f"### Parameter estimates ({LABELS['vdc']}, Case 5, uncertain plant, sensors {profile.name})", "",
            f"![estimates]({f3})", ""]
