@@ -12,6 +12,7 @@ import hashlib
 import importlib.util
 import json
 import math
+import re
 import shutil
 import subprocess
 import sys
@@ -430,3 +431,14 @@ def test_bench_export_reports_every_variant():
     assert set(t.per_variant) == {"C (-O2)", "C exact derivatives (-O2)", "CasADi from Python", "exported Python"}
     assert all(r and all(x > 0 and math.isfinite(x) for x in r) for r in t.per_variant.values())
     assert "ns" in t.line()
+
+
+def test_bench_loop_reports_the_loop_beside_its_c_floor():
+    from eha_design.bench.loop_floor import bench_loop
+
+    t = bench_loop(repeat=1, duration=0.02)
+    assert len(t.runs) == 1 and t.runs[0] > 0
+    for part in ("simulate_closed_loop", "whole loop step", "controller step", "plant sample step", "floor"):
+        assert part in t.line()
+    figures = [float(w) for w in re.findall(r"([0-9.]+) us", t.line())]
+    assert len(figures) == 5 and all(math.isfinite(v) and v > 0 for v in figures), t.line()

@@ -22,6 +22,8 @@ import numpy as np
 
 from .timing import Timing
 
+#: Doubles of the harness's scratch block, where every result of every call goes.
+_SCRATCH = 8192
 #: The C program: replays each function's recorded arguments (fixed ones once, per-sample
 #: ones sample after sample) and prints its ns per call, one figure per repeat.
 _HARNESS = r"""
@@ -52,7 +54,7 @@ static double now(void) {
     return (double)t.tv_sec + 1e-9 * (double)t.tv_nsec;
 }
 
-static casadi_real out[8192];  /* every result goes to one scratch block */
+static casadi_real out[@SCRATCH@];  /* every result goes to one scratch block */
 static double sink = 0.0;
 
 static void load(bench_t *b, work_t work, long n) {
@@ -119,10 +121,10 @@ int main(int argc, char **argv) {
 """
 
 
-def bench_loop(repeat: int = 5, case_number: int = 1) -> Timing:
-    """Case ``case_number`` with the shipped VDC under ``typical`` sensors: ``simulate``'s
-    loop per sample beside the C floor (controller step + plant sample step) measured in the
-    same run."""
+def bench_loop(repeat: int = 5, case_number: int = 1, duration: float | None = None) -> Timing:
+    """Case ``case_number`` (cut to ``duration`` seconds if given) with the shipped VDC under
+    ``typical`` sensors: ``simulate``'s loop per sample beside the C floor (controller step +
+    plant sample step) measured in the same run."""
     import casadi as ca
 
     from ..controllers import get_controller, shipped_gains
@@ -139,7 +141,7 @@ def bench_loop(repeat: int = 5, case_number: int = 1) -> Timing:
     mode = gains.metadata.get("options", {}).get("derivatives", "filter")
     profile = load_sensors("typical")
     ctrl = get_controller("vdc", sensors=profile, derivatives=mode)
-    case = get_case(case_number)
+    case = get_case(case_number) if duration is None else get_case(case_number).truncated(duration)
     g = np.asarray(gains.vector(ctrl.gain_names), dtype=float)
     q = np.asarray(plant.as_vector(), dtype=float)
     p = np.asarray(case.true_plant(plant).as_vector(), dtype=float)
@@ -175,6 +177,8 @@ def bench_loop(repeat: int = 5, case_number: int = 1) -> Timing:
         decl, loads = [], []
         for j, (name, (f, args)) in enumerate(functions.items()):
             fn = _renamed(f, f"bench_{name}")
+            if sum(fn.nnz_out(i) for i in range(fn.n_out())) > _SCRATCH:  # pragma: no cover - no such controller
+                raise RuntimeError(f"bench loop: the {name} step has more outputs than the harness's scratch")
             gen.add(fn)
             per = [a.ndim == 2 and a.shape[1] == N for a in args]
             nnz = [fn.nnz_in(i) for i in range(fn.n_in())]
@@ -188,7 +192,8 @@ def bench_loop(repeat: int = 5, case_number: int = 1) -> Timing:
                           for name in functions)
         decl.append(f"    bench_t benches[] = {{{inits}}};")
         gen.generate(tmp + "/")
-        Path(tmp, "main.c").write_text(_HARNESS.replace("@DECLARE@", "\n".join(decl)).replace("@LOAD@", "\n".join(loads)))
+        Path(tmp, "main.c").write_text(_HARNESS.replace("@DECLARE@", "\n".join(decl)).replace("@LOAD@", "\n".join(loads))
+                                     .replace("@SCRATCH@", str(_SCRATCH)))
         cmd = [cc, *FORWARD_FLAGS, "-std=c99", "floor.c", "main.c", "-o", "floor", "-lm"]
         subprocess.run(cmd, cwd=tmp, check=True, capture_output=True, text=True)
         # Python's run and the C program take turns, so that a busy spell of the shared
