@@ -197,7 +197,8 @@ def _compile(src_text: str, folder: Path, label: str, n_instr: int | None, flags
             announced = True
             out, err = proc.communicate()
     if proc.returncode != 0:
-        raise RuntimeError(f"compiling {label} failed: {err.strip()[-2000:]}")
+        why = err.strip()[-2000:] or f"{cc} exited with status {proc.returncode} and said nothing"
+        raise RuntimeError(f"compiling {label} failed: {why}")
     if announced:
         print(f"compiling {label}: done in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
     src.unlink()
