@@ -138,3 +138,72 @@ class ToolProcess:
         except ProcessLookupError:  # the group has ended
             pass
         self.proc.wait()
+
+
+class Alongside:
+    """``fn(*args)`` run in a forked child process while the ``with`` block runs in this one
+    (``simulate`` writes its CSV while it draws its figures: two cores, each busy ~1 s), and
+    waited for at the block's end; its exception, if any, is raised here. Where there is no
+    ``fork`` or a single core, ``fn`` runs here on entering the block, as before.
+
+    When the block fails or is interrupted, the child is stopped (SIGTERM: under the CLI its
+    handler raises KeyboardInterrupt, so an atomic write removes its temporary file) and
+    waited for, and the block's exception goes on: no process outlives the command."""
+
+    def __init__(self, fn, *args) -> None:
+        self.fn, self.args = fn, args
+        self.proc = self.conn = None
+
+    def __enter__(self) -> "Alongside":
+        import multiprocessing as mp
+        import sys
+
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        if cores < 2 or "fork" not in mp.get_all_start_methods():
+            self.fn(*self.args)
+            return self
+        sys.stdout.flush()  # nothing buffered is written twice
+        sys.stderr.flush()
+        ctx = mp.get_context("fork")
+        here, there = ctx.Pipe(duplex=False)
+        self.proc = ctx.Process(target=_alongside_child, args=(there, self.fn, self.args), daemon=True)
+        self.proc.start()
+        there.close()
+        self.conn = here
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if self.proc is None:
+            return
+        failure = None
+        try:
+            if exc_type is not None:  # the block failed (or was interrupted): stop the child
+                self.proc.terminate()
+                self.proc.join()
+                return  # and the block's exception goes on
+            try:
+                failure = self.conn.recv()  # the child's last word: None or its exception
+            except EOFError:  # it died without one (killed): its exit status says so below
+                pass
+            self.proc.join()
+        except BaseException:  # interrupted while waiting
+            self.proc.terminate()
+            self.proc.join()
+            raise
+        finally:
+            self.conn.close()
+        if failure is not None:
+            raise failure
+        if self.proc.exitcode != 0:
+            raise RuntimeError(f"the background writer exited with status {self.proc.exitcode}")
+
+
+def _alongside_child(conn, fn, args) -> None:
+    try:
+        fn(*args)
+    except BaseException as exc:  # handed to the parent, which raises it
+        conn.send(exc)
+        conn.close()
+        raise SystemExit(1)
+    conn.send(None)
+    conn.close()

@@ -54,3 +54,91 @@ def test_an_interrupted_tune_keeps_the_previous_result_and_leaves_nothing(tmp_pa
     assert previous.read_text() == "the previous result\n"
     assert sorted(x.name for x in work.iterdir()) == ["g.json"]
     assert list(tmp.iterdir()) == []
+
+
+def _write_later(path, delay):
+    from eha_design.io import atomic_write_text
+
+    time.sleep(delay)
+    atomic_write_text(path, "written\n")
+
+
+def _fail(path):
+    raise ValueError(f"cannot write {path}")
+
+
+def test_alongside_runs_its_work_in_a_second_process_and_waits_for_it(tmp_path):
+    from eha_design.io import Alongside
+
+    target = tmp_path / "f.txt"
+    with Alongside(_write_later, target, 0.2) as job:
+        mine = os.getpid()
+    assert target.read_text() == "written\n"
+    if job.proc is not None:  # forked (a machine with one core runs it in place)
+        assert job.proc.pid != mine and not job.proc.is_alive() and job.proc.exitcode == 0
+
+
+def test_alongside_raises_the_childs_error_here(tmp_path):
+    from eha_design.io import Alongside
+
+    with pytest.raises(ValueError, match="cannot write"):
+        with Alongside(_fail, tmp_path / "f.txt"):
+            pass
+
+
+def test_alongside_stops_its_child_when_the_block_fails(tmp_path):
+    from eha_design.io import Alongside
+
+    target = tmp_path / "f.txt"
+    with pytest.raises(KeyError):
+        with Alongside(_write_later, target, 30.0) as job:
+            raise KeyError("the block failed")
+    if job.proc is not None:
+        assert not job.proc.is_alive()
+    assert list(tmp_path.iterdir()) == []  # the child never wrote, and left no temporary file
+
+
+def _processes_in(folder: Path) -> list[int]:
+    """The processes whose working directory is ``folder`` (Linux's /proc)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        try:
+            if d.name.isdigit() and Path(os.readlink(d / "cwd")) == folder:
+                out.append(int(d.name))
+        except OSError:
+            pass
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/cwd").exists(), reason="needs /proc")
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_an_interrupted_simulate_leaves_its_previous_files_whole_and_nothing_else(tmp_path, sig):
+    """Interrupted while it writes (the CSV in a second process, the figures in this one):
+    every file in the folder is whole, no temporary file is left, and no process stays."""
+    work, tmp = tmp_path / "work", tmp_path / "tmp"
+    work.mkdir()
+    tmp.mkdir()
+    cmd = [sys.executable, "-m", "eha_design", "simulate", "--case", "1", "--controller", "vdc",
+           "--reproducible", "--out", "o"]
+    first = subprocess.run(cmd, cwd=work, env=_env(tmp), capture_output=True, text=True, timeout=900)
+    assert first.returncode == 0, first.stderr[-2000:]
+    # --reproducible: a finished run writes these very bytes again, so "whole" is "the same"
+    before = {p.name: p.read_bytes() for p in (work / "o").iterdir()}
+    codes = []
+    for delay in (1.0, 2.0, 3.0, 4.0):  # into the writing of the files, wherever it is on this machine
+        p = subprocess.Popen(cmd, cwd=work, env=_env(tmp), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            time.sleep(delay)
+            p.send_signal(sig)
+            _, err = p.communicate(timeout=120)
+        finally:
+            if p.poll() is None:
+                p.kill()
+        codes.append(p.returncode)
+        # finished, interrupted, or (a signal before the CLI's handlers are in place, on a
+        # slow start) ended by the signal itself before it wrote anything
+        assert p.returncode in (0, 130, -sig) and "Traceback" not in err, err[-3000:]
+        assert {q.name: q.read_bytes() for q in (work / "o").iterdir()} == before
+        assert _processes_in(work) == []
+    assert 130 in codes  # at least one of them was interrupted
+    assert list(tmp.iterdir()) == []

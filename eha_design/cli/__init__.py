@@ -10,7 +10,7 @@ import argparse
 import sys
 from typing import Callable, Sequence
 
-from ..errors import EHAInputError
+from ..errors import EHAInputError, interrupted
 
 
 #: One module per subcommand (``eha_design.cli.<name>``), each exposing ``add(subparsers)``;
@@ -47,6 +47,16 @@ def _terminate(signum, frame) -> None:  # pragma: no cover - exercised by subpro
     raise KeyboardInterrupt
 
 
+def _unraisable(info) -> None:
+    """A signal that arrives while Python runs a finalizer (a weakref callback as matplotlib
+    frees a figure) raises KeyboardInterrupt where it cannot propagate, and Python would print
+    it with a traceback; it is noted (:func:`_terminate`) and :func:`main` honours it when
+    the command returns. Anything else is reported as Python reports it."""
+    if isinstance(info.exc_value, KeyboardInterrupt):
+        return
+    sys.__unraisablehook__(info)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit status."""
     import signal
@@ -62,8 +72,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         from ..numeric.cache import disable
 
         disable()
+    sys.unraisablehook = _unraisable
     try:
-        return int(args.func(args))
+        rc = int(args.func(args))
+        if interrupted():  # an interrupt that landed in a finalizer (see _unraisable): honoured now
+            raise KeyboardInterrupt
+        return rc
     except EHAInputError as exc:
         print(f"eha-design: error: {exc}", file=sys.stderr)
         return 2
@@ -73,8 +87,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception:
         # CasADi turns a KeyboardInterrupt raised inside its C++ (a callback's construction,
         # a JIT compile) into a RuntimeError; after a noted interrupt it is the interrupt.
-        from ..errors import interrupted
-
         if interrupted():
             print("eha-design: interrupted", file=sys.stderr)
             return 130

@@ -174,7 +174,7 @@ def _run_case(args: argparse.Namespace) -> int:
     from ..controllers.open_loop import open_loop_controller
     from ..errors import CaseError, GainsError
     from ..controllers.gains import GainSet
-    from ..io import atomic_write_text
+    from ..io import Alongside, atomic_write_text
     from ..sim.metrics import compute_metrics
     from ..plant.params import load_plant
     from ..controllers.sensors import load_sensors
@@ -228,23 +228,20 @@ def _run_case(args: argparse.Namespace) -> int:
 
     # --- outputs (each atomically) ----------------------------------------------------------
     files = {"metrics.json": None, "trajectory.csv": None}
-    figures = {} if args.no_figures else _figures(traj, case, name, plant, profile,
-                                                        ctrl.aux.get("estimate_groups"), ctrl.options)
-    written = []
+    # The CSV (~0.7 s of formatting) is written by a second process while this one draws.
+    with Alongside(traj.write_csv, out / "trajectory.csv"):
+        figures = {} if args.no_figures else _figures(traj, case, name, plant, profile,
+                                                            ctrl.aux.get("estimate_groups"), ctrl.options)
+        # A figure this run does not make must not survive from an earlier run in the folder.
+        for fname in FIGURES:
+            stale = out / fname
+            if fname not in figures and stale.is_file():
+                stale.unlink()
+        for fname, fig in figures.items():
+            write_png(out / fname, fig)
     report["files"] = sorted(list(files) + list(figures))
-    # A figure this run does not make must not survive from an earlier run in the folder.
-    for fname in FIGURES:
-        stale = out / fname
-        if fname not in figures and stale.is_file():
-            stale.unlink()
-    atomic_write_text(out / "trajectory.csv", traj.to_csv_text())
-    written.append("trajectory.csv")
-    for fname, fig in figures.items():
-        write_png(out / fname, fig)
-        written.append(fname)
     # metrics last: its presence says the run's files are complete
     atomic_write_text(out / "metrics.json", json.dumps(report, indent=2) + "\n")
-    written.append("metrics.json")
     report["out"] = str(out)
 
     if args.json:

@@ -375,14 +375,20 @@ def _required_rate(b: _Builder, s: Subsystem, k_th: int, out: _Laws, ydot: ca.SX
     and the adaptation so far) is always formed, for the chain; the filter's in filter mode."""
     r_i = b.table[s.required]
     th = b.theta_hat[:k_th]
-    # One forward sweep along all that moves (measurement, reference, estimates so far):
-    # three sweeps, one per argument, each repeated the partials of the shared terms
-    # (exact-mode step 6 197 -> 4 827 instructions; the same rates to ~1e-13 of their range,
-    # measured on recorded runs: only the order of the sums differs).
-    args, seeds = [b.y, b.r], [ydot, rdot]
-    if k_th:
-        args, seeds = args + [th], seeds + [ca.vertcat(*out.theta_rate)]
-    dr = ca.jtimes(r_i, ca.vertcat(*args), ca.vertcat(*seeds))
+    moving = [(b.y, ydot), (b.r, rdot)] + ([(th, ca.vertcat(*out.theta_rate))] if k_th else [])
+    if b.mode == "exact":
+        # One forward sweep along all that moves (measurement, reference, estimates so far):
+        # a sweep per argument repeats the partials of the shared terms (exact-mode step
+        # 6 197 -> 4 827 instructions; the same rates to ~1e-13 of their range, measured on
+        # recorded runs: only the order of the sums differs).
+        dr = ca.jtimes(r_i, ca.vertcat(*[a for a, _ in moving]), ca.vertcat(*[v for _, v in moving]))
+    else:
+        # Filter mode evaluates these rates once, for the filters' start (the initial
+        # state): a sweep per argument, as the shipped filter-mode gains were tuned with.
+        # The tuner follows the last bits of its start (measured: the fused sweep moved the
+        # re-tuned k6 by 38 % and left Case 5 chattering), so this keeps their recorded
+        # command reproducing them.
+        dr = sum((ca.jtimes(r_i, a, v) for a, v in moving[1:]), ca.jtimes(r_i, *moving[0]))
     out.rates_exact.append(dr)
     return dr if b.mode == "exact" else b.C(f"d{s.required}_f")
 
