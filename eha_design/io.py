@@ -146,20 +146,27 @@ class Alongside:
     waited for at the block's end; its exception, if any, is raised here. Where there is no
     ``fork`` or a single core, ``fn`` runs here on entering the block, as before.
 
-    When the block fails or is interrupted, the child is stopped (SIGTERM: under the CLI its
-    handler raises KeyboardInterrupt, so an atomic write removes its temporary file) and
-    waited for, and the block's exception goes on: no process outlives the command."""
+    When the block fails or is interrupted, the child is stopped (SIGTERM, which the child
+    turns into KeyboardInterrupt, so an atomic write removes its temporary file) and waited
+    for, and the block's exception goes on: no process outlives the command."""
 
     def __init__(self, fn, *args) -> None:
         self.fn, self.args = fn, args
         self.proc = self.conn = None
 
+    @staticmethod
+    def forks() -> bool:
+        """Whether the work goes to a second process here (fork, and two cores or more)."""
+        import multiprocessing as mp
+
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        return cores >= 2 and "fork" in mp.get_all_start_methods()
+
     def __enter__(self) -> "Alongside":
         import multiprocessing as mp
         import sys
 
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-        if cores < 2 or "fork" not in mp.get_all_start_methods():
+        if not self.forks():
             self.fn(*self.args)
             return self
         sys.stdout.flush()  # nothing buffered is written twice
@@ -199,6 +206,11 @@ class Alongside:
 
 
 def _alongside_child(conn, fn, args) -> None:
+    import signal
+
+    # stopped by SIGTERM whatever handler the parent had: as an interrupt, so that an atomic
+    # write removes its temporary file on the way out
+    signal.signal(signal.SIGTERM, _interrupt)
     try:
         fn(*args)
     except BaseException as exc:  # handed to the parent, which raises it
@@ -207,3 +219,7 @@ def _alongside_child(conn, fn, args) -> None:
         raise SystemExit(1)
     conn.send(None)
     conn.close()
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt

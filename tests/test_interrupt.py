@@ -89,12 +89,13 @@ def test_alongside_raises_the_childs_error_here(tmp_path):
 def test_alongside_stops_its_child_when_the_block_fails(tmp_path):
     from eha_design.io import Alongside
 
+    if not Alongside.forks():
+        pytest.skip("one core here (or no fork): the work runs in place, before the block")
     target = tmp_path / "f.txt"
     with pytest.raises(KeyError):
         with Alongside(_write_later, target, 30.0) as job:
             raise KeyError("the block failed")
-    if job.proc is not None:
-        assert not job.proc.is_alive()
+    assert job.proc is not None and not job.proc.is_alive()
     assert list(tmp_path.iterdir()) == []  # the child never wrote, and left no temporary file
 
 
