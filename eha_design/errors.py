@@ -20,6 +20,11 @@ def note_interrupt() -> None:
     _INTERRUPTED.set()
 
 
+def clear_interrupt() -> None:
+    """Forget an earlier interrupt (a command starts uninterrupted, also in-process)."""
+    _INTERRUPTED.clear()
+
+
 def interrupted() -> bool:
     """Whether the run was interrupted (:func:`note_interrupt`)."""
     return _INTERRUPTED.is_set()

@@ -177,6 +177,11 @@ class Alongside:
         self.proc.start()
         there.close()
         self.conn = here
+        try:
+            here.recv()  # the child's handler is in place: a SIGTERM from now on stops it cleanly
+        except BaseException:
+            self.__exit__(KeyboardInterrupt, None, None)
+            raise
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -211,6 +216,7 @@ def _alongside_child(conn, fn, args) -> None:
     # stopped by SIGTERM whatever handler the parent had: as an interrupt, so that an atomic
     # write removes its temporary file on the way out
     signal.signal(signal.SIGTERM, _interrupt)
+    conn.send("ready")
     try:
         fn(*args)
     except BaseException as exc:  # handed to the parent, which raises it

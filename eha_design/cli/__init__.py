@@ -10,7 +10,7 @@ import argparse
 import sys
 from typing import Callable, Sequence
 
-from ..errors import EHAInputError, interrupted
+from ..errors import EHAInputError, clear_interrupt, interrupted
 
 
 #: One module per subcommand (``eha_design.cli.<name>``), each exposing ``add(subparsers)``;
@@ -72,7 +72,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         from ..numeric.cache import disable
 
         disable()
-    sys.unraisablehook = _unraisable
+    clear_interrupt()
+    previous_hook, sys.unraisablehook = sys.unraisablehook, _unraisable
     try:
         rc = int(args.func(args))
         if interrupted():  # an interrupt that landed in a finalizer (see _unraisable): honoured now
@@ -91,6 +92,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print("eha-design: interrupted", file=sys.stderr)
             return 130
         raise
+    finally:
+        sys.unraisablehook = previous_hook
 
 
 if __name__ == "__main__":  # pragma: no cover
