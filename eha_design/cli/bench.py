@@ -7,12 +7,13 @@ import os
 
 
 def add(sub: argparse._SubParsersAction) -> None:
-    from ..bench import BENCHMARKS
+    from ..bench import BENCHMARKS, DEFAULT_BENCHMARKS
 
     p = sub.add_parser("bench", help="print benchmark timings",
                        description="Time the pipeline's steps (median of several runs) and print them.")
     p.add_argument("which", nargs="*", default=[], metavar="NAME",
-                   help=f"benchmarks to run: {', '.join(BENCHMARKS)} (default: all but tune)")
+                   help=f"benchmarks to run: {', '.join(BENCHMARKS)} (default: {' '.join(DEFAULT_BENCHMARKS)}; "
+                   "the others take minutes: name them)")
     p.add_argument("--repeat", type=int, default=5, help="runs per benchmark (default 5)")
     from .common import add_cache_argument
 
