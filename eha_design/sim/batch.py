@@ -36,6 +36,7 @@ from .simulation import (
     _gain_vector,
     _integration_words,
     _profile,
+    bound_buffers,
     check_integrator,
     closed_loop_step_function,
     divergence_check,
@@ -180,25 +181,12 @@ def simulate_batch(
                           for b in pad])
 
     # Chunk after chunk as run_chunked does; the last chunk is padded (mask 0) and its tail dropped.
-    # The chunk reads and writes NumPy memory in place (Function.buffer), as run_chunked does:
-    # converting the arguments and results through CasADi's matrices cost more than the
-    # compiled chunk itself (measured, one run per batch: 2.8 ms a call against 0.57 ms).
+    # In place, as run_chunked (measured, one run per batch: 2.8 ms a call through CasADi's
+    # matrices against 0.57 ms).
     nl = len(controller.log_names)
     X, U, LOG, Y = [], [], [], []
     log_bad = np.zeros((nl, B))
-    buf, evaluate = f.buffer()
-    views = []
-    for i in range(f.n_in()):
-        if not f.sparsity_in(i).is_dense():  # pragma: no cover - every input is a dense matrix
-            raise RuntimeError(f"batch chunk input {f.name_in(i)!r} is not dense")
-        a = np.empty(f.nnz_in(i))
-        buf.set_arg(i, memoryview(a))
-        views.append(a.reshape(f.size_in(i), order="F"))
-    out = []
-    for i in range(f.n_out()):
-        r = np.empty(f.nnz_out(i))
-        buf.set_res(i, memoryview(r))
-        out.append(r.reshape(f.size_out(i), order="F"))
+    buf, evaluate, views, out = bound_buffers(f)
     z_in, r_in, ft_in, fm_in, w_in, g_in, q_in, p_in, mask_in, last_in = views
     # the broadcast inputs, repeated per sample once, as CasADi repeats them for a matrix call
     g_in[:] = g[:, None]

@@ -536,25 +536,19 @@ def run_chunked(step: ca.Function, z0: np.ndarray, *columns_and_rest, z_rows: in
         hit = _CHUNKED[id(step)] = (step, step.mapaccum("closed_loop_chunk", CHUNK))
     run = hit[1]
     z = np.asarray(z0, dtype=float).ravel()
-    # one flat, column-major buffer per argument and result, bound to the function once
-    args = [np.empty(run.nnz_in(i)) for i in range(run.n_in())]
-    res = [np.empty(run.nnz_out(i)) for i in range(run.n_out())]
     # the broadcast inputs repeated per sample, once, as CasADi repeats them for a matrix call
-    fixed = [z] + [None] * n_cols + [np.tile(r.ravel(order="F"), CHUNK if r.size * CHUNK == a.size else 1)
-                                     for r, a in zip(rest, args[1 + n_cols:])]
+    fixed = [z] + [None] * n_cols + [np.tile(r.ravel(order="F"), CHUNK if r.size * CHUNK == run.nnz_in(1 + n_cols + j)
+                                             else 1) for j, r in enumerate(rest)]
     if any(not run.sparsity_out(i).is_dense() for i in range(run.n_out())) or any(
-            v is not None and v.size != a.size for v, a in zip(fixed, args)):
+            not run.sparsity_in(i).is_dense() or (v is not None and v.size != run.nnz_in(i))
+            for i, v in enumerate(fixed)):
         out = _run_chunked_dm(run, z, cols, rest, step.n_out())
         return out if z_rows is None else (out[0][:z_rows], *out[1:])
-    buf, evaluate = run.buffer()
-    for i, (a, v) in enumerate(zip(args, fixed)):
+    buf, evaluate, args, views = bound_buffers(run)
+    for a, v in zip(args, fixed):
         if v is not None:
-            a[:] = v
-        buf.set_arg(i, memoryview(a))
-    for i, r in enumerate(res):
-        buf.set_res(i, memoryview(r))
-    views = [r.reshape((run.size1_out(i), CHUNK), order="F") for i, r in enumerate(res)]
-    col_views = [args[1 + j].reshape((c.shape[0], CHUNK), order="F") for j, c in enumerate(cols)]
+            a.reshape(-1, order="F")[:] = v
+    col_views = args[1:1 + n_cols]
     z_end = views[0]
     if z_rows is not None:
         views[0] = views[0][:z_rows]
@@ -567,8 +561,28 @@ def run_chunked(step: ca.Function, z0: np.ndarray, *columns_and_rest, z_rows: in
         evaluate()
         for o, v in zip(outs, views):
             o[:, k0:k1] = v[:, :k1 - k0]
-        args[0][:] = z_end[:, k1 - k0 - 1]
+        args[0][:, 0] = z_end[:, k1 - k0 - 1]
     return tuple(outs)
+
+
+def bound_buffers(f: ca.Function) -> tuple:
+    """``(buffer, evaluate, args, results)``: ``f`` bound once to NumPy memory that it reads
+    and writes in place (:meth:`casadi.Function.buffer`), each argument and result a
+    column-major matrix of its shape; ``evaluate()`` runs ``f`` on them. (Converting
+    arguments and results through CasADi's matrices on every call costs as much as a
+    compiled loop chunk itself.) Keep ``buffer`` alive while ``evaluate`` is used."""
+    buf, evaluate = f.buffer()
+
+    def matrix(k: int, sparsity: ca.Sparsity, bind) -> np.ndarray:
+        if not sparsity.is_dense():
+            raise ValueError(f"{f.name()}: input or output {k} is not dense; call it through CasADi's matrices")
+        a = np.empty(sparsity.nnz())
+        bind(k, memoryview(a))
+        return a.reshape((sparsity.size1(), sparsity.size2()), order="F")
+
+    args = [matrix(i, f.sparsity_in(i), buf.set_arg) for i in range(f.n_in())]
+    results = [matrix(i, f.sparsity_out(i), buf.set_res) for i in range(f.n_out())]
+    return buf, evaluate, args, results
 
 
 def _run_chunked_dm(run: ca.Function, z: np.ndarray, cols: list, rest: list, n_out: int) -> tuple[np.ndarray, ...]:
