@@ -143,30 +143,50 @@ def _integration(args: argparse.Namespace) -> tuple[str, int]:
 
 
 def _figures(traj, case, name: str, plant, profile, groups=None, options: dict | None = None) -> dict:
-    """The run's figures by file name (:data:`FIGURES`; estimates only when it logged some)."""
-    from ..report import plots
+    """The run's figures by file name (:data:`FIGURES`; estimates only when it logged some),
+    each as a recipe: a call without arguments that draws it (so that either process of
+    :func:`_run_case` can draw it, importing matplotlib where it runs)."""
+    def plots():
+        from ..report import plots as module
+
+        return module
+
+    from ..sim.metrics import ESTIMATE_SUFFIX, estimate_names
 
     options = options or {}
     figures = {
-        "error.png": plots.tracking_error_figure(traj, case.window_start,
-                                                 f"case {case.number}, {name}: tracking error"),
-        "voltage_current.png": plots.voltage_current_figure(traj, plant.u_max, plant.i_max,
-                                                            f"case {case.number}, {name}, sensors {profile.name}",
-                                                            window_start=case.window_start),
-        "pressure.png": plots.pressure_figure(traj, plant.P_max, f"case {case.number}, {name}"),
+        "error.png": lambda: plots().tracking_error_figure(
+            traj, case.window_start, f"case {case.number}, {name}: tracking error"),
+        "voltage_current.png": lambda: plots().voltage_current_figure(
+            traj, plant.u_max, plant.i_max, f"case {case.number}, {name}, sensors {profile.name}",
+            window_start=case.window_start),
+        "pressure.png": lambda: plots().pressure_figure(traj, plant.P_max, f"case {case.number}, {name}"),
     }
-    if plots.estimate_names(traj):
+    if estimate_names(traj):
         true = case.true_plant(plant)
         if name == "vdc":  # the design's theta are expressions of the plant's parameters
             from ..controllers.vdc import true_parameter_values
 
-            values = {k[:-len("_hat")]: v for k, v in true_parameter_values(true, options.get("design")).items()}
+            values = {k[:-len(ESTIMATE_SUFFIX)]: v for k, v in true_parameter_values(true, options.get("design")).items()}
         else:
             values = true.as_dict()
-        figures["estimates.png"] = plots.estimates_figure(
+        figures["estimates.png"] = lambda: plots().estimates_figure(
             traj, values, groups=groups,
             title=f"case {case.number}, {name}: estimates over their true values")
     return figures
+
+
+#: The figures the second process draws after the CSV, the rest being drawn here meanwhile:
+#: each process imports matplotlib (~0.7 s), the CSV takes ~0.7 s, and the estimates figure
+#: is the largest (~0.45 s of ~1.3 s), so the two halves take about as long.
+SECOND_PROCESS_FIGURES = ("estimates.png",)
+
+
+def _write_files(traj, out: Path, recipes: dict) -> None:
+    """The CSV, then the figures of ``recipes`` (the second process's share)."""
+    traj.write_csv(out / "trajectory.csv")
+    for fname, draw in recipes.items():
+        write_png(out / fname, draw())
 
 
 def _run_case(args: argparse.Namespace) -> int:
@@ -228,17 +248,20 @@ def _run_case(args: argparse.Namespace) -> int:
 
     # --- outputs (each atomically) ----------------------------------------------------------
     files = {"metrics.json": None, "trajectory.csv": None}
-    # The CSV (~0.7 s of formatting) is written by a second process while this one draws.
-    with Alongside(traj.write_csv, out / "trajectory.csv"):
-        figures = {} if args.no_figures else _figures(traj, case, name, plant, profile,
-                                                            ctrl.aux.get("estimate_groups"), ctrl.options)
+    figures = {} if args.no_figures else _figures(traj, case, name, plant, profile,
+                                                        ctrl.aux.get("estimate_groups"), ctrl.options)
+    there = {k: v for k, v in figures.items() if k in SECOND_PROCESS_FIGURES}
+    # The CSV (~0.7 s of formatting) and a share of the figures are written by a second
+    # process while this one draws the others.
+    with Alongside(_write_files, traj, out, there):
         # A figure this run does not make must not survive from an earlier run in the folder.
         for fname in FIGURES:
             stale = out / fname
             if fname not in figures and stale.is_file():
                 stale.unlink()
-        for fname, fig in figures.items():
-            write_png(out / fname, fig)
+        for fname, draw in figures.items():
+            if fname not in there:
+                write_png(out / fname, draw())
     report["files"] = sorted(list(files) + list(figures))
     # metrics last: its presence says the run's files are complete
     atomic_write_text(out / "metrics.json", json.dumps(report, indent=2) + "\n")

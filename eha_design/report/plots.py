@@ -16,7 +16,7 @@ from typing import Mapping, Sequence
 import numpy as np
 from matplotlib.figure import Figure
 
-from ..sim.metrics import ESTIMATE_SUFFIX
+from ..sim.metrics import ESTIMATE_SUFFIX, estimate_names
 from ..sim.simulation import Trajectory
 
 #: Bins of a drawn trace: a 1000-pixel-wide axes shows no more.
@@ -186,11 +186,6 @@ def pressure_figure(trajs: Trajectory | _LABELLED, P_max: float | None = None, t
         ax.legend(loc="upper right", fontsize="small")
     fig.suptitle(title or "pressure")
     return fig
-
-
-def estimate_names(traj: Trajectory) -> list[str]:
-    """The logged columns that are parameter estimates (``*_hat``)."""
-    return [k for k in traj.extra if k.endswith(ESTIMATE_SUFFIX)]
 
 
 #: Estimates per panel when no grouping is given (enough lines to tell apart by colour).

@@ -34,6 +34,11 @@ if TYPE_CHECKING:
 #: Suffix of logged columns that hold parameter estimates.
 ESTIMATE_SUFFIX = "_hat"
 
+
+def estimate_names(traj: "Trajectory") -> list[str]:
+    """The logged columns that are parameter estimates (``*_hat``)."""
+    return [k for k in traj.extra if k.endswith(ESTIMATE_SUFFIX)]
+
 METRIC_UNITS = {
     "rms_error_m": "m",
     "max_abs_error_m": "m",
@@ -281,7 +286,7 @@ def compute_metrics(traj: "Trajectory", case: "Case", controller: str = "",
     status = flags[0][0] if flags else "ok"
     message = traj.message + "".join(f"; {words}" for _, words in flags)
     e = (traj.x[:, 0] - traj.x_ref)[case.window]
-    estimates = {k: float(v[-1]) for k, v in traj.extra.items() if k.endswith(ESTIMATE_SUFFIX)}
+    estimates = {k: float(traj.extra[k][-1]) for k in estimate_names(traj)}
     return RunMetrics(
         diverged=False,
         rms_error_m=float(np.sqrt(np.mean(e**2))),
