@@ -13,6 +13,7 @@ from eha_design.sim.cases import (
     CASE3_LOAD_STD,
     CASE5_TRUE_PLANT_FACTORS,
     OMEGA_PREFILTER,
+    WINDOW_START_DEFAULT,
     get_case,
     random_load,
 )
@@ -142,8 +143,10 @@ def test_case_arrays_are_read_only():
 
 def test_truncated_case():
     c = get_case(5).truncated(0.5)
-    assert c.n_samples == 5000 and c.window_start == 0.0  # the 2 s window no longer fits
+    # the 2 s window no longer fits: scored after the start-up transient, as cases 1-4
+    assert c.n_samples == 5000 and c.window_start == WINDOW_START_DEFAULT
     assert get_case(1).truncated(0.5).window_start == 0.2
+    assert get_case(5).truncated(0.15).window_start == 0.0  # not even that fits: the whole run
     with pytest.raises(CaseError):
         get_case(1).truncated(3.0)
     assert math.isclose(c.duration, 0.5)

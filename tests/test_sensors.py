@@ -290,8 +290,8 @@ def test_velocity_observer_is_unbiased_on_a_mismatched_actuator():
     w = case.t >= 0.5
     v, vh = tr.x[w, 1], tr.extra["v_e_observed"][w]
     rms_v = np.sqrt(np.mean(v**2))
-    # measured with the shipped gains: bias 0.02 % and RMS error 21 % of the velocity's RMS
+    # measured with the shipped gains: bias 0.07 % and RMS error 25 % of the velocity's RMS
     # (the friction's error at each reversal, taken up within ~3/omega_v); the two-state
-    # observer with the same gains: 3.4 % and 88 %
+    # observer with the gains shipped before these: 3.4 % and 88 %
     assert abs(np.mean(vh - v)) < 0.01 * rms_v
     assert np.sqrt(np.mean((vh - v) ** 2)) < 0.5 * rms_v

@@ -8,7 +8,7 @@ from eha_design import builtin_plant
 from eha_design.sim.cases import get_case
 from eha_design.controllers import get_controller, shipped_gains
 from eha_design.controllers.gains import builtin_gains
-from eha_design.sim.metrics import compute_metrics
+from eha_design.sim.metrics import HF_FLAG, compute_metrics
 from eha_design.sim.simulation import simulate_closed_loop
 from eha_design.tuning.defaults import CASES
 
@@ -59,14 +59,15 @@ def test_vdc_case1_under_typical_sensors():
 
 
 def test_vdc_case5_under_typical_sensors_is_clean():
-    """Case 5 (the mismatched actuator, last 2 s) is where the earlier shipped VDC chattered
-    (27 V RMS above the cutoff, 15.2 um): the shipped gains, tuned with Case 5 in the
-    objective and the extended-state velocity observer, run clean there (measured: 6.44 um,
-    12.7 V above the cutoff against the flag's 13.5 V)."""
+    """Case 5 (the mismatched actuator, last 2 s) is where earlier shipped VDCs chattered
+    (27 V RMS above the cutoff, 15.2 um) or ran on the edge of it (12.7 V against the flag's
+    13.5 V, where a last-bit change in the tuning gave 17 V): the shipped gains, tuned under
+    the chatter constraint, run clean there with a margin (measured: 5.49 um, 10.5 V)."""
     case = get_case(5)
     g = shipped_gains("vdc", PLANT)
     m = _run(g, case, g.metadata["options"]["derivatives"])
     assert m.status == "ok", m.message
+    assert m.hf_rms_V <= 0.9 * HF_FLAG * PLANT.u_max  # a margin below the chatter flag
     assert m.rms_error_m <= 10e-6 and m.at_limit_fraction <= 0.005
     assert m.peak_current_A <= PLANT.i_max and m.peak_pressure_Pa <= PLANT.P_max
 

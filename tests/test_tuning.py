@@ -10,6 +10,7 @@ import pytest
 from eha_design import CaseError, builtin_plant
 from eha_design.controllers import starting_gains
 from eha_design.controllers.gains import load_gains
+from eha_design.tuning.defaults import HF_MAX
 from eha_design.tuning.tuner import TuningConfig, build_problem, sample_plants, tune
 
 PLANT = builtin_plant()
@@ -294,14 +295,20 @@ def test_chatter_term_measures_the_command_above_the_cutoff():
     assert run_cost(1e-6, 0.0, 0.0, cfg, hf_rel_ms=0.5) - run_cost(1e-6, 0.0, 0.0, cfg) == pytest.approx(1.0)
     with pytest.raises(CaseError, match="hf_weight"):
         TuningConfig(hf_weight=-1.0)
-    for bad in (0.0, -0.5, float("nan")):
+    for bad in (-0.5, float("nan"), float("inf")):
         with pytest.raises(CaseError, match="hf_max"):
             TuningConfig(hf_max=bad)
+    # the VDC's default constraint, none for the others, and 0 asks for none
+    assert TuningConfig(controller="vdc").hf_max == HF_MAX["vdc"] and TuningConfig(controller="pid").hf_max is None
+    assert not TuningConfig(controller="vdc", hf_max=0.0).hf_max
     # the gains' recorded command gives the chatter options back
     from eha_design.tuning.tuner import _tune_command
     cmd = _tune_command(TuningConfig(hf_weight=0.5, hf_max=0.7), builtin_plant())
     assert "--hf-weight 0.5" in cmd and "--hf-max 0.7" in cmd
-    assert "--hf" not in _tune_command(TuningConfig(), builtin_plant())
+    assert "--hf" not in _tune_command(TuningConfig(controller="pid"), builtin_plant())
+    # the VDC's command names its chatter constraint and filter choice, whatever their defaults
+    words = _tune_command(TuningConfig(controller="vdc", hf_max=0.0, tune_filter=False), builtin_plant()).split()
+    assert words[words.index("--hf-max") + 1] == "0" and "--no-tune-filter" in words and "--hf-weight" not in words
 
 
 def test_chatter_constraint_enters_the_peak():

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
-from ..tuning.defaults import CASES, DU_REF, HF_WEIGHT, INCREMENT_WEIGHT, TUNE_ADAPTATION
+from ..tuning.defaults import CASES, DU_REF, HF_MAX, HF_WEIGHT, INCREMENT_WEIGHT, TUNE_ADAPTATION, TUNE_FILTER
 from .common import add_sensor_arguments, case_list, check_out_file, finite_float
 
 
@@ -37,7 +37,9 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--derivatives", choices=("filter", "exact"), default="filter",
                    help="VDC: how the required values' rates are formed (default filter: exact "
                    "derivatives differentiate the sensors' noise and chatter)")
-    p.add_argument("--tune-filter", action="store_true", help="VDC: also tune the command-filter bandwidth")
+    p.add_argument("--tune-filter", action=argparse.BooleanOptionalAction, default=None,
+                   help="VDC: also tune the command-filter bandwidth (default: "
+                   + ", ".join(f"{c} {'yes' if v else 'no'}" for c, v in TUNE_FILTER.items()) + ")")
     p.add_argument("--tune-adaptation", action=argparse.BooleanOptionalAction, default=None,
                    help="VDC: also tune a common scale of the adaptation gains (default: "
                    + ", ".join(f"{c} {'yes' if v else 'no'}" for c, v in TUNE_ADAPTATION.items()) + ")")
@@ -55,7 +57,8 @@ def add(sub: argparse._SubParsersAction) -> None:
                    f"relative to the level flagged as chattering (default {HF_WEIGHT:g})")
     p.add_argument("--hf-max", type=finite_float, default=None,
                    help="constrain the command's RMS above the chatter cutoff to this fraction of the level "
-                   "flagged as chattering (default: no constraint)")
+                   "flagged as chattering, 0 for no constraint (default "
+                   + ", ".join(f"{c} {v:g}" for c, v in HF_MAX.items()) + ", others none)")
     p.add_argument("--at-limit-max", type=finite_float, default=None,
                    help="largest share of the scored window at the voltage limit (default 0.02, the share "
                    "above which a run is flagged)")

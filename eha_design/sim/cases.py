@@ -163,12 +163,16 @@ class Case:
     def truncated(self, duration: float) -> "Case":
         """The same case cut to its first ``duration`` seconds (for short tests).
 
-        The metric window keeps its start if it still fits, else it starts at 0.
+        The metric window keeps its start if it still fits; else it starts after the
+        start-up transient (:data:`WINDOW_START_DEFAULT`, as for cases 1-4) if that fits, else
+        at 0. (Case 5 cut to the tuner's 0.6 s horizon scored from 0 was its start-up alone:
+        ~1 mm of error at the voltage limit in the first 0.1 s, the same for any gains, where
+        the chatter and the tracking of 0.2-0.6 s are what the gains decide.)
         """
         n = int(round(duration / self.Ts))
         if not (1 <= n <= self.n_samples):
             raise CaseError(f"case {self.number}: duration = {duration!r} must be in (0, {self.duration}] s")
-        ws = self.window_start if self.window_start < n * self.Ts else 0.0
+        ws = next(w for w in (self.window_start, WINDOW_START_DEFAULT, 0.0) if w < n * self.Ts)
         return Case(self.number, self.title + f" (first {n * self.Ts:g} s)", self.Ts,
                     self.reference[: n + 1], self.F_load[: n + 1], ws,
                     self.true_plant_factors, self.x0)

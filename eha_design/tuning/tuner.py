@@ -56,7 +56,7 @@ from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
 from ..plant.params import PlantParams
 from ..sim.metrics import AT_LIMIT_FLAG, HF_CUTOFF_HZ, HF_FLAG, compute_metrics
 from ..numeric.functions import jit_function
-from .defaults import CASES, DU_REF, HF_WEIGHT, INCREMENT_WEIGHT, TUNE_ADAPTATION
+from .defaults import CASES, DU_REF, HF_MAX, HF_WEIGHT, INCREMENT_WEIGHT, TUNE_ADAPTATION, TUNE_FILTER
 from ..controllers.sensors import load_sensors, noise_inputs
 from ..sim.simulation import closed_loop_step_function, initial_loop_state, simulate_closed_loop
 
@@ -140,8 +140,9 @@ class TuningConfig:
         The validation always runs the full cases.
     derivatives : str
         VDC's ``derivatives`` option (ignored by the baselines).
-    tune_filter : bool
-        VDC: also tune the command-filter bandwidth ``omega_f``.
+    tune_filter : bool or None
+        VDC: also tune the command-filter bandwidth ``omega_f`` (``None``: the controller's
+        default, :data:`eha_design.tuning.defaults.TUNE_FILTER`).
     tune_adaptation : bool or None
         VDC: also tune one common log-scale of all adaptation gains ``k_*`` (``None``: the
         controller's default, :data:`eha_design.tuning.defaults.TUNE_ADAPTATION`).
@@ -168,9 +169,10 @@ class TuningConfig:
         over its flag level (:func:`hf_mean_square`; a run at the flag costs ``hf_weight``).
     hf_max : float or None
         Largest RMS of the command above the chatter cutoff, as a fraction of the level
-        flagged as chattering (a constraint on :func:`hf_mean_square`, each run; ``None``:
-        no constraint). Below 1 to leave a margin for fresh noise seeds and plants, and for
-        the surrogate reading 1.1-1.2x the periodogram.
+        flagged as chattering (a constraint on :func:`hf_mean_square`, each run; 0: no
+        constraint; ``None``: the controller's default, :data:`eha_design.tuning.defaults.HF_MAX`,
+        none for a controller it does not name). The surrogate reads 1.1-1.2x the periodogram
+        of the flag, which leaves 1.0 a margin for fresh noise seeds and plants.
     at_limit_max : float
         Largest fraction of the metric window the command may spend at the bus voltage
         (a smooth surrogate, :func:`_at_limit_share`, is constrained). Default: the share
@@ -195,7 +197,7 @@ class TuningConfig:
     short_horizon: float = 0.0
     horizon: float | None = 0.6
     derivatives: str = "filter"
-    tune_filter: bool = False
+    tune_filter: bool | None = None
     tune_adaptation: bool | None = None
     effort_weight: float = 0.1
     decades: float = 2.0
@@ -216,6 +218,10 @@ class TuningConfig:
             object.__setattr__(self, "cases", CASES.get(self.controller, CASES["vdc"]))
         if self.tune_adaptation is None:
             object.__setattr__(self, "tune_adaptation", TUNE_ADAPTATION.get(self.controller, False))
+        if self.tune_filter is None:
+            object.__setattr__(self, "tune_filter", TUNE_FILTER.get(self.controller, False))
+        if self.hf_max is None:
+            object.__setattr__(self, "hf_max", HF_MAX.get(self.controller))
         if not self.cases:
             raise CaseError("cases: at least one case is needed")
         object.__setattr__(self, "cases", tuple(int(c) for c in self.cases))
@@ -233,8 +239,9 @@ class TuningConfig:
                 raise CaseError(f"{name} = {v!r} must be at most {highs[name][1]} (eha_design.limits."
                                 f"{highs[name][0]})")
         if self.hf_max is not None and not (isinstance(self.hf_max, (int, float)) and math.isfinite(self.hf_max)
-                                            and self.hf_max > 0):
-            raise CaseError(f"hf_max = {self.hf_max!r} must be a positive fraction of the chatter flag")
+                                            and self.hf_max >= 0):
+            raise CaseError(f"hf_max = {self.hf_max!r} must be a positive fraction of the chatter flag "
+                            "(or 0: no constraint)")
         if not (isinstance(self.at_limit_max, (int, float)) and 0 < self.at_limit_max <= 1):
             raise CaseError(f"at_limit_max = {self.at_limit_max!r} must be a fraction in (0, 1]")
         for name in ("short_horizon", "effort_weight", "decades", "increment_weight", "hf_weight"):
@@ -406,7 +413,7 @@ class _Builder:
                 cons.append(_lse(Z[2, :] / true.P_max))
                 # ... and a command that sits at the bus voltage is not deployable.
                 cons.append(_at_limit_share(U, win_u, nw, true.u_max) / self.cfg.at_limit_max)
-                if self.cfg.hf_max is not None:  # ... nor one that chatters
+                if self.cfg.hf_max:  # ... nor one that chatters
                     cons.append(hf_rel / self.cfg.hf_max**2)
         return costs, cons
 
@@ -796,7 +803,10 @@ def _tune_command(config: TuningConfig, plant: PlantParams) -> str:
     return (f"eha-design tune --controller {config.controller} --cases {','.join(map(str, config.cases))}"
             f" --robust {config.robust} --seed {config.seed} --max-iter {config.max_iter}"
             + (f" --derivatives {config.derivatives}" if config.controller == "vdc" else "")
-            + (" --tune-filter" if config.tune_filter else "")
+            # the VDC's own options are written whatever their defaults, so that the command
+            # means the same when a default changes
+            + ((" --tune-filter" if config.tune_filter else " --no-tune-filter")
+               if config.controller == "vdc" else "")
             + ((" --tune-adaptation" if config.tune_adaptation else " --no-tune-adaptation")
                if config.controller == "vdc" else "")
             + (f" --horizon {config.horizon:g}" if config.horizon not in (None, TuningConfig.horizon) else "")
@@ -808,7 +818,7 @@ def _tune_command(config: TuningConfig, plant: PlantParams) -> str:
             + (f" --increment-weight {config.increment_weight:g}"
                if config.increment_weight != TuningConfig.increment_weight else "")
             + (f" --hf-weight {config.hf_weight:g}" if config.hf_weight != TuningConfig.hf_weight else "")
-            + (f" --hf-max {config.hf_max:g}" if config.hf_max is not None else "")
+            + (f" --hf-max {config.hf_max or 0:g}" if config.hf_max or config.controller in HF_MAX else "")
             + (f" --at-limit-max {config.at_limit_max:g}" if config.at_limit_max != TuningConfig.at_limit_max else ""))
 
 
