@@ -35,8 +35,10 @@ import numpy as np
 
 from ..io import ToolProcess
 
-#: Compiler flags of a library that carries derivatives (the tuner's loop): its code is many
-#: times the function's, and higher optimisation multiplies a compile that is minutes long.
+#: Compiler flags of a library that carries derivatives (the tuner's loop). Measured on the
+#: VDC's tuning loop (3303 instructions): -O3 compiled in 12.8 s and gave bit-equal results,
+#: ~20 % faster forward terms and no measurable gain in the gradient sweeps, which are 85 %
+#: of an iteration (their cost is not the compiled step's arithmetic); so -O1, the shorter compile.
 FLAGS = ("-O1",)
 #: Compiler flags of a forward-only per-sample function (the simulation's loop step); no
 #: -ffast-math and no -march, so the arithmetic is IEEE-exact like at -O1 (bit-identical runs).
