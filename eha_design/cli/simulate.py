@@ -151,7 +151,7 @@ def _figures(traj, case, name: str, plant, profile, groups=None, options: dict |
 
         return module
 
-    from ..sim.metrics import ESTIMATE_SUFFIX, estimate_names
+    from ..sim.metrics import estimate_names
 
     options = options or {}
     figures = {
@@ -167,7 +167,7 @@ def _figures(traj, case, name: str, plant, profile, groups=None, options: dict |
         if name == "vdc":  # the design's theta are expressions of the plant's parameters
             from ..controllers.vdc import true_parameter_values
 
-            values = {k[:-len(ESTIMATE_SUFFIX)]: v for k, v in true_parameter_values(true, options.get("design")).items()}
+            values = true_parameter_values(true, options.get("design"))
         else:
             values = true.as_dict()
         figures["estimates.png"] = lambda: plots().estimates_figure(
@@ -247,7 +247,7 @@ def _run_case(args: argparse.Namespace) -> int:
     }
 
     # --- outputs (each atomically) ----------------------------------------------------------
-    files = {"metrics.json": None, "trajectory.csv": None}
+    files = ("metrics.json", "trajectory.csv")
     figures = {} if args.no_figures else _figures(traj, case, name, plant, profile,
                                                         ctrl.aux.get("estimate_groups"), ctrl.options)
     there = {k: v for k, v in figures.items() if k in SECOND_PROCESS_FIGURES}

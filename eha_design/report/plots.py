@@ -209,7 +209,9 @@ def estimates_figure(traj: Trajectory, true_values: Mapping[str, float] | None =
     traj : Trajectory
         A run whose ``extra`` holds ``<name>_hat`` columns.
     true_values : mapping, optional
-        ``name -> true value``; matched by the estimate's name without ``_hat``.
+        True values by the estimate's column name (``m_e_hat``, as
+        :func:`eha_design.controllers.vdc.true_parameter_values` gives them) or by the
+        parameter's name without ``_hat`` (a plant's :meth:`as_dict`).
     names : sequence of str, optional
         Columns to draw; default :func:`estimate_names`.
     groups : sequence of (label, names), optional
@@ -234,7 +236,7 @@ def estimates_figure(traj: Trajectory, true_values: Mapping[str, float] | None =
         for name in members:
             v = np.asarray(traj.extra[name], dtype=float)
             key = name[: -len(ESTIMATE_SUFFIX)] if name.endswith(ESTIMATE_SUFFIX) else name
-            ref, of = true_values.get(key), "true"
+            ref, of = true_values.get(name, true_values.get(key)), "true"
             if ref is None or not np.isfinite(ref) or ref == 0:
                 ref, of = (v[0], "start") if v.size and np.isfinite(v[0]) and v[0] != 0 else (1.0, "abs")
             ax.plot(*envelope(traj.t, v / ref), lw=0.9, label=key if of == "true" else f"{key} (/{of})")

@@ -450,8 +450,7 @@ def _figures_section(runs: _Runner, refs: dict, tmp: Path) -> list[str]:
                                                        title="Case 3: VDC beside the causal LQ reference"),
                            tmp / "case3_causal.png")
             md += [f"![causal reference]({f5})", ""]
-    true5 = {k[: -len("_hat")]: v for k, v in
-             true_parameter_values(get_case(5).true_plant(plant)).items()}
+    true5 = true_parameter_values(get_case(5).true_plant(plant))
     # Case 5 is the uncertain plant: the estimates of the run meant for it.
     groups = next((c.aux.get("estimate_groups") for k, c in runs.built.items() if k[0] == "vdc"), None)
     f3 = _fig_save(plots.estimates_figure(trajs[("vdc", 5)], true5, groups=groups,
