@@ -57,6 +57,29 @@ def _unraisable(info) -> None:
     sys.__unraisablehook__(info)
 
 
+#: The exit status of an interrupted command (128 + SIGINT, as shells report it).
+INTERRUPTED = 130
+
+
+def run() -> None:
+    """The ``eha-design`` command: :func:`main`'s status as the process's.
+
+    After an interrupt the process ends at once (``os._exit``) once its output is flushed:
+    what the command started is stopped by then and its files are whole, while the
+    interpreter's shutdown runs the extensions' C++ destructors, which (seen once in the
+    full suite, not reproduced in 80 tries) can call into Python after it is gone:
+    "Fatal Python error: PyThreadState_Get ... finalizing", status -6 instead of 130, after
+    "eha-design: interrupted" (only the main thread was running: no Python thread did it)."""
+    import os
+
+    rc = main()
+    if rc == INTERRUPTED:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
+    sys.exit(rc)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit status."""
     import signal
@@ -84,13 +107,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         print("eha-design: interrupted", file=sys.stderr)
-        return 130
+        return INTERRUPTED
     except Exception:
         # CasADi turns a KeyboardInterrupt raised inside its C++ (a callback's construction,
         # a JIT compile) into a RuntimeError; after a noted interrupt it is the interrupt.
         if interrupted():
             print("eha-design: interrupted", file=sys.stderr)
-            return 130
+            return INTERRUPTED
         raise
     finally:
         sys.unraisablehook = previous_hook
