@@ -29,11 +29,12 @@ from __future__ import annotations
 import importlib
 
 from .errors import CaseError, ControllerError, DesignError, EHAInputError, GainsError, ParameterError
-from .plant.params import PARAMETER_NAMES, PlantParams, builtin_plant, load_plant
 
 #: public name -> the module that defines it (imported on first access); ``export_controller``
 #: is :func:`eha_design.export.export` (the name ``eha_design.export`` is the subpackage)
 _LAZY = {
+    # lazy too (NumPy): the command's own interrupt handling is in place ~0.1 s sooner
+    **dict.fromkeys(("PARAMETER_NAMES", "PlantParams", "builtin_plant", "load_plant"), "plant.params"),
     "load_design": "vdc.design", "derive": "vdc.design", "verify": "vdc.verification",
     "get_controller": "controllers", "shipped_gains": "controllers", "starting_gains": "controllers",
     "available_controllers": "controllers", "load_gains": "controllers.gains", "GainSet": "controllers.gains",
@@ -48,7 +49,7 @@ _LAZY = {
 
 __all__ = [
     "CaseError", "ControllerError", "DesignError", "EHAInputError", "GainsError", "ParameterError",
-    "PARAMETER_NAMES", "PlantParams", "builtin_plant", "load_plant", *_LAZY,
+    *_LAZY,
 ]
 __version__ = "0.1.0"
 

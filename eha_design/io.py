@@ -142,17 +142,24 @@ class ToolProcess:
 
 class Alongside:
     """``fn(*args)`` run in a forked child process while the ``with`` block runs in this one
-    (``simulate`` writes its CSV while it draws its figures: two cores, each busy ~1 s), and
+    (``simulate`` draws its figures while it writes its CSV: two cores, each busy ~1 s), and
     waited for at the block's end; its exception, if any, is raised here. Where there is no
     ``fork`` or a single core, ``fn`` runs here on entering the block, as before.
+
+    ``Alongside(prepare=f)`` forks on entering the block too, and the child runs ``f()`` at
+    once (its imports: matplotlib's ~0.6 s then overlap the block's own work), but it gets
+    its work later, from :meth:`submit`, when the block has made its arguments. Without a
+    fork, ``f`` is not called and :meth:`submit` runs the work here.
 
     When the block fails or is interrupted, the child is stopped (SIGTERM, which the child
     turns into KeyboardInterrupt, so an atomic write removes its temporary file) and waited
     for, and the block's exception goes on: no process outlives the command."""
 
-    def __init__(self, fn, *args) -> None:
-        self.fn, self.args = fn, args
-        self.proc = self.conn = None
+    def __init__(self, fn=None, *args, prepare=None) -> None:
+        self.job = None if fn is None else (fn, args)
+        self.prepare = prepare
+        self.proc = self.conn = self.sender = None
+        self.submitted = False
 
     @staticmethod
     def forks() -> bool:
@@ -167,13 +174,14 @@ class Alongside:
         import sys
 
         if not self.forks():
-            self.fn(*self.args)
+            if self.job is not None:
+                self.submit(self.job[0], *self.job[1])
             return self
         sys.stdout.flush()  # nothing buffered is written twice
         sys.stderr.flush()
         ctx = mp.get_context("fork")
-        here, there = ctx.Pipe(duplex=False)
-        self.proc = ctx.Process(target=_alongside_child, args=(there, self.fn, self.args), daemon=True)
+        here, there = ctx.Pipe(duplex=True)
+        self.proc = ctx.Process(target=_alongside_child, args=(there, self.prepare), daemon=True)
         self.proc.start()
         there.close()
         self.conn = here
@@ -182,7 +190,24 @@ class Alongside:
         except BaseException:
             self.__exit__(KeyboardInterrupt, None, None)
             raise
+        if self.job is not None:
+            self.submit(self.job[0], *self.job[1])
         return self
+
+    def submit(self, fn, *args) -> None:
+        """Hand ``fn(*args)`` to the child (once). The arguments are pickled and sent by a
+        thread, so that this process goes on while the child still prepares (a pipe holds
+        ~64 kB, and a run's trajectory is ~10 MB)."""
+        import threading
+
+        if self.submitted:
+            raise RuntimeError("Alongside: the work was already submitted")
+        self.submitted = True
+        if self.proc is None:
+            fn(*args)
+            return
+        self.sender = threading.Thread(target=_send_quietly, args=(self.conn, (fn, args)), daemon=True)
+        self.sender.start()
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if self.proc is None:
@@ -193,6 +218,10 @@ class Alongside:
                 self.proc.terminate()
                 self.proc.join()
                 return  # and the block's exception goes on
+            if self.sender is not None:
+                self.sender.join()
+            else:  # nothing was submitted: the child has nothing to do
+                _send_quietly(self.conn, None)
             try:
                 failure = self.conn.recv()  # the child's last word: None or its exception
             except EOFError:  # it died without one (killed): its exit status says so below
@@ -203,6 +232,8 @@ class Alongside:
             self.proc.join()
             raise
         finally:
+            if self.sender is not None:
+                self.sender.join(timeout=1.0)
             self.conn.close()
         if failure is not None:
             raise failure
@@ -210,20 +241,33 @@ class Alongside:
             raise RuntimeError(f"the background writer exited with status {self.proc.exitcode}")
 
 
-def _alongside_child(conn, fn, args) -> None:
+def _send_quietly(conn, message) -> None:
+    # the child may be gone (stopped because the block failed): then nobody is listening
+    try:
+        conn.send(message)
+    except (OSError, EOFError):
+        pass
+
+
+def _alongside_child(conn, prepare) -> None:
     import signal
 
     # stopped by SIGTERM whatever handler the parent had: as an interrupt, so that an atomic
     # write removes its temporary file on the way out
     signal.signal(signal.SIGTERM, _interrupt)
-    conn.send("ready")
     try:
-        fn(*args)
-    except BaseException as exc:  # handed to the parent, which raises it
-        conn.send(exc)
+        conn.send("ready")
+        if prepare is not None:
+            prepare()
+        job = conn.recv()
+        if job is not None:
+            fn, args = job
+            fn(*args)
+    except BaseException as exc:  # handed to the parent, which raises it (if it still listens)
+        _send_quietly(conn, exc)
         conn.close()
-        raise SystemExit(1)
-    conn.send(None)
+        raise SystemExit(1)  # no traceback from this process: the parent reports
+    _send_quietly(conn, None)
     conn.close()
 
 

@@ -1,5 +1,6 @@
 """Compiling runs leave nothing behind, finished or interrupted (SIGINT, SIGTERM)."""
 
+import functools
 import os
 import signal
 import subprocess
@@ -86,6 +87,77 @@ def test_alongside_raises_the_childs_error_here(tmp_path):
             pass
 
 
+def _record_pid(path):
+    Path(path).write_text(str(os.getpid()))
+
+
+def _wait_for(path: Path) -> bool:
+    deadline = time.monotonic() + 120  # a hang guard only: nothing is asserted about time
+    while not path.exists() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return path.exists()
+
+
+def test_alongside_prepares_at_once_and_runs_the_work_it_is_given_later(tmp_path):
+    from eha_design.io import Alongside
+
+    if not Alongside.forks():
+        pytest.skip("one core here (or no fork): nothing is prepared ahead")
+    marker, target = tmp_path / "prepared", tmp_path / "f.txt"
+    with Alongside(prepare=functools.partial(_record_pid, marker)) as job:
+        assert _wait_for(marker), "the child never prepared"
+        assert not target.exists()  # it waits for its work
+        job.submit(_write_later, target, 0.0)
+        with pytest.raises(RuntimeError, match="already submitted"):
+            job.submit(_write_later, target, 0.0)
+    assert target.read_text() == "written\n"
+    assert int(marker.read_text()) == job.proc.pid != os.getpid()
+    assert not job.proc.is_alive() and job.proc.exitcode == 0
+
+
+def test_alongside_given_no_work_ends_its_child_cleanly(tmp_path):
+    from eha_design.io import Alongside
+
+    with Alongside(prepare=functools.partial(_record_pid, tmp_path / "prepared")) as job:
+        pass
+    if job.proc is not None:
+        assert not job.proc.is_alive() and job.proc.exitcode == 0
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["prepared"]
+
+
+def test_alongside_raises_the_error_of_the_work_it_was_given(tmp_path):
+    from eha_design.io import Alongside
+
+    with pytest.raises(ValueError, match="cannot write"):
+        with Alongside(prepare=functools.partial(_record_pid, tmp_path / "prepared")) as job:
+            job.submit(_fail, tmp_path / "f.txt")
+
+
+def test_alongside_without_a_fork_prepares_nothing_and_works_in_place(tmp_path, monkeypatch):
+    from eha_design.io import Alongside
+
+    monkeypatch.setattr(Alongside, "forks", staticmethod(lambda: False))
+    marker, target = tmp_path / "prepared", tmp_path / "f.txt"
+    with Alongside(prepare=functools.partial(_record_pid, marker)) as job:
+        job.submit(_write_later, target, 0.0)
+        assert target.read_text() == "written\n"  # at once, here
+    assert job.proc is None and not marker.exists()
+
+
+def test_alongside_stops_a_preparing_child_when_the_block_fails(tmp_path):
+    from eha_design.io import Alongside
+
+    if not Alongside.forks():
+        pytest.skip("one core here (or no fork): nothing is prepared ahead")
+    marker = tmp_path / "prepared"
+    with pytest.raises(KeyError):
+        with Alongside(prepare=functools.partial(_record_pid, marker)) as job:
+            assert _wait_for(marker)
+            raise KeyError("bad input, found before the work was made")
+    assert job.proc is not None and not job.proc.is_alive()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["prepared"]
+
+
 def test_alongside_stops_its_child_when_the_block_fails(tmp_path):
     from eha_design.io import Alongside
 
@@ -143,3 +215,16 @@ def test_an_interrupted_simulate_leaves_its_previous_files_whole_and_nothing_els
         assert _processes_in(work) == []
     assert 130 in codes  # at least one of them was interrupted
     assert list(tmp.iterdir()) == []
+
+
+def test_an_interrupt_while_the_command_line_is_built_is_an_interrupt(monkeypatch, capsys):
+    # building the parser imports CasADi (~0.25 s of a command's start): a Ctrl-C then gets
+    # the command's answer, not Python's traceback
+    import eha_design.cli as cli
+
+    def interrupted_build():
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "build_parser", interrupted_build)
+    assert cli.main(["simulate"]) == cli.INTERRUPTED
+    assert capsys.readouterr().err == "eha-design: interrupted\n"

@@ -85,19 +85,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     import signal
     import threading
 
-    parser = build_parser()
-    args = parser.parse_args(argv)
     if threading.current_thread() is threading.main_thread():
         # (SIGINT too, also where a parent started us with SIGINT ignored, as a background job)
         signal.signal(signal.SIGTERM, _terminate)
         signal.signal(signal.SIGINT, _terminate)
-    if getattr(args, "no_cache", False):
-        from ..numeric.cache import disable
-
-        disable()
     clear_interrupt()
     previous_hook, sys.unraisablehook = sys.unraisablehook, _unraisable
     try:
+        # the parser imports CasADi (~0.25 s): an interrupt then is an interrupt too
+        args = build_parser().parse_args(argv)
+        if getattr(args, "no_cache", False):
+            from ..numeric.cache import disable
+
+            disable()
         rc = int(args.func(args))
         if interrupted():  # an interrupt that landed in a finalizer (see _unraisable): honoured now
             raise KeyboardInterrupt

@@ -176,25 +176,52 @@ def _figures(traj, case, name: str, plant, profile, groups=None, options: dict |
     return figures
 
 
-#: The figures the second process draws after the CSV, the rest being drawn here meanwhile:
-#: each process imports matplotlib (~0.7 s), the CSV takes ~0.7 s, and the estimates figure
-#: is the largest (~0.45 s of ~1.3 s), so the two halves take about as long.
-SECOND_PROCESS_FIGURES = ("estimates.png",)
+def _import_plots() -> None:
+    """What the figures' process does while this one builds and runs the loop (~0.6 s each)."""
+    from ..report import plots  # noqa: F401  (matplotlib)
 
 
-def _write_files(traj, out: Path, recipes: dict) -> None:
-    """The CSV, then the figures of ``recipes`` (the second process's share)."""
-    traj.write_csv(out / "trajectory.csv")
-    for fname, draw in recipes.items():
+def _draw_figures(out: Path, *figure_args) -> None:
+    """Write each of :func:`_figures` (of ``figure_args``) in ``out``, each atomically."""
+    for fname, draw in _figures(*figure_args).items():
         write_png(out / fname, draw())
 
 
 def _run_case(args: argparse.Namespace) -> int:
+    import contextlib
+
+    from ..io import Alongside, atomic_write_text
+
+    # The figures are drawn by a second process, forked now so that its import of matplotlib
+    # overlaps this one's build and run of the loop; meanwhile this one writes the CSV (~0.7 s
+    # of formatting). Nothing is written before every input is checked: the second process
+    # only draws what it is handed after the run.
+    drawer = None if args.no_figures else Alongside(prepare=_import_plots)
+    with drawer or contextlib.nullcontext():
+        out, report, metrics, elapsed = _case_files(args, drawer)
+    # metrics last, once the figures are written too: its presence says the run's files are complete
+    atomic_write_text(out / "metrics.json", json.dumps(report, indent=2) + "\n")
+    report["out"] = str(out)
+
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(_table(report, elapsed))
+    if metrics.diverged:
+        print(f"diverged: {metrics.message}", file=sys.stderr)
+        return 1
+    for words in metrics.flags:
+        print(f"warning: {metrics.status}: {words}: not a controller to deploy", file=sys.stderr)
+    return 0
+
+
+def _case_files(args: argparse.Namespace, drawer):
+    """Check the inputs, run the case, hand the figures to ``drawer`` and write the CSV:
+    ``(out, report, metrics, elapsed)``."""
     from ..sim.cases import get_case
     from ..controllers.open_loop import open_loop_controller
     from ..errors import CaseError, GainsError
     from ..controllers.gains import GainSet
-    from ..io import Alongside, atomic_write_text
     from ..sim.metrics import compute_metrics
     from ..plant.params import load_plant
     from ..controllers.sensors import load_sensors
@@ -248,35 +275,18 @@ def _run_case(args: argparse.Namespace) -> int:
 
     # --- outputs (each atomically) ----------------------------------------------------------
     files = ("metrics.json", "trajectory.csv")
-    figures = {} if args.no_figures else _figures(traj, case, name, plant, profile,
-                                                        ctrl.aux.get("estimate_groups"), ctrl.options)
-    there = {k: v for k, v in figures.items() if k in SECOND_PROCESS_FIGURES}
-    # The CSV (~0.7 s of formatting) and a share of the figures are written by a second
-    # process while this one draws the others.
-    with Alongside(_write_files, traj, out, there):
-        # A figure this run does not make must not survive from an earlier run in the folder.
-        for fname in FIGURES:
-            stale = out / fname
-            if fname not in figures and stale.is_file():
-                stale.unlink()
-        for fname, draw in figures.items():
-            if fname not in there:
-                write_png(out / fname, draw())
+    figure_args = (traj, case, name, plant, profile, ctrl.aux.get("estimate_groups"), ctrl.options)
+    figures = () if drawer is None else tuple(_figures(*figure_args))
+    # A figure this run does not make must not survive from an earlier run in the folder.
+    for fname in FIGURES:
+        stale = out / fname
+        if fname not in figures and stale.is_file():
+            stale.unlink()
+    if drawer is not None:
+        drawer.submit(_draw_figures, out, *figure_args)
+    traj.write_csv(out / "trajectory.csv")
     report["files"] = sorted(list(files) + list(figures))
-    # metrics last: its presence says the run's files are complete
-    atomic_write_text(out / "metrics.json", json.dumps(report, indent=2) + "\n")
-    report["out"] = str(out)
-
-    if args.json:
-        print(json.dumps(report))
-    else:
-        print(_table(report, elapsed))
-    if metrics.diverged:
-        print(f"diverged: {metrics.message}", file=sys.stderr)
-        return 1
-    for words in metrics.flags:
-        print(f"warning: {metrics.status}: {words}: not a controller to deploy", file=sys.stderr)
-    return 0
+    return out, report, metrics, elapsed
 
 
 def _fmt(v: float | None, scale: float, unit: str, digits: int = 4) -> str:
