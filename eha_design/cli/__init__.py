@@ -6,11 +6,14 @@ run), 2 bad input (one-line message, no traceback).
 
 from __future__ import annotations
 
-import argparse
 import sys
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING
 
 from ..errors import EHAInputError, clear_interrupt, interrupted
+
+if TYPE_CHECKING:
+    import argparse
+    from typing import Callable, Sequence
 
 
 #: One module per subcommand (``eha_design.cli.<name>``), each exposing ``add(subparsers)``;
@@ -27,6 +30,9 @@ def _commands() -> list[Callable[[argparse._SubParsersAction], None]]:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``eha-design`` with all subcommands."""
+    # argparse (and re) only now: until main() runs, an interrupt is Python's traceback
+    import argparse
+
     parser = argparse.ArgumentParser(
         prog="eha-design",
         description="Adaptive Virtual Decomposition Control of electro-hydrostatic actuators: "
