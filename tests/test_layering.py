@@ -17,7 +17,7 @@ import pytest
 PKG = Path(__file__).resolve().parents[1] / "eha_design"
 
 #: Cross-cutting helpers every package may use; they import no package of the pipeline.
-UTILS = {"errors", "io", "limits"}
+UTILS = {"errors", "io", "limits", "profiles"}
 #: package -> the packages it may import (besides itself and UTILS), in pipeline order.
 ALLOWED = {
     "plant": set(),

@@ -62,7 +62,7 @@ def add_comparison_arguments(p: argparse.ArgumentParser, compared: str) -> None:
 
 def add_sensor_arguments(p: argparse.ArgumentParser, seed: bool = True) -> None:
     """``--sensors NAME|FILE`` (default ``typical``) and, with ``seed``, ``--noise-seed``."""
-    from ..controllers.sensors import BUILTIN_PROFILES, DEFAULT_PROFILE
+    from ..profiles import BUILTIN_PROFILES, DEFAULT_PROFILE
 
     p.add_argument("--sensors", default=DEFAULT_PROFILE, metavar="NAME|FILE",
                    help=f"sensor profile: {', '.join(BUILTIN_PROFILES)} or a TOML file (default "

@@ -191,6 +191,7 @@ def _run_case(args: argparse.Namespace) -> int:
     import contextlib
 
     from ..io import Alongside, atomic_write_text
+    from ..sim import simulation  # noqa: F401  (CasADi, ~0.2 s: imported once, before the fork)
 
     # The figures are drawn by a second process, forked now so that its import of matplotlib
     # overlaps this one's build and run of the loop; meanwhile this one writes the CSV (~0.7 s

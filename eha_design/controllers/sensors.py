@@ -43,6 +43,7 @@ import numpy as np
 
 from .base import MEASUREMENT_NAMES
 from ..errors import EHAInputError, parse_input_text, read_input_text
+from ..profiles import BUILTIN_PROFILES, DEFAULT_PROFILE
 
 SIGNALS = MEASUREMENT_NAMES
 #: Unit of each signal (and of its quantum, noise and bias).
@@ -50,10 +51,6 @@ SIGNAL_UNITS = {"x_e": "m", "v_e": "m/s", "P_e": "Pa", "w_e": "rad/s", "i_e": "A
 #: Rows of the noise input per sample: standard normal for each signal, then uniform on
 #: [-1/2, 1/2] for each signal (the quantisation surrogate of the tuner).
 NOISE_ROWS = 2 * len(SIGNALS)
-#: Built-in profiles (``data/sensors_<name>.toml``).
-BUILTIN_PROFILES = ("ideal", "typical")
-#: The profile every command that judges or tunes a controller uses unless told otherwise.
-DEFAULT_PROFILE = "typical"
 #: Upper bound of the computation delay [samples]: beyond it no sampled loop of this plant
 #: is worth simulating (10 samples = 1 ms at 10 kHz, a quarter period of the piston mode).
 MAX_DELAY = 10
