@@ -251,25 +251,36 @@ def _send_quietly(conn, message) -> None:
 
 def _alongside_child(conn, prepare) -> None:
     import signal
+    import sys
 
-    # stopped by SIGTERM whatever handler the parent had: as an interrupt, so that an atomic
-    # write removes its temporary file on the way out
-    signal.signal(signal.SIGTERM, _interrupt)
+    working = [True]
+
+    def stop(signum, frame) -> None:
+        # SIGTERM (the parent stopping it) or SIGINT (the terminal's Ctrl-C), whatever handler
+        # the parent had: an interrupt while it works, so that an atomic write removes its
+        # temporary file on the way out; nothing once the work is over, so that nothing breaks
+        # its last word (seen: a stop while the exception was pickled, and a traceback)
+        if working[0]:
+            raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    message, status = None, 0
     try:
-        conn.send("ready")
-        if prepare is not None:
-            prepare()
-        job = conn.recv()
-        if job is not None:
-            fn, args = job
-            fn(*args)
+        try:
+            conn.send("ready")
+            if prepare is not None:
+                prepare()
+            job = conn.recv()
+            if job is not None:
+                fn, args = job
+                fn(*args)
+        finally:
+            working[0] = False  # (a stop can only land inside the outer try)
     except BaseException as exc:  # handed to the parent, which raises it (if it still listens)
-        _send_quietly(conn, exc)
-        conn.close()
-        raise SystemExit(1)  # no traceback from this process: the parent reports
-    _send_quietly(conn, None)
+        message, status = exc, 1
+    _send_quietly(conn, message)
     conn.close()
-
-
-def _interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)  # no traceback and no teardown here: the parent reports
