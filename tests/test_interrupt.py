@@ -184,10 +184,14 @@ def _processes_in(folder: Path) -> list[int]:
 
 
 @pytest.mark.skipif(not Path("/proc/self/cwd").exists(), reason="needs /proc")
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_an_interrupted_simulate_leaves_its_previous_files_whole_and_nothing_else(tmp_path, sig):
-    """Interrupted while it writes (the CSV in a second process, the figures in this one):
-    every file in the folder is whole, no temporary file is left, and no process stays."""
+@pytest.mark.parametrize("sig, group", [(signal.SIGTERM, False), (signal.SIGINT, False), (signal.SIGINT, True)],
+                         ids=["SIGTERM", "SIGINT", "Ctrl-C"])
+def test_an_interrupted_simulate_leaves_its_previous_files_whole_and_nothing_else(tmp_path, sig, group):
+    """Interrupted while it writes (the figures in a second process, the CSV in this one):
+    every file in the folder is whole, no temporary file is left, no process stays, and
+    nothing prints a traceback. ``Ctrl-C``: as a terminal sends it, to the whole process
+    group, so both processes are interrupted at once (a traceback from the second process
+    in 9 of 20 tries before it was mended)."""
     work, tmp = tmp_path / "work", tmp_path / "tmp"
     work.mkdir()
     tmp.mkdir()
@@ -199,10 +203,14 @@ def test_an_interrupted_simulate_leaves_its_previous_files_whole_and_nothing_els
     before = {p.name: p.read_bytes() for p in (work / "o").iterdir()}
     codes = []
     for delay in (1.0, 2.0, 3.0, 4.0):  # into the writing of the files, wherever it is on this machine
-        p = subprocess.Popen(cmd, cwd=work, env=_env(tmp), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        p = subprocess.Popen(cmd, cwd=work, env=_env(tmp), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             start_new_session=group)
         try:
             time.sleep(delay)
-            p.send_signal(sig)
+            if group:
+                os.killpg(p.pid, sig)
+            else:
+                p.send_signal(sig)
             _, err = p.communicate(timeout=120)
         finally:
             if p.poll() is None:
