@@ -236,3 +236,39 @@ def test_an_interrupt_while_the_command_line_is_built_is_an_interrupt(monkeypatc
     monkeypatch.setattr(cli, "build_parser", interrupted_build)
     assert cli.main(["simulate"]) == cli.INTERRUPTED
     assert capsys.readouterr().err == "eha-design: interrupted\n"
+
+
+@pytest.mark.skipif(not Path("/proc/self/cwd").exists(), reason="needs /proc")
+def test_ctrl_c_into_a_campaign_stops_it_cleanly_with_its_workers(tmp_path):
+    """A terminal's Ctrl-C reaches the whole process group, Dask's workers too. One while
+    the local cluster starts is ignored (the workers, started then, ignore it for good;
+    before, each died of it mid-import with a traceback); one while it runs stops the
+    campaign: status 130, no traceback, no process left."""
+    work, tmp = tmp_path / "work", tmp_path / "tmp"
+    work.mkdir()
+    tmp.mkdir()
+    cmd = [sys.executable, "-u", "-m", "eha_design", "montecarlo", "--case", "1", "--controller", "pid",
+           "--samples", "400", "--duration", "0.2", "--out", "mc"]
+    p = subprocess.Popen(cmd, cwd=work, env=_env(tmp), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                         start_new_session=True)
+    seen = []
+    try:
+        deadline = time.monotonic() + 600  # a hang guard only: nothing is asserted about time
+        while time.monotonic() < deadline and p.poll() is None:
+            line = p.stdout.readline()
+            seen.append(line)
+            if line.startswith("montecarlo:"):  # the cluster starts now
+                time.sleep(0.5)
+                os.killpg(p.pid, signal.SIGINT)
+            if line.startswith("chunk 1/"):  # it runs
+                os.killpg(p.pid, signal.SIGINT)
+                break
+        rest, _ = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    text = "".join(seen) + rest
+    assert any(s.startswith("chunk 1/") for s in seen), text[-3000:]
+    assert p.returncode == 130 and "Traceback" not in text and "interrupted" in text, text[-3000:]
+    assert _processes_in(work) == []
+    assert list(tmp.iterdir()) == []

@@ -539,18 +539,41 @@ def dask_client(scheduler: str | None = None, workers: int = 2) -> Iterator[Any]
     # The workers' scratch space (lock files, spills) in a private folder removed on exit,
     # finished or interrupted, instead of Dask's shared $TMPDIR/dask-scratch-space.
     scratch = tempfile.mkdtemp(prefix="eha_design_dask_")
+    cluster = None
     try:
-        with dask.config.set({"distributed.worker.profile.enabled": False, "temporary-directory": scratch}):
+        # A terminal's Ctrl-C goes to the whole process group: the workers died of it
+        # mid-import with a traceback each (seen), instead of being closed by this process.
+        # Started while this process ignores SIGINT, they ignore it for good (an ignored
+        # signal stays ignored through exec; a blocked one does not: CPython unblocks it).
+        # The price: a Ctrl-C during the cluster's start (~1-3 s) is lost, and the next one
+        # stops the campaign.
+        with _ctrl_c_ignored(), dask.config.set({"distributed.worker.profile.enabled": False,
+                                                 "temporary-directory": scratch}):
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                    dashboard_address="127.0.0.1:0",  # a free port: no clash with other clusters
                                    silence_logs=logging.ERROR, local_directory=scratch)
-        try:
-            with Client(cluster) as client:
-                yield client
-        finally:
-            cluster.close()
+        with Client(cluster) as client:
+            yield client
     finally:
+        if cluster is not None:
+            cluster.close()
         shutil.rmtree(scratch, ignore_errors=True)
+
+
+@contextmanager
+def _ctrl_c_ignored() -> Iterator[None]:
+    """SIGINT ignored by this process (and by the processes it starts meanwhile)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():  # only the main thread may set it
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 # --- summary --------------------------------------------------------------------------------
