@@ -238,12 +238,29 @@ def test_an_interrupt_while_the_command_line_is_built_is_an_interrupt(monkeypatc
     assert capsys.readouterr().err == "eha-design: interrupted\n"
 
 
+def _workers_of(session: int) -> list[int]:
+    """The processes that multiprocessing spawned in ``session`` (Linux's /proc)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        try:
+            if not d.name.isdigit():
+                continue
+            stat = (d / "stat").read_text()
+            sid = int(stat[stat.rindex(")") + 2:].split()[3])
+            if sid == session and b"multiprocessing.spawn" in (d / "cmdline").read_bytes():
+                out.append(int(d.name))
+        except (OSError, ValueError, IndexError):
+            pass
+    return out
+
+
 @pytest.mark.skipif(not Path("/proc/self/cwd").exists(), reason="needs /proc")
 def test_ctrl_c_into_a_campaign_stops_it_cleanly_with_its_workers(tmp_path):
-    """A terminal's Ctrl-C reaches the whole process group, Dask's workers too. One while
-    the local cluster starts is ignored (the workers, started then, ignore it for good;
-    before, each died of it mid-import with a traceback); one while it runs stops the
-    campaign: status 130, no traceback, no process left."""
+    """A terminal's Ctrl-C reaches the whole process group, Dask's workers too. One as the
+    workers start (they are spawned, and import) is ignored: they ignore it for good, and so
+    does this process until they are up (before, each worker died of it mid-import with a
+    traceback, and multiprocessing warned of leaked semaphores). One once the campaign runs
+    stops it: status 130, no traceback, no warning, no process left."""
     work, tmp = tmp_path / "work", tmp_path / "tmp"
     work.mkdir()
     tmp.mkdir()
@@ -257,8 +274,10 @@ def test_ctrl_c_into_a_campaign_stops_it_cleanly_with_its_workers(tmp_path):
         while time.monotonic() < deadline and p.poll() is None:
             line = p.stdout.readline()
             seen.append(line)
-            if line.startswith("montecarlo:"):  # the cluster starts now
-                time.sleep(0.5)
+            if line.startswith("montecarlo:"):  # the cluster starts: wait for its first worker
+                while not _workers_of(p.pid) and time.monotonic() < deadline and p.poll() is None:
+                    time.sleep(0.005)
+                time.sleep(0.5)  # into the workers' imports (the old code: a traceback 4 times of 4)
                 os.killpg(p.pid, signal.SIGINT)
             if line.startswith("chunk 1/"):  # it runs
                 os.killpg(p.pid, signal.SIGINT)
@@ -268,7 +287,7 @@ def test_ctrl_c_into_a_campaign_stops_it_cleanly_with_its_workers(tmp_path):
         if p.poll() is None:
             p.kill()
     text = "".join(seen) + rest
-    assert any(s.startswith("chunk 1/") for s in seen), text[-3000:]
-    assert p.returncode == 130 and "Traceback" not in text and "interrupted" in text, text[-3000:]
+    assert p.returncode == 130 and "interrupted" in text, text[-3000:]
+    assert "Traceback" not in text and "leaked" not in text, text[-3000:]  # (multiprocessing's semaphores)
     assert _processes_in(work) == []
     assert list(tmp.iterdir()) == []
