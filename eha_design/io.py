@@ -160,6 +160,7 @@ class Alongside:
         self.prepare = prepare
         self.proc = self.conn = self.sender = None
         self.submitted = False
+        self.send_error: BaseException | None = None
 
     @staticmethod
     def forks() -> bool:
@@ -206,8 +207,14 @@ class Alongside:
         if self.proc is None:
             fn(*args)
             return
-        self.sender = threading.Thread(target=_send_quietly, args=(self.conn, (fn, args)), daemon=True)
+        self.sender = threading.Thread(target=self._send, args=((fn, args),), daemon=True)
         self.sender.start()
+
+    def _send(self, job) -> None:
+        try:
+            _send_quietly(self.conn, job)
+        except Exception as exc:  # the job does not pickle: raised at the block's end
+            self.send_error = exc
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if self.proc is None:
@@ -222,6 +229,10 @@ class Alongside:
                 self.sender.join()
             else:  # nothing was submitted: the child has nothing to do
                 _send_quietly(self.conn, None)
+            if self.send_error is not None:  # the child never got its work: stop it
+                self.proc.terminate()
+                self.proc.join()
+                raise self.send_error
             try:
                 failure = self.conn.recv()  # the child's last word: None or its exception
             except EOFError:  # it died without one (killed): its exit status says so below

@@ -133,6 +133,17 @@ def test_alongside_raises_the_error_of_the_work_it_was_given(tmp_path):
             job.submit(_fail, tmp_path / "f.txt")
 
 
+def test_alongside_raises_here_when_its_work_cannot_be_sent(tmp_path):
+    from eha_design.io import Alongside
+
+    if not Alongside.forks():
+        pytest.skip("one core here (or no fork): the work runs in place, nothing is sent")
+    with pytest.raises(Exception, match="pickle|lambda"):
+        with Alongside(prepare=functools.partial(_record_pid, tmp_path / "prepared")) as job:
+            job.submit(lambda: None)  # a lambda does not pickle: the child never gets it
+    assert not job.proc.is_alive()
+
+
 def test_alongside_without_a_fork_prepares_nothing_and_works_in_place(tmp_path, monkeypatch):
     from eha_design.io import Alongside
 
