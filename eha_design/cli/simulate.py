@@ -163,16 +163,18 @@ def _figures(traj, case, name: str, plant, profile, groups=None, options: dict |
         "pressure.png": lambda: plots().pressure_figure(traj, plant.P_max, f"case {case.number}, {name}"),
     }
     if estimate_names(traj):
-        true = case.true_plant(plant)
-        if name == "vdc":  # the design's theta are expressions of the plant's parameters
-            from ..controllers.vdc import true_parameter_values
+        def estimates():  # the true values too only where it is drawn (the parent only names it)
+            true = case.true_plant(plant)
+            if name == "vdc":  # the design's theta are expressions of the plant's parameters
+                from ..controllers.vdc import true_parameter_values
 
-            values = true_parameter_values(true, options.get("design"))
-        else:
-            values = true.as_dict()
-        figures["estimates.png"] = lambda: plots().estimates_figure(
-            traj, values, groups=groups,
-            title=f"case {case.number}, {name}: estimates over their true values")
+                values = true_parameter_values(true, options.get("design"))
+            else:
+                values = true.as_dict()
+            return plots().estimates_figure(traj, values, groups=groups,
+                                            title=f"case {case.number}, {name}: estimates over their true values")
+
+        figures["estimates.png"] = estimates
     return figures
 
 
