@@ -56,6 +56,7 @@ from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
 from ..plant.params import PlantParams
 from ..sim.metrics import AT_LIMIT_FLAG, HF_CUTOFF_HZ, HF_FLAG, compute_metrics
 from ..numeric.functions import jit_function
+from .oracle import NLPOracle
 from .defaults import CASES, DU_REF, HF_MAX, HF_WEIGHT, INCREMENT_WEIGHT, TUNE_ADAPTATION, TUNE_FILTER
 from ..controllers.sensors import load_sensors, noise_inputs
 from ..sim.simulation import closed_loop_step_function, initial_loop_state, simulate_closed_loop
@@ -338,6 +339,7 @@ class _Builder:
         self.profile = controller.sensors
         self.step = _compiled_step(controller, config.n_sub, config.jit)
         self.nx = len(tunable) + (1 if adapt_idx else 0)
+        self._run_functions: dict[tuple[int, int], ca.Function] = {}
 
     def gains_of(self, lg: ca.MX | np.ndarray):
         """Full gain vector from the decision variables (log10 gains [, log10 adaptation scale])."""
@@ -370,7 +372,6 @@ class _Builder:
             if horizon is not None and horizon < case.duration:
                 case = case.truncated(horizon)
             N = case.n_samples
-            loop = self.step.mapaccum("cl", N)
             R = ca.DM(case.reference[:N].T)
             F = ca.DM(case.F_load[None, :N])
             xref = ca.DM(case.reference[1:N + 1, 0]).T
@@ -384,15 +385,7 @@ class _Builder:
             P = ca.DM(np.column_stack([t_.as_vector() for t_, _ in runs]))
             W = ca.DM(np.hstack([noise_inputs(N, sd) for _, sd in runs]))
             z0 = ca.DM(self._z0(q, case, W[:, 0]))
-            # One run per (plant, seed) with the plant's parameters and the seed's noise held
-            # over the horizon; the runs of one case go side by side on the machine's cores,
-            # each map slot receiving its own column of P and its own N columns of W.
-            zs, rs, fs = ca.MX.sym("z0", z0.shape), ca.MX.sym("R", R.shape), ca.MX.sym("F", F.shape)
-            ws = ca.MX.sym("W", W.size1(), N)
-            gs, qs, ps = ca.MX.sym("g", g.shape), ca.MX.sym("q", q.size), ca.MX.sym("p", P.size1())
-            one = ca.Function("run_plant", [zs, rs, fs, ws, gs, qs, ps], loop(zs, rs, fs, fs, ws, gs, qs, ps)[:2])
-            run = one.map(len(runs), "thread", 2) if len(runs) > 1 else one
-            Zs, Us = run(z0, R, F, W, g, q, P)
+            Zs, Us = self._runs(N, len(runs))(z0, R, F, W, g, q, P)
             for k, (true, _) in enumerate(runs):
                 Z, U = Zs[:, k * N:(k + 1) * N], Us[:, k * N:(k + 1) * N]
                 e = (Z[0, :] - xref) / A
@@ -416,6 +409,22 @@ class _Builder:
                 if self.cfg.hf_max:  # ... nor one that chatters
                     cons.append(hf_rel / self.cfg.hf_max**2)
         return costs, cons
+
+    def _runs(self, N: int, n_runs: int) -> ca.Function:
+        """``(z0, R, F, W, g, q, P) -> (Z, U)``: ``n_runs`` closed loops of ``N`` samples, one
+        per column of ``P`` (a plant's parameters) and block of ``N`` columns of ``W`` (a
+        seed's noise), side by side on the machine's cores. One function per (N, n_runs),
+        shared by every case of that length: CasADi builds a function's derivatives once,
+        so the cases no longer build the same reverse graph each (measured: five times)."""
+        key = (N, n_runs)
+        if key not in self._run_functions:
+            loop = self.step.mapaccum("cl", N)
+            zs, rs, fs = ca.MX.sym("z0", loop.size1_in(0)), ca.MX.sym("R", loop.size_in(1)), ca.MX.sym("F", 1, N)
+            ws = ca.MX.sym("W", loop.size1_in(4), N)
+            gs, qs, ps = ca.MX.sym("g", loop.size1_in(5)), ca.MX.sym("q", loop.size1_in(6)), ca.MX.sym("p", loop.size1_in(7))
+            one = ca.Function("run_plant", [zs, rs, fs, ws, gs, qs, ps], loop(zs, rs, fs, fs, ws, gs, qs, ps)[:2])
+            self._run_functions[key] = one.map(n_runs, "thread", 2) if n_runs > 1 else one
+        return self._run_functions[key]
 
     def _z0(self, q: np.ndarray, case: Case, w0) -> np.ndarray:
         """The loop's initial state at the *starting* gains.
@@ -741,10 +750,10 @@ def _solver_options(config: TuningConfig, budget: int, cb, lbfgs_init: float) ->
         "ipopt.limited_memory_initialization": "constant", "ipopt.limited_memory_init_val": lbfgs_init}
 
 
-def _first_step_scale(J: ca.MX, lg: ca.MX, x: np.ndarray, config: TuningConfig, say) -> float:
+def _first_step_scale(oracle: NLPOracle, x: np.ndarray, config: TuningConfig, say) -> float:
     """L-BFGS's initial scale from the start's gradient (a first step of ~1 decade), with
     a warning when the gradient is too steep to mean much."""
-    grad0 = np.asarray(ca.Function("dJ", [lg], [ca.gradient(J, lg)])(x)).ravel()
+    grad0 = oracle.gradients(x)[0]
     g_inf = float(np.max(np.abs(grad0))) if np.all(np.isfinite(grad0)) else 0.0
     lbfgs_init = max(LBFGS_INIT, g_inf / FIRST_STEP)
     say(f"  start gradient {g_inf:.3g} per decade (max); first step scale {lbfgs_init:.3g}")
@@ -762,16 +771,15 @@ def _run_stage(prob: TuningProblem, f_terms: ca.Function, x: np.ndarray, budget:
     best point after a failed run: ``(best x, status, iterations used)``; a progress line
     per iteration (and a ``history`` entry)."""
     config = prob.config
-    lg = ca.MX.sym("lg", prob.builder.nx)
-    c, g_ = f_terms(lg)
-    J = ca.sum1(c) / c.numel()
-    cb = _Progress(prob.builder.nx, g_.numel(), say, history, t_start)
-    solver_opts = _solver_options(config, budget, cb, _first_step_scale(J, lg, x, config, say))
-    solver = ca.nlpsol("tune", "ipopt", {"x": lg, "f": J, "g": g_}, solver_opts)
+    oracle = NLPOracle(f_terms, prob.builder.nx)
+    cb = _Progress(prob.builder.nx, 1, say, history, t_start, stop=lambda: oracle.interrupted)
+    nlp, nlp_opts = oracle.nlp()
+    solver_opts = {**_solver_options(config, budget, cb, _first_step_scale(oracle, x, config, say)), **nlp_opts}
+    solver = ca.nlpsol("tune", "ipopt", nlp, solver_opts)
     used, status = 0, "not run"
     for _ in range(RESTARTS + 1):
         solver(x0=x, lbx=prob.lbx, ubx=prob.ubx, lbg=-np.inf, ubg=1.0)
-        if cb.interrupted or interrupted():
+        if cb.interrupted or oracle.interrupted or interrupted():
             raise KeyboardInterrupt
         st = solver.stats()
         status = {"Solve_Succeeded": "converged", "Solved_To_Acceptable_Level": "converged",
@@ -794,7 +802,7 @@ def _run_stage(prob: TuningProblem, f_terms: ca.Function, x: np.ndarray, budget:
         # A trial whose gradient is not finite (a near-divergent simulation) ends
         # IPOPT's run; restart it from the best point with what is left of the budget.
         say(f"  IPOPT stopped ({status}); restarting from the best point")
-        solver = ca.nlpsol("tune", "ipopt", {"x": lg, "f": J, "g": g_}, {**solver_opts, "ipopt.max_iter": budget})
+        solver = ca.nlpsol("tune", "ipopt", nlp, {**solver_opts, "ipopt.max_iter": budget})
     return x, status, used
 
 
@@ -901,9 +909,10 @@ class _Progress(ca.Callback):
     """IPOPT iteration callback: a progress line per iteration, the best feasible iterate,
     and the least violating one (for a stage in which none is feasible)."""
 
-    def __init__(self, nx: int, ng: int, say: Callable[[str], None], history: list, t0: float):
+    def __init__(self, nx: int, ng: int, say: Callable[[str], None], history: list, t0: float,
+                 stop: Callable[[], bool] = lambda: False):
         ca.Callback.__init__(self)
-        self.nx, self.ng, self.say, self.history, self.t0 = nx, ng, say, history, t0
+        self.nx, self.ng, self.say, self.history, self.t0, self.stop = nx, ng, say, history, t0, stop
         self.it = 0
         self.best: np.ndarray | None = None
         self.best_f = math.inf
@@ -965,4 +974,4 @@ class _Progress(ca.Callback):
             self.least = (viol, f, np.asarray(d["x"]).ravel().copy())
         self.say(f"  iter {self.it:3d}  cost {f:.5g}  limit violation {viol:.3g}  {el:6.1f} s")
         self.it += 1
-        return [0]
+        return [1 if self.stop() else 0]  # an interrupted evaluation: end IPOPT's run

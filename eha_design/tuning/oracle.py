@@ -1,0 +1,124 @@
+"""The tuning NLP's functions for IPOPT, each simulation run once per point.
+
+Left to itself, ``nlpsol`` asks for the objective ``J`` and the constraint ``g`` in two calls,
+and for their gradients in two more (``nlp_grad_f``, ``nlp_jac_g``). Each call reruns every
+case's closed loop, because ``J`` and ``g`` come from the same simulations. Measured on the
+VDC's default tuning (5 cases x 2 noise seeds, 0.6 s each): per IPOPT iteration two value
+calls each of ``J`` and ``g`` (~0.4 s each) and the two gradients (~1.7-2.4 s each), one
+reverse sweep each.
+
+:class:`NLPOracle` instead evaluates, at a point ``x``, ``[J, g]`` once and their two gradients
+together: one reverse sweep with two adjoint directions (``jtimes`` with the identity). The
+numbers are those of the separate gradients to the bit (checked: ``J`` and ``g``'s gradients
+built one by one with ``ca.gradient`` / ``ca.jacobian``), so IPOPT takes the same path. It
+hands IPOPT memoised callbacks: ``f`` and ``g`` share one evaluation per point, ``grad_f`` and
+``jac_g`` one derivative evaluation per point.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import casadi as ca
+import numpy as np
+
+from ..errors import interrupted
+
+
+class NLPOracle:
+    """``J(x)`` (the mean of ``f_terms``'s costs) and ``g(x)`` (its scalar constraint), with
+    their gradients, memoised on the last point of each kind."""
+
+    def __init__(self, f_terms: ca.Function, nx: int):
+        lg = ca.MX.sym("lg", nx)
+        c, g = f_terms(lg)
+        if g.numel() != 1:
+            raise ValueError(f"the tuning NLP has one (smooth-maximum) constraint, not {g.numel()}")
+        J = ca.sum1(c) / c.numel()
+        self.nx, self.lg, self.J, self.g = nx, lg, J, g
+        self._values = ca.Function("tune_values", [lg], [J, g])
+        self._derivatives: ca.Function | None = None  # built on first use (the costly graph)
+        self._vx = self._dx = None
+        self._v: list[np.ndarray] = []
+        self._d: list[np.ndarray] = []
+        #: Set when an interrupt arrived inside an evaluation: every later one returns NaN
+        #: at once, so IPOPT's line search gives up instead of simulating on.
+        self.interrupted = False
+
+    def values(self, x: np.ndarray) -> tuple[float, float]:
+        """``(J, g)`` at ``x``."""
+        key = np.asarray(x, dtype=float).tobytes()
+        if key != self._vx:
+            self._v = [float(v) for v in self._values(np.frombuffer(key))]
+            self._vx = key
+        return self._v[0], self._v[1]
+
+    def gradients(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(dJ/dx, dg/dx)`` at ``x``, each of shape ``(nx,)``."""
+        key = np.asarray(x, dtype=float).tobytes()
+        if key != self._dx:
+            if self._derivatives is None:
+                both = ca.vertcat(self.J, self.g)
+                self._derivatives = ca.Function(
+                    "tune_gradients", [self.lg], [ca.jtimes(both, self.lg, ca.DM.eye(2), True).T])
+            D = np.asarray(self._derivatives(np.frombuffer(key)))
+            self._d = [D[0, :].copy(), D[1, :].copy()]
+            self._dx = key
+        return self._d[0], self._d[1]
+
+    def nlp(self) -> tuple[dict, dict]:
+        """``nlpsol``'s problem and the options that route IPOPT's four calls here."""
+        x = ca.MX.sym("x", self.nx)
+        f_cb, g_cb = _Call(self, "f", self.nx), _Call(self, "g", self.nx)
+        # kept alive with the solver: CasADi holds Python callbacks by reference only
+        self._callbacks = (f_cb, g_cb, _Call(self, "grad_f", self.nx), _Call(self, "jac_g", self.nx))
+        opts = {"grad_f": self._callbacks[2], "jac_g": self._callbacks[3],
+                # IPOPT's multipliers are not used: no Lagrangian gradient to build
+                "no_nlp_grad": True, "calc_lam_p": False}
+        return {"x": x, "f": f_cb(x), "g": g_cb(x)}, opts
+
+
+class _Call(ca.Callback):
+    """One of IPOPT's four calls (``f``, ``g``, ``grad_f``, ``jac_g``), answered by the oracle."""
+
+    _OUT = {"f": [(1, 1)], "g": [(1, 1)], "grad_f": [(1, 1), (None, 1)], "jac_g": [(1, 1), (1, None)]}
+
+    def __init__(self, oracle: NLPOracle, kind: str, nx: int):
+        ca.Callback.__init__(self)
+        self.oracle, self.kind, self.nx = oracle, kind, nx
+        self.construct(f"tune_{kind}", {})
+
+    def get_n_in(self) -> int:
+        return 1 if self.kind in ("f", "g") else 2  # (x) in the problem; (x, p) as nlpsol's
+
+    def get_n_out(self) -> int:
+        return len(self._OUT[self.kind])
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        return ca.Sparsity.dense(self.nx, 1) if i == 0 else ca.Sparsity(0, 0)
+
+    def get_sparsity_out(self, i: int) -> ca.Sparsity:
+        r, c = self._OUT[self.kind][i]
+        return ca.Sparsity.dense(self.nx if r is None else r, self.nx if c is None else c)
+
+    def eval(self, arg: Sequence) -> list:
+        o = self.oracle
+        nan = [np.full(self.get_sparsity_out(i).shape, np.nan) for i in range(self.get_n_out())]
+        if o.interrupted or interrupted():
+            o.interrupted = True
+            return nan
+        try:
+            return self._eval(np.asarray(arg[0], dtype=float).ravel())
+        except KeyboardInterrupt:  # the CLI's Ctrl-C / SIGTERM: end IPOPT's run (see above)
+            o.interrupted = True
+            return nan
+
+    def _eval(self, x: np.ndarray) -> list:
+        o = self.oracle
+        if self.kind == "f":
+            return [o.values(x)[0]]
+        if self.kind == "g":
+            return [o.values(x)[1]]
+        J, g = o.values(x)  # the values IPOPT already has: the memo answers
+        dJ, dg = o.gradients(x)
+        return [J, dJ[:, None]] if self.kind == "grad_f" else [g, dg[None, :]]
