@@ -122,6 +122,9 @@ def generated_code(f: ca.Function, derivatives: bool = False, companions: tuple 
     if derivatives:
         cg.add(f.forward(1))
         cg.add(f.reverse(1))
+        # the tuner's two gradients (objective and constraint) in one sweep: one call per
+        # step that recomputes the step once, not a call per direction
+        cg.add(f.reverse(2))
     for c in companions:
         cg.add(c)
     return cg.dump()

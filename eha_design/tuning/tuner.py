@@ -99,6 +99,13 @@ AT_LIMIT_WIDTH = 0.005
 #: seed 0 that ``simulate`` and ``report`` use by default).
 TUNE_SEED_BASE = 1000
 VALIDATION_SEED_BASE = 2000
+#: ``mapaccum``'s nesting for the tuner's loops: -1 unrolls them completely. By default
+#: (base 10) a loop is a tower of nested loops, and every level copies the whole trajectory
+#: in and out (memcpy was ~18 % of a gradient's profile). Measured, the two gradients at the
+#: start of the default VDC tuning, calls alternating in one process: base 10 3.18 s, 100
+#: 2.70 s, -1 2.54 s, bit-equal; on one full 4 s case 5.0 s against 2.4 s (base 100 took
+#: 90 s to build there). The price is memory: 685 MB against 602 MB at the default horizon.
+UNROLL_BASE = -1
 #: Scalings of the starting gains tried for a feasible start (log10 offsets).
 START_OFFSETS = (0.0, -0.3, 0.3, -0.6)
 
@@ -418,7 +425,7 @@ class _Builder:
         so the cases no longer build the same reverse graph each (measured: five times)."""
         key = (N, n_runs)
         if key not in self._run_functions:
-            loop = self.step.mapaccum("cl", N)
+            loop = self.step.mapaccum("cl", N, 1, {"base": UNROLL_BASE})
             zs, rs, fs = ca.MX.sym("z0", loop.size1_in(0)), ca.MX.sym("R", loop.size_in(1)), ca.MX.sym("F", 1, N)
             ws = ca.MX.sym("W", loop.size1_in(4), N)
             gs, qs, ps = ca.MX.sym("g", loop.size1_in(5)), ca.MX.sym("q", loop.size1_in(6)), ca.MX.sym("p", loop.size1_in(7))
