@@ -106,6 +106,10 @@ VALIDATION_SEED_BASE = 2000
 #: 2.70 s, -1 2.54 s, bit-equal; on one full 4 s case 5.0 s against 2.4 s (base 100 took
 #: 90 s to build there). The price is memory: 685 MB against 602 MB at the default horizon.
 UNROLL_BASE = -1
+#: Runs of one case that go side by side on the machine's cores (a threaded map).
+RUNS_AT_ONCE = 2
+#: The rows of the loop's state that the tuning scores: x_e, P_e and i_e.
+SCORED_ROWS = (0, 2, 4)
 #: Scalings of the starting gains tried for a feasible start (log10 offsets).
 START_OFFSETS = (0.0, -0.3, 0.3, -0.6)
 
@@ -392,10 +396,11 @@ class _Builder:
             P = ca.DM(np.column_stack([t_.as_vector() for t_, _ in runs]))
             W = ca.DM(np.hstack([noise_inputs(N, sd) for _, sd in runs]))
             z0 = ca.DM(self._z0(q, case, W[:, 0]))
-            Zs, Us = self._runs(N, len(runs))(z0, R, F, W, g, q, P)
+            outs = self._runs(N, len(runs))(z0, R, F, W, g, q, P)
             for k, (true, _) in enumerate(runs):
-                Z, U = Zs[:, k * N:(k + 1) * N], Us[:, k * N:(k + 1) * N]
-                e = (Z[0, :] - xref) / A
+                Y, U = outs[2 * k], outs[2 * k + 1]
+                x_e, P_e, i_e = Y[0, :], Y[1, :], Y[2, :]
+                e = (x_e - xref) / A
                 # log of the normalised mean-square error: every case counts by its relative
                 # improvement, whatever its amplitude or how well it already tracks.
                 dU = U[:, 1:] - U[:, :-1]
@@ -405,12 +410,12 @@ class _Builder:
                 # Leaving the plausible envelope counts as divergence: NaN makes IPOPT cut
                 # its step back before the gradients become meaningless.
                 out = ca.logic_or(ca.logic_or(ca.mmax(ca.fabs(e)) > ENVELOPE_ERROR,
-                                              ca.mmax(ca.fabs(Z[4, :])) > ENVELOPE_LIMIT * true.i_max),
-                                  ca.mmax(ca.fabs(Z[2, :])) > ENVELOPE_LIMIT * true.P_max)
+                                              ca.mmax(ca.fabs(i_e)) > ENVELOPE_LIMIT * true.i_max),
+                                  ca.mmax(ca.fabs(P_e)) > ENVELOPE_LIMIT * true.P_max)
                 costs.append(ca.if_else(out, ca.DM.nan(), cost))
                 # The drive saturates u_e itself; the limits to respect are the plant's ...
-                cons.append(_lse(Z[4, :] / true.i_max))
-                cons.append(_lse(Z[2, :] / true.P_max))
+                cons.append(_lse(i_e / true.i_max))
+                cons.append(_lse(P_e / true.P_max))
                 # ... and a command that sits at the bus voltage is not deployable.
                 cons.append(_at_limit_share(U, win_u, nw, true.u_max) / self.cfg.at_limit_max)
                 if self.cfg.hf_max:  # ... nor one that chatters
@@ -418,19 +423,37 @@ class _Builder:
         return costs, cons
 
     def _runs(self, N: int, n_runs: int) -> ca.Function:
-        """``(z0, R, F, W, g, q, P) -> (Z, U)``: ``n_runs`` closed loops of ``N`` samples, one
-        per column of ``P`` (a plant's parameters) and block of ``N`` columns of ``W`` (a
-        seed's noise), side by side on the machine's cores. One function per (N, n_runs),
-        shared by every case of that length: CasADi builds a function's derivatives once,
-        so the cases no longer build the same reverse graph each (measured: five times)."""
+        """``(z0, R, F, W, g, q, P) -> (Y_0, U_0, Y_1, U_1, ...)``: ``n_runs`` closed loops of
+        ``N`` samples, one per column of ``P`` (a plant's parameters) and block of ``N``
+        columns of ``W`` (a seed's noise), :data:`RUNS_AT_ONCE` at a time on the machine's
+        cores. ``Y_k`` is run k's ``(x_e, P_e, i_e)`` (:data:`SCORED_ROWS`), ``U_k`` its command.
+
+        Built for speed of the reverse graph (measured, the two gradients' build at the default
+        VDC tuning, 2 runs a case, and at ``--robust 3``, 8 runs a case):
+
+        * one function per (N, n_runs), shared by every case of that length: CasADi builds a
+          function's derivatives once (a function per case: 18.6 s, shared: 6.6 s);
+        * each run's scored rows as outputs of their own: the reverse of a slice of all the
+          runs' states side by side builds a seed as large as all of them (``--robust 3``:
+          55 s)."""
         key = (N, n_runs)
         if key not in self._run_functions:
             loop = self.step.mapaccum("cl", N, 1, {"base": UNROLL_BASE})
             zs, rs, fs = ca.MX.sym("z0", loop.size1_in(0)), ca.MX.sym("R", loop.size_in(1)), ca.MX.sym("F", 1, N)
-            ws = ca.MX.sym("W", loop.size1_in(4), N)
-            gs, qs, ps = ca.MX.sym("g", loop.size1_in(5)), ca.MX.sym("q", loop.size1_in(6)), ca.MX.sym("p", loop.size1_in(7))
-            one = ca.Function("run_plant", [zs, rs, fs, ws, gs, qs, ps], loop(zs, rs, fs, fs, ws, gs, qs, ps)[:2])
-            self._run_functions[key] = one.map(n_runs, "thread", 2) if n_runs > 1 else one
+            ws = ca.MX.sym("W", loop.size1_in(4), N * n_runs)
+            gs, qs = ca.MX.sym("g", loop.size1_in(5)), ca.MX.sym("q", loop.size1_in(6))
+            ps = ca.MX.sym("P", loop.size1_in(7), n_runs)
+            w1, p1 = ca.MX.sym("w", ws.size1(), N), ca.MX.sym("p", ps.size1())
+            Z, U = loop(zs, rs, fs, fs, w1, gs, qs, p1)[:2]
+            one = ca.Function("run_plant", [zs, rs, fs, w1, gs, qs, p1], [Z[list(SCORED_ROWS), :], U])
+            at_once = one.map(RUNS_AT_ONCE, "thread", RUNS_AT_ONCE)
+            outs = []
+            for k in range(0, n_runs, RUNS_AT_ONCE):
+                m = min(RUNS_AT_ONCE, n_runs - k)
+                y, u = (at_once if m == RUNS_AT_ONCE else one)(zs, rs, fs, ws[:, k * N:(k + m) * N], gs, qs, ps[:, k:k + m])
+                for j in range(m):
+                    outs += [y[:, j * N:(j + 1) * N], u[:, j * N:(j + 1) * N]]
+            self._run_functions[key] = ca.Function("runs", [zs, rs, fs, ws, gs, qs, ps], outs)
         return self._run_functions[key]
 
     def _z0(self, q: np.ndarray, case: Case, w0) -> np.ndarray:
