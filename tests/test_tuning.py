@@ -320,3 +320,47 @@ def test_chatter_constraint_enters_the_peak():
     peak_free = float(free.terms_function(0.25)(free.x0)[1])
     peak_tight = float(tight.terms_function(0.25)(tight.x0)[1])
     assert peak_free < 1 < peak_tight
+
+
+def test_the_oracle_gives_ipopt_casadis_own_numbers_to_the_bit_once_per_point():
+    """IPOPT's four calls go to :class:`NLPOracle` (one evaluation per point, both gradients
+    in one two-direction reverse sweep). It must answer exactly what CasADi's own
+    ``nlp_f``, ``nlp_g``, ``nlp_grad_f`` and ``nlp_jac_g`` answer, so that IPOPT's path and
+    the tuned gains do not change; and run each simulation once per point."""
+    import casadi as ca
+
+    from eha_design.errors import clear_interrupt, note_interrupt
+    from eha_design.tuning.oracle import NLPOracle
+
+    prob = build_problem(TuningConfig(controller="pid", noise_seeds=2, **FAST), PLANT)
+    f = prob.terms_function(0.25)
+    n = len(prob.x0)
+    lg = ca.MX.sym("lg", n)
+    c, g = f(lg)
+    ref = ca.nlpsol("ref", "ipopt", {"x": lg, "f": ca.sum1(c) / c.numel(), "g": g},
+                    {"ipopt.print_level": 0, "print_time": False})
+    oracle = NLPOracle(f, n)
+    calls = []
+    values = oracle._values
+    oracle._values = lambda x: calls.append(1) or values(x)
+    nlp, opts = oracle.nlp()
+    f_cb, g_cb = (ca.Function(k, [nlp["x"]], [nlp[k]]) for k in ("f", "g"))
+    for x in (prob.x0, prob.x0 + 0.05):
+        J_ref = float(ref.get_function("nlp_f")(x, ca.DM()))
+        g_ref = float(ref.get_function("nlp_g")(x, ca.DM()))
+        dJ_ref = np.asarray(ref.get_function("nlp_grad_f")(x, ca.DM())[1]).ravel()
+        dg_ref = np.asarray(ref.get_function("nlp_jac_g")(x, ca.DM())[1]).ravel()
+        assert np.linalg.norm(dJ_ref) > 1e-3 and np.linalg.norm(dg_ref) > 0  # real gradients
+        before = len(calls)
+        assert float(f_cb(x)) == J_ref and float(g_cb(x)) == g_ref
+        J, dJ = (np.asarray(v).ravel() for v in opts["grad_f"](x, ca.DM()))
+        gv, dg = (np.asarray(v).ravel() for v in opts["jac_g"](x, ca.DM()))
+        assert J[0] == J_ref and gv[0] == g_ref
+        assert np.array_equal(dJ, dJ_ref) and np.array_equal(dg, dg_ref)
+        assert len(calls) == before + 1  # f, g and both gradients: one evaluation of the values
+    # an interrupt: every later call answers NaN at once, and the oracle says why
+    note_interrupt()
+    try:
+        assert np.isnan(float(f_cb(prob.x0 + 0.1))) and oracle.interrupted
+    finally:
+        clear_interrupt()
