@@ -106,8 +106,8 @@ VALIDATION_SEED_BASE = 2000
 #: 2.70 s, -1 2.54 s, bit-equal; on one full 4 s case 5.0 s against 2.4 s (base 100 took
 #: 90 s to build there). The price is memory: 685 MB against 602 MB at the default horizon.
 UNROLL_BASE = -1
-#: Runs of one case that go side by side on the machine's cores (a threaded map).
-RUNS_AT_ONCE = 2
+#: Threads of the map that runs a case's runs side by side (the machine's cores).
+THREADS = 2
 #: The rows of the loop's state that the tuning scores: x_e, P_e and i_e.
 SCORED_ROWS = (0, 2, 4)
 #: Scalings of the starting gains tried for a feasible start (log10 offsets).
@@ -425,17 +425,17 @@ class _Builder:
     def _runs(self, N: int, n_runs: int) -> ca.Function:
         """``(z0, R, F, W, g, q, P) -> (Y_0, U_0, Y_1, U_1, ...)``: ``n_runs`` closed loops of
         ``N`` samples, one per column of ``P`` (a plant's parameters) and block of ``N``
-        columns of ``W`` (a seed's noise), :data:`RUNS_AT_ONCE` at a time on the machine's
-        cores. ``Y_k`` is run k's ``(x_e, P_e, i_e)`` (:data:`SCORED_ROWS`), ``U_k`` its command.
+        columns of ``W`` (a seed's noise), side by side on the machine's cores. ``Y_k`` is
+        run k's ``(x_e, P_e, i_e)`` (:data:`SCORED_ROWS`), ``U_k`` its command.
 
-        Built for speed of the reverse graph (measured, the two gradients' build at the default
-        VDC tuning, 2 runs a case, and at ``--robust 3``, 8 runs a case):
+        Built for the speed of the reverse graph (measured, the two gradients' build at the
+        default VDC tuning, 2 runs a case, and at ``--robust 3``, 8 runs a case):
 
         * one function per (N, n_runs), shared by every case of that length: CasADi builds a
           function's derivatives once (a function per case: 18.6 s, shared: 6.6 s);
-        * each run's scored rows as outputs of their own: the reverse of a slice of all the
-          runs' states side by side builds a seed as large as all of them (``--robust 3``:
-          55 s)."""
+        * only the scored rows leave each run: the reverse of a slice of all the runs' 93
+          states side by side builds a seed as large as all of them (``--robust 3``: 59 s,
+          now 9 s)."""
         key = (N, n_runs)
         if key not in self._run_functions:
             loop = self.step.mapaccum("cl", N, 1, {"base": UNROLL_BASE})
@@ -446,13 +446,10 @@ class _Builder:
             w1, p1 = ca.MX.sym("w", ws.size1(), N), ca.MX.sym("p", ps.size1())
             Z, U = loop(zs, rs, fs, fs, w1, gs, qs, p1)[:2]
             one = ca.Function("run_plant", [zs, rs, fs, w1, gs, qs, p1], [Z[list(SCORED_ROWS), :], U])
-            at_once = one.map(RUNS_AT_ONCE, "thread", RUNS_AT_ONCE)
+            y, u = (one.map(n_runs, "thread", THREADS) if n_runs > 1 else one)(zs, rs, fs, ws, gs, qs, ps)
             outs = []
-            for k in range(0, n_runs, RUNS_AT_ONCE):
-                m = min(RUNS_AT_ONCE, n_runs - k)
-                y, u = (at_once if m == RUNS_AT_ONCE else one)(zs, rs, fs, ws[:, k * N:(k + m) * N], gs, qs, ps[:, k:k + m])
-                for j in range(m):
-                    outs += [y[:, j * N:(j + 1) * N], u[:, j * N:(j + 1) * N]]
+            for j in range(n_runs):
+                outs += [y[:, j * N:(j + 1) * N], u[:, j * N:(j + 1) * N]]
             self._run_functions[key] = ca.Function("runs", [zs, rs, fs, ws, gs, qs, ps], outs)
         return self._run_functions[key]
 
