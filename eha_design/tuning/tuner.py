@@ -27,6 +27,9 @@ Robustness of the tuner itself:
   gradients up to 1e37 per decade, measured on cases 1-4 x 3 samples): the tuner reports a
   start gradient above :data:`STEEP_GRADIENT`; filter-mode VDC has gradients of order 1
   there and tunes well (``eha-design bench tune``).
+* IPOPT's calls go to :class:`eha_design.tuning.oracle.NLPOracle`: each point's simulations
+  run once for the cost and the constraint, and once (a two-direction reverse sweep) for
+  both gradients, with CasADi's own numbers to the bit.
 * The result is validated by :func:`eha_design.sim.simulation.simulate_closed_loop` on the
   exact plant; a diverged or limit-violating validation is reported as ``infeasible`` and
   no gains are returned.
