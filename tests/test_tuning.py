@@ -364,3 +364,34 @@ def test_the_oracle_gives_ipopt_casadis_own_numbers_to_the_bit_once_per_point():
         assert np.isnan(float(f_cb(prob.x0 + 0.1))) and oracle.interrupted
     finally:
         clear_interrupt()
+
+
+def test_the_compiled_chunks_give_the_sample_by_sample_loops_numbers_to_the_bit():
+    """With a C compiler the tuner's loop runs as a loop of compiled TUNE_CHUNK-sample chunks
+    (each with its derivatives). Its costs, constraint and both gradients must be those of
+    the same loop run sample by sample, to the bit, so IPOPT's path does not change; a horizon
+    that is not a multiple of the chunk runs sample by sample."""
+    from eha_design.numeric.cache import compiler
+    from eha_design.tuning.oracle import NLPOracle
+    from eha_design.tuning.tuner import TUNE_CHUNK
+
+    if compiler() is None:
+        pytest.skip("no C compiler: the tuner runs CasADi's virtual machine, without chunks")
+    cfg = TuningConfig(controller="pid", cases=(1,), short_horizon=0.0, horizon=0.05, jit=True)
+    answers = []
+    for chunked in (True, False):
+        prob = build_problem(cfg, PLANT)
+        assert prob.builder.chunk is not None
+        if not chunked:
+            prob.builder.chunk = None
+        f = prob.terms_function(0.05)
+        o = NLPOracle(f, len(prob.x0))
+        x = prob.x0 + 0.05
+        answers.append((o.values(x), o.gradients(x), np.asarray(f(x)[0]).ravel()))
+    (v1, (dJ1, dg1), c1), (v2, (dJ2, dg2), c2) = answers
+    assert np.linalg.norm(dJ1) > 1e-3  # a real gradient
+    assert v1 == v2 and np.array_equal(dJ1, dJ2) and np.array_equal(dg1, dg2) and np.array_equal(c1, c2)
+    # the horizon's samples are a multiple of the chunk here, so the chunks did run
+    from eha_design.sim.cases import get_case
+
+    assert get_case(1).truncated(0.05).n_samples % TUNE_CHUNK == 0

@@ -127,6 +127,10 @@ def generated_code(f: ca.Function, derivatives: bool = False, companions: tuple 
         cg.add(f.reverse(2))
     for c in companions:
         cg.add(c)
+        if derivatives:  # a loop over f that is differentiated too (the tuner's chunk)
+            cg.add(c.forward(1))
+            cg.add(c.reverse(1))
+            cg.add(c.reverse(2))
     return cg.dump()
 
 
@@ -233,14 +237,17 @@ def compiled(f: ca.Function, flags: tuple[str, ...] = FLAGS, derivatives: bool =
     return _compiled(f, flags, derivatives)[0]
 
 
-def compiled_chunk(step: ca.Function, n: int, flags: tuple[str, ...] = FLAGS) -> tuple[ca.Function, ca.Function]:
+def compiled_chunk(step: ca.Function, n: int, flags: tuple[str, ...] = FLAGS,
+                   derivatives: bool = False) -> tuple[ca.Function, ca.Function]:
     """``step`` and ``step.mapaccum(n)`` (named ``<step>_chunk``) compiled into one library,
-    as :func:`compiled`. The loop over ``n`` samples then runs in C, where CasADi's virtual
-    machine calling the compiled step sample after sample costs about as much as the step
-    itself (measured: 6.1 us a sample against 3.1 us for the step in C, closed-loop VDC). The
-    load check is the step's: the chunk calls that same code."""
+    as :func:`compiled` (``derivatives``: both with their first derivatives). The loop over
+    ``n`` samples then runs in C, where CasADi's virtual machine calling the compiled step
+    sample after sample costs about as much as the step itself (measured: 6.1 us a sample
+    against 3.1 us for the step in C, closed-loop VDC). The load check is the step's: the
+    chunk calls that same code (a multi-step chunk on the check's arbitrary input can drift
+    apart in the last bits, where the step does not)."""
     chunk = step.mapaccum(f"{step.name()}_chunk", int(n))
-    fn, loop = _compiled(step, flags, False, (chunk,))
+    fn, loop = _compiled(step, flags, derivatives, (chunk,))
     return fn, loop
 
 

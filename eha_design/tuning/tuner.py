@@ -58,7 +58,7 @@ from ..controllers.gains import ESTIMATOR_GAINS, GainSet, gain_spec
 from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
 from ..plant.params import PlantParams
 from ..sim.metrics import AT_LIMIT_FLAG, HF_CUTOFF_HZ, HF_FLAG, compute_metrics
-from ..numeric.functions import jit_function
+from ..numeric.cache import FLAGS, compiled_chunk
 from .oracle import NLPOracle
 from .defaults import CASES, DU_REF, HF_MAX, HF_WEIGHT, INCREMENT_WEIGHT, TUNE_ADAPTATION, TUNE_FILTER
 from ..controllers.sensors import load_sensors, noise_inputs
@@ -109,6 +109,12 @@ VALIDATION_SEED_BASE = 2000
 #: 2.70 s, -1 2.54 s, bit-equal; on one full 4 s case 5.0 s against 2.4 s (base 100 took
 #: 90 s to build there). The price is memory: 685 MB against 602 MB at the default horizon.
 UNROLL_BASE = -1
+#: Samples per compiled chunk of the tuner's loops (a horizon of a multiple of it runs as a
+#: loop of chunks, each a C function with its derivatives; else sample by sample). Measured
+#: at the start of the default VDC tuning, calls alternating in one process, bit-equal: 10
+#: samples 0.21 / 1.37 s (values / gradients) against 0.27 / 1.61 s sample by sample, and
+#: the gradients built in 4.7 s against 6.1 s; 40 samples gained no more.
+TUNE_CHUNK = 10
 #: Threads of the map that runs a case's runs side by side (the machine's cores).
 THREADS = 2
 #: The rows of the loop's state that the tuning scores: x_e, P_e and i_e.
@@ -331,15 +337,16 @@ class TuningResult:
 
 
 # --- problem construction -------------------------------------------------------------------
-def _compiled_step(controller: SampledController, n_sub: int, jit: bool) -> ca.Function:
+def _compiled_step(controller: SampledController, n_sub: int, jit: bool) -> tuple[ca.Function, ca.Function | None]:
+    """The loop's step and its :data:`TUNE_CHUNK`-sample chunk, compiled with their first
+    derivatives (IPOPT's gradients call them); ``(step, None)`` without a C compiler."""
     step = closed_loop_step_function(controller, n_sub, smooth=True)
     if not jit:
-        return step
+        return step, None
     try:
-        # with its first derivatives in the library: IPOPT's gradients call them
-        return jit_function(step, derivatives=True)
+        return compiled_chunk(step, TUNE_CHUNK, FLAGS, derivatives=True)
     except RuntimeError:  # no C compiler: the CasADi VM is slower but gives the same numbers
-        return step
+        return step, None
 
 
 class _Builder:
@@ -351,7 +358,7 @@ class _Builder:
         self.tunable, self.adapt_idx = tunable, adapt_idx
         self.plants, self.nominal = plants, nominal
         self.profile = controller.sensors
-        self.step = _compiled_step(controller, config.n_sub, config.jit)
+        self.step, self.chunk = _compiled_step(controller, config.n_sub, config.jit)
         self.nx = len(tunable) + (1 if adapt_idx else 0)
         self._run_functions: dict[tuple[int, int], ca.Function] = {}
 
@@ -441,7 +448,10 @@ class _Builder:
           now 9 s)."""
         key = (N, n_runs)
         if key not in self._run_functions:
-            loop = self.step.mapaccum("cl", N, 1, {"base": UNROLL_BASE})
+            if self.chunk is not None and N % TUNE_CHUNK == 0:
+                loop = self.chunk.mapaccum("cl", N // TUNE_CHUNK, 1, {"base": UNROLL_BASE})
+            else:
+                loop = self.step.mapaccum("cl", N, 1, {"base": UNROLL_BASE})
             zs, rs, fs = ca.MX.sym("z0", loop.size1_in(0)), ca.MX.sym("R", loop.size_in(1)), ca.MX.sym("F", 1, N)
             ws = ca.MX.sym("W", loop.size1_in(4), N * n_runs)
             gs, qs = ca.MX.sym("g", loop.size1_in(5)), ca.MX.sym("q", loop.size1_in(6))
