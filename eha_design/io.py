@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import os
-import tempfile
+import secrets
 from pathlib import Path
 
 
@@ -16,22 +16,35 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     """Write ``data`` to ``path`` atomically (temporary file + ``os.replace``)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    # Named before it is created, so that an interrupt anywhere below, even between the
+    # creation and the next line, finds the file to remove. (With mkstemp, a SIGTERM landing
+    # as it returned left an empty temporary file: seen once in the interrupt test.)
+    tmp = _temp_name(path.parent, f".{path.name}.", ".tmp")
     try:
+        fd = _create(tmp, 0o666)  # the mode an ordinary open() gives
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
-        # mkstemp makes the file 0600; give it the mode an ordinary open() would.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
+        _unlink(tmp)
         raise
     return path
+
+
+def _temp_name(folder: Path, prefix: str, suffix: str) -> Path:
+    return folder / f"{prefix}{secrets.token_hex(6)}{suffix}"
+
+
+def _create(path: Path, mode: int) -> int:
+    """A new file (never an existing one) open for writing; ``mode`` less the umask."""
+    return os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
+
+
+def _unlink(path: Path) -> None:
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
 
 
 def _nearest_existing(path: Path) -> Path:
@@ -53,12 +66,13 @@ def check_writable_folder(folder: Path, what: str) -> None:
 
     if not os.access(folder, os.W_OK | os.X_OK):
         raise OutputError(f"{what}: cannot write in {folder} (permission denied)")
+    probe = _temp_name(Path(folder), ".eha-write-probe.", "")
     try:
-        fd, probe = tempfile.mkstemp(prefix=".eha-write-probe.", dir=folder)
+        os.close(_create(probe, 0o600))
     except OSError as exc:
         raise OutputError(f"{what}: cannot write in {folder} ({exc.strerror})") from None
-    os.close(fd)
-    os.unlink(probe)
+    finally:
+        _unlink(probe)
 
 
 def _check_parent_chain(path: Path, what: str) -> None:

@@ -121,15 +121,14 @@ def test_bad_out_file_is_refused_before_work(tmp_path, capsys, no_work, command,
 def test_write_probe_catches_what_os_access_allows(tmp_path, monkeypatch):
     """A folder that os.access calls writable but where no file can be made (read-only
     mount, root on a read-only folder) is refused by the probe."""
-    import tempfile
-
+    from eha_design import io
     from eha_design.errors import OutputError
     from eha_design.io import check_output_file, check_output_folder
 
     def refuse(*a, **k):
         raise OSError(30, "Read-only file system")
 
-    monkeypatch.setattr(tempfile, "mkstemp", refuse)
+    monkeypatch.setattr(io, "_create", refuse)
     for check in (check_output_folder, check_output_file):
         with pytest.raises(OutputError, match="cannot write in .*Read-only file system"):
             check(tmp_path / "x", "--out x")
