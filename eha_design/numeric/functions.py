@@ -204,15 +204,15 @@ def linearize_plant(p, x0=None, u0: float = 0.0, F0: float = 0.0):
     return np.array(A), np.array(B), np.array(E)
 
 
-def jit_function(f: ca.Function, flags: tuple[str, ...] | None = None, derivatives: bool = False) -> ca.Function:
+def jit_function(f: ca.Function, flags: tuple[str, ...] | None = None) -> ca.Function:
     """``f`` compiled just in time by the system C compiler, through the on-disk cache
     (:func:`eha_design.numeric.cache.compiled`: a second run loads the library at once).
 
-    ``derivatives``: the library carries ``f``'s first derivatives too (the tuner's
-    gradients). Nothing goes to the caller's working directory or ``$TMPDIR``. Raises
+    (The tuner's library, with derivatives, is :func:`eha_design.numeric.cache.compiled_chunk`.)
+    Nothing goes to the caller's working directory or ``$TMPDIR``. Raises
     ``RuntimeError`` when no C compiler is available; callers fall back to CasADi's
     virtual machine (the same numbers, slower).
     """
     from .cache import FLAGS, compiled
 
-    return compiled(f, FLAGS if flags is None else tuple(flags), derivatives)
+    return compiled(f, FLAGS if flags is None else tuple(flags))
