@@ -266,6 +266,72 @@ class Alongside:
             raise RuntimeError(f"the background writer exited with status {self.proc.exitcode}")
 
 
+def in_parallel(here, there) -> None:
+    """``there()`` in a forked child process while ``here()`` runs in this one; both are done
+    when this returns. (``simulate``'s figures: its second process draws half of them and
+    hands the other half to a third; matplotlib's drawing is ~1.4 s of one core.)
+
+    When the child fails, ``there()`` is run again here, to raise its own error (or finish
+    its work): the child's writes are atomic, so nothing it left is half-written. When
+    ``here()`` fails or is interrupted, the child is stopped (SIGTERM, which it turns into
+    KeyboardInterrupt, so that an atomic write removes its temporary file) and waited for.
+    Without ``fork`` or a second core, ``here()`` then ``there()``, in this process."""
+    import signal
+    import sys
+
+    if not Alongside.forks():
+        here()
+        there()
+        return
+    sys.stdout.flush()  # nothing buffered is written twice
+    sys.stderr.flush()
+    pid = os.fork()
+    if pid == 0:  # the child: its own exit status is its only word
+        status = 1
+        try:
+            signal.signal(signal.SIGTERM, _raise_interrupt)
+            there()
+            status = 0
+        except BaseException:
+            pass
+        finally:
+            try:
+                sys.stdout.flush()
+                sys.stderr.flush()
+            finally:
+                os._exit(status)  # no teardown of the parent's state copied into it
+    try:
+        here()
+        status = os.waitpid(pid, 0)[1]
+    except BaseException:
+        _stop_child(pid)
+        raise
+    if os.waitstatus_to_exitcode(status) != 0:
+        there()
+
+
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
+def _stop_child(pid: int) -> None:
+    """SIGTERM to the forked child ``pid`` and wait for it (once: it may be gone already)."""
+    import signal
+
+    try:
+        os.kill(pid, signal.SIGTERM)
+    except ProcessLookupError:
+        pass
+    while True:
+        try:
+            os.waitpid(pid, 0)
+            return
+        except ChildProcessError:  # already waited for
+            return
+        except KeyboardInterrupt:  # a second Ctrl-C while it stops: still wait, then go on
+            continue
+
+
 def _send_quietly(conn, message) -> None:
     # the child may be gone (stopped because the block failed): then nobody is listening
     try:

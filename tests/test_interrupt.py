@@ -155,6 +155,61 @@ def test_alongside_without_a_fork_prepares_nothing_and_works_in_place(tmp_path, 
     assert job.proc is None and not marker.exists()
 
 
+def _append_pid(path):
+    with open(path, "a") as fh:
+        fh.write(f"{os.getpid()}\n")
+
+
+def _append_pid_and_fail(path):
+    _append_pid(path)
+    raise ValueError("cannot draw")
+
+
+def test_in_parallel_runs_the_second_call_in_a_forked_process(tmp_path):
+    from eha_design.io import Alongside, in_parallel
+
+    here, there = tmp_path / "here", tmp_path / "there"
+    in_parallel(functools.partial(_append_pid, here), functools.partial(_append_pid, there))
+    assert here.read_text() == f"{os.getpid()}\n"
+    pids = there.read_text().split()
+    assert len(pids) == 1
+    assert (int(pids[0]) != os.getpid()) == Alongside.forks()
+
+
+def test_in_parallel_raises_here_the_error_of_the_forked_call(tmp_path):
+    from eha_design.io import Alongside, in_parallel
+
+    there = tmp_path / "there"
+    with pytest.raises(ValueError, match="cannot draw"):
+        in_parallel(lambda: None, functools.partial(_append_pid_and_fail, there))
+    # the child failed, then the call ran again here, which raised its own error
+    tries = [int(p) for p in there.read_text().split()]
+    assert tries[-1] == os.getpid() and len(tries) == (2 if Alongside.forks() else 1)
+
+
+def _fail_when_the_child_has_started(marker):
+    assert _wait_for(marker), "the child never started"
+    raise KeyError("failed here while the child worked")
+
+
+def test_in_parallel_stops_the_forked_call_when_this_one_fails(tmp_path):
+    from eha_design.io import Alongside, in_parallel
+
+    if not Alongside.forks():
+        pytest.skip("one core here (or no fork): nothing runs alongside")
+    marker, target = tmp_path / "started", tmp_path / "f.txt"
+
+    def there():
+        _record_pid(marker)
+        _write_later(target, 30.0)  # interrupted in its sleep: writes nothing
+
+    with pytest.raises(KeyError):
+        in_parallel(functools.partial(_fail_when_the_child_has_started, marker), there)
+    with pytest.raises(ProcessLookupError):  # stopped and waited for: no such process now
+        os.kill(int(marker.read_text()), 0)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["started"]
+
+
 def test_alongside_stops_a_preparing_child_when_the_block_fails(tmp_path):
     from eha_design.io import Alongside
 

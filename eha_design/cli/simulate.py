@@ -31,6 +31,9 @@ from .common import (
 
 CONTROLLERS = ("vdc", "pid", "rsmc", "open-loop")
 FIGURES = ("error.png", "voltage_current.png", "pressure.png", "estimates.png")
+#: Each figure's drawing and encoding time [s] (Case 1, VDC, measured one by one): the
+#: weights by which :func:`_draw_figures` shares them between two processes.
+FIGURE_COST = {"voltage_current.png": 0.45, "estimates.png": 0.38, "error.png": 0.23, "pressure.png": 0.12}
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -184,9 +187,24 @@ def _import_plots() -> None:
 
 
 def _draw_figures(out: Path, *figure_args) -> None:
-    """Write each of :func:`_figures` (of ``figure_args``) in ``out``, each atomically."""
-    for fname, draw in _figures(*figure_args).items():
-        write_png(out / fname, draw())
+    """Write each of :func:`_figures` (of ``figure_args``) in ``out``, each atomically, shared
+    between this process and a forked one (:func:`eha_design.io.in_parallel`) by
+    :data:`FIGURE_COST`, heaviest first, each to the less loaded of the two."""
+    from ..io import in_parallel
+
+    shares: tuple[dict, dict] = ({}, {})
+    load = [0.0, 0.0]
+    figures = _figures(*figure_args)
+    for fname in sorted(figures, key=lambda f: -FIGURE_COST.get(f, 0.3)):
+        k = 0 if load[0] <= load[1] else 1
+        shares[k][fname] = figures[fname]
+        load[k] += FIGURE_COST.get(fname, 0.3)
+
+    def write(share: dict) -> None:
+        for fname, draw in share.items():
+            write_png(out / fname, draw())
+
+    in_parallel(lambda: write(shares[0]), lambda: write(shares[1]))
 
 
 def _run_case(args: argparse.Namespace) -> int:
