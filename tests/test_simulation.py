@@ -49,3 +49,26 @@ def test_cli_writes_csv(tmp_path):
     assert len(lines) == 1 + 5001
     last = np.array(lines[-1].split(","), dtype=float)
     assert last[0] == pytest.approx(0.5) and last[6] == 20.0 and last[1] > 0
+
+
+def test_accumulate_in_chunks_is_one_accumulation_to_the_bit():
+    # a long accumulation is evaluated CHUNK samples at a time (building it whole cost
+    # 7.4 s for the export's replay); the state is carried across chunks and the last one
+    # is padded: the same numbers as one mapaccum, here over a state that is output 1
+    import casadi as ca
+
+    from eha_design.sim.simulation import CHUNK, accumulate
+
+    x, u, p = ca.SX.sym("x", 2), ca.SX.sym("u", 2), ca.SX.sym("p")
+    x_next = ca.vertcat(x[0] + 0.01 * ca.sin(x[1] * p) + u[0], 0.99 * x[1] + ca.tanh(x[0]) * u[1])
+    f = ca.Function("f", [x, u, p], [x[0] * x[1] + u[1], x_next, ca.exp(-x[0] ** 2)])
+    n = 2 * CHUNK + 57  # not a multiple of the chunk
+    rng = np.random.default_rng(3)
+    U, x0, pv = rng.standard_normal((2, n)) * 0.1, np.array([0.3, -0.2]), 1.7
+    whole = f.mapaccum("whole", n, [0], [1]).call([x0, U, pv])
+    got = accumulate(f, x0, [U], [pv], acc_out=1)
+    assert len(got) == 3
+    for a, b in zip(got, whole):
+        assert a.shape == (b.size1(), n)
+        assert np.array_equal(a, np.asarray(b))
+    assert np.ptp(got[1][0]) > 0.1  # the state moved: the carry between chunks is tested

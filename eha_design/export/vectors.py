@@ -185,7 +185,7 @@ def record_vectors(bundle) -> Recording:
         From :func:`eha_design.export.consistent.make_consistent`.
     """
     from ..sim.cases import get_case
-    from ..sim.simulation import simulate_closed_loop
+    from ..sim.simulation import accumulate, simulate_closed_loop
 
     spec, ctrl = bundle.spec, bundle.controller
     out, notes = [], []
@@ -202,9 +202,8 @@ def record_vectors(bundle) -> Recording:
         r = np.asarray(case.reference, dtype=float)
         n = y.shape[0]
         c0 = np.asarray(traj.c0, dtype=float).ravel()
-        replay = ctrl.step.mapaccum("replay", n, [0], [1])
-        U, C, _ = replay(c0, y.T, r.T, bundle.g, bundle.q)
-        U, C = np.asarray(U).ravel(), np.asarray(C)
+        U, C, _ = accumulate(ctrl.step, c0, [y.T, r.T], [bundle.g, bundle.q], acc_out=1, name="replay")
+        U = U.ravel()
         dev = float(np.max(u_deviation(U, traj.u)))
         if not dev <= REPLAY_RTOL:
             raise ExportError(f"case {number}: controller.step replayed along the simulated loop deviates from "
