@@ -41,7 +41,7 @@ from ..limits import MAX_BOUND_ITER
 from ..sim.metrics import at_limit_fraction
 from ..numeric.functions import applied_voltage_function, armature_plant_function, dead_zone_inverse_function
 from ..plant.params import PlantParams
-from ..sim.simulation import N_SUB_DEFAULT, Trajectory, plant_sample_function, rk4_step
+from ..sim.simulation import N_SUB_DEFAULT, Trajectory, accumulate, plant_sample_function, rk4_step
 
 if TYPE_CHECKING:
     from ..sim.cases import Case
@@ -214,9 +214,9 @@ def tracking_bound(
     u_a = np.asarray(sol.value(U), dtype=float).reshape(-1)
     inv = dead_zone_inverse_function()
     u_cmd = np.clip([float(inv(v, p)) for v in u_a], -true.u_max, true.u_max)
-    sim = plant_sample_function(float(case.Ts), int(n_sub)).mapaccum("bound_replay", N)
+    step = plant_sample_function(float(case.Ts), int(n_sub))
     xr = np.vstack([np.asarray(case.x0, dtype=float),
-                    np.asarray(sim(case.x0, u_cmd.reshape(1, -1), F[:N].reshape(1, -1), p)).T])
+                    accumulate(step, case.x0, [u_cmd.reshape(1, -1), F[:N].reshape(1, -1)], [p], name="replay")[0].T])
     x_opt = np.asarray(sol.value(X), dtype=float).T
     traj = Trajectory(t=np.arange(N + 1) * case.Ts, x=xr, u=np.append(u_cmd, u_cmd[-1]), x_ref=ref,
                       F_load=F, status="ok" if np.all(np.isfinite(xr)) else "diverged",

@@ -420,6 +420,11 @@ def _piston_mode_section(runs: _Runner) -> list[str]:
     return md
 
 
+#: Relative drawing cost of the report's figures (an effort figure has four axes per run):
+#: the weights by which :func:`_draw` shares them between two processes.
+FIGURE_WEIGHT = {"effort": 3.0, "estimates": 1.5}
+
+
 def _figures_section(runs: _Runner, refs: dict, tmp: Path) -> list[str]:
     """Section 4: per case the tracking error and the effort, the estimates on Case 5, what
     Case 5 excites, the linearised PID loop."""
@@ -432,30 +437,33 @@ def _figures_section(runs: _Runner, refs: dict, tmp: Path) -> list[str]:
     plant, profile, trajs = runs.plant, runs.profile, runs.trajs
     runs.say("figures ...")
     md = ["## 4. Figures", ""]
+    jobs: list[tuple[str, float, Callable]] = []  # (file name, weight, the figure's recipe)
+
+    def figure(name: str, kind: str, recipe: Callable) -> str:
+        jobs.append((name, FIGURE_WEIGHT.get(kind, 1.0), recipe))
+        return name
+
     for cnum in CASES:
         case = runs.cases[cnum]
         curves = [(LABELS[n], trajs[(n, cnum)]) for n in RUNS]
-        f1 = _fig_save(plots.tracking_error_figure(curves, case.window_start, title=f"Case {cnum}: {case.title}"),
-                       tmp / f"case{cnum}_error.png")
-        f2 = _fig_save(plots.voltage_current_figure(curves, plant.u_max, plant.i_max,
-                                                    title=f"Case {cnum}: control effort, sensors {profile.name}",
-                                                    window_start=case.window_start),
-                       tmp / f"case{cnum}_effort.png")
+        f1 = figure(f"case{cnum}_error.png", "error", lambda case=case, curves=curves: plots.tracking_error_figure(
+            curves, case.window_start, title=f"Case {case.number}: {case.title}"))
+        f2 = figure(f"case{cnum}_effort.png", "effort", lambda case=case, curves=curves: plots.voltage_current_figure(
+            curves, plant.u_max, plant.i_max, title=f"Case {case.number}: control effort, sensors {profile.name}",
+            window_start=case.window_start))
         md += [f"### Case {cnum}: {case.title}", "", f"![tracking error]({f1})", "", f"![effort]({f2})", ""]
         if cnum == 3 and refs["spectrum"].best is not None:
             b = refs["spectrum"].best
             pair = [(LABELS["vdc"], trajs[("vdc", 3)]),
                     (f"causal LQ, spectrum (rho {b.rho:g}, q_v {b.q_v:g})", refs["spectrum"].trajectory)]
-            f5 = _fig_save(plots.tracking_error_figure(pair, case.window_start,
-                                                       title="Case 3: VDC beside the causal LQ reference"),
-                           tmp / "case3_causal.png")
+            f5 = figure("case3_causal.png", "error", lambda case=case, pair=pair: plots.tracking_error_figure(
+                pair, case.window_start, title="Case 3: VDC beside the causal LQ reference"))
             md += [f"![causal reference]({f5})", ""]
     true5 = true_parameter_values(get_case(5).true_plant(plant))
     # Case 5 is the uncertain plant: the estimates of the run meant for it.
     groups = next((c.aux.get("estimate_groups") for k, c in runs.built.items() if k[0] == "vdc"), None)
-    f3 = _fig_save(plots.estimates_figure(trajs[("vdc", 5)], true5, groups=groups,
-                                          title=f"Case 5: {LABELS['vdc']}, estimates over their true values"),
-                   tmp / "case5_estimates.png")
+    f3 = figure("case5_estimates.png", "estimates", lambda: plots.estimates_figure(
+        trajs[("vdc", 5)], true5, groups=groups, title=f"Case 5: {LABELS['vdc']}, estimates over their true values"))
     md += [f"### Parameter estimates ({LABELS['vdc']}, Case 5, uncertain plant, sensors {profile.name})", "",
            f"![estimates]({f3})", ""]
     exc = excitation_report(trajs[("vdc", 5)], runs.cases[5], plant)
@@ -464,11 +472,32 @@ def _figures_section(runs: _Runner, refs: dict, tmp: Path) -> list[str]:
            f"reproduce; excited: share >= {SHARE_MIN:g} and independence >= {INDEPENDENCE_MIN:g}), and how far "
            "each estimate went from its start towards its true value:", "", excitation_table(exc), ""]
     la = loop_analysis("pid", plant, runs.gains["pid"])
-    f4 = _fig_save(la.figure, tmp / "pid_bode.png")
+    f4 = figure("pid_bode.png", "bode", lambda: la.figure)
     md += ["### Linearised PID loop (python-control)", "",
            f"Gain margin {la.gain_margin:.3g} (a lower margin: the loop is conditionally stable), "
            f"phase margin {la.phase_margin:.1f} deg.", "", f"![bode]({f4})", ""]
+    _draw(jobs, tmp)
     return md
+
+
+def _draw(jobs: list[tuple[str, float, Callable]], folder: Path) -> None:
+    """Draw and save every ``(file name, weight, recipe)`` in ``folder``, shared between this
+    process and a forked one (:func:`eha_design.io.in_parallel`), heaviest first, each to the
+    less loaded of the two: the figures are ~11 s of drawing on one core."""
+    from ..io import in_parallel
+
+    shares: tuple[list, list] = ([], [])
+    load = [0.0, 0.0]
+    for name, weight, recipe in sorted(jobs, key=lambda j: -j[1]):
+        k = 0 if load[0] <= load[1] else 1
+        shares[k].append((name, recipe))
+        load[k] += weight
+
+    def save(share: list) -> None:
+        for name, recipe in share:
+            _fig_save(recipe(), folder / name)
+
+    in_parallel(lambda: save(shares[0]), lambda: save(shares[1]))
 
 
 def _export_section(gains, plant, duration: float | None, tmp: Path, out: Path, say) -> tuple[bool, list[str]]:
