@@ -310,6 +310,24 @@ def in_parallel(here, there) -> None:
         there()
 
 
+def shared(jobs) -> None:
+    """Run every call of ``jobs``, a sequence of ``(weight, call)``, shared between this
+    process and a forked one (:func:`in_parallel`): heaviest first, each to the less loaded
+    of the two by the weights (figures: their measured drawing times)."""
+    shares: tuple[list, list] = ([], [])
+    load = [0.0, 0.0]
+    for weight, call in sorted(jobs, key=lambda j: -j[0]):
+        k = 0 if load[0] <= load[1] else 1
+        shares[k].append(call)
+        load[k] += weight
+
+    def run(calls: list) -> None:
+        for call in calls:
+            call()
+
+    in_parallel(lambda: run(shares[0]), lambda: run(shares[1]))
+
+
 def _raise_interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 

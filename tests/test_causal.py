@@ -165,3 +165,22 @@ def test_cli_horizon_out_of_range_exits_2(tmp_path, capsys):
     rc = main(["causal", "--case", "3", "--duration", "0.05", "--horizon", "-1", "--out", str(out)])
     err = capsys.readouterr().err
     assert rc == 2 and "horizon" in err and not out.exists()
+
+
+def test_every_setting_of_a_sweep_is_the_same_compiled_code(tmp_path, monkeypatch):
+    # the LQ gain is the controller's gain input, not constants in its code: a sweep of
+    # several settings compiles (at most) one loop, and each setting still runs its own K
+    from eha_design.numeric import cache
+
+    if cache.compiler() is None:
+        pytest.skip("no C compiler: the loops run in CasADi's VM")
+    monkeypatch.setenv("EHA_DESIGN_CACHE_DIR", str(tmp_path / "cache"))
+    case = get_case(3).truncated(0.25)
+    before = cache.COMPILES[0]
+    ref = causal.causal_reference(builtin_plant(), case, rhos=(1e-3, 1e-2, 1e-1), q_vs=(0.0,), sensors="typical")
+    assert cache.COMPILES[0] - before == 1
+    rms = [r.rms_m for r in ref.runs]
+    assert len(set(rms)) == 3  # three gains, three different runs
+    d = causal.lq_design(builtin_plant(), case.Ts, 1e-2)
+    ctrl = causal.lq_controller(d, case.Ts)
+    assert ctrl.gain_names == causal.LQ_GAIN_NAMES and len(d.K) == len(causal.LQ_GAIN_NAMES)

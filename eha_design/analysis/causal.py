@@ -202,20 +202,27 @@ def drive_command_function(Ts: float) -> ca.Function:
     return ca.Function("causal_command", [u_a, x, q], [u], ["u_a", "x", "q"], ["u"])
 
 
+#: The LQ gain's entries, one per augmented state ``s`` (:func:`augmented_state_function`).
+LQ_GAIN_NAMES = ("K_x_e", "K_v_e", "K_P_e", "K_w_e", "K_i_e", "K_F_e", "K_dF_e")
+
+
 def lq_controller(design: LQDesign, Ts: float) -> SampledController:
     """The LQ reference as a :class:`~eha_design.controllers.base.SampledController` named ``"lq"``
-    (no gains; its state is the previous load measurement)."""
+    (its state is the previous load measurement). Its gains are the LQ gain ``K``
+    (:data:`LQ_GAIN_NAMES`; ``design.K`` is the design's): an input, not constants, so that
+    every setting of a sweep is the same code, compiled once (as constants, the report's
+    22 settings were 22 compiles, ~25 s with an empty cache)."""
     c = ca.SX.sym("c", 1)
     y = ca.SX.sym("y", len(MEASUREMENT_NAMES))
     r = ca.SX.sym("r", len(REFERENCE_NAMES))
-    g = ca.SX.sym("g", 0)
+    g = ca.SX.sym("g", len(LQ_GAIN_NAMES))
     q = ca.SX.sym("q", len(PARAMETER_NAMES))
     s, u_d, _ = augmented_state_function(Ts)(y, c[0], r, q)
-    u_lin = u_d - ca.dot(ca.DM(design.K), s)
+    u_lin = u_d - ca.dot(g, s)
     u = drive_command_function(Ts)(u_lin, y[:5], q)
     step = ca.Function("lq_step", [c, y, r, g, q], [u, y[5], u_lin], ["c", "y", "r", "g", "q"], ["u", "c_next", "log"])
     return SampledController(
-        "lq", step, (), ("F_prev",), ("u_lq",), lambda q_, g_, y0, r0: np.array([float(y0[5])]), Ts,
+        "lq", step, LQ_GAIN_NAMES, ("F_prev",), ("u_lq",), lambda q_, g_, y0, r0: np.array([float(y0[5])]), Ts,
         options={"rho": design.rho, "q_v": design.q_v, "load_model": design.load_model},
     )
 
@@ -424,10 +431,10 @@ def causal_reference(plant: PlantParams, case: "Case", rhos: Sequence[float] = R
     for d in designs:
         if horizon == 0:
             ctrl = lq_controller(d, case.Ts)
-            gains = np.zeros(0)
+            gains = np.asarray(d.K, dtype=float)
             if "v_e" in profile.unmeasured:
                 ctrl = with_velocity_observer(ctrl)
-                gains = np.array([OMEGA_V_DEFAULT])
+                gains = np.append(gains, OMEGA_V_DEFAULT)
             tr = simulate_closed_loop(ctrl, plant, case, gains, sensors=profile, seed=seed, jit=None)
         else:
             tr = simulate_mpc(plant, case, d, horizon)

@@ -188,23 +188,13 @@ def _import_plots() -> None:
 
 def _draw_figures(out: Path, *figure_args) -> None:
     """Write each of :func:`_figures` (of ``figure_args``) in ``out``, each atomically, shared
-    between this process and a forked one (:func:`eha_design.io.in_parallel`) by
-    :data:`FIGURE_COST`, heaviest first, each to the less loaded of the two."""
-    from ..io import in_parallel
+    between this process and a forked one by :data:`FIGURE_COST` (:func:`eha_design.io.shared`)."""
+    from ..io import shared
 
-    shares: tuple[dict, dict] = ({}, {})
-    load = [0.0, 0.0]
-    figures = _figures(*figure_args)
-    for fname in sorted(figures, key=lambda f: -FIGURE_COST.get(f, 0.3)):
-        k = 0 if load[0] <= load[1] else 1
-        shares[k][fname] = figures[fname]
-        load[k] += FIGURE_COST.get(fname, 0.3)
+    def job(fname: str, draw):
+        return FIGURE_COST.get(fname, 0.3), lambda: write_png(out / fname, draw())
 
-    def write(share: dict) -> None:
-        for fname, draw in share.items():
-            write_png(out / fname, draw())
-
-    in_parallel(lambda: write(shares[0]), lambda: write(shares[1]))
+    shared([job(fname, draw) for fname, draw in _figures(*figure_args).items()])
 
 
 def _run_case(args: argparse.Namespace) -> int:

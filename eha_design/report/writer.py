@@ -482,22 +482,11 @@ def _figures_section(runs: _Runner, refs: dict, tmp: Path) -> list[str]:
 
 def _draw(jobs: list[tuple[str, float, Callable]], folder: Path) -> None:
     """Draw and save every ``(file name, weight, recipe)`` in ``folder``, shared between this
-    process and a forked one (:func:`eha_design.io.in_parallel`), heaviest first, each to the
-    less loaded of the two: the figures are ~11 s of drawing on one core."""
-    from ..io import in_parallel
+    process and a forked one (:func:`eha_design.io.shared`): ~11 s of drawing on one core."""
+    from ..io import shared
 
-    shares: tuple[list, list] = ([], [])
-    load = [0.0, 0.0]
-    for name, weight, recipe in sorted(jobs, key=lambda j: -j[1]):
-        k = 0 if load[0] <= load[1] else 1
-        shares[k].append((name, recipe))
-        load[k] += weight
-
-    def save(share: list) -> None:
-        for name, recipe in share:
-            _fig_save(recipe(), folder / name)
-
-    in_parallel(lambda: save(shares[0]), lambda: save(shares[1]))
+    shared([(weight, lambda name=name, recipe=recipe: _fig_save(recipe(), folder / name))
+            for name, weight, recipe in jobs])
 
 
 def _export_section(gains, plant, duration: float | None, tmp: Path, out: Path, say) -> tuple[bool, list[str]]:
