@@ -266,31 +266,35 @@ class Alongside:
             raise RuntimeError(f"the background writer exited with status {self.proc.exitcode}")
 
 
-def in_parallel(here, there) -> None:
-    """``there()`` in a forked child process while ``here()`` runs in this one; both are done
-    when this returns. (``simulate``'s figures: its second process draws half of them and
-    hands the other half to a third; matplotlib's drawing is ~1.4 s of one core.)
+def in_parallel(here, there) -> tuple:
+    """``(here(), there())``, with ``there()`` run in a forked child process while ``here()``
+    runs in this one (``simulate`` and ``report`` draw their figures in two processes, the
+    report proves while it simulates); the child's value comes back pickled through a pipe.
 
-    When the child fails, ``there()`` is run again here, to raise its own error (or finish
-    its work): the child's writes are atomic, so nothing it left is half-written. When
-    ``here()`` fails or is interrupted, the child is stopped (SIGTERM, which it turns into
-    KeyboardInterrupt, so that an atomic write removes its temporary file) and waited for.
-    Without ``fork`` or a second core, ``here()`` then ``there()``, in this process."""
+    When the child fails (or its value does not pickle), ``there()`` is run again here, to
+    raise its own error (or give its value): the child's writes are atomic, so nothing it
+    left is half-written. When ``here()`` fails or is interrupted, the child is stopped
+    (SIGTERM, which it turns into KeyboardInterrupt, so that an atomic write removes its
+    temporary file) and waited for. Without ``fork`` or a second core, ``here()`` then
+    ``there()``, in this process."""
+    import pickle
     import signal
     import sys
 
     if not Alongside.forks():
-        here()
-        there()
-        return
+        return here(), there()
     sys.stdout.flush()  # nothing buffered is written twice
     sys.stderr.flush()
+    r, w = os.pipe()
     pid = os.fork()
-    if pid == 0:  # the child: its own exit status is its only word
+    if pid == 0:  # the child: its value, or its exit status alone
         status = 1
         try:
+            os.close(r)
             signal.signal(signal.SIGTERM, _raise_interrupt)
-            there()
+            data = pickle.dumps(there())
+            with os.fdopen(w, "wb") as fh:
+                fh.write(data)
             status = 0
         except BaseException:
             pass
@@ -300,14 +304,18 @@ def in_parallel(here, there) -> None:
                 sys.stderr.flush()
             finally:
                 os._exit(status)  # no teardown of the parent's state copied into it
+    os.close(w)
     try:
-        here()
+        with os.fdopen(r, "rb") as fh:
+            mine = here()
+            data = fh.read()  # to the child's end (before waiting: a value may fill the pipe)
         status = os.waitpid(pid, 0)[1]
     except BaseException:
         _stop_child(pid)
         raise
     if os.waitstatus_to_exitcode(status) != 0:
-        there()
+        return mine, there()
+    return mine, pickle.loads(data)
 
 
 def shared(jobs) -> None:

@@ -187,6 +187,25 @@ def test_in_parallel_raises_here_the_error_of_the_forked_call(tmp_path):
     assert tries[-1] == os.getpid() and len(tries) == (2 if Alongside.forks() else 1)
 
 
+def _large_value():
+    return os.getpid(), list(range(100_000))  # ~0.5 MB pickled: more than a pipe holds
+
+
+def test_in_parallel_returns_both_values_even_one_larger_than_a_pipe():
+    from eha_design.io import Alongside, in_parallel
+
+    mine, (pid, big) = in_parallel(lambda: "here", _large_value)
+    assert mine == "here" and big == list(range(100_000))
+    assert (pid != os.getpid()) == Alongside.forks()
+
+
+def test_in_parallel_gives_a_value_that_does_not_pickle_from_a_second_try_here():
+    from eha_design.io import in_parallel
+
+    mine, value = in_parallel(lambda: 1, lambda: (os.getpid(), lambda: None))  # a lambda does not pickle
+    assert mine == 1 and value[0] == os.getpid() and callable(value[1])
+
+
 def _fail_when_the_child_has_started(marker):
     assert _wait_for(marker), "the child never started"
     raise KeyError("failed here while the child worked")

@@ -80,6 +80,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
         profile is run beside it on :data:`COMPARED_CASES`.
     """
     from ..controllers.sensors import load_sensors
+    from ..io import in_parallel
     from ..plant.params import builtin_plant
 
     say = progress or (lambda s: None)
@@ -95,12 +96,20 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
                   f"{', '.join(LABELS[c] for c in RUNS)}. Made by `eha-design report`"
                   + (" --retune" if retune else "") + ".")
         md.append("")
-        result, text = _proof_section(say)
+        def simulations():
+            gains = _gains(retune, plant, sensors, profile, tmp, say)
+            runs = _Runner(plant, gains, profile, say)
+            runs.all_cases(duration)
+            return gains, runs
+
+        def proof():
+            result, text = _proof_section(say)
+            return result.holds, text
+
+        # the proof (SymPy, ~4 s) in a second process while this one simulates
+        (gains, runs), (holds, text) = in_parallel(simulations, proof)
         md += text
-        gains = _gains(retune, plant, sensors, profile, tmp, say)
         md += _gains_section(gains, profile)
-        runs = _Runner(plant, gains, profile, say)
-        runs.all_cases(duration)
         _write_csv(tmp / "comparison.csv", runs.rows + runs.ideal_rows + runs.robust_rows)
         md += _comparison_section(runs)
         refs = _causal_refs(runs)
@@ -119,7 +128,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return ReportResult(out, tuple(runs.rows), result.holds, export_ok, wall,
+    return ReportResult(out, tuple(runs.rows), holds, export_ok, wall,
                         f"report written to {out / 'report.md'} in {wall:.0f} s")
 
 
