@@ -318,22 +318,26 @@ def in_parallel(here, there) -> tuple:
     return mine, pickle.loads(data)
 
 
-def shared(jobs) -> None:
-    """Run every call of ``jobs``, a sequence of ``(weight, call)``, shared between this
-    process and a forked one (:func:`in_parallel`): heaviest first, each to the less loaded
-    of the two by the weights (figures: their measured drawing times)."""
+def shared(jobs) -> list:
+    """The values of every call of ``jobs``, a sequence of ``(weight, call)``, in their order,
+    the calls shared between this process and a forked one (:func:`in_parallel`): heaviest
+    first, each to the less loaded of the two by the weights (figures: their measured
+    drawing times; validation runs: their simulated durations)."""
     shares: tuple[list, list] = ([], [])
     load = [0.0, 0.0]
-    for weight, call in sorted(jobs, key=lambda j: -j[0]):
-        k = 0 if load[0] <= load[1] else 1
-        shares[k].append(call)
-        load[k] += weight
+    for k in sorted(range(len(jobs)), key=lambda k: -jobs[k][0]):
+        side = 0 if load[0] <= load[1] else 1
+        shares[side].append(k)
+        load[side] += jobs[k][0]
 
-    def run(calls: list) -> None:
-        for call in calls:
-            call()
+    def run(ks: list) -> list:
+        return [jobs[k][1]() for k in ks]
 
-    in_parallel(lambda: run(shares[0]), lambda: run(shares[1]))
+    values: list = [None] * len(jobs)
+    for ks, vs in zip(shares, in_parallel(lambda: run(shares[0]), lambda: run(shares[1]))):
+        for k, v in zip(ks, vs):
+            values[k] = v
+    return values
 
 
 def _raise_interrupt(signum, frame) -> None:

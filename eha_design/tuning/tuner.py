@@ -62,7 +62,7 @@ from ..numeric.cache import FLAGS, compiled_chunk
 from .oracle import NLPOracle
 from .defaults import CASES, DU_REF, HF_MAX, HF_WEIGHT, INCREMENT_WEIGHT, TUNE_ADAPTATION, TUNE_FILTER
 from ..controllers.sensors import load_sensors, noise_inputs
-from ..sim.simulation import closed_loop_step_function, initial_loop_state, simulate_closed_loop
+from ..sim.simulation import closed_loop_step_function, compiled_loop_step, initial_loop_state, simulate_closed_loop
 
 #: Sharpness of the log-sum-exp peak: it over-estimates the peak by at most log(N)/BETA.
 LSE_BETA = 200.0
@@ -913,12 +913,16 @@ def _validate(config: TuningConfig, prob: TuningProblem, plant: PlantParams, g_b
               g_final: np.ndarray, cost_start_terms: np.ndarray, cost_final_terms: np.ndarray):
     """Case by case on the exact plant: the start and the tuned gains on fresh noise seeds of
     the nominal plant, and the tuned gains on fresh plant samples; what violates a limit."""
+    from ..io import shared
+
     ctrl = prob.controller
     seeds = [VALIDATION_SEED_BASE + k for k in range(max(1, config.validation_seeds))]
     held_out = sample_plants(plant, config.validation_plants, config.seed + 1)
     per_case = len(prob.plants) * config.noise_seeds
-    reports, problems = [], []
-    for k, cnum in enumerate(config.cases):
+
+    def validate(k: int, cnum: int) -> tuple[CaseReport, list[str]]:
+        """Case ``cnum``'s report and what it violates."""
+        problems: list[str] = []
         case = get_case(cnum)
         rb, lb, db, cb, _ = _validation_figures(ctrl, plant, case, g_begin, seeds, config)
         ra, la, da, ca_, after = _validation_figures(ctrl, plant, case, g_final, seeds, config)
@@ -928,21 +932,28 @@ def _validate(config: TuningConfig, prob: TuningProblem, plant: PlantParams, g_b
             h_rms.append(math.inf if r_ is None else r_)
             h_lim.append(math.inf if l_ is None else l_)
         idx = k * per_case  # the nominal plant's first seed's term of this case
-        reports.append(CaseReport(cnum, float(cost_start_terms[idx]), float(cost_final_terms[idx]), rb, ra,
-                                  lb, la, db, da,
-                                  None if not h_rms or not np.isfinite(max(h_rms)) else max(h_rms),
-                                  None if not h_lim or not np.isfinite(max(h_lim)) else max(h_lim), cb, ca_))
+        report = CaseReport(cnum, float(cost_start_terms[idx]), float(cost_final_terms[idx]), rb, ra,
+                            lb, la, db, da,
+                            None if not h_rms or not np.isfinite(max(h_rms)) else max(h_rms),
+                            None if not h_lim or not np.isfinite(max(h_lim)) else max(h_lim), cb, ca_)
         if ra is None:
             bad = next(r for r in after if r.diverged)
-            problems.append(f"case {cnum} diverged on the exact plant ({bad.message})")
-            continue
+            return report, [f"case {cnum} diverged on the exact plant ({bad.message})"]
         true = case.true_plant(plant)
         for r in after:
             if np.max(np.abs(r.x[:, 4])) > true.i_max * (1 + 1e-9):
                 problems.append(f"case {cnum}: peak current {np.max(np.abs(r.x[:, 4])):.4g} A > i_max (seed {r.seed})")
             if np.max(np.abs(r.x[:, 2])) > true.P_max * (1 + 1e-9):
                 problems.append(f"case {cnum}: peak pressure {np.max(np.abs(r.x[:, 2])):.4g} Pa > P_max (seed {r.seed})")
-    return reports, problems
+        return report, problems
+
+    # the cases shared between two processes by their simulated time (~6 s on one core for
+    # the default VDC tuning), the reports in the cases' order; the compiled loop loaded (or
+    # built) here first, so that the two do not both build it
+    if config.jit is None or config.jit:
+        compiled_loop_step(ctrl)
+    done = shared([(get_case(c).duration, lambda k=k, c=c: validate(k, c)) for k, c in enumerate(config.cases)])
+    return [r for r, _ in done], [p for _, ps in done for p in ps]
 
 
 class _Progress(ca.Callback):
