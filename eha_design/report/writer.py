@@ -371,11 +371,14 @@ def _causal_refs(runs: _Runner) -> dict:
     """Case 3's causal LQ references, one per load model."""
     from ..analysis.causal import LOAD_MODELS, causal_reference
 
-    refs = {}
-    for lm in LOAD_MODELS:
+    from ..io import shared
+
+    def sweep(lm: str):
         runs.say(f"case 3: causal LQ reference, load model {lm} ...")
-        refs[lm] = causal_reference(runs.plant, runs.cases[3], load_model=lm, sensors=runs.profile, seed=NOISE_SEED)
-    return refs
+        return causal_reference(runs.plant, runs.cases[3], load_model=lm, sensors=runs.profile, seed=NOISE_SEED)
+
+    # the two sweeps (~2 s each) in two processes
+    return dict(zip(LOAD_MODELS, shared([(1.0, lambda lm=lm: sweep(lm)) for lm in LOAD_MODELS])))
 
 
 def _causal_section(runs: _Runner, refs: dict) -> list[str]:
