@@ -206,6 +206,27 @@ def test_in_parallel_gives_a_value_that_does_not_pickle_from_a_second_try_here()
     assert mine == 1 and value[0] == os.getpid() and callable(value[1])
 
 
+def test_in_parallel_without_a_fork_runs_both_here_in_order(tmp_path, monkeypatch):
+    from eha_design.io import Alongside, in_parallel, shared
+
+    monkeypatch.setattr(Alongside, "forks", staticmethod(lambda: False))
+    order = []
+    assert in_parallel(lambda: order.append("here") or 1, lambda: order.append("there") or 2) == (1, 2)
+    assert order == ["here", "there"]
+    # shared: the values in the jobs' order, whichever process ran each
+    assert shared([(1.0, lambda: "a"), (3.0, lambda: os.getpid()), (2.0, lambda: "c")]) == ["a", os.getpid(), "c"]
+
+
+def test_shared_gives_each_value_in_its_jobs_place_heaviest_first_here():
+    from eha_design.io import Alongside, shared
+
+    if not Alongside.forks():
+        pytest.skip("one core here (or no fork): everything runs here")
+    got = shared([(1.0, os.getpid), (3.0, os.getpid), (2.0, os.getpid)])
+    # the heaviest here; the next to the other process, and the lightest too (3 > 2)
+    assert got[1] == os.getpid() and got[0] == got[2] != os.getpid()
+
+
 def _fail_when_the_child_has_started(marker):
     assert _wait_for(marker), "the child never started"
     raise KeyError("failed here while the child worked")
