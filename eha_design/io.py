@@ -178,11 +178,14 @@ class Alongside:
 
     @staticmethod
     def forks() -> bool:
-        """Whether the work goes to a second process here (fork, and two cores or more)."""
+        """Whether the work goes to a second process here: fork, two cores or more, and this
+        process runs one thread (a fork copies only the calling thread, and a lock another
+        thread held stays locked in the child: a notebook's kernel, for one, runs several)."""
         import multiprocessing as mp
+        import threading
 
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-        return cores >= 2 and "fork" in mp.get_all_start_methods()
+        return cores >= 2 and "fork" in mp.get_all_start_methods() and threading.active_count() == 1
 
     def __enter__(self) -> "Alongside":
         import multiprocessing as mp

@@ -227,6 +227,22 @@ def test_shared_gives_each_value_in_its_jobs_place_heaviest_first_here():
     assert got[1] == os.getpid() and got[0] == got[2] != os.getpid()
 
 
+def test_in_parallel_does_not_fork_a_process_that_runs_another_thread():
+    # (a fork copies only this thread; a lock another one holds would stay locked in the child)
+    import threading
+
+    from eha_design.io import in_parallel
+
+    release = threading.Event()
+    other = threading.Thread(target=release.wait)
+    other.start()
+    try:
+        assert in_parallel(os.getpid, os.getpid) == (os.getpid(), os.getpid())
+    finally:
+        release.set()
+        other.join()
+
+
 def _fail_when_the_child_has_started(marker):
     assert _wait_for(marker), "the child never started"
     raise KeyError("failed here while the child worked")
