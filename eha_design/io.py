@@ -158,7 +158,8 @@ class Alongside:
     """``fn(*args)`` run in a forked child process while the ``with`` block runs in this one
     (``simulate`` draws its figures while it writes its CSV: two cores, each busy ~1 s), and
     waited for at the block's end; its exception, if any, is raised here. Where there is no
-    ``fork`` or a single core, ``fn`` runs here on entering the block, as before.
+    ``fork``, a single core, or another thread in this process (:meth:`forks`), ``fn`` runs
+    here on entering the block, as before.
 
     ``Alongside(prepare=f)`` forks on entering the block too, and the child runs ``f()`` at
     once (its imports: matplotlib's ~0.6 s then overlap the block's own work), but it gets
@@ -239,16 +240,14 @@ class Alongside:
         failure = None
         try:
             if exc_type is not None:  # the block failed (or was interrupted): stop the child
-                self.proc.terminate()
-                self.proc.join()
+                _stop_process(self.proc)
                 return  # and the block's exception goes on
             if self.sender is not None:
                 self.sender.join()
             else:  # nothing was submitted: the child has nothing to do
                 _send_quietly(self.conn, None)
             if self.send_error is not None:  # the child never got its work: stop it
-                self.proc.terminate()
-                self.proc.join()
+                _stop_process(self.proc)
                 raise self.send_error
             try:
                 failure = self.conn.recv()  # the child's last word: None or its exception
@@ -256,8 +255,7 @@ class Alongside:
                 pass
             self.proc.join()
         except BaseException:  # interrupted while waiting
-            self.proc.terminate()
-            self.proc.join()
+            _stop_process(self.proc)
             raise
         finally:
             if self.sender is not None:
@@ -278,8 +276,8 @@ def in_parallel(here, there) -> tuple:
     raise its own error (or give its value): the child's writes are atomic, so nothing it
     left is half-written. When ``here()`` fails or is interrupted, the child is stopped
     (SIGTERM, which it turns into KeyboardInterrupt, so that an atomic write removes its
-    temporary file) and waited for. Without ``fork`` or a second core, ``here()`` then
-    ``there()``, in this process."""
+    temporary file) and waited for. Where :meth:`Alongside.forks` says no (no ``fork``, one
+    core, or another thread running), ``here()`` then ``there()``, in this process."""
     import pickle
     import signal
     import sys
@@ -347,20 +345,45 @@ def _raise_interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
+#: How long a stopped child may take to end after SIGTERM [s] (it turns it into
+#: KeyboardInterrupt and removes its temporary files: milliseconds) before SIGKILL.
+STOP_GRACE_S = 5.0
+
+
+def _stop_process(proc) -> None:
+    """SIGTERM to the ``multiprocessing`` child ``proc``, SIGKILL if it has not ended after
+    :data:`STOP_GRACE_S`, and wait for it: a parent never waits forever for a child."""
+    proc.terminate()
+    proc.join(STOP_GRACE_S)
+    if proc.exitcode is None:
+        proc.kill()
+        proc.join()
+
+
 def _stop_child(pid: int) -> None:
-    """SIGTERM to the forked child ``pid`` and wait for it (once: it may be gone already)."""
+    """:func:`_stop_process` for the forked child ``pid`` of :func:`in_parallel` (once: it may
+    be gone already)."""
     import signal
+    import time
 
     try:
         os.kill(pid, signal.SIGTERM)
     except ProcessLookupError:
         pass
+    deadline, sig = time.monotonic() + STOP_GRACE_S, signal.SIGTERM
     while True:
         try:
-            os.waitpid(pid, 0)
-            return
+            if os.waitpid(pid, os.WNOHANG if sig == signal.SIGTERM else 0)[0]:
+                return
+            if time.monotonic() > deadline:
+                sig = signal.SIGKILL
+                os.kill(pid, sig)
+            else:
+                time.sleep(0.005)
         except ChildProcessError:  # already waited for
             return
+        except ProcessLookupError:
+            continue
         except KeyboardInterrupt:  # a second Ctrl-C while it stops: still wait, then go on
             continue
 
@@ -377,13 +400,14 @@ def _alongside_child(conn, prepare) -> None:
     import signal
     import sys
 
-    working = [True]
+    working, stopped = [True], [False]
 
     def stop(signum, frame) -> None:
         # SIGTERM (the parent stopping it) or SIGINT (the terminal's Ctrl-C), whatever handler
         # the parent had: an interrupt while it works, so that an atomic write removes its
         # temporary file on the way out; nothing once the work is over, so that nothing breaks
         # its last word (seen: a stop while the exception was pickled, and a traceback)
+        stopped[0] = True
         if working[0]:
             raise KeyboardInterrupt
 
@@ -395,6 +419,8 @@ def _alongside_child(conn, prepare) -> None:
             conn.send("ready")
             if prepare is not None:
                 prepare()
+            if stopped[0]:  # the stop's KeyboardInterrupt was swallowed in prepare (seen once
+                raise KeyboardInterrupt  # under load: the child then waited for work forever)
             job = conn.recv()
             if job is not None:
                 fn, args = job

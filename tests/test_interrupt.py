@@ -243,6 +243,51 @@ def test_in_parallel_does_not_fork_a_process_that_runs_another_thread():
         other.join()
 
 
+def _swallowing_prepare(marker):
+    Path(marker).write_text(str(os.getpid()))
+    try:
+        time.sleep(60)
+    except KeyboardInterrupt:  # swallowed, as code deep in an import may (seen once under load:
+        pass  # the child then waited for work forever, and its parent for it)
+
+
+def test_alongside_child_whose_stop_was_swallowed_still_ends(tmp_path):
+    from eha_design.io import Alongside
+
+    if not Alongside.forks():
+        pytest.skip("one core here (or no fork): nothing is prepared ahead")
+    marker = tmp_path / "prepared"
+    with pytest.raises(KeyError):
+        with Alongside(prepare=functools.partial(_swallowing_prepare, marker)) as job:
+            assert _wait_for(marker)
+            time.sleep(0.2)  # into its sleep, where the stop is swallowed (not a timing assertion)
+            raise KeyError("bad input, found while the child prepared")
+    # it ended of itself (the stop remembered), not by the parent's last-resort SIGKILL
+    assert not job.proc.is_alive() and job.proc.exitcode == 1
+
+
+def _deaf(marker):
+    import signal
+
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    Path(marker).write_text(str(os.getpid()))
+    time.sleep(60)
+
+
+def test_in_parallel_kills_a_child_that_ignores_its_stop(tmp_path, monkeypatch):
+    from eha_design import io
+    from eha_design.io import Alongside, in_parallel
+
+    if not Alongside.forks():
+        pytest.skip("one core here (or no fork): nothing runs alongside")
+    monkeypatch.setattr(io, "STOP_GRACE_S", 0.5)
+    marker = tmp_path / "started"
+    with pytest.raises(KeyError):
+        in_parallel(functools.partial(_fail_when_the_child_has_started, marker), functools.partial(_deaf, marker))
+    with pytest.raises(ProcessLookupError):  # killed and reaped
+        os.kill(int(marker.read_text()), 0)
+
+
 def _fail_when_the_child_has_started(marker):
     assert _wait_for(marker), "the child never started"
     raise KeyError("failed here while the child worked")
