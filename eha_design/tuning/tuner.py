@@ -340,7 +340,13 @@ class TuningResult:
 def _compiled_step(controller: SampledController, n_sub: int, jit: bool) -> tuple[ca.Function, ca.Function | None]:
     """The loop's step and its :data:`TUNE_CHUNK`-sample chunk, compiled with their first
     derivatives (IPOPT's gradients call them); ``(step, None)`` without a C compiler."""
-    step = closed_loop_step_function(controller, n_sub, smooth=True)
+    full = closed_loop_step_function(controller, n_sub, smooth=True)
+    # Only what the objective reads leaves the step: the loop state (carried) and the
+    # command. The log and the readings would be stored for every sample and, in the
+    # reverse sweep, split, seeded with zeros and copied back for nothing.
+    ins = full.sx_in()
+    z_next, u = full(*ins)[:2]
+    step = ca.Function(full.name(), ins, ca.cse([z_next, u]), full.name_in(), full.name_out()[:2])
     if not jit:
         return step, None
     try:
