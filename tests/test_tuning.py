@@ -341,8 +341,8 @@ def test_the_oracle_gives_ipopt_casadis_own_numbers_to_the_bit_once_per_point():
                     {"ipopt.print_level": 0, "print_time": False})
     oracle = NLPOracle(f, n)
     calls = []
-    values = oracle._values
-    oracle._values = lambda x: calls.append(1) or values(x)
+    values = oracle._run_values
+    oracle._run_values = lambda x: calls.append(1) or values(x)
     nlp, opts = oracle.nlp()
     f_cb, g_cb = (ca.Function(k, [nlp["x"]], [nlp[k]]) for k in ("f", "g"))
     for x in (prob.x0, prob.x0 + 0.05):
@@ -366,20 +366,22 @@ def test_the_oracle_gives_ipopt_casadis_own_numbers_to_the_bit_once_per_point():
         clear_interrupt()
 
 
-def test_the_compiled_chunks_give_the_sample_by_sample_loops_numbers_to_the_bit():
+def test_the_compiled_chunks_give_the_virtual_machines_numbers_to_the_bit():
     """With a C compiler the tuner's loop runs as a loop of compiled TUNE_CHUNK-sample chunks
     (each with its derivatives). Its costs, constraint and both gradients must be those of
-    the same loop run sample by sample, to the bit, so IPOPT's path does not change; a horizon
-    that is not a multiple of the chunk runs sample by sample."""
+    the same chunks in CasADi's virtual machine (a machine without a compiler, or --no-jit),
+    to the bit, so IPOPT's path does not change. Sample by sample (a horizon that is not a
+    multiple of the chunk): the same values, and gradients that sum the adjoints in another
+    order, so they agree to rounding only."""
     from eha_design.numeric.cache import compiler
     from eha_design.tuning.oracle import NLPOracle
     from eha_design.tuning.tuner import TUNE_CHUNK
 
     if compiler() is None:
-        pytest.skip("no C compiler: the tuner runs CasADi's virtual machine, without chunks")
-    cfg = TuningConfig(controller="pid", cases=(1,), short_horizon=0.0, horizon=0.05, jit=True)
+        pytest.skip("no C compiler: the tuner runs CasADi's virtual machine only")
     answers = []
-    for chunked in (True, False):
+    for jit, chunked in ((True, True), (False, True), (True, False)):
+        cfg = TuningConfig(controller="pid", cases=(1,), short_horizon=0.0, horizon=0.05, jit=jit)
         prob = build_problem(cfg, PLANT)
         assert prob.builder.chunk is not None
         if not chunked:
@@ -388,10 +390,35 @@ def test_the_compiled_chunks_give_the_sample_by_sample_loops_numbers_to_the_bit(
         o = NLPOracle(f, len(prob.x0))
         x = prob.x0 + 0.05
         answers.append((o.values(x), o.gradients(x), np.asarray(f(x)[0]).ravel()))
-    (v1, (dJ1, dg1), c1), (v2, (dJ2, dg2), c2) = answers
+    (v1, (dJ1, dg1), c1), (v2, (dJ2, dg2), c2), (v3, (dJ3, dg3), c3) = answers
     assert np.linalg.norm(dJ1) > 1e-3  # a real gradient
     assert v1 == v2 and np.array_equal(dJ1, dJ2) and np.array_equal(dg1, dg2) and np.array_equal(c1, c2)
+    assert v3 == v1 and np.array_equal(c3, c1)
+    assert np.allclose(dJ3, dJ1, rtol=1e-9, atol=0) and np.allclose(dg3, dg1, rtol=1e-9, atol=0)
     # the horizon's samples are a multiple of the chunk here, so the chunks did run
     from eha_design.sim.cases import get_case
 
     assert get_case(1).truncated(0.05).n_samples % TUNE_CHUNK == 0
+
+
+def test_the_oracles_bound_functions_answer_as_plain_calls():
+    """The oracle evaluates its functions in memory bound once (a plain call allocates the
+    work vector each time); a dense result is read in place, a structurally sparse one
+    goes through CasADi's matrices. Either way: the numbers of a plain call."""
+    import casadi as ca
+
+    from eha_design.tuning.oracle import _Bound
+
+    x = ca.MX.sym("x", 3)
+    dense = ca.Function("dense", [x], [ca.sin(x) * x[0], ca.sumsqr(x)])
+    sparse = ca.Function("sparse", [x], [ca.jacobian(ca.vertcat(x[0] * x[1], x[2] ** 2), x)])
+    assert not sparse.sparsity_out(0).is_dense()
+    for f in (dense, sparse):
+        bound = _Bound(f)
+        assert (bound.evaluate is None) == (f is sparse)
+        for v in (np.array([0.3, -1.2, 2.0]), np.array([1.0, 2.0, 3.0])):
+            got = bound(v.tobytes())
+            want = f.call([v])
+            assert len(got) == len(want)
+            for a, b in zip(got, want):
+                assert np.array_equal(np.atleast_2d(np.asarray(a)), np.atleast_2d(np.asarray(ca.densify(b))))

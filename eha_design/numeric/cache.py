@@ -238,15 +238,17 @@ def compiled(f: ca.Function, flags: tuple[str, ...] = FLAGS, derivatives: bool =
 
 
 def compiled_chunk(step: ca.Function, n: int, flags: tuple[str, ...] = FLAGS,
-                   derivatives: bool = False) -> tuple[ca.Function, ca.Function]:
+                   derivatives: bool = False, chunk: ca.Function | None = None) -> tuple[ca.Function, ca.Function]:
     """``step`` and ``step.mapaccum(n)`` (named ``<step>_chunk``) compiled into one library,
     as :func:`compiled` (``derivatives``: both with their first derivatives). The loop over
     ``n`` samples then runs in C, where CasADi's virtual machine calling the compiled step
     sample after sample costs about as much as the step itself (measured: 6.1 us a sample
     against 3.1 us for the step in C, closed-loop VDC). The load check is the step's: the
     chunk calls that same code (a multi-step chunk on the check's arbitrary input can drift
-    apart in the last bits, where the step does not)."""
-    chunk = step.mapaccum(f"{step.name()}_chunk", int(n))
+    apart in the last bits, where the step does not). ``chunk``: another loop of ``n`` samples
+    over ``step`` in place of the plain ``mapaccum`` (the tuner's returns only what it scores)."""
+    if chunk is None:
+        chunk = step.mapaccum(f"{step.name()}_chunk", int(n))
     fn, loop = _compiled(step, flags, derivatives, (chunk,))
     return fn, loop
 

@@ -38,7 +38,9 @@ class NLPOracle:
         J = ca.sum1(c) / c.numel()
         self.nx, self.lg, self.J, self.g = nx, lg, J, g
         self._values = ca.Function("tune_values", [lg], [J, g])
+        self._run_values = _Bound(self._values)
         self._derivatives: ca.Function | None = None  # built on first use (the costly graph)
+        self._run_derivatives: _Bound | None = None
         self._vx = self._dx = None
         self._v: list[np.ndarray] = []
         self._d: list[np.ndarray] = []
@@ -50,7 +52,7 @@ class NLPOracle:
         """``(J, g)`` at ``x``."""
         key = np.asarray(x, dtype=float).tobytes()
         if key != self._vx:
-            self._v = [float(v.item()) for v in _Bound.of(self, "_values")(key)]
+            self._v = [float(v.item()) for v in self._run_values(key)]
             self._vx = key
         return self._v[0], self._v[1]
 
@@ -62,7 +64,8 @@ class NLPOracle:
                 both = ca.vertcat(self.J, self.g)
                 self._derivatives = ca.Function(
                     "tune_gradients", [self.lg], [ca.jtimes(both, self.lg, ca.DM.eye(2), True).T])
-            D = _Bound.of(self, "_derivatives")(key)[0]
+                self._run_derivatives = _Bound(self._derivatives)
+            D = self._run_derivatives(key)[0]
             self._d = [D[0, :].copy(), D[1, :].copy()]
             self._dx = key
         return self._d[0], self._d[1]
@@ -91,14 +94,6 @@ class _Bound:
             self.buffer, self.evaluate, self.args, self.results = bound_buffers(f)
         except ValueError:  # a structurally sparse result: through CasADi's matrices
             self.evaluate = None
-
-    @staticmethod
-    def of(oracle: "NLPOracle", attr: str) -> "_Bound":
-        key = attr + "_bound"
-        bound = oracle.__dict__.get(key)
-        if bound is None:
-            bound = oracle.__dict__[key] = _Bound(getattr(oracle, attr))
-        return bound
 
     def __call__(self, x: bytes) -> list[np.ndarray]:
         if self.evaluate is None:

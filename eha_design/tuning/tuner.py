@@ -338,8 +338,10 @@ class TuningResult:
 
 # --- problem construction -------------------------------------------------------------------
 def _compiled_step(controller: SampledController, n_sub: int, jit: bool) -> tuple[ca.Function, ca.Function | None]:
-    """The loop's step and its :data:`TUNE_CHUNK`-sample chunk, compiled with their first
-    derivatives (IPOPT's gradients call them); ``(step, None)`` without a C compiler."""
+    """The loop's step and its :data:`TUNE_CHUNK`-sample chunk (:func:`_scored_chunk`), compiled
+    with their first derivatives (IPOPT's gradients call them); without a C compiler (or
+    ``jit`` off) the same two in CasADi's virtual machine: the same graph, so the same
+    numbers to the bit, slower."""
     full = closed_loop_step_function(controller, n_sub, smooth=True)
     # Only what the objective reads leaves the step: the loop state (carried) and the
     # command. The log and the readings would be stored for every sample and, in the
@@ -347,12 +349,27 @@ def _compiled_step(controller: SampledController, n_sub: int, jit: bool) -> tupl
     ins = full.sx_in()
     z_next, u = full(*ins)[:2]
     step = ca.Function(full.name(), ins, ca.cse([z_next, u]), full.name_in(), full.name_out()[:2])
+    chunk = _scored_chunk(step, TUNE_CHUNK)
     if not jit:
-        return step, None
+        return step, chunk
     try:
-        return compiled_chunk(step, TUNE_CHUNK, FLAGS, derivatives=True)
+        return compiled_chunk(step, TUNE_CHUNK, FLAGS, derivatives=True, chunk=chunk)
     except RuntimeError:  # no C compiler: the CasADi VM is slower but gives the same numbers
-        return step, None
+        return step, chunk
+
+
+def _scored_chunk(step: ca.Function, n: int) -> ca.Function:
+    """``chunk(z0, r, F_true, F_meas, w, g, q, p) -> (z_end, Y, U)``: ``n`` samples of the
+    tuner's ``step``, returning the state at the end (carried to the next chunk) and, per
+    sample, only the scored rows (:data:`SCORED_ROWS`) and the command. A plain ``mapaccum``
+    returns every sample's whole state (93 rows for VDC under typical sensors), which the
+    tuner's graph gathered, sliced, and in the reverse sweep split and copied back
+    (memmove was 12 % of a gradient's profile)."""
+    acc = step.mapaccum(f"{step.name()}_acc", n)
+    args = [ca.MX.sym(step.name_in(k), step.size1_in(k), 1 if k in (0, 5, 6, 7) else n) for k in range(step.n_in())]
+    Z, U = acc(*args)
+    return ca.Function(f"{step.name()}_chunk", args, [Z[:, -1], Z[list(SCORED_ROWS), :], U],
+                       step.name_in(), ["z_end", "y", "u"])
 
 
 class _Builder:
@@ -463,8 +480,10 @@ class _Builder:
             gs, qs = ca.MX.sym("g", loop.size1_in(5)), ca.MX.sym("q", loop.size1_in(6))
             ps = ca.MX.sym("P", loop.size1_in(7), n_runs)
             w1, p1 = ca.MX.sym("w", ws.size1(), N), ca.MX.sym("p", ps.size1())
-            Z, U = loop(zs, rs, fs, fs, w1, gs, qs, p1)[:2]
-            one = ca.Function("run_plant", [zs, rs, fs, w1, gs, qs, p1], [Z[list(SCORED_ROWS), :], U])
+            out = loop(zs, rs, fs, fs, w1, gs, qs, p1)
+            # the chunked loop returns the scored rows itself (_scored_chunk), the step's the whole state
+            Y, U = (out[1], out[2]) if len(out) == 3 else (out[0][list(SCORED_ROWS), :], out[1])
+            one = ca.Function("run_plant", [zs, rs, fs, w1, gs, qs, p1], [Y, U])
             y, u = (one.map(n_runs, "thread", THREADS) if n_runs > 1 else one)(zs, rs, fs, ws, gs, qs, ps)
             outs = []
             for j in range(n_runs):
