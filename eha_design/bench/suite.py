@@ -218,6 +218,37 @@ def bench_simulate_command(repeat: int = 3) -> Timing:
         shutil.rmtree(out, ignore_errors=True)
     return Timing("simulate command (Case 1, VDC, warm cache, files included)", warm.runs,
                   f"first run (fills the cache if it was empty) {first.median:.2f} s")
+def bench_tune_command(repeat: int = 3) -> Timing:
+    """``eha-design tune --controller vdc`` (the default cases) and the same with ``--robust 3``
+    from the shell, warm cache (a first untimed run of each fills it): the tuner's wall times
+    as a user meets them, process start, validation and the gains file included."""
+    import os
+    import shutil
+    import subprocess
+    import tempfile
+
+    folder = tempfile.mkdtemp(prefix="eha_design_bench_tune_")
+    base = [sys.executable, "-m", "eha_design", "tune", "--controller", "vdc"]
+
+    def command(extra: list[str]) -> Callable[[], None]:
+        out = os.path.join(folder, "gains.json")
+        return lambda: subprocess.run(base + extra + ["--out", out], check=True, capture_output=True,
+                                      env=os.environ.copy())
+
+    try:
+        timings = {}
+        for label, extra in (("nominal", []), ("robust 3", ["--robust", "3"])):
+            print(f"  tune {label}: a first run fills the cache ...", file=sys.stderr, flush=True)
+            command(extra)()
+            print(f"  tune {label}: {repeat} timed run(s) ...", file=sys.stderr, flush=True)
+            timings[label] = time_runs(label, command(extra), repeat)
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+    robust = timings["robust 3"]
+    return Timing("tune --controller vdc (default cases, warm cache, from the shell)", timings["nominal"].runs,
+                  f"with --robust 3: median {robust.median:.1f} s ({', '.join(f'{t:.1f}' for t in robust.runs)})")
+
+
 def bench_montecarlo(repeat: int = 1, samples: int = 32, duration: float | None = None) -> Timing:
     """Monte-Carlo throughput: campaigns of ``samples`` runs of Case 1 (2 s; ``duration`` cuts
     it) with VDC (shipped gains, typical sensors, default spread) on a local Dask cluster of 1
@@ -269,6 +300,7 @@ def bench_montecarlo(repeat: int = 1, samples: int = 32, duration: float | None 
 
 BENCHMARKS: dict[str, Callable[..., Timing]] = {
     "verify": bench_verify, "simulate": bench_simulate, "export": bench_export_step, "tune": bench_tune,
-    "loop": bench_loop, "cache": bench_cache, "simulate-command": bench_simulate_command, "montecarlo": bench_montecarlo}
+    "loop": bench_loop, "cache": bench_cache, "simulate-command": bench_simulate_command, "tune-command": bench_tune_command,
+    "montecarlo": bench_montecarlo}
 #: Benchmarks that run when none is named (tune and montecarlo take minutes: ask for them by name).
 DEFAULT_BENCHMARKS = ("verify", "simulate", "loop", "export")
