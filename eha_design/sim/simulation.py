@@ -90,6 +90,11 @@ def rk4_step(f: ca.Function, h: float, n_sub: int) -> ca.Function:
         k3 = f(xk + dt / 2 * k2, u, F, p)
         k4 = f(xk + dt * k3, u, F, p)
         xk = xk + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    # Common subexpressions merged: every stage recomputed the plant's terms in the parameters
+    # alone (the smooth surrogate's exp and log among them). The same operations on the same
+    # operands, so the same numbers (checked bit-equal), in fewer instructions (RK4 x 5:
+    # smooth 2119 -> 1130, exact 1354 -> 1031; the tuner's loop step 3303 -> 2313, its exp
+    # 118 -> 42 and log 80 -> 4).
     return ca.Function("plant_sample", [x, u, F, p], [ca.cse(xk)], ["x", "u", "F_e", "p"], ["x_next"])
 
 
@@ -237,6 +242,7 @@ def rosenbrock_step(f: ca.Function, h: float, n_sub: int, tableau: RosenbrockTab
             b = fi + sum((tableau.c[i][j] / dt * stages[j] for j in range(i)), ca.SX.zeros(nx))
             stages.append(_lu_solve(L, U, b))
         xk = xk + sum((tableau.m[i] * stages[i] for i in range(s)), ca.SX.zeros(nx))
+    # common subexpressions merged, as in rk4_step
     return ca.Function("plant_sample", [x, u, F, p], [ca.cse(xk)], ["x", "u", "F_e", "p"], ["x_next"])
 
 
@@ -486,14 +492,11 @@ def closed_loop_step_function(
         u_applied = line[0] if n_d else u
         x_next = plant_step(x, u_applied, F_true, p)
         parts = [x_next, c_next] + ([s_next] if n_lp else []) + [line[k] for k in range(1, n_d)] + ([u] if n_d else [])
-        # Common subexpressions merged: every RK4 stage recomputed the plant's terms in the
-        # parameters alone (the smooth surrogate's exp and log among them), and the sensors,
-        # controller and plant repeat others. The same operations on the same operands, so
-        # the same numbers (checked bit-equal), in fewer instructions (tuning loop, VDC,
-        # typical sensors, smooth RK4 x 5: 3303 -> 2313, its exp 118 -> 42 and log 80 -> 4).
-        outs = [ca.vertcat(*parts), u, log, y]
+        # (No common-subexpression pass over the whole step: its parts have had theirs, the
+        # plant's sample map and the controller's step, and one more found 5 of 4 233
+        # instructions (VDC, typical sensors, RK4 x 10) at 40-50 ms a build.)
         return ca.Function(
-            "loop_step", [z, r, F_true, F_meas, w, g, q, p], ca.cse(outs) if sym is ca.SX else outs,
+            "loop_step", [z, r, F_true, F_meas, w, g, q, p], [ca.vertcat(*parts), u, log, y],
             ["z", "r", "F_true", "F_meas", "w", "g", "q", "p"], ["z_next", "u", "log", "y"],
         )
     raise RuntimeError("unreachable")  # pragma: no cover
