@@ -10,7 +10,10 @@ from scipy.linalg import expm
 from eha_design import CaseError, builtin_plant
 from eha_design.plant.drive import TS_DEFAULT
 from eha_design.sim.cases import (
+    CASE3_LOAD_CUTOFF_HZ,
+    CASE3_LOAD_ORDER,
     CASE3_LOAD_STD,
+    CASE3_SEED,
     CASE5_TRUE_PLANT_FACTORS,
     OMEGA_PREFILTER,
     WINDOW_START_DEFAULT,
@@ -150,3 +153,30 @@ def test_truncated_case():
     with pytest.raises(CaseError):
         get_case(1).truncated(3.0)
     assert math.isclose(c.duration, 0.5)
+
+
+def test_case3_load_comes_from_the_cache_to_the_bit(tmp_path):
+    """The random load is kept in the on-disk cache: a second process reads it without
+    importing scipy.signal (1.2 s), and the numbers are those computed, to the bit, with the
+    cache on or off."""
+    import os
+    import subprocess
+    import sys
+
+    from eha_design.sim.cases import _filtered_noise
+
+    code = ("import sys, numpy as np; from eha_design.sim.cases import get_case; "
+            "np.save(sys.argv[1], get_case(3).F_load); print('scipy.signal' in sys.modules)")
+    env = {**os.environ, "EHA_DESIGN_CACHE_DIR": str(tmp_path / "cache")}
+    env.pop("EHA_DESIGN_NO_CACHE", None)
+    seen = []
+    for k, extra in enumerate(({}, {}, {"EHA_DESIGN_NO_CACHE": "1"})):
+        out = tmp_path / f"F{k}.npy"
+        run = subprocess.run([sys.executable, "-c", code, str(out)], env={**env, **extra},
+                             capture_output=True, text=True, check=True)
+        seen.append((run.stdout.strip(), np.load(out)))
+    assert [s for s, _ in seen] == ["True", "False", "True"]  # built, read from the cache, built
+    want = _filtered_noise(len(seen[0][1]), TS_DEFAULT, CASE3_LOAD_STD, CASE3_LOAD_CUTOFF_HZ,
+                           CASE3_LOAD_ORDER, CASE3_SEED)
+    for _, F in seen:
+        assert np.array_equal(F, want)

@@ -234,7 +234,24 @@ def random_load(n: int, Ts: float, std: float = CASE3_LOAD_STD,
     ``n_burn`` = 1 s of samples are dropped so the filter is stationary at ``t = 0``; the
     result is scaled so that its sample standard deviation over the ``n`` samples is
     exactly ``std`` (its sample mean is left as drawn).
+
+    The realisation is kept in the on-disk cache (:func:`eha_design.numeric.cache.stored`,
+    keyed by the arguments and NumPy's and SciPy's versions): importing ``scipy.signal``
+    alone took 1.2 s, paid by every ``tune`` (its cases are checked first) and every run of
+    Case 3. The cached numbers are the computed ones to the bit (JSON keeps a float's
+    shortest exact repr).
     """
+    from importlib.metadata import version
+
+    from ..numeric.cache import stored
+
+    args = (int(n), float(Ts), float(std), float(cutoff_hz), int(order), int(seed))
+    key = [repr(args), np.__version__, version("scipy")]
+    return np.array(stored("random_load", key, lambda: {"F": _filtered_noise(*args).tolist()})["F"])
+
+
+def _filtered_noise(n: int, Ts: float, std: float, cutoff_hz: float, order: int, seed: int) -> np.ndarray:
+    """:func:`random_load`'s computation."""
     from scipy import signal
 
     n_burn = int(round(1.0 / Ts))
