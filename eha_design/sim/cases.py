@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Mapping
 
 import numpy as np
@@ -241,13 +242,22 @@ def random_load(n: int, Ts: float, std: float = CASE3_LOAD_STD,
     Case 3. The cached numbers are the computed ones to the bit (JSON keeps a float's
     shortest exact repr).
     """
+    args = (int(n), float(Ts), float(std), float(cutoff_hz), int(order), int(seed))
+    return _stored_load(args).copy()
+
+
+@lru_cache(maxsize=8)
+def _stored_load(args: tuple) -> np.ndarray:
+    """:func:`random_load`'s realisation from the on-disk cache, read once a process (a
+    ``tune`` asks for Case 3 four times; each read and checksum took ~25 ms), read-only."""
     from importlib.metadata import version
 
     from ..numeric.cache import stored
 
-    args = (int(n), float(Ts), float(std), float(cutoff_hz), int(order), int(seed))
     key = [repr(args), np.__version__, version("scipy")]
-    return np.array(stored("random_load", key, lambda: {"F": _filtered_noise(*args).tolist()})["F"])
+    F = np.array(stored("random_load", key, lambda: {"F": _filtered_noise(*args).tolist()})["F"])
+    F.flags.writeable = False
+    return F
 
 
 def _filtered_noise(n: int, Ts: float, std: float, cutoff_hz: float, order: int, seed: int) -> np.ndarray:
