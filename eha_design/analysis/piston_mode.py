@@ -3,9 +3,10 @@
 The load mass on the oil spring of the cylinder is the plant's piston mode (about 550 Hz on
 li2018). Its damping is the slope of the friction law, ``dF_f/dv``, plus ``B_e``. That
 slope is negative on the Stribeck branch, between the tanh smoothing velocity ``beta``
-and a few ``alpha``, and it can outweigh every other damping term. Then the mode grows
-after every velocity reversal, whatever the controller does. Every controller's error
-shows this as a burst at the mode frequency after each reversal.
+and a few ``alpha``, and it can outweigh every other damping term. Then the open-loop
+mode grows while the piston passes the branch, after every velocity reversal; a
+controller's error shows it as a burst at the mode frequency when the controller does
+not act on it while it is still small.
 
 The controller can act on the mode only through the motor and the pump, whose flow at
 the mode frequency is small. This module measures both facts from the linearised plant
@@ -18,9 +19,23 @@ the mode frequency is small. This module measures both facts from the linearised
   ``|c| omega X / A_e``; the drive builds pressure at the mode frequency through the
   motor and pump alone (the piston held), at ``|P_e / u_e|`` pascal per volt.
 
-A user reads from it how much of the tracking error no controller within the bus voltage
-can remove, and can compare another actuator.
+The cost is linear in the amplitude: an oscillation that has grown to a micrometre takes
+hundreds of volts to damp (more than the bus on li2018), one of a nanometre a fraction of a
+volt. So the burst is not a floor of the drive's authority. A controller that sees the mode
+early keeps it from growing. Measured on li2018, Case 1:
+
+* the preview optimum (:mod:`eha_design.analysis.bound`, ``eha-design bound --case 1
+  --duration 0.5 --window-start 0.2``, through the reversal at 0.25 s) tracks to 0.0005 um
+  RMS, never at the bus voltage;
+* the causal LQ tracker (``eha-design causal --case 1``) reaches 0.77 um with every state
+  measured exactly, and 2.2 um with the ``typical`` sensors within 0.5 % of the window at
+  the bus voltage.
+
+What lets the mode grow is what the sensors hide: a 1 um encoder step, and pressure noise
+against the mode's pressure swing. A user reads from this module how large an oscillation
+the bus voltage can still damp once grown, and can compare another actuator.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -107,7 +122,8 @@ class PistonModeSweep:
                 f"{f.growth_rate:.3g} 1/s at {f.frequency_hz:.0f} Hz; damping 1 um of it takes "
                 f"{self.pressure_per_um / 1e3:.3g} kPa of pressure, about {self.volts_per_um:.0f} V "
                 f"of command at that frequency; within the {self.u_max:g} V bus the drive damps at most "
-                f"about {self.damped_at_most_m * 1e6:.2g} um of it")
+                f"about {self.damped_at_most_m * 1e6:.2g} um of it once grown (less costs "
+                f"proportionally less: a controller that acts early keeps it small)")
 
 
 def piston_mode_sweep(plant: PlantParams, velocities=DEFAULT_VELOCITIES) -> PistonModeSweep:

@@ -15,8 +15,9 @@ def add(sub: argparse._SubParsersAction) -> None:
         description="Linearise the plant at a sweep of piston speeds and report the fastest mode's "
         "growth rate and frequency, the band of speeds where it grows (the friction law's falling "
         "Stribeck branch), and the pressure and command voltage that damp 1 um of it "
-        "(eha_design.analysis.piston_mode). A growing mode bursts after every velocity reversal, "
-        "whatever the controller. Exit 0; 2 on bad input.",
+        "(eha_design.analysis.piston_mode). A growing mode bursts after every velocity reversal "
+        "unless the controller acts on it while it is small (the cost is linear in the amplitude). "
+        "Exit 0; 2 on bad input.",
     )
     p.add_argument("--plant", default=None, metavar="FILE", help="plant TOML (default: li2018)")
     p.add_argument("--json", action="store_true", help="print the sweep as JSON")

@@ -415,7 +415,7 @@ def _piston_mode_section(runs: _Runner) -> list[str]:
 
     md = ["### Why the error bursts after every velocity reversal", "",
           "Every controller's error shows a burst at the piston mode's frequency after each "
-          "reversal. The plant itself is unstable there: on the friction law's falling Stribeck "
+          "reversal. The open-loop plant is unstable there: on the friction law's falling Stribeck "
           "branch, the load's damping is negative. The plant linearised at each piston speed "
           "(`eha_design.analysis.piston_mode`) gives:", ""]
     for label, plant in (("nominal plant", runs.plant), ("Case 5 true plant", runs.cases[5].true_plant(runs.plant))):
@@ -425,10 +425,12 @@ def _piston_mode_section(runs: _Runner) -> list[str]:
             md.append(f"  The pressure sensor's noise ({runs.profile.name}) is "
                       f"{runs.profile.signals['P_e'].noise / 1e3:g} kPa." if "P_e" in runs.profile.measured
                       else "  The pressure is not measured.")
-    md += ["", "So part of every controller's error here is beyond what the drive can damp within "
-           "the bus voltage, seen through these sensors (an estimate from the linearised plant). "
-           "The causal LQ tracker, which knows the plant, shows the same bursts "
-           "(`eha-design causal --case 1`).", ""]
+    md += ["", "The cost of damping is linear in the amplitude: the drive cannot damp a burst once it "
+           "has grown to micrometres, but it can keep it small by acting early, which takes seeing it "
+           "through these sensors (an estimate from the linearised plant). The preview optimum "
+           "(`eha-design bound`) and the causal LQ tracker with every state measured exactly "
+           "(`eha-design causal --case 1 --sensors ideal`) track through the reversals far closer "
+           "than under these sensors (measured in `eha_design.analysis.piston_mode`).", ""]
     return md
 
 
