@@ -214,6 +214,25 @@ def test_vdc_composite_update_is_held_off_while_tuning_and_written_back():
     assert {n: r.gains.values[n] for n in kept} == kept
 
 
+def test_vdc_composite_update_can_be_optimised_in_the_loop():
+    """With ``composite_in_loop`` nothing is held off: the optimised loop is the validated one
+    (the composite update on), the gammas are still not decision variables, and the gains'
+    recorded command carries the option."""
+    from eha_design.tuning.tuner import _tune_command
+
+    cfg = TuningConfig(controller="vdc", composite_in_loop=True, **FAST)
+    prob = build_problem(cfg, PLANT)
+    names = prob.controller.gain_names
+    assert prob.kept == {}
+    assert prob.builder.ctrl.options["composite"] is True
+    assert not any(n.startswith("gamma_") for n in prob.names)
+    assert all(prob.g_start[k] == starting_gains("vdc", PLANT).values[n] for k, n in enumerate(names)
+               if n.startswith("gamma_"))
+    assert any(prob.g_start[k] > 0 for k, n in enumerate(names) if n.startswith("gamma_"))
+    assert "--composite-in-loop" in _tune_command(cfg, PLANT)
+    assert "--composite-in-loop" not in _tune_command(TuningConfig(controller="vdc", **FAST), PLANT)
+
+
 def test_cli_notes_a_case_the_tuning_made_worse():
     """The tune command says which case validates worse than the start, and what to try."""
     from eha_design.cli.tune import validation_notes
@@ -225,6 +244,15 @@ def test_cli_notes_a_case_the_tuning_made_worse():
     assert len(notes) == 1 and "case 4" in notes[0] and "4.59 um against 0.189 um" in notes[0]
     assert "--derivatives filter" in notes[0]
     assert "--horizon" in validation_notes(r, TuningConfig(controller="pid"))[0]
+    # whole cases already: no advice to lengthen them; with the composite update held off
+    # while optimising (gains that have it on), that is named and the option to keep it on offered
+    gains = starting_gains("vdc", PLANT)
+    held = TuningResult("max_iter", "", gains, -10.0, -11.0, cases, 11, 1.0)
+    whole = validation_notes(held, TuningConfig(controller="vdc", horizon=None))[0]
+    assert "--horizon" not in whole and "tuning horizons" not in whole
+    assert "held off while optimising" in whole and whole.endswith("try --composite-in-loop")
+    assert "held off" not in validation_notes(held, TuningConfig(controller="vdc", horizon=None,
+                                                                 composite_in_loop=True))[0]
 
 
 def test_noise_seeds_are_runs_of_their_own():

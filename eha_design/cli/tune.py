@@ -49,6 +49,9 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--noise-seeds", type=int, default=2, metavar="K",
                    help="noise realisations per case and plant while optimising "
                    f"(default 2, at most {MAX_NOISE_SEEDS})")
+    p.add_argument("--composite-in-loop", action="store_true",
+                   help="VDC: optimise the loop with the composite update on, as it is validated (default: "
+                   "held off while optimising; worth it with whole cases, --horizon 0, on an uncertain plant)")
     p.add_argument("--increment-weight", type=finite_float, default=None,
                    help=f"weight of the squared voltage increments (per {DU_REF:g} V) in the cost "
                    f"(default {INCREMENT_WEIGHT:g})")
@@ -86,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
                        short_horizon=args.short_horizon, derivatives=args.derivatives,
                        tune_filter=args.tune_filter, tune_adaptation=args.tune_adaptation, jit=not args.no_jit,
                        sensors=args.sensors, noise_seeds=args.noise_seeds,
+                       composite_in_loop=args.composite_in_loop,
                        **{k: v for k, v in (("increment_weight", args.increment_weight),
                                             ("hf_weight", args.hf_weight), ("hf_max", args.hf_max),
                                             ("at_limit_max", args.at_limit_max)) if v is not None})
@@ -166,8 +170,24 @@ def validation_notes(result, cfg) -> list[str]:
     ``tests/data/small_eha.toml``, case 4 0.189 -> 4.59 um, a saturated start-up; with
     ``--derivatives filter`` 1.01 -> 0.383 um).
     """
-    hint = ("try --derivatives filter" if cfg.controller == "vdc" and cfg.derivatives == "exact"
-            else "try a longer --horizon (0: whole cases)")
+    from ..tuning.tuner import UNTUNED_OFF
+
+    # What the optimised loop left out that the validation has: name only what applies.
+    gains = result.gains or result.candidate
+    held = sorted(n for n, v in (gains.values.items() if gains is not None else ())
+                  if n.startswith(UNTUNED_OFF) and v != 0 and not cfg.composite_in_loop)
+    causes = (["the tuning horizons"] if cfg.horizon is not None else []) + ["the noise seeds", "the smoothed plant"]
+    if held:
+        causes.append(f"the composite update ({', '.join(held)}, held off while optimising)")
+    missed = ", ".join(causes[:-1]) + " or " + causes[-1]
+    if cfg.controller == "vdc" and cfg.derivatives == "exact":
+        hint = "try --derivatives filter"
+    elif cfg.horizon is not None:
+        hint = "try a longer --horizon (0: whole cases)"
+    elif held and cfg.controller == "vdc":  # whole cases already: the update can identify there
+        hint = "try --composite-in-loop"
+    else:
+        hint = "try other --cases or --noise-seeds, or another --start"
     def words(c) -> str:
         if c.rms_after_m is None:
             return "the tuned gains diverge on it where the start did not"
@@ -178,5 +198,4 @@ def validation_notes(result, cfg) -> list[str]:
         return (f"the tuned gains track it worse than the start on the whole case "
                 f"({c.rms_after_m * 1e6:.4g} um against {c.rms_before_m * 1e6:.4g} um)")
 
-    return [f"note: case {c.case}: {words(c)}: the tuning horizons, the noise seeds or the smoothed "
-            f"plant miss it; {hint}" for c in result.cases if c.worse]
+    return [f"note: case {c.case}: {words(c)}: {missed} miss it; {hint}" for c in result.cases if c.worse]

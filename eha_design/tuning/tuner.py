@@ -182,6 +182,9 @@ class TuningConfig:
         a built-in name or a file); the controller is built for it (with the estimators it needs).
     noise_seeds : int
         Noise realisations per (case, plant) while optimising (seeds ``TUNE_SEED_BASE + k``).
+    composite_in_loop : bool
+        VDC: optimise the loop with the composite update on, as it is validated; by default it
+        is held off while optimising (:data:`UNTUNED_OFF`). Its gains are not tuned either way.
     increment_weight : float
         Weight of ``mean((du / DU_REF)^2)``, the voltage's sample-to-sample increments
         against :data:`DU_REF` (one unit = a tenfold tracking error).
@@ -227,6 +230,7 @@ class TuningConfig:
     max_time: float = 3600.0
     sensors: str = "typical"
     noise_seeds: int = 2
+    composite_in_loop: bool = False
     increment_weight: float = INCREMENT_WEIGHT
     hf_weight: float = HF_WEIGHT
     hf_max: float | None = None
@@ -644,7 +648,13 @@ def check_cases_feasible(cases: Sequence[int], plants: Sequence[PlantParams]) ->
 #: jitter to the cost; measured (li2018, cases 1-4, exact derivatives, 30 iterations),
 #: validated with it on: tuned with it on, Case 1 0.047 um and Case 4 2.70 um; tuned
 #: with it off, 0.042 and 0.249 um. The optimised loop is built without it
-#: (``vdc_controller(composite=False)``).
+#: (``vdc_controller(composite=False)``). Case 5's true plant is not the nominal one, and
+#: over its whole 4 s the update does identify: measured from the shipped gains, typical
+#: sensors, ``--cases 5 --horizon 0 --max-iter 15``, validated (2 fresh seeds) 5.489 um before,
+#: 6.685 um tuned with it held off, 5.181 um tuned with it on (``TuningConfig.composite_in_loop``).
+#: At the default 0.6 s horizons, all five cases, the shipped command gave Case 1/3/5
+#: 3.07/16.3/5.95 um with it on against 2.92/14.1/5.51 um held off (``simulate``, seed 0),
+#: so off stays the default.
 UNTUNED_OFF = ("gamma_",)
 #: How far [decades] a starting gain may lie from the starting-gain rule's for the plant. The
 #: tuner searches ``TuningConfig.decades`` (2) around its start, so from further away it
@@ -688,7 +698,8 @@ def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | Non
     profile = load_sensors(config.sensors)
     ctrl = get_controller(config.controller, sensors=profile, **opts)
     g0 = np.asarray(start.vector(ctrl.gain_names), dtype=float)
-    kept = {k: float(g0[k]) for k, n in enumerate(ctrl.gain_names) if n.startswith(UNTUNED_OFF)}
+    kept = ({} if config.composite_in_loop else
+            {k: float(g0[k]) for k, n in enumerate(ctrl.gain_names) if n.startswith(UNTUNED_OFF)})
     g0[list(kept)] = 0.0
     tun, adapt = _tunable_indices(ctrl, config)
     # The optimised loop leaves the held-off update out of the graph (the same values,
@@ -888,6 +899,7 @@ def _tune_command(config: TuningConfig, plant: PlantParams) -> str:
             + (f" --plant {plant.source}" if plant.source != "li2018" else "")
             + f" --sensors {config.sensors}"
             + (f" --noise-seeds {config.noise_seeds}" if config.noise_seeds != TuningConfig.noise_seeds else "")
+            + (" --composite-in-loop" if config.composite_in_loop else "")
             + (f" --increment-weight {config.increment_weight:g}"
                if config.increment_weight != TuningConfig.increment_weight else "")
             + (f" --hf-weight {config.hf_weight:g}" if config.hf_weight != TuningConfig.hf_weight else "")
