@@ -51,7 +51,7 @@ def add(sub: argparse._SubParsersAction) -> None:
                    f"(default 2, at most {MAX_NOISE_SEEDS})")
     p.add_argument("--composite-in-loop", action="store_true",
                    help="VDC: optimise the loop with the composite update on, as it is validated (default: "
-                   "held off while optimising; worth it with whole cases, --horizon 0, on an uncertain plant)")
+                   "held off while optimising; worth it with whole cases, --horizon 0, on an uncertain plant; ignored by pid, rsmc)")
     p.add_argument("--increment-weight", type=finite_float, default=None,
                    help=f"weight of the squared voltage increments (per {DU_REF:g} V) in the cost "
                    f"(default {INCREMENT_WEIGHT:g})")
@@ -188,6 +188,7 @@ def validation_notes(result, cfg) -> list[str]:
         hint = "try --composite-in-loop"
     else:
         hint = "try other --cases or --noise-seeds, or another --start"
+
     def words(c) -> str:
         if c.rms_after_m is None:
             return "the tuned gains diverge on it where the start did not"

@@ -899,7 +899,7 @@ def _tune_command(config: TuningConfig, plant: PlantParams) -> str:
             + (f" --plant {plant.source}" if plant.source != "li2018" else "")
             + f" --sensors {config.sensors}"
             + (f" --noise-seeds {config.noise_seeds}" if config.noise_seeds != TuningConfig.noise_seeds else "")
-            + (" --composite-in-loop" if config.composite_in_loop else "")
+            + (" --composite-in-loop" if config.composite_in_loop and config.controller == "vdc" else "")
             + (f" --increment-weight {config.increment_weight:g}"
                if config.increment_weight != TuningConfig.increment_weight else "")
             + (f" --hf-weight {config.hf_weight:g}" if config.hf_weight != TuningConfig.hf_weight else "")
