@@ -80,14 +80,34 @@ def sweeps():
 def test_sweep_reports_its_best_run_within_the_limits(sweeps):
     plant, case, refs = sweeps
     for ref in refs.values():
-        assert len(ref.runs) == 2 and all(r.status == "ok" for r in ref.runs)
-        assert ref.best.rms_m == min(r.rms_m for r in ref.runs)
+        assert len(ref.runs) == 2 and all(r.status != "diverged" for r in ref.runs)
+        # the least error among the runs rated ok; only when there is none, among all
+        rated_ok = [r for r in ref.runs if r.status == "ok"]
+        assert ref.deployable == bool(rated_ok)
+        assert ref.best.rms_m == min(r.rms_m for r in (rated_ok or ref.runs))
         tr = ref.trajectory
         e = (tr.x[:, 0] - tr.x_ref)[case.window]
         assert ref.best.rms_m == pytest.approx(np.sqrt(np.mean(e**2)), rel=1e-12)
         assert np.max(np.abs(tr.u)) <= plant.u_max
         assert np.max(np.abs(tr.x[:, 4])) <= plant.i_max
         assert np.max(np.abs(tr.x[:, 2])) <= plant.P_max
+
+
+def test_the_best_setting_is_one_a_user_could_deploy():
+    """A setting that chatters is not the reference even where its error is smaller.
+    Measured, Case 1 under typical sensors: rho 20 1.88 um, chattering (5.5 % at the bus);
+    rho 1600 2.83 um, rated ok."""
+    ref = causal.causal_reference(builtin_plant(), get_case(1), (20.0, 1600.0), (0.1,), "spectrum",
+                                  sensors="typical")
+    low, high = ref.runs
+    assert low.status == "chattering" and high.status == "ok" and low.rms_m < high.rms_m
+    assert ref.deployable and ref.best == high
+    tr = ref.trajectory
+    e = (tr.x[:, 0] - tr.x_ref)[get_case(1).window]
+    assert ref.best.rms_m == pytest.approx(np.sqrt(np.mean(e**2)), rel=1e-12)  # the best's own run
+    # with the deployable setting left out, the least error is reported, and said to be no such one
+    alone = causal.causal_reference(builtin_plant(), get_case(1), (20.0,), (0.1,), "spectrum", sensors="typical")
+    assert not alone.deployable and alone.best.rho == 20.0
 
 
 def test_knowing_the_load_spectrum_helps(sweeps):
@@ -152,7 +172,7 @@ def test_mpc_run_within_the_limits_and_no_worse_than_lq():
     lq = causal.causal_reference(plant, case, (30.0,), (0.1,), "spectrum")
     mpc = causal.causal_reference(plant, case, (30.0,), (0.1,), "spectrum", horizon=20)
     tr = mpc.trajectory
-    assert mpc.horizon == 20 and mpc.best.status == "ok" and mpc.best.qp_fallbacks == 0
+    assert mpc.horizon == 20 and mpc.best.status != "diverged" and mpc.best.qp_fallbacks == 0
     assert np.max(np.abs(tr.u)) <= plant.u_max
     assert np.max(np.abs(tr.x[:, 4])) <= plant.i_max
     # The MPC handles the limits the LQ only clips. Measured on this piece: 5.09 um against

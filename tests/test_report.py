@@ -29,7 +29,7 @@ def test_report_quick(tmp_path):
     assert "**pass**" in md  # the C replay check ran and passed
     # Case 3 beside both causal LQ references, each with a number (not "diverged")
     for lm in ("spectrum", "persistent"):
-        assert re.search(rf"\| causal LQ, {lm} load model \(rho [0-9.]+, q_v [0-9.]+\) \| [0-9.]+ \|", md), lm
+        assert re.search(rf"\| causal LQ, {lm} load model \(rho [0-9.]+, q_v [0-9.]+[^)]*\) \| [0-9.]+ \|", md), lm
     # why the error bursts: the piston-mode section, with the sweep's numbers for both plants
     from eha_design.analysis.piston_mode import piston_mode_sweep
     from eha_design.plant.params import builtin_plant

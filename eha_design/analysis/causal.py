@@ -29,7 +29,14 @@ model-predictive form (:func:`simulate_mpc`): the same cost over ``N`` samples w
 cost-to-go at the end, within the bus voltage and the current limit, solved as a QP at
 every sample; without active limits it moves exactly as the LQ does. Either figure is a
 reference ("a causal controller with this knowledge reaches this"), not a bound. The best
-over a sweep of ``rho`` and ``q_v`` is reported, each setting's run beside it.
+over a sweep of ``rho`` and ``q_v`` is reported, each setting's run beside it. The best is
+the least error among the settings a user could deploy, those whose run
+:mod:`eha_design.sim.metrics` rates ``"ok"``: a setting that holds the voltage at the bus for
+more than :data:`~eha_design.sim.metrics.AT_LIMIT_FLAG` of the window, or chatters, is not held
+against a controller that does neither (measured on Case 3 under ``typical`` sensors: the least
+error, 4.2 um, sat at the bus 17.6 % of the window and chattered; the best ``"ok"`` one,
+10.4 um at rho 12800: :data:`RHO_DEFAULT`). Only when no setting is rated ``"ok"`` is the
+least error of all reported, and said so.
 """
 
 from __future__ import annotations
@@ -70,7 +77,14 @@ POSITION_UNIT, VELOCITY_UNIT = 1e-6, 1e-3
 #: uncontrollable load modes sit on the unit circle, where the DARE has no solution).
 PERSISTENT_RATE = 1.0
 #: The default sweep: voltage weights ``rho`` and velocity weights ``q_v``.
-RHO_DEFAULT = (10.0, 20.0, 30.0, 45.0, 70.0, 100.0)
+#: Far up, because under ``typical`` sensors the LQ chatters (the noise it feeds back puts
+#: more of its command above the chatter cutoff than :data:`~eha_design.sim.metrics.HF_FLAG`)
+#: until its voltage weight is large. Measured, q_v 0.1, the smallest rho in this sweep rated
+#: "ok" and its RMS error (the best rated ok): Case 1 1600 (2.83 um), Case 5 6400 (5.92 um),
+#: Case 3 with the spectrum load model 12800 (10.4 um), with the persistent one 51200
+#: (14.3 um); the least errors, all chattering: 1.88 (rho 20), 4.08 (30), 4.23 (45), 5.05 um.
+RHO_DEFAULT = (10.0, 20.0, 30.0, 45.0, 70.0, 100.0, 200.0, 400.0, 800.0, 1600.0, 3200.0, 6400.0,
+               12800.0, 25600.0, 51200.0)
 Q_V_DEFAULT = (0.0, 0.1)
 
 
@@ -338,7 +352,7 @@ class CausalRun:
 
     rho: float
     q_v: float
-    status: str
+    status: str  # as :mod:`eha_design.sim.metrics` rates the run: "ok", "saturating", ..., "diverged"
     rms_m: float | None
     at_limit_fraction: float | None
     peak_voltage_V: float | None
@@ -362,8 +376,11 @@ class CausalReference:
     runs : tuple of CausalRun
         Every setting, in sweep order.
     best : CausalRun or None
-        The setting with the least RMS error over the window among the runs that did not
-        diverge (``None`` if every run diverged: a result, not an error).
+        The setting with the least RMS error over the window among the runs rated ``"ok"``;
+        when none is, among those that did not diverge (``None`` if every run diverged: a
+        result, not an error).
+    deployable : bool
+        Whether ``best`` is rated ``"ok"`` (the module docstring).
     trajectory : Trajectory or None
         The best setting's run.
     wall_s : float
@@ -377,6 +394,7 @@ class CausalReference:
     best: CausalRun | None
     trajectory: Trajectory | None
     wall_s: float
+    deployable: bool = True
 
 
 def causal_reference(plant: PlantParams, case: "Case", rhos: Sequence[float] = RHO_DEFAULT,
@@ -427,7 +445,7 @@ def causal_reference(plant: PlantParams, case: "Case", rhos: Sequence[float] = R
                         f"sensors {profile.name!r} go with the LQ (horizon 0)")
     designs = [lq_design(plant, case.Ts, rho, qv, load_model) for qv in q_vs for rho in rhos]
     t0 = time.perf_counter()
-    runs, best, best_traj = [], None, None
+    runs, trajs = [], []
     for d in designs:
         if horizon == 0:
             ctrl = lq_controller(d, case.Ts)
@@ -440,13 +458,17 @@ def causal_reference(plant: PlantParams, case: "Case", rhos: Sequence[float] = R
             tr = simulate_mpc(plant, case, d, horizon)
         m = compute_metrics(tr, case, "lq", case.true_plant(plant))
         at_limit = None if m.diverged else at_limit_fraction(tr.u[case.window], plant.u_max)
-        run = CausalRun(d.rho, d.q_v, tr.status, m.rms_error_m, at_limit, m.peak_voltage_V,
+        run = CausalRun(d.rho, d.q_v, m.status, m.rms_error_m, at_limit, m.peak_voltage_V,
                         m.peak_current_A, m.peak_pressure_Pa, d.spectral_radius,
                         int(tr.extra["qp_fallback"].sum()) if "qp_fallback" in tr.extra else 0)
         runs.append(run)
-        if run.rms_m is not None and (best is None or run.rms_m < best.rms_m):
-            best, best_traj = run, tr
+        trajs.append(tr)
         if progress is not None:
             progress(run)
-    return CausalReference(case.number, load_model, int(horizon), tuple(runs), best, best_traj,
-                           time.perf_counter() - t0)
+    ok = [k for k, r in enumerate(runs) if r.status == "ok"]
+    finite = ok or [k for k, r in enumerate(runs) if r.rms_m is not None]
+    k_best = min(finite, key=lambda k: runs[k].rms_m) if finite else None
+    return CausalReference(case.number, load_model, int(horizon), tuple(runs),
+                           runs[k_best] if k_best is not None else None,
+                           trajs[k_best] if k_best is not None else None,
+                           time.perf_counter() - t0, deployable=bool(ok))

@@ -38,11 +38,13 @@ def add(sub: argparse._SubParsersAction) -> None:
         description="Run a discrete LQ tracker (flat feedforward plus state and load-cell feedback, "
         "designed on the linearised plant with a model of the load) on a case within the bus "
         "voltage and the drive's current protection, over a sweep of its weights, and compare "
-        "the best RMS error over the case's window with a controller's. It knows more than the "
+        "the best RMS error over the case's window with a controller's: the best among the settings "
+        "rated ok, those a user could deploy (at most 2 % of the window at the bus voltage, no chatter), "
+        "else, said so, the least error of all. It knows more than the "
         "VDC (every state, the exact nominal plant and, with --load-model spectrum, how the random "
         "load is generated); LQ is optimal only without limits, so the figure is a reference, "
         "not a bound (the preview bound is `eha-design bound`). The default sweep of the LQ "
-        "takes about 20 s on the 2 s of case 3 on 2 cores.",
+        "(30 settings) takes about 3 s on the 2 s of case 3 on 2 cores.",
     )
     add_comparison_arguments(p, "compared")
     p.add_argument("--load-model", choices=LOAD_MODELS, default="spectrum",
@@ -103,13 +105,14 @@ def _run(args: argparse.Namespace) -> int:
     print(f"case {case.number}, {case.duration:g} s, window from {case.window_start:g} s; plant "
           f"{plant.source}; LQ load model: {args.load_model}; sweep rho {_csv(rhos)} x q_v {_csv(q_vs)}; "
           f"sensors: controller {profile.name}, reference {ref_sensors.name}")
-    print(f"  {'rho':>8s} {'q_v':>6s} {'RMS [um]':>10s} {'at u_max':>9s} {'max|i| [A]':>11s} {'max|P| [MPa]':>13s}")
+    print(f"  {'rho':>8s} {'q_v':>6s} {'RMS [um]':>10s} {'at u_max':>9s} {'max|i| [A]':>11s} {'max|P| [MPa]':>13s}"
+          f"  status")
 
     def progress(r) -> None:
         lim = f"{100 * r.at_limit_fraction:8.1f}%" if r.at_limit_fraction is not None else f"{'':9s}"
         peaks = (f"{r.peak_current_A:11.1f} {r.peak_pressure_Pa / 1e6:13.3f}" if r.peak_current_A is not None
-                 else "")
-        print(f"  {r.rho:8g} {r.q_v:6g} {_um(r.rms_m)} {lim} {peaks}", flush=True)
+                 else f"{'':25s}")
+        print(f"  {r.rho:8g} {r.q_v:6g} {_um(r.rms_m)} {lim} {peaks}  {r.status}", flush=True)
 
     ref = causal_reference(plant, case, rhos, q_vs, args.load_model, args.horizon, progress=progress,
                            sensors=ref_sensors, seed=args.noise_seed)
@@ -119,8 +122,10 @@ def _run(args: argparse.Namespace) -> int:
     best = ref.best
     if best is not None:
         print(f"{kind + ' reference (' + args.load_model + ')':30s}{_um(best.rms_m):>16s}")
-        print(f"best setting rho = {best.rho:g}, q_v = {best.q_v:g}; at the bus limit in "
-              f"{100 * best.at_limit_fraction:.1f} % of the window; sweep {ref.wall_s:.1f} s")
+        which = ("best setting rated ok" if ref.deployable else
+                 "no setting rated ok (each sits at the bus or chatters; try larger --rho); the least error")
+        print(f"{which}: rho = {best.rho:g}, q_v = {best.q_v:g}; at the bus limit in "
+              f"{100 * best.at_limit_fraction:.1f} % of the window ({best.status}); sweep {ref.wall_s:.1f} s")
 
     if args.out is not None:
         result = {
@@ -130,6 +135,7 @@ def _run(args: argparse.Namespace) -> int:
             "controller_rms_error_m": m.rms_error_m, "sensors": profile.to_dict(),
             "reference_sensors": ref_sensors.name, "noise_seed": args.noise_seed,
             "best": dataclasses.asdict(best) if best is not None else None,
+            "best_deployable": ref.deployable,
             "runs": [dataclasses.asdict(r) for r in ref.runs],
             **({} if args.reproducible else {"wall_s": round(ref.wall_s, 3)}),
         }

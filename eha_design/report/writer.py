@@ -390,21 +390,27 @@ def _causal_section(runs: _Runner, refs: dict) -> list[str]:
           "the load cell, knows the exact nominal plant and, with the "
           "*spectrum* load model, how the random load is generated; with *persistent*, only "
           "that the load's rate persists, as the VDC's exact rates assume. Best of a sweep of its "
-          "weights, on the exact plant within the same limits. A reference, not a bound "
+          "weights among the settings rated ok (at most 2 % of the window at the bus voltage, no "
+          "chatter), on the exact plant within the same limits. A reference, not a bound "
           "(`eha-design bound` gives the preview optimum; `eha-design causal --horizon 50` "
           "the constrained MPC form with ideal sensors, slower).", "",
-          "| controller | case 3 RMS error [um] | x tuned PID |", "|---|---|---|"]
+          "| controller | case 3 RMS error [um] | x tuned PID | at the bus [%] |", "|---|---|---|---|"]
+
+    def pct(v) -> str:
+        return f"{100 * v:.2g}" if v is not None else ""
+
     for name in RUNS:
         r = runs.row(name, 3)
         ratio = pid3 / r["rms_error_m"] if r["rms_error_m"] and pid3 else float("nan")
-        md.append(f"| {LABELS[name]} | {_fmt(r['rms_error_m'], 1e6)} | {ratio:.2f} |")
+        md.append(f"| {LABELS[name]} | {_fmt(r['rms_error_m'], 1e6)} | {ratio:.2f} | {pct(r['at_limit_fraction'])} |")
     for lm, ref in refs.items():
         b = ref.best
         if b is None:
-            md.append(f"| causal LQ, {lm} load model | every setting diverged | |")
+            md.append(f"| causal LQ, {lm} load model | every setting diverged | | |")
             continue
-        md.append(f"| causal LQ, {lm} load model (rho {b.rho:g}, q_v {b.q_v:g}) | {_fmt(b.rms_m, 1e6)} | "
-                  f"{(pid3 / b.rms_m) if pid3 else float('nan'):.2f} |")
+        note = "" if ref.deployable else f"; no setting rated ok: the least error, {b.status}"
+        md.append(f"| causal LQ, {lm} load model (rho {b.rho:g}, q_v {b.q_v:g}{note}) | {_fmt(b.rms_m, 1e6)} | "
+                  f"{(pid3 / b.rms_m) if pid3 else float('nan'):.2f} | {pct(b.at_limit_fraction)} |")
     md.append("")
     return md
 
