@@ -21,19 +21,22 @@ the mode frequency is small. This module measures both facts from the linearised
 
 The cost is linear in the amplitude: an oscillation that has grown to a micrometre takes
 hundreds of volts to damp (more than the bus on li2018), one of a nanometre a fraction of a
-volt. So the burst is not a floor of the drive's authority. A controller that sees the mode
+volt. So the burst is not a floor of the drive's authority: a command that acts on the mode
 early keeps it from growing. Measured on li2018, Case 1:
 
 * the preview optimum (:mod:`eha_design.analysis.bound`, ``eha-design bound --case 1
   --duration 0.5 --window-start 0.2``, through the reversal at 0.25 s) tracks to 0.0005 um
-  RMS, never at the bus voltage;
-* the causal LQ tracker (``eha-design causal --case 1``) reaches 0.77 um with every state
-  measured exactly, and 2.2 um with the ``typical`` sensors within 0.5 % of the window at
-  the bus voltage.
+  RMS, never at the bus voltage, with 10.5 V RMS of its command above
+  :data:`~eha_design.sim.metrics.HF_CUTOFF_HZ` (under the 13.5 V chatter flag);
+* the causal LQ tracker (``eha-design causal --case 1``), which knows the plant but not the
+  future, reaches 0.77 um with every state measured exactly (``--sensors ideal``) and 1.88 um
+  with the ``typical`` sensors only by chattering: its best settings rated ok reach 2.72 and
+  2.83 um, as the shipped controllers do (2.90-2.94 um).
 
-What lets the mode grow is what the sensors hide: a 1 um encoder step, and pressure noise
-against the mode's pressure swing. A user reads from this module how large an oscillation
-the bus voltage can still damp once grown, and can compare another actuator.
+So a causal controller meets the burst with a high-frequency command; within the chatter
+flag it tracks, with ideal sensors or typical ones, about as the shipped controllers do. A
+user reads from this module how large an oscillation the bus voltage can still damp once
+grown, and can compare another actuator.
 """
 
 from __future__ import annotations

@@ -434,9 +434,10 @@ def _piston_mode_section(runs: _Runner) -> list[str]:
     md += ["", "The cost of damping is linear in the amplitude: the drive cannot damp a burst once it "
            "has grown to micrometres, but it can keep it small by acting early, which takes seeing it "
            "through these sensors (an estimate from the linearised plant). The preview optimum "
-           "(`eha-design bound`) and the causal LQ tracker with every state measured exactly "
-           "(`eha-design causal --case 1 --sensors ideal`) track through the reversals far closer "
-           "than under these sensors (measured in `eha_design.analysis.piston_mode`).", ""]
+           "(`eha-design bound`), which knows the future, tracks through a reversal to nanometres "
+           "without chatter; a causal LQ tracker (`eha-design causal`) gets below the shipped "
+           "controllers only with a command that chatters, with these sensors and even with ideal "
+           "ones (measured in `eha_design.analysis.piston_mode`).", ""]
     return md
 
 
