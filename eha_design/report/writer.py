@@ -367,24 +367,34 @@ def _comparison_section(runs: _Runner) -> list[str]:
     return md
 
 
+#: The cases on which the VDC is held against the causal LQ reference (the deployable-control
+#: targets' cases); Case 3 with either load model, the others have no load.
+CAUSAL_CASES = (1, 3, 5)
+
+
 def _causal_refs(runs: _Runner) -> dict:
-    """Case 3's causal LQ references, one per load model."""
+    """The causal LQ references: ``{(case, load model): CausalReference}``, Case 3 with each
+    load model, Cases 1 and 5 with the spectrum one (they have no load)."""
     from ..analysis.causal import LOAD_MODELS, causal_reference
 
     from ..io import shared
 
-    def sweep(lm: str):
-        runs.say(f"case 3: causal LQ reference, load model {lm} ...")
-        return causal_reference(runs.plant, runs.cases[3], load_model=lm, sensors=runs.profile, seed=NOISE_SEED)
+    keys = [(c, lm) for c in CAUSAL_CASES for lm in (LOAD_MODELS if c == 3 else LOAD_MODELS[:1])]
 
-    # the two sweeps (~2 s each) in two processes
-    return dict(zip(LOAD_MODELS, shared([(1.0, lambda lm=lm: sweep(lm)) for lm in LOAD_MODELS])))
+    def sweep(cnum: int, lm: str):
+        runs.say(f"case {cnum}: causal LQ reference, load model {lm} ...")
+        return causal_reference(runs.plant, runs.cases[cnum], load_model=lm, sensors=runs.profile, seed=NOISE_SEED)
+
+    # the sweeps (2-5 s each) in two processes, weighted by the cases' lengths
+    jobs = [(runs.cases[c].duration, lambda c=c, lm=lm: sweep(c, lm)) for c, lm in keys]
+    return dict(zip(keys, shared(jobs)))
 
 
 def _causal_section(runs: _Runner, refs: dict) -> list[str]:
-    """Case 3 beside causal references: what a causal controller that knows more reaches."""
+    """Case 3, then the VDC on Cases 1, 3, 5, beside causal references: what a causal controller
+    that knows more reaches."""
     pid3 = runs.row("pid", 3)["rms_error_m"]
-    md = ["### Case 3 beside causal references", "",
+    md = ["### Beside causal references", "",
           "A discrete LQ tracker on the linearised plant (`eha-design causal`, `eha_design.analysis.causal`) "
           f"reads the same sensors ({runs.profile.name}; the unmeasured velocity from the same observer), "
           "the load cell, knows the exact nominal plant and, with the "
@@ -403,7 +413,9 @@ def _causal_section(runs: _Runner, refs: dict) -> list[str]:
         r = runs.row(name, 3)
         ratio = pid3 / r["rms_error_m"] if r["rms_error_m"] and pid3 else float("nan")
         md.append(f"| {LABELS[name]} | {_fmt(r['rms_error_m'], 1e6)} | {ratio:.2f} | {pct(r['at_limit_fraction'])} |")
-    for lm, ref in refs.items():
+    for (cnum, lm), ref in refs.items():
+        if cnum != 3:
+            continue
         b = ref.best
         if b is None:
             md.append(f"| causal LQ, {lm} load model | every setting diverged | | |")
@@ -411,6 +423,21 @@ def _causal_section(runs: _Runner, refs: dict) -> list[str]:
         note = "" if ref.deployable else f"; no setting rated ok: the least error, {b.status}"
         md.append(f"| causal LQ, {lm} load model (rho {b.rho:g}, q_v {b.q_v:g}{note}) | {_fmt(b.rms_m, 1e6)} | "
                   f"{(pid3 / b.rms_m) if pid3 else float('nan'):.2f} | {pct(b.at_limit_fraction)} |")
+    md += ["", "The VDC beside the same reference on each case it is held against (spectrum load model): "
+           "the best setting rated ok, and for comparison the least error of the sweep, which "
+           "under these sensors chatters or sits at the bus.", "",
+           "| case | VDC RMS [um] | LQ rated ok [um] (rho) | VDC / LQ | LQ least error [um] (rho, status, at the bus [%]) |",
+           "|---|---|---|---|---|"]
+    for cnum in CAUSAL_CASES:
+        ref = refs[(cnum, "spectrum")]
+        v = runs.row("vdc", cnum)["rms_error_m"]
+        finite = [r for r in ref.runs if r.rms_m is not None]
+        least = min(finite, key=lambda r: r.rms_m) if finite else None
+        ok = ref.best if ref.best is not None and ref.deployable else None
+        md.append(f"| {cnum} | {_fmt(v, 1e6)} | "
+                  + (f"{_fmt(ok.rms_m, 1e6)} ({ok.rho:g}) | {v / ok.rms_m:.2f}" if ok and v else "none rated ok | ")
+                  + (f" | {_fmt(least.rms_m, 1e6)} ({least.rho:g}, {least.status}, {pct(least.at_limit_fraction)})"
+                     if least else " | every setting diverged") + " |")
     md.append("")
     return md
 
@@ -473,10 +500,10 @@ def _figures_section(runs: _Runner, refs: dict, tmp: Path) -> list[str]:
             curves, plant.u_max, plant.i_max, title=f"Case {case.number}: control effort, sensors {profile.name}",
             window_start=case.window_start))
         md += [f"### Case {cnum}: {case.title}", "", f"![tracking error]({f1})", "", f"![effort]({f2})", ""]
-        if cnum == 3 and refs["spectrum"].best is not None:
-            b = refs["spectrum"].best
+        if cnum == 3 and refs[(3, "spectrum")].best is not None:
+            b = refs[(3, "spectrum")].best
             pair = [(LABELS["vdc"], trajs[("vdc", 3)]),
-                    (f"causal LQ, spectrum (rho {b.rho:g}, q_v {b.q_v:g})", refs["spectrum"].trajectory)]
+                    (f"causal LQ, spectrum (rho {b.rho:g}, q_v {b.q_v:g})", refs[(3, "spectrum")].trajectory)]
             f5 = figure("case3_causal.png", "error", lambda case=case, pair=pair: plots.tracking_error_figure(
                 pair, case.window_start, title="Case 3: VDC beside the causal LQ reference"))
             md += [f"![causal reference]({f5})", ""]
