@@ -123,7 +123,7 @@ def _run(args: argparse.Namespace) -> int:
     if best is not None:
         print(f"{kind + ' reference (' + args.load_model + ')':30s}{_um(best.rms_m):>16s}")
         which = ("best setting rated ok" if ref.deployable else
-                 "no setting rated ok (each sits at the bus or chatters; try larger --rho); the least error")
+                 "no setting rated ok (each saturates, chatters or oscillates; try larger --rho); the least error")
         print(f"{which}: rho = {best.rho:g}, q_v = {best.q_v:g}; at the bus limit in "
               f"{100 * best.at_limit_fraction:.1f} % of the window ({best.status}); sweep {ref.wall_s:.1f} s")
 
