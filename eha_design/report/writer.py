@@ -459,8 +459,8 @@ def _piston_mode_section(runs: _Runner) -> list[str]:
                       f"{runs.profile.signals['P_e'].noise / 1e3:g} kPa." if "P_e" in runs.profile.measured
                       else "  The pressure is not measured.")
     md += ["", "The cost of damping is linear in the amplitude: the drive cannot damp a burst once it "
-           "has grown to micrometres, but it can keep it small by acting early, which takes seeing it "
-           "through these sensors (an estimate from the linearised plant). The preview optimum "
+           "has grown to micrometres, but it can keep it small by acting early (the cost is an estimate "
+           "from the linearised plant). The preview optimum "
            "(`eha-design bound`), which knows the future, tracks through a reversal to nanometres "
            "without chatter; a causal LQ tracker (`eha-design causal`) gets below the shipped "
            "controllers only with a command that chatters, with these sensors and even with ideal "
