@@ -30,8 +30,8 @@ def test_report_quick(tmp_path):
     # Case 3 beside both causal LQ references, each with a number (not "diverged")
     for lm in ("spectrum", "persistent"):
         assert re.search(rf"\| causal LQ, {lm} load model \(rho [0-9.]+, q_v [0-9.]+[^)]*\) \| [0-9.]+ \|", md), lm
-    # the VDC beside the reference on Cases 1, 3, 5: a row each, with the VDC's own RMS from the table
-    for n in (1, 3, 5):
+    # the VDC beside the reference on every case: a row each, with the VDC's own RMS from the table
+    for n in (1, 2, 3, 4, 5):
         vdc = next(float(row["rms_error_m"]) for row in rows
                    if row["controller"] == "vdc" and row["case"] == str(n) and row["sensors"] == "typical")
         assert re.search(rf"^\| {n} \| {vdc * 1e6:.4g} \| ", md, re.M), n

@@ -367,14 +367,14 @@ def _comparison_section(runs: _Runner) -> list[str]:
     return md
 
 
-#: The cases on which the VDC is held against the causal LQ reference (the deployable-control
-#: targets' cases); Case 3 with either load model, the others have no load.
-CAUSAL_CASES = (1, 3, 5)
+#: The cases on which the VDC is held against the causal LQ reference: all of them; Case 3 with
+#: either load model, the others have no load.
+CAUSAL_CASES = (1, 2, 3, 4, 5)
 
 
 def _causal_refs(runs: _Runner) -> dict:
     """The causal LQ references: ``{(case, load model): CausalReference}``, Case 3 with each
-    load model, Cases 1 and 5 with the spectrum one (they have no load)."""
+    load model, the other cases with the spectrum one (they have no load)."""
     from ..analysis.causal import LOAD_MODELS, causal_reference
 
     from ..io import shared
@@ -391,7 +391,7 @@ def _causal_refs(runs: _Runner) -> dict:
 
 
 def _causal_section(runs: _Runner, refs: dict) -> list[str]:
-    """Case 3, then the VDC on Cases 1, 3, 5, beside causal references: what a causal controller
+    """Case 3, then the VDC on every case, beside causal references: what a causal controller
     that knows more reaches."""
     pid3 = runs.row("pid", 3)["rms_error_m"]
     md = ["### Beside causal references", "",
@@ -423,7 +423,7 @@ def _causal_section(runs: _Runner, refs: dict) -> list[str]:
         note = "" if ref.deployable else f"; no setting rated ok: the least error, {b.status}"
         md.append(f"| causal LQ, {lm} load model (rho {b.rho:g}, q_v {b.q_v:g}{note}) | {_fmt(b.rms_m, 1e6)} | "
                   f"{(pid3 / b.rms_m) if pid3 else float('nan'):.2f} | {pct(b.at_limit_fraction)} |")
-    md += ["", "The VDC beside the same reference on each case it is held against (spectrum load model): "
+    md += ["", "The VDC beside the same reference on every case (spectrum load model): "
            "the best setting rated ok, and for comparison the least error of the sweep, which "
            "under these sensors chatters or sits at the bus.", "",
            "| case | VDC RMS [um] | LQ rated ok [um] (rho) | VDC / LQ | LQ least error [um] (rho, status, at the bus [%]) |",
