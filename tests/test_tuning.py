@@ -429,6 +429,33 @@ def test_the_compiled_chunks_give_the_virtual_machines_numbers_to_the_bit():
     assert get_case(1).truncated(0.05).n_samples % TUNE_CHUNK == 0
 
 
+def test_the_data_inputs_are_not_differentiated_and_the_gradients_do_not_change(monkeypatch):
+    """The loop step's reference, loads, noise and plants are data (``is_diff_in``): its
+    reverse computes no adjoints for them, and the tuner's gradients are those of a step that
+    differentiates every input, to the bit."""
+    from eha_design.tuning import tuner
+    from eha_design.tuning.oracle import NLPOracle
+
+    answers = []
+    for differentiable in (tuner.DIFFERENTIABLE_INPUTS, ("z", "r", "F_true", "F_meas", "w", "g", "q", "p")):
+        monkeypatch.setattr(tuner, "DIFFERENTIABLE_INPUTS", differentiable)
+        cfg = TuningConfig(controller="pid", cases=(1,), short_horizon=0.0, horizon=0.05, jit=False)
+        prob = build_problem(cfg, PLANT)
+        step = prob.builder.step
+        adj = step.reverse(2)
+        data = [k for k, n in enumerate(step.name_in()) if n not in differentiable]
+        assert all(adj.sparsity_out(k).nnz() == 0 for k in data)
+        assert all(adj.sparsity_out(step.name_in().index(n)).nnz() > 0 for n in ("z", "g"))
+        f = prob.terms_function(0.05)
+        o = NLPOracle(f, len(prob.x0))
+        x = prob.x0 + 0.05
+        answers.append((adj.n_instructions(), o.values(x), o.gradients(x)))
+    (n1, v1, (dJ1, dg1)), (n2, v2, (dJ2, dg2)) = answers
+    assert n1 < n2  # less arithmetic ...
+    assert np.linalg.norm(dJ1) > 1e-3 and v1 == v2  # ... for the same numbers
+    assert np.array_equal(dJ1, dJ2) and np.array_equal(dg1, dg2)
+
+
 def test_the_oracles_bound_functions_answer_as_plain_calls():
     """The oracle evaluates its functions in memory bound once (a plain call allocates the
     work vector each time); a dense result is read in place, a structurally sparse one

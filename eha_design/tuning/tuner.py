@@ -119,6 +119,14 @@ TUNE_CHUNK = 10
 THREADS = 2
 #: The rows of the loop's state that the tuning scores: x_e, P_e and i_e.
 SCORED_ROWS = (0, 2, 4)
+#: The loop step's inputs the tuning differentiates through: the state (it carries the
+#: sensitivities from sample to sample) and the gains. The reference, loads, noise and the
+#: plants' parameters are data: declared so (CasADi's ``is_diff_in``), the step's reverse
+#: computes no adjoints for them. Measured at the default VDC tuning, calls alternating in one
+#: process: the step's two-direction adjoint 9212 -> 7145 instructions, a gradient 0.405 ->
+#: 0.341 s (--robust 3: 1.66 -> 1.49 s, its first build 5.6 -> 4.1 s), the gradients the same
+#: to the bit.
+DIFFERENTIABLE_INPUTS = ("z", "g")
 #: Scalings of the starting gains tried for a feasible start (log10 offsets).
 START_OFFSETS = (0.0, -0.3, 0.3, -0.6)
 
@@ -352,7 +360,8 @@ def _compiled_step(controller: SampledController, n_sub: int, jit: bool) -> tupl
     # reverse sweep, split, seeded with zeros and copied back for nothing.
     ins = full.sx_in()
     z_next, u = full(*ins)[:2]
-    step = ca.Function(full.name(), ins, ca.cse([z_next, u]), full.name_in(), full.name_out()[:2])
+    step = ca.Function(full.name(), ins, ca.cse([z_next, u]), full.name_in(), full.name_out()[:2],
+                       {"is_diff_in": _differentiable(full.name_in())})
     chunk = _scored_chunk(step, TUNE_CHUNK)
     if not jit:
         return step, chunk
@@ -373,7 +382,12 @@ def _scored_chunk(step: ca.Function, n: int) -> ca.Function:
     args = [ca.MX.sym(step.name_in(k), step.size1_in(k), 1 if k in (0, 5, 6, 7) else n) for k in range(step.n_in())]
     Z, U = acc(*args)
     return ca.Function(f"{step.name()}_chunk", args, [Z[:, -1], Z[list(SCORED_ROWS), :], U],
-                       step.name_in(), ["z_end", "y", "u"])
+                       step.name_in(), ["z_end", "y", "u"], {"is_diff_in": _differentiable(step.name_in())})
+
+
+def _differentiable(names) -> list[bool]:
+    """``is_diff_in`` of a loop step's (or chunk's) inputs ``names``: :data:`DIFFERENTIABLE_INPUTS`."""
+    return [n in DIFFERENTIABLE_INPUTS for n in names]
 
 
 class _Builder:
