@@ -218,6 +218,8 @@ def bench_simulate_command(repeat: int = 3) -> Timing:
         shutil.rmtree(out, ignore_errors=True)
     return Timing("simulate command (Case 1, VDC, warm cache, files included)", warm.runs,
                   f"first run (fills the cache if it was empty) {first.median:.2f} s")
+
+
 def bench_tune_command(repeat: int = 3) -> Timing:
     """``eha-design tune --controller vdc`` (the default cases) and the same with ``--robust 3``
     from the shell, warm cache (a first untimed run of each fills it): the tuner's wall times

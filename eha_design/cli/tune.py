@@ -170,12 +170,12 @@ def validation_notes(result, cfg) -> list[str]:
     ``tests/data/small_eha.toml``, case 4 0.189 -> 4.59 um, a saturated start-up; with
     ``--derivatives filter`` 1.01 -> 0.383 um).
     """
-    from ..tuning.tuner import UNTUNED_OFF
+    from ..tuning.tuner import held_off
 
     # What the optimised loop left out that the validation has: name only what applies.
     gains = result.gains or result.candidate
     held = sorted(n for n, v in (gains.values.items() if gains is not None else ())
-                  if n.startswith(UNTUNED_OFF) and v != 0 and not cfg.composite_in_loop)
+                  if held_off(cfg, n) and v != 0)
     causes = (["the tuning horizons"] if cfg.horizon is not None else []) + ["the noise seeds", "the smoothed plant"]
     if held:
         causes.append(f"the composite update ({', '.join(held)}, held off while optimising)")

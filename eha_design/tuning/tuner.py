@@ -670,6 +670,12 @@ def check_cases_feasible(cases: Sequence[int], plants: Sequence[PlantParams]) ->
 #: 3.07/16.3/5.95 um with it on against 2.92/14.1/5.51 um held off (``simulate``, seed 0),
 #: so off stays the default.
 UNTUNED_OFF = ("gamma_",)
+
+
+def held_off(config: TuningConfig, name: str) -> bool:
+    """Whether gain ``name`` is held at zero while optimising under ``config`` (and written
+    back with its start value): :data:`UNTUNED_OFF`, unless ``config.composite_in_loop``."""
+    return not config.composite_in_loop and name.startswith(UNTUNED_OFF)
 #: How far [decades] a starting gain may lie from the starting-gain rule's for the plant. The
 #: tuner searches ``TuningConfig.decades`` (2) around its start, so from further away it
 #: cannot come back to gains of the rule's order; the shipped tuned gains lie within 0.9
@@ -712,8 +718,7 @@ def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | Non
     profile = load_sensors(config.sensors)
     ctrl = get_controller(config.controller, sensors=profile, **opts)
     g0 = np.asarray(start.vector(ctrl.gain_names), dtype=float)
-    kept = ({} if config.composite_in_loop else
-            {k: float(g0[k]) for k, n in enumerate(ctrl.gain_names) if n.startswith(UNTUNED_OFF)})
+    kept = {k: float(g0[k]) for k, n in enumerate(ctrl.gain_names) if held_off(config, n)}
     g0[list(kept)] = 0.0
     tun, adapt = _tunable_indices(ctrl, config)
     # The optimised loop leaves the held-off update out of the graph (the same values,
