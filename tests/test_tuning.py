@@ -350,6 +350,41 @@ def test_chatter_constraint_enters_the_peak():
     assert peak_free < 1 < peak_tight
 
 
+def test_current_term_is_the_runs_copper_loss_times_its_weight():
+    """``current_weight``: each run's cost gains the weight times the scored window's mean
+    ``(i_e/i_max)^2``, the same figure the metrics report as ``i_rms_A`` of an independent
+    simulation of that run; off (0) by default, refused when negative, and recorded in the
+    gains' command."""
+    from eha_design.controllers.sensors import load_sensors
+    from eha_design.sim.cases import get_case
+    from eha_design.sim.metrics import effort_metrics
+    from eha_design.sim.simulation import simulate_closed_loop
+    from eha_design.tuning.tuner import TUNE_SEED_BASE, _tune_command, run_cost
+
+    assert TuningConfig().current_weight == 0.0
+    base = build_problem(TuningConfig(controller="pid", noise_seeds=1, **FAST), PLANT)
+    weighted = build_problem(TuningConfig(controller="pid", noise_seeds=1, current_weight=2.0, **FAST), PLANT)
+    c0 = float(base.terms_function(0.25)(base.x0)[0])
+    c2 = float(weighted.terms_function(0.25)(weighted.x0)[0])
+    case = get_case(1).truncated(0.25)
+    run = simulate_closed_loop(base.controller, PLANT, case, base.g_start, n_sub=base.config.n_sub,
+                               sensors=load_sensors("typical"), seed=TUNE_SEED_BASE)
+    i_rel_ms = (effort_metrics(run, case, PLANT.u_max)["i_rms_A"] / PLANT.i_max) ** 2
+    assert i_rel_ms > 1e-3  # the start draws current: the term is not trivially zero
+    # The optimised loop runs the smooth surrogate of the plant and quantiser, not the exact
+    # plant simulated here: measured 2.8e-5 apart in this term. 1e-3 still tells a wrong
+    # normalisation (i_e/i_max, not squared: 6x) or the whole run, not the window (8x) apart.
+    assert c2 - c0 == pytest.approx(2.0 * i_rel_ms, rel=1e-3)
+    # the validation's cost takes the same term
+    cfg = TuningConfig(current_weight=2.0)
+    assert run_cost(1e-6, 0.0, 0.0, cfg, i_rel_ms=0.25) - run_cost(1e-6, 0.0, 0.0, cfg) == pytest.approx(0.5)
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(CaseError, match="current_weight"):
+            TuningConfig(current_weight=bad)
+    assert "--current-weight 2" in _tune_command(cfg, PLANT)
+    assert "--current-weight" not in _tune_command(TuningConfig(), PLANT)
+
+
 def test_the_oracle_gives_ipopt_casadis_own_numbers_to_the_bit_once_per_point():
     """IPOPT's four calls go to :class:`NLPOracle` (one evaluation per point, both gradients
     in one two-direction reverse sweep). It must answer exactly what CasADi's own

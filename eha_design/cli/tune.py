@@ -7,7 +7,8 @@ import sys
 from pathlib import Path
 
 from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
-from ..tuning.defaults import CASES, DU_REF, HF_MAX, HF_WEIGHT, INCREMENT_WEIGHT, TUNE_ADAPTATION, TUNE_FILTER
+from ..tuning.defaults import (CASES, CURRENT_WEIGHT, DU_REF, HF_MAX, HF_WEIGHT, INCREMENT_WEIGHT, TUNE_ADAPTATION,
+                               TUNE_FILTER)
 from .common import add_sensor_arguments, case_list, check_out_file, finite_float
 
 
@@ -55,6 +56,9 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--increment-weight", type=finite_float, default=None,
                    help=f"weight of the squared voltage increments (per {DU_REF:g} V) in the cost "
                    f"(default {INCREMENT_WEIGHT:g})")
+    p.add_argument("--current-weight", type=finite_float, default=None,
+                   help="weight of the scored window's mean square current over i_max squared (copper loss) "
+                   f"in the cost (default {CURRENT_WEIGHT:g})")
     p.add_argument("--hf-weight", type=finite_float, default=None,
                    help="weight of the chatter term, the command's mean square above the chatter cutoff "
                    f"relative to the level flagged as chattering (default {HF_WEIGHT:g})")
@@ -91,6 +95,7 @@ def run(args: argparse.Namespace) -> int:
                        sensors=args.sensors, noise_seeds=args.noise_seeds,
                        composite_in_loop=args.composite_in_loop,
                        **{k: v for k, v in (("increment_weight", args.increment_weight),
+                                            ("current_weight", args.current_weight),
                                             ("hf_weight", args.hf_weight), ("hf_max", args.hf_max),
                                             ("at_limit_max", args.at_limit_max)) if v is not None})
     start = load_gains(args.start) if args.start is not None else None

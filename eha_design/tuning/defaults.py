@@ -7,6 +7,9 @@ not import CasADi to print them."""
 DU_REF = 5.0
 #: Weight of the squared voltage increments over ``DU_REF`` (one unit = a tenfold error).
 INCREMENT_WEIGHT = 0.2
+#: Weight of the window's mean square current over ``i_max`` squared (copper loss, ``R_e i^2``;
+#: one unit = a tenfold error). 0 by default: the shipped gains were tuned without it.
+CURRENT_WEIGHT = 0.0
 #: Weight of the chatter term (the command's mean square above the chatter cutoff, relative
 #: to the level at which a run is flagged as chattering).
 HF_WEIGHT = 0.0

@@ -60,7 +60,8 @@ from ..plant.params import PlantParams
 from ..sim.metrics import AT_LIMIT_FLAG, HF_CUTOFF_HZ, HF_FLAG, compute_metrics
 from ..numeric.cache import FLAGS, compiled_chunk
 from .oracle import NLPOracle
-from .defaults import CASES, DU_REF, HF_MAX, HF_WEIGHT, INCREMENT_WEIGHT, TUNE_ADAPTATION, TUNE_FILTER
+from .defaults import (CASES, CURRENT_WEIGHT, DU_REF, HF_MAX, HF_WEIGHT, INCREMENT_WEIGHT, TUNE_ADAPTATION,
+                       TUNE_FILTER)
 from ..controllers.sensors import load_sensors, noise_inputs
 from ..sim.simulation import closed_loop_step_function, compiled_loop_step, initial_loop_state, simulate_closed_loop
 
@@ -196,6 +197,9 @@ class TuningConfig:
     increment_weight : float
         Weight of ``mean((du / DU_REF)^2)``, the voltage's sample-to-sample increments
         against :data:`DU_REF` (one unit = a tenfold tracking error).
+    current_weight : float
+        Weight of the window's ``mean((i_e/i_max)^2)``, the copper loss (one unit = a
+        tenfold tracking error).
     hf_weight : float
         Weight of the chatter term, the mean square of the command above the chatter cutoff
         over its flag level (:func:`hf_mean_square`; a run at the flag costs ``hf_weight``).
@@ -240,6 +244,7 @@ class TuningConfig:
     noise_seeds: int = 2
     composite_in_loop: bool = False
     increment_weight: float = INCREMENT_WEIGHT
+    current_weight: float = CURRENT_WEIGHT
     hf_weight: float = HF_WEIGHT
     hf_max: float | None = None
     at_limit_max: float = AT_LIMIT_FLAG
@@ -277,7 +282,8 @@ class TuningConfig:
                             "(or 0: no constraint)")
         if not (isinstance(self.at_limit_max, (int, float)) and 0 < self.at_limit_max <= 1):
             raise CaseError(f"at_limit_max = {self.at_limit_max!r} must be a fraction in (0, 1]")
-        for name in ("short_horizon", "effort_weight", "decades", "increment_weight", "hf_weight"):
+        for name in ("short_horizon", "effort_weight", "decades", "increment_weight", "current_weight",
+                     "hf_weight"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise CaseError(f"{name} = {v!r} must be a finite number >= 0")
@@ -457,7 +463,8 @@ class _Builder:
                 dU = U[:, 1:] - U[:, :-1]
                 hf_rel = hf_relative(U, win_u, case.Ts, true.u_max)
                 cost = run_cost(ca.sum2(win * e**2) / nw, ca.sumsqr(U / true.u_max) / N,
-                                ca.sum2(win_u[:, 1:] * dU**2) / nw, self.cfg, ca.log10, hf_rel)
+                                ca.sum2(win_u[:, 1:] * dU**2) / nw, self.cfg, ca.log10, hf_rel,
+                                ca.sum2(win * (i_e / true.i_max) ** 2) / nw)
                 # Leaving the plausible envelope counts as divergence: NaN makes IPOPT cut
                 # its step back before the gradients become meaningless.
                 out = ca.logic_or(ca.logic_or(ca.mmax(ca.fabs(e)) > ENVELOPE_ERROR,
@@ -521,15 +528,18 @@ class _Builder:
                                   case.reference[0], self.g_start, q, np.asarray(w0).ravel())
 
 
-def run_cost(track_ms, effort_ms, du_ms, cfg: TuningConfig, log10=np.log10, hf_rel_ms=0.0):
+def run_cost(track_ms, effort_ms, du_ms, cfg: TuningConfig, log10=np.log10, hf_rel_ms=0.0, i_rel_ms=0.0):
     """The objective of one run: ``log10`` of the window's mean-square error relative to the
     reference's amplitude, plus ``effort_weight`` times the mean of ``(u/u_max)^2``,
     ``increment_weight`` times the window's mean ``du^2`` over the square of :data:`DU_REF`,
-    and ``hf_weight`` times the chatter's mean square relative to its flag level.
+    ``current_weight`` times the window's mean ``(i_e/i_max)^2`` and ``hf_weight`` times the
+    chatter's mean square relative to its flag level.
     The same formula in the optimisation (CasADi, ``log10=ca.log10``) and the validation."""
     cost = (log10(track_ms + TRACK_FLOOR) + cfg.effort_weight * effort_ms
             + cfg.increment_weight * du_ms / DU_REF**2)
-    # (without the term, not times 0: 0 * inf would make a finite cost NaN)
+    # (the optional terms left out, not times 0: 0 * inf would make a finite cost NaN)
+    if cfg.current_weight:
+        cost = cost + cfg.current_weight * i_rel_ms
     return cost + cfg.hf_weight * hf_rel_ms if cfg.hf_weight else cost
 
 
@@ -921,6 +931,8 @@ def _tune_command(config: TuningConfig, plant: PlantParams) -> str:
             + (" --composite-in-loop" if config.composite_in_loop and config.controller == "vdc" else "")
             + (f" --increment-weight {config.increment_weight:g}"
                if config.increment_weight != TuningConfig.increment_weight else "")
+            + (f" --current-weight {config.current_weight:g}"
+               if config.current_weight != TuningConfig.current_weight else "")
             + (f" --hf-weight {config.hf_weight:g}" if config.hf_weight != TuningConfig.hf_weight else "")
             + (f" --hf-max {config.hf_max or 0:g}" if config.hf_max or config.controller in HF_MAX else "")
             + (f" --at-limit-max {config.at_limit_max:g}" if config.at_limit_max != TuningConfig.at_limit_max else ""))
@@ -936,6 +948,7 @@ def _gains_metadata(config: TuningConfig, plant: PlantParams, ctrl: SampledContr
         "options": {"derivatives": config.derivatives, "robust": config.robust, "max_iter": config.max_iter,
                     "iterations": total_iter, "cost_start": c0_mean, "sensors": ctrl.sensors.name,
                     "noise_seeds": config.noise_seeds, "increment_weight": config.increment_weight,
+                    **({"current_weight": config.current_weight} if config.current_weight else {}),
                     "hf_weight": config.hf_weight, "hf_max": config.hf_max, "at_limit_max": config.at_limit_max},
     }
     if config.controller != "vdc":
@@ -958,8 +971,10 @@ def _validation_figures(ctrl: SampledController, plant: PlantParams, case: Case,
     A = float(np.max(np.abs(case.reference[:, 0])))
     win = ca.DM(case.window.astype(float)).T
     # (the chatter term only where it is weighted: run_cost leaves it out at weight 0)
+    i_max = case.true_plant(plant).i_max
     costs = [run_cost((rm / A) ** 2, float(np.mean((r.u / u_max) ** 2)), e["du_rms_V"] ** 2, config,
-                      hf_rel_ms=float(hf_relative(ca.DM(r.u).T, win, case.Ts, u_max)) if config.hf_weight else 0.0)
+                      hf_rel_ms=float(hf_relative(ca.DM(r.u).T, win, case.Ts, u_max)) if config.hf_weight else 0.0,
+                      i_rel_ms=(e["i_rms_A"] / i_max) ** 2)
              for rm, r, e in zip(rms, runs, eff)]
     return (float(np.mean(rms)), float(np.mean([e["at_limit_fraction"] for e in eff])),
             float(np.mean([e["du_rms_V"] for e in eff])), float(np.mean(costs)), runs)
