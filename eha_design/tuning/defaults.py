@@ -9,6 +9,9 @@ DU_REF = 5.0
 INCREMENT_WEIGHT = 0.2
 #: Weight of the window's mean square current over ``i_max`` squared (copper loss, ``R_e i^2``;
 #: one unit = a tenfold error). 0 by default: the shipped gains were tuned without it.
+#: Measured, the VDC's shipped command with ``--current-weight 3`` (``simulate``, seed 0):
+#: Case 3 12.5 um at 52.1 A RMS against the shipped 14.2 um at 66.1 A, but Case 5 6.17 um
+#: against 5.49 and Case 1 3.01 against 2.92 (weights 1 and 10: Case 3 63.9 and 53.3 A).
 CURRENT_WEIGHT = 0.0
 #: Weight of the chatter term (the command's mean square above the chatter cutoff, relative
 #: to the level at which a run is flagged as chattering).
