@@ -105,6 +105,11 @@ def test_the_best_setting_is_one_a_user_could_deploy():
     tr = ref.trajectory
     e = (tr.x[:, 0] - tr.x_ref)[get_case(1).window]
     assert ref.best.rms_m == pytest.approx(np.sqrt(np.mean(e**2)), rel=1e-12)  # the best's own run
+    # its effort is its own run's, as the metrics report a controller's
+    u, i = tr.u[get_case(1).window], tr.x[get_case(1).window, 4]
+    assert ref.best.i_rms_A == pytest.approx(np.sqrt(np.mean(i**2)), rel=1e-12)
+    assert ref.best.du_rms_V == pytest.approx(np.sqrt(np.mean(np.diff(u) ** 2)), rel=1e-12)
+    assert low.hf_rms_V > high.hf_rms_V  # the chattering one has more above the cutoff
     # with the deployable setting left out, the least error is reported, and said to be no such one
     alone = causal.causal_reference(builtin_plant(), get_case(1), (20.0,), (0.1,), "spectrum", sensors="typical")
     assert not alone.deployable and alone.best.rho == 20.0

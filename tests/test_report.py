@@ -30,11 +30,13 @@ def test_report_quick(tmp_path):
     # Case 3 beside both causal LQ references, each with a number (not "diverged")
     for lm in ("spectrum", "persistent"):
         assert re.search(rf"\| causal LQ, {lm} load model \(rho [0-9.]+, q_v [0-9.]+[^)]*\) \| [0-9.]+ \|", md), lm
-    # the VDC beside the reference on every case: a row each, with the VDC's own RMS from the table
+    # the VDC beside the reference on every case: a row each, with the VDC's own RMS error and
+    # current from the table
     for n in (1, 2, 3, 4, 5):
-        vdc = next(float(row["rms_error_m"]) for row in rows
+        vdc = next(row for row in rows
                    if row["controller"] == "vdc" and row["case"] == str(n) and row["sensors"] == "typical")
-        assert re.search(rf"^\| {n} \| {vdc * 1e6:.4g} \| ", md, re.M), n
+        err, cur = float(vdc["rms_error_m"]) * 1e6, float(vdc["i_rms_A"])
+        assert re.search(rf"^\| {n} \| {err:.4g} \| {cur:.4g} \| ", md, re.M), n
     # why the error bursts: the piston-mode section, with the sweep's numbers for both plants
     from eha_design.analysis.piston_mode import piston_mode_sweep
     from eha_design.plant.params import builtin_plant

@@ -360,6 +360,10 @@ class CausalRun:
     peak_pressure_Pa: float | None
     spectral_radius: float
     qp_fallbacks: int = 0
+    # its effort over the window, as the metrics report a controller's (None: diverged)
+    du_rms_V: float | None = None
+    i_rms_A: float | None = None
+    hf_rms_V: float | None = None
 
 
 @dataclass(frozen=True)
@@ -460,7 +464,8 @@ def causal_reference(plant: PlantParams, case: "Case", rhos: Sequence[float] = R
         at_limit = None if m.diverged else at_limit_fraction(tr.u[case.window], plant.u_max)
         run = CausalRun(d.rho, d.q_v, m.status, m.rms_error_m, at_limit, m.peak_voltage_V,
                         m.peak_current_A, m.peak_pressure_Pa, d.spectral_radius,
-                        int(tr.extra["qp_fallback"].sum()) if "qp_fallback" in tr.extra else 0)
+                        int(tr.extra["qp_fallback"].sum()) if "qp_fallback" in tr.extra else 0,
+                        du_rms_V=m.du_rms_V, i_rms_A=m.i_rms_A, hf_rms_V=m.hf_rms_V)
         runs.append(run)
         trajs.append(tr)
         if progress is not None:

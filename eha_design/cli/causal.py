@@ -105,23 +105,30 @@ def _run(args: argparse.Namespace) -> int:
     print(f"case {case.number}, {case.duration:g} s, window from {case.window_start:g} s; plant "
           f"{plant.source}; LQ load model: {args.load_model}; sweep rho {_csv(rhos)} x q_v {_csv(q_vs)}; "
           f"sensors: controller {profile.name}, reference {ref_sensors.name}")
-    print(f"  {'rho':>8s} {'q_v':>6s} {'RMS [um]':>10s} {'at u_max':>9s} {'max|i| [A]':>11s} {'max|P| [MPa]':>13s}"
-          f"  status")
+    print(f"  {'rho':>8s} {'q_v':>6s} {'RMS [um]':>10s} {'at u_max':>9s} {'RMS du [V]':>11s} {'RMS i [A]':>10s}"
+          f" {'hf [V]':>7s} {'max|i| [A]':>11s} {'max|P| [MPa]':>13s}  status")
 
     def progress(r) -> None:
         lim = f"{100 * r.at_limit_fraction:8.1f}%" if r.at_limit_fraction is not None else f"{'':9s}"
+        effort = (f"{r.du_rms_V:11.3g} {r.i_rms_A:10.1f} {r.hf_rms_V:7.3g}" if r.i_rms_A is not None
+                  else f"{'':30s}")
         peaks = (f"{r.peak_current_A:11.1f} {r.peak_pressure_Pa / 1e6:13.3f}" if r.peak_current_A is not None
                  else f"{'':25s}")
-        print(f"  {r.rho:8g} {r.q_v:6g} {_um(r.rms_m)} {lim} {peaks}  {r.status}", flush=True)
+        print(f"  {r.rho:8g} {r.q_v:6g} {_um(r.rms_m)} {lim} {effort} {peaks}  {r.status}", flush=True)
 
     ref = causal_reference(plant, case, rhos, q_vs, args.load_model, args.horizon, progress=progress,
                            sensors=ref_sensors, seed=args.noise_seed)
     kind = "LQ" if args.horizon == 0 else f"MPC N={args.horizon}"
-    print(f"\n{'':30s}{'RMS error [um]':>16s}")
-    print(f"{label:30s}{_um(m.rms_error_m):>16s}")
+    print(f"\n{'':30s}{'RMS error [um]':>16s}{'RMS du [V]':>12s}{'RMS i [A]':>11s}")
+
+    def row(name: str, rms, du, i) -> str:
+        effort = f"{du:12.3g}{i:11.1f}" if i is not None else ""
+        return f"{name:30s}{_um(rms):>16s}{effort}"
+
+    print(row(label, m.rms_error_m, m.du_rms_V, m.i_rms_A))
     best = ref.best
     if best is not None:
-        print(f"{kind + ' reference (' + args.load_model + ')':30s}{_um(best.rms_m):>16s}")
+        print(row(f"{kind} reference ({args.load_model})", best.rms_m, best.du_rms_V, best.i_rms_A))
         which = ("best setting rated ok" if ref.deployable else
                  "no setting rated ok (each saturates, chatters or oscillates; try larger --rho); the least error")
         print(f"{which}: rho = {best.rho:g}, q_v = {best.q_v:g}; at the bus limit in "

@@ -426,16 +426,19 @@ def _causal_section(runs: _Runner, refs: dict) -> list[str]:
     md += ["", "The VDC beside the same reference on every case (spectrum load model): "
            "the best setting rated ok, and for comparison the least error of the sweep, which "
            "under these sensors chatters or sits at the bus.", "",
-           "| case | VDC RMS [um] | LQ rated ok [um] (rho) | VDC / LQ | LQ least error [um] (rho, status, at the bus [%]) |",
-           "|---|---|---|---|---|"]
+           "| case | VDC RMS [um] | VDC RMS current [A] | LQ rated ok [um] (rho) | its RMS current [A] | VDC / LQ "
+           "| LQ least error [um] (rho, status, at the bus [%]) |",
+           "|---|---|---|---|---|---|---|"]
     for cnum in CAUSAL_CASES:
         ref = refs[(cnum, "spectrum")]
-        v = runs.row("vdc", cnum)["rms_error_m"]
+        row = runs.row("vdc", cnum)
+        v = row["rms_error_m"]
         finite = [r for r in ref.runs if r.rms_m is not None]
         least = min(finite, key=lambda r: r.rms_m) if finite else None
         ok = ref.best if ref.best is not None and ref.deployable else None
-        md.append(f"| {cnum} | {_fmt(v, 1e6)} | "
-                  + (f"{_fmt(ok.rms_m, 1e6)} ({ok.rho:g}) | {v / ok.rms_m:.2f}" if ok and v else "none rated ok | ")
+        md.append(f"| {cnum} | {_fmt(v, 1e6)} | {_fmt(row['i_rms_A'], 1, 4)} | "
+                  + (f"{_fmt(ok.rms_m, 1e6)} ({ok.rho:g}) | {_fmt(ok.i_rms_A, 1, 4)} | {v / ok.rms_m:.2f}" if ok and v
+                     else "none rated ok | | ")
                   + (f" | {_fmt(least.rms_m, 1e6)} ({least.rho:g}, {least.status}, {pct(least.at_limit_fraction)})"
                      if least else " | every setting diverged") + " |")
     md.append("")
