@@ -37,6 +37,13 @@ def test_report_quick(tmp_path):
                    if row["controller"] == "vdc" and row["case"] == str(n) and row["sensors"] == "typical")
         err, cur = float(vdc["rms_error_m"]) * 1e6, float(vdc["i_rms_A"])
         assert re.search(rf"^\| {n} \| {err:.4g} \| {cur:.4g} \| ", md, re.M), n
+    # the dynamic stiffness: a row per frequency, each controller's figure beside the locked pump's
+    from eha_design.analysis.stiffness import FREQUENCIES_HZ
+
+    assert "### Dynamic stiffness" in md and "![dynamic stiffness](stiffness.png)" in md
+    for f in FREQUENCIES_HZ:
+        assert re.search(rf"^\| {f:g} \| [0-9.]+ \| [0-9.]+", md, re.M), f
+    assert md.count("the load moves the piston most against the locked pump at") == 3
     # why the error bursts: the piston-mode section, with the sweep's numbers for both plants
     from eha_design.analysis.piston_mode import piston_mode_sweep
     from eha_design.plant.params import builtin_plant

@@ -248,3 +248,27 @@ def estimates_figure(traj: Trajectory, true_values: Mapping[str, float] | None =
     fig.subplots_adjust(right=0.82)  # the legends sit right of the axes
     fig.suptitle(title or f"parameter estimates over their true values (band: +-{ESTIMATE_BAND:.0%})")
     return fig
+
+
+def stiffness_figure(sweeps: Sequence, title: str = "") -> Figure:
+    """Each controller's compliance ``|x/F|`` [um/kN] and current ``|i_e/F|`` [A/kN] over the
+    load's frequency (:class:`eha_design.analysis.stiffness.StiffnessSweep`), log-log: where
+    a controller's compliance rises above the others', its loop amplifies the load."""
+    fig, axes = _subplots(2, 1, (8, 6), sharex=True)
+    for k, s in enumerate(sweeps):
+        pts = [p for p in s.points if p.compliance_m_per_N is not None]
+        f = [p.f_hz for p in pts]
+        axes[0].loglog(f, [p.compliance_m_per_N * 1e9 for p in pts], "o-", color=f"C{k}", label=s.controller)
+        axes[1].loglog(f, [p.current_A_per_N * 1e3 for p in pts], "o-", color=f"C{k}", label=s.controller)
+    if sweeps:
+        pts = sweeps[0].points
+        axes[0].loglog([p.f_hz for p in pts], [p.locked_pump_m_per_N * 1e9 for p in pts], "k--", lw=0.9,
+                       label="locked pump")
+    axes[0].set_ylabel("displacement per load [um/kN]")
+    axes[1].set_ylabel("current per load [A/kN]")
+    axes[1].set_xlabel("load frequency [Hz]")
+    axes[0].legend(fontsize="small", frameon=False)
+    for ax in axes:
+        ax.grid(True, which="both", lw=0.3)
+    fig.suptitle(title and f"dynamic stiffness: {title}" or "dynamic stiffness")
+    return fig

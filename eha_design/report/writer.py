@@ -115,6 +115,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
         refs = _causal_refs(runs)
         md += _causal_section(runs, refs)
         md += _piston_mode_section(runs)
+        md += _stiffness_section(runs, tmp)
         md += _figures_section(runs, refs, tmp)
         export_ok = None
         if export_c:
@@ -221,16 +222,22 @@ class _Runner:
                          f"delay {profile.delay + 1}": profile.scaled(
                              delay=profile.delay + 1, name=f"{profile.name}, delay {profile.delay + 1}")}
 
-    def run(self, name: str, case, g, prof, derivatives=None):
+    def controller(self, name: str, g, prof, derivatives=None):
+        """The controller ``name`` built for profile ``prof`` and the derivative mode of its
+        gains ``g`` (unless ``derivatives``), built once."""
         from ..controllers import get_controller
-        from ..sim.simulation import simulate_closed_loop
 
         deriv = derivatives or g.metadata.get("options", {}).get("derivatives")
         opts = {"derivatives": deriv} if name == "vdc" and deriv else {}
         key = (name, deriv, prof if isinstance(prof, str) else prof.name)
         if key not in self.built:
             self.built[key] = get_controller(name, sensors=prof, **opts)
-        ctrl = self.built[key]
+        return self.built[key]
+
+    def run(self, name: str, case, g, prof, derivatives=None):
+        from ..sim.simulation import simulate_closed_loop
+
+        ctrl = self.controller(name, g, prof, derivatives)
         return simulate_closed_loop(ctrl, self.plant, case, g.vector(ctrl.gain_names), seed=NOISE_SEED, jit=None)
 
     def metrics(self, tr, case, label: str) -> dict:
@@ -468,6 +475,40 @@ def _piston_mode_section(runs: _Runner) -> list[str]:
            "without chatter; a causal LQ tracker (`eha-design causal`) gets below the shipped "
            "controllers only with a command that chatters, with these sensors and even with ideal "
            "ones (measured in `eha_design.analysis.piston_mode`).", ""]
+    return md
+
+
+def _stiffness_section(runs: _Runner, tmp: Path) -> list[str]:
+    """Each controller's dynamic stiffness against the locked pump's: where its loop rejects
+    a load and where it amplifies it (:mod:`eha_design.analysis.stiffness`)."""
+    from . import plots
+    from ..analysis.stiffness import AMPLITUDE_N, VELOCITY_M_PER_S, dynamic_stiffness
+    from ..cli.common import write_png
+
+    runs.say("dynamic stiffness ...")
+    sweeps = []
+    for name in RUNS:
+        g = runs.gains[name]
+        ctrl = runs.controller(name, g, runs.profile)
+        sweeps.append(dynamic_stiffness(ctrl, g.vector(ctrl.gain_names), runs.plant, sensors=runs.profile,
+                                        seed=NOISE_SEED))
+    write_png(tmp / "stiffness.png", plots.stiffness_figure(sweeps, f"{runs.plant.source}, sensors {runs.profile.name}"))
+    md = ["### Dynamic stiffness", "",
+          f"How far a load of {AMPLITUDE_N:g} N at one frequency moves the piston while it tracks a ramp at "
+          f"{VELOCITY_M_PER_S:g} m/s (`eha-design stiffness`), beside the locked pump's: the cylinder on its "
+          "oil column with the motor still, which is what every loop falls back to above its bandwidth. "
+          "Where a controller's figure exceeds it, its loop amplifies the load.", "",
+          "| f [Hz] | locked pump [um/kN] | " + " | ".join(f"{LABELS[s.controller]} [um/kN] | [A/kN]" for s in sweeps) + " |",
+          "|---|---|" + "---|---|" * len(sweeps)]
+    for k, p0 in enumerate(sweeps[0].points):
+        cells = [f"{p0.f_hz:g}", f"{p0.locked_pump_m_per_N * 1e9:.3g}"]
+        for s in sweeps:
+            q = s.points[k]
+            cells += (["diverged", ""] if q.compliance_m_per_N is None else
+                      [f"{q.compliance_m_per_N * 1e9:.3g}" + (" (below the position sensor's step)" if q.f_hz in s.unresolved else ""),
+                       f"{q.current_A_per_N * 1e3:.3g}"])
+        md.append("| " + " | ".join(cells) + " |")
+    md += [""] + [f"- {s.summary()}." for s in sweeps] + ["", "![dynamic stiffness](stiffness.png)", ""]
     return md
 
 

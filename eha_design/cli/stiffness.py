@@ -1,0 +1,165 @@
+"""``eha-design stiffness``: the closed loop's dynamic stiffness against a sinusoidal load.
+
+Runs :func:`eha_design.analysis.stiffness.dynamic_stiffness` for each controller and prints
+the compliance, its phase and the current per kN of load at each frequency. With ``--out
+DIR`` writes ``stiffness.csv``, ``stiffness.png`` and, last, ``stiffness.json``, each
+atomically. Every input is checked before anything runs or is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from .common import add_sensor_arguments, check_out_folder, controller_and_gains, finite_float, float_list
+
+#: The controllers compared by default.
+CONTROLLERS = ("vdc", "pid", "rsmc")
+
+
+def add(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "stiffness",
+        help="dynamic stiffness: how far a sinusoidal load moves the piston under each controller",
+        description="Simulate each controller tracking a ramp at a constant piston speed, with and "
+        "without a sinusoidal load force, at each frequency, and report the piston's displacement "
+        "per kN of load (the compliance, the inverse of the dynamic stiffness), its phase, and the "
+        "motor current per kN (eha_design.analysis.stiffness). Where a controller's compliance "
+        "exceeds the oil column's (the controllers' common value above their bandwidth), its loop "
+        "amplifies the load there. About 3 s for the three controllers on 2 cores. Exit 0; 1 when "
+        "a run diverged; 2 on bad input.",
+    )
+    p.add_argument("--controller", default=",".join(CONTROLLERS), metavar="LIST",
+                   help=f"controllers, comma-separated, of {', '.join(CONTROLLERS)} (default all)")
+    p.add_argument("--gains", type=Path, default=None,
+                   help="gains file of the one controller given (default: the shipped tuned gains)")
+    p.add_argument("--derivatives", choices=("filter", "exact"), default=None,
+                   help="VDC: how the required values' rates are formed (default: the gains file's)")
+    p.add_argument("--plant", default=None, help="plant TOML file or built-in name (default li2018)")
+    p.add_argument("--frequencies", type=float_list, default=None, metavar="LIST",
+                   help="load frequencies [Hz], comma-separated (default: "
+                   "eha_design.analysis.stiffness.FREQUENCIES_HZ, 2 to 500 Hz)")
+    p.add_argument("--amplitude", type=finite_float, default=None, metavar="N",
+                   help="load amplitude [N] (default 1000)")
+    p.add_argument("--velocity", type=finite_float, default=None, metavar="V",
+                   help="piston speed of the ramp reference [m/s] (default 0.05, past the friction's "
+                   "Stribeck branch)")
+    add_sensor_arguments(p)
+    p.add_argument("--out", type=Path, default=None, help="folder for stiffness.json, .csv and .png")
+    p.add_argument("--json", action="store_true", help="print the sweeps as JSON")
+    p.set_defaults(func=run)
+
+
+def _controllers(text: str) -> tuple[str, ...]:
+    from ..errors import CaseError
+
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    for n in names:
+        if n not in CONTROLLERS:
+            raise CaseError(f"--controller {n!r} is not known (known: {', '.join(CONTROLLERS)})")
+    if not names:
+        raise CaseError("--controller: no controller given")
+    if len(set(names)) != len(names):
+        raise CaseError(f"--controller {text!r} names a controller twice")
+    return names
+
+
+def _table(sweeps) -> list[str]:
+    head = f"  {'f [Hz]':>7} {'locked':>7}" + "".join(f"  {s.controller + ' [um/kN]':>14} {'phase':>7} {'[A/kN]':>7}" for s in sweeps)
+    lines = [head]
+    for k, f in enumerate(p.f_hz for p in sweeps[0].points):
+        row = f"  {f:7g} {sweeps[0].points[k].locked_pump_m_per_N * 1e9:7.3f}"
+        for s in sweeps:
+            q = s.points[k]
+            row += ("  " + f"{'diverged':>30}" if q.compliance_m_per_N is None else
+                    f"  {q.compliance_m_per_N * 1e9:14.3f} {q.phase_deg:7.1f} {q.current_A_per_N * 1e3:7.2f}")
+        lines.append(row)
+    return lines
+
+
+def _csv(sweeps) -> str:
+    cols = ["f_hz", "locked_pump_m_per_N"] + [f"{s.controller}_{k}" for s in sweeps
+                       for k in ("compliance_m_per_N", "phase_deg", "current_A_per_N")]
+    lines = [",".join(cols)]
+    for k, f in enumerate(p.f_hz for p in sweeps[0].points):
+        vals = [f"{f:.10g}", f"{sweeps[0].points[k].locked_pump_m_per_N:.10g}"]
+        for s in sweeps:
+            q = s.points[k]
+            vals += ["" if v is None else f"{v:.10g}" for v in (q.compliance_m_per_N, q.phase_deg, q.current_A_per_N)]
+        lines.append(",".join(vals))
+    return "\n".join(lines) + "\n"
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    import sys
+    from dataclasses import asdict
+
+    from ..analysis import stiffness as st
+    from ..controllers.sensors import load_sensors
+    from ..errors import CaseError
+    from ..plant.params import load_plant
+
+    # --- every input first ------------------------------------------------------------------
+    names = _controllers(args.controller)
+    if args.gains is not None and len(names) != 1:
+        raise CaseError(f"--gains {args.gains} needs exactly one --controller (given: {', '.join(names)})")
+    plant = load_plant(args.plant)
+    profile = load_sensors(args.sensors)
+    if args.noise_seed < 0:
+        raise CaseError(f"--noise-seed = {args.noise_seed} must be >= 0")
+    freqs = st.FREQUENCIES_HZ if args.frequencies is None else args.frequencies
+    amplitude = st.AMPLITUDE_N if args.amplitude is None else args.amplitude
+    velocity = st.VELOCITY_M_PER_S if args.velocity is None else args.velocity
+    st.check_sweep(freqs, amplitude, velocity, 1e-4, plant)
+    built = [controller_and_gains(n, args.gains, plant, args.derivatives, profile) for n in names]
+    check_out_folder(args.out)
+
+    # --- run --------------------------------------------------------------------------------
+    if not args.json:
+        print(f"plant {plant.source}, sensors {profile.name} (noise seed {args.noise_seed}): a ramp at "
+              f"{velocity:g} m/s under {amplitude:g} N sin(2 pi f t); per kN of load: the piston's "
+              "displacement [um/kN] (locked: with the motor held still), its phase against the load [deg] and the "
+              "motor current [A/kN]", flush=True)
+    sweeps = []
+    for name, (ctrl, gains, _) in zip(names, built):
+        if not args.json:
+            print(f"  {name} ...", flush=True)
+        sweeps.append(st.dynamic_stiffness(ctrl, gains.vector(ctrl.gain_names), plant, freqs, amplitude, velocity,
+                                           sensors=profile, seed=args.noise_seed))
+    result = {"plant": plant.source, "sensors": profile.to_dict(), "noise_seed": args.noise_seed,
+              "velocity_m_per_s": velocity, "amplitude_N": amplitude,
+              "controllers": {s.controller: {"gains_origin": g.origin, "summary": s.summary(),
+                                             "unresolved_hz": list(s.unresolved),
+                                             "points": [asdict(p) for p in s.points]}
+                              for s, (_, g, _) in zip(sweeps, built)}}
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print("\n".join(_table(sweeps)))
+        for s in sweeps:
+            print(s.summary())
+        for s in sweeps:
+            if s.unresolved:
+                print(f"note: {s.controller} moves the piston less than the position sensor's "
+                      f"{s.position_quantum_m * 1e6:g} um step at {', '.join(f'{f:g}' for f in s.unresolved)} Hz: "
+                      "there the figure reads the sensor's resolution more than the loop (a larger --amplitude "
+                      "reads it better)")
+
+    # --- outputs ----------------------------------------------------------------------------
+    if args.out is not None:
+        from ..io import atomic_write_text
+        from ..report.plots import stiffness_figure
+        from .common import write_png
+
+        out = Path(args.out)
+        atomic_write_text(out / "stiffness.csv", _csv(sweeps))
+        write_png(out / "stiffness.png", stiffness_figure(sweeps, f"{plant.source}, sensors {profile.name}"))
+        atomic_write_text(out / "stiffness.json", json.dumps(result, indent=2) + "\n")  # last: the set is whole
+        if not args.json:
+            print(f"wrote {out}/: stiffness.json, stiffness.csv, stiffness.png")
+    diverged = [s.controller for s in sweeps if any(p.compliance_m_per_N is None for p in s.points)]
+    if diverged:
+        print(f"diverged: {', '.join(diverged)} at some frequencies", file=sys.stderr)
+        return 1
+    return 0
