@@ -19,11 +19,11 @@ piston speed (away from the friction's stick and Stribeck branch, so the operati
 holds still; the ramp runs from one end of the stroke towards the other, which bounds how
 long a run can be and so the lowest frequency), once without load and once with
 ``F0 sin(2 pi f t)``, the same noise seed in both; the response is the difference of the
-two runs, Fourier-projected at ``f`` over whole periods after the start-up has settled. Beside it, the reference a controller is
-held against: the locked pump's compliance, the cylinder's mass on its oil column with the
-motor still (the plant linearised at the ramp's speed, :func:`locked_pump_compliance`).
-Above a loop's bandwidth the controller cannot act and its compliance is the locked
-pump's; where it is larger, the loop amplifies the load.
+two runs, Fourier-projected at ``f`` over whole periods after the start-up has settled.
+Beside it, the reference a controller is held against: the locked pump's compliance, the
+cylinder's mass on its oil column with the motor still (the plant linearised at the ramp's
+speed, :func:`locked_pump_compliance`). Above a loop's bandwidth the controller cannot act
+and its compliance is the locked pump's; where it is larger, the loop amplifies the load.
 """
 
 from __future__ import annotations

@@ -65,7 +65,8 @@ def _controllers(text: str) -> tuple[str, ...]:
 
 
 def _table(sweeps) -> list[str]:
-    head = f"  {'f [Hz]':>7} {'locked':>7}" + "".join(f"  {s.controller + ' [um/kN]':>14} {'phase':>7} {'[A/kN]':>7}" for s in sweeps)
+    head = f"  {'f [Hz]':>7} {'locked':>7}" + "".join(
+        f"  {s.controller + ' [um/kN]':>14} {'phase':>7} {'[A/kN]':>7}" for s in sweeps)
     lines = [head]
     for k, f in enumerate(p.f_hz for p in sweeps[0].points):
         row = f"  {f:7g} {sweeps[0].points[k].locked_pump_m_per_N * 1e9:7.3f}"

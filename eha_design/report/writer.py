@@ -483,8 +483,6 @@ def _stiffness_section(runs: _Runner, tmp: Path) -> list[str]:
     a load and where it amplifies it (:mod:`eha_design.analysis.stiffness`)."""
     from . import plots
     from ..analysis.stiffness import AMPLITUDE_N, VELOCITY_M_PER_S, dynamic_stiffness
-    from ..cli.common import write_png
-
     runs.say("dynamic stiffness ...")
     sweeps = []
     for name in RUNS:
@@ -492,21 +490,22 @@ def _stiffness_section(runs: _Runner, tmp: Path) -> list[str]:
         ctrl = runs.controller(name, g, runs.profile)
         sweeps.append(dynamic_stiffness(ctrl, g.vector(ctrl.gain_names), runs.plant, sensors=runs.profile,
                                         seed=NOISE_SEED))
-    write_png(tmp / "stiffness.png", plots.stiffness_figure(sweeps, f"{runs.plant.source}, sensors {runs.profile.name}"))
+    _fig_save(plots.stiffness_figure(sweeps, f"{runs.plant.source}, sensors {runs.profile.name}"), tmp / "stiffness.png")
     md = ["### Dynamic stiffness", "",
           f"How far a load of {AMPLITUDE_N:g} N at one frequency moves the piston while it tracks a ramp at "
           f"{VELOCITY_M_PER_S:g} m/s (`eha-design stiffness`), beside the locked pump's: the cylinder on its "
           "oil column with the motor still, which is what every loop falls back to above its bandwidth. "
           "Where a controller's figure exceeds it, its loop amplifies the load.", "",
-          "| f [Hz] | locked pump [um/kN] | " + " | ".join(f"{LABELS[s.controller]} [um/kN] | [A/kN]" for s in sweeps) + " |",
+          "| f [Hz] | locked pump [um/kN] | "
+          + " | ".join(f"{LABELS[s.controller]} [um/kN] | [A/kN]" for s in sweeps) + " |",
           "|---|---|" + "---|---|" * len(sweeps)]
     for k, p0 in enumerate(sweeps[0].points):
         cells = [f"{p0.f_hz:g}", f"{p0.locked_pump_m_per_N * 1e9:.3g}"]
         for s in sweeps:
             q = s.points[k]
+            below = " (below the position sensor's step)" if q.f_hz in s.unresolved else ""
             cells += (["diverged", ""] if q.compliance_m_per_N is None else
-                      [f"{q.compliance_m_per_N * 1e9:.3g}" + (" (below the position sensor's step)" if q.f_hz in s.unresolved else ""),
-                       f"{q.current_A_per_N * 1e3:.3g}"])
+                      [f"{q.compliance_m_per_N * 1e9:.3g}{below}", f"{q.current_A_per_N * 1e3:.3g}"])
         md.append("| " + " | ".join(cells) + " |")
     md += [""] + [f"- {s.summary()}." for s in sweeps] + ["", "![dynamic stiffness](stiffness.png)", ""]
     return md
