@@ -159,3 +159,12 @@ def test_every_package_folder_is_a_regular_package():
     folders = {f.parent for f in PKG.rglob("*.py")}
     missing = sorted(str(d.relative_to(PKG)) for d in folders if not (d / "__init__.py").is_file())
     assert not missing, missing
+
+
+def test_the_command_lines_controllers_are_the_registrys():
+    """The parser spells the controller names so as to import no NumPy; they must be the
+    registry's."""
+    from eha_design.cli.common import CONTROLLER_NAMES
+    from eha_design.controllers.registry import KNOWN_NAMES
+
+    assert CONTROLLER_NAMES == KNOWN_NAMES

@@ -7,6 +7,11 @@ import math
 from pathlib import Path
 
 
+#: The controllers a command runs: :data:`eha_design.controllers.registry.KNOWN_NAMES`, spelled
+#: here so that building the parser imports no NumPy (a test holds the two equal).
+CONTROLLER_NAMES = ("vdc", "pid", "rsmc")
+
+
 def finite_float(text: str) -> float:
     try:
         value = float(text)
@@ -51,7 +56,7 @@ def add_comparison_arguments(p: argparse.ArgumentParser, compared: str) -> None:
     p.add_argument("--duration", type=positive_float, default=None,
                    help="cut the case to its first DURATION seconds (default: the whole case)")
     p.add_argument("--plant", default=None, help="plant TOML file or built-in name (default li2018)")
-    p.add_argument("--controller", choices=("vdc", "pid", "rsmc"), default="vdc",
+    p.add_argument("--controller", choices=CONTROLLER_NAMES, default="vdc",
                    help=f"the controller {compared} (default vdc)")
     p.add_argument("--gains", type=Path, default=None,
                    help="its gains file (default: the shipped tuned gains, or the starting-gain rule)")

@@ -16,10 +16,8 @@ import time
 from pathlib import Path
 
 from ..limits import MAX_MC_CHUNK, MAX_MC_SAMPLES, MAX_MC_WORKERS
-from .common import (add_reproducible_argument, add_sensor_arguments, check_out_folder, controller_and_gains,
-                     positive_float, write_png)
-
-CONTROLLERS = ("vdc", "pid", "rsmc")
+from .common import (CONTROLLER_NAMES as CONTROLLERS, add_reproducible_argument, add_sensor_arguments,
+                     check_out_folder, controller_and_gains, positive_float, write_png)
 
 
 def add(sub: argparse._SubParsersAction) -> None:

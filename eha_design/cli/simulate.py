@@ -20,6 +20,7 @@ from pathlib import Path
 
 from ..limits import MAX_DURATION_S
 from .common import (
+    CONTROLLER_NAMES,
     add_sensor_arguments,
     check_out_file,
     check_out_folder,
@@ -29,7 +30,7 @@ from .common import (
     write_png,
 )
 
-CONTROLLERS = ("vdc", "pid", "rsmc", "open-loop")
+CONTROLLERS = (*CONTROLLER_NAMES, "open-loop")
 FIGURES = ("error.png", "voltage_current.png", "pressure.png", "estimates.png")
 #: Each figure's drawing and encoding time [s] (Case 1, VDC, measured one by one): the
 #: weights by which :func:`_draw_figures` shares them between two processes.

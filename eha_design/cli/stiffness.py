@@ -11,10 +11,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from .common import CONTROLLER_NAMES as CONTROLLERS  # the controllers compared by default: all
 from .common import add_sensor_arguments, check_out_folder, controller_and_gains, finite_float, float_list
-
-#: The controllers compared by default.
-CONTROLLERS = ("vdc", "pid", "rsmc")
 
 
 def add(sub: argparse._SubParsersAction) -> None:

@@ -9,7 +9,7 @@ from pathlib import Path
 from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
 from ..tuning.defaults import (CASES, CURRENT_WEIGHT, DU_REF, HF_MAX, HF_WEIGHT, INCREMENT_WEIGHT, TUNE_ADAPTATION,
                                TUNE_FILTER)
-from .common import add_sensor_arguments, case_list, check_out_file, finite_float
+from .common import CONTROLLER_NAMES, add_sensor_arguments, case_list, check_out_file, finite_float
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -21,7 +21,7 @@ def add(sub: argparse._SubParsersAction) -> None:
         "validate on the exact plant and write the gains file atomically. Exit 0 on success, 1 when "
         "no valid gains were found, 2 on bad input.",
     )
-    p.add_argument("--controller", choices=("vdc", "pid", "rsmc"), default="vdc")
+    p.add_argument("--controller", choices=CONTROLLER_NAMES, default="vdc")
     p.add_argument("--cases", type=case_list, default=None,
                    help="cases in the objective (default: those of the shipped gains, "
                    + "; ".join(f"{c} {','.join(map(str, v))}" for c, v in CASES.items()) + ")")
