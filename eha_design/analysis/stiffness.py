@@ -35,6 +35,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from ..errors import CaseError
+from ..plant.drive import TS_DEFAULT
 from ..plant.params import PlantParams
 
 __all__ = ["StiffnessPoint", "StiffnessSweep", "dynamic_stiffness", "locked_pump_compliance", "FREQUENCIES_HZ",
@@ -129,7 +130,7 @@ def periods_at(f: float, plant: PlantParams, velocity: float) -> int:
     return min(want, math.floor(available_s(plant, velocity) * f + 1e-9)) if velocity else want
 
 
-def check_sweep(frequencies: Sequence[float], amplitude: float, velocity: float, Ts: float,
+def check_sweep(frequencies: Sequence[float], amplitude: float, velocity: float, Ts: float = TS_DEFAULT,
                 plant: PlantParams | None = None) -> tuple[float, ...]:
     """The frequencies as floats, or :class:`CaseError` for a sweep that cannot be run (with
     ``plant``: a frequency whose one period does not fit in the stroke at ``velocity``)."""
@@ -194,7 +195,7 @@ def _projection(y: np.ndarray, t: np.ndarray, f: float) -> complex:
 
 def dynamic_stiffness(controller, gains, plant: PlantParams, frequencies: Sequence[float] = FREQUENCIES_HZ,
                       amplitude: float = AMPLITUDE_N, velocity: float = VELOCITY_M_PER_S,
-                      sensors=None, seed: int = 0, Ts: float = 1e-4,
+                      sensors=None, seed: int = 0, Ts: float = TS_DEFAULT,
                       progress: Callable[[StiffnessPoint], None] | None = None) -> StiffnessSweep:
     """The compliance ``|x/F|``, its phase and the current ``|i_e/F|`` of ``controller`` with
     ``gains`` (a vector in ``controller.gain_names`` order) on ``plant`` at each frequency

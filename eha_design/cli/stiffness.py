@@ -110,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
     freqs = st.FREQUENCIES_HZ if args.frequencies is None else args.frequencies
     amplitude = st.AMPLITUDE_N if args.amplitude is None else args.amplitude
     velocity = st.VELOCITY_M_PER_S if args.velocity is None else args.velocity
-    st.check_sweep(freqs, amplitude, velocity, 1e-4, plant)
+    st.check_sweep(freqs, amplitude, velocity, plant=plant)
     built = [controller_and_gains(n, args.gains, plant, args.derivatives, profile) for n in names]
     check_out_folder(args.out)
 
