@@ -72,3 +72,21 @@ def test_accumulate_in_chunks_is_one_accumulation_to_the_bit():
         assert a.shape == (b.size1(), n)
         assert np.array_equal(a, np.asarray(b))
     assert np.ptp(got[1][0]) > 0.1  # the state moved: the carry between chunks is tested
+
+
+def test_csv_text_is_every_value_at_ten_significant_digits():
+    """The CSV, however it is formatted, holds each logged value as ``f"{v:.10g}"``, row by
+    row in the header's columns (the extra columns after the state's)."""
+    from eha_design.controllers import get_controller, shipped_gains
+    from eha_design.sim.cases import get_case
+    from eha_design.sim.simulation import simulate_closed_loop
+
+    plant = builtin_plant()
+    ctrl = get_controller("pid", sensors="typical")
+    tr = simulate_closed_loop(ctrl, plant, get_case(3).truncated(0.01), shipped_gains("pid", plant))
+    lines = tr.to_csv_text().splitlines()
+    assert lines[0].split(",") == list(CSV_HEADER) + list(tr.extra)
+    cols = [tr.t, *tr.x.T, tr.u, tr.x_ref, tr.F_load, *tr.extra.values()]
+    assert len(lines) == 1 + len(tr.t)
+    for k, line in enumerate(lines[1:]):
+        assert line.split(",") == [f"{c[k]:.10g}" for c in cols], k

@@ -327,12 +327,11 @@ class Trajectory:
         names = list(CSV_HEADER) + list(self.extra)
         cols = [self.t, *self.x.T, self.u, self.x_ref, self.F_load, *self.extra.values()]
         data = np.column_stack(cols)
-        # one %-format per row ("%.10g" prints what f"{v:.10g}" prints): a formatting call
-        # per value cost more than the compiled run
-        row = ",".join(["%.10g"] * data.shape[1])
-        lines = [",".join(names)]
-        lines += [row % tuple(r) for r in data.tolist()]
-        return "\n".join(lines) + "\n"
+        # one %-format for the whole table ("%.10g" prints what f"{v:.10g}" prints): a
+        # formatting call per value cost more than the compiled run, one per row 0.85 s
+        # against 0.69 s on Case 1's 20 001 rows of the VDC (medians of 5, one process)
+        row = ",".join(["%.10g"] * data.shape[1]) + "\n"
+        return ",".join(names) + "\n" + (row * data.shape[0]) % tuple(data.ravel().tolist())
 
     def write_csv(self, path: str | Path) -> Path:
         """Write :meth:`to_csv_text` atomically."""
