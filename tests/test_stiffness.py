@@ -144,3 +144,18 @@ def test_a_frequency_the_stroke_cannot_hold_is_refused():
     # the ramp starts near one end of the stroke and stays within it
     case = st.ramp_case(PLANT, -0.05, st.SETTLE_S + 1 / 1.0, np.zeros_like, 1e-4)
     assert case.x0[0] == pytest.approx(0.9 * PLANT.stroke) and np.max(np.abs(case.reference[:, 0])) <= PLANT.stroke
+
+
+def test_a_load_that_drives_the_loop_to_its_limits_is_flagged():
+    """The figure is a small-signal one: where the loaded run reaches the bus voltage or the
+    drive's current protection, the point says so. Measured, the shipped VDC at 80 Hz
+    (typical sensors): 1 kN peaks at 74 A, 5 kN at 144 A (the protection holds it at
+    0.95 i_max), and its compliance reads 6.6 instead of 10.3 um/kN."""
+    ctrl = get_controller("vdc", sensors=load_sensors("typical"),
+                          derivatives=shipped_gains("vdc", PLANT).metadata["options"]["derivatives"])
+    g = shipped_gains("vdc", PLANT).vector(ctrl.gain_names)
+    small = st.dynamic_stiffness(ctrl, g, PLANT, (80.0,), amplitude=1000.0)
+    large = st.dynamic_stiffness(ctrl, g, PLANT, (80.0,), amplitude=5000.0)
+    assert not small.points[0].limited and small.limited == ()
+    assert large.points[0].limited and large.limited == (80.0,)
+    assert large.points[0].compliance_m_per_N < 0.8 * small.points[0].compliance_m_per_N

@@ -35,7 +35,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from ..errors import CaseError
-from ..plant.drive import TS_DEFAULT
+from ..plant.drive import CURRENT_LIMIT_FRACTION, TS_DEFAULT
 from ..plant.params import PlantParams
 
 __all__ = ["StiffnessPoint", "StiffnessSweep", "dynamic_stiffness", "locked_pump_compliance", "FREQUENCIES_HZ",
@@ -69,6 +69,9 @@ class StiffnessPoint:
     phase_deg: float | None             # of x against F
     current_A_per_N: float | None       # |i_e / F|
     locked_pump_m_per_N: float          # |x / F| with the motor held still (linearised)
+    # the loaded run reached the bus voltage or the current limit while projected: the
+    # response is then not the loop's small-signal one (a smaller amplitude reads it)
+    limited: bool = False
 
     @property
     def amplification(self) -> float | None:
@@ -92,6 +95,11 @@ class StiffnessSweep:
     amplitude_N: float
     points: tuple[StiffnessPoint, ...]
     position_quantum_m: float = 0.0  # the position sensor's step
+
+    @property
+    def limited(self) -> tuple[float, ...]:
+        """The frequencies where the loaded run reached the bus voltage or the current limit."""
+        return tuple(p.f_hz for p in self.points if p.limited)
 
     @property
     def unresolved(self) -> tuple[float, ...]:
@@ -223,7 +231,10 @@ def dynamic_stiffness(controller, gains, plant: PlantParams, frequencies: Sequen
             di = runs[1].x[w, 4] - runs[0].x[w, 4]
             zF = _projection(runs[1].F_load[w], t[w], f)  # the load's own amplitude and phase
             zx, zi = _projection(dx, t[w], f) / zF, _projection(di, t[w], f) / zF
-            point = StiffnessPoint(f, abs(zx), math.degrees(np.angle(zx)), abs(zi), passive)
+            # the drive's current protection acts from CURRENT_LIMIT_FRACTION of i_max on
+            limited = bool(np.max(np.abs(runs[1].u[w])) >= plant.u_max * (1 - 1e-9)
+                           or np.max(np.abs(runs[1].x[w, 4])) >= CURRENT_LIMIT_FRACTION * plant.i_max)
+            point = StiffnessPoint(f, abs(zx), math.degrees(np.angle(zx)), abs(zi), passive, limited)
         points.append(point)
         if progress is not None:
             progress(point)

@@ -130,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
               "velocity_m_per_s": velocity, "amplitude_N": amplitude,
               "controllers": {s.controller: {"gains_origin": g.origin, "summary": s.summary(),
                                              "unresolved_hz": list(s.unresolved),
+                                             "limited_hz": list(s.limited),
                                              "points": [asdict(p) for p in s.points]}
                               for s, (_, g, _) in zip(sweeps, built)}}
     if args.json:
@@ -139,6 +140,10 @@ def run(args: argparse.Namespace) -> int:
         for s in sweeps:
             print(s.summary())
         for s in sweeps:
+            if s.limited:
+                print(f"warning: {s.controller} reaches the bus voltage or the current limit under the load at "
+                      f"{', '.join(f'{f:g}' for f in s.limited)} Hz: there the figure is not the loop's small-signal "
+                      "stiffness (a smaller --amplitude reads it)")
             if s.unresolved:
                 print(f"note: {s.controller} moves the piston less than the position sensor's "
                       f"{s.position_quantum_m * 1e6:g} um step at {', '.join(f'{f:g}' for f in s.unresolved)} Hz: "

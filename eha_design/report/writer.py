@@ -503,7 +503,8 @@ def _stiffness_section(runs: _Runner, tmp: Path) -> list[str]:
         cells = [f"{p0.f_hz:g}", f"{p0.locked_pump_m_per_N * 1e9:.3g}"]
         for s in sweeps:
             q = s.points[k]
-            below = " (below the position sensor's step)" if q.f_hz in s.unresolved else ""
+            below = ((" (below the position sensor's step)" if q.f_hz in s.unresolved else "")
+                     + (" (at the drive's limits)" if q.limited else ""))
             cells += (["diverged", ""] if q.compliance_m_per_N is None else
                       [f"{q.compliance_m_per_N * 1e9:.3g}{below}", f"{q.current_A_per_N * 1e3:.3g}"])
         md.append("| " + " | ".join(cells) + " |")
