@@ -43,7 +43,7 @@ _LAZY = {
     "compute_metrics": "sim.metrics",
     "TuningConfig": "tuning.tuner", "tune": "tuning.tuner",
     "tracking_bound": "analysis.bound", "causal_reference": "analysis.causal",
-    "dynamic_stiffness": "analysis.stiffness",
+    "dynamic_stiffness": "analysis.stiffness", "tracking_response": "analysis.bandwidth",
     "ExportSpec": "export", "export_controller": ("export", "export"),
     "write_report": "report.writer",
 }

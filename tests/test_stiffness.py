@@ -23,7 +23,7 @@ def _pid():
 
 def test_projection_reads_a_sinusoids_amplitude_and_phase():
     t = np.arange(0, 0.5, 1e-4)
-    z = st._projection(3.0 * np.cos(2 * np.pi * 40 * t + 0.7) + 0.5, t, 40.0)
+    z = st.projection(3.0 * np.cos(2 * np.pi * 40 * t + 0.7) + 0.5, t, 40.0)
     assert abs(z) == pytest.approx(3.0, rel=1e-9) and np.angle(z) == pytest.approx(0.7, abs=1e-9)
 
 

@@ -66,7 +66,7 @@ class StiffnessPoint:
 
     f_hz: float
     compliance_m_per_N: float | None    # |x / F|
-    phase_deg: float | None             # of x against F
+    phase_deg: float | None             # of x against F, unwrapped along the sweep
     current_A_per_N: float | None       # |i_e / F|
     locked_pump_m_per_N: float          # |x / F| with the motor held still (linearised)
     # the loaded run reached the bus voltage or the current limit while projected: the
@@ -139,9 +139,10 @@ def periods_at(f: float, plant: PlantParams, velocity: float) -> int:
 
 
 def check_sweep(frequencies: Sequence[float], amplitude: float, velocity: float, Ts: float = TS_DEFAULT,
-                plant: PlantParams | None = None) -> tuple[float, ...]:
+                plant: PlantParams | None = None, unit: str = "N") -> tuple[float, ...]:
     """The frequencies as floats, or :class:`CaseError` for a sweep that cannot be run (with
-    ``plant``: a frequency whose one period does not fit in the stroke at ``velocity``)."""
+    ``plant``: a frequency whose one period does not fit in the stroke at ``velocity``);
+    ``unit``: the amplitude's, for the message."""
     fs = tuple(float(f) for f in frequencies)
     if not fs:
         raise CaseError("frequencies: at least one is needed")
@@ -151,7 +152,7 @@ def check_sweep(frequencies: Sequence[float], amplitude: float, velocity: float,
             raise CaseError(f"frequency {f!r} Hz must be positive and at most a quarter of the "
                             f"sampling's Nyquist frequency ({0.25 * nyquist:g} Hz)")
     if not (math.isfinite(amplitude) and amplitude > 0):
-        raise CaseError(f"amplitude = {amplitude!r} N must be a positive number")
+        raise CaseError(f"amplitude = {amplitude!r} {unit} must be a positive number")
     if not math.isfinite(velocity):
         raise CaseError(f"velocity = {velocity!r} m/s must be a finite number")
     if plant is not None:
@@ -168,10 +169,11 @@ def check_sweep(frequencies: Sequence[float], amplitude: float, velocity: float,
 
 
 def ramp_case(plant: PlantParams, velocity: float, duration: float, load: Callable[[np.ndarray], np.ndarray],
-              Ts: float):
+              Ts: float, wobble: tuple[float, float] | None = None):
     """A :class:`~eha_design.sim.cases.Case` that starts at rest near one end of the stroke
     and tracks ``x_d = x_0 + velocity t`` towards the other under ``load(t)``, scored after
-    :data:`SETTLE_S`."""
+    :data:`SETTLE_S`; with ``wobble = (A, f)`` the reference adds ``A sin(2 pi f t)`` (with
+    its derivatives: the reference's columns are ``x_d`` and its first five rates)."""
     from ..sim.cases import Case
 
     N = int(math.ceil(duration / Ts - 1e-9))
@@ -180,9 +182,22 @@ def ramp_case(plant: PlantParams, velocity: float, duration: float, load: Callab
     ref = np.zeros((N + 1, 6))
     ref[:, 0] = x_start + velocity * t
     ref[:, 1] = velocity
-    return Case(number=0, title=f"ramp at {velocity:g} m/s under a sinusoidal load", Ts=Ts, reference=ref,
+    if wobble is not None:
+        A, f = wobble
+        w = 2 * np.pi * f
+        for k in range(6):  # d^k/dt^k A sin(w t) = A w^k sin(w t + k pi/2)
+            ref[:, k] += A * w**k * np.sin(w * t + k * np.pi / 2)
+    return Case(number=0, title=f"ramp at {velocity:g} m/s", Ts=Ts, reference=ref,
                 F_load=np.asarray(load(t), dtype=float), window_start=SETTLE_S,
                 x0=np.array([x_start, 0.0, 0.0, 0.0, 0.0]))
+
+
+def at_limits(run, window: np.ndarray, plant: PlantParams) -> bool:
+    """Whether ``run`` reached the bus voltage or the drive's current protection (which acts
+    from :data:`~eha_design.plant.drive.CURRENT_LIMIT_FRACTION` of ``i_max`` on) within
+    ``window``: a response there is not the loop's small-signal one."""
+    return bool(np.max(np.abs(run.u[window])) >= plant.u_max * (1 - 1e-9)
+                or np.max(np.abs(run.x[window, 4])) >= CURRENT_LIMIT_FRACTION * plant.i_max)
 
 
 def locked_pump_compliance(plant: PlantParams, f: float, velocity: float = VELOCITY_M_PER_S) -> float:
@@ -196,7 +211,24 @@ def locked_pump_compliance(plant: PlantParams, f: float, velocity: float = VELOC
     return float(abs(z))
 
 
-def _projection(y: np.ndarray, t: np.ndarray, f: float) -> complex:
+def unwrapped(points: Sequence, field: str = "phase_deg") -> tuple:
+    """``points`` (dataclasses, frequency ascending) with their phases unwrapped along the
+    sweep: a lag that grows past 180 degrees reads as such, not as a lead. Points without a
+    phase (diverged) are skipped; an unordered sweep is left as it is."""
+    import dataclasses
+
+    fs = [p.f_hz for p in points]
+    have = [k for k, p in enumerate(points) if getattr(p, field) is not None]
+    if len(have) < 2 or any(b <= a for a, b in zip(fs, fs[1:])):
+        return tuple(points)
+    phases = np.degrees(np.unwrap(np.radians([getattr(points[k], field) for k in have])))
+    out = list(points)
+    for k, ph in zip(have, phases):
+        out[k] = dataclasses.replace(out[k], **{field: float(ph)})
+    return tuple(out)
+
+
+def projection(y: np.ndarray, t: np.ndarray, f: float) -> complex:
     """The complex amplitude of ``y``'s component at ``f`` (``y ~ Re(z exp(j 2 pi f t))``)."""
     return complex(2.0 * np.mean(y * np.exp(-2j * np.pi * f * t)))
 
@@ -229,14 +261,12 @@ def dynamic_stiffness(controller, gains, plant: PlantParams, frequencies: Sequen
             w = t >= t[-1] - periods / f + 0.5 * Ts
             dx = runs[1].x[w, 0] - runs[0].x[w, 0]
             di = runs[1].x[w, 4] - runs[0].x[w, 4]
-            zF = _projection(runs[1].F_load[w], t[w], f)  # the load's own amplitude and phase
-            zx, zi = _projection(dx, t[w], f) / zF, _projection(di, t[w], f) / zF
-            # the drive's current protection acts from CURRENT_LIMIT_FRACTION of i_max on
-            limited = bool(np.max(np.abs(runs[1].u[w])) >= plant.u_max * (1 - 1e-9)
-                           or np.max(np.abs(runs[1].x[w, 4])) >= CURRENT_LIMIT_FRACTION * plant.i_max)
-            point = StiffnessPoint(f, abs(zx), math.degrees(np.angle(zx)), abs(zi), passive, limited)
+            zF = projection(runs[1].F_load[w], t[w], f)  # the load's own amplitude and phase
+            zx, zi = projection(dx, t[w], f) / zF, projection(di, t[w], f) / zF
+            point = StiffnessPoint(f, abs(zx), math.degrees(np.angle(zx)), abs(zi), passive,
+                                   at_limits(runs[1], w, plant))
         points.append(point)
         if progress is not None:
             progress(point)
     return StiffnessSweep(controller.name, plant.source, profile.name, int(seed), float(velocity),
-                          float(amplitude), tuple(points), float(profile.signals["x_e"].quantum))
+                          float(amplitude), unwrapped(points), float(profile.signals["x_e"].quantum))

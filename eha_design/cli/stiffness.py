@@ -27,6 +27,14 @@ def add(sub: argparse._SubParsersAction) -> None:
         "amplifies the load there. About 3 s for the three controllers on 2 cores. Exit 0; 1 when "
         "a run diverged; 2 on bad input.",
     )
+    add_sweep_arguments(p, "load", "eha_design.analysis.stiffness.FREQUENCIES_HZ, 2 to 500 Hz",
+                        "load amplitude [N] (default 1000)", "stiffness")
+    p.set_defaults(func=run)
+
+
+def add_sweep_arguments(p: argparse.ArgumentParser, what: str, frequencies: str, amplitude: str, stem: str) -> None:
+    """The arguments of a frequency sweep on the ramp (:mod:`eha_design.analysis.stiffness`):
+    controllers, gains, plant, ``what``'s frequencies and amplitude, speed, sensors, output."""
     p.add_argument("--controller", default=",".join(CONTROLLERS), metavar="LIST",
                    help=f"controllers, comma-separated, of {', '.join(CONTROLLERS)} (default all)")
     p.add_argument("--gains", type=Path, default=None,
@@ -35,17 +43,38 @@ def add(sub: argparse._SubParsersAction) -> None:
                    help="VDC: how the required values' rates are formed (default: the gains file's)")
     p.add_argument("--plant", default=None, help="plant TOML file or built-in name (default li2018)")
     p.add_argument("--frequencies", type=float_list, default=None, metavar="LIST",
-                   help="load frequencies [Hz], comma-separated (default: "
-                   "eha_design.analysis.stiffness.FREQUENCIES_HZ, 2 to 500 Hz)")
-    p.add_argument("--amplitude", type=finite_float, default=None, metavar="N",
-                   help="load amplitude [N] (default 1000)")
+                   help=f"{what} frequencies [Hz], comma-separated (default: {frequencies})")
+    p.add_argument("--amplitude", type=finite_float, default=None, metavar="A", help=amplitude)
     p.add_argument("--velocity", type=finite_float, default=None, metavar="V",
                    help="piston speed of the ramp reference [m/s] (default 0.05, past the friction's "
                    "Stribeck branch)")
     add_sensor_arguments(p)
-    p.add_argument("--out", type=Path, default=None, help="folder for stiffness.json, .csv and .png")
+    p.add_argument("--out", type=Path, default=None, help=f"folder for {stem}.json, .csv and .png")
     p.add_argument("--json", action="store_true", help="print the sweeps as JSON")
-    p.set_defaults(func=run)
+
+
+def sweep_inputs(args: argparse.Namespace, frequencies, amplitude: float, unit: str):
+    """Every input of a sweep checked, before anything runs: ``(plant, profile, frequencies,
+    amplitude, velocity, [(name, controller, gains)])``."""
+    from ..analysis import stiffness as st
+    from ..controllers.sensors import load_sensors
+    from ..errors import CaseError
+    from ..plant.params import load_plant
+
+    names = _controllers(args.controller)
+    if args.gains is not None and len(names) != 1:
+        raise CaseError(f"--gains {args.gains} needs exactly one --controller (given: {', '.join(names)})")
+    plant = load_plant(args.plant)
+    profile = load_sensors(args.sensors)
+    if args.noise_seed < 0:
+        raise CaseError(f"--noise-seed = {args.noise_seed} must be >= 0")
+    freqs = frequencies if args.frequencies is None else args.frequencies
+    amplitude = amplitude if args.amplitude is None else args.amplitude
+    velocity = st.VELOCITY_M_PER_S if args.velocity is None else args.velocity
+    st.check_sweep(freqs, amplitude, velocity, plant=plant, unit=unit)
+    built = [(n, *controller_and_gains(n, args.gains, plant, args.derivatives, profile)[:2]) for n in names]
+    check_out_folder(args.out)
+    return plant, profile, freqs, amplitude, velocity, built
 
 
 def _controllers(text: str) -> tuple[str, ...]:
@@ -90,29 +119,10 @@ def _csv(sweeps) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-    import sys
-    from dataclasses import asdict
-
     from ..analysis import stiffness as st
-    from ..controllers.sensors import load_sensors
-    from ..errors import CaseError
-    from ..plant.params import load_plant
 
     # --- every input first ------------------------------------------------------------------
-    names = _controllers(args.controller)
-    if args.gains is not None and len(names) != 1:
-        raise CaseError(f"--gains {args.gains} needs exactly one --controller (given: {', '.join(names)})")
-    plant = load_plant(args.plant)
-    profile = load_sensors(args.sensors)
-    if args.noise_seed < 0:
-        raise CaseError(f"--noise-seed = {args.noise_seed} must be >= 0")
-    freqs = st.FREQUENCIES_HZ if args.frequencies is None else args.frequencies
-    amplitude = st.AMPLITUDE_N if args.amplitude is None else args.amplitude
-    velocity = st.VELOCITY_M_PER_S if args.velocity is None else args.velocity
-    st.check_sweep(freqs, amplitude, velocity, plant=plant)
-    built = [controller_and_gains(n, args.gains, plant, args.derivatives, profile) for n in names]
-    check_out_folder(args.out)
+    plant, profile, freqs, amplitude, velocity, built = sweep_inputs(args, st.FREQUENCIES_HZ, st.AMPLITUDE_N, "N")
 
     # --- run --------------------------------------------------------------------------------
     if not args.json:
@@ -120,25 +130,10 @@ def run(args: argparse.Namespace) -> int:
               f"{velocity:g} m/s under {amplitude:g} N sin(2 pi f t); per kN of load: the piston's "
               "displacement [um/kN] (locked: with the motor held still), its phase against the load [deg] and the "
               "motor current [A/kN]", flush=True)
-    sweeps = []
-    for name, (ctrl, gains, _) in zip(names, built):
-        if not args.json:
-            print(f"  {name} ...", flush=True)
-        sweeps.append(st.dynamic_stiffness(ctrl, gains.vector(ctrl.gain_names), plant, freqs, amplitude, velocity,
-                                           sensors=profile, seed=args.noise_seed))
-    result = {"plant": plant.source, "sensors": profile.to_dict(), "noise_seed": args.noise_seed,
-              "velocity_m_per_s": velocity, "amplitude_N": amplitude,
-              "controllers": {s.controller: {"gains_origin": g.origin, "summary": s.summary(),
-                                             "unresolved_hz": list(s.unresolved),
-                                             "limited_hz": list(s.limited),
-                                             "points": [asdict(p) for p in s.points]}
-                              for s, (_, g, _) in zip(sweeps, built)}}
-    if args.json:
-        print(json.dumps(result, indent=2))
-    else:
-        print("\n".join(_table(sweeps)))
-        for s in sweeps:
-            print(s.summary())
+    sweeps = run_each(args, built, st.dynamic_stiffness, plant, freqs, amplitude, velocity, profile)
+    result = sweep_result(args, plant, profile, velocity, {"amplitude_N": amplitude}, sweeps, built,
+                          lambda s: {"unresolved_hz": list(s.unresolved), "limited_hz": list(s.limited)})
+    if print_sweep(args, result, _table(sweeps), sweeps):
         for s in sweeps:
             if s.limited:
                 print(f"warning: {s.controller} reaches the bus voltage or the current limit under the load at "
@@ -152,17 +147,72 @@ def run(args: argparse.Namespace) -> int:
 
     # --- outputs ----------------------------------------------------------------------------
     if args.out is not None:
-        from ..io import atomic_write_text
         from ..report.plots import stiffness_figure
-        from .common import write_png
 
-        out = Path(args.out)
-        atomic_write_text(out / "stiffness.csv", _csv(sweeps))
-        write_png(out / "stiffness.png", stiffness_figure(sweeps, f"{plant.source}, sensors {profile.name}"))
-        atomic_write_text(out / "stiffness.json", json.dumps(result, indent=2) + "\n")  # last: the set is whole
+        write_sweep(args, "stiffness", _csv(sweeps), lambda: stiffness_figure(
+            sweeps, f"{plant.source}, sensors {profile.name}"), result)
+    return finish([s.controller for s in sweeps if any(p.compliance_m_per_N is None for p in s.points)])
+
+
+def run_each(args: argparse.Namespace, built, sweep, plant, freqs, amplitude, velocity, profile) -> list:
+    """``sweep`` (:func:`eha_design.analysis.stiffness.dynamic_stiffness` or its kin) of each
+    built controller, saying which one runs."""
+    out = []
+    for name, ctrl, gains in built:
         if not args.json:
-            print(f"wrote {out}/: stiffness.json, stiffness.csv, stiffness.png")
-    diverged = [s.controller for s in sweeps if any(p.compliance_m_per_N is None for p in s.points)]
+            print(f"  {name} ...", flush=True)
+        out.append(sweep(ctrl, gains.vector(ctrl.gain_names), plant, freqs, amplitude, velocity,
+                         sensors=profile, seed=args.noise_seed))
+    return out
+
+
+def sweep_result(args: argparse.Namespace, plant, profile, velocity: float, amplitude: dict, sweeps, built,
+                 extra) -> dict:
+    """The JSON of a sweep: its inputs, and per controller its gains' origin, summary,
+    ``extra(sweep)`` and points."""
+    from dataclasses import asdict
+
+    return {"plant": plant.source, "sensors": profile.to_dict(), "noise_seed": args.noise_seed,
+            "velocity_m_per_s": velocity, **amplitude,
+            "controllers": {s.controller: {"gains_origin": g.origin, "summary": s.summary(), **extra(s),
+                                           "points": [asdict(p) for p in s.points]}
+                            for s, (_, _, g) in zip(sweeps, built)}}
+
+
+def print_sweep(args: argparse.Namespace, result: dict, table: list[str], sweeps) -> bool:
+    """Print the sweep: its JSON with ``--json``, else the table and each controller's
+    summary (then True: the command may add its notes)."""
+    import json
+
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return False
+    print("\n".join(table))
+    for s in sweeps:
+        print(s.summary())
+    return True
+
+
+def write_sweep(args: argparse.Namespace, stem: str, csv_text: str, figure, result: dict) -> None:
+    """``stem.csv``, ``stem.png`` (``figure()``) and, last, ``stem.json`` in ``--out``, each
+    atomically: the JSON's presence says the set is whole."""
+    import json
+
+    from ..io import atomic_write_text
+    from .common import write_png
+
+    out = Path(args.out)
+    atomic_write_text(out / f"{stem}.csv", csv_text)
+    write_png(out / f"{stem}.png", figure())
+    atomic_write_text(out / f"{stem}.json", json.dumps(result, indent=2) + "\n")
+    if not args.json:
+        print(f"wrote {out}/: {stem}.json, {stem}.csv, {stem}.png")
+
+
+def finish(diverged: list[str]) -> int:
+    """The command's exit status: 1 (said on stderr) when a controller's run diverged."""
+    import sys
+
     if diverged:
         print(f"diverged: {', '.join(diverged)} at some frequencies", file=sys.stderr)
         return 1

@@ -264,11 +264,36 @@ def stiffness_figure(sweeps: Sequence, title: str = "") -> Figure:
         pts = sweeps[0].points
         axes[0].loglog([p.f_hz for p in pts], [p.locked_pump_m_per_N * 1e9 for p in pts], "k--", lw=0.9,
                        label="locked pump")
-    axes[0].set_ylabel("displacement per load [um/kN]")
-    axes[1].set_ylabel("current per load [A/kN]")
-    axes[1].set_xlabel("load frequency [Hz]")
-    axes[0].legend(fontsize="small", frameon=False)
-    for ax in axes:
+    return _sweep_axes(fig, axes, ("displacement per load [um/kN]", "current per load [A/kN]"),
+                       "load frequency [Hz]", "dynamic stiffness", title)
+
+
+def _sweep_axes(fig, axes, ylabels: tuple[str, str], xlabel: str, kind: str, title: str) -> Figure:
+    """The labels, legend, grid and title of a two-axes frequency sweep figure."""
+    for ax, label in zip(axes, ylabels):
+        ax.set_ylabel(label)
         ax.grid(True, which="both", lw=0.3)
-    fig.suptitle(title and f"dynamic stiffness: {title}" or "dynamic stiffness")
+    axes[1].set_xlabel(xlabel)
+    axes[0].legend(fontsize="small", frameon=False)
+    fig.suptitle(f"{kind}: {title}" if title else kind)
     return fig
+
+
+def bandwidth_figure(sweeps: Sequence, title: str = "") -> Figure:
+    """Each controller's ``x/x_d`` gain [dB] and phase [deg] over the reference's frequency
+    (:class:`eha_design.analysis.bandwidth.BandwidthSweep`), with the -3 dB line; open markers
+    where a run reached the drive's limits."""
+    fig, axes = _subplots(2, 1, (8, 6), sharex=True)
+    for k, s in enumerate(sweeps):
+        pts = [p for p in s.points if p.gain is not None]
+        f = [p.f_hz for p in pts]
+        for ax, ys in ((axes[0], [p.gain_db for p in pts]), (axes[1], [p.phase_deg for p in pts])):
+            ax.semilogx(f, ys, "-", color=f"C{k}", label=s.controller)
+            ax.semilogx([p.f_hz for p in pts if not p.limited], [y for p, y in zip(pts, ys) if not p.limited],
+                        "o", color=f"C{k}")
+            ax.semilogx([p.f_hz for p in pts if p.limited], [y for p, y in zip(pts, ys) if p.limited],
+                        "o", mfc="none", color=f"C{k}")
+    axes[0].axhline(-3.0, color="k", ls="--", lw=0.8, label="-3 dB")
+    return _sweep_axes(fig, axes, ("|x / x_d| [dB]", "phase [deg]"),
+                       "reference frequency [Hz] (open markers: at the drive's limits)", "tracking frequency response",
+                       title)

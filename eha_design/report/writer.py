@@ -116,6 +116,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
         md += _causal_section(runs, refs)
         md += _piston_mode_section(runs)
         md += _stiffness_section(runs, tmp)
+        md += _bandwidth_section(runs, tmp)
         md += _figures_section(runs, refs, tmp)
         export_ok = None
         if export_c:
@@ -478,19 +479,29 @@ def _piston_mode_section(runs: _Runner) -> list[str]:
     return md
 
 
+def _each_controller(runs: _Runner, sweep: Callable) -> list:
+    """``sweep(controller, gains, plant, sensors=, seed=)`` (a frequency sweep of
+    :mod:`eha_design.analysis`) of each of :data:`RUNS` with the report's gains and profile."""
+    out = []
+    for name in RUNS:
+        g = runs.gains[name]
+        ctrl = runs.controller(name, g, runs.profile)
+        out.append(sweep(ctrl, g.vector(ctrl.gain_names), runs.plant, sensors=runs.profile, seed=NOISE_SEED))
+    return out
+
+
+def _sweep_title(runs: _Runner) -> str:
+    return f"{runs.plant.source}, sensors {runs.profile.name}"
+
+
 def _stiffness_section(runs: _Runner, tmp: Path) -> list[str]:
     """Each controller's dynamic stiffness against the locked pump's: where its loop rejects
     a load and where it amplifies it (:mod:`eha_design.analysis.stiffness`)."""
     from . import plots
     from ..analysis.stiffness import AMPLITUDE_N, VELOCITY_M_PER_S, dynamic_stiffness
     runs.say("dynamic stiffness ...")
-    sweeps = []
-    for name in RUNS:
-        g = runs.gains[name]
-        ctrl = runs.controller(name, g, runs.profile)
-        sweeps.append(dynamic_stiffness(ctrl, g.vector(ctrl.gain_names), runs.plant, sensors=runs.profile,
-                                        seed=NOISE_SEED))
-    _fig_save(plots.stiffness_figure(sweeps, f"{runs.plant.source}, sensors {runs.profile.name}"), tmp / "stiffness.png")
+    sweeps = _each_controller(runs, dynamic_stiffness)
+    _fig_save(plots.stiffness_figure(sweeps, _sweep_title(runs)), tmp / "stiffness.png")
     md = ["### Dynamic stiffness", "",
           f"How far a load of {AMPLITUDE_N:g} N at one frequency moves the piston while it tracks a ramp at "
           f"{VELOCITY_M_PER_S:g} m/s (`eha-design stiffness`), beside the locked pump's: the cylinder on its "
@@ -510,6 +521,22 @@ def _stiffness_section(runs: _Runner, tmp: Path) -> list[str]:
         md.append("| " + " | ".join(cells) + " |")
     md += [""] + [f"- {s.summary()}." for s in sweeps] + ["", "![dynamic stiffness](stiffness.png)", ""]
     return md
+
+
+def _bandwidth_section(runs: _Runner, tmp: Path) -> list[str]:
+    """Each controller's tracking frequency response (:mod:`eha_design.analysis.bandwidth`)."""
+    from . import plots
+    from ..analysis.bandwidth import AMPLITUDE_M, tracking_response
+
+    runs.say("tracking frequency response ...")
+    sweeps = _each_controller(runs, tracking_response)
+    _fig_save(plots.bandwidth_figure(sweeps, _sweep_title(runs)), tmp / "bandwidth.png")
+    return (["### Tracking frequency response", "",
+             f"`x/x_d` for a sinusoid of up to {AMPLITUDE_M * 1e3:g} mm on the same ramp (`eha-design bandwidth`; "
+             "smaller at high frequency, so that the piston keeps sliding). The motor must accelerate "
+             "the pump for every oscillation, so the current grows with the square of the frequency, "
+             "and points at the drive's limits show its authority at that amplitude, not the loop's.", ""]
+            + [f"- {s.summary()}." for s in sweeps] + ["", "![tracking frequency response](bandwidth.png)", ""])
 
 
 #: Relative drawing cost of the report's figures (an effort figure has four axes per run):

@@ -1,0 +1,167 @@
+"""Tracking frequency response of a closed loop: its bandwidth and phase lag.
+
+The first figures an engineer reads off a position servo are its closed-loop bandwidth
+(where ``|x/x_d|`` falls to -3 dB), its phase lag, and any resonance peak. Measured here as
+:mod:`eha_design.analysis.stiffness` measures the load's response, by simulation with the
+controller's sensors, estimators and nonlinearity: the reference is the same ramp across
+the stroke (so the piston keeps sliding past the friction's Stribeck branch), once plain
+and once with a small sinusoid ``A sin(2 pi f t)`` added; the response is the difference of
+the two runs' piston positions, Fourier-projected at ``f``, over the sinusoid. ``A`` shrinks
+at high frequency so that the sinusoid's velocity stays within :data:`VELOCITY_SHARE` of the
+ramp's speed: the piston then never reverses, and the loop keeps one operating point.
+
+The motor must accelerate the pump for every oscillation of the piston: the current grows
+with ``f^2 A``. Measured on li2018 (shipped gains, ``typical`` sensors, ``A`` = 0.1 mm), the
+three controllers track with under 3 degrees of phase up to 30 Hz (the reference's rates are
+fed forward) and reach the drive's current protection from 30-60 Hz on: their -3 dB points,
+41-47 Hz, are the drive's authority at that amplitude. A point at the drive's limits is
+flagged (:func:`eha_design.analysis.stiffness.at_limits`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+
+from ..errors import CaseError
+from ..plant.drive import TS_DEFAULT
+from ..plant.params import PlantParams
+from .stiffness import (SETTLE_S, VELOCITY_M_PER_S, at_limits, check_sweep, periods_at, projection,
+                        ramp_case, unwrapped)
+
+__all__ = ["BandwidthPoint", "BandwidthSweep", "tracking_response", "check_amplitude", "FREQUENCIES_HZ",
+           "AMPLITUDE_M"]
+
+#: Reference frequencies of the default sweep [Hz]: the cases' band (1 Hz) to past the
+#: loops' bandwidths.
+FREQUENCIES_HZ = (1.0, 2.0, 5.0, 10.0, 20.0, 30.0, 40.0, 60.0, 80.0, 100.0, 150.0, 200.0)
+#: Largest sinusoid amplitude [m]: a hundred steps of a 1 um encoder.
+AMPLITUDE_M = 1e-4
+#: The sinusoid's velocity amplitude ``2 pi f A`` stays within this share of the ramp's speed.
+VELOCITY_SHARE = 0.5
+#: The -3 dB gain.
+HALF_POWER = 10 ** (-3 / 20)
+
+
+@dataclass(frozen=True)
+class BandwidthPoint:
+    """The response at one frequency (``None``: a run diverged)."""
+
+    f_hz: float
+    amplitude_m: float            # of the reference's sinusoid
+    gain: float | None            # |x / x_d|
+    phase_deg: float | None       # of x against x_d (negative: x lags), unwrapped along the sweep
+    current_A_per_mm: float | None
+    limited: bool = False         # the run reached the drive's limits (see stiffness.at_limits)
+
+    @property
+    def gain_db(self) -> float | None:
+        return None if self.gain is None or self.gain <= 0 else 20 * math.log10(self.gain)
+
+
+@dataclass(frozen=True)
+class BandwidthSweep:
+    controller: str
+    plant: str
+    sensors: str
+    seed: int
+    velocity_m_per_s: float
+    points: tuple[BandwidthPoint, ...]
+
+    def _crossing(self, value: Callable[[BandwidthPoint], float], level: float) -> float | None:
+        """The first frequency where ``value`` falls below ``level``, interpolated linearly in
+        ``log f`` between the two points around it (``None``: it does not in the sweep)."""
+        pts = [p for p in self.points if p.gain is not None]
+        for a, b in zip(pts, pts[1:]):
+            va, vb = value(a), value(b)
+            if va >= level > vb:
+                s = (va - level) / (va - vb)
+                return float(math.exp(math.log(a.f_hz) + s * (math.log(b.f_hz) - math.log(a.f_hz))))
+        return None
+
+    @property
+    def bandwidth_hz(self) -> float | None:
+        """Where ``|x/x_d|`` first falls below -3 dB."""
+        return self._crossing(lambda p: p.gain, HALF_POWER)
+
+    @property
+    def lag90_hz(self) -> float | None:
+        """Where ``x`` first lags ``x_d`` by 90 degrees."""
+        return self._crossing(lambda p: p.phase_deg, -90.0)
+
+    @property
+    def peak(self) -> BandwidthPoint | None:
+        pts = [p for p in self.points if p.gain is not None]
+        return max(pts, key=lambda p: p.gain) if pts else None
+
+    def summary(self) -> str:
+        p = self.peak
+        if p is None:
+            return f"{self.controller}: every run diverged"
+
+        top = self.points[-1].f_hz
+
+        def at(v, what: str) -> str:
+            return f"{what} at {v:.3g} Hz" if v is not None else f"{what} not reached up to {top:g} Hz"
+
+        limited = [q.f_hz for q in self.points if q.limited]
+        return (f"{self.controller}: {at(self.bandwidth_hz, '-3 dB')}, {at(self.lag90_hz, '90 deg of lag')}, "
+                f"peak {p.gain_db:+.2g} dB at {p.f_hz:g} Hz"
+                + (f"; at the drive's limits from {limited[0]:g} Hz (there the figure is the drive's "
+                   "authority at this amplitude, not the loop's small-signal response)" if limited else ""))
+
+
+def check_amplitude(amplitude: float, plant: PlantParams) -> None:
+    """:class:`CaseError` unless the sinusoid fits well inside the stroke (a tenth of it)."""
+    if amplitude > 0.1 * plant.stroke:
+        raise CaseError(f"amplitude = {amplitude!r} m is more than a tenth of the {plant.stroke:g} m half stroke "
+                        f"of plant {plant.source}: the ramp must keep its room")
+
+
+def amplitude_at(f: float, amplitude: float, velocity: float) -> float:
+    """The sinusoid's amplitude at ``f``: ``amplitude``, or less, so that its velocity stays
+    within :data:`VELOCITY_SHARE` of the ramp's speed."""
+    if velocity == 0:
+        return amplitude
+    return min(amplitude, VELOCITY_SHARE * abs(velocity) / (2 * np.pi * f))
+
+
+def tracking_response(controller, gains, plant: PlantParams, frequencies: Sequence[float] = FREQUENCIES_HZ,
+                      amplitude: float = AMPLITUDE_M, velocity: float = VELOCITY_M_PER_S,
+                      sensors=None, seed: int = 0, Ts: float = TS_DEFAULT,
+                      progress: Callable[[BandwidthPoint], None] | None = None) -> BandwidthSweep:
+    """``x/x_d`` (gain and phase) and the current per mm of ``controller`` with ``gains`` (a
+    vector in ``controller.gain_names`` order) on ``plant`` at each frequency (see the
+    module docstring); a diverged run gives a point of ``None``, not an error."""
+    from ..controllers.sensors import load_sensors
+    from ..sim.simulation import simulate_closed_loop
+
+    fs = check_sweep(frequencies, amplitude, velocity, Ts, plant, unit="m")
+    check_amplitude(amplitude, plant)
+    profile = load_sensors(sensors) if sensors is not None else controller.sensors
+    points = []
+    for f in fs:
+        periods = periods_at(f, plant, velocity)
+        duration = SETTLE_S + periods / f
+        A = amplitude_at(f, amplitude, velocity)
+        runs = [simulate_closed_loop(controller, plant, ramp_case(plant, velocity, duration, np.zeros_like, Ts,
+                                                                  wobble), gains, sensors=profile, seed=seed)
+                for wobble in (None, (A, f))]
+        if any(r.diverged for r in runs):
+            point = BandwidthPoint(f, A, None, None, None)
+        else:
+            t = runs[0].t
+            w = t >= t[-1] - periods / f + 0.5 * Ts  # whole periods, counted back from the end
+            zr = projection(runs[1].x_ref[w] - runs[0].x_ref[w], t[w], f)  # the sinusoid as tracked
+            zx = projection(runs[1].x[w, 0] - runs[0].x[w, 0], t[w], f) / zr
+            zi = projection(runs[1].x[w, 4] - runs[0].x[w, 4], t[w], f) / zr
+            point = BandwidthPoint(f, A, abs(zx), math.degrees(np.angle(zx)), abs(zi) * 1e-3,
+                                   at_limits(runs[1], w, plant))
+        points.append(point)
+        if progress is not None:
+            progress(point)
+    return BandwidthSweep(controller.name, plant.source, profile.name, int(seed), float(velocity),
+                          unwrapped(points))

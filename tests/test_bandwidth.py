@@ -1,0 +1,102 @@
+"""Tracking frequency response (eha_design.analysis.bandwidth, eha-design bandwidth)."""
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from eha_design import CaseError, builtin_plant
+from eha_design.analysis import bandwidth as bw
+from eha_design.analysis import stiffness as st
+from eha_design.controllers import get_controller, shipped_gains
+from eha_design.controllers.sensors import load_sensors
+
+PLANT = builtin_plant()
+
+
+def test_the_reference_carries_the_sinusoids_rates():
+    """Each column of the reference is the rate of the one before, ramp and sinusoid together:
+    central differences agree to their own error, (w Ts)^2 / 6 = 1.05e-4 of the sinusoid's
+    rate at 40 Hz (a wrong sign or order would be off by the whole rate)."""
+    A, f, Ts = 1e-4, 40.0, 1e-4
+    case = st.ramp_case(PLANT, 0.05, 0.5, np.zeros_like, Ts, wobble=(A, f))
+    ref = case.reference
+    for k in range(5):
+        d = (ref[2:, k] - ref[:-2, k]) / (2 * Ts)
+        scale = A * (2 * np.pi * f) ** (k + 1)
+        assert np.max(np.abs(d - ref[1:-1, k + 1])) < 2e-4 * scale, k
+    assert ref[0, 1] == pytest.approx(0.05 + A * 2 * np.pi * f)
+
+
+def test_the_bandwidth_is_the_interpolated_half_power_crossing():
+    pts = tuple(bw.BandwidthPoint(f, 1e-4, g, ph, 1.0) for f, g, ph in
+                ((10.0, 1.0, -10.0), (20.0, 0.9, -60.0), (40.0, 0.5, -120.0)))
+    s = bw.BandwidthSweep("x", "p", "ideal", 0, 0.05, pts)
+    t = (0.9 - bw.HALF_POWER) / (0.9 - 0.5)
+    assert s.bandwidth_hz == pytest.approx(20.0 * 2.0**t, rel=1e-12)
+    assert s.lag90_hz == pytest.approx(20.0 * 2.0**0.5, rel=1e-12)  # -60 -> -120: halfway in log f
+    assert s.peak.f_hz == 10.0 and "-3 dB at" in s.summary()
+    flat = bw.BandwidthSweep("x", "p", "ideal", 0, 0.05, pts[:1])
+    assert flat.bandwidth_hz is None and "not reached up to 10 Hz" in flat.summary()
+
+
+def test_phases_unwrap_along_the_sweep():
+    pts = tuple(bw.BandwidthPoint(f, 1e-4, 0.5, ph, 1.0) for f, ph in ((10.0, -150.0), (20.0, 170.0), (40.0, 150.0)))
+    assert [p.phase_deg for p in st.unwrapped(pts)] == pytest.approx([-150.0, -190.0, -210.0])
+    assert st.unwrapped(pts[::-1]) == pts[::-1]  # not ascending: left as it is
+
+
+def test_a_tracking_loop_follows_a_slow_sinusoid_and_the_amplitude_keeps_the_piston_sliding():
+    """At 1 Hz (Case 1's frequency, tracked to a few um on 20 mm) the gain is 1 and the phase
+    0 to within 1 % and 1 degree; from where 2 pi f A would reach half the ramp's speed, the
+    amplitude shrinks with 1/f."""
+    ctrl = get_controller("pid", sensors=load_sensors("ideal"))
+    s = bw.tracking_response(ctrl, shipped_gains("pid", PLANT).vector(ctrl.gain_names), PLANT, (1.0, 100.0),
+                             sensors="ideal")
+    slow, fast = s.points
+    assert slow.gain == pytest.approx(1.0, abs=0.01) and abs(slow.phase_deg) < 1.0 and not slow.limited
+    assert slow.amplitude_m == bw.AMPLITUDE_M
+    assert fast.amplitude_m == pytest.approx(bw.VELOCITY_SHARE * 0.05 / (2 * math.pi * 100.0))
+    assert fast.gain < slow.gain
+
+
+def test_a_sinusoid_that_does_not_fit_is_refused():
+    with pytest.raises(CaseError, match="tenth of the"):
+        bw.check_amplitude(0.2 * PLANT.stroke, PLANT)
+    with pytest.raises(CaseError, match="amplitude"):
+        st.check_sweep((10.0,), -1e-4, 0.05, plant=PLANT, unit="m")
+
+
+def _cli(*argv, cwd=None):
+    return subprocess.run([sys.executable, "-m", "eha_design", "bandwidth", *argv], capture_output=True,
+                          text=True, cwd=cwd)
+
+
+def test_cli_writes_the_sweep(tmp_path):
+    r = _cli("--controller", "pid", "--frequencies", "1,60", "--sensors", "ideal", "--out", "bw", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "bw"
+    assert sorted(p.name for p in out.iterdir()) == ["bandwidth.csv", "bandwidth.json", "bandwidth.png"]
+    data = json.loads((out / "bandwidth.json").read_text())
+    pts = data["controllers"]["pid"]["points"]
+    assert [p["f_hz"] for p in pts] == [1.0, 60.0] and data["amplitude_m"] == bw.AMPLITUDE_M
+    rows = (out / "bandwidth.csv").read_text().splitlines()
+    assert rows[0] == "f_hz,amplitude_m,pid_gain,pid_phase_deg,pid_current_A_per_mm,pid_limited" and len(rows) == 3
+    assert float(rows[1].split(",")[2]) == pytest.approx(pts[0]["gain"], rel=1e-9)
+    assert "pid:" in r.stdout
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--amplitude", "0.01"], "tenth of the"),
+    (["--amplitude=-1e-4"], "amplitude = -0.0001 m"),
+    (["--frequencies", "0.5"], "0.5 Hz"),
+    (["--controller", "lqr"], "not known"),
+])
+def test_cli_bad_input_exits_2_with_one_line(tmp_path, argv, words):
+    r = _cli(*argv, "--out", "bw", cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    assert words in r.stderr and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "bw").exists()
