@@ -100,3 +100,17 @@ def test_cli_bad_input_exits_2_with_one_line(tmp_path, argv, words):
     assert r.returncode == 2, r.stderr
     assert words in r.stderr and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "bw").exists()
+
+
+def test_the_current_per_mm_is_the_motor_accelerating_the_pump():
+    """Below the drive's limits the current follows from the inertias alone: moving the piston
+    by ``x`` turns the pump by ``A_e x / V_p`` and loads it with ``m_e``'s pressure, so
+    ``i/x = (J_m A_e / V_p + V_p m_e / A_e) (2 pi f)^2 / K_m``. Measured on li2018: 0.006 %
+    apart at 10 Hz (0.13 % at 5 Hz and 0.9 % at 20 Hz, where friction and the oil's
+    compressibility show); 2 % tells a wrong scale, unit or frequency apart."""
+    p = PLANT
+    ctrl = get_controller("pid", sensors=load_sensors("ideal"))
+    s = bw.tracking_response(ctrl, shipped_gains("pid", p).vector(ctrl.gain_names), p, (10.0,), sensors="ideal")
+    closed = (p.J_m * p.A_e / p.V_p + p.V_p * p.m_e / p.A_e) * (2 * math.pi * 10.0) ** 2 / p.K_m
+    assert not s.points[0].limited
+    assert s.points[0].current_A_per_mm * 1e3 == pytest.approx(closed, rel=0.02)
