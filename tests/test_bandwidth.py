@@ -114,3 +114,14 @@ def test_the_current_per_mm_is_the_motor_accelerating_the_pump():
     closed = (p.J_m * p.A_e / p.V_p + p.V_p * p.m_e / p.A_e) * (2 * math.pi * 10.0) ** 2 / p.K_m
     assert not s.points[0].limited
     assert s.points[0].current_A_per_mm * 1e3 == pytest.approx(closed, rel=0.02)
+
+
+@pytest.mark.parametrize("command", ["bandwidth", "stiffness"])
+def test_cli_json_is_the_only_output(tmp_path, command):
+    """``--json``: one JSON object on stdout, nothing else there (for scripts)."""
+    r = subprocess.run([sys.executable, "-m", "eha_design", command, "--controller", "pid", "--frequencies", "300",
+                        "--sensors", "ideal", "--json"], capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    data = json.loads(r.stdout)
+    assert list(data["controllers"]) == ["pid"] and data["controllers"]["pid"]["points"][0]["f_hz"] == 300.0
+    assert list(tmp_path.iterdir()) == []  # no --out: nothing written
