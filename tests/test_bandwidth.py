@@ -49,18 +49,25 @@ def test_phases_unwrap_along_the_sweep():
     assert st.unwrapped(pts[::-1]) == pts[::-1]  # not ascending: left as it is
 
 
-def test_a_tracking_loop_follows_a_slow_sinusoid_and_the_amplitude_keeps_the_piston_sliding():
+def test_a_tracking_loop_follows_a_slow_sinusoid_and_the_amplitude_keeps_the_loop_small_signal():
     """At 1 Hz (Case 1's frequency, tracked to a few um on 20 mm) the gain is 1 and the phase
-    0 to within 1 % and 1 degree; from where 2 pi f A would reach half the ramp's speed, the
-    amplitude shrinks with 1/f."""
+    0 to within 1 % and 1 degree. The amplitude shrinks where 2 pi f A would pass half the
+    ramp's speed (with 1/f) and where the current to accelerate the motor would pass its share
+    of i_max (with 1/f^2), whichever is less; then the loop stays off the drive's limits."""
     ctrl = get_controller("pid", sensors=load_sensors("ideal"))
-    s = bw.tracking_response(ctrl, shipped_gains("pid", PLANT).vector(ctrl.gain_names), PLANT, (1.0, 100.0),
+    s = bw.tracking_response(ctrl, shipped_gains("pid", PLANT).vector(ctrl.gain_names), PLANT, (1.0, 20.0, 100.0),
                              sensors="ideal")
-    slow, fast = s.points
+    slow, mid, fast = s.points
     assert slow.gain == pytest.approx(1.0, abs=0.01) and abs(slow.phase_deg) < 1.0 and not slow.limited
     assert slow.amplitude_m == bw.AMPLITUDE_M
-    assert fast.amplitude_m == pytest.approx(bw.VELOCITY_SHARE * 0.05 / (2 * math.pi * 100.0))
-    assert fast.gain < slow.gain
+    for p in (mid, fast):  # on li2018 at 0.05 m/s the current decides
+        assert p.amplitude_m == pytest.approx(bw.CURRENT_SHARE * PLANT.i_max / bw.inertia_current_per_m(PLANT, p.f_hz))
+        assert p.amplitude_m < bw.VELOCITY_SHARE * 0.05 / (2 * math.pi * p.f_hz)
+    assert not any(p.limited for p in s.points)
+    # on a slow ramp the speed decides
+    slow_ramp = bw.amplitude_at(100.0, bw.AMPLITUDE_M, 0.001, PLANT)
+    assert slow_ramp == pytest.approx(bw.VELOCITY_SHARE * 0.001 / (2 * math.pi * 100.0))
+    assert slow_ramp < fast.amplitude_m
 
 
 def test_a_sinusoid_that_does_not_fit_is_refused():

@@ -10,12 +10,18 @@ the two runs' piston positions, Fourier-projected at ``f``, over the sinusoid. `
 at high frequency so that the sinusoid's velocity stays within :data:`VELOCITY_SHARE` of the
 ramp's speed: the piston then never reverses, and the loop keeps one operating point.
 
-The motor must accelerate the pump for every oscillation of the piston: the current grows
-with ``f^2 A``. Measured on li2018 (shipped gains, ``typical`` sensors, ``A`` = 0.1 mm), the
-three controllers track with under 3 degrees of phase up to 30 Hz (the reference's rates are
-fed forward) and reach the drive's current protection from 30-60 Hz on: their -3 dB points,
-41-47 Hz, are the drive's authority at that amplitude. A point at the drive's limits is
-flagged (:func:`eha_design.analysis.stiffness.at_limits`).
+The motor must accelerate the pump for every oscillation of the piston, so the current grows
+with ``f^2 A`` (:func:`inertia_current_per_m`). ``A`` also shrinks so that this current stays
+within :data:`CURRENT_SHARE` of ``i_max``: the figure is then the loop's small-signal response,
+not the drive's authority. Measured on li2018 (shipped gains, ``typical`` sensors): the VDC's
+loop peaks at +10.4 dB at 80 Hz (its -3 dB point 153 Hz), the PID's at +4.7 dB at 150 Hz, and
+the RSMC stays within 1 dB up to 200 Hz. The VDC's peak is the resonance that
+:mod:`eha_design.analysis.stiffness` finds against a load; at it, the piston moves 3.3x the
+planned amplitude and the drive reaches its current protection. (Held at 0.1 mm whatever the
+current, all three reached the protection from 30-60 Hz on and fell to -3 dB at 41-47 Hz: the
+drive's authority, not the loops'.) A point at the drive's limits is flagged
+(:func:`eha_design.analysis.stiffness.at_limits`), as is one whose sinusoid is smaller than the
+position sensor's step.
 """
 
 from __future__ import annotations
@@ -32,8 +38,8 @@ from ..plant.params import PlantParams
 from .stiffness import (SETTLE_S, VELOCITY_M_PER_S, at_limits, check_sweep, periods_at, projection,
                         ramp_case, unwrapped)
 
-__all__ = ["BandwidthPoint", "BandwidthSweep", "tracking_response", "check_amplitude", "FREQUENCIES_HZ",
-           "AMPLITUDE_M"]
+__all__ = ["BandwidthPoint", "BandwidthSweep", "tracking_response", "check_amplitude", "inertia_current_per_m",
+           "FREQUENCIES_HZ", "AMPLITUDE_M"]
 
 #: Reference frequencies of the default sweep [Hz]: the cases' band (1 Hz) to past the
 #: loops' bandwidths.
@@ -42,6 +48,8 @@ FREQUENCIES_HZ = (1.0, 2.0, 5.0, 10.0, 20.0, 30.0, 40.0, 60.0, 80.0, 100.0, 150.
 AMPLITUDE_M = 1e-4
 #: The sinusoid's velocity amplitude ``2 pi f A`` stays within this share of the ramp's speed.
 VELOCITY_SHARE = 0.5
+#: ... and the current it takes to accelerate the motor and the piston within this share of i_max.
+CURRENT_SHARE = 0.3
 #: The -3 dB gain.
 HALF_POWER = 10 ** (-3 / 20)
 
@@ -70,6 +78,12 @@ class BandwidthSweep:
     seed: int
     velocity_m_per_s: float
     points: tuple[BandwidthPoint, ...]
+    position_quantum_m: float = 0.0  # the position sensor's step
+
+    @property
+    def unresolved(self) -> tuple[float, ...]:
+        """The frequencies whose sinusoid is smaller than the position sensor's step."""
+        return tuple(p.f_hz for p in self.points if p.amplitude_m < self.position_quantum_m)
 
     def _crossing(self, value: Callable[[BandwidthPoint], float], level: float) -> float | None:
         """The first frequency where ``value`` falls below ``level``, interpolated linearly in
@@ -121,12 +135,21 @@ def check_amplitude(amplitude: float, plant: PlantParams) -> None:
                         f"of plant {plant.source}: the ramp must keep its room")
 
 
-def amplitude_at(f: float, amplitude: float, velocity: float) -> float:
+def inertia_current_per_m(plant: PlantParams, f: float) -> float:
+    """The current amplitude [A] per metre of a piston sinusoid at ``f``: the motor turns the
+    pump by ``A_e x / V_p`` and holds ``m_e``'s pressure, ``(J_m A_e/V_p + V_p m_e/A_e) w^2 / K_m``
+    (friction and the oil's compressibility left out: 0.13 % at 5 Hz, 0.9 % at 20 Hz on li2018)."""
+    return (plant.J_m * plant.A_e / plant.V_p + plant.V_p * plant.m_e / plant.A_e) * (2 * np.pi * f) ** 2 / plant.K_m
+
+
+def amplitude_at(f: float, amplitude: float, velocity: float, plant: PlantParams) -> float:
     """The sinusoid's amplitude at ``f``: ``amplitude``, or less, so that its velocity stays
-    within :data:`VELOCITY_SHARE` of the ramp's speed."""
+    within :data:`VELOCITY_SHARE` of the ramp's speed and its current within
+    :data:`CURRENT_SHARE` of ``i_max``."""
+    by_current = CURRENT_SHARE * plant.i_max / inertia_current_per_m(plant, f)
     if velocity == 0:
-        return amplitude
-    return min(amplitude, VELOCITY_SHARE * abs(velocity) / (2 * np.pi * f))
+        return min(amplitude, by_current)
+    return min(amplitude, VELOCITY_SHARE * abs(velocity) / (2 * np.pi * f), by_current)
 
 
 def tracking_response(controller, gains, plant: PlantParams, frequencies: Sequence[float] = FREQUENCIES_HZ,
@@ -146,7 +169,7 @@ def tracking_response(controller, gains, plant: PlantParams, frequencies: Sequen
     for f in fs:
         periods = periods_at(f, plant, velocity)
         duration = SETTLE_S + periods / f
-        A = amplitude_at(f, amplitude, velocity)
+        A = amplitude_at(f, amplitude, velocity, plant)
         runs = [simulate_closed_loop(controller, plant, ramp_case(plant, velocity, duration, np.zeros_like, Ts,
                                                                   wobble), gains, sensors=profile, seed=seed)
                 for wobble in (None, (A, f))]
@@ -164,4 +187,4 @@ def tracking_response(controller, gains, plant: PlantParams, frequencies: Sequen
         if progress is not None:
             progress(point)
     return BandwidthSweep(controller.name, plant.source, profile.name, int(seed), float(velocity),
-                          unwrapped(points))
+                          unwrapped(points), float(profile.signals["x_e"].quantum))

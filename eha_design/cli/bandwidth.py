@@ -28,7 +28,7 @@ def add(sub: argparse._SubParsersAction) -> None:
     )
     add_sweep_arguments(p, "reference", "eha_design.analysis.bandwidth.FREQUENCIES_HZ, 1 to 200 Hz",
                         "largest amplitude of the reference's sinusoid [m] (default 1e-4; less where its "
-                        "velocity would reach half the ramp's speed)", "bandwidth")
+                        "velocity would pass half the ramp's speed or its current 0.3 i_max)", "bandwidth")
     p.set_defaults(func=run)
 
 
@@ -73,8 +73,12 @@ def run(args: argparse.Namespace) -> int:
               "per mm of the sinusoid; * at the drive's limits", flush=True)
     sweeps = run_each(args, built, bw.tracking_response, plant, freqs, amplitude, velocity, profile)
     result = sweep_result(args, plant, profile, velocity, {"amplitude_m": amplitude}, sweeps, built,
-                          lambda s: {"bandwidth_hz": s.bandwidth_hz, "lag90_hz": s.lag90_hz})
-    print_sweep(args, result, _table(sweeps), sweeps)
+                          lambda s: {"bandwidth_hz": s.bandwidth_hz, "lag90_hz": s.lag90_hz,
+                                     "unresolved_hz": list(s.unresolved)})
+    if print_sweep(args, result, _table(sweeps), sweeps) and sweeps[0].unresolved:
+        print(f"note: the sinusoid is smaller than the position sensor's {sweeps[0].position_quantum_m * 1e6:g} um "
+              f"step at {', '.join(f'{f:g}' for f in sweeps[0].unresolved)} Hz (kept so to stay within the drive's "
+              "current): there the figure reads the sensor's resolution as much as the loop")
 
     # --- outputs ----------------------------------------------------------------------------
     if args.out is not None:

@@ -532,10 +532,10 @@ def _bandwidth_section(runs: _Runner, tmp: Path) -> list[str]:
     sweeps = _each_controller(runs, tracking_response)
     _fig_save(plots.bandwidth_figure(sweeps, _sweep_title(runs)), tmp / "bandwidth.png")
     return (["### Tracking frequency response", "",
-             f"`x/x_d` for a sinusoid of up to {AMPLITUDE_M * 1e3:g} mm on the same ramp (`eha-design bandwidth`; "
-             "smaller at high frequency, so that the piston keeps sliding). The motor must accelerate "
-             "the pump for every oscillation, so the current grows with the square of the frequency, "
-             "and points at the drive's limits show its authority at that amplitude, not the loop's.", ""]
+             f"`x/x_d` for a sinusoid of up to {AMPLITUDE_M * 1e3:g} mm on the same ramp (`eha-design bandwidth`). "
+             "The motor must accelerate the pump for every oscillation, so the current grows with the square "
+             "of the frequency; the sinusoid shrinks at high frequency to keep that current small and the "
+             "piston sliding, so the figures are the loops' small-signal response.", ""]
             + [f"- {s.summary()}." for s in sweeps] + ["", "![tracking frequency response](bandwidth.png)", ""])
 
 
