@@ -35,8 +35,7 @@ import numpy as np
 from ..errors import CaseError
 from ..plant.drive import TS_DEFAULT
 from ..plant.params import PlantParams
-from .stiffness import (SETTLE_S, VELOCITY_M_PER_S, at_limits, check_sweep, periods_at, projection,
-                        ramp_case, unwrapped)
+from .stiffness import VELOCITY_M_PER_S, check_sweep, sine_test, unwrapped
 
 __all__ = ["BandwidthPoint", "BandwidthSweep", "tracking_response", "check_amplitude", "inertia_current_per_m",
            "FREQUENCIES_HZ", "AMPLITUDE_M"]
@@ -154,37 +153,24 @@ def amplitude_at(f: float, amplitude: float, velocity: float, plant: PlantParams
 
 def tracking_response(controller, gains, plant: PlantParams, frequencies: Sequence[float] = FREQUENCIES_HZ,
                       amplitude: float = AMPLITUDE_M, velocity: float = VELOCITY_M_PER_S,
-                      sensors=None, seed: int = 0, Ts: float = TS_DEFAULT,
-                      progress: Callable[[BandwidthPoint], None] | None = None) -> BandwidthSweep:
+                      sensors=None, seed: int = 0, Ts: float = TS_DEFAULT) -> BandwidthSweep:
     """``x/x_d`` (gain and phase) and the current per mm of ``controller`` with ``gains`` (a
     vector in ``controller.gain_names`` order) on ``plant`` at each frequency (see the
     module docstring); a diverged run gives a point of ``None``, not an error."""
     from ..controllers.sensors import load_sensors
-    from ..sim.simulation import simulate_closed_loop
 
     fs = check_sweep(frequencies, amplitude, velocity, Ts, plant, unit="m")
     check_amplitude(amplitude, plant)
     profile = load_sensors(sensors) if sensors is not None else controller.sensors
     points = []
     for f in fs:
-        periods = periods_at(f, plant, velocity)
-        duration = SETTLE_S + periods / f
         A = amplitude_at(f, amplitude, velocity, plant)
-        runs = [simulate_closed_loop(controller, plant, ramp_case(plant, velocity, duration, np.zeros_like, Ts,
-                                                                  wobble), gains, sensors=profile, seed=seed)
-                for wobble in (None, (A, f))]
-        if any(r.diverged for r in runs):
-            point = BandwidthPoint(f, A, None, None, None)
-        else:
-            t = runs[0].t
-            w = t >= t[-1] - periods / f + 0.5 * Ts  # whole periods, counted back from the end
-            zr = projection(runs[1].x_ref[w] - runs[0].x_ref[w], t[w], f)  # the sinusoid as tracked
-            zx = projection(runs[1].x[w, 0] - runs[0].x[w, 0], t[w], f) / zr
-            zi = projection(runs[1].x[w, 4] - runs[0].x[w, 4], t[w], f) / zr
-            point = BandwidthPoint(f, A, abs(zx), math.degrees(np.angle(zx)), abs(zi) * 1e-3,
-                                   at_limits(runs[1], w, plant))
-        points.append(point)
-        if progress is not None:
-            progress(point)
+        test = sine_test(controller, gains, plant, f, velocity, profile, seed, Ts, wobble=A)
+        if test is None:
+            points.append(BandwidthPoint(f, A, None, None, None))
+            continue
+        z, limited = test
+        zx, zi = z["x"] / z["x_ref"], z["i"] / z["x_ref"]  # against the sinusoid as commanded
+        points.append(BandwidthPoint(f, A, abs(zx), math.degrees(np.angle(zx)), abs(zi) * 1e-3, limited))
     return BandwidthSweep(controller.name, plant.source, profile.name, int(seed), float(velocity),
                           unwrapped(points), float(profile.signals["x_e"].quantum))

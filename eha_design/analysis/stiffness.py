@@ -211,20 +211,20 @@ def locked_pump_compliance(plant: PlantParams, f: float, velocity: float = VELOC
     return float(abs(z))
 
 
-def unwrapped(points: Sequence, field: str = "phase_deg") -> tuple:
-    """``points`` (dataclasses, frequency ascending) with their phases unwrapped along the
-    sweep: a lag that grows past 180 degrees reads as such, not as a lead. Points without a
-    phase (diverged) are skipped; an unordered sweep is left as it is."""
+def unwrapped(points: Sequence) -> tuple:
+    """``points`` (dataclasses with ``f_hz`` and ``phase_deg``, frequency ascending) with their
+    phases unwrapped along the sweep: a lag that grows past 180 degrees reads as such, not as
+    a lead. Points without a phase (diverged) are skipped; an unordered sweep is left as it is."""
     import dataclasses
 
     fs = [p.f_hz for p in points]
-    have = [k for k, p in enumerate(points) if getattr(p, field) is not None]
+    have = [k for k, p in enumerate(points) if p.phase_deg is not None]
     if len(have) < 2 or any(b <= a for a, b in zip(fs, fs[1:])):
         return tuple(points)
-    phases = np.degrees(np.unwrap(np.radians([getattr(points[k], field) for k in have])))
+    phases = np.degrees(np.unwrap(np.radians([points[k].phase_deg for k in have])))
     out = list(points)
     for k, ph in zip(have, phases):
-        out[k] = dataclasses.replace(out[k], **{field: float(ph)})
+        out[k] = dataclasses.replace(out[k], phase_deg=float(ph))
     return tuple(out)
 
 
@@ -233,40 +233,53 @@ def projection(y: np.ndarray, t: np.ndarray, f: float) -> complex:
     return complex(2.0 * np.mean(y * np.exp(-2j * np.pi * f * t)))
 
 
+#: The signals a sine test projects: name -> the trajectory's column.
+SIGNALS = {"x": lambda r: r.x[:, 0], "i": lambda r: r.x[:, 4], "F": lambda r: r.F_load, "x_ref": lambda r: r.x_ref}
+
+
+def sine_test(controller, gains, plant: PlantParams, f: float, velocity: float, profile, seed: int, Ts: float,
+              load: float = 0.0, wobble: float = 0.0) -> tuple[dict[str, complex], bool] | None:
+    """The ramp at ``velocity`` run twice, plain and driven at ``f`` (a load ``load sin(2 pi f t)``
+    [N], or ``wobble sin(2 pi f t)`` [m] added to the reference), with the same noise seed:
+    ``(z, limited)``, ``z`` the complex amplitude at ``f`` of the driven run less the plain
+    one for each of :data:`SIGNALS`, over whole periods after the start-up, and ``limited``
+    whether the driven run reached the drive's limits there (:func:`at_limits`); ``None``
+    when a run diverged."""
+    from ..sim.simulation import simulate_closed_loop
+
+    periods = periods_at(f, plant, velocity)
+    duration = SETTLE_S + periods / f
+    driven_load = (lambda t: load * np.sin(2 * np.pi * f * t)) if load else np.zeros_like
+    cases = [ramp_case(plant, velocity, duration, np.zeros_like, Ts),
+             ramp_case(plant, velocity, duration, driven_load, Ts, (wobble, f) if wobble else None)]
+    base, driven = [simulate_closed_loop(controller, plant, c, gains, sensors=profile, seed=seed) for c in cases]
+    if base.diverged or driven.diverged:
+        return None
+    t = base.t
+    w = t >= t[-1] - periods / f + 0.5 * Ts  # whole periods (to the sample), counted back from the end
+    z = {name: projection(col(driven)[w] - col(base)[w], t[w], f) for name, col in SIGNALS.items()}
+    return z, at_limits(driven, w, plant)
+
+
 def dynamic_stiffness(controller, gains, plant: PlantParams, frequencies: Sequence[float] = FREQUENCIES_HZ,
                       amplitude: float = AMPLITUDE_N, velocity: float = VELOCITY_M_PER_S,
-                      sensors=None, seed: int = 0, Ts: float = TS_DEFAULT,
-                      progress: Callable[[StiffnessPoint], None] | None = None) -> StiffnessSweep:
+                      sensors=None, seed: int = 0, Ts: float = TS_DEFAULT) -> StiffnessSweep:
     """The compliance ``|x/F|``, its phase and the current ``|i_e/F|`` of ``controller`` with
     ``gains`` (a vector in ``controller.gain_names`` order) on ``plant`` at each frequency
     (see the module docstring); a diverged run gives a point of ``None``, not an error."""
     from ..controllers.sensors import load_sensors
-    from ..sim.simulation import simulate_closed_loop
 
     fs = check_sweep(frequencies, amplitude, velocity, Ts, plant)
     profile = load_sensors(sensors) if sensors is not None else controller.sensors
     points = []
     for f in fs:
-        periods = periods_at(f, plant, velocity)
-        duration = SETTLE_S + periods / f
         passive = locked_pump_compliance(plant, f, velocity)
-        runs = [simulate_closed_loop(controller, plant, ramp_case(plant, velocity, duration, load, Ts), gains,
-                                     sensors=profile, seed=seed)
-                for load in (np.zeros_like, lambda t: amplitude * np.sin(2 * np.pi * f * t))]
-        if any(r.diverged for r in runs):
-            point = StiffnessPoint(f, None, None, None, passive)
-        else:
-            t = runs[0].t
-            # whole periods (to the sample), counted back from the end: next to no leakage
-            w = t >= t[-1] - periods / f + 0.5 * Ts
-            dx = runs[1].x[w, 0] - runs[0].x[w, 0]
-            di = runs[1].x[w, 4] - runs[0].x[w, 4]
-            zF = projection(runs[1].F_load[w], t[w], f)  # the load's own amplitude and phase
-            zx, zi = projection(dx, t[w], f) / zF, projection(di, t[w], f) / zF
-            point = StiffnessPoint(f, abs(zx), math.degrees(np.angle(zx)), abs(zi), passive,
-                                   at_limits(runs[1], w, plant))
-        points.append(point)
-        if progress is not None:
-            progress(point)
+        test = sine_test(controller, gains, plant, f, velocity, profile, seed, Ts, load=amplitude)
+        if test is None:
+            points.append(StiffnessPoint(f, None, None, None, passive))
+            continue
+        z, limited = test
+        zx, zi = z["x"] / z["F"], z["i"] / z["F"]  # against the load's own amplitude and phase
+        points.append(StiffnessPoint(f, abs(zx), math.degrees(np.angle(zx)), abs(zi), passive, limited))
     return StiffnessSweep(controller.name, plant.source, profile.name, int(seed), float(velocity),
                           float(amplitude), unwrapped(points), float(profile.signals["x_e"].quantum))
