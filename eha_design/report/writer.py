@@ -115,8 +115,9 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
         refs = _causal_refs(runs)
         md += _causal_section(runs, refs)
         md += _piston_mode_section(runs)
-        md += _stiffness_section(runs, tmp)
-        md += _bandwidth_section(runs, tmp)
+        stiffness, bandwidth = _frequency_sweeps(runs)
+        md += _stiffness_section(runs, stiffness, tmp)
+        md += _bandwidth_section(runs, bandwidth, tmp)
         md += _figures_section(runs, refs, tmp)
         export_ok = None
         if export_c:
@@ -490,17 +491,28 @@ def _each_controller(runs: _Runner, sweep: Callable) -> list:
     return out
 
 
+def _frequency_sweeps(runs: _Runner) -> list[list]:
+    """Each controller's dynamic stiffness and tracking frequency response: the two kinds of
+    sweep (~3.5 s each) in two processes."""
+    from ..analysis.bandwidth import tracking_response
+    from ..analysis.stiffness import dynamic_stiffness
+    from ..io import shared
+
+    runs.say("dynamic stiffness and tracking frequency response ...")
+    return shared([(1.0, lambda sweep=sweep: _each_controller(runs, sweep))
+                   for sweep in (dynamic_stiffness, tracking_response)])
+
+
 def _sweep_title(runs: _Runner) -> str:
     return f"{runs.plant.source}, sensors {runs.profile.name}"
 
 
-def _stiffness_section(runs: _Runner, tmp: Path) -> list[str]:
-    """Each controller's dynamic stiffness against the locked pump's: where its loop rejects
-    a load and where it amplifies it (:mod:`eha_design.analysis.stiffness`)."""
+def _stiffness_section(runs: _Runner, sweeps: list, tmp: Path) -> list[str]:
+    """Each controller's dynamic stiffness (``sweeps``) against the locked pump's: where its
+    loop rejects a load and where it amplifies it (:mod:`eha_design.analysis.stiffness`)."""
     from . import plots
-    from ..analysis.stiffness import AMPLITUDE_N, VELOCITY_M_PER_S, dynamic_stiffness
-    runs.say("dynamic stiffness ...")
-    sweeps = _each_controller(runs, dynamic_stiffness)
+    from ..analysis.stiffness import AMPLITUDE_N, VELOCITY_M_PER_S
+
     _fig_save(plots.stiffness_figure(sweeps, _sweep_title(runs)), tmp / "stiffness.png")
     md = ["### Dynamic stiffness", "",
           f"How far a load of {AMPLITUDE_N:g} N at one frequency moves the piston while it tracks a ramp at "
@@ -514,22 +526,21 @@ def _stiffness_section(runs: _Runner, tmp: Path) -> list[str]:
         cells = [f"{p0.f_hz:g}", f"{p0.locked_pump_m_per_N * 1e9:.3g}"]
         for s in sweeps:
             q = s.points[k]
-            below = ((" (below the position sensor's step)" if q.f_hz in s.unresolved else "")
+            marks = ((" (below the position sensor's step)" if q.f_hz in s.unresolved else "")
                      + (" (at the drive's limits)" if q.limited else ""))
             cells += (["diverged", ""] if q.compliance_m_per_N is None else
-                      [f"{q.compliance_m_per_N * 1e9:.3g}{below}", f"{q.current_A_per_N * 1e3:.3g}"])
+                      [f"{q.compliance_m_per_N * 1e9:.3g}{marks}", f"{q.current_A_per_N * 1e3:.3g}"])
         md.append("| " + " | ".join(cells) + " |")
     md += [""] + [f"- {s.summary()}." for s in sweeps] + ["", "![dynamic stiffness](stiffness.png)", ""]
     return md
 
 
-def _bandwidth_section(runs: _Runner, tmp: Path) -> list[str]:
-    """Each controller's tracking frequency response (:mod:`eha_design.analysis.bandwidth`)."""
+def _bandwidth_section(runs: _Runner, sweeps: list, tmp: Path) -> list[str]:
+    """Each controller's tracking frequency response (``sweeps``,
+    :mod:`eha_design.analysis.bandwidth`)."""
     from . import plots
-    from ..analysis.bandwidth import AMPLITUDE_M, tracking_response
+    from ..analysis.bandwidth import AMPLITUDE_M
 
-    runs.say("tracking frequency response ...")
-    sweeps = _each_controller(runs, tracking_response)
     _fig_save(plots.bandwidth_figure(sweeps, _sweep_title(runs)), tmp / "bandwidth.png")
     return (["### Tracking frequency response", "",
              f"`x/x_d` for a sinusoid of up to {AMPLITUDE_M * 1e3:g} mm on the same ramp (`eha-design bandwidth`). "
