@@ -686,6 +686,8 @@ def held_off(config: TuningConfig, name: str) -> bool:
     """Whether gain ``name`` is held at zero while optimising under ``config`` (and written
     back with its start value): :data:`UNTUNED_OFF`, unless ``config.composite_in_loop``."""
     return not config.composite_in_loop and name.startswith(UNTUNED_OFF)
+
+
 #: How far [decades] a starting gain may lie from the starting-gain rule's for the plant. The
 #: tuner searches ``TuningConfig.decades`` (2) around its start, so from further away it
 #: cannot come back to gains of the rule's order; the shipped tuned gains lie within 0.9
@@ -965,16 +967,16 @@ def _validation_figures(ctrl: SampledController, plant: PlantParams, case: Case,
     runs = [simulate_closed_loop(ctrl, plant, case, g, seed=sd, jit=config.jit) for sd in seeds]
     if any(r.diverged for r in runs):
         return None, None, None, None, runs
-    u_max = case.true_plant(plant).u_max
+    true = case.true_plant(plant)
+    u_max = true.u_max
     rms = [compute_metrics(r, case).rms_error_m for r in runs]
     eff = [effort_metrics(r, case, u_max) for r in runs]
     A = float(np.max(np.abs(case.reference[:, 0])))
     win = ca.DM(case.window.astype(float)).T
     # (the chatter term only where it is weighted: run_cost leaves it out at weight 0)
-    i_max = case.true_plant(plant).i_max
     costs = [run_cost((rm / A) ** 2, float(np.mean((r.u / u_max) ** 2)), e["du_rms_V"] ** 2, config,
                       hf_rel_ms=float(hf_relative(ca.DM(r.u).T, win, case.Ts, u_max)) if config.hf_weight else 0.0,
-                      i_rel_ms=(e["i_rms_A"] / i_max) ** 2)
+                      i_rel_ms=(e["i_rms_A"] / true.i_max) ** 2)
              for rm, r, e in zip(rms, runs, eff)]
     return (float(np.mean(rms)), float(np.mean([e["at_limit_fraction"] for e in eff])),
             float(np.mean([e["du_rms_V"] for e in eff])), float(np.mean(costs)), runs)
