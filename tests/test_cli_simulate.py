@@ -10,6 +10,7 @@ import pytest
 
 from eha_design import builtin_plant
 from eha_design.sim.simulation import CSV_HEADER
+from eha_design.cli.simulate import TIMING_FIELD
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -168,7 +169,8 @@ def test_only_the_cli_imports_plots():
 
 def test_reproducible_runs_write_byte_identical_files(tmp_path):
     """Identical commands, identical files: with --reproducible no timing goes into a file
-    (it is still printed); without it metrics.json carries elapsed_s."""
+    (it is still printed); without it metrics.json carries its one timing field too, whose
+    value no test reads."""
     args = ("--case", 2, "--controller", "pid", "--duration", 0.05)
     outs = []
     for k in range(2):
@@ -186,7 +188,7 @@ def test_reproducible_runs_write_byte_identical_files(tmp_path):
     assert r.returncode == 0, r.stderr
     timed = json.loads((tmp_path / "timed" / "metrics.json").read_text())
     untimed = json.loads((outs[0] / "metrics.json").read_text())
-    assert set(timed) - set(untimed) == {"elapsed_s"} and set(untimed) <= set(timed)
+    assert set(timed) - set(untimed) == {TIMING_FIELD} and set(untimed) <= set(timed)
     assert {k: timed[k] for k in untimed} == untimed
 
 

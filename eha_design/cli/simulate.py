@@ -32,6 +32,8 @@ from .common import (
 
 CONTROLLERS = (*CONTROLLER_NAMES, "open-loop")
 FIGURES = ("error.png", "voltage_current.png", "pressure.png", "estimates.png")
+#: The one field of metrics.json that is not a result (the run's wall time), left out with --reproducible.
+TIMING_FIELD = "elapsed_s"
 #: Each figure's drawing and encoding time [s] (Case 1, VDC, measured one by one): the
 #: weights by which :func:`_draw_figures` shares them between two processes.
 FIGURE_COST = {"voltage_current.png": 0.45, "estimates.png": 0.38, "error.png": 0.23, "pressure.png": 0.12}
@@ -282,7 +284,7 @@ def _case_files(args: argparse.Namespace, drawer):
         "controller_options": dict(ctrl.options),
         "gains": dict(gains.values) if isinstance(gains, GainSet) else {},
         "gains_origin": gains.origin if isinstance(gains, GainSet) else None,
-        **({} if args.reproducible else {"elapsed_s": round(elapsed, 3)}),
+        **({} if args.reproducible else {TIMING_FIELD: round(elapsed, 3)}),
     }
 
     # --- outputs (each atomically) ----------------------------------------------------------
