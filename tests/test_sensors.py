@@ -11,7 +11,7 @@ import pytest
 from eha_design import builtin_plant
 from eha_design.sim.cases import get_case
 from eha_design.controllers import get_controller, shipped_gains, starting_gains
-from eha_design.controllers.estimator import OBSERVER_STATES
+from eha_design.controllers.estimator import OBSERVER_STATES, observer_gains
 
 from eha_design.sim.metrics import (
     AT_LIMIT_FLAG,
@@ -201,7 +201,7 @@ def test_velocity_observer_tracks_the_piston():
     prof = dataclasses.replace(load_sensors("ideal"),
                                signals={**load_sensors("ideal").signals, "v_e": SignalSensor(measured=False)})
     ctrl = get_controller("vdc", sensors=prof)
-    assert ctrl.state_names[-3:] == OBSERVER_STATES and ctrl.gain_names[-1] == "omega_v"
+    assert ctrl.state_names[-len(OBSERVER_STATES):] == OBSERVER_STATES and ctrl.gain_names[-1] == "omega_v"
     case = get_case(1).truncated(0.5)
     tr = simulate_closed_loop(ctrl, PLANT, case, starting_gains("vdc", PLANT).vector(ctrl.gain_names), jit=True)
     w = case.window
@@ -274,6 +274,42 @@ def test_a_limit_cycle_of_the_current_is_flagged():
     # below the amplitude threshold: not flagged
     small = 0.5 * OSC_AMPLITUDE * PLANT.i_max * np.sin(2 * np.pi * 40.0 * t)
     assert oscillation(_traj(np.zeros(t.size), small, x_ref), case, PLANT.i_max) is None
+
+
+def test_observer_gains_place_the_error_poles_at_the_sampled_bandwidth():
+    """The current form's error transition (I - l c) A, stated here from the observer's
+    equations (constant acceleration error over a sample), has its three eigenvalues at
+    exp(-omega_v Ts); a wrong gain moves them."""
+    Ts = 1e-4
+    A = np.array([[1, Ts, Ts**2 / 2], [0, 1, Ts], [0, 0, 1]])
+    for omega in (300.0, 1000.0, 3000.0):
+        l = np.array(observer_gains(omega, Ts))
+        M = (np.eye(3) - np.outer(l, [1, 0, 0])) @ A
+        np.testing.assert_allclose(np.poly(M), np.poly([math.exp(-omega * Ts)] * 3), atol=1e-12)
+        # the symbolic form (the CasADi graph's) gives the same numbers
+        np.testing.assert_allclose([float(ca.DM(v)) for v in observer_gains(ca.DM(omega), Ts)], l, rtol=1e-14)
+    l = np.array(observer_gains(1000.0, Ts)) * [1, 1.1, 1]
+    M = (np.eye(3) - np.outer(l, [1, 0, 0])) @ A
+    assert np.max(np.abs(np.poly(M) - np.poly([math.exp(-1000.0 * Ts)] * 3))) > 1e-6
+
+
+def test_velocity_observer_follows_the_oil_column_mode():
+    """Every other signal exact, Case 1: the observer follows the piston's ~550 Hz oil-column
+    mode. Measured on this run: 0.40 mm/s RMS error, and 2.9 % of the mode's velocity
+    (400-700 Hz) left as error; the predictor form it replaced: 3.2 mm/s and 26 %."""
+    prof = dataclasses.replace(load_sensors("ideal"),
+                               signals={**load_sensors("ideal").signals, "v_e": SignalSensor(measured=False)})
+    ctrl = get_controller("vdc", sensors=prof)
+    case = get_case(1).truncated(0.5)
+    tr = simulate_closed_loop(ctrl, PLANT, case, shipped_gains("vdc").vector(ctrl.gain_names), jit=True)
+    w = case.window
+    v = tr.x[w, 1]
+    err = tr.extra["v_e_observed"][w] - v
+    f = np.fft.rfftfreq(err.size, case.Ts)
+    band = (f >= 400) & (f <= 700)
+    ratio = math.sqrt((np.abs(np.fft.rfft(err)[band]) ** 2).sum() / (np.abs(np.fft.rfft(v)[band]) ** 2).sum())
+    assert np.sqrt(np.mean(err**2)) < 1e-3  # [m/s]
+    assert ratio < 0.1
 
 
 def test_velocity_observer_is_unbiased_on_a_mismatched_actuator():

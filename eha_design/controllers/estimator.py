@@ -8,30 +8,39 @@ over the last sample when the drive applies each command some samples late
 The piston velocity ``v_e`` has no sensor on a real EHA (:mod:`eha_design.controllers.sensors`,
 profile ``typical``), and the VDC's required velocity and friction feedforward use it.
 :func:`with_velocity_observer` wraps a controller so that it reads ``v_hat`` in place of
-``v_e``: an extended-state observer of the piston driven by the position reading,
+``v_e``: an extended-state observer of the piston driven by the position reading, in the
+*current* form (this sample's reading corrects the estimate the controller uses now):
 
-    e       = x_m - x_hat
-    x_hat+  = x_hat + Ts (v_hat + 3 omega_v e)
-    v_hat+  = v_hat + Ts (a + d_hat + 3 omega_v^2 e) / (1 + Ts max(0, -da/dv))
-    d_hat+  = d_hat + Ts omega_v^3 e,
+    dv      = Ts ((a_prev + a) / 2 + d_hat) / (1 + Ts max(0, -da/dv) / 2)
+    v_m     = v_hat + dv,          x_m = x_hat + Ts (v_hat + v_m) / 2
+    e       = x_m_reading - x_m
+    x_hat+  = x_m + l1 e,   v_hat+ = v_m + l2 e,   d_hat+ = d_hat + l3 e,
 
-where ``a`` is the piston's acceleration from the plant model (the second row of
-:func:`eha_design.numeric.functions.plant_function`, the smooth friction, at the measured
-pressure, load and the estimate itself) with the controller's nominal parameters ``q``.
-The model carries the acceleration, so the observer does not lag a moving piston; ``d_hat``
-takes up what the model gets wrong. Why the third state: with ``x_hat`` and ``v_hat`` alone a
-constant model error ``d`` of the acceleration leaves a velocity error ``2 d / omega_v``;
-Case 5's true actuator (m_e x 1.3, F_c x 1.5) is ~16 m/s^2 off, i.e. a bias of ~30 mm/s.
-Measured on the VDC's Case 5 under ``typical`` sensors: 15.2 um RMS with the two-state
-observer, 6.0 um with the velocity measured exactly. The velocity step is linearly implicit
-in the friction (one Newton step of backward Euler, with the exact CasADi derivative
-``da/dv``): near rest the friction's slope ``F_s / (beta m_e)`` is ~3e4 1/s, and forward
-Euler at 10 kHz multiplies the estimate's error by ``1 - 3`` per sample there (measured:
-gradients of 1e38 per decade through the tuner's loop on Case 2); the negative slope of
-the Stribeck band is left explicit, since dividing by it could vanish. Without friction
-the error dynamics are a triple pole at ``1 - omega_v Ts``; ``omega_v`` [rad/s] is a gain of
-the wrapped controller (every gains file may give it; default :data:`OMEGA_V_DEFAULT`), so
-the tuner tunes it with the rest and the export carries it.
+and the controller reads ``v_hat+``. ``a`` is the piston's acceleration from the plant model
+(the second row of :func:`eha_design.numeric.functions.plant_function`, the smooth friction,
+at this sample's pressure and load and the last estimate) with the controller's nominal
+parameters ``q``; ``a_prev`` is the same at the last sample (a state), so the velocity
+step integrates the measured acceleration by the trapezoid rule over the sample, both ends
+measured. Why: the predictor form (``v_hat+ = v_hat + Ts a``, read at the next sample)
+integrates by the forward-Euler rule, half a sample late; the piston's oil-column mode
+(~550 Hz on li2018, ``omega Ts`` ~ 0.35 rad per sample) then leaves ~17 % of its velocity
+as error. Measured on Case 1, every sensor ideal but no velocity sensor, shipped gains:
+2.59 mm/s RMS error, 99 % of it at 400-700 Hz, in the predictor form; 0.33 mm/s in this form
+(replayed on the same readings). ``d_hat`` takes up what the model gets wrong: with
+``x_hat`` and ``v_hat`` alone a constant model error ``d`` of the acceleration leaves a
+velocity error ``~2 d / omega_v``; Case 5's true actuator (m_e x 1.3, F_c x 1.5) is ~16 m/s^2
+off. The velocity step is linearly implicit in the friction (half a backward-Euler step, the
+trapezoid's implicit half, with the exact CasADi derivative ``da/dv``): near rest the
+friction's slope ``F_s / (beta m_e)`` is ~3e4 1/s, and an explicit step at 10 kHz multiplies
+the estimate's error by ``1 - 3`` per sample there (measured: gradients of 1e38 per decade
+through the tuner's loop on Case 2); the negative slope of the Stribeck band is left
+explicit, since dividing by it could vanish.
+
+The gains (:func:`observer_gains`) put the error's three poles at ``p = exp(-omega_v Ts)``
+(the sampled image of a triple pole at ``-omega_v``) for the model without friction;
+``omega_v`` [rad/s] is a gain of the wrapped controller (every gains file may give it;
+default :data:`OMEGA_V_DEFAULT`), so the tuner tunes it with the rest and the export
+carries it.
 """
 
 from __future__ import annotations
@@ -43,16 +52,27 @@ from .base import MEASUREMENT_NAMES, SampledController, signals_read
 from .gains import ESTIMATOR_GAINS
 from ..numeric.functions import plant_function
 
-#: Default observer bandwidth [rad/s] (omega_v Ts = 0.1 at 10 kHz: a well-damped
-#: discrete double pole at 0.9, fast beside the position loop's ~100 rad/s).
+#: Default observer bandwidth [rad/s] (omega_v Ts = 0.1 at 10 kHz: the error's triple pole
+#: at 0.905, fast beside the position loop's ~100 rad/s).
 OMEGA_V_DEFAULT = ESTIMATOR_GAINS["omega_v"][0]
 _IV = MEASUREMENT_NAMES.index("v_e")
 #: The observer's estimate as logged: not ``*_hat``, which names parameter estimates in logs
 #: (:data:`eha_design.sim.metrics.ESTIMATE_SUFFIX`), and ``v_e`` is a signal, not a parameter.
 OBSERVED_LOG = "v_e_observed"
 _IX = MEASUREMENT_NAMES.index("x_e")
-#: The observer's states: position, velocity and the model's acceleration error [m/s^2].
-OBSERVER_STATES = ("x_hat", "v_hat", "d_hat")
+#: The observer's states: position, velocity, the model's acceleration error [m/s^2] and the
+#: model's acceleration at the last sample [m/s^2] (the trapezoid's other end).
+OBSERVER_STATES = ("x_hat", "v_hat", "d_hat", "a_prev")
+
+
+def observer_gains(omega, Ts: float):
+    """``(l1, l2, l3)`` of the current-form observer: the error's transition
+    ``(I - l c) A``, with ``A = [[1, Ts, Ts^2/2], [0, 1, Ts], [0, 0, 1]]`` (position,
+    velocity, acceleration error) and ``c = [1, 0, 0]``, has its three eigenvalues at
+    ``p = exp(-omega Ts)``. Solved from the characteristic polynomial by SymPy; the test
+    recomputes the eigenvalues."""
+    p = np.exp(-omega * Ts) if isinstance(omega, (int, float)) else ca.exp(-omega * Ts)
+    return 1 - p**3, 3 * (1 - p)**2 * (1 + p) / (2 * Ts), (1 - p)**3 / Ts**2
 
 
 def with_velocity_observer(ctrl: SampledController) -> SampledController:
@@ -70,35 +90,37 @@ def with_velocity_observer(ctrl: SampledController) -> SampledController:
     r = ca.SX.sym("r", ctrl.step.size1_in(2))
     g = ca.SX.sym("g", ng + 1)
     q = ca.SX.sym("q", ctrl.step.size1_in(4))
-    x_hat, v_hat, d_hat, omega = c[nc], c[nc + 1], c[nc + 2], g[ng]
-    y_in = ca.vertcat(y[:_IV], v_hat, y[_IV + 1:])
-    u, c_next, log = ctrl.step(c[:nc], y_in, r, g[:ng], q)
-    e = y[_IX] - x_hat
+    x_hat, v_hat, d_hat, a_prev = (c[nc + k] for k in range(len(OBSERVER_STATES)))
+    omega = g[ng]
     a = f(ca.vertcat(x_hat, v_hat, y[2], y[3], y[4]), 0, y[5], q)[1]
     damping = ca.fmax(0, -ca.jacobian(a, v_hat))
     Ts = ctrl.Ts
-    # gains of (s + omega)^3: the error's triple pole at -omega_v
-    x_next = x_hat + Ts * (v_hat + 3 * omega * e)
-    v_next = v_hat + Ts * (a + d_hat + 3 * omega**2 * e) / (1 + Ts * damping)
-    d_next = d_hat + Ts * omega**3 * e
+    l1, l2, l3 = observer_gains(omega, Ts)
+    dv = Ts * ((a_prev + a) / 2 + d_hat) / (1 + Ts * damping / 2)
+    v_m = v_hat + dv
+    x_m = x_hat + Ts * (v_hat + v_m) / 2
+    e = y[_IX] - x_m
+    x_next, v_next, d_next = x_m + l1 * e, v_m + l2 * e, d_hat + l3 * e
+    a_next = a - damping * dv  # the model's acceleration at the new velocity, linearised
+    u, c_next, log = ctrl.step(c[:nc], ca.vertcat(y[:_IV], v_next, y[_IV + 1:]), r, g[:ng], q)
     step = ca.Function(f"{ctrl.name}_observed_step", [c, y, r, g, q],
-                       [u, ca.vertcat(c_next, x_next, v_next, d_next), ca.vertcat(log, v_hat)],
+                       [u, ca.vertcat(c_next, x_next, v_next, d_next, a_next), ca.vertcat(log, v_next)],
                        ["c", "y", "r", "g", "q"], ["u", "c_next", "log"])
 
     def initial_state(q0: np.ndarray, g0: np.ndarray, y0: np.ndarray, r0: np.ndarray) -> np.ndarray:
-        # The run starts at rest: the observer starts at the position reading, at zero velocity
-        # and with no model error.
+        # The run starts at rest: the observer starts at the position reading, at zero velocity,
+        # with no model error and no acceleration.
         y0 = np.array(y0, dtype=float)
         y0[_IV] = 0.0
         inner = np.asarray(ctrl.initial_state(q0, np.asarray(g0)[:ng], y0, r0), dtype=float).ravel()
-        return np.concatenate([inner, [y0[_IX], 0.0, 0.0]])
+        return np.concatenate([inner, [y0[_IX], 0.0, 0.0, 0.0]])
 
     aux = {k: ctrl.aux[k] for k in ("estimate_groups",) if k in ctrl.aux}  # what the wrapper leaves as is
     inner_init = ctrl.aux.get("initial_state")
     if inner_init is not None:  # the same start as a CasADi function, for the export
         y0s, r0s = ca.SX.sym("y0", y.numel()), ca.SX.sym("r0", r.numel())
         y0r = ca.vertcat(y0s[:_IV], 0, y0s[_IV + 1:])
-        c0 = ca.vertcat(inner_init(y0r, r0s, g[:ng], q), y0s[_IX], 0, 0)
+        c0 = ca.vertcat(inner_init(y0r, r0s, g[:ng], q), y0s[_IX], 0, 0, 0)
         aux["initial_state"] = ca.Function(f"{ctrl.name}_observed_initial_state", [y0s, r0s, g, q], [c0],
                                            ["y0", "r0", "g", "q"], ["c0"])
     if "layouts" in ctrl.aux:
