@@ -92,3 +92,34 @@ def test_composite_update_keeps_the_tracking(case5_runs):
     w = case.window
     rms = lambda tr: np.sqrt(np.mean((tr.x[w, 0] - tr.x_ref[w]) ** 2))  # noqa: E731
     assert rms(composite) < 1.1 * rms(seed_only)
+
+
+def test_noise_floor_keeps_the_start_of_a_noisy_fit():
+    """The actuator's balance under typical pressure and load noise, the velocity measured:
+    with nu_actuator = 0 the normalised step scales the noise by 1/|psi| while the piston is
+    near rest (the running power starts at 0) and throws the estimates off (measured at 2 s:
+    m_e 421 kg, true 39); with nu from the profile's noise (balance_noise: 212 N) every
+    excited actuator estimate is within 5 % at 2 s (measured: m_e -1.0 %, F_c +0.8 %,
+    F_sc -4.0 %)."""
+    import dataclasses
+
+    from eha_design.controllers import get_controller, shipped_gains
+    from eha_design.controllers.sensors import SignalSensor, load_sensors
+    from eha_design.controllers.vdc import balance_noise
+
+    typ = load_sensors("typical")
+    prof = dataclasses.replace(typ, signals={**typ.signals, "v_e": SignalSensor(measured=True)})
+    nu = balance_noise(PLANT, prof)
+    assert nu["nu_actuator"] == pytest.approx(np.hypot(PLANT.A_e * 3e4, 10.0), rel=0.01)  # the file's noise figures
+    assert nu["nu_motor_electrical"] == 0.0  # the voltage is the controller's own
+    case = get_case(5).truncated(2.0)
+    truth = true_parameter_values(case.true_plant(PLANT))
+    ctrl = get_controller("vdc", sensors=prof)
+    err = {}
+    for floor in (False, True):
+        g = shipped_gains("vdc").replace(gamma_actuator=3000.0, **(nu if floor else {}))
+        tr = simulate_closed_loop(ctrl, PLANT, case, g.vector(ctrl.gain_names), sensors=prof, seed=0)
+        assert not tr.diverged
+        err[floor] = {n: abs(tr.extra[f"{n}_hat"][-1] / truth[f"{n}_hat"] - 1) for n in ("m_e", "F_c", "F_sc")}
+    assert max(err[True].values()) < 0.05, err[True]
+    assert err[False]["m_e"] > 1.0, err[False]

@@ -29,6 +29,12 @@ OMEGA_P_DEFAULT = 200.0
 GAMMA_DEFAULT = 0.0
 #: Default forgetting time of the least-squares gain [s].
 TAU_LS_DEFAULT = 1.0
+#: Default noise floor nu_<subsystem> of the composite update's normalisation [the balance's
+#: units]: 0, as before it existed. Set it to the RMS sensor noise of the subsystem's measured
+#: balance (:func:`balance_noise`) when that update is on.
+NU_DEFAULT = 0.0
+#: The unit of each subsystem's balance, by the flow it is written along.
+BALANCE_UNITS = {"v_e": "N", "P_e": "m^3/s", "w_e": "N*m", "i_e": "V"}
 
 
 def design_defaults(der: "Derivation") -> dict[str, float]:
@@ -43,6 +49,7 @@ def _defaults(parameters, subsystems) -> dict[str, float]:
     for name, k, c, a, b in parameters:
         out.update({f"k_{name}": k, f"c_{name}": c, f"a_{name}": a, f"b_{name}": b})
     out.update({f"gamma_{s}": GAMMA_DEFAULT for s in subsystems})
+    out.update({f"nu_{s}": NU_DEFAULT for s in subsystems})
     return out
 
 
@@ -102,6 +109,33 @@ def true_parameter_values(plant: PlantParams, design: str | None = None) -> dict
     fns = _reference_build(design)
     vals = np.asarray(fns["theta"](plant.as_vector())).ravel()
     return {f"{p[0]}_hat": float(v) for p, v in zip(fns["names"]["parameters"], vals)}
+
+
+def balance_noise(plant: PlantParams, sensors, design: str | None = None) -> dict[str, float]:
+    """``{"nu_<subsystem>": value}``: the RMS of each subsystem's measured balance side
+    (``input - known``: ``A_e P_e - F_e`` for the actuator) that the sensor noise and
+    quantisation of ``sensors`` (a profile name, file or
+    :class:`~eha_design.controllers.sensors.SensorProfile`) make, to first order at ``plant``'s
+    nominal parameters: the floor ``nu`` of the composite update's normalisation
+    (:mod:`eha_design.numeric.vdc_step`). The voltage is the controller's own, so it adds none.
+    On li2018 under ``typical``: 212 N for the actuator (the pressure's 0.03 MPa on 7e-3 m^2
+    and the load cell's 10 N)."""
+    import casadi as ca
+
+    from ..plant.signals import MEASUREMENT_NAMES
+    from .sensors import load_sensors
+
+    prof = load_sensors(sensors)
+    fns = _reference_build(design)
+    y, u = ca.SX.sym("y", len(MEASUREMENT_NAMES)), ca.SX.sym("u")
+    jac = ca.Function("J", [y, u], [ca.jacobian(fns["balance"](y, u, plant.as_vector()), y)])
+    J = np.asarray(jac(np.zeros(len(MEASUREMENT_NAMES)), 0.0))
+    var = []
+    for n in MEASUREMENT_NAMES:
+        sen = prof.signals[n]
+        var.append(sen.noise**2 + sen.quantum**2 / 12 if sen.measured else 0.0)
+    nu = np.sqrt((J**2) @ np.asarray(var))
+    return {f"nu_{name}": float(v) for name, v in zip(fns["names"]["subsystems"], nu)}
 
 
 # --- registration: gains, starting gains, the controller registry ---------------------------
@@ -184,11 +218,13 @@ def _register() -> None:
     # the names from the stored build of the default design: registering derives nothing
     ref = _reference_build(None)
     info, names = ref["names"], vdc_layouts(ref)["g"].names
-    rules = {n: ("real" if n[:2] in ("a_", "b_") else "nonneg" if n.startswith("gamma_") else "pos")
+    rules = {n: ("real" if n[:2] in ("a_", "b_") else "nonneg" if n.startswith(("gamma_", "nu_")) else "pos")
              for n in names}
     units = {"lambda": "1/s", "k1": "N*s/m", "k2": "m^3/(s*Pa)", "k3": "m^2", "k4": "N*m*s/rad",
              "k5": "m^3/rad", "k6": "V/A", "k7": "V*s/rad", "omega_f": "rad/s", "omega_p": "rad/s", "tau_ls": "s",
-             **{f"gamma_{s}": "1/s" for s in info["subsystems"]}}
+             **{f"gamma_{s}": "1/s" for s in info["subsystems"]},
+             **{f"nu_{s}": BALANCE_UNITS.get(f, "balance units")
+                for s, f in zip(info["subsystems"], info["subsystem_flows"])}}
     # Definition 1's projection bounds need a < b: the design file's rule
     # (eha_design.vdc.design.DesignParameter), held for the gains that carry them.
     below = tuple((p[5], p[6]) for p in info["parameters"])

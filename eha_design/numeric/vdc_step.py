@@ -106,7 +106,8 @@ def vdc_layouts(der: Derivation) -> dict[str, Layout]:
     * ``log``: the estimates, the required values, ``u_ed``, every ``s_*``, every
       regressor entry ``Y_*``, the prediction errors ``eps_<subsystem>``.
     * ``g``: ``core`` (:data:`CORE_GAINS`), ``adaptation`` (``k_, c_, a_, b_`` of every
-      uncertain parameter), ``composite`` (``omega_p``, ``tau_ls``, ``gamma_<subsystem>``).
+      uncertain parameter), ``composite`` (``omega_p``, ``tau_ls``, ``gamma_<subsystem>``,
+      ``nu_<subsystem>``).
     """
     d = der.design
     ps, levels = d.parameters, d.subsystems[1:]  # levels: the required values with a rate
@@ -121,7 +122,8 @@ def vdc_layouts(der: Derivation) -> dict[str, Layout]:
                   ("Y", [f"Y_{p.name}" for p in ps]), ("eps", [f"eps_{s.name}" for s in d.subsystems])])
     g = Layout([("core", CORE_GAINS),
                 ("adaptation", [f"{x}_{p.name}" for p in ps for x in "kcab"]),
-                ("composite", ["omega_p", "tau_ls", *(f"gamma_{s.name}" for s in d.subsystems)])])
+                ("composite", ["omega_p", "tau_ls", *(f"gamma_{s.name}" for s in d.subsystems),
+                               *(f"nu_{s.name}" for s in d.subsystems)])])
     return {"c": c, "log": log, "g": g}
 
 
@@ -282,7 +284,12 @@ def _composite_subsystem(b: _Builder, s: Subsystem, a_now: list, a_prev: list, a
     # tanh makes the sampled balance least exact.
     a_pow = float(np.exp(-b.Ts / POWER_TAU))
     power_next = a_pow * power + (1 - a_pow) * psi2
-    m2 = power_next + psi2 + NORM_FLOOR
+    # ... and never below nu^2, the balance's own sensor noise (gain nu_<subsystem>, in the
+    # balance's units): at rest and at the start (the running power starts at 0) the
+    # normalised step would otherwise scale noise by 1/|psi|. Measured on Case 5, velocity
+    # measured exactly, the rest typical, gamma_actuator = 3000: nu_actuator = 0 threw m_e to
+    # 737 kg at 0.5 s (true 39) and left it at 83 at 4 s; nu_actuator = 100 N: 38.5 at 4 s.
+    m2 = power_next + psi2 + b.G(f"nu_{s.name}") ** 2 + NORM_FLOOR
     psi_v = ca.vertcat(*psi)
     # Least squares with exponential forgetting (information R_k = mu R_{k-1} +
     # Ts psi psi^T, gain Gamma = R^-1 by Sherman-Morrison): along every excited

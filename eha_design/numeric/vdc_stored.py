@@ -33,7 +33,8 @@ def _design_text(design: str | None) -> str | None:
 def vdc_functions(design: str | None, mode: str, Ts: float, dead_zone_comp: bool, friction_velocity: str,
                   composite: bool = True) -> dict:
     """``{"step", "chain", "theta", "init"}`` (CasADi functions, as
-    :func:`~eha_design.numeric.vdc_step.build_vdc_step` builds them) and ``"names"``: the
+    :func:`~eha_design.numeric.vdc_step.build_vdc_step` builds them), ``"balance"`` (the
+    measured side of each subsystem's balance, ``b(y, u, q)``) and ``"names"``: the
     layouts of the gain, state and log vectors (``"layouts"``, as
     :meth:`~eha_design.numeric.layout.Layout.to_json`; read them with :func:`vdc_layouts`),
     the design's parameters (``name, k, c, a, b``) and subsystems."""
@@ -53,12 +54,21 @@ def _build(design, mode, Ts, dead_zone_comp, friction_velocity, composite) -> di
     der, b, step, chain, theta_fun, init = build_vdc_step(design, mode, Ts, dead_zone_comp, friction_velocity,
                                                           composite)
     d = der.design
+    from ..plant import model
+    from .bridge import casadi_function
+
+    # The measured side of each subsystem's balance (input - known; eha_design.vdc.design's
+    # SubsystemLaw.prediction), for the noise floor of its composite update (balance_noise).
+    balance = casadi_function("vdc_balance_input", [("y", model.STATE + (model.F_e,)), ("u", [model.u_e]),
+                                                    ("q", model.PARAMS)],
+                              [("b", [s.input - law.prediction.known for s, law in zip(d.subsystems, der.laws)])])
     names = {"layouts": {k: lay.to_json() for k, lay in b.layouts.items()},
              "parameters": [[p.name, float(p.k), float(p.c), float(p.a), float(p.b), p.a_sym.name, p.b_sym.name]
                             for p in d.parameters],
              "subsystems": [s.name for s in d.subsystems],
+             "subsystem_flows": [str(s.flow) for s in d.subsystems],
              "subsystem_parameters": [[s.name, [p.name for p in s.parameters]] for s in d.subsystems]}
-    return {"step": step, "chain": chain, "theta": theta_fun, "init": init, "names": names}
+    return {"step": step, "chain": chain, "theta": theta_fun, "init": init, "balance": balance, "names": names}
 
 
 def vdc_layouts(fns: dict) -> dict:
