@@ -127,7 +127,13 @@ def _furthest_from_reference(plant: PlantParams) -> str:
 def shipped_gains(name: str, plant: PlantParams | None = None) -> GainSet:
     """The best gains the package ships for ``plant``: the tuned file
     ``data/<name>_tuned.json`` for the built-in ``li2018`` (made by the command in its
-    ``source``), else :func:`starting_gains`."""
+    ``source``), else :func:`starting_gains`.
+
+    The VDC's and the RSMC's files were made before the velocity observer took its current
+    form (:mod:`eha_design.controllers.estimator`). Their command, run again after that
+    change, gave VDC gains that validated worse on Cases 2, 4 and 5 (noise seeds 1-3, RMS:
+    0.88-1.10 against 0.72-0.83 um, 2.89-2.91 against 2.83-2.84, 5.78-5.80 against
+    5.57-5.59) and better on Case 3 (13.7 against 14.3). The files were kept."""
     from .gains import builtin_gains
 
     controller_entry(name)
