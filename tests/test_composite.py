@@ -123,3 +123,31 @@ def test_noise_floor_keeps_the_start_of_a_noisy_fit():
         err[floor] = {n: abs(tr.extra[f"{n}_hat"][-1] / truth[f"{n}_hat"] - 1) for n in ("m_e", "F_c", "F_sc")}
     assert max(err[True].values()) < 0.05, err[True]
     assert err[False]["m_e"] > 1.0, err[False]
+
+
+def test_without_a_velocity_sensor_the_load_balance_is_fitted_along_the_encoder():
+    """Case 5 (2 s), typical sensors (no velocity sensor), the actuator's update on with the
+    profile's noise floor: fitted late along the encoder's central difference, the excited
+    actuator estimates end within 10 % (measured at 2 s: m_e +3.1 %, F_c +1.7 %, F_sc -4.7 %);
+    along the observer's v_hat the fit learns the observer's error (m_e -48 %)."""
+    from eha_design.controllers import get_controller, shipped_gains
+    from eha_design.controllers.vdc import balance_noise
+
+    assert get_controller("vdc", sensors="typical").options["fit_velocity"] == "encoder"
+    assert get_controller("vdc", sensors="ideal").options["fit_velocity"] == "reading"
+    assert get_controller("vdc", sensors="typical", fit_velocity="reading").options["fit_velocity"] == "reading"
+    from eha_design.errors import ControllerError
+
+    with pytest.raises(ControllerError, match="fit_velocity = 'observer' must be one of reading, encoder"):
+        vdc_controller(fit_velocity="observer")
+    case = get_case(5).truncated(2.0)
+    truth = true_parameter_values(case.true_plant(PLANT))
+    g = shipped_gains("vdc").replace(gamma_actuator=3000.0, **balance_noise(PLANT, "typical"))
+    err = {}
+    for fit in ("encoder", "reading"):
+        ctrl = get_controller("vdc", sensors="typical", fit_velocity=fit)
+        tr = simulate_closed_loop(ctrl, PLANT, case, g.vector(ctrl.gain_names), sensors="typical", seed=0)
+        assert not tr.diverged
+        err[fit] = {n: abs(tr.extra[f"{n}_hat"][-1] / truth[f"{n}_hat"] - 1) for n in ("m_e", "F_c", "F_sc")}
+    assert max(err["encoder"].values()) < 0.1, err["encoder"]
+    assert err["reading"]["m_e"] > 0.3, err["reading"]

@@ -40,7 +40,9 @@ def get_controller(name: str, sensors: Any = None, **options: Any) -> SampledCon
         measure is estimated by a part of the controller (:mod:`eha_design.controllers.estimator`),
         and so is the voltage applied over the last sample when the profile's drive
         applies commands late; the simulations run it under this profile by default. ``None``: the controller
-        of the proof, every state measured exactly (the ``ideal`` profile).
+        of the proof, every state measured exactly (the ``ideal`` profile). A controller with a
+        ``fit_velocity`` option (the VDC's composite update) takes ``"encoder"`` when the
+        profile does not measure ``v_e``, unless ``options`` say otherwise.
 
     Raises
     ------
@@ -53,15 +55,18 @@ def get_controller(name: str, sensors: Any = None, **options: Any) -> SampledCon
         if key not in accepted:
             raise ControllerError(f"controller {name!r} has no option {key!r} "
                                   f"(options: {', '.join(accepted) or 'none'})")
-    ctrl = entry.factory(**options)
     if sensors is None:
-        return ctrl
+        return entry.factory(**options)
     from dataclasses import replace
 
     from .estimator import with_drive_delay, with_velocity_observer
     from .sensors import load_sensors
 
     profile = load_sensors(sensors)
+    if "v_e" in profile.unmeasured and "fit_velocity" in accepted:
+        # no velocity sensor: the balances in v_e are fitted along the encoder, not the observer
+        options = {"fit_velocity": "encoder", **options}
+    ctrl = entry.factory(**options)
     ctrl = with_drive_delay(ctrl, profile.delay)
     if "v_e" in profile.unmeasured:
         ctrl = with_velocity_observer(ctrl)

@@ -27,6 +27,8 @@ OMEGA_F_DEFAULT = 1000.0
 OMEGA_P_DEFAULT = 200.0
 #: ... and its default rates gamma_<subsystem> [1/s]: 0 is the seed's gradient law alone.
 GAMMA_DEFAULT = 0.0
+#: The velocities the composite update can fit along (:func:`vdc_controller`).
+FIT_VELOCITIES = ("reading", "encoder")
 #: Default forgetting time of the least-squares gain [s].
 TAU_LS_DEFAULT = 1.0
 #: Default noise floor nu_<subsystem> of the composite update's normalisation [the balance's
@@ -55,7 +57,7 @@ def _defaults(parameters, subsystems) -> dict[str, float]:
 
 def vdc_controller(*, Ts: float = TS_DEFAULT, derivatives: str = "filter", design: str | None = None,
                    dead_zone_compensation: bool = True, friction_velocity: str = "desired",
-                   composite: bool = True) -> SampledController:
+                   composite: bool = True, fit_velocity: str = "reading") -> SampledController:
     """The adaptive VDC controller of ``design`` (default: the seed's ``eha5``).
 
     Parameters
@@ -72,6 +74,12 @@ def vdc_controller(*, Ts: float = TS_DEFAULT, derivatives: str = "filter", desig
         ``False`` builds the step without the composite update (its states are carried
         unchanged, its gains ignored): the same loop as ``gamma = 0``, cheaper to
         evaluate; the tuner optimises it (:data:`eha_design.tuning.tuner.UNTUNED_OFF`).
+    fit_velocity : {"reading", "encoder"}
+        The piston velocity the composite update fits its balances along: the reading
+        ``v_e`` (a velocity sensor, or the proof's exact state), or, with no velocity
+        sensor, the encoder's central difference two samples late
+        (:mod:`eha_design.numeric.vdc_step`). :func:`eha_design.controllers.get_controller`
+        takes ``"encoder"`` for a sensor profile that does not measure ``v_e``.
     """
     if derivatives not in DERIVATIVE_MODES:
         raise ControllerError(f"derivatives = {derivatives!r} must be one of {', '.join(DERIVATIVE_MODES)}")
@@ -79,9 +87,11 @@ def vdc_controller(*, Ts: float = TS_DEFAULT, derivatives: str = "filter", desig
         raise ControllerError(f"Ts = {Ts!r} must be a positive number [s]")
     if friction_velocity not in ("desired", "measured"):
         raise ControllerError(f"friction_velocity = {friction_velocity!r} must be 'desired' or 'measured'")
+    if fit_velocity not in FIT_VELOCITIES:
+        raise ControllerError(f"fit_velocity = {fit_velocity!r} must be one of {', '.join(FIT_VELOCITIES)}")
     # from the on-disk cache when it holds this build (no SymPy then), else derived and stored
     fns = vdc_functions(design, derivatives, float(Ts), bool(dead_zone_compensation), friction_velocity,
-                        bool(composite))
+                        bool(composite), fit_velocity)
     init, layouts = fns["init"], vdc_layouts(fns)
 
     def initial_state(q: np.ndarray, g: np.ndarray, y0: np.ndarray, r0: np.ndarray) -> np.ndarray:
@@ -92,7 +102,8 @@ def vdc_controller(*, Ts: float = TS_DEFAULT, derivatives: str = "filter", desig
                              initial_state=initial_state, Ts=float(Ts),
                              options={"derivatives": derivatives, "design": design or "eha5",
                                       "dead_zone_compensation": bool(dead_zone_compensation),
-                                      "friction_velocity": friction_velocity, "composite": bool(composite)},
+                                      "friction_velocity": friction_velocity, "composite": bool(composite),
+                                      "fit_velocity": fit_velocity},
                              aux={"initial_state": init, "required_chain": fns["chain"], "layouts": layouts,
                                   # the estimates of each subsystem (the estimates figure's panels)
                                   "estimate_groups": tuple((s, tuple(f"{p}_hat" for p in ps))
