@@ -134,11 +134,11 @@ def shipped_gains(name: str, plant: PlantParams | None = None) -> GainSet:
     ``data/<name>_tuned.json`` for the built-in ``li2018`` (made by the command in its
     ``source``), else :func:`starting_gains`.
 
-    The VDC's and the RSMC's files were made before the velocity observer took its current
-    form (:mod:`eha_design.controllers.estimator`). Their command, run again after that
-    change, gave VDC gains that validated worse on Cases 2, 4 and 5 (noise seeds 1-3, RMS:
-    0.88-1.10 against 0.72-0.83 um, 2.89-2.91 against 2.83-2.84, 5.78-5.80 against
-    5.57-5.59) and better on Case 3 (13.7 against 14.3). The files were kept."""
+    The RSMC's file was made before the velocity observer took its current form
+    (:mod:`eha_design.controllers.estimator`). Its command, run again after that change, gave
+    gains better on Cases 1 and 2 and worse on 3 and 5 (Case 5 6.00 against 5.63 um); the
+    file was kept.
+    """
     from .gains import builtin_gains
 
     controller_entry(name)

@@ -157,11 +157,12 @@ DESIGN_LAMBDA = 100.0
 COMPOSITE_GAMMA = 3000.0
 
 
-def _involves_piston_velocity(s: "Subsystem") -> bool:
-    """Whether the balance of ``s`` (its flow, inertia or dynamics) involves ``v_e``."""
+def _fits_a_pressure_rate(s: "Subsystem") -> bool:
+    """Whether the balance of ``s`` is written along the load pressure (its rate term is the
+    pressure's sampled difference)."""
     from ..plant import model
 
-    return model.v_e == s.flow or model.v_e in (s.inertia.free_symbols | s.dynamics.free_symbols)
+    return s.flow == model.P_e
 
 
 def design_gains(plant: PlantParams, design: str | None = None):
@@ -176,17 +177,20 @@ def design_gains(plant: PlantParams, design: str | None = None):
       load to the armature, the fastest still 3x below the 10 kHz sample rate's
       Nyquist limit; ``lambda = 100 1/s``.
     * Filter bandwidth and adaptation constants: the defaults (design file).
-    * The composite update on, ``gamma = COMPOSITE_GAMMA``, for every subsystem whose
-      balance does not involve the piston velocity ``v_e`` (the gain file default, 0, is
-      the seed's gradient law alone): scale-free, so one value serves any plant. Measured
-      on Case 5 with ideal sensors (filter derivatives, ``tau_ls = 1 s``): gamma = 1000
-      left K_vis at 96 % and C_h at 87 % of the way to its true value after 4 s, 3000
-      brought every excited estimate within 6 %, 10000 no closer (K_vis 108 %). But
-      ``v_e`` has no sensor on a real EHA (profile ``typical``): its observer estimate
-      (:mod:`eha_design.controllers.estimator`) comes from the nominal model, so fitting a balance
-      in ``v_e`` with it is circular, and the noisy pressure rate dominates the cylinder's.
-      Measured on Case 5, typical sensors, starting gains: with those updates on,
-      178 um RMS and the voltage at its limit 41 % of the time; off, 16.7 um and 0.07 %.
+    * The composite update on, ``gamma = COMPOSITE_GAMMA``, for every subsystem but the one
+      written along the load pressure (the gain file default, 0, is the seed's gradient law
+      alone): scale-free, so one value serves any plant. Measured on Case 5 with ideal
+      sensors (filter derivatives, ``tau_ls = 1 s``): gamma = 1000 left K_vis at 96 % and C_h
+      at 87 % of the way to its true value after 4 s, 3000 brought every excited estimate
+      within 6 %, 10000 no closer (K_vis 108 %). Under ``typical`` sensors (no velocity
+      sensor: the load's balance is fitted along the encoder,
+      :mod:`eha_design.numeric.vdc_step`), shipped gains, Case 5: the actuator's update on,
+      4.93 um and m_e +3.5 %, F_c +1.1 %, F_sc -2.1 %; the cylinder's on as well, 5.07 um
+      and C_h -18 %: the pressure's noise, differenced, is noise in the C_h column (errors
+      in variables; a profile with the pressure's 0.03 MPa noise alone gave -16 %, its 3 kHz
+      low-pass alone +0.7 %), so that one stays off.
+    * The composite update's noise floors ``nu_<subsystem>`` from the ``typical`` profile
+      (:func:`balance_noise`; the tuner takes them from the profile it tunes for).
     """
     from ..vdc.design import load_design
     from .gains import GainSet
@@ -200,8 +204,9 @@ def design_gains(plant: PlantParams, design: str | None = None):
         "k5": plant.V_p,
         "k6": plant.L_e * DESIGN_RATES["k6"],
         "k7": plant.K_m,
-        **{f"gamma_{s.name}": 0.0 if _involves_piston_velocity(s) else COMPOSITE_GAMMA
+        **{f"gamma_{s.name}": 0.0 if _fits_a_pressure_rate(s) else COMPOSITE_GAMMA
            for s in load_design(design).subsystems},
+        **balance_noise(plant, "typical", design),
     }
     # The design file's projection bounds and update gains are stated for li2018; for
     # another plant each is scaled by the ratio of that plant's nominal parameter to

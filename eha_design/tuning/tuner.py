@@ -720,14 +720,18 @@ def check_start(config: TuningConfig, plant: PlantParams, start: GainSet) -> Non
 def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | None = None) -> TuningProblem:
     """The :class:`TuningProblem` of ``config`` on ``plant`` from ``start`` (default starting gains)."""
     # the start first: a plant the starting-gain rule fails on is refused before any build
+    profile = load_sensors(config.sensors)
     if start is not None:
         check_start(config, plant, start)
     else:
         start = starting_gains(config.controller, plant)
+        if config.controller == "vdc":  # the composite update's noise floors: the profile's own
+            from ..controllers.vdc import balance_noise
+
+            start = start.replace(**balance_noise(plant, profile))
     plants = [plant] + sample_plants(plant, config.robust, config.seed)
     check_cases_feasible(config.cases, plants)
     opts = {"derivatives": config.derivatives} if config.controller == "vdc" else {}
-    profile = load_sensors(config.sensors)
     ctrl = get_controller(config.controller, sensors=profile, **opts)
     g0 = np.asarray(start.vector(ctrl.gain_names), dtype=float)
     kept = {k: float(g0[k]) for k, n in enumerate(ctrl.gain_names) if held_off(config, n)}
