@@ -117,7 +117,7 @@ def test_noise_floor_keeps_the_start_of_a_noisy_fit():
     ctrl = get_controller("vdc", sensors=prof)
     err = {}
     for floor in (False, True):
-        g = shipped_gains("vdc").replace(gamma_actuator=3000.0, **(nu if floor else {}))
+        g = shipped_gains("vdc").replace(gamma_actuator=3000.0, **(nu if floor else dict.fromkeys(nu, 0.0)))
         tr = simulate_closed_loop(ctrl, PLANT, case, g.vector(ctrl.gain_names), sensors=prof, seed=0)
         assert not tr.diverged
         err[floor] = {n: abs(tr.extra[f"{n}_hat"][-1] / truth[f"{n}_hat"] - 1) for n in ("m_e", "F_c", "F_sc")}
