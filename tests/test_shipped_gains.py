@@ -80,3 +80,26 @@ def test_the_default_tuning_is_the_shipped_recipe(name):
 
     recorded = shipped_gains(name, PLANT).metadata["source"].replace(" --allow-worse", "")
     assert _tune_command(TuningConfig(controller=name), PLANT) == recorded
+
+
+def test_vdc_case5_meets_its_target_under_typical_sensors():
+    """The issue's Case 5 target for the shipped VDC, typical sensors, a fresh noise seed:
+    RMS <= 5 um over the last 2 s, and every estimate the reference excites
+    (eha_design.analysis.excitation) within 10 % of its true value. Measured (seeds 0-3):
+    4.906-4.910 um; m_e +3.2-3.6 %, F_c +0.9-1.5 %, F_sc -0.1 to -4.0 %, K_vis -1.9 to -5.1 %,
+    the motor's within 0.1 %. C_h's share of its balance is 0.97 %, below the 1 % that counts
+    as excited: it stays at the nominal value, 40 % below the true one (the cylinder's update
+    is off, eha_design.controllers.vdc.design_gains)."""
+    from eha_design.analysis.excitation import excitation_report
+
+    case = get_case(5)
+    ctrl = get_controller("vdc", sensors="typical")
+    tr = simulate_closed_loop(ctrl, PLANT, case, shipped_gains("vdc", PLANT).vector(ctrl.gain_names),
+                              sensors="typical", seed=1)
+    m = compute_metrics(tr, case, "vdc", PLANT)
+    assert m.status == "ok" and m.rms_error_m <= 5e-6, (m.status, m.rms_error_m)
+    rows = excitation_report(tr, case, PLANT)
+    excited = [r for r in rows if r.excited]
+    assert {"m_e", "F_c", "F_sc", "J_m", "R_e"} <= {r.name for r in excited}
+    for r in excited:
+        assert abs(r.drift) <= 0.10, (r.name, r.end, r.true)
