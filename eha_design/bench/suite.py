@@ -230,12 +230,20 @@ def bench_tune_command(repeat: int = 3) -> Timing:
     import tempfile
 
     folder = tempfile.mkdtemp(prefix="eha_design_bench_tune_")
-    base = [sys.executable, "-m", "eha_design", "tune", "--controller", "vdc"]
+    # --allow-worse: the wall time is the benchmark, whatever the validation's verdict (without
+    # it a result that validates worse than the start exits 1, as it should for a user)
+    base = [sys.executable, "-m", "eha_design", "tune", "--controller", "vdc", "--allow-worse"]
 
     def command(extra: list[str]) -> Callable[[], None]:
         out = os.path.join(folder, "gains.json")
-        return lambda: subprocess.run(base + extra + ["--out", out], check=True, capture_output=True,
-                                      env=os.environ.copy())
+
+        def run() -> None:
+            done = subprocess.run(base + extra + ["--out", out], capture_output=True, text=True,
+                                  env=os.environ.copy())
+            if done.returncode != 0:
+                last = (done.stderr.strip().splitlines() or ["(no message)"])[-1]
+                raise RuntimeError(f"bench tune-command: `tune {' '.join(extra)}` exited {done.returncode}: {last}")
+        return run
 
     try:
         timings = {}

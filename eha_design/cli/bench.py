@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -31,6 +32,11 @@ def run(args: argparse.Namespace) -> int:
     if unknown:
         raise CaseError(f"unknown benchmark {unknown[0]!r} (known: {', '.join(BENCHMARKS)})")
     print(f"machine: {os.cpu_count()} cores")
+    failed = 0
     for name in args.which or list(DEFAULT_BENCHMARKS):
-        print(BENCHMARKS[name](repeat=args.repeat).line(), flush=True)
-    return 0
+        try:
+            print(BENCHMARKS[name](repeat=args.repeat).line(), flush=True)
+        except RuntimeError as exc:  # a benchmarked command that failed: said, the others still run
+            print(f"eha-design: {exc}", file=sys.stderr, flush=True)
+            failed = 1
+    return failed
