@@ -61,10 +61,9 @@ from .layout import Layout
 #: The feedback gains of the laws (seed Table I names) and the command-filter bandwidth.
 CORE_GAINS = ("lambda", "k1", "k2", "k3", "k4", "k5", "k6", "k7", "omega_f")
 #: With ``fit_velocity="encoder"`` (no velocity sensor) the composite update fits each balance
-#: that involves the piston velocity FIT_DELAY samples late, along the encoder's central
-#: difference over +-FIT_DELAY samples (:func:`_composite_update`).
-FIT_DELAY = 2
-#: The readings it keeps: the whole measurement at k-2 and k-3, the position at k-4, k-5.
+#: that involves the piston velocity two samples late, along the encoder's central
+#: difference over +-2 samples (:func:`_composite_update`). The readings it keeps for that:
+#: the whole measurement at k-2 and k-3, the position at k-4 and k-5.
 FIT_HISTORY = tuple([f"{n}_prev2" for n in MEASUREMENT_NAMES] + [f"{n}_prev3" for n in MEASUREMENT_NAMES]
                     + ["x_e_prev4", "x_e_prev5"])
 #: Floor of the normalisation (the regressors vanish at rest, so does epsilon).
@@ -258,13 +257,13 @@ def _composite_update(b: _Builder) -> tuple[list, list[list], list]:
     common.update({model.u_e: u_applied, model.F_e: b.F_prev})
     now = {s: b.y[k] for k, s in enumerate(model.STATE)}
     prev = {s: yp[k] for k, s in enumerate(model.STATE)}
-    # Late (FIT_DELAY samples): the readings at k-2 and k-3, the piston velocity from the
-    # encoder's central differences, the load held over the interval.
+    # Late (two samples): the readings at k-2 and k-3, the piston velocity there from the
+    # encoder's central differences over +-2 samples, the load held over the interval.
     h = b.c[b.layouts["c"].slice("fit_history")]
-    n_y = len(MEASUREMENT_NAMES)
+    n_y, ix, iF = len(MEASUREMENT_NAMES), MEASUREMENT_NAMES.index("x_e"), MEASUREMENT_NAMES.index("F_e")
     y2, y3, x4, x5 = h[:n_y], h[n_y:2 * n_y], h[2 * n_y], h[2 * n_y + 1]
-    v2 = (b.y[0] - x4) / (2 * FIT_DELAY * b.Ts)
-    v3 = (yp[0] - x5) / (2 * FIT_DELAY * b.Ts)
+    v2 = (b.y[ix] - x4) / (4 * b.Ts)
+    v3 = (yp[ix] - x5) / (4 * b.Ts)
     late_now = {s: (v2 if s == model.v_e else y2[k]) for k, s in enumerate(model.STATE)}
     late_prev = {s: (v3 if s == model.v_e else y3[k]) for k, s in enumerate(model.STATE)}
     alpha = ca.exp(-b.G("omega_p") * b.Ts)
@@ -276,7 +275,7 @@ def _composite_update(b: _Builder) -> tuple[list, list[list], list]:
             if any(e.has(model.u_e) for e in exprs):
                 raise ControllerError(f"subsystem {s.name}: a balance in both v_e and u_e cannot be fitted late")
             dflow = (late_now[s.flow] - late_prev[s.flow]) / b.Ts
-            held = {**common, model.F_e: y3[5]}
+            held = {**common, model.F_e: y3[iF]}
             a_now = to_casadi(exprs, {**held, **late_now, s.d_flow: dflow})
             a_prev = to_casadi(exprs, {**held, **late_prev, s.d_flow: dflow})
             if s.flow == model.v_e:
@@ -530,10 +529,9 @@ def _build(b: _Builder) -> tuple[ca.Function, ca.Function]:
 def _history_next(b: _Builder) -> list:
     """The readings kept for the late fit, one sample on: k-1 becomes k-2, and so on."""
     h = b.c[b.layouts["c"].slice("fit_history")]
-    n_y = len(MEASUREMENT_NAMES)
-    yp = b.c[b.layouts["c"].slice("y_prev")]
-    y1 = ca.vertcat(yp, b.F_prev)
-    return [y1, h[:n_y], h[n_y], h[2 * n_y]]
+    n_y, ix = len(MEASUREMENT_NAMES), MEASUREMENT_NAMES.index("x_e")
+    y1 = ca.vertcat(b.c[b.layouts["c"].slice("y_prev")], b.F_prev)  # the measurement at k-1
+    return [y1, h[:n_y], h[n_y + ix], h[2 * n_y]]
 
 
 def _any(flags: list) -> ca.SX:
