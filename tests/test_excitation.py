@@ -52,3 +52,14 @@ def test_logged_regressors_are_those_of_the_updates():
     rows = excitation_report(tr, case, plant)
     assert [r.name for r in rows] == [p.name for s in der.design.subsystems for p in s.parameters]
     assert all(np.isfinite([r.share, r.independence, r.end]).all() for r in rows)
+
+
+def test_the_summary_names_the_worst_excited_estimate():
+    from eha_design.analysis.excitation import excitation_summary
+
+    rows = [ParameterExcitation("m_e", "actuator", 0.05, 0.3, 30.0, 40.26, 39.0),   # excited, +3.2 %
+            ParameterExcitation("K_vis", "actuator", 0.1, 0.09, 2000.0, 2898.0, 3000.0),  # excited, -3.4 %
+            ParameterExcitation("C_h", "cylinder", 0.0097, 0.99, 1.37, 1.37, 2.28)]  # not excited, -40 %
+    text = excitation_summary(rows)
+    assert text == "The 2 excited estimates end within 3.4 % of their true values (the largest error: K_vis, -3.4 %)."
+    assert excitation_summary(rows[2:]) == "The run excites no parameter."

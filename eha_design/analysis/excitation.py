@@ -134,3 +134,14 @@ def excitation_table(rows: list[ParameterExcitation]) -> str:
         out.append(f"| {r.name} | {r.subsystem} | {r.share:.3g} | {r.independence:.3g} | "
                    f"{'yes' if r.excited else 'no'} | {r.start:.4g} | {r.end:.4g} | {r.true:.4g} | {ptxt} |")
     return "\n".join(out)
+
+
+def excitation_summary(rows: list[ParameterExcitation]) -> str:
+    """One sentence: how far the excited estimates ended from their true values (the largest
+    relative error and whose), the issue's measure of identification."""
+    excited = [r for r in rows if r.excited]
+    if not excited:
+        return "The run excites no parameter."
+    worst = max(excited, key=lambda r: abs(r.drift))
+    return (f"The {len(excited)} excited estimates end within {100 * abs(worst.drift):.2g} % of their true values "
+            f"(the largest error: {worst.name}, {100 * worst.drift:+.2g} %).")

@@ -559,7 +559,8 @@ def _figures_section(runs: _Runner, refs: dict, tmp: Path) -> list[str]:
     """Section 4: per case the tracking error and the effort, the estimates on Case 5, what
     Case 5 excites, the linearised PID loop."""
     from . import plots
-    from ..analysis.excitation import INDEPENDENCE_MIN, SHARE_MIN, excitation_report, excitation_table
+    from ..analysis.excitation import (INDEPENDENCE_MIN, SHARE_MIN, excitation_report, excitation_summary,
+                                       excitation_table)
     from ..analysis.interop import loop_analysis
     from ..controllers.vdc import true_parameter_values
     from ..sim.cases import get_case
@@ -600,7 +601,8 @@ def _figures_section(runs: _Runner, refs: dict, tmp: Path) -> list[str]:
     md += ["What the Case 5 reference excites (`eha_design.analysis.excitation`: each parameter's share of its "
            "subsystem's parametric effort and the part of its regressor the other parameters cannot "
            f"reproduce; excited: share >= {SHARE_MIN:g} and independence >= {INDEPENDENCE_MIN:g}), and how far "
-           "each estimate went from its start towards its true value:", "", excitation_table(exc), ""]
+           "each estimate went from its start towards its true value:", "", excitation_table(exc), "",
+           excitation_summary(exc), ""]
     la = loop_analysis("pid", plant, runs.gains["pid"])
     f4 = figure("pid_bode.png", "bode", lambda: la.figure)
     md += ["### Linearised PID loop (python-control)", "",
