@@ -512,3 +512,26 @@ def test_the_oracles_bound_functions_answer_as_plain_calls():
             assert len(got) == len(want)
             for a, b in zip(got, want):
                 assert np.array_equal(np.atleast_2d(np.asarray(a)), np.atleast_2d(np.asarray(ca.densify(b))))
+
+
+def test_held_out_plants_are_run_with_the_nominal_model():
+    """The validation's held-out plants are plants the controller runs on, its model the
+    nominal one, as in the objective's robust samples and a Monte-Carlo campaign: the shipped
+    RSMC tracks held-out plant 2 of Case 1 (measured 2.99 um); told that plant as its model,
+    it chatters (measured 144.7 um), because its gains place the piston mode at an absolute
+    omega_h."""
+    from eha_design.controllers import get_controller, shipped_gains
+    from eha_design.sim.cases import get_case
+    from eha_design.sim.simulation import simulate_closed_loop
+    from eha_design.tuning.tuner import _validation_figures
+
+    plant = builtin_plant()
+    held = sample_plants(plant, 2, TuningConfig().seed + 1)[1]
+    ctrl = get_controller("rsmc", sensors="typical")
+    g = np.asarray(shipped_gains("rsmc", plant).vector(ctrl.gain_names))
+    case = get_case(1)
+    rms, _, _, _, runs = _validation_figures(ctrl, plant, case, g, [1], TuningConfig(controller="rsmc"), sample=held)
+    assert rms is not None and rms < 10e-6, rms
+    told = simulate_closed_loop(ctrl, held, case, g, seed=1)  # the model = the held-out plant
+    w = case.window
+    assert np.sqrt(np.mean((told.x[w, 0] - told.x_ref[w]) ** 2)) > 5 * rms

@@ -963,15 +963,21 @@ def _gains_metadata(config: TuningConfig, plant: PlantParams, ctrl: SampledContr
 
 
 def _validation_figures(ctrl: SampledController, plant: PlantParams, case: Case, g: np.ndarray,
-                        seeds: Sequence[int], config: TuningConfig) -> tuple:
+                        seeds: Sequence[int], config: TuningConfig, sample: PlantParams | None = None) -> tuple:
     """Mean RMS error, at-limit share, RMS voltage increment and :func:`run_cost` over
-    ``seeds`` (``None`` when a run diverged), and the runs."""
+    ``seeds`` (``None`` when a run diverged), and the runs. With ``sample`` (a held-out
+    plant) the controller keeps its model, the nominal ``plant``, and ``sample`` is the plant
+    it runs on, as in the objective's robust samples and a Monte-Carlo campaign. Told the
+    held-out plant as its model instead, the RSMC (whose gains place the piston mode at an
+    absolute ``omega_h``) chattered on both held-out plants of Case 1 (58.6 and 144.7 um),
+    where with its nominal model it tracked them to 2.87 and 2.99 um."""
     from ..sim.metrics import effort_metrics
 
-    runs = [simulate_closed_loop(ctrl, plant, case, g, seed=sd, jit=config.jit) for sd in seeds]
+    runs = [simulate_closed_loop(ctrl, sample or plant, case, g, plant_nominal=plant, seed=sd, jit=config.jit)
+            for sd in seeds]
     if any(r.diverged for r in runs):
         return None, None, None, None, runs
-    true = case.true_plant(plant)
+    true = case.true_plant(sample or plant)
     u_max = true.u_max
     rms = [compute_metrics(r, case).rms_error_m for r in runs]
     eff = [effort_metrics(r, case, u_max) for r in runs]
@@ -1005,7 +1011,7 @@ def _validate(config: TuningConfig, prob: TuningProblem, plant: PlantParams, g_b
         ra, la, da, ca_, after = _validation_figures(ctrl, plant, case, g_final, seeds, config)
         h_rms, h_lim = [], []
         for hp in held_out:
-            r_, l_, _, _, _ = _validation_figures(ctrl, hp, case, g_final, seeds[:1], config)
+            r_, l_, _, _, _ = _validation_figures(ctrl, plant, case, g_final, seeds[:1], config, sample=hp)
             h_rms.append(math.inf if r_ is None else r_)
             h_lim.append(math.inf if l_ is None else l_)
         idx = k * per_case  # the nominal plant's first seed's term of this case
