@@ -23,8 +23,8 @@ parameters ``q``; ``a_prev`` is the same at the last sample (a state), so the ve
 step integrates the measured acceleration by the trapezoid rule over the sample, both ends
 measured. Why: the predictor form (``v_hat+ = v_hat + Ts a``, read at the next sample)
 integrates by the forward-Euler rule, half a sample late; the piston's oil-column mode
-(~550 Hz on li2018, ``omega Ts`` ~ 0.35 rad per sample) then leaves ~17 % of its velocity
-as error. Measured on Case 1, every sensor ideal but no velocity sensor, shipped gains:
+(~550 Hz on li2018, ``omega Ts`` ~ 0.35 rad per sample) then leaves about a quarter of its
+velocity as error (26 % in tests/test_sensors.py's run). Measured on Case 1, every sensor ideal but no velocity sensor, shipped gains:
 2.59 mm/s RMS error, 99 % of it at 400-700 Hz, in the predictor form; 0.33 mm/s in this form
 (replayed on the same readings). ``d_hat`` takes up what the model gets wrong: with
 ``x_hat`` and ``v_hat`` alone a constant model error ``d`` of the acceleration leaves a

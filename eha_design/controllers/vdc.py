@@ -183,12 +183,12 @@ def design_gains(plant: PlantParams, design: str | None = None):
       sensors (filter derivatives, ``tau_ls = 1 s``): gamma = 1000 left K_vis at 96 % and C_h
       at 87 % of the way to its true value after 4 s, 3000 brought every excited estimate
       within 6 %, 10000 no closer (K_vis 108 %). Under ``typical`` sensors (no velocity
-      sensor: the load's balance is fitted along the encoder,
-      :mod:`eha_design.numeric.vdc_step`), shipped gains, Case 5: the actuator's update on,
-      4.93 um and m_e +3.5 %, F_c +1.1 %, F_sc -2.1 %; the cylinder's on as well, 5.07 um
-      and C_h -18 %: the pressure's noise, differenced, is noise in the C_h column (errors
-      in variables; a profile with the pressure's 0.03 MPa noise alone gave -16 %, its 3 kHz
-      low-pass alone +0.7 %), so that one stays off.
+      sensor: the load's balance is fitted along the encoder, measured in
+      :func:`eha_design.numeric.vdc_step._composite_update`), Case 5 with the cylinder's
+      update on as well: 5.07 um against 4.93 um, and C_h -18 %: the pressure's noise,
+      differenced, is noise in the C_h column (errors in variables; a profile with the
+      pressure's 0.03 MPa noise alone gave -16 %, its 3 kHz low-pass alone +0.7 %), so that
+      one stays off.
     * The composite update's noise floors ``nu_<subsystem>`` from the ``typical`` profile
       (:func:`balance_noise`; the tuner takes them from the profile it tunes for).
     """
