@@ -98,7 +98,7 @@ def test_noise_floor_keeps_the_start_of_a_noisy_fit():
     """The actuator's balance under typical pressure and load noise, the velocity measured:
     with nu_actuator = 0 the normalised step scales the noise by 1/|psi| while the piston is
     near rest (the running power starts at 0) and throws the estimates off (measured at 2 s:
-    m_e 421 kg, true 39); with nu from the profile's noise (balance_noise: 212 N) every
+    m_e 421 kg, true 39); with nu from the profile's noise (balance_noise; 212 N with the velocity measured) every
     excited actuator estimate is within 5 % at 2 s (measured: m_e -1.0 %, F_c +0.8 %,
     F_sc -4.0 %)."""
     import dataclasses
@@ -111,7 +111,8 @@ def test_noise_floor_keeps_the_start_of_a_noisy_fit():
     prof = dataclasses.replace(typ, signals={**typ.signals, "v_e": SignalSensor(measured=True)})
     nu = balance_noise(PLANT, prof)
     assert nu["nu_actuator"] == pytest.approx(np.hypot(PLANT.A_e * 3e4, 10.0), rel=0.01)  # the file's noise figures
-    assert nu["nu_motor_electrical"] == 0.0  # the voltage is the controller's own
+    # the voltage is the controller's own: the armature's noise is its current's rate alone
+    assert nu["nu_motor_electrical"] == pytest.approx(PLANT.L_e * np.sqrt(2 * (0.2**2 + 0.1**2 / 12)) / 1e-4, rel=0.01)
     case = get_case(5).truncated(2.0)
     truth = true_parameter_values(case.true_plant(PLANT))
     ctrl = get_controller("vdc", sensors=prof)
@@ -123,6 +124,41 @@ def test_noise_floor_keeps_the_start_of_a_noisy_fit():
         err[floor] = {n: abs(tr.extra[f"{n}_hat"][-1] / truth[f"{n}_hat"] - 1) for n in ("m_e", "F_c", "F_sc")}
     assert max(err[True].values()) < 0.05, err[True]
     assert err[False]["m_e"] > 1.0, err[False]
+
+
+def test_noise_floor_counts_the_noise_of_the_sampled_rate():
+    """Each balance's rate (``J_m dw_e``, ``L_e di_e``, ``m_e dv_e``) is a difference of readings
+    over a sample, the noisiest term of the balance, and the floor counts it: from the profile
+    file's figures, ``J_m sqrt(2) 0.1 rad/s / Ts``, ``L_e sqrt(2) 0.2 A / Ts``, and along the
+    encoder the second difference of its 1 um step. Case 2 starts at rest, where the motor's
+    regressors are that noise alone: with the measured side's floor only (``K_m`` times the
+    current's noise, and 0 V) the update threw the motor's estimates off before the step
+    (measured, the true plant the nominal one: J_m -88 % and R_e -23 % at 0.1 s, R_e +20 % at
+    0.5 s); with the rate's noise counted they stay within 1 % (measured: 0.6 %)."""
+    from eha_design.controllers import get_controller, shipped_gains
+    from eha_design.controllers.vdc import balance_noise
+
+    var = lambda noise, quantum=0.0: noise**2 + quantum**2 / 12  # noqa: E731
+    nu = balance_noise(PLANT, "typical")
+    Ts = 1e-4
+    assert nu["nu_motor_torque"] == pytest.approx(
+        np.hypot(PLANT.J_m * np.sqrt(2 * var(0.1)) / Ts, PLANT.K_m * np.sqrt(var(0.2, 0.1))), rel=0.01)
+    assert nu["nu_motor_electrical"] == pytest.approx(PLANT.L_e * np.sqrt(2 * var(0.2, 0.1)) / Ts, rel=0.01)
+    encoder = PLANT.m_e * np.sqrt(var(0.0, 1e-6) / 4) / Ts**2
+    assert nu["nu_actuator"] == pytest.approx(np.hypot(np.hypot(PLANT.A_e * np.sqrt(var(3e4, 2.5e3)),
+                                                                np.sqrt(var(10.0, 2.0))), encoder), rel=0.01)
+    case = get_case(2).truncated(0.5)
+    truth = true_parameter_values(case.true_plant(PLANT))
+    ctrl = get_controller("vdc", sensors="typical")
+    err = {}
+    measured_side = {"nu_motor_torque": PLANT.K_m * np.sqrt(var(0.2, 0.1)), "nu_motor_electrical": 0.0}
+    for floor, g in (("rate", shipped_gains("vdc").replace(**nu)),
+                     ("measured side", shipped_gains("vdc").replace(**{**nu, **measured_side}))):
+        tr = simulate_closed_loop(ctrl, PLANT, case, g.vector(ctrl.gain_names), sensors="typical", seed=0)
+        assert not tr.diverged
+        err[floor] = {n: abs(tr.extra[f"{n}_hat"][-1] / truth[f"{n}_hat"] - 1) for n in ("J_m", "R_e")}
+    assert max(err["rate"].values()) < 0.01, err
+    assert err["measured side"]["R_e"] > 0.1, err
 
 
 def test_without_a_velocity_sensor_the_load_balance_is_fitted_along_the_encoder():

@@ -63,9 +63,10 @@ def get_controller(name: str, sensors: Any = None, **options: Any) -> SampledCon
     from .sensors import load_sensors
 
     profile = load_sensors(sensors)
-    if "v_e" in profile.unmeasured and "fit_velocity" in accepted:
-        # no velocity sensor: the balances in v_e are fitted along the encoder, not the observer
-        options = {"fit_velocity": "encoder", **options}
+    if "fit_velocity" in accepted:
+        from .vdc import fit_velocity_for
+
+        options = {"fit_velocity": fit_velocity_for(profile), **options}
     ctrl = entry.factory(**options)
     ctrl = with_drive_delay(ctrl, profile.delay)
     if "v_e" in profile.unmeasured:

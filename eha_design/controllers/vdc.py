@@ -122,31 +122,63 @@ def true_parameter_values(plant: PlantParams, design: str | None = None) -> dict
     return {f"{p[0]}_hat": float(v) for p, v in zip(fns["names"]["parameters"], vals)}
 
 
-def balance_noise(plant: PlantParams, sensors, design: str | None = None) -> dict[str, float]:
-    """``{"nu_<subsystem>": value}``: the RMS of each subsystem's measured balance side
-    (``input - known``: ``A_e P_e - F_e`` for the actuator) that the sensor noise and
-    quantisation of ``sensors`` (a profile name, file or
-    :class:`~eha_design.controllers.sensors.SensorProfile`) make, to first order at ``plant``'s
-    nominal parameters: the floor ``nu`` of the composite update's normalisation
-    (:mod:`eha_design.numeric.vdc_step`). The voltage is the controller's own, so it adds none.
-    On li2018 under ``typical``: 212 N for the actuator (the pressure's 0.03 MPa on 7e-3 m^2
-    and the load cell's 10 N)."""
+def balance_noise(plant: PlantParams, sensors, design: str | None = None,
+                  fit_velocity: str | None = None, Ts: float = TS_DEFAULT) -> dict[str, float]:
+    """``{"nu_<subsystem>": value}``: the RMS noise that the sensor noise and quantisation of
+    ``sensors`` (a profile name, file or :class:`~eha_design.controllers.sensors.SensorProfile`)
+    put in each subsystem's balance, to first order at ``plant``'s nominal parameters: the
+    floor ``nu`` of the composite update's normalisation (:mod:`eha_design.numeric.vdc_step`).
+
+    Two terms: the measured side (``input - known``: ``A_e P_e - F_e`` for the actuator; the
+    voltage is the controller's own, so it adds none), and the sampled rate (``m_e dv_e``,
+    ``J_m dw_e``, ``L_e di_e``, ``C_h dP_e``), a difference of readings over one sample:
+    ``(y_k - y_{k-1}) / Ts`` (``Ts`` the sample period), or along the encoder (``fit_velocity = "encoder"``, the default
+    when the profile does not measure ``v_e``) the second difference
+    ``(x_k - x_{k-1} - x_{k-4} + x_{k-5}) / (4 Ts^2)``. The other regressors' noise is left
+    out: small (``R_e i_e``: 0.07 V against the rate's 4.8 V on li2018) or, for the friction
+    near rest, bounded by the forces themselves and weighed down along the encoder.
+
+    On li2018 under ``typical``: the actuator 482 N (the pressure's 0.03 MPa on 7e-3 m^2 and
+    the load cell's 10 N: 212 N; the encoder's 1 um step through the second difference, times
+    m_e: 433 N), the motor's torque 2.83 N m (J_m times the speed's 0.1 rad/s differenced) and
+    its voltage 4.81 V (L_e times the current's 0.2 A differenced). Measured on Case 2 (a step
+    from rest, the true plant the nominal one), shipped gains, seed 0: with the measured side
+    alone (0.046 N m, 0 V) the update moved J_m -88 % and R_e -23 % in the 0.1 s at rest
+    before the step, and R_e ended +20 % off (1.290 um RMS; seeds 1, 2: 0.559, 0.686 um);
+    with the rate's noise too, both within 1 % (0.689, 0.726, 0.656 um)."""
     import casadi as ca
 
     from ..plant.signals import MEASUREMENT_NAMES
     from .sensors import load_sensors
 
     prof = load_sensors(sensors)
+    if fit_velocity is None:
+        fit_velocity = fit_velocity_for(prof)
     fns = _reference_build(design)
+    q = plant.as_vector()
     y, u = ca.SX.sym("y", len(MEASUREMENT_NAMES)), ca.SX.sym("u")
-    jac = ca.Function("J", [y, u], [ca.jacobian(fns["balance"](y, u, plant.as_vector()), y)])
+    jac = ca.Function("J", [y, u], [ca.jacobian(fns["balance"](y, u, q), y)])
     J = np.asarray(jac(np.zeros(len(MEASUREMENT_NAMES)), 0.0))
-    var = []
-    for n in MEASUREMENT_NAMES:
-        sen = prof.signals[n]
-        var.append(sen.noise**2 + sen.quantum**2 / 12 if sen.measured else 0.0)
-    nu = np.sqrt((J**2) @ np.asarray(var))
-    return {f"nu_{name}": float(v) for name, v in zip(fns["names"]["subsystems"], nu)}
+    var = np.array([prof.signals[n].noise**2 + prof.signals[n].quantum**2 / 12 if prof.signals[n].measured else 0.0
+                    for n in MEASUREMENT_NAMES])
+    nu2 = (J**2) @ var
+    coef = np.asarray(fns["rate"](np.zeros(len(MEASUREMENT_NAMES)), q, fns["theta"](q))).ravel()
+    for k, flow in enumerate(fns["names"]["subsystem_flows"]):
+        if flow == "v_e" and fit_velocity == "encoder":
+            rate_var = var[MEASUREMENT_NAMES.index("x_e")] / (4 * Ts**4)
+        else:
+            rate_var = 2 * var[MEASUREMENT_NAMES.index(flow)] / Ts**2
+        nu2[k] += coef[k] ** 2 * rate_var
+    return {f"nu_{name}": float(np.sqrt(v)) for name, v in zip(fns["names"]["subsystems"], nu2)}
+
+
+def fit_velocity_for(sensors) -> str:
+    """The velocity the composite update fits along under ``sensors``: the encoder's
+    differences when the profile does not measure ``v_e`` (the observer's ``v_hat`` misses
+    it where the friction's shape lives: :mod:`eha_design.numeric.vdc_step`), else the reading."""
+    from .sensors import load_sensors
+
+    return "encoder" if "v_e" in load_sensors(sensors).unmeasured else "reading"
 
 
 # --- registration: gains, starting gains, the controller registry ---------------------------

@@ -34,7 +34,8 @@ def vdc_functions(design: str | None, mode: str, Ts: float, dead_zone_comp: bool
                   composite: bool = True, fit_velocity: str = "reading") -> dict:
     """``{"step", "chain", "theta", "init"}`` (CasADi functions, as
     :func:`~eha_design.numeric.vdc_step.build_vdc_step` builds them), ``"balance"`` (the
-    measured side of each subsystem's balance, ``b(y, u, q)``) and ``"names"``: the
+    measured side of each subsystem's balance, ``b(y, u, q)``), ``"rate"`` (the coefficient of
+    its sampled rate, ``c(y, q, theta)``) and ``"names"``: the
     layouts of the gain, state and log vectors (``"layouts"``, as
     :meth:`~eha_design.numeric.layout.Layout.to_json`; read them with :func:`vdc_layouts`),
     the design's parameters (``name, k, c, a, b``) and subsystems."""
@@ -62,13 +63,22 @@ def _build(design, mode, Ts, dead_zone_comp, friction_velocity, composite, fit_v
     balance = casadi_function("vdc_balance_input", [("y", model.STATE + (model.F_e,)), ("u", [model.u_e]),
                                                     ("q", model.PARAMS)],
                               [("b", [s.input - law.prediction.known for s, law in zip(d.subsystems, der.laws)])])
+    # ... and the coefficient of its sampled rate (m_e of the load's dv_e, J_m of dw_e, ...) at
+    # the estimates: that rate is a difference of readings over one sample, the noisiest term.
+    import sympy as sp
+
+    rate = casadi_function("vdc_balance_rate", [("y", model.STATE + (model.F_e,)), ("q", model.PARAMS),
+                                                 ("theta", [p.hat for p in d.parameters])],
+                           [("c", [sum((sp.diff(Y, s.d_flow) * p.hat for Y, p in zip(law.prediction.Y, s.parameters)),
+                                       sp.Integer(0)) for s, law in zip(d.subsystems, der.laws)])])
     names = {"layouts": {k: lay.to_json() for k, lay in b.layouts.items()},
              "parameters": [[p.name, float(p.k), float(p.c), float(p.a), float(p.b), p.a_sym.name, p.b_sym.name]
                             for p in d.parameters],
              "subsystems": [s.name for s in d.subsystems],
              "subsystem_flows": [str(s.flow) for s in d.subsystems],
              "subsystem_parameters": [[s.name, [p.name for p in s.parameters]] for s in d.subsystems]}
-    return {"step": step, "chain": chain, "theta": theta_fun, "init": init, "balance": balance, "names": names}
+    return {"step": step, "chain": chain, "theta": theta_fun, "init": init, "balance": balance, "rate": rate,
+            "names": names}
 
 
 def vdc_layouts(fns: dict) -> dict:
