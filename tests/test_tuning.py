@@ -76,6 +76,27 @@ def test_gains_file_round_trip(tmp_path):
     assert "status" in d and "cost" in d and set(d["gains"]) == set(r.gains.values)
 
 
+def test_robust_tuning_continues_from_the_nominal_plant():
+    """``robust > 0``: the nominal plant's stage with the whole budget first, then the plant
+    samples added for ROBUST_SHARE of it more, from where the first ended. From the starting
+    gains directly the samples' chatter made the VDC's start infeasible and ``--robust 3``
+    ended in a chattering region (Case 5 19.6 um)."""
+    from eha_design.tuning.tuner import ROBUST_SHARE
+
+    lines: list[str] = []
+    cfg = TuningConfig(controller="pid", robust=1, noise_seeds=1, max_iter=3, **FAST)
+    r = tune(cfg, PLANT, progress=lines.append)
+    stages = [ln for ln in lines if ln.startswith("stage ")]
+    assert stages == ["stage 1/2 (0.25 s horizons, the nominal plant), 3 iterations at most",
+                      f"stage 2/2 (0.25 s horizons, the nominal plant and 1 samples), "
+                      f"{max(1, round(ROBUST_SHARE * 3))} iterations at most"], stages
+    nominal = tune(TuningConfig(controller="pid", robust=0, noise_seeds=1, max_iter=3, **FAST), PLANT)
+    # the first stage is the nominal tune itself, iterate by iterate; the samples' stage runs on
+    n = len(nominal.history)
+    assert n >= 1 and [h[1:3] for h in r.history[:n]] == [h[1:3] for h in nominal.history]
+    assert r.ok and r.iterations > nominal.iterations
+
+
 def test_robust_samples_are_seeded_and_bounded():
     a, b = sample_plants(PLANT, 3, seed=7), sample_plants(PLANT, 3, seed=7)
     assert a == b and a != sample_plants(PLANT, 3, seed=8)

@@ -27,10 +27,11 @@ def add(sub: argparse._SubParsersAction) -> None:
                    + "; ".join(f"{c} {','.join(map(str, v))}" for c, v in CASES.items()) + ")")
     p.add_argument("--plant", default=None, help="plant TOML file or built-in name (default li2018)")
     p.add_argument("--robust", type=int, default=0,
-                   help=f"extra plant samples around the nominal (default 0, at most {MAX_ROBUST})")
+                   help=f"extra plant samples around the nominal (default 0, at most {MAX_ROBUST}); tuned "
+                   "on the nominal plant first, then a third as many iterations more with the samples")
     p.add_argument("--seed", type=int, default=0, help="seed of the robust samples (default 0)")
     p.add_argument("--max-iter", type=int, default=30,
-                   help=f"IPOPT iterations in all (default 30, at most {MAX_TUNE_ITER})")
+                   help=f"IPOPT iterations in all on the nominal plant (default 30, at most {MAX_TUNE_ITER})")
     p.add_argument("--horizon", type=float, default=0.6,
                    help="optimisation horizon: each case cut to its first HORIZON s (default 0.6; 0 = full cases)")
     p.add_argument("--short-horizon", type=float, default=0.0,

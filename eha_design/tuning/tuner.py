@@ -22,7 +22,12 @@ Robustness of the tuner itself:
   gradient through the stick-slip friction becomes so large and erratic that IPOPT's
   line search fails from the very first iterations (25 iterations, no progress), while
   0.6 s horizons improve steadily; the validation runs the full cases.
-* Robust tuning (``robust > 0``) runs each plant sample as its own mapped simulation.
+* Robust tuning (``robust > 0``) is continued from the nominal plant: the stages on the
+  nominal plant alone first (the nominal recipe's whole budget), then :data:`ROBUST_SHARE`
+  of that budget more with the plant samples added. From the starting gains directly, the
+  samples' chatter made the start infeasible (limit violation 14.6) and IPOPT ended in a
+  chattering region (``--robust 3``, VDC, typical: Case 5 19.6 um, chattering; exit 1).
+* Robust tuning runs each plant sample as its own mapped simulation.
   Exact-derivative VDC on mismatched plants chatters and its sensitivities explode (start
   gradients up to 1e37 per decade, measured on cases 1-4 x 3 samples): the tuner reports a
   start gradient above :data:`STEEP_GRADIENT`; filter-mode VDC has gradients of order 1
@@ -40,6 +45,7 @@ and IPOPT is deterministic, so the same configuration gives the same gains.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -130,6 +136,13 @@ SCORED_ROWS = (0, 2, 4)
 DIFFERENTIABLE_INPUTS = ("z", "g")
 #: Scalings of the starting gains tried for a feasible start (log10 offsets).
 START_OFFSETS = (0.0, -0.3, 0.3, -0.6)
+
+
+#: The budget of robust tuning's last stage (the plant samples added), as a share of the
+#: iterations on the nominal plant before it. Measured (VDC, typical, ``--robust 3``, from the
+#: shipped gains): 10 iterations with the samples moved every validated figure by under
+#: 3.3 % (held-out plants: Case 5 5.05 -> 5.08 um); 30 moved Case 3 from 13.7 to 18.1 um.
+ROBUST_SHARE = 1 / 3
 
 
 def sample_plants(nominal: PlantParams, n: int, seed: int = 0) -> list[PlantParams]:
@@ -779,22 +792,31 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
         say(f"  held off while optimising, validated and written as started: "
             f"{', '.join(f'{ctrl.gain_names[k]} = {v:g}' for k, v in prob.kept.items())}")
     history: list[tuple[int, float, float, float]] = []
-    stages = ([(config.short_horizon, max(1, (2 * config.max_iter) // 3))] if config.short_horizon > 0 else [])
-    stages.append((config.horizon, None))
-    f_terms = prob.terms_function(stages[0][0])
-    x_start = _choose_start(prob, f_terms, say)
+    # (problem, horizon, budget; None: what is left of max_iter)
+    first = build_problem(dataclasses.replace(config, robust=0), plant, start) if config.robust else prob
+    stages = ([(first, config.short_horizon, max(1, (2 * config.max_iter) // 3))] if config.short_horizon > 0 else [])
+    stages.append((first, config.horizon, None))
+    if config.robust:  # continued from the nominal plant (the module docstring)
+        stages.append((prob, config.horizon, max(1, round(ROBUST_SHARE * config.max_iter))))
+    f_terms = first.terms_function(stages[0][1])
+    x_start = _choose_start(first, f_terms, say)
     if x_start is None:
         return TuningResult("infeasible", "every starting point diverged", None, math.nan, math.nan, (), 0,
                             time.perf_counter() - t_start)
     x = x_start
     iters_left, total_iter, status = config.max_iter, 0, "not run"
-    for k_stage, (hz, budget) in enumerate(stages):
+    for k_stage, (stage_prob, hz, budget) in enumerate(stages):
         if k_stage > 0:
-            f_terms = prob.terms_function(hz)
-        budget = iters_left if budget is None else min(budget, iters_left)
+            f_terms = stage_prob.terms_function(hz)
+        if budget is None:
+            budget = iters_left
+        elif stage_prob is first:  # (the samples' stage has its own budget)
+            budget = min(budget, iters_left)
         label = f"{hz:g} s horizons" if hz is not None else "full horizons"
-        say(f"stage {k_stage + 1}/{len(stages)} ({label}), {budget} iterations at most")
-        x, status, used = _run_stage(prob, f_terms, x, budget, history, t_start, say)
+        plants = ("the nominal plant" if len(stage_prob.plants) == 1
+                  else f"the nominal plant and {len(stage_prob.plants) - 1} samples")
+        say(f"stage {k_stage + 1}/{len(stages)} ({label}, {plants}), {budget} iterations at most")
+        x, status, used = _run_stage(stage_prob, f_terms, x, budget, history, t_start, say)
         total_iter += used
         iters_left = max(1, iters_left - used)
     cost_start_terms = np.asarray(f_terms(x_start)[0]).ravel()
