@@ -171,11 +171,12 @@ class TuningConfig:
         Cases of :func:`eha_design.sim.cases.get_case` in the objective (``None``: the
         controller's default, :data:`eha_design.tuning.defaults.CASES`).
     robust : int
-        Number of extra plant samples around the nominal one (:func:`sample_plants`).
+        Number of extra plant samples around the nominal one (:func:`sample_plants`),
+        added in a last stage of :data:`ROBUST_SHARE` times ``max_iter`` iterations.
     seed : int
         Seed of the plant samples.
     max_iter : int
-        IPOPT iterations in all (split between the two continuation stages).
+        IPOPT iterations in all on the nominal plant (split between the horizon stages).
     short_horizon : float
         Horizon of the first stage [s]; ``0`` skips it.
     horizon : float or None
