@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from eha_design import builtin_plant
-from eha_design.sim.simulation import CSV_HEADER
+from eha_design.sim.trajectory import CSV_HEADER
 from eha_design.cli.simulate import TIMING_FIELD
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -204,3 +204,16 @@ def test_no_figures_writes_the_data_only_and_removes_older_figures(tmp_path):
     assert json.loads((out / "metrics.json").read_text())["files"] == ["metrics.json", "trajectory.csv"]
     bad = _cli("--no-figures")  # open loop: nothing to leave out
     assert bad.returncode == 2 and "--no-figures needs --case" in bad.stderr
+
+
+def test_the_figures_process_needs_no_casadi():
+    """``simulate`` forks the process that draws its figures before it imports CasADi, and hands
+    it plain data: the figures' module, the run's record and everything else it receives import
+    no CasADi (measured: that import was 0.2 s on the command's critical path)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import eha_design.report.plots, eha_design.sim.trajectory, eha_design.sim.cases, "
+            "eha_design.plant.params, eha_design.cli.simulate; print('casadi' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

@@ -9,7 +9,8 @@ from scipy.integrate import solve_ivp
 
 import reference_plant
 from eha_design import PlantParams, builtin_plant
-from eha_design.sim.simulation import CSV_HEADER, simulate_open_loop
+from eha_design.sim.simulation import simulate_open_loop
+from eha_design.sim.trajectory import CSV_HEADER
 
 
 def _radau(plant, voltage, t_eval):

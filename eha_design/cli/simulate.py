@@ -148,10 +148,12 @@ def _integration(args: argparse.Namespace) -> tuple[str, int]:
     return integrator, _n_sub(args.n_sub, N_SUB_DEFAULT)
 
 
-def _figures(traj, case, name: str, plant, profile, groups=None, options: dict | None = None) -> dict:
-    """The run's figures by file name (:data:`FIGURES`; estimates only when it logged some),
-    each as a recipe: a call without arguments that draws it (so that either process of
-    :func:`_run_case` can draw it, importing matplotlib where it runs)."""
+def _figures(traj, case, name: str, plant, profile_name: str, groups=None, true_values=None) -> dict:
+    """The run's figures by file name (:data:`FIGURES`; estimates only when it logged some,
+    over ``true_values``), each as a recipe: a call without arguments that draws it (so that
+    either process of :func:`_run_case` can draw it, importing matplotlib where it runs).
+    Every argument is plain data whose modules import no CasADi: the figures' process then
+    needs none (measured: its import was 0.2 s of the command's critical path)."""
     def plots():
         from ..report import plots as module
 
@@ -159,29 +161,28 @@ def _figures(traj, case, name: str, plant, profile, groups=None, options: dict |
 
     from ..sim.metrics import estimate_names
 
-    options = options or {}
     figures = {
         "error.png": lambda: plots().tracking_error_figure(
             traj, case.window_start, f"case {case.number}, {name}: tracking error"),
         "voltage_current.png": lambda: plots().voltage_current_figure(
-            traj, plant.u_max, plant.i_max, f"case {case.number}, {name}, sensors {profile.name}",
+            traj, plant.u_max, plant.i_max, f"case {case.number}, {name}, sensors {profile_name}",
             window_start=case.window_start),
         "pressure.png": lambda: plots().pressure_figure(traj, plant.P_max, f"case {case.number}, {name}"),
     }
     if estimate_names(traj):
-        def estimates():  # the true values too only where it is drawn (the parent only names it)
-            true = case.true_plant(plant)
-            if name == "vdc":  # the design's theta are expressions of the plant's parameters
-                from ..controllers.vdc import true_parameter_values
-
-                values = true_parameter_values(true, options.get("design"))
-            else:
-                values = true.as_dict()
-            return plots().estimates_figure(traj, values, groups=groups,
-                                            title=f"case {case.number}, {name}: estimates over their true values")
-
-        figures["estimates.png"] = estimates
+        figures["estimates.png"] = lambda: plots().estimates_figure(
+            traj, true_values, groups=groups, title=f"case {case.number}, {name}: estimates over their true values")
     return figures
+
+
+def _true_values(case, name: str, plant, options: dict) -> dict:
+    """The true values of what the controller estimates (the estimates figure's references)."""
+    true = case.true_plant(plant)
+    if name == "vdc":  # the design's theta are expressions of the plant's parameters
+        from ..controllers.vdc import true_parameter_values
+
+        return true_parameter_values(true, options.get("design"))
+    return true.as_dict()
 
 
 def _import_plots() -> None:
@@ -203,13 +204,14 @@ def _draw_figures(out: Path, *figure_args) -> None:
 def _run_case(args: argparse.Namespace) -> int:
     import contextlib
 
+    import numpy  # noqa: F401  (both processes need it: imported once, before the fork)
+
     from ..io import Alongside, atomic_write_text
-    from ..sim import simulation  # noqa: F401  (CasADi, ~0.2 s: imported once, before the fork)
 
     # The figures are drawn by a second process, forked now so that its import of matplotlib
-    # overlaps this one's build and run of the loop; meanwhile this one writes the CSV (~0.7 s
-    # of formatting). Nothing is written before every input is checked: the second process
-    # only draws what it is handed after the run.
+    # overlaps this one's imports (CasADi), build and run of the loop; meanwhile this one
+    # writes the CSV (~0.5 s of formatting). Nothing is written before every input is checked:
+    # the second process only draws what it is handed after the run.
     drawer = None if args.no_figures else Alongside(prepare=_import_plots)
     with drawer or contextlib.nullcontext():
         out, report, metrics, elapsed = _case_files(args, drawer)
@@ -289,8 +291,10 @@ def _case_files(args: argparse.Namespace, drawer):
 
     # --- outputs (each atomically) ----------------------------------------------------------
     files = ("metrics.json", "trajectory.csv")
-    figure_args = (traj, case, name, plant, profile, ctrl.aux.get("estimate_groups"), ctrl.options)
+    figure_args = (traj, case, name, plant, profile.name, ctrl.aux.get("estimate_groups"))
     figures = () if drawer is None else tuple(_figures(*figure_args))
+    if "estimates.png" in figures:
+        figure_args += (_true_values(case, name, plant, ctrl.options),)
     # A figure this run does not make must not survive from an earlier run in the folder.
     for fname in FIGURES:
         stale = out / fname

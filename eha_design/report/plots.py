@@ -17,7 +17,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from ..sim.metrics import ESTIMATE_SUFFIX, estimate_names
-from ..sim.simulation import Trajectory
+from ..sim.trajectory import Trajectory
 
 #: Bins of a drawn trace: a 1000-pixel-wide axes shows no more.
 MAX_POINTS = 2000

@@ -29,7 +29,7 @@ import numpy as np
 
 if TYPE_CHECKING:
     from .cases import Case
-    from .simulation import Trajectory
+    from .trajectory import Trajectory
 
 #: Suffix of logged columns that hold parameter estimates.
 ESTIMATE_SUFFIX = "_hat"
