@@ -132,20 +132,21 @@ def balance_noise(plant: PlantParams, sensors, design: str | None = None,
     Two terms: the measured side (``input - known``: ``A_e P_e - F_e`` for the actuator; the
     voltage is the controller's own, so it adds none), and the sampled rate (``m_e dv_e``,
     ``J_m dw_e``, ``L_e di_e``, ``C_h dP_e``), a difference of readings over one sample:
-    ``(y_k - y_{k-1}) / Ts`` (``Ts`` the sample period), or along the encoder (``fit_velocity = "encoder"``, the default
-    when the profile does not measure ``v_e``) the second difference
-    ``(x_k - x_{k-1} - x_{k-4} + x_{k-5}) / (4 Ts^2)``. The other regressors' noise is left
-    out: small (``R_e i_e``: 0.07 V against the rate's 4.8 V on li2018) or, for the friction
+    ``(y_k - y_{k-1}) / Ts`` (``Ts`` the sample period), or along the encoder
+    (``fit_velocity = "encoder"``, the default when the profile does not measure ``v_e``) the
+    second difference ``(x_k - x_{k-1} - x_{k-4} + x_{k-5}) / (4 Ts^2)``. The other regressors' noise is left
+    out: small (``R_e i_e``: 0.07 V against the rate's 4.9 V on li2018) or, for the friction
     near rest, bounded by the forces themselves and weighed down along the encoder.
 
     On li2018 under ``typical``: the actuator 482 N (the pressure's 0.03 MPa on 7e-3 m^2 and
     the load cell's 10 N: 212 N; the encoder's 1 um step through the second difference, times
-    m_e: 433 N), the motor's torque 2.83 N m (J_m times the speed's 0.1 rad/s differenced) and
-    its voltage 4.81 V (L_e times the current's 0.2 A differenced). Measured on Case 2 (a step
-    from rest, the true plant the nominal one), shipped gains, seed 0: with the measured side
+    m_e: 433 N), the motor's torque 1.84 N m (J_m times the speed's 0.1 rad/s differenced) and
+    its voltage 4.86 V (L_e times the current's 0.2 A and its 0.1 A step differenced).
+    Measured on Case 2 (a step from rest, the true plant the nominal one), shipped gains,
+    seed 0: with the measured side
     alone (0.046 N m, 0 V) the update moved J_m -88 % and R_e -23 % in the 0.1 s at rest
     before the step, and R_e ended +20 % off (1.290 um RMS; seeds 1, 2: 0.559, 0.686 um);
-    with the rate's noise too, both within 1 % (0.689, 0.726, 0.656 um)."""
+    with the rate's noise too, both within 1 % (0.660, 0.713, 0.682 um)."""
     import casadi as ca
 
     from ..plant.signals import MEASUREMENT_NAMES
