@@ -42,7 +42,8 @@ ULP_ALLOWED = {ca.OP_ERF}
 #: all be covered exactly.
 VDC_OPS = {ca.OP_ADD, ca.OP_SUB, ca.OP_MUL, ca.OP_DIV, ca.OP_NEG, ca.OP_EXP, ca.OP_TANH, ca.OP_FABS,
            ca.OP_FMIN, ca.OP_FMAX, ca.OP_SQ, ca.OP_TWICE, ca.OP_LT, ca.OP_LE, ca.OP_NOT, ca.OP_SIGN,
-           ca.OP_IF_ELSE_ZERO, ca.OP_OR}  # OR: conditional adaptation (voltage limited or a clamp)
+           ca.OP_IF_ELSE_ZERO, ca.OP_OR,  # OR: conditional adaptation (voltage limited or a clamp)
+           ca.OP_INV}  # INV: the load filter's discrete map at its chosen bandwidth (omega_fl)
 
 SPECIAL = [0.0, -0.0, 0.5, -0.5, 1.0, -1.0, 2.0, -3.0, 0.7, 1e308, -1e308, 710.0, -750.0, 1e-310,
            math.inf, -math.inf, math.nan]

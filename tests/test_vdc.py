@@ -31,7 +31,8 @@ def _random_point(rng, ctrl, g):
     lay = ctrl.aux["layouts"]["c"]
     c = np.zeros(lay.size)
     c[lay.slice("theta_hat")] = [rng.uniform(p.a, p.b) for p in DER.design.parameters]
-    c[lay.slice("filters")] = rng.normal(size=6) * np.array([1e5, 1e5, 5, 500, 2, 200])
+    # (the command filters' values and rates; the load's own filters, unused at omega_fl = 0, stay 0)
+    c[lay.slice("filters")][:6] = rng.normal(size=6) * np.array([1e5, 1e5, 5, 500, 2, 200])
     c[lay.index("u_prev")] = rng.uniform(-50, 50)
     y = rng.normal(size=6) * [0.01, 0.005, 1e5, 5, 1, 500]
     r = rng.normal(size=6) * [0.01, 0.005, 0.05, 0.5, 5, 50]
@@ -186,3 +187,30 @@ def test_estimates_respect_bounds_on_case5():
         assert p.a - margin - 1e-15 <= est.min() and est.max() <= p.b + margin + 1e-15, p.name
     moved = [p.name for p in DER.design.parameters if np.ptp(tr.extra[f"{p.name}_hat"]) > 0]
     assert len(moved) >= 10  # the adaptation is active, so the bound check means something
+
+
+def test_the_load_filter_band_limits_the_rates_of_the_measured_load():
+    """``omega_fl``: each required value's part in the measured load gets its own command
+    filter. At ``omega_fl = omega_f`` the two filters add up to the single one (the filter is
+    linear; the same run to rounding), and ``0`` is that single filter. Narrower, the rates
+    carry less of the load's high frequencies, whose chain to the required current grows
+    with the square of the frequency: Case 3 (its random load; 0.6 s, typical, seed 0)
+    measured 67.3 A RMS at 0 against 27.6 A at 80 rad/s (tracking 15.0 against 23.7 um)."""
+    from eha_design.controllers import get_controller, shipped_gains
+    from eha_design.sim.cases import get_case
+    from eha_design.sim.simulation import simulate_closed_loop
+
+    plant = builtin_plant()
+    case = get_case(3).truncated(0.6)
+    ctrl = get_controller("vdc", sensors="typical")
+    g = shipped_gains("vdc")
+    runs = {fl: simulate_closed_loop(ctrl, plant, case, g.replace(omega_fl=fl).vector(ctrl.gain_names),
+                                     sensors="typical", seed=0)
+            for fl in (0.0, g.values["omega_f"], 80.0)}
+    single, split, narrow = runs.values()
+    # (measured: 1.8e-14 of each state's range, 4.9e-12 V)
+    assert np.max(np.abs(split.x - single.x) / np.ptp(single.x, axis=0)) < 1e-10
+    np.testing.assert_allclose(split.u, single.u, rtol=0, atol=1e-9)
+    w = case.window
+    i_rms = {k: float(np.sqrt(np.mean(tr.x[w, 4] ** 2))) for k, tr in runs.items()}
+    assert i_rms[80.0] < 0.5 * i_rms[0.0], i_rms

@@ -47,7 +47,7 @@ def design_defaults(der: "Derivation") -> dict[str, float]:
 
 
 def _defaults(parameters, subsystems) -> dict[str, float]:
-    out = {"omega_f": OMEGA_F_DEFAULT, "omega_p": OMEGA_P_DEFAULT, "tau_ls": TAU_LS_DEFAULT}
+    out = {"omega_f": OMEGA_F_DEFAULT, "omega_fl": 0.0, "omega_p": OMEGA_P_DEFAULT, "tau_ls": TAU_LS_DEFAULT}
     for name, k, c, a, b in parameters:
         out.update({f"k_{name}": k, f"c_{name}": c, f"a_{name}": a, f"b_{name}": b})
     out.update({f"gamma_{s}": GAMMA_DEFAULT for s in subsystems})
@@ -267,10 +267,10 @@ def _register() -> None:
     # the names from the stored build of the default design: registering derives nothing
     ref = _reference_build(None)
     info, names = ref["names"], vdc_layouts(ref)["g"].names
-    rules = {n: ("real" if n[:2] in ("a_", "b_") else "nonneg" if n.startswith(("gamma_", "nu_")) else "pos")
-             for n in names}
+    rules = {n: ("real" if n[:2] in ("a_", "b_") else "nonneg" if n.startswith(("gamma_", "nu_")) or n == "omega_fl"
+                 else "pos") for n in names}
     units = {"lambda": "1/s", "k1": "N*s/m", "k2": "m^3/(s*Pa)", "k3": "m^2", "k4": "N*m*s/rad",
-             "k5": "m^3/rad", "k6": "V/A", "k7": "V*s/rad", "omega_f": "rad/s", "omega_p": "rad/s", "tau_ls": "s",
+             "k5": "m^3/rad", "k6": "V/A", "k7": "V*s/rad", "omega_f": "rad/s", "omega_fl": "rad/s", "omega_p": "rad/s", "tau_ls": "s",
              **{f"gamma_{s}": "1/s" for s in info["subsystems"]},
              **{f"nu_{s}": BALANCE_UNITS.get(f, "balance units")
                 for s, f in zip(info["subsystems"], info["subsystem_flows"])}}

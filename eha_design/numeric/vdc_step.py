@@ -59,7 +59,7 @@ from .layout import Layout
 
 
 #: The feedback gains of the laws (seed Table I names) and the command-filter bandwidth.
-CORE_GAINS = ("lambda", "k1", "k2", "k3", "k4", "k5", "k6", "k7", "omega_f")
+CORE_GAINS = ("lambda", "k1", "k2", "k3", "k4", "k5", "k6", "k7", "omega_f", "omega_fl")
 #: With ``fit_velocity="encoder"`` (no velocity sensor) the composite update fits each balance
 #: that involves the piston velocity two samples late, along the encoder's central
 #: difference over +-2 samples (:func:`_composite_update`). The readings it keeps for that:
@@ -106,7 +106,8 @@ def vdc_layouts(der: Derivation) -> dict[str, Layout]:
     """The layouts of the step's state ``"c"``, its ``"log"`` and its gains ``"g"``.
 
     * ``c``: the estimates ``theta_hat``; the command filters (value and rate of each
-      required value but the first); the previous measurement ``y_prev`` and, per
+      required value but the first, then those of its measured load's part, ``*_fl``:
+      :func:`_filters_next`); the previous measurement ``y_prev`` and, per
       subsystem, ``composite_<name>`` (:func:`composite_state_names`), the composite
       update's; ``fit_history``, the readings its late fit keeps (:data:`FIT_HISTORY`); the
       previous load ``F_prev`` and voltage ``u_prev``.
@@ -120,7 +121,8 @@ def vdc_layouts(der: Derivation) -> dict[str, Layout]:
     ps, levels = d.parameters, d.subsystems[1:]  # levels: the required values with a rate
     hats = [f"{p.name}_hat" for p in ps]
     c = Layout([("theta_hat", hats),
-                ("filters", [n for s in levels for n in (f"{s.required}_f", f"d{s.required}_f")]),
+                ("filters", [n for s in levels for n in (f"{s.required}_f", f"d{s.required}_f")]
+                 + [n for s in levels for n in (f"{s.required}_fl", f"d{s.required}_fl")]),
                 ("y_prev", [f"{n}_prev" for n in model.STATE_NAMES]),
                 *[(f"composite_{s.name}", composite_state_names(s)) for s in d.subsystems],
                 ("fit_history", FIT_HISTORY), ("F_prev", ["F_prev"]), ("u_prev", ["u_prev"])])
@@ -376,6 +378,7 @@ def _model_rates(b: _Builder) -> tuple[ca.SX, ca.SX]:
 class _Laws:
     """The laws of every subsystem, from the load to the motor voltage."""
     required: list = field(default_factory=list)  # the required values handed down (clamped)
+    load_parts: list = field(default_factory=list)  # their parts in the measured load (_filters_next)
     rates_exact: list = field(default_factory=list)  # their total time derivatives
     clamped: list = field(default_factory=list)  # the drive-limit clamps, active or not
     updates: list = field(default_factory=list)  # s of each estimate (the seed's laws)
@@ -417,6 +420,7 @@ def _subsystem_laws(b: _Builder, s_comp: list, ydot: ca.SX, rdot: ca.SX) -> _Law
         t[s.next_required] = nxt
         if level < len(d.subsystems) - 1:
             out.required.append(nxt)
+            out.load_parts.append(ca.jacobian(nxt, b.y[5]) * b.y[5])
     return out
 
 
@@ -440,7 +444,9 @@ def _required_rate(b: _Builder, s: Subsystem, k_th: int, out: _Laws, ydot: ca.SX
         # command reproducing them.
         dr = sum((ca.jtimes(r_i, a, v) for a, v in moving[1:]), ca.jtimes(r_i, *moving[0]))
     out.rates_exact.append(dr)
-    return dr if b.mode == "exact" else b.C(f"d{s.required}_f")
+    if b.mode == "exact":
+        return dr
+    return ca.if_else(b.G("omega_fl") > 0, b.C(f"d{s.required}_f") + b.C(f"d{s.required}_fl"), b.C(f"d{s.required}_f"))
 
 
 def _adapt(b: _Builder, pf: _PStep, k: int, p, upd: sp.Expr, y_k: sp.Expr, s_comp: ca.SX, out: _Laws) -> None:
@@ -478,17 +484,31 @@ def _voltage(b: _Builder) -> tuple[ca.SX, ca.SX, ca.SX]:
     return u_ed, u_cmd, ca.fmin(ca.fmax(u_cmd, ca.fmax(-u_max, u_lo)), ca.fmin(u_max, u_hi))
 
 
-def _filters_next(b: _Builder, required: list) -> list:
-    """The command filters' next states, driven by the unfiltered required values."""
+def _filters_next(b: _Builder, laws: "_Laws") -> list:
+    """The command filters' next states, driven by the unfiltered required values.
+
+    With ``omega_fl > 0`` each required value's part in the measured load (``F_e`` times
+    its derivative in ``F_e``) has its own filter, of bandwidth ``omega_fl``, and the rest
+    the ``omega_f`` one; the rate handed down is the sum of their rates. The required value
+    itself keeps the whole load at once: only its rate is band-limited. Why: the chain of
+    rates down to the required current differentiates the load twice, so above the loop's
+    bandwidth it asks for a current growing with the square of the frequency. Measured on
+    Case 3 (shipped gains, typical), the controller's load reading replaced by the load
+    low-passed at 60 Hz without lag (not causal): 10.83 um at 38.1 A RMS against 13.70 um at
+    62.5 A; a causal low-pass of the reading itself, lag included, was worse on both (at 200 Hz:
+    15.89 um, 61.7 A). ``omega_fl = 0`` (the default): one filter, as before."""
     levels = b.der.design.subsystems[1:]
-    f_next = []
-    for s, r_i in zip(levels, required):
-        x0, dx0 = b.C(f"{s.required}_f"), b.C(f"d{s.required}_f")
-        xs, dxs = sp.symbols("xs dxs", real=True)
-        rs, ws = sp.symbols("rs ws", real=True)
-        nx, ndx = filter_step(xs, dxs, rs, ws, sp.Float(b.Ts))
-        f_next += to_casadi([nx, ndx], {xs: x0, dxs: dx0, rs: r_i, ws: b.G("omega_f")})
-    return f_next
+    on = b.G("omega_fl") > 0
+    xs, dxs = sp.symbols("xs dxs", real=True)
+    rs, ws = sp.symbols("rs ws", real=True)
+    nx, ndx = filter_step(xs, dxs, rs, ws, sp.Float(b.Ts))
+    main, load = [], []
+    for s, r_i, l_i in zip(levels, laws.required, laws.load_parts):
+        main += to_casadi([nx, ndx], {xs: b.C(f"{s.required}_f"), dxs: b.C(f"d{s.required}_f"),
+                                      rs: ca.if_else(on, r_i - l_i, r_i), ws: b.G("omega_f")})
+        load += to_casadi([nx, ndx], {xs: b.C(f"{s.required}_fl"), dxs: b.C(f"d{s.required}_fl"),
+                                      rs: ca.if_else(on, l_i, 0), ws: ca.if_else(on, b.G("omega_fl"), b.G("omega_f"))})
+    return main + load
 
 
 def _build(b: _Builder) -> tuple[ca.Function, ca.Function]:
@@ -505,7 +525,7 @@ def _build(b: _Builder) -> tuple[ca.Function, ca.Function]:
     # composite part adapts then (the P-function's bounds are unaffected).
     limited = ca.logic_or(ca.fabs(u_out - u_cmd) > 0, _any(laws.clamped))
     theta_next = [ca.if_else(limited, th, tn) for th, tn in zip(laws.theta_held, laws.theta_next)]
-    f_next = _filters_next(b, laws.required)
+    f_next = _filters_next(b, laws)
     c_next = _stack(b.layouts["c"], {
         "theta_hat": theta_next, "filters": f_next, "y_prev": [b.y[:5]],
         **{f"composite_{s.name}": p for s, p in zip(d.subsystems, p_next)}, "fit_history": _history_next(b),
@@ -523,6 +543,8 @@ def _build(b: _Builder) -> tuple[ca.Function, ca.Function]:
                        ["c", "y", "r", "g", "q"], ["u", "c_next", "log"])
     chain = ca.Function("vdc_required", [b.c, b.y, b.r, b.g, b.q], [req_v, rates_v],
                         ["c", "y", "r", "g", "q"], ["required", "rates"])
+    b.load_parts = ca.Function("vdc_load_parts", [b.c, b.y, b.r, b.g, b.q],
+                               [ca.substitute(ca.vertcat(*laws.load_parts), b.dF, dF_est)])
     return step, chain
 
 
@@ -574,8 +596,14 @@ def _initial_state_function(b: _Builder, chain: ca.Function, theta_fun: ca.Funct
         n = len(s.parameters)
         rest[f"composite_{s.name}"] = [0] * (n + 2) + _upper(g[lg.index(f"gamma_{s.name}")] * ca.SX.eye(n), n)
     nf = len(lc.block_names("filters"))
-    req, rates = chain(_stack(lc, {"theta_hat": [th], "filters": [ca.DM.zeros(nf)], **rest}), y0, r0, g, q)
-    filt = [v for j in range(nf // 2) for v in (req[j], rates[j])]
+    c_start = _stack(lc, {"theta_hat": [th], "filters": [ca.DM.zeros(nf)], **rest})
+    req, rates = chain(c_start, y0, r0, g, q)
+    # (with omega_fl > 0 the load's part starts in its own filter, at rest: the load's rate is 0 at t = 0)
+    on = g[lg.index("omega_fl")] > 0
+    load = ca.if_else(on, b.load_parts(c_start, y0, r0, g, q), 0)
+    nl = nf // 4
+    filt = ([v for j in range(nl) for v in (req[j] - load[j], rates[j])]
+            + [v for j in range(nl) for v in (load[j], 0)])
     # The prediction filters start at rest: a first sample the plant did not spend at
     # y0 (a non-equilibrium start) enters them once, weighted by 1 - exp(-omega_p Ts).
     c0 = ca.densify(_stack(lc, {"theta_hat": [th], "filters": filt, **rest}))

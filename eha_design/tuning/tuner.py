@@ -596,7 +596,7 @@ def _tunable_indices(controller: SampledController, config: TuningConfig) -> tup
     spec = gain_spec(controller.name)
     names = controller.gain_names
     if controller.name == "vdc":
-        core = ["lambda", "k1", "k2", "k3", "k4", "k5", "k6", "k7"] + (["omega_f"] if config.tune_filter else [])
+        core = ["lambda", "k1", "k2", "k3", "k4", "k5", "k6", "k7"] + (["omega_f", "omega_fl"] if config.tune_filter else [])
         # The estimators a profile makes part of the controller are tuned with it.
         core += [n for n in ESTIMATOR_GAINS if n in names]
         tun = [names.index(n) for n in core]
@@ -751,6 +751,9 @@ def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | Non
     kept = {k: float(g0[k]) for k, n in enumerate(ctrl.gain_names) if held_off(config, n)}
     g0[list(kept)] = 0.0
     tun, adapt = _tunable_indices(ctrl, config)
+    # A gain that starts at 0 is a part switched off (omega_fl: one command filter): it stays so,
+    # and log10 could not move it anyway.
+    tun = [k for k in tun if g0[k] > 0]
     # The optimised loop leaves the held-off update out of the graph (the same values,
     # a cheaper step); the validation runs ``ctrl``, with it.
     loop_ctrl = get_controller(config.controller, sensors=profile, **opts, composite=False) if kept else ctrl
