@@ -58,7 +58,8 @@ from .bridge import casadi_function, to_casadi
 from .layout import Layout
 
 
-#: The feedback gains of the laws (seed Table I names) and the command-filter bandwidth.
+#: The feedback gains of the laws (seed Table I names), the command-filter bandwidth and that
+#: of the measured load's part (0: one filter; :func:`_filters_next`).
 CORE_GAINS = ("lambda", "k1", "k2", "k3", "k4", "k5", "k6", "k7", "omega_f", "omega_fl")
 #: With ``fit_velocity="encoder"`` (no velocity sensor) the composite update fits each balance
 #: that involves the piston velocity two samples late, along the encoder's central
@@ -543,6 +544,7 @@ def _build(b: _Builder) -> tuple[ca.Function, ca.Function]:
                        ["c", "y", "r", "g", "q"], ["u", "c_next", "log"])
     chain = ca.Function("vdc_required", [b.c, b.y, b.r, b.g, b.q], [req_v, rates_v],
                         ["c", "y", "r", "g", "q"], ["required", "rates"])
+    # (for the initial state: the load's part starts in its own filter)
     b.load_parts = ca.Function("vdc_load_parts", [b.c, b.y, b.r, b.g, b.q],
                                [ca.substitute(ca.vertcat(*laws.load_parts), b.dF, dF_est)])
     return step, chain
