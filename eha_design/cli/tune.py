@@ -40,7 +40,8 @@ def add(sub: argparse._SubParsersAction) -> None:
                    help="VDC: how the required values' rates are formed (default filter: exact "
                    "derivatives differentiate the sensors' noise and chatter)")
     p.add_argument("--tune-filter", action=argparse.BooleanOptionalAction, default=None,
-                   help="VDC: also tune the command-filter bandwidth (default: "
+                   help="VDC: also tune the command-filter bandwidth, and the load filter's (omega_fl) when "
+                   "the start sets it above 0 (default: "
                    + ", ".join(f"{c} {'yes' if v else 'no'}" for c, v in TUNE_FILTER.items()) + ")")
     p.add_argument("--tune-adaptation", action=argparse.BooleanOptionalAction, default=None,
                    help="VDC: also tune a common scale of the adaptation gains (default: "
