@@ -79,24 +79,24 @@ def test_mixed_timebases_are_why_the_loop_is_discrete(plant):
 
 def test_controller_system_signals_and_params(plant):
     pid = get_controller("pid")
-    sys = controller_system(pid, None, plant)
-    assert sys.isdtime() and sys.dt == pid.Ts
-    assert sys.input_labels == ["x_e", "v_e", "P_e", "w_e", "i_e", "F_e",
-                                "x_ed", "dx_ed", "ddx_ed", "d3x_ed", "d4x_ed", "d5x_ed"]
-    assert sys.output_labels == ["u_e"]
-    assert sys.state_labels == list(pid.state_names)
+    csys = controller_system(pid, None, plant)
+    assert csys.isdtime() and csys.dt == pid.Ts
+    assert csys.input_labels == ["x_e", "v_e", "P_e", "w_e", "i_e", "F_e",
+                                 "x_ed", "dx_ed", "ddx_ed", "d3x_ed", "d4x_ed", "d5x_ed"]
+    assert csys.output_labels == ["u_e"]
+    assert csys.state_labels == list(pid.state_names)
     gains = starting_gains("pid", plant)
-    assert [sys.params[n] for n in pid.gain_names] == gains.vector(pid.gain_names)
-    assert sys.params[NOMINAL_PREFIX + "A_e"] == plant.A_e
-    assert not set(sys.params) & set(PARAMETER_NAMES)  # no clash with the plant's keys
+    assert [csys.params[n] for n in pid.gain_names] == gains.vector(pid.gain_names)
+    assert csys.params[NOMINAL_PREFIX + "A_e"] == plant.A_e
+    assert not set(csys.params) & set(PARAMETER_NAMES)  # no clash with the plant's keys
     # output and update are the step's u and c_next
     c = np.array([1e-3, 2.0, -3.0])
     y = np.array([1e-3, 0.05, 1e5, 300.0, 10.0, 0.0])
     r = np.array([2e-3, 0.1, 0.0, 0.0, 0.0, 0.0])
     u, c_next, _ = pid.step(c, y, r, gains.vector(pid.gain_names), plant.as_vector())
     uin = np.concatenate([y, r])
-    assert sys.output(0.0, c, uin)[0] == float(u)
-    np.testing.assert_array_equal(sys.dynamics(0.0, c, uin), np.asarray(c_next).reshape(-1))
+    assert csys.output(0.0, c, uin)[0] == float(u)
+    np.testing.assert_array_equal(csys.dynamics(0.0, c, uin), np.asarray(c_next).reshape(-1))
 
 
 def test_controller_system_rejects_bad_gains():

@@ -86,8 +86,8 @@ def test_vdc_case5_meets_its_target_under_typical_sensors():
     """The issue's Case 5 target for the shipped VDC, typical sensors, a fresh noise seed:
     RMS <= 5 um over the last 2 s, and every estimate the reference excites
     (eha_design.analysis.excitation) within 10 % of its true value. Measured (seeds 0-3):
-    4.906-4.910 um; m_e +3.2-3.6 %, F_c +0.9-1.5 %, F_sc -0.1 to -4.0 %, K_vis -1.9 to -5.1 %,
-    the motor's within 0.1 %. C_h's share of its balance is 0.97 %, below the 1 % that counts
+    4.904-4.909 um; m_e +3.2-3.5 %, F_c +0.9-1.6 %, F_sc -0.4 to -4.7 %, K_vis -2.1 to -5.6 %,
+    the motor's within 0.2 %. C_h's share of its balance is 0.97 %, below the 1 % that counts
     as excited: it stays at the nominal value, 40 % below the true one (the cylinder's update
     is off, eha_design.controllers.vdc.design_gains)."""
     from eha_design.analysis.excitation import excitation_report

@@ -149,6 +149,7 @@ def balance_noise(plant: PlantParams, sensors, design: str | None = None,
     with the rate's noise too, both within 1 % (0.660, 0.713, 0.682 um)."""
     import casadi as ca
 
+    from ..numeric.vdc_step import sampled_rate_variance
     from ..plant.signals import MEASUREMENT_NAMES
     from .sensors import load_sensors
 
@@ -165,11 +166,8 @@ def balance_noise(plant: PlantParams, sensors, design: str | None = None,
     nu2 = (J**2) @ var
     coef = np.asarray(fns["rate"](np.zeros(len(MEASUREMENT_NAMES)), q, fns["theta"](q))).ravel()
     for k, flow in enumerate(fns["names"]["subsystem_flows"]):
-        if flow == "v_e" and fit_velocity == "encoder":
-            rate_var = var[MEASUREMENT_NAMES.index("x_e")] / (4 * Ts**4)
-        else:
-            rate_var = 2 * var[MEASUREMENT_NAMES.index(flow)] / Ts**2
-        nu2[k] += coef[k] ** 2 * rate_var
+        late = flow == "v_e" and fit_velocity == "encoder"
+        nu2[k] += coef[k] ** 2 * sampled_rate_variance(var[MEASUREMENT_NAMES.index("x_e" if late else flow)], Ts, late)
     return {f"nu_{name}": float(np.sqrt(v)) for name, v in zip(fns["names"]["subsystems"], nu2)}
 
 

@@ -67,6 +67,16 @@ CORE_GAINS = ("lambda", "k1", "k2", "k3", "k4", "k5", "k6", "k7", "omega_f", "om
 #: the whole measurement at k-2 and k-3, the position at k-4 and k-5.
 FIT_HISTORY = tuple([f"{n}_prev2" for n in MEASUREMENT_NAMES] + [f"{n}_prev3" for n in MEASUREMENT_NAMES]
                     + ["x_e_prev4", "x_e_prev5"])
+
+
+def sampled_rate_variance(var: float, Ts: float, along_encoder: bool) -> float:
+    """The variance of a balance's sampled rate (:func:`_composite_update`) for white reading
+    noise of variance ``var``: the flow's difference over one sample, ``(y_k - y_{k-1}) / Ts``,
+    or along the encoder (``var`` the position's) the difference over one sample of its
+    central differences over +-2 samples, ``(x_k - x_{k-1} - x_{k-4} + x_{k-5}) / (4 Ts^2)``."""
+    return 4 * var / (4 * Ts**2) ** 2 if along_encoder else 2 * var / Ts**2
+
+
 #: Floor of the normalisation (the regressors vanish at rest, so does epsilon).
 NORM_FLOOR = 1e-30
 #: Time constant [s] of the running mean of ||psi||^2 that normalises the update.
@@ -512,7 +522,7 @@ def _filters_next(b: _Builder, laws: "_Laws") -> list:
     return main + load
 
 
-def _build(b: _Builder) -> tuple[ca.Function, ca.Function]:
+def _build(b: _Builder) -> tuple[ca.Function, ca.Function, ca.Function]:
     """``vdc_step(c, y, r, g, q) -> (u, c_next, log)`` and ``vdc_required(c, y, r, g, q) ->
     (required, rates)``."""
     d = b.der.design
@@ -545,9 +555,9 @@ def _build(b: _Builder) -> tuple[ca.Function, ca.Function]:
     chain = ca.Function("vdc_required", [b.c, b.y, b.r, b.g, b.q], [req_v, rates_v],
                         ["c", "y", "r", "g", "q"], ["required", "rates"])
     # (for the initial state: the load's part starts in its own filter)
-    b.load_parts = ca.Function("vdc_load_parts", [b.c, b.y, b.r, b.g, b.q],
-                               [ca.substitute(ca.vertcat(*laws.load_parts), b.dF, dF_est)])
-    return step, chain
+    load_parts = ca.Function("vdc_load_parts", [b.c, b.y, b.r, b.g, b.q],
+                             [ca.substitute(ca.vertcat(*laws.load_parts), b.dF, dF_est)])
+    return step, chain, load_parts
 
 
 def _history_next(b: _Builder) -> list:
@@ -573,14 +583,15 @@ def build_vdc_step(design_spec: str | None, mode: str, Ts: float, dead_zone_comp
         raise ControllerError(f"design {der.design.name!r}: the VDC controller drives the motor voltage; "
                               f"its control input is {der.design.control_input}")
     b = _Builder(der, mode, Ts, dead_zone_comp, friction_velocity, composite, fit_velocity)
-    step, chain = _build(b)
+    step, chain, load_parts = _build(b)
     theta_fun = casadi_function("vdc_theta_nominal", [("q", model.PARAMS)],
                                 [("theta", [p.theta for p in der.design.parameters])])
-    init = _initial_state_function(b, chain, theta_fun)
+    init = _initial_state_function(b, chain, load_parts, theta_fun)
     return der, b, step, chain, theta_fun, init
 
 
-def _initial_state_function(b: _Builder, chain: ca.Function, theta_fun: ca.Function) -> ca.Function:
+def _initial_state_function(b: _Builder, chain: ca.Function, load_parts: ca.Function,
+                            theta_fun: ca.Function) -> ca.Function:
     """``vdc_initial_state(y0, r0, g, q) -> c0``.
 
     The estimates start at the nominal parameters clipped to their bounds; the filters
@@ -602,7 +613,7 @@ def _initial_state_function(b: _Builder, chain: ca.Function, theta_fun: ca.Funct
     req, rates = chain(c_start, y0, r0, g, q)
     # (with omega_fl > 0 the load's part starts in its own filter, at rest: the load's rate is 0 at t = 0)
     on = g[lg.index("omega_fl")] > 0
-    load = ca.if_else(on, b.load_parts(c_start, y0, r0, g, q), 0)
+    load = ca.if_else(on, load_parts(c_start, y0, r0, g, q), 0)
     nl = nf // 4
     filt = ([v for j in range(nl) for v in (req[j] - load[j], rates[j])]
             + [v for j in range(nl) for v in (load[j], 0)])
