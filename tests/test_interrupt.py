@@ -88,7 +88,13 @@ def test_alongside_raises_the_childs_error_here(tmp_path):
 
 
 def _record_pid(path):
-    Path(path).write_text(str(os.getpid()))
+    # Written whole, then renamed: the parent waits for the file to exist and then stops this
+    # process, which a plain write_text could leave with an empty file (seen once under load:
+    # int('') in test_in_parallel_stops_the_forked_call_when_this_one_fails).
+    path = Path(path)
+    part = path.with_name(path.name + ".part")
+    part.write_text(str(os.getpid()))
+    os.replace(part, path)
 
 
 def _wait_for(path: Path) -> bool:
