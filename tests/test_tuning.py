@@ -276,6 +276,56 @@ def test_cli_notes_a_case_the_tuning_made_worse():
                                                                  composite_in_loop=True))[0]
 
 
+def test_a_tuned_run_rated_other_than_ok_is_worse_when_the_start_was_ok():
+    """Chatter or the bus voltage in the tuned gains' validation runs counts as worse than the
+    start when the start's runs were rated ok (the command exits 1, the file goes beside), and
+    is warned about in words when the start's were rated so too (then it is written)."""
+    from eha_design.cli.tune import validation_notes, validation_warnings
+    from eha_design.tuning.tuner import CaseReport, TuningResult
+    words = "seed 2000: 26.3 V RMS of the voltage above 250 Hz"
+    base = dict(case=1, cost_before=-11.0, cost_after=-13.0, rms_before_m=4e-6, rms_after_m=2e-6,
+                validation_cost_before=-7.0, validation_cost_after=-8.0)
+    clean = CaseReport(**base)
+    made = CaseReport(**base, status_before="ok", status_after="chattering", flags_after=words)
+    kept = CaseReport(**{**base, "case": 3}, status_before="chattering", status_after="chattering", flags_after=words)
+    assert not clean.worse and made.worse and not kept.worse  # a lower cost does not excuse the chatter
+    r = TuningResult("max_iter", "", None, -10.0, -11.0, (clean, made, kept), 11, 1.0)
+    notes = validation_notes(r, TuningConfig(controller="pid"))
+    assert len(notes) == 1 and "case 1" in notes[0] and "rated chattering where the start's was ok" in notes[0]
+    assert words in notes[0]
+    warns = validation_warnings(r)
+    assert len(warns) == 1 and warns[0].startswith("warning: case 3") and "not a controller to deploy" in warns[0]
+
+
+def test_the_validation_rates_the_runs_as_simulate_does():
+    """The PID's starting gains chatter under typical sensors on Case 1 (measured: 26-27 V RMS
+    above 250 Hz), and one iteration does not cure it: the validation says so, before and
+    after, where it used to report only their RMS."""
+    r = tune(TuningConfig(controller="pid", max_iter=1, **FAST), PLANT)
+    c = r.cases[0]
+    assert (c.status_before, c.status_after) == ("chattering", "chattering"), c
+    assert c.flagged and not c.worse and "above 250 Hz" in c.flags_after
+
+
+def test_an_ipopt_run_that_needs_its_restoration_phase_is_a_stall_not_max_iter():
+    """With its restoration phase off (the tuner's options), IPOPT reports an infeasible
+    problem as "Maximum_Iterations_Exceeded" before its budget; the tuner calls that a stall
+    (and restarts), not the end of its budget."""
+    import casadi as ca
+
+    from eha_design.tuning.tuner import ipopt_status
+    x = ca.SX.sym("x")
+    solver = ca.nlpsol("s", "ipopt", {"x": x, "f": x**2, "g": x**2 + 1},
+                       {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+                        "ipopt.max_resto_iter": 0, "ipopt.max_iter": 30, "error_on_fail": False})
+    solver(x0=3, lbg=-ca.inf, ubg=0.5)  # x^2 + 1 <= 0.5: no x meets it
+    st = solver.stats()
+    assert st["return_status"] == "Maximum_Iterations_Exceeded" and st["iter_count"] < 30
+    assert ipopt_status(st["return_status"], st["iter_count"], 30) == "stalled"
+    assert ipopt_status("Maximum_Iterations_Exceeded", 30, 30) == "max_iter"
+    assert ipopt_status("Solve_Succeeded", 4, 30) == "converged"
+
+
 def test_noise_seeds_are_runs_of_their_own():
     """Each noise realisation is its own term: the seeds differ, and one (case, plant) has
     as many terms as seeds."""
@@ -551,8 +601,10 @@ def test_held_out_plants_are_run_with_the_nominal_model():
     ctrl = get_controller("rsmc", sensors="typical")
     g = np.asarray(shipped_gains("rsmc", plant).vector(ctrl.gain_names))
     case = get_case(1)
-    rms, _, _, _, runs = _validation_figures(ctrl, plant, case, g, [1], TuningConfig(controller="rsmc"), sample=held)
+    rms, _, _, _, runs, rated = _validation_figures(ctrl, plant, case, g, [1], TuningConfig(controller="rsmc"),
+                                                    sample=held)
     assert rms is not None and rms < 10e-6, rms
+    assert [m.status for m in rated] == ["ok"]  # rated at the held-out plant's own limits
     told = simulate_closed_loop(ctrl, held, case, g, seed=1)  # the model = the held-out plant
     w = case.window
     assert np.sqrt(np.mean((told.x[w, 0] - told.x_ref[w]) ** 2)) > 5 * rms

@@ -112,6 +112,8 @@ def run(args: argparse.Namespace) -> int:
     notes = validation_notes(result, cfg)
     for line in notes:
         print(line)
+    for line in validation_warnings(result):
+        print(line, file=sys.stderr)
     print(f"status: {result.status} ({result.message}); {result.iterations} iterations, "
           f"{result.wall_time_s:.1f} s")
     if result.gains is None:
@@ -154,7 +156,7 @@ def validation_table(result, cfg) -> str:
         return "-" if v is None else f"{v:.3f}"
 
     head = (f"{'case':>4}  {'validation cost':>17}  {'RMS [um]':>19}  {'at limit [%]':>15}  {'RMS du [V]':>13}  "
-            f"{'held-out plants':>22}")
+            f"{'held-out plants':>22}  rated (before; after; held out)")
     sub = (f"{'':>4}  {'before':>8} {'after':>8}  {'before':>9} {'after':>9}  {'before':>7} {'after':>7}  "
            f"{'before':>6} {'after':>6}  {'RMS [um]':>11} {'lim [%]':>10}")
     lines = [f"validation on the exact plant, sensors {cfg.sensors}: nominal plant on "
@@ -165,7 +167,8 @@ def validation_table(result, cfg) -> str:
                      f"{um(c.rms_before_m):>9} "
                      f"{um(c.rms_after_m):>9}  {pct(c.at_limit_before):>7} {pct(c.at_limit_after):>7}  "
                      f"{volt(c.du_rms_before_V):>6} {volt(c.du_rms_after_V):>6}  {um(c.held_out_rms_m):>11} "
-                     f"{pct(c.held_out_at_limit):>10}")
+                     f"{pct(c.held_out_at_limit):>10}  {c.status_before}; {c.status_after}; "
+                     f"{'-' if c.held_out_rms_m is None and c.held_out_status == 'ok' else c.held_out_status}")
     return "\n".join(lines)
 
 
@@ -199,6 +202,8 @@ def validation_notes(result, cfg) -> list[str]:
     def words(c) -> str:
         if c.rms_after_m is None:
             return "the tuned gains diverge on it where the start did not"
+        if c.flagged and c.status_before == "ok":
+            return f"the tuned gains' run is rated {c.status_after} where the start's was ok ({c.flags_after})"
         if c.validation_cost_after is not None and c.validation_cost_before is not None:
             return (f"the tuned gains validate worse than the start on the whole case (cost "
                     f"{c.validation_cost_after:.3f} against {c.validation_cost_before:.3f}; RMS "
@@ -207,3 +212,10 @@ def validation_notes(result, cfg) -> list[str]:
                 f"({c.rms_after_m * 1e6:.4g} um against {c.rms_before_m * 1e6:.4g} um)")
 
     return [f"note: case {c.case}: {words(c)}: {missed} miss it; {hint}" for c in result.cases if c.worse]
+
+
+def validation_warnings(result) -> list[str]:
+    """A warning per case whose tuned gains' run is rated other than ok, as the start's was
+    too (then not worse than the start, so written, but not a controller to deploy)."""
+    return [f"warning: case {c.case}: the tuned gains' run is rated {c.status_after}, as the start's was "
+            f"({c.flags_after}): not a controller to deploy" for c in result.cases if c.flagged and not c.worse]

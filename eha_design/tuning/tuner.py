@@ -63,7 +63,7 @@ from ..errors import CaseError, GainsError, interrupted
 from ..controllers.gains import ESTIMATOR_GAINS, GainSet, gain_spec
 from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
 from ..plant.params import PlantParams
-from ..sim.metrics import AT_LIMIT_FLAG, HF_CUTOFF_HZ, HF_FLAG, compute_metrics
+from ..sim.metrics import AT_LIMIT_FLAG, HF_CUTOFF_HZ, HF_FLAG, RunMetrics, compute_metrics
 from ..numeric.cache import FLAGS, compiled_chunk
 from .oracle import NLPOracle
 from .defaults import (CASES, CURRENT_WEIGHT, DU_REF, HF_MAX, HF_WEIGHT, INCREMENT_WEIGHT, TUNE_ADAPTATION,
@@ -329,17 +329,32 @@ class CaseReport:
     held_out_at_limit: float | None = None
     validation_cost_before: float | None = None
     validation_cost_after: float | None = None
+    #: How :mod:`eha_design.sim.metrics` rates the runs (the first rating other than ``"ok"``
+    #: among them, e.g. ``"chattering"``): the start's and the tuned gains' on the nominal
+    #: plant, with the latter's flags in words, and the tuned gains' on the held-out plants.
+    status_before: str = "ok"
+    status_after: str = "ok"
+    flags_after: str = ""
+    held_out_status: str = "ok"
+
+    @property
+    def flagged(self) -> bool:
+        """The tuned gains' runs are rated other than ``"ok"`` (a divergence aside)."""
+        return self.status_after not in ("ok", "diverged")
 
     @property
     def worse(self) -> bool:
         """The tuned gains validate worse than the start: a divergence where the start did
-        not, or a higher validation cost (:func:`run_cost`, the objective the tuner
+        not, a run rated other than ``"ok"`` (chattering, at the limit) where the start's were
+        ok, or a higher validation cost (:func:`run_cost`, the objective the tuner
         minimises, on the exact plant, the whole case and fresh noise seeds), or, without
         validation costs, a larger RMS error."""
         if self.rms_after_m is None:
             return self.rms_before_m is not None
         if self.rms_before_m is None:
             return False
+        if self.flagged and self.status_before == "ok":
+            return True
         if self.validation_cost_before is not None and self.validation_cost_after is not None:
             return self.validation_cost_after > self.validation_cost_before
         return self.rms_after_m > self.rms_before_m
@@ -755,8 +770,13 @@ def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | Non
     # and log10 could not move it anyway.
     tun = [k for k in tun if g0[k] > 0]
     # The optimised loop leaves the held-off update out of the graph (the same values,
-    # a cheaper step); the validation runs ``ctrl``, with it.
-    loop_ctrl = get_controller(config.controller, sensors=profile, **opts, composite=False) if kept else ctrl
+    # a cheaper step), and the load filter while omega_fl stays 0 (the same values, the
+    # derivatives the shipped gains were tuned through, to the bit: vdc_step._filters_next);
+    # the validation runs ``ctrl``, with both.
+    loop_opts = {**({"composite": False} if kept else {}),
+                 **({"load_filter": False} if "omega_fl" in ctrl.gain_names
+                    and g0[ctrl.gain_names.index("omega_fl")] == 0 else {})}
+    loop_ctrl = get_controller(config.controller, sensors=profile, **opts, **loop_opts) if loop_opts else ctrl
     b = _Builder(config, loop_ctrl, g0, tun, adapt, plants, plant)
     x0 = np.concatenate([np.log10(g0[tun]), [0.0] if adapt else []])
     names = tuple(ctrl.gain_names[k] for k in tun) + (("adaptation_scale",) if adapt else ())
@@ -919,9 +939,8 @@ def _run_stage(prob: TuningProblem, f_terms: ca.Function, x: np.ndarray, budget:
         if cb.interrupted or oracle.interrupted or interrupted():
             raise KeyboardInterrupt
         st = solver.stats()
-        status = {"Solve_Succeeded": "converged", "Solved_To_Acceptable_Level": "converged",
-                  "Maximum_Iterations_Exceeded": "max_iter",
-                  "Maximum_WallTime_Exceeded": "max_time"}.get(st["return_status"], st["return_status"])
+        n_it = int(st.get("iter_count", 0))
+        status = ipopt_status(st["return_status"], n_it, budget)
         # IPOPT returns its last iterate; the best feasible one it visited is kept. When
         # none met FEAS_TOL (an infeasible start that IPOPT approaches from outside), the
         # least violating one is kept, never silently the start: the validation then
@@ -931,7 +950,6 @@ def _run_stage(prob: TuningProblem, f_terms: ca.Function, x: np.ndarray, budget:
             x = kept
         if note:
             say(note)
-        n_it = int(st.get("iter_count", 0))
         used += n_it
         budget -= n_it
         if status in ("converged", "max_iter", "max_time") or budget < 2:
@@ -941,6 +959,19 @@ def _run_stage(prob: TuningProblem, f_terms: ca.Function, x: np.ndarray, budget:
         say(f"  IPOPT stopped ({status}); restarting from the best point")
         solver = ca.nlpsol("tune", "ipopt", nlp, {**solver_opts, "ipopt.max_iter": budget})
     return x, status, used
+
+
+def ipopt_status(return_status: str, iterations: int, budget: int) -> str:
+    """IPOPT's return status in the tuner's words: ``converged``, ``max_iter``, ``max_time``,
+    ``stalled`` or IPOPT's own. IPOPT also says "Maximum_Iterations_Exceeded" when it would
+    enter its restoration phase, which is off (``max_resto_iter`` 0), before its budget: no
+    step reduced the limits' violation. That is a stall, restarted from the best point like a
+    failure (measured: a VDC tune from omega_fl 800 rad/s ended "max_iter" after 6 of its 30
+    iterations, chattering; restarted, it ran the 30 and every case validated ok)."""
+    status = {"Solve_Succeeded": "converged", "Solved_To_Acceptable_Level": "converged",
+              "Maximum_Iterations_Exceeded": "max_iter",
+              "Maximum_WallTime_Exceeded": "max_time"}.get(return_status, return_status)
+    return "stalled" if status == "max_iter" and iterations < budget else status
 
 
 def _tune_command(config: TuningConfig, plant: PlantParams) -> str:
@@ -991,7 +1022,8 @@ def _gains_metadata(config: TuningConfig, plant: PlantParams, ctrl: SampledContr
 def _validation_figures(ctrl: SampledController, plant: PlantParams, case: Case, g: np.ndarray,
                         seeds: Sequence[int], config: TuningConfig, sample: PlantParams | None = None) -> tuple:
     """Mean RMS error, at-limit share, RMS voltage increment and :func:`run_cost` over
-    ``seeds`` (``None`` when a run diverged), and the runs. With ``sample`` (a held-out
+    ``seeds`` (``None`` when a run diverged), the runs, and each run's
+    :class:`~eha_design.sim.metrics.RunMetrics` (its rating: ``"ok"``, ``"chattering"``, ...). With ``sample`` (a held-out
     plant) the controller keeps its model, the nominal ``plant``, and ``sample`` is the plant
     it runs on, as in the objective's robust samples and a Monte-Carlo campaign. Told the
     held-out plant as its model instead, the RSMC (whose gains place the piston mode at an
@@ -1001,11 +1033,12 @@ def _validation_figures(ctrl: SampledController, plant: PlantParams, case: Case,
 
     runs = [simulate_closed_loop(ctrl, sample or plant, case, g, plant_nominal=plant, seed=sd, jit=config.jit)
             for sd in seeds]
-    if any(r.diverged for r in runs):
-        return None, None, None, None, runs
     true = case.true_plant(sample or plant)
+    rated = [compute_metrics(r, case, plant=true) for r in runs]  # the effort flags at the true plant's limits
+    if any(r.diverged for r in runs):
+        return None, None, None, None, runs, rated
     u_max = true.u_max
-    rms = [compute_metrics(r, case).rms_error_m for r in runs]
+    rms = [m.rms_error_m for m in rated]
     eff = [effort_metrics(r, case, u_max) for r in runs]
     A = float(np.max(np.abs(case.reference[:, 0])))
     win = ca.DM(case.window.astype(float)).T
@@ -1015,7 +1048,12 @@ def _validation_figures(ctrl: SampledController, plant: PlantParams, case: Case,
                       i_rel_ms=(e["i_rms_A"] / true.i_max) ** 2)
              for rm, r, e in zip(rms, runs, eff)]
     return (float(np.mean(rms)), float(np.mean([e["at_limit_fraction"] for e in eff])),
-            float(np.mean([e["du_rms_V"] for e in eff])), float(np.mean(costs)), runs)
+            float(np.mean([e["du_rms_V"] for e in eff])), float(np.mean(costs)), runs, rated)
+
+
+def _first_flag(rated: Sequence[RunMetrics]) -> RunMetrics | None:
+    """The first run rated other than ``"ok"`` (diverged, chattering, at the limit ...), or ``None``."""
+    return next((m for m in rated if m.status != "ok"), None)
 
 
 def _validate(config: TuningConfig, prob: TuningProblem, plant: PlantParams, g_begin: np.ndarray,
@@ -1033,18 +1071,26 @@ def _validate(config: TuningConfig, prob: TuningProblem, plant: PlantParams, g_b
         """Case ``cnum``'s report and what it violates."""
         problems: list[str] = []
         case = get_case(cnum)
-        rb, lb, db, cb, _ = _validation_figures(ctrl, plant, case, g_begin, seeds, config)
-        ra, la, da, ca_, after = _validation_figures(ctrl, plant, case, g_final, seeds, config)
-        h_rms, h_lim = [], []
+        rb, lb, db, cb, _, rated_before = _validation_figures(ctrl, plant, case, g_begin, seeds, config)
+        ra, la, da, ca_, after, rated = _validation_figures(ctrl, plant, case, g_final, seeds, config)
+        h_rms, h_lim, h_flag = [], [], None
         for hp in held_out:
-            r_, l_, _, _, _ = _validation_figures(ctrl, plant, case, g_final, seeds[:1], config, sample=hp)
+            r_, l_, _, _, _, h_rated = _validation_figures(ctrl, plant, case, g_final, seeds[:1], config, sample=hp)
             h_rms.append(math.inf if r_ is None else r_)
             h_lim.append(math.inf if l_ is None else l_)
+            h_flag = h_flag or _first_flag(h_rated)
         idx = k * per_case  # the nominal plant's first seed's term of this case
+        # (a run that chatters or sits at the bus is not one to deploy, however low its error:
+        # measured, a tune from omega_fl 800 rad/s gave Case 3 9.7 um, chattering, and wrote it
+        # without a word before the ratings were compared)
+        flag, flag_before = _first_flag(rated), _first_flag(rated_before)
         report = CaseReport(cnum, float(cost_start_terms[idx]), float(cost_final_terms[idx]), rb, ra,
                             lb, la, db, da,
                             None if not h_rms or not np.isfinite(max(h_rms)) else max(h_rms),
-                            None if not h_lim or not np.isfinite(max(h_lim)) else max(h_lim), cb, ca_)
+                            None if not h_lim or not np.isfinite(max(h_lim)) else max(h_lim), cb, ca_,
+                            flag_before.status if flag_before else "ok", flag.status if flag else "ok",
+                            f"seed {flag.seed}: {'; '.join(flag.flags)}" if flag else "",
+                            h_flag.status if h_flag else "ok")
         if ra is None:
             bad = next(r for r in after if r.diverged)
             return report, [f"case {cnum} diverged on the exact plant ({bad.message})"]
