@@ -82,6 +82,22 @@ def test_the_default_tuning_is_the_shipped_recipe(name):
     assert _tune_command(TuningConfig(controller=name), PLANT) == recorded
 
 
+@pytest.mark.parametrize("name", ["vdc", "pid", "rsmc"])
+def test_the_shipped_gains_are_what_their_recorded_command_makes(name):
+    """The recorded command (the default tuning, test above) run again gives the shipped file's
+    gains to the bit. The tuner follows the last bits of its gradients, so this fails when a
+    change alters the loop's arithmetic however slightly (measured: the load filter's split
+    graph, the same values at omega_fl = 0, moved the VDC's lambda from 125.5 to 110.4 and
+    Case 2 from 0.660 to 0.746 um); then the file must be re-made, or the old graph kept."""
+    from eha_design.tuning.tuner import TuningConfig, tune
+
+    shipped = shipped_gains(name, PLANT)
+    r = tune(TuningConfig(controller=name), PLANT)
+    assert r.gains is not None, r.message
+    assert r.gains.values == shipped.values, {k: (v, r.gains.values.get(k)) for k, v in shipped.values.items()
+                                              if r.gains.values.get(k) != v}
+
+
 def test_vdc_case5_meets_its_target_under_typical_sensors():
     """The issue's Case 5 target for the shipped VDC, typical sensors, a fresh noise seed:
     RMS <= 5 um over the last 2 s, and every estimate the reference excites

@@ -57,7 +57,7 @@ def _defaults(parameters, subsystems) -> dict[str, float]:
 
 def vdc_controller(*, Ts: float = TS_DEFAULT, derivatives: str = "filter", design: str | None = None,
                    dead_zone_compensation: bool = True, friction_velocity: str = "desired",
-                   composite: bool = True, fit_velocity: str = "reading") -> SampledController:
+                   composite: bool = True, fit_velocity: str = "reading", load_filter: bool = True) -> SampledController:
     """The adaptive VDC controller of ``design`` (default: the seed's ``eha5``).
 
     Parameters
@@ -80,6 +80,11 @@ def vdc_controller(*, Ts: float = TS_DEFAULT, derivatives: str = "filter", desig
         sensor, the encoder's central difference two samples late
         (:mod:`eha_design.numeric.vdc_step`). :func:`eha_design.controllers.get_controller`
         takes ``"encoder"`` for a sensor profile that does not measure ``v_e``.
+    load_filter : bool
+        ``False`` builds the step without the measured load's own command filter
+        (:func:`eha_design.numeric.vdc_step._filters_next`; its states are carried unchanged,
+        ``omega_fl`` ignored): the same values as ``omega_fl = 0``, in the graph the shipped
+        gains were tuned through; the tuner optimises it while ``omega_fl`` is held at 0.
     """
     if derivatives not in DERIVATIVE_MODES:
         raise ControllerError(f"derivatives = {derivatives!r} must be one of {', '.join(DERIVATIVE_MODES)}")
@@ -91,7 +96,7 @@ def vdc_controller(*, Ts: float = TS_DEFAULT, derivatives: str = "filter", desig
         raise ControllerError(f"fit_velocity = {fit_velocity!r} must be one of {', '.join(FIT_VELOCITIES)}")
     # from the on-disk cache when it holds this build (no SymPy then), else derived and stored
     fns = vdc_functions(design, derivatives, float(Ts), bool(dead_zone_compensation), friction_velocity,
-                        bool(composite), fit_velocity)
+                        bool(composite), fit_velocity, bool(load_filter))
     init, layouts = fns["init"], vdc_layouts(fns)
 
     def initial_state(q: np.ndarray, g: np.ndarray, y0: np.ndarray, r0: np.ndarray) -> np.ndarray:
@@ -103,7 +108,7 @@ def vdc_controller(*, Ts: float = TS_DEFAULT, derivatives: str = "filter", desig
                              options={"derivatives": derivatives, "design": design or "eha5",
                                       "dead_zone_compensation": bool(dead_zone_compensation),
                                       "friction_velocity": friction_velocity, "composite": bool(composite),
-                                      "fit_velocity": fit_velocity},
+                                      "fit_velocity": fit_velocity, "load_filter": bool(load_filter)},
                              aux={"initial_state": init, "required_chain": fns["chain"], "layouts": layouts,
                                   # the estimates of each subsystem (the estimates figure's panels)
                                   "estimate_groups": tuple((s, tuple(f"{p}_hat" for p in ps))

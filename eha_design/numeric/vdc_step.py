@@ -175,9 +175,10 @@ class _Builder:
     (laid out by :func:`vdc_layouts`) and the map from the derivation's symbols to them."""
 
     def __init__(self, der: Derivation, mode: str, Ts: float, dead_zone_comp: bool, friction_velocity: str,
-                 composite: bool, fit_velocity: str = "reading"):
+                 composite: bool, fit_velocity: str = "reading", load_filter: bool = True):
         self.der, self.mode, self.Ts, self.dzc = der, mode, Ts, dead_zone_comp
         self.fv, self.with_composite, self.fit_velocity = friction_velocity, composite, fit_velocity
+        self.with_load_filter = load_filter
         self.params = der.design.parameters
         self.layouts = vdc_layouts(der)
         lc = self.layouts["c"]
@@ -457,6 +458,8 @@ def _required_rate(b: _Builder, s: Subsystem, k_th: int, out: _Laws, ydot: ca.SX
     out.rates_exact.append(dr)
     if b.mode == "exact":
         return dr
+    if not b.with_load_filter:
+        return b.C(f"d{s.required}_f")
     return ca.if_else(b.G("omega_fl") > 0, b.C(f"d{s.required}_f") + b.C(f"d{s.required}_fl"), b.C(f"d{s.required}_f"))
 
 
@@ -507,12 +510,24 @@ def _filters_next(b: _Builder, laws: "_Laws") -> list:
     Case 3 (shipped gains, typical), the controller's load reading replaced by the load
     low-passed at 60 Hz without lag (not causal): 10.83 um at 38.1 A RMS against 13.70 um at
     62.5 A; a causal low-pass of the reading itself, lag included, was worse on both (at 200 Hz:
-    15.89 um, 61.7 A). ``omega_fl = 0`` (the default): one filter, as before."""
+    15.89 um, 61.7 A). ``omega_fl = 0`` (the default): one filter, as before.
+
+    Built without the load filter (``load_filter=False``: the tuner's loop while ``omega_fl``
+    is held at 0) the load's filters are carried unchanged and the one filter is the graph
+    of before the load filter existed, operation for operation. The same values as with it
+    at ``omega_fl = 0``, but not the same derivatives to the last bit (the reverse sweep sums
+    in another order), and the tuner follows the last bits: measured, the shipped VDC's
+    recorded command gave lambda 110.4 instead of its 125.5 through the split graph."""
     levels = b.der.design.subsystems[1:]
-    on = b.G("omega_fl") > 0
     xs, dxs = sp.symbols("xs dxs", real=True)
     rs, ws = sp.symbols("rs ws", real=True)
     nx, ndx = filter_step(xs, dxs, rs, ws, sp.Float(b.Ts))
+    if not b.with_load_filter:
+        main = [v for s, r_i in zip(levels, laws.required)
+                for v in to_casadi([nx, ndx], {xs: b.C(f"{s.required}_f"), dxs: b.C(f"d{s.required}_f"),
+                                               rs: r_i, ws: b.G("omega_f")})]
+        return main + [b.C(f"{n}{s.required}_fl") for s in levels for n in ("", "d")]
+    on = b.G("omega_fl") > 0
     main, load = [], []
     for s, r_i, l_i in zip(levels, laws.required, laws.load_parts):
         main += to_casadi([nx, ndx], {xs: b.C(f"{s.required}_f"), dxs: b.C(f"d{s.required}_f"),
@@ -577,12 +592,12 @@ def _any(flags: list) -> ca.SX:
 
 @lru_cache(maxsize=None)
 def build_vdc_step(design_spec: str | None, mode: str, Ts: float, dead_zone_comp: bool, friction_velocity: str,
-           composite: bool = True, fit_velocity: str = "reading"):
+           composite: bool = True, fit_velocity: str = "reading", load_filter: bool = True):
     der = derive(load_design(design_spec))
     if der.design.control_input != model.u_e:
         raise ControllerError(f"design {der.design.name!r}: the VDC controller drives the motor voltage; "
                               f"its control input is {der.design.control_input}")
-    b = _Builder(der, mode, Ts, dead_zone_comp, friction_velocity, composite, fit_velocity)
+    b = _Builder(der, mode, Ts, dead_zone_comp, friction_velocity, composite, fit_velocity, load_filter)
     step, chain, load_parts = _build(b)
     theta_fun = casadi_function("vdc_theta_nominal", [("q", model.PARAMS)],
                                 [("theta", [p.theta for p in der.design.parameters])])
@@ -612,9 +627,9 @@ def _initial_state_function(b: _Builder, chain: ca.Function, load_parts: ca.Func
     c_start = _stack(lc, {"theta_hat": [th], "filters": [ca.DM.zeros(nf)], **rest})
     req, rates = chain(c_start, y0, r0, g, q)
     # (with omega_fl > 0 the load's part starts in its own filter, at rest: the load's rate is 0 at t = 0)
-    on = g[lg.index("omega_fl")] > 0
-    load = ca.if_else(on, load_parts(c_start, y0, r0, g, q), 0)
     nl = nf // 4
+    on = g[lg.index("omega_fl")] > 0
+    load = ca.if_else(on, load_parts(c_start, y0, r0, g, q), 0) if b.with_load_filter else ca.DM.zeros(nl)
     filt = ([v for j in range(nl) for v in (req[j] - load[j], rates[j])]
             + [v for j in range(nl) for v in (load[j], 0)])
     # The prediction filters start at rest: a first sample the plant did not spend at
