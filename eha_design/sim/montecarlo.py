@@ -26,7 +26,7 @@ import io
 import json
 import math
 import time
-from contextlib import contextmanager, suppress
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping, Sequence
@@ -553,14 +553,7 @@ def dask_client(scheduler: str | None = None, workers: int = 2) -> Iterator[Any]
                                    dashboard_address="127.0.0.1:0",  # a free port: no clash with other clusters
                                    silence_logs=logging.ERROR, local_directory=scratch)
         with Client(cluster) as client:
-            try:
-                yield client
-            finally:
-                # The workers go first, while the scheduler still answers: closed with it, a
-                # worker's heartbeat could reach it as it closed and log a traceback (seen once,
-                # a Ctrl-C in a test run under load). With suppress: shutting down goes on.
-                with suppress(Exception):
-                    client.retire_workers(close_workers=True)
+            yield client
     finally:
         if cluster is not None:
             cluster.close()
