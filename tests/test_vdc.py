@@ -214,3 +214,30 @@ def test_the_load_filter_band_limits_the_rates_of_the_measured_load():
     w = case.window
     i_rms = {k: float(np.sqrt(np.mean(tr.x[w, 4] ** 2))) for k, tr in runs.items()}
     assert i_rms[80.0] < 0.5 * i_rms[0.0], i_rms
+
+
+def test_the_step_built_without_the_load_filter_is_the_same_loop_at_omega_fl_0():
+    """``load_filter=False`` (the tuner's loop while ``omega_fl`` stays 0) gives the full
+    controller's run at ``omega_fl = 0`` to the bit, and ignores ``omega_fl`` (its filters'
+    states carried unchanged); its graph is what the shipped gains were tuned through
+    (``test_shipped_gains``: their recorded commands made again)."""
+    from eha_design.controllers import get_controller, shipped_gains
+    from eha_design.sim.cases import get_case
+    from eha_design.sim.simulation import simulate_closed_loop
+
+    plant = builtin_plant()
+    case = get_case(3).truncated(0.3)
+    g = shipped_gains("vdc")
+    full = get_controller("vdc", sensors="typical")
+    bare = get_controller("vdc", sensors="typical", load_filter=False)
+    assert bare.state_names == full.state_names and bare.gain_names == full.gain_names
+    assert bare.options["load_filter"] is False and full.options["load_filter"] is True
+
+    def run(ctrl, fl):
+        return simulate_closed_loop(ctrl, plant, case, g.replace(omega_fl=fl).vector(ctrl.gain_names),
+                                    sensors="typical", seed=0)
+
+    a, b = run(full, 0.0), run(bare, 0.0)
+    assert np.array_equal(a.x, b.x) and np.array_equal(a.u, b.u)
+    assert np.array_equal(run(bare, 250.0).u, b.u)  # omega_fl ignored
+    assert not np.array_equal(run(full, 250.0).u, a.u)  # ... where the full controller uses it
