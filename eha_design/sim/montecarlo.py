@@ -551,7 +551,11 @@ def dask_client(scheduler: str | None = None, workers: int = 2) -> Iterator[Any]
                                                  "temporary-directory": scratch}):
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                    dashboard_address="127.0.0.1:0",  # a free port: no clash with other clusters
-                                   silence_logs=logging.ERROR, local_directory=scratch)
+                                   # Only CRITICAL: what goes wrong in a campaign comes back through
+                                   # its futures (raised here, or a sample's row); what Dask logged at
+                                   # ERROR here was its own shutdown (seen once: a worker's heartbeat
+                                   # to the closing scheduler, a traceback after a Ctrl-C under load).
+                                   silence_logs=logging.CRITICAL, local_directory=scratch)
         with Client(cluster) as client:
             yield client
     finally:
