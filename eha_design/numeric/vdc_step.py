@@ -522,18 +522,18 @@ def _filters_next(b: _Builder, laws: "_Laws") -> list:
     xs, dxs = sp.symbols("xs dxs", real=True)
     rs, ws = sp.symbols("rs ws", real=True)
     nx, ndx = filter_step(xs, dxs, rs, ws, sp.Float(b.Ts))
-    if not b.with_load_filter:
-        main = [v for s, r_i in zip(levels, laws.required)
-                for v in to_casadi([nx, ndx], {xs: b.C(f"{s.required}_f"), dxs: b.C(f"d{s.required}_f"),
-                                               rs: r_i, ws: b.G("omega_f")})]
-        return main + [b.C(f"{n}{s.required}_fl") for s in levels for n in ("", "d")]
     on = b.G("omega_fl") > 0
     main, load = [], []
     for s, r_i, l_i in zip(levels, laws.required, laws.load_parts):
+        x_l, dx_l = b.C(f"{s.required}_fl"), b.C(f"d{s.required}_fl")
+        if b.with_load_filter:
+            load += to_casadi([nx, ndx], {xs: x_l, dxs: dx_l, rs: ca.if_else(on, l_i, 0),
+                                          ws: ca.if_else(on, b.G("omega_fl"), b.G("omega_f"))})
+            r_i = ca.if_else(on, r_i - l_i, r_i)
+        else:
+            load += [x_l, dx_l]
         main += to_casadi([nx, ndx], {xs: b.C(f"{s.required}_f"), dxs: b.C(f"d{s.required}_f"),
-                                      rs: ca.if_else(on, r_i - l_i, r_i), ws: b.G("omega_f")})
-        load += to_casadi([nx, ndx], {xs: b.C(f"{s.required}_fl"), dxs: b.C(f"d{s.required}_fl"),
-                                      rs: ca.if_else(on, l_i, 0), ws: ca.if_else(on, b.G("omega_fl"), b.G("omega_f"))})
+                                      rs: r_i, ws: b.G("omega_f")})
     return main + load
 
 

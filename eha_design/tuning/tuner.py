@@ -1029,8 +1029,6 @@ def _validation_figures(ctrl: SampledController, plant: PlantParams, case: Case,
     held-out plant as its model instead, the RSMC (whose gains place the piston mode at an
     absolute ``omega_h``) chattered on both held-out plants of Case 1 (58.6 and 144.7 um),
     where with its nominal model it tracked them to 2.87 and 2.99 um."""
-    from ..sim.metrics import effort_metrics
-
     runs = [simulate_closed_loop(ctrl, sample or plant, case, g, plant_nominal=plant, seed=sd, jit=config.jit)
             for sd in seeds]
     true = case.true_plant(sample or plant)
@@ -1038,17 +1036,15 @@ def _validation_figures(ctrl: SampledController, plant: PlantParams, case: Case,
     if any(r.diverged for r in runs):
         return None, None, None, None, runs, rated
     u_max = true.u_max
-    rms = [m.rms_error_m for m in rated]
-    eff = [effort_metrics(r, case, u_max) for r in runs]
     A = float(np.max(np.abs(case.reference[:, 0])))
     win = ca.DM(case.window.astype(float)).T
     # (the chatter term only where it is weighted: run_cost leaves it out at weight 0)
-    costs = [run_cost((rm / A) ** 2, float(np.mean((r.u / u_max) ** 2)), e["du_rms_V"] ** 2, config,
+    costs = [run_cost((m.rms_error_m / A) ** 2, float(np.mean((r.u / u_max) ** 2)), m.du_rms_V ** 2, config,
                       hf_rel_ms=float(hf_relative(ca.DM(r.u).T, win, case.Ts, u_max)) if config.hf_weight else 0.0,
-                      i_rel_ms=(e["i_rms_A"] / true.i_max) ** 2)
-             for rm, r, e in zip(rms, runs, eff)]
-    return (float(np.mean(rms)), float(np.mean([e["at_limit_fraction"] for e in eff])),
-            float(np.mean([e["du_rms_V"] for e in eff])), float(np.mean(costs)), runs, rated)
+                      i_rel_ms=(m.i_rms_A / true.i_max) ** 2)
+             for m, r in zip(rated, runs)]
+    return (float(np.mean([m.rms_error_m for m in rated])), float(np.mean([m.at_limit_fraction for m in rated])),
+            float(np.mean([m.du_rms_V for m in rated])), float(np.mean(costs)), runs, rated)
 
 
 def _first_flag(rated: Sequence[RunMetrics]) -> RunMetrics | None:
