@@ -80,7 +80,8 @@ def test_mixed_timebases_are_why_the_loop_is_discrete(plant):
 def test_controller_system_signals_and_params(plant):
     pid = get_controller("pid")
     csys = controller_system(pid, None, plant)
-    assert csys.isdtime() and csys.dt == pid.Ts
+    # discrete, at the controller's sample period (python-control's timebase; no clock is read)
+    assert csys.isdtime() and control.timebase(csys) == pid.Ts
     assert csys.input_labels == ["x_e", "v_e", "P_e", "w_e", "i_e", "F_e",
                                  "x_ed", "dx_ed", "ddx_ed", "d3x_ed", "d4x_ed", "d5x_ed"]
     assert csys.output_labels == ["u_e"]
