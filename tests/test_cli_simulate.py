@@ -217,3 +217,25 @@ def test_the_figures_process_needs_no_casadi():
             "eha_design.plant.params, eha_design.cli.simulate; print('casadi' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--case", "1", "--controller", "nosuch"], "invalid choice: 'nosuch'"),
+    (["--case", "1", "--duration", "nan"], "'nan' is not a finite number"),
+    (["--case"], "expected one argument"),
+])
+def test_bad_arguments_are_one_line_too(args, words):
+    """The argument parser's refusals: one line (no usage block), naming the argument and
+    pointing to the command's help, exit 2."""
+    r = _cli(*args)
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("eha-design simulate: error: "), r.stderr
+    assert words in lines[0] and lines[0].endswith("(see eha-design simulate --help)")
+
+
+def test_an_unknown_flag_is_one_line():
+    """(argparse leaves unknown flags to the top-level parser: its name, its help.)"""
+    r = _cli("--no-such-flag")
+    assert r.returncode == 2 and r.stderr.strip() == (
+        "eha-design: error: unrecognized arguments: --no-such-flag (see eha-design --help)"), r.stderr

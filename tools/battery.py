@@ -911,17 +911,16 @@ def _run(argv, cwd, env, timeout, interrupt=None, tmp=None):
     return rc, "".join(out), "".join(err), leftovers, note, time.monotonic() - t0
 
 
-ARGPARSE_ERROR = re.compile(r"^eha-design( [a-z]+)?: error: ")
+#: The refusal line: ``eha-design: error: ...``, or ``eha-design COMMAND: error: ...`` from
+#: the argument parser (one line too: the CLI's parser does not print its usage block).
+ERROR_LINE = re.compile(r"^eha-design( [a-z-]+)?: error: ")
 
 
 def _one_line(stderr: str) -> tuple[str | None, str | None]:
     """(the error line, or None and why not) of a bad-input stderr."""
     lines = [line for line in stderr.splitlines() if line.strip()]
-    if len(lines) == 1 and lines[0].startswith("eha-design: error: "):
+    if len(lines) == 1 and ERROR_LINE.match(lines[0]):
         return lines[0], None
-    if lines and lines[0].startswith("usage: eha-design") and ARGPARSE_ERROR.match(lines[-1]) \
-            and all(line.startswith(" ") for line in lines[1:-1]):
-        return lines[-1], None  # argparse: its usage block, then one error line
     return None, f"stderr is not one error line: {lines[:4]!r}{' ...' if len(lines) > 4 else ''}"
 
 

@@ -33,7 +33,14 @@ def build_parser() -> argparse.ArgumentParser:
     # argparse (and re) only now: until main() runs, an interrupt is Python's traceback
     import argparse
 
-    parser = argparse.ArgumentParser(
+    class OneLineParser(argparse.ArgumentParser):
+        """Bad arguments are one line, like every other bad input (argparse prints the whole
+        usage first), and point to the command's help."""
+
+        def error(self, message: str):
+            self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+    parser = OneLineParser(
         prog="eha-design",
         description="Adaptive Virtual Decomposition Control of electro-hydrostatic actuators: "
         "symbolic model, machine-checked stability proof, simulation, tuning, code export.",

@@ -1,0 +1,78 @@
+"""The parameter-only part of a per-sample function, computed once instead of every sample.
+
+A sampled controller's step recomputes, at every sample, values that depend only on its
+gains and the plant's nominal parameters: the discrete filters' coefficients
+``exp(-omega Ts)``, ``1/A_e``, ``V_p/(k3 k5)`` and the like (VDC, filter derivatives: 21 of
+its 25 ``exp`` and 235 of its 2 015 operations). An embedded engineer computes those once,
+when the gains are loaded. :func:`split_parametric` does it for any SX function:
+``f(x..., par...) = core(x..., par..., prep(par...))``, the same operations on the same
+operands in the same order (CasADi's ``extract_parametric``), so the same bits.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+
+
+@dataclass(frozen=True)
+class Split:
+    """``f`` as ``core(*args, prep(*args[-n_par:]))``.
+
+    Attributes
+    ----------
+    core : casadi.Function
+        ``f``'s inputs and one more, ``hoisted``: ``f``'s outputs.
+    prep : casadi.Function
+        ``f``'s last ``n_par`` inputs -> ``hoisted`` (a column; empty when nothing is parameter-only).
+    n_par : int
+        How many trailing inputs of ``f`` are parameters.
+    """
+
+    core: ca.Function
+    prep: ca.Function
+    n_par: int
+
+    @property
+    def n_hoisted(self) -> int:
+        return self.prep.size1_out(0)
+
+
+def split_parametric(f: ca.Function, n_par: int) -> Split:
+    """Split ``f`` (an SX function) at its last ``n_par`` inputs, the parameters.
+
+    Raises ``TypeError`` for a function that is not SX (an MX graph has no scalar operations
+    to move).
+    """
+    if not f.is_a("SXFunction"):
+        raise TypeError(f"{f.name()}: only an SX function can be split (got {f.class_name()})")
+    args = f.sx_in()
+    par = list(args[len(args) - n_par:])
+    core_out, hoisted, exprs = ca.extract_parametric(f.call(args), par)
+    h = ca.vertcat(*hoisted) if hoisted else ca.SX(0, 1)
+    e = ca.vertcat(*exprs) if exprs else ca.SX(0, 1)
+    core = ca.Function(f"{f.name()}_core", [*args, h], core_out, [*f.name_in(), "hoisted"], f.name_out())
+    prep = ca.Function(f"{f.name()}_prep", par, [e], f.name_in()[len(args) - n_par:], ["hoisted"])
+    return Split(core, prep, n_par)
+
+
+def hoisted_mapaccum(f: ca.Function, n: int, n_par: int, name: str | None = None) -> ca.Function:
+    """``f.mapaccum(n)`` (the first input and output accumulated), with the last ``n_par``
+    inputs broadcast as single columns and ``f``'s parameter-only part computed once per
+    call rather than once per sample. An MX ``f`` gets the plain loop, its broadcast inputs
+    repeated."""
+    name = name or f"{f.name()}_chunk"
+    n_map = f.n_in() - 1 - n_par
+    x0 = ca.MX.sym("x0", f.sparsity_in(0))
+    cols = [ca.MX.sym(f.name_in(1 + j), f.size1_in(1 + j), n * f.size2_in(1 + j)) for j in range(n_map)]
+    par = [ca.MX.sym(f.name_in(1 + n_map + j), f.sparsity_in(1 + n_map + j)) for j in range(n_par)]
+    if f.is_a("SXFunction"):
+        s = split_parametric(f, n_par)
+        loop, extra = s.core.mapaccum(n), [s.prep(*par)] if n_par else []
+    else:
+        loop, extra = f.mapaccum(n), []
+    rep = [ca.repmat(a, 1, n) for a in [*par, *extra]]
+    out = loop(x0, *cols, *rep)
+    out = out if isinstance(out, (list, tuple)) else [out]
+    return ca.Function(name, [x0, *cols, *par], list(out), f.name_in(), f.name_out())
