@@ -111,7 +111,7 @@ def test_object_has_no_writable_globals_and_calls_only_libc_and_libm(c_dir, tmp_
     writable = [r for r in rows if len(r) == 3 and r[1] in "bBdDcCgGsS"]
     assert writable == []  # no global mutable state (the name tables are const char arrays)
     undefined = {r[1] for r in rows if len(r) == 2 and r[0] == "U"}
-    assert undefined <= {"exp", "tanh", "sqrt", "fmin", "fmax", "fabs", "strcmp", "memcpy", "memset"}
+    assert undefined <= {"exp", "tanh", "sqrt", "fmin", "fmax", "fabs", "strcmp", "memcmp", "memcpy", "memset"}
     assert not undefined & {"malloc", "calloc", "realloc", "free"}
 
 
@@ -280,6 +280,59 @@ def test_c_initial_state_and_retuned_step_equal_the_controller(clib, bundle):
         status, u = ctl.step(y0, r0)
         u_py, c1, _ = ctrl.step(c0, y0, r0, g, q)
         assert status == 0 and u == float(u_py) and np.array_equal(ctl.c, np.asarray(c1).ravel())
+
+
+@needs_gcc
+def test_c_step_prepares_again_when_the_params_change_after_init(clib, bundle):
+    """The C step computes its parameter-only values once (eha_vdc_prepare_casadi); gains
+    or plant values changed between steps, without init, must be used from that step on:
+    each step equals the controller's own step with the params of that moment, bit for bit."""
+    ctrl = bundle.controller
+    rng = np.random.default_rng(5)
+    ctl = clib()
+    y, r = np.array([0.001, 0.01, 2e6, 30.0, 4.0, 500.0]), np.array([0.001, 0.02, 0.5, 1.0, 10.0, 100.0])
+    assert ctl.init(y, r) == 0
+    g, q = bundle.g.copy(), bundle.q.copy()
+    c = np.asarray(ctrl.initial_state(q, g, y, r)).ravel()
+    free = np.array([n[:2] not in ("a_", "b_") for n in ctrl.gain_names])  # keep the bounds
+    for k in range(6):
+        if k in (2, 4):  # a gain, then a plant value, changed under the running controller
+            g = np.where(free, g * (1 + 0.1 * rng.uniform(-1, 1, g.size)), g)
+            ctl.set_params(g=g)
+        if k == 4:
+            q = q * 1.05
+            ctl.set_params(q=q)
+        status, u = ctl.step(y, r)
+        u_py, c, _ = ctrl.step(c, y, r, g, q)
+        c = np.asarray(c).ravel()
+        assert status == 0 and u == float(u_py) and np.array_equal(ctl.c, c), k
+
+
+def test_the_c_step_split_performs_the_steps_operations_and_no_others(bundle):
+    """check_split refuses a split that is not the step: one operation dropped from the
+    per-sample part (its output taken as is), or a part that computes another value."""
+    import casadi as ca
+
+    from eha_design.export.consistent import check_split, split_step
+    from eha_design.export.spec import ExportError
+    from eha_design.numeric.hoist import Split
+
+    split = bundle.split
+    pts = [(np.asarray(bundle.initial_state(np.zeros(6), np.zeros(6), bundle.g, bundle.q)).ravel(),
+            np.zeros(6), np.zeros(6), bundle.g, bundle.q)]
+    check_split(bundle.step, split, pts)  # the real one passes
+    assert split.n_hoisted > 0 and split.core.n_instructions() < bundle.step.n_instructions()
+    args = split.core.sx_in()
+    out = split.core.call(args)
+    more = ca.Function("core", args, [ca.sin(out[0]), *out[1:]])  # one operation more
+    with pytest.raises(ExportError, match="changed the operations"):
+        check_split(bundle.step, Split(more, split.prep, 2), pts)
+    p_args = split.prep.sx_in()
+    h = split.prep.call(p_args)[0]
+    swapped = ca.Function("prep", p_args, [h[::-1]])  # the same operations, values mislaid
+    with pytest.raises(ExportError, match="gives another output"):
+        check_split(bundle.step, Split(split.core, swapped, 2), pts)
+    assert split_step(bundle.step, "x").core.name() == "x_step_casadi"
 
 
 @needs_gcc

@@ -2,9 +2,10 @@
 
 Stages (acados_template-style; :mod:`eha_design.export.pipeline` runs them in order):
 
-* :func:`generate_functions` - CasADi's code generator writes the step and initial-state
-  functions (``eha_vdc_step_casadi``, ``eha_vdc_initial_state_casadi``) to one C file and
-  its header; the text is returned, nothing is written.
+* :func:`generate_functions` - CasADi's code generator writes the step (in its two parts,
+  ``eha_vdc_prepare_casadi`` and ``eha_vdc_step_casadi``) and the initial-state function
+  (``eha_vdc_initial_state_casadi``) to one C file and its header; the text is returned,
+  nothing is written.
 * :func:`render` - from the JSON description (:func:`eha_design.export.pipeline.describe`)
   and that text, every file of the library: ``eha_vdc.h``, ``eha_vdc.c``, ``check.c``,
   ``bench.c``, ``Makefile``, ``README.md``; returned as ``{name: bytes}``.
@@ -184,9 +185,9 @@ def render(desc: Mapping, casadi_sources: Mapping[str, str]) -> dict[str, bytes]
         options=", ".join(f"{k}={v}" for k, v in desc["controller"]["options"].items()),
         gains=_c_comment(desc["sources"]["gains"]), plant=_c_comment(desc["sources"]["plant"]),
         Ts=_c_double(desc["controller"]["Ts"]), casadi_base=base,
-        step_fn=fun["step"]["name"], init_fn=fun["initial_state"]["name"],
+        step_fn=fun["step"]["name"], init_fn=fun["initial_state"]["name"], prep_fn=fun["prepare"]["name"],
         tol=f"{desc['check']['tolerance']:.1e}", u_floor=_c_double(desc["check"]["u_floor"]),
-        **{k: sz[k] for k in ("ny", "nr", "ng", "nq", "nc", "nlog")},
+        **{k: sz[k] for k in ("ny", "nr", "ng", "nq", "nc", "nlog", "nprep")},
         name_len=1 + max(len(n) for names in sig.values() for n in names),
     )
     L = f"{P}_NAME_LEN"
@@ -199,7 +200,8 @@ def render(desc: Mapping, casadi_sources: Mapping[str, str]) -> dict[str, bytes]
         "log_table": _name_table(f"{prefix}_log_names", f"{P}_NLOG", sig["log"], L),
     }
     work = {f"{role}_sz_{k}": max(1, int(fun[name][f"sz_{k}"]))
-            for role, name in (("step", "step"), ("init", "initial_state")) for k in ("arg", "res", "iw", "w")}
+            for role, name in (("step", "step"), ("init", "initial_state"), ("prep", "prepare"))
+            for k in ("arg", "res", "iw", "w")}
     header = _fill(
         _HEADER, **common,
         y_macros=_index_macros(P, "Y", sig["y"], [units["y"].get(n, "") for n in sig["y"]]),

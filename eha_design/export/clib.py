@@ -25,7 +25,9 @@ def _structs(sizes: dict) -> tuple[type, type]:
         _fields_ = [("c", ctypes.c_double * sizes["nc"]), ("c_init", ctypes.c_double * sizes["nc"]),
                     ("log", ctypes.c_double * sizes["nlog"]), ("u", ctypes.c_double),
                     ("fault", ctypes.c_uint), ("fault_latched", ctypes.c_uint),
-                    ("n_steps", ctypes.c_ulong), ("n_faults", ctypes.c_ulong), ("initialized", ctypes.c_int)]
+                    ("n_steps", ctypes.c_ulong), ("n_faults", ctypes.c_ulong), ("initialized", ctypes.c_int),
+                    ("prepared", ctypes.c_double * sizes["nprep"]), ("prepared_g", ctypes.c_double * sizes["ng"]),
+                    ("prepared_q", ctypes.c_double * sizes["nq"])]
 
     return Params, State
 

@@ -3,7 +3,15 @@
 The controller is built exactly as the simulation builds it
 (:func:`eha_design.controllers.get_controller`), and the exported step function is that
 controller's own ``step``: the same CasADi instruction list under a systematic name
-(``eha_vdc_step_casadi``), checked instruction by instruction, so nothing is retyped.
+(``eha_vdc_step_casadi`` in the Python target), checked instruction by instruction, so
+nothing is retyped.
+
+The C target runs that step in two parts (:func:`eha_design.numeric.hoist.split_parametric`):
+``eha_vdc_prepare_casadi(g, q)``, the values that depend only on the gains and the nominal
+plant (filter coefficients ``exp(-omega Ts)``, ``1/A_e``, ...), computed when the parameters are
+loaded or changed, and ``eha_vdc_step_casadi``, the rest, every sample. The two hold the step's
+operations and no others (:func:`check_split`: the same count of each operation, and the same
+bits at test points), so a target's step still computes what the simulation computes.
 
 The initial state (:meth:`SampledController.initial_state`) is NumPy code in
 :mod:`eha_design.controllers.vdc`; to run on the target for any first measurement it is composed here,
@@ -20,6 +28,7 @@ import casadi as ca
 import numpy as np
 
 from ..controllers.base import SampledController
+from ..numeric.hoist import Split, split_parametric
 from ..plant.params import PARAMETER_INFO, PARAMETER_NAMES
 from .spec import PREFIX, ExportError, ExportSpec
 
@@ -43,6 +52,9 @@ class ControllerBundle:
         Gain vector (``controller.gain_names`` order) and nominal plant vector.
     step : casadi.Function
         ``controller.step`` renamed ``<prefix>_step_casadi`` (same instructions).
+    split : Split
+        ``step`` as ``<prefix>_prepare_casadi(g, q) -> prepared`` and
+        ``<prefix>_step_casadi(c, y, r, g, q, prepared)`` (the C target's two functions).
     initial_state : casadi.Function
         ``(y0, r0, g, q) -> c0``, equal to ``controller.initial_state``.
     gain_rules, plant_rules : dict
@@ -57,10 +69,14 @@ class ControllerBundle:
     initial_state: ca.Function
     gain_rules: dict
     plant_rules: dict
+    split: Split
 
-    @property
-    def functions(self) -> dict[str, ca.Function]:
-        """The generated functions by role."""
+    def functions(self, target: str) -> dict[str, ca.Function]:
+        """The functions ``target`` is generated from, by role: the C target's step in its two
+        parts (a microcontroller pays most for the per-sample ``exp``: 21 of the filter-mode
+        step's 25 depend on the parameters only); the Python target's whole."""
+        if target == "c":
+            return {"step": self.split.core, "prepare": self.split.prep, "initial_state": self.initial_state}
         return {"step": self.step, "initial_state": self.initial_state}
 
 
@@ -84,6 +100,46 @@ def renamed(f: ca.Function, name: str) -> ca.Function:
                           "a function that is not the simulated one")
     check_dense(g)
     return g
+
+
+def _operation_counts(f: ca.Function) -> dict:
+    """How often ``f`` performs each operation (its inputs, outputs and constants aside)."""
+    from collections import Counter
+
+    skip = {ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_CONST}
+    return dict(Counter(op for op in (f.instruction_id(k) for k in range(f.n_instructions())) if op not in skip))
+
+
+def split_step(step: ca.Function, prefix: str) -> Split:
+    """``step`` split at its parameters ``(g, q)`` (:func:`split_parametric`), the parts named
+    ``<prefix>_step_casadi`` and ``<prefix>_prepare_casadi``."""
+    s = split_parametric(step, 2)
+    core = ca.Function(f"{prefix}_step_casadi", s.core.sx_in(), s.core.call(s.core.sx_in()),
+                       [*step.name_in(), "prepared"], step.name_out())
+    prep = ca.Function(f"{prefix}_prepare_casadi", s.prep.sx_in(), s.prep.call(s.prep.sx_in()),
+                       step.name_in()[-2:], ["prepared"])
+    for f in (core, prep):
+        check_dense(f)
+    return Split(core, prep, 2)
+
+
+def check_split(step: ca.Function, split: Split, points: list[tuple]) -> None:
+    """:class:`ExportError` unless ``split`` performs ``step``'s operations, each as often, and
+    gives ``step``'s outputs bit for bit at ``points`` (``(c, y, r, g, q)`` each)."""
+    whole, parts = _operation_counts(step), _operation_counts(split.core)
+    for op, n in _operation_counts(split.prep).items():
+        parts[op] = parts.get(op, 0) + n
+    if parts != whole:
+        raise ExportError(f"{step.name()}: its split into prepare and step changed the operations performed; "
+                          "refusing to export a function that is not the simulated one")
+    for args in points:
+        want = step(*args)
+        got = split.core(*args, split.prep(*args[-split.n_par:]))
+        for k, (a, b) in enumerate(zip(want, got)):
+            a, b = np.asarray(a), np.asarray(b)
+            if not np.array_equal(a, b, equal_nan=True):
+                raise ExportError(f"{step.name()}: its split into prepare and step gives another output "
+                                  f"{step.name_out(k)} (largest difference {float(np.nanmax(np.abs(a - b))):.3g})")
 
 
 def check_dense(f: ca.Function) -> None:
@@ -156,12 +212,16 @@ def make_consistent(spec: ExportSpec) -> ControllerBundle:
     init = initial_state_function(ctrl, f"{PREFIX}_initial_state_casadi")
     check_dense(init)
     spec_rules = spec.gains.spec.rules
+    split = split_step(step, PREFIX)
     bundle = ControllerBundle(spec, ctrl, g, q, step, init, {n: spec_rules[n] for n in ctrl.gain_names},
-                              {n: PARAMETER_INFO[n][0] for n in PARAMETER_NAMES})
+                              {n: PARAMETER_INFO[n][0] for n in PARAMETER_NAMES}, split)
     rng = np.random.default_rng(0)
     pts = [(np.zeros(6), np.zeros(6))]
     for _ in range(5):  # moderate random operating points around the origin
         pts.append((rng.normal(size=6) * [0.01, 0.01, 1e6, 50, 5, 1e3],
                     rng.normal(size=6) * [0.01, 0.1, 1, 10, 100, 1e3]))
     check_initial_state(bundle, pts)
+    # the split at the controller's own states from those points (the recorded runs'
+    # replay then checks it on the target along whole closed loops)
+    check_split(step, split, [(np.asarray(init(y0, r0, g, q)).ravel(), y0, r0, g, q) for y0, r0 in pts])
     return bundle

@@ -87,7 +87,10 @@ def describe(bundle, vectors: tuple[VectorSet, ...], target: str | None = None) 
         "sources": {"gains": str(spec.gains.origin), "gains_note": str(spec.gains.metadata.get("source", "")),
                     "plant": str(spec.plant.source)},
         "sizes": {"ny": len(MEASUREMENT_NAMES), "nr": len(REFERENCE_NAMES), "ng": len(ctrl.gain_names),
-                  "nq": len(PARAMETER_NAMES), "nc": len(ctrl.state_names), "nlog": len(ctrl.log_names)},
+                  "nq": len(PARAMETER_NAMES), "nc": len(ctrl.state_names), "nlog": len(ctrl.log_names),
+                  # the C step's prepared values (ControllerBundle.split; at least 1: C has no
+                  # empty arrays)
+                  **({"nprep": max(1, bundle.split.n_hoisted)} if (target or spec.target) == "c" else {})},
         "signals": {"y": list(MEASUREMENT_NAMES), "r": list(REFERENCE_NAMES), "g": list(ctrl.gain_names),
                     "q": list(PARAMETER_NAMES), "c": list(ctrl.state_names), "log": list(ctrl.log_names)},
         # the blocks of c, log and g (eha_design.numeric.layout), when the controller has them
@@ -102,7 +105,7 @@ def describe(bundle, vectors: tuple[VectorSet, ...], target: str | None = None) 
         "relations": [list(r) for r in PLANT_RELATIONS],
         "gain_relations": [[lo, "<", hi] for lo, hi in spec.gains.spec.below
                            if lo in ctrl.gain_names and hi in ctrl.gain_names],
-        "functions": {role: _function_info(f) for role, f in bundle.functions.items()},
+        "functions": {role: _function_info(f) for role, f in bundle.functions(target or spec.target).items()},
         "vectors": [{"file": f"{VECTOR_DIR}/{v.file_name}", "case": v.case, "samples": v.n_samples,
                      "sha256": hashlib.sha256(v.to_bytes()).hexdigest()} for v in vectors],
         "check": {"tolerance": TOLERANCE, "u_floor": U_FLOOR,
@@ -118,11 +121,11 @@ def render_files(bundle, vectors: tuple[VectorSet, ...], target: str | None = No
     if target == "c":
         from . import c
 
-        files = c.render(desc, c.generate_functions(bundle.functions, PREFIX))
+        files = c.render(desc, c.generate_functions(bundle.functions("c"), PREFIX))
     elif target == "python":
         from . import python
 
-        files = python.render(desc, python.generate_functions(bundle.functions))
+        files = python.render(desc, python.generate_functions(bundle.functions("python")))
     else:  # ExportSpec validated it; a direct caller may not have
         raise ExportError(f"target = {target!r} is not a known target")
     desc["files"] = sorted([*files, INTERFACE_FILE, *(v["file"] for v in desc["vectors"])])

@@ -7,6 +7,13 @@ its 25 ``exp`` and 235 of its 2 015 operations). An embedded engineer computes t
 when the gains are loaded. :func:`split_parametric` does it for any SX function:
 ``f(x..., par...) = core(x..., par..., prep(par...))``, the same operations on the same
 operands in the same order (CasADi's ``extract_parametric``), so the same bits.
+
+The C export runs its step so (:mod:`eha_design.export.consistent`; its C step 25 % faster
+on the project's machine, and on a microcontroller without a double-precision FPU each
+``exp`` costs far more). The simulation's loop does not: split there, its compiled loop ran
+no faster (2.77 against 2.78 us a sample, alternating in one process), because the
+plant's RK4 chain is latency-bound and the processor runs the independent parameter terms
+beside it for free.
 """
 
 from __future__ import annotations
@@ -55,24 +62,3 @@ def split_parametric(f: ca.Function, n_par: int) -> Split:
     core = ca.Function(f"{f.name()}_core", [*args, h], core_out, [*f.name_in(), "hoisted"], f.name_out())
     prep = ca.Function(f"{f.name()}_prep", par, [e], f.name_in()[len(args) - n_par:], ["hoisted"])
     return Split(core, prep, n_par)
-
-
-def hoisted_mapaccum(f: ca.Function, n: int, n_par: int, name: str | None = None) -> ca.Function:
-    """``f.mapaccum(n)`` (the first input and output accumulated), with the last ``n_par``
-    inputs broadcast as single columns and ``f``'s parameter-only part computed once per
-    call rather than once per sample. An MX ``f`` gets the plain loop, its broadcast inputs
-    repeated."""
-    name = name or f"{f.name()}_chunk"
-    n_map = f.n_in() - 1 - n_par
-    x0 = ca.MX.sym("x0", f.sparsity_in(0))
-    cols = [ca.MX.sym(f.name_in(1 + j), f.size1_in(1 + j), n * f.size2_in(1 + j)) for j in range(n_map)]
-    par = [ca.MX.sym(f.name_in(1 + n_map + j), f.sparsity_in(1 + n_map + j)) for j in range(n_par)]
-    if f.is_a("SXFunction"):
-        s = split_parametric(f, n_par)
-        loop, extra = s.core.mapaccum(n), [s.prep(*par)] if n_par else []
-    else:
-        loop, extra = f.mapaccum(n), []
-    rep = [ca.repmat(a, 1, n) for a in [*par, *extra]]
-    out = loop(x0, *cols, *rep)
-    out = out if isinstance(out, (list, tuple)) else [out]
-    return ca.Function(name, [x0, *cols, *par], list(out), f.name_in(), f.name_out())
