@@ -8,7 +8,7 @@ when the gains are loaded. :func:`split_parametric` does it for any SX function:
 ``f(x..., par...) = core(x..., par..., prep(par...))``, the same operations on the same
 operands in the same order (CasADi's ``extract_parametric``), so the same bits.
 
-The C export runs its step so (:mod:`eha_design.export.consistent`; its C step 25 % faster
+The C export runs its step so (:mod:`eha_design.export.consistent`; its C step 22 % faster
 on the project's machine, and on a microcontroller without a double-precision FPU each
 ``exp`` costs far more). The simulation's loop does not: split there, its compiled loop ran
 no faster (2.77 against 2.78 us a sample, alternating in one process), because the
