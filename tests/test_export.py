@@ -321,7 +321,7 @@ def test_the_c_step_split_performs_the_steps_operations_and_no_others(bundle):
     pts = [(np.asarray(bundle.initial_state(np.zeros(6), np.zeros(6), bundle.g, bundle.q)).ravel(),
             np.zeros(6), np.zeros(6), bundle.g, bundle.q)]
     check_split(bundle.step, split, pts)  # the real one passes
-    assert split.n_hoisted > 0 and split.core.n_instructions() < bundle.step.n_instructions()
+    assert split.n_prepared > 0 and split.core.n_instructions() < bundle.step.n_instructions()
     args = split.core.sx_in()
     out = split.core.call(args)
     more = ca.Function("core", args, [ca.sin(out[0]), *out[1:]])  # one operation more

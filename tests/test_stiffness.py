@@ -128,7 +128,9 @@ def test_cli_bad_input_exits_2_with_one_line(tmp_path, argv, words):
 def test_cli_unparsable_list_exits_2(tmp_path):
     r = _cli("--frequencies", "a,b", "--out", "st", cwd=tmp_path)
     assert r.returncode == 2 and "Traceback" not in r.stderr
-    assert r.stderr.strip().splitlines()[-1].endswith("--frequencies: 'a,b' is not a comma-separated list of numbers")
+    (line,) = r.stderr.strip().splitlines()
+    assert line.startswith("eha-design stiffness: error: ") and \
+        "--frequencies: 'a,b' is not a comma-separated list of numbers" in line
     assert not (tmp_path / "st").exists()
 
 

@@ -113,14 +113,10 @@ def _operation_counts(f: ca.Function) -> dict:
 def split_step(step: ca.Function, prefix: str) -> Split:
     """``step`` split at its parameters ``(g, q)`` (:func:`split_parametric`), the parts named
     ``<prefix>_step_casadi`` and ``<prefix>_prepare_casadi``."""
-    s = split_parametric(step, 2)
-    core = ca.Function(f"{prefix}_step_casadi", s.core.sx_in(), s.core.call(s.core.sx_in()),
-                       [*step.name_in(), "prepared"], step.name_out())
-    prep = ca.Function(f"{prefix}_prepare_casadi", s.prep.sx_in(), s.prep.call(s.prep.sx_in()),
-                       step.name_in()[-2:], ["prepared"])
-    for f in (core, prep):
+    s = split_parametric(step, 2, f"{prefix}_step_casadi", f"{prefix}_prepare_casadi")
+    for f in (s.core, s.prep):
         check_dense(f)
-    return Split(core, prep, 2)
+    return s
 
 
 def check_split(step: ca.Function, split: Split, points: list[tuple]) -> None:

@@ -90,7 +90,7 @@ def describe(bundle, vectors: tuple[VectorSet, ...], target: str | None = None) 
                   "nq": len(PARAMETER_NAMES), "nc": len(ctrl.state_names), "nlog": len(ctrl.log_names),
                   # the C step's prepared values (ControllerBundle.split; at least 1: C has no
                   # empty arrays)
-                  **({"nprep": max(1, bundle.split.n_hoisted)} if (target or spec.target) == "c" else {})},
+                  **({"nprep": max(1, bundle.split.n_prepared)} if (target or spec.target) == "c" else {})},
         "signals": {"y": list(MEASUREMENT_NAMES), "r": list(REFERENCE_NAMES), "g": list(ctrl.gain_names),
                     "q": list(PARAMETER_NAMES), "c": list(ctrl.state_names), "log": list(ctrl.log_names)},
         # the blocks of c, log and g (eha_design.numeric.layout), when the controller has them

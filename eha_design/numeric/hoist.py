@@ -30,9 +30,9 @@ class Split:
     Attributes
     ----------
     core : casadi.Function
-        ``f``'s inputs and one more, ``hoisted``: ``f``'s outputs.
+        ``f``'s inputs and one more, ``prepared``: ``f``'s outputs.
     prep : casadi.Function
-        ``f``'s last ``n_par`` inputs -> ``hoisted`` (a column; empty when nothing is parameter-only).
+        ``f``'s last ``n_par`` inputs -> ``prepared`` (a column; empty when nothing is parameter-only).
     n_par : int
         How many trailing inputs of ``f`` are parameters.
     """
@@ -42,12 +42,14 @@ class Split:
     n_par: int
 
     @property
-    def n_hoisted(self) -> int:
+    def n_prepared(self) -> int:
         return self.prep.size1_out(0)
 
 
-def split_parametric(f: ca.Function, n_par: int) -> Split:
-    """Split ``f`` (an SX function) at its last ``n_par`` inputs, the parameters.
+def split_parametric(f: ca.Function, n_par: int, core_name: str | None = None,
+                     prep_name: str | None = None) -> Split:
+    """Split ``f`` (an SX function) at its last ``n_par`` inputs, the parameters; the parts
+    are named ``core_name`` and ``prep_name`` (default ``<f>_core``, ``<f>_prep``).
 
     Raises ``TypeError`` for a function that is not SX (an MX graph has no scalar operations
     to move).
@@ -56,9 +58,10 @@ def split_parametric(f: ca.Function, n_par: int) -> Split:
         raise TypeError(f"{f.name()}: only an SX function can be split (got {f.class_name()})")
     args = f.sx_in()
     par = list(args[len(args) - n_par:])
-    core_out, hoisted, exprs = ca.extract_parametric(f.call(args), par)
-    h = ca.vertcat(*hoisted) if hoisted else ca.SX(0, 1)
+    core_out, prepared, exprs = ca.extract_parametric(f.call(args), par)
+    h = ca.vertcat(*prepared) if prepared else ca.SX(0, 1)
     e = ca.vertcat(*exprs) if exprs else ca.SX(0, 1)
-    core = ca.Function(f"{f.name()}_core", [*args, h], core_out, [*f.name_in(), "hoisted"], f.name_out())
-    prep = ca.Function(f"{f.name()}_prep", par, [e], f.name_in()[len(args) - n_par:], ["hoisted"])
+    core = ca.Function(core_name or f"{f.name()}_core", [*args, h], core_out, [*f.name_in(), "prepared"],
+                       f.name_out())
+    prep = ca.Function(prep_name or f"{f.name()}_prep", par, [e], f.name_in()[len(args) - n_par:], ["prepared"])
     return Split(core, prep, n_par)
