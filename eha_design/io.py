@@ -55,6 +55,30 @@ def _nearest_existing(path: Path) -> Path:
     return path
 
 
+def make_folders(folder: str | Path) -> list[Path]:
+    """Create ``folder`` and the missing folders above it; returns those created, outermost
+    first, for :func:`remove_folders` to take back if the work that needed them is interrupted."""
+    folder = Path(os.path.abspath(folder))
+    missing = []
+    while not folder.exists() and folder != folder.parent:
+        missing.append(folder)
+        folder = folder.parent
+    created = []
+    for d in reversed(missing):
+        d.mkdir()
+        created.append(d)
+    return created
+
+
+def remove_folders(created: list[Path]) -> None:
+    """Remove the folders :func:`make_folders` created, innermost first, where still empty."""
+    for d in reversed(created):
+        try:
+            d.rmdir()
+        except OSError:
+            pass
+
+
 def check_writable_folder(folder: Path, what: str) -> None:
     """:class:`~eha_design.errors.OutputError` unless a file can be created in the existing
     ``folder`` (``what`` names the output in the message).
@@ -75,7 +99,7 @@ def check_writable_folder(folder: Path, what: str) -> None:
         _unlink(probe)
 
 
-def _check_parent_chain(path: Path, what: str) -> None:
+def check_parent_chain(path: Path, what: str) -> None:
     """The folders above ``path`` exist or can be created, and the nearest that exists is writable."""
     from .errors import OutputError
 
@@ -101,7 +125,7 @@ def check_output_folder(path: str | Path, what: str) -> Path:
             raise OutputError(f"{what}: exists and is not a folder")
         check_writable_folder(path, what)
     else:
-        _check_parent_chain(path, what)
+        check_parent_chain(path, what)
     return path
 
 
@@ -114,7 +138,7 @@ def check_output_file(path: str | Path, what: str) -> Path:
     path = Path(path)
     if path.is_dir():
         raise OutputError(f"{what}: is a folder; give a file name")
-    _check_parent_chain(path, what)
+    check_parent_chain(path, what)
     return path
 
 

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from eha_design.errors import OutputError
 from eha_design.export import TOLERANCE, ExportError, ExportSpec, render_files, write_tree
 from eha_design.export import c as cexp
 from eha_design.export import python as pyexp
@@ -474,6 +475,26 @@ def test_write_tree_leaves_nothing_when_interrupted(tmp_path):
     assert (out / "sub" / "b.txt").read_bytes() == b"2"
     with pytest.raises(ExportError, match="not empty"):
         write_tree({"c.txt": b"3"}, out)
+
+
+def test_write_tree_makes_the_missing_folders_and_takes_them_back_when_it_fails(tmp_path, monkeypatch):
+    """``--out build/c`` in a fresh clone (no build/): the folders are made, as every
+    command's --out does; interrupted while writing, the ones it made are removed again."""
+    import eha_design.export.pipeline as pipeline
+
+    write_tree({"a.txt": b"1"}, tmp_path / "build" / "c")
+    assert (tmp_path / "build" / "c" / "a.txt").read_bytes() == b"1"
+
+    def interrupted(path, data):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pipeline, "atomic_write_bytes", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        write_tree({"a.txt": b"1"}, tmp_path / "x" / "y" / "c")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["build"]  # neither x/ nor x/y/ left
+    (tmp_path / "f").write_text("")
+    with pytest.raises(OutputError, match="is a file, not a folder"):
+        write_tree({"a.txt": b"1"}, tmp_path / "f" / "c")
 
 
 @needs_gcc

@@ -33,7 +33,7 @@ from typing import Mapping
 
 import casadi as ca
 
-from ..io import atomic_write_bytes, check_writable_folder
+from ..io import atomic_write_bytes, check_parent_chain, make_folders, remove_folders
 from .spec import PREFIX, TOLERANCE, ExportError, ExportSpec
 from .vectors import U_FLOOR, VectorSet
 
@@ -143,12 +143,8 @@ def check_target(out: str | Path) -> Path:
         raise ExportError(f"--out {out}: exists and is not a directory")
     if out.is_dir() and any(out.iterdir()):
         raise ExportError(f"--out {out}: directory exists and is not empty (choose another or remove it)")
-    parent = out.resolve().parent
-    if parent.exists() and not parent.is_dir():
-        raise ExportError(f"--out {out}: {parent} is a file, not a folder")
-    if not parent.is_dir():
-        raise ExportError(f"--out {out}: parent directory {parent} does not exist")
-    check_writable_folder(parent, f"--out {out}")
+    # (missing folders above it are created, as every command's --out does)
+    check_parent_chain(out, f"--out {out}")
     return out
 
 
@@ -159,7 +155,12 @@ def write_tree(files: Mapping[str, bytes], out: str | Path) -> Path:
     """
     out = check_target(out)
     parent = out.resolve().parent
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=parent))
+    created = make_folders(parent)
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=parent))
+    except BaseException:
+        remove_folders(created)
+        raise
     try:
         for rel, data in files.items():
             path = tmp / rel
@@ -172,6 +173,7 @@ def write_tree(files: Mapping[str, bytes], out: str | Path) -> Path:
         os.replace(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        remove_folders(created)
         raise
     return out
 
