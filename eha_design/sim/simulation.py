@@ -63,12 +63,12 @@ if TYPE_CHECKING:  # imported for annotations only: simulation does not depend o
     from .cases import Case
     from ..controllers.base import SampledController
 
-#: Default RK4 sub-steps per sample period. The fewest that meet issue 17's accuracy target
-#: (metrics within 0.1 %, every state within 1e-4 of its range, against DOP853 / Radau at rtol
-#: 1e-10; ``tests/measure_integrators.py``, Cases 1-5 VDC and PID on li2018, 1, 2, 4 on the
-#: small EHA, and the open loop): 10 sub-steps (5.6e-6 of range at worst, 3.6e-5 open loop). 5 meet it in
-#: closed loop (9.2e-5) but not in the open loop (6.4e-4), 3 in neither (7.6e-4), the
-#: Rosenbrock methods at 1-2 steps are off by 2.8-96 % in a metric. Measured 2026-12-17.
+#: Default RK4 sub-steps per sample period: of 10, 5 and 3, only 10 meet issue 17's accuracy
+#: target (metrics within 0.1 %, every state within 1e-4 of its range, against DOP853 / Radau
+#: at rtol 1e-10; ``tests/measure_integrators.py``: Cases 1-5 VDC and PID on li2018, 1, 2, 4 on
+#: the small EHA, and the open loop): 5.6e-6 of range at worst, 3.6e-5 in the open loop. 5
+#: meet it in closed loop (9.2e-5) but not in the open loop (6.4e-4), 3 in neither (7.6e-4);
+#: the Rosenbrock methods at 1-2 steps are off by 2.8-96 % in a metric. Measured 2026-12-17.
 N_SUB_DEFAULT = 10
 
 #: The default integrator (the shipped numbers are computed with it).
