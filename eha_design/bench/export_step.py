@@ -84,6 +84,11 @@ def bench_export(repeat: int = 5, duration: float = 0.2, cc: str | None = None) 
 
     spec = ExportSpec(default_gains("vdc"), builtin_plant(), "c", cases=(1,), duration=duration)
     bundle = make_consistent(spec)
+
+    def instructions(b) -> str:  # the C step's work a sample, and once (its prepare)
+        return (f"{b.split.core.n_instructions()} instructions a sample + {b.split.prep.n_instructions()} "
+                f"when the params change (the whole step {b.step.n_instructions()})")
+
     vec = record_vectors(bundle).vectors[0]
     with tempfile.TemporaryDirectory(prefix="eha_bench_") as tmp:
         c_runs(bundle, vec, Path(tmp, "c"), "C (-O2)")
@@ -91,6 +96,7 @@ def bench_export(repeat: int = 5, duration: float = 0.2, cc: str | None = None) 
         exact = make_consistent(ExportSpec(default_gains("vdc"), builtin_plant(), "c", cases=(1,),
                                            duration=duration, derivatives="exact"))
         c_runs(exact, record_vectors(exact).vectors[0], Path(tmp, "c_exact"), "C exact derivatives (-O2)")
+        notes.append(f"C step {instructions(bundle)}; exact derivatives {instructions(exact)}")
 
         ctrl, g, q = bundle.controller, bundle.g, bundle.q
         n = min(vec.n_samples, 2000)
