@@ -80,8 +80,14 @@ def test_mixed_timebases_are_why_the_loop_is_discrete(plant):
 def test_controller_system_signals_and_params(plant):
     pid = get_controller("pid")
     csys = controller_system(pid, None, plant)
-    # discrete, at the controller's sample period (python-control's timebase; no clock is read)
-    assert csys.isdtime() and control.timebase(csys) == pid.Ts
+    # discrete, at the controller's sample period: python-control joins it to the plant
+    # sampled at that period and refuses the plant sampled at another (mixed timebases)
+    assert csys.isdtime(strict=True)
+    control.interconnect([sampled_plant_system(plant, Ts=pid.Ts), csys], inplist=["F_e"], outlist=["x_e"],
+                         check_unused=False)
+    with pytest.raises(ValueError, match="timebase"):
+        control.interconnect([sampled_plant_system(plant, Ts=2 * pid.Ts), csys], inplist=["F_e"],
+                             outlist=["x_e"], check_unused=False)
     assert csys.input_labels == ["x_e", "v_e", "P_e", "w_e", "i_e", "F_e",
                                  "x_ed", "dx_ed", "ddx_ed", "d3x_ed", "d4x_ed", "d5x_ed"]
     assert csys.output_labels == ["u_e"]
