@@ -59,14 +59,11 @@ def make_folders(folder: str | Path) -> list[Path]:
     """Create ``folder`` and the missing folders above it; returns those created, outermost
     first, for :func:`remove_folders` to take back if the work that needed them is interrupted."""
     folder = Path(os.path.abspath(folder))
-    missing = []
-    while not folder.exists() and folder != folder.parent:
-        missing.append(folder)
-        folder = folder.parent
     created = []
-    for d in reversed(missing):
-        d.mkdir()
-        created.append(d)
+    for d in reversed([folder, *folder.parents]):  # outermost first
+        if not d.exists():
+            d.mkdir()
+            created.append(d)
     return created
 
 

@@ -75,12 +75,13 @@ def describe(bundle, vectors: tuple[VectorSet, ...], target: str | None = None) 
     from ..plant.params import PARAMETER_INFO, PARAMETER_NAMES
 
     ctrl, spec = bundle.controller, bundle.spec
+    target = target or spec.target
     gain_units = spec.gains.spec.units
     return {
         "format": "eha_design-export",
         "format_version": 1,
         "prefix": PREFIX,
-        "target": target or spec.target,
+        "target": target,
         "generator": {"eha_design": __version__, "casadi": ca.__version__},
         "controller": {"name": ctrl.name, "options": dict(ctrl.options), "Ts": float(ctrl.Ts),
                        "Ts_fixed_at_generation": True},
@@ -90,7 +91,7 @@ def describe(bundle, vectors: tuple[VectorSet, ...], target: str | None = None) 
                   "nq": len(PARAMETER_NAMES), "nc": len(ctrl.state_names), "nlog": len(ctrl.log_names),
                   # the C step's prepared values (ControllerBundle.split; at least 1: C has no
                   # empty arrays)
-                  **({"nprep": max(1, bundle.split.n_prepared)} if (target or spec.target) == "c" else {})},
+                  **({"nprep": max(1, bundle.split.n_prepared)} if target == "c" else {})},
         "signals": {"y": list(MEASUREMENT_NAMES), "r": list(REFERENCE_NAMES), "g": list(ctrl.gain_names),
                     "q": list(PARAMETER_NAMES), "c": list(ctrl.state_names), "log": list(ctrl.log_names)},
         # the blocks of c, log and g (eha_design.numeric.layout), when the controller has them
@@ -105,7 +106,7 @@ def describe(bundle, vectors: tuple[VectorSet, ...], target: str | None = None) 
         "relations": [list(r) for r in PLANT_RELATIONS],
         "gain_relations": [[lo, "<", hi] for lo, hi in spec.gains.spec.below
                            if lo in ctrl.gain_names and hi in ctrl.gain_names],
-        "functions": {role: _function_info(f) for role, f in bundle.functions(target or spec.target).items()},
+        "functions": {role: _function_info(f) for role, f in bundle.functions(target).items()},
         "vectors": [{"file": f"{VECTOR_DIR}/{v.file_name}", "case": v.case, "samples": v.n_samples,
                      "sha256": hashlib.sha256(v.to_bytes()).hexdigest()} for v in vectors],
         "check": {"tolerance": TOLERANCE, "u_floor": U_FLOOR,
@@ -156,12 +157,9 @@ def write_tree(files: Mapping[str, bytes], out: str | Path) -> Path:
     out = check_target(out)
     parent = out.resolve().parent
     created = make_folders(parent)
+    tmp = None
     try:
         tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=parent))
-    except BaseException:
-        remove_folders(created)
-        raise
-    try:
         for rel, data in files.items():
             path = tmp / rel
             if tmp.resolve() not in path.resolve().parents:
@@ -172,7 +170,8 @@ def write_tree(files: Mapping[str, bytes], out: str | Path) -> Path:
             out.rmdir()  # empty (checked); the rename needs the name free on every platform
         os.replace(tmp, out)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
         remove_folders(created)
         raise
     return out
