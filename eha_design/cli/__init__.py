@@ -19,7 +19,7 @@ if TYPE_CHECKING:
 #: One module per subcommand (``eha_design.cli.<name>``), each exposing ``add(subparsers)``;
 #: the modules import the heavy packages (SymPy, CasADi) only when their command runs.
 SUBCOMMANDS = ("report", "verify", "derive", "simulate", "bench", "export", "tune", "bound", "causal",
-               "montecarlo", "piston-mode", "stiffness", "bandwidth")
+               "montecarlo", "piston-mode", "stiffness", "bandwidth", "modes")
 
 
 def _commands() -> list[Callable[[argparse._SubParsersAction], None]]:

@@ -297,3 +297,24 @@ def bandwidth_figure(sweeps: Sequence, title: str = "") -> Figure:
     return _sweep_axes(fig, axes, ("|x / x_d| [dB]", "phase [deg]"),
                        "reference frequency [Hz] (open markers: at the drive's limits)", "tracking frequency response",
                        title)
+
+
+def modes_figure(analyses: Sequence, light_damping: float, share_min: float, title: str = "") -> Figure:
+    """Each controller's closed-loop modes (:class:`eha_design.analysis.modes.ModeAnalysis`):
+    damping ratio over frequency, filled where the controller takes part (share at least
+    ``share_min``), open where the mode is the plant's alone; the line at ``light_damping``."""
+    fig, ax = _subplots(1, 1, (8, 4.5))
+    for k, a in enumerate(analyses):
+        osc = [m for m in a.modes if m.oscillatory]
+        for loop, face in ((True, f"C{k}"), (False, "none")):
+            ms = [m for m in osc if (m.controller_share >= share_min) == loop]
+            ax.semilogx([m.f_hz for m in ms], [m.damping for m in ms], "o", color=f"C{k}", mfc=face,
+                        label=f"{a.controller}" if loop else None)
+    ax.axhline(light_damping, color="k", ls="--", lw=0.8, label=f"damping {light_damping:g}")
+    ax.set_xlabel("mode frequency [Hz] (open markers: modes the controller takes no part in)")
+    ax.set_ylabel("damping ratio")
+    ax.set_ylim(min([0.0] + [m.damping for a in analyses for m in a.modes if m.oscillatory]), 1.05)
+    ax.grid(True, which="both", lw=0.3)
+    ax.legend(fontsize="small", frameon=False)
+    fig.suptitle(f"closed-loop modes: {title}" if title else "closed-loop modes")
+    return fig

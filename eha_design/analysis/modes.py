@@ -1,0 +1,267 @@
+"""Closed-loop modes of a sampled loop: its poles, their damping, and which states take part.
+
+A controller that rings under a load is a lightly damped closed-loop mode, and a random
+load excites it wherever it lies. A control engineer reads that off the loop's poles. This
+module computes them for the loop as it runs: the plant, the sensors' low-pass filters,
+the drive's delay line, the estimators and the controller. It linearises the closed-loop
+step (:func:`eha_design.sim.simulation.closed_loop_step_function`) with CasADi's exact
+Jacobian, ``z_next ~ A z``, at the operating point of the dynamic-stiffness test
+(:mod:`eha_design.analysis.stiffness`): a ramp at a constant piston speed, past the
+friction's Stribeck branch, once the start-up has settled. Each eigenvalue ``lambda`` of
+``A`` gives ``s = ln(lambda) / Ts``, a frequency ``|Im s| / 2 pi`` and a damping ratio
+``-Re s / |s|``. Its participation factors (``|l_k r_k|`` of the left and right
+eigenvectors, normalised to sum to 1) say which states make the mode up.
+
+Two things cannot be linearised and are left out:
+
+* quantisation and noise. A quantiser's slope is 0 between steps and infinite at them.
+  Its mean slope is 1, so the readings pass through exactly; biases, low-pass filters and
+  the delay stay.
+* adaptation. The estimates and the composite update's states (the VDC's ``theta_hat``
+  and ``composite_*`` blocks, :func:`eha_design.numeric.vdc_step.vdc_layouts`) are held
+  at their values at the operating point. They move over seconds to minutes, while the
+  modes of interest ring at tens to hundreds of hertz. Unfrozen, they are 69 eigenvalues
+  at or next to 1 (the VDC's) that hide nothing but clutter the table: the least-squares gain's forgetting makes
+  ``|lambda|`` 1.0001, and its trace cap bounds it.
+
+Measured on li2018, shipped gains, ``typical`` sensors (``eha-design modes``): the VDC's
+least damped mode that the controller takes part in is at 79 Hz with a damping ratio of
+0.34. It is the motor speed and current (participations 0.28 and 0.19, the piston
+position 0.16, the required current's filter 0.09). That is the ring of its dynamic stiffness at 80 Hz
+(``eha-design stiffness``) and of its current on Case 3's random load (62.5 A RMS, 59 % of
+its power in 50-100 Hz, against the PID's 25.5 A). Gains that damped it to 0.53 (the shipped
+recipe from the starting gains with ``--current-weight 3 --increment-weight 0.05``) ran Case 3
+at 53.3 A and 12.4 um, but Case 2 at 0.98 um on noise seeds 0-2 (0.66-0.71 shipped). The plant's piston
+mode (553 Hz, damping 0.01) is the cylinder's mass on its oil column. The controller
+takes no part in it: the motor cannot move the pump at that frequency.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..plant.drive import CURRENT_LIMIT_FRACTION
+from ..plant.params import PlantParams
+from ..plant.signals import STATE_NAMES
+from .stiffness import SETTLE_S, VELOCITY_M_PER_S
+
+__all__ = ["Mode", "ModeAnalysis", "closed_loop_modes", "linearisation_profile", "frozen_states",
+           "LIGHT_DAMPING", "SHARE_MIN"]
+
+#: Damping ratio below which a mode is called lightly damped (a resonance peak of more
+#: than ~1.15x in the loop's response).
+LIGHT_DAMPING = 0.5
+#: The participation of the controller's and sensors' states from which a mode counts as
+#: the loop's, not the plant's alone (the piston mode: ~0).
+SHARE_MIN = 0.1
+#: ``|lambda|`` below this is a pure delay (a state the next sample overwrites, or all but:
+#: 1e-6 a sample is gone in one): not a mode.
+DEADBEAT = 1e-6
+#: A pole with ``|Im s|`` below this share of ``|s|`` is real.
+REAL_TOL = 1e-6
+#: ``|lambda|`` up to ``1 + MARGIN`` counts as not growing (an integrator the loop does not
+#: close, at 1 up to rounding, is marginal, not unstable).
+MARGIN = 1e-9
+#: The end of the settling run [s] in which the command must stay off the drive's limits for
+#: the operating point to be a small-signal one.
+LIMIT_CHECK_S = 0.1
+#: The states named in a mode's line: the largest participations, at most this many.
+TOP_STATES = 4
+
+
+@dataclass(frozen=True)
+class Mode:
+    """One pole of the sampled loop (a complex pair counted once)."""
+
+    f_hz: float              # |Im s| / (2 pi); 0 for a real mode; Nyquist for a negative real lambda
+    damping: float           # -Re s / |s|: 1 a real decaying mode, < 0 a growing one
+    magnitude: float         # |lambda|: < 1 decays from one sample to the next
+    controller_share: float  # its participation in the controller's and sensors' states (0..1)
+    states: tuple[tuple[str, float], ...]  # the states taking most part, with their participation
+
+    @property
+    def oscillatory(self) -> bool:
+        return self.f_hz > 0
+
+    def line(self) -> str:
+        parts = ", ".join(f"{n} {p:.2f}" for n, p in self.states)
+        kind = f"{self.f_hz:8.1f} Hz" if self.oscillatory else "    real   "
+        return f"{kind}  damping {self.damping:6.3f}  |lambda| {self.magnitude:.5f}  controller {self.controller_share:4.2f}  ({parts})"
+
+
+@dataclass(frozen=True)
+class ModeAnalysis:
+    """The modes of one controller's loop at one operating point."""
+
+    controller: str
+    plant: str
+    sensors: str
+    velocity_m_per_s: float
+    operating_point: str          # where it was linearised
+    modes: tuple[Mode, ...]       # by frequency (real modes first, slowest first)
+    frozen: tuple[str, ...]       # the adaptation states held at their values
+    deadbeat: int                 # eigenvalues at 0 (pure delays), not listed
+    settled: bool = True          # the loop settled on the ramp off the drive's limits
+    limited_share: float = 0.0    # of the settling run's last LIMIT_CHECK_S at the drive's limits
+
+    @property
+    def growing(self) -> Mode | None:
+        """The fastest-growing mode (``|lambda| > 1 +`` :data:`MARGIN`), if any."""
+        worst = max(self.modes, key=lambda m: m.magnitude, default=None)
+        return worst if worst is not None and worst.magnitude > 1.0 + MARGIN else None
+
+    @property
+    def stable(self) -> bool:
+        """The loop settled on the ramp off the drive's limits and no mode grows there,
+        estimates frozen."""
+        return self.settled and self.growing is None
+
+    @property
+    def least_damped(self) -> Mode | None:
+        """The least damped oscillatory mode the controller takes part in (share >= :data:`SHARE_MIN`)."""
+        loop = [m for m in self.modes if m.oscillatory and m.controller_share >= SHARE_MIN]
+        return min(loop, key=lambda m: m.damping) if loop else None
+
+    def summary(self) -> str:
+        head = f"{self.controller}: "
+        worst = self.growing
+        if worst is not None:
+            where = f"at {worst.f_hz:.1f} Hz" if worst.oscillatory else "(a real mode)"
+            return head + (f"UNSTABLE: linearised at {self.operating_point}, a mode {where} grows by a factor "
+                           f"{worst.magnitude:.6g} a sample ({', '.join(n for n, _ in worst.states)})")
+        if not self.settled:
+            return head + (f"NOT SETTLED: the loop reached the drive's limits ({100 * self.limited_share:.0f} % of the "
+                           f"settling ramp's last {LIMIT_CHECK_S:g} s) or diverged, and no mode grows at "
+                           f"{self.operating_point}: a large-signal limit cycle, not a small-signal loop")
+        m = self.least_damped
+        if m is None:
+            return head + "stable; no oscillatory mode that the controller takes part in"
+        word = "lightly damped" if m.damping < LIGHT_DAMPING else "damped"
+        return head + (f"stable; its least damped mode is at {m.f_hz:.1f} Hz, damping {m.damping:.3f} ({word}; "
+                       f"{', '.join(n for n, _ in m.states)})")
+
+    def to_dict(self) -> dict:
+        from dataclasses import asdict
+
+        return {"controller": self.controller, "plant": self.plant, "sensors": self.sensors,
+                "velocity_m_per_s": self.velocity_m_per_s, "operating_point": self.operating_point,
+                "stable": self.stable, "settled": self.settled,
+                "limited_share": self.limited_share, "frozen": list(self.frozen), "deadbeat": self.deadbeat,
+                "least_damped": None if self.least_damped is None else asdict(self.least_damped),
+                "modes": [asdict(m) for m in self.modes]}
+
+
+def linearisation_profile(profile):
+    """``profile`` without quantisation and noise (see the module docstring); what is measured,
+    biases, low-pass filters and the delay are kept."""
+    from ..controllers.sensors import SensorProfile
+
+    return SensorProfile(f"{profile.name}, linearised", {n: replace(s, quantum=0.0, noise=0.0)
+                                                          for n, s in profile.signals.items()},
+                         profile.delay, profile.description, profile.origin)
+
+
+def frozen_states(controller) -> tuple[int, ...]:
+    """The indices in the controller's state of its adaptation: the blocks ``theta_hat`` and
+    ``composite_*`` of its layout (the VDC's), none for a controller without one."""
+    layout = controller.aux.get("layouts", {}).get("c")
+    if layout is None:
+        return ()
+    return tuple(layout.index(n) for block, names in layout.blocks
+                 if block == "theta_hat" or block.startswith("composite_") for n in names)
+
+
+def loop_state_names(controller, profile) -> tuple[str, ...]:
+    """The names of the loop state ``z`` (:func:`~eha_design.sim.simulation.closed_loop_step_function`)."""
+    return (STATE_NAMES + tuple(controller.state_names) + tuple(f"lowpass_{n}" for n in profile.lowpass_signals)
+            + tuple(f"u_delay_{k}" for k in range(profile.delay)))
+
+
+def closed_loop_modes(controller, gains, plant: PlantParams, profile=None,
+                      velocity: float = VELOCITY_M_PER_S) -> ModeAnalysis:
+    """The modes of ``controller``'s loop on ``plant`` (nominal and true alike) under ``profile``
+    (default the controller's own), linearised on a ramp at ``velocity`` [m/s] after
+    :data:`~eha_design.analysis.stiffness.SETTLE_S` (see the module docstring).
+
+    When the loop diverges while settling, it is linearised at its start instead, and the
+    operating point says so.
+    """
+    import casadi as ca
+    import scipy.linalg as sl
+
+    from ..controllers.sensors import NOISE_ROWS, load_sensors
+    from ..sim.simulation import (_gain_vector, closed_loop_step_function, divergence_check, initial_loop_state,
+                                  run_chunked)
+    from ..errors import CaseError
+    from .stiffness import available_s, ramp_case
+
+    profile = load_sensors(profile if profile is not None else (controller.sensors or "ideal"))
+    if not math.isfinite(velocity):
+        raise CaseError(f"velocity = {velocity!r} m/s must be a finite number")
+    if available_s(plant, velocity) <= 0:
+        raise CaseError(f"velocity = {velocity!r} m/s crosses the {2 * plant.stroke:g} m stroke of plant "
+                        f"{plant.source} before the {SETTLE_S:g} s start-up has settled")
+    lin = linearisation_profile(profile)
+    g = _gain_vector(controller, gains)
+    q = p = np.asarray(plant.as_vector(), dtype=float)
+    case = ramp_case(plant, velocity, 2 * SETTLE_S, lambda t: 0.0 * t, controller.Ts)  # (its scored window unused)
+    N = int(round(SETTLE_S / controller.Ts))
+    R = case.reference
+    zero = np.zeros((1, N))
+    step = closed_loop_step_function(controller, sensors=lin)
+    z0 = initial_loop_state(controller, lin, case.x0, 0.0, R[0], g, q)
+    Z, U = run_chunked(step, z0, R[:N].T, zero, zero, np.zeros((NOISE_ROWS, N)), g, q, p)[:2]
+    x = np.vstack([case.x0, Z[:5].T])
+    u_run = U.ravel()
+    off = (np.abs(u_run) < plant.u_max * (1 - 1e-9)) & (np.abs(np.concatenate([[case.x0[4]], Z[4, :-1]]))
+                                                      < CURRENT_LIMIT_FRACTION * plant.i_max)
+    finite = bool(np.all(np.isfinite(Z[:, -1]))) and not divergence_check(x, plant)
+    tail = slice(N - int(round(LIMIT_CHECK_S / controller.Ts)), N)
+    limited_share = float(np.mean(~off[tail])) if finite else 1.0
+    settled = finite and limited_share == 0.0
+    if settled:
+        z_op, r_op, where = Z[:, -1], R[N], f"the ramp at {velocity:g} m/s after {SETTLE_S:g} s"
+    else:
+        # At the limits the command no longer depends on the state, and a linearisation there
+        # sees the limit: take the last sample the loop spent off them (of a limit cycle, one
+        # between the rails), where the loop acts as it does in the small.
+        ok = np.flatnonzero(off & np.concatenate([[True], np.all(np.isfinite(Z[:, :-1]), axis=0)]))
+        j = int(ok[-1]) if ok.size else 0
+        z_op, r_op = (z0 if j == 0 else Z[:, j - 1]), R[j]
+        where = f"t = {j * controller.Ts:.4g} s of the ramp, the last sample it spent off the drive's limits"
+    sym = ca.SX if step.is_a("SXFunction") else ca.MX
+    zs = sym.sym("z", z_op.size)
+    jac = ca.Function("loop_jacobian", [zs], [ca.jacobian(step(zs, r_op, 0.0, 0.0, np.zeros(NOISE_ROWS), g, q, p)[0], zs)])
+    A = np.asarray(jac(z_op), dtype=float)
+    frozen = {5 + k for k in frozen_states(controller)}
+    keep = [k for k in range(z_op.size) if k not in frozen]
+    names = loop_state_names(controller, lin)
+    if len(names) != z_op.size:
+        raise RuntimeError(f"loop state has {z_op.size} entries, its names {len(names)}")
+    lam, left, right = sl.eig(A[np.ix_(keep, keep)], left=True, right=True)
+    modes, deadbeat = [], 0
+    for k, lk in enumerate(lam):
+        if abs(lk) < DEADBEAT:
+            deadbeat += 1
+            continue
+        s = np.log(complex(lk)) / controller.Ts
+        # (a repeated real eigenvalue splits into a pair with a rounding-sized imaginary part)
+        oscillatory = abs(s.imag) > REAL_TOL * abs(s)
+        if oscillatory and lk.imag < 0:  # its conjugate stands for the pair
+            continue
+        part = np.abs(left[:, k].conj() * right[:, k])
+        part = part / part.sum() if part.sum() > 0 else part
+        top = np.argsort(-part)[:TOP_STATES]
+        modes.append(Mode(
+            f_hz=float(abs(s.imag) / (2 * math.pi)) if oscillatory else 0.0,
+            damping=float(-s.real / abs(s)) if abs(s) > 0 else 0.0,
+            magnitude=float(abs(lk)),
+            controller_share=float(sum(part[j] for j, kk in enumerate(keep) if kk >= 5)),
+            states=tuple((names[keep[j]], float(part[j])) for j in top if part[j] > 0),
+        ))
+    modes.sort(key=lambda m: (m.f_hz, m.magnitude))
+    return ModeAnalysis(controller.name, plant.source, profile.name, float(velocity), where, tuple(modes),
+                        tuple(names[k] for k in sorted(frozen)), deadbeat, settled, limited_share)

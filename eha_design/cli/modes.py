@@ -1,0 +1,107 @@
+"""``eha-design modes``: the closed loop's poles, their damping and what takes part in each.
+
+Runs :func:`eha_design.analysis.modes.closed_loop_modes` for each controller and prints its
+modes and the least damped one the controller takes part in. With ``--out DIR`` writes
+``modes.csv``, ``modes.png`` and, last, ``modes.json``, each atomically. Every input is
+checked before anything runs or is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from .common import CONTROLLER_NAMES as CONTROLLERS
+from .common import add_sensor_arguments, check_out_folder, controller_and_gains, finite_float
+
+
+def add(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "modes",
+        help="closed-loop modes: each controller's poles, their damping and the states in each",
+        description="Linearise each controller's sampled closed loop (plant, sensors' filters, delay, "
+        "estimators, controller; quantisation and noise left out, adaptation frozen) on a ramp at a "
+        "constant piston speed, and list its modes: frequency, damping ratio, |lambda| and the states "
+        "that take part (eha_design.analysis.modes). A lightly damped mode the controller takes part in "
+        "is where a load makes it ring (eha-design stiffness measures the ring). About 1 s. Exit 0; 1 "
+        "when a loop is unstable there, or settles at the drive's limits (no small-signal operating "
+        "point); 2 on bad input.",
+    )
+    p.add_argument("--controller", default=",".join(CONTROLLERS), metavar="LIST",
+                   help=f"controllers, comma-separated, of {', '.join(CONTROLLERS)} (default all)")
+    p.add_argument("--gains", type=Path, default=None,
+                   help="gains file of the one controller given (default: the shipped tuned gains)")
+    p.add_argument("--derivatives", choices=("filter", "exact"), default=None,
+                   help="VDC: how the required values' rates are formed (default: the gains file's)")
+    p.add_argument("--plant", default=None, help="plant TOML file or built-in name (default li2018)")
+    p.add_argument("--velocity", type=finite_float, default=None, metavar="V",
+                   help="piston speed of the ramp it is linearised on [m/s] (default 0.05, past the "
+                   "friction's Stribeck branch)")
+    add_sensor_arguments(p, seed=False)
+    p.add_argument("--out", type=Path, default=None, help="folder for modes.json, .csv and .png")
+    p.add_argument("--json", action="store_true", help="print the modes as JSON")
+    p.set_defaults(func=run)
+
+
+def _csv(analyses) -> str:
+    lines = ["controller,f_hz,damping,magnitude,controller_share,states"]
+    for a in analyses:
+        for m in a.modes:
+            states = " ".join(f"{n}:{p:.3g}" for n, p in m.states)
+            lines.append(f"{a.controller},{m.f_hz:.10g},{m.damping:.10g},{m.magnitude:.10g},"
+                         f"{m.controller_share:.10g},{states}")
+    return "\n".join(lines) + "\n"
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    import sys
+
+    from ..analysis.modes import LIGHT_DAMPING, SHARE_MIN, closed_loop_modes
+    from ..analysis.stiffness import VELOCITY_M_PER_S
+    from ..controllers.sensors import load_sensors
+    from ..errors import CaseError
+    from ..plant.params import load_plant
+    from .stiffness import _controllers
+
+    # --- every input first ------------------------------------------------------------------
+    names = _controllers(args.controller)
+    if args.gains is not None and len(names) != 1:
+        raise CaseError(f"--gains {args.gains} needs exactly one --controller (given: {', '.join(names)})")
+    plant = load_plant(args.plant)
+    profile = load_sensors(args.sensors)
+    velocity = VELOCITY_M_PER_S if args.velocity is None else args.velocity
+    built = [(n, *controller_and_gains(n, args.gains, plant, args.derivatives, profile)[:2]) for n in names]
+    check_out_folder(args.out)
+
+    # --- run --------------------------------------------------------------------------------
+    analyses = [closed_loop_modes(ctrl, gains, plant, profile, velocity) for _, ctrl, gains in built]
+    result = {"plant": plant.source, "sensors": profile.to_dict(), "velocity_m_per_s": velocity,
+              "light_damping": LIGHT_DAMPING, "share_min": SHARE_MIN,
+              "controllers": {a.controller: {"gains_origin": g.origin, "summary": a.summary(), **a.to_dict()}
+                              for a, (_, _, g) in zip(analyses, built)}}
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print(f"plant {plant.source}, sensors {profile.name} (quantisation and noise left out, adaptation "
+              f"frozen): the closed loop linearised on a ramp at {velocity:g} m/s")
+        for a in analyses:
+            print(f"{a.controller} ({a.operating_point}; {len(a.frozen)} adaptation states frozen, "
+                  f"{a.deadbeat} pure delays not listed):")
+            for m in a.modes:
+                print("  " + m.line())
+        for a in analyses:
+            print(a.summary())
+
+    # --- outputs ----------------------------------------------------------------------------
+    if args.out is not None:
+        from ..report.plots import modes_figure
+        from .stiffness import write_sweep
+
+        write_sweep(args, "modes", _csv(analyses), lambda: modes_figure(
+            analyses, LIGHT_DAMPING, SHARE_MIN, f"{plant.source}, sensors {profile.name}"), result)
+    bad = [a.controller for a in analyses if not a.stable]
+    if bad:
+        print(f"not stable at a small-signal operating point: {', '.join(bad)}", file=sys.stderr)
+        return 1
+    return 0
