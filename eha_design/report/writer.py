@@ -118,6 +118,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
         stiffness, bandwidth = _frequency_sweeps(runs)
         md += _stiffness_section(runs, stiffness, tmp)
         md += _bandwidth_section(runs, bandwidth, tmp)
+        md += _modes_section(runs, tmp)
         md += _figures_section(runs, refs, tmp)
         export_ok = None
         if export_c:
@@ -548,6 +549,33 @@ def _bandwidth_section(runs: _Runner, sweeps: list, tmp: Path) -> list[str]:
              "of the frequency; the sinusoid shrinks at high frequency to keep that current small and the "
              "piston sliding, so the figures are the loops' small-signal response.", ""]
             + [f"- {s.summary()}." for s in sweeps] + ["", "![tracking frequency response](bandwidth.png)", ""])
+
+
+def _modes_section(runs: _Runner, tmp: Path) -> list[str]:
+    """Each controller's closed-loop modes on the same ramp (:mod:`eha_design.analysis.modes`):
+    the least damped one the controller takes part in, where a load makes the loop ring."""
+    from . import plots
+    from ..analysis.modes import LIGHT_DAMPING, SHARE_MIN, closed_loop_modes
+
+    runs.say("closed-loop modes ...")
+    analyses = []
+    for name in RUNS:
+        g = runs.gains[name]
+        ctrl = runs.controller(name, g, runs.profile)
+        analyses.append(closed_loop_modes(ctrl, g.vector(ctrl.gain_names), runs.plant, runs.profile))
+    _fig_save(plots.modes_figure(analyses, LIGHT_DAMPING, SHARE_MIN, _sweep_title(runs)), tmp / "modes.png")
+    md = ["### Closed-loop modes", "",
+          "Each loop as it runs (plant, the sensors' filters and delay, estimators, controller) linearised on "
+          "the same ramp, quantisation and noise left out, adaptation frozen (`eha-design modes`). A lightly "
+          f"damped mode (damping under {LIGHT_DAMPING:g}) that the controller takes part in is where a load "
+          "makes the loop ring: its stiffness peaks there, and a random load's current with it.", "",
+          "| controller | least damped loop mode [Hz] | damping | states taking most part |", "|---|---|---|---|"]
+    for a in analyses:
+        m = a.least_damped
+        md.append(f"| {LABELS[a.controller]} | " + ("- | - | - |" if m is None else
+                  f"{m.f_hz:.1f} | {m.damping:.3f} | {', '.join(f'{n} {p:.2f}' for n, p in m.states)} |"))
+    md += [""] + [f"- {a.summary()}." for a in analyses] + ["", "![closed-loop modes](modes.png)", ""]
+    return md
 
 
 #: Relative drawing cost of the report's figures (an effort figure has four axes per run):
