@@ -587,6 +587,9 @@ OUT_FOLDER = {
     "bound --out": (BOUND[:-2], "--out"),
     "causal --out": (CAUSAL[:-2], "--out"),
     "montecarlo --out": (MC[:-2], "--out"),
+    "stiffness --out": (["stiffness", "--controller", "pid", "--frequencies", "300"], "--out"),
+    "bandwidth --out": (["bandwidth", "--controller", "pid", "--frequencies", "10"], "--out"),
+    "modes --out": (["modes", "--controller", "pid"], "--out"),
 }
 OUT_FILE = {
     "simulate --csv": (["simulate", "--duration", "0.01"], "--csv"),
@@ -762,7 +765,8 @@ def all_cases(classes=None, quick=False) -> list[Case]:
 
 # --- the tree's commands and options -------------------------------------------------------------
 #: The commands a case may run (a tree without one marks its cases n/a).
-COMMANDS = ("report", "verify", "derive", "simulate", "export", "tune", "bound", "causal", "montecarlo")
+COMMANDS = ("report", "verify", "derive", "simulate", "export", "tune", "bound", "causal", "montecarlo", "stiffness",
+            "bandwidth", "modes")
 _FEATURES: dict[str, dict[str, set[str]]] = {}
 _FEATURES_LOCK = threading.Lock()
 
