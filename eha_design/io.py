@@ -31,6 +31,32 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     return path
 
 
+def write_files(folder: str | Path, files: dict) -> list[Path]:
+    """Write a set of files into ``folder`` (made if missing) as one step: every file
+    (``name -> str or bytes``) to a temporary beside its target first, then all renamed in
+    their order (the last one, the set's summary, last). An interrupt while they are written
+    leaves the folder as it was, without the folders this made; the renames take microseconds."""
+    folder = Path(folder)
+    created = make_folders(folder)
+    temps: list[tuple[Path, Path]] = []
+    try:
+        for name, data in files.items():
+            target = folder / name
+            tmp = _temp_name(folder, f".{target.name}.", ".tmp")
+            temps.append((tmp, target))
+            fd = _create(tmp, 0o666)
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data.encode("utf-8") if isinstance(data, str) else data)
+        for tmp, target in temps:
+            os.replace(tmp, target)
+    except BaseException:
+        for tmp, _ in temps:
+            _unlink(tmp)
+        remove_folders(created)
+        raise
+    return [target for _, target in temps]
+
+
 def _temp_name(folder: Path, prefix: str, suffix: str) -> Path:
     return folder / f"{prefix}{secrets.token_hex(6)}{suffix}"
 

@@ -324,6 +324,37 @@ def test_a_failed_atomic_write_keeps_the_previous_file_and_leaves_no_temporary(t
     assert target.read_text() == "previous\n"
 
 
+@pytest.mark.parametrize("fresh", [True, False])
+def test_a_set_of_files_interrupted_leaves_the_folder_as_it_was(tmp_path, monkeypatch, fresh):
+    """:func:`write_files`: interrupted while its second file is written, nothing of the set is
+    there, an earlier set is whole, and a folder it made is gone; uninterrupted, all are."""
+    from eha_design.io import write_files
+
+    folder = tmp_path / ("new" if fresh else "old") / "sub"
+    if not fresh:
+        write_files(folder, {"a.csv": "old a\n", "a.json": "old json\n"})
+    real_fdopen, calls = os.fdopen, []
+
+    def second_fails(fd, mode):
+        calls.append(fd)
+        if len(calls) == 2:
+            os.close(fd)
+            raise KeyboardInterrupt
+        return real_fdopen(fd, mode)
+
+    monkeypatch.setattr(os, "fdopen", second_fails)
+    with pytest.raises(KeyboardInterrupt):
+        write_files(folder, {"a.csv": "new a\n", "a.png": b"\x89PNG", "a.json": "new json\n"})
+    monkeypatch.setattr(os, "fdopen", real_fdopen)
+    if fresh:
+        assert not (tmp_path / "new").exists()
+    else:
+        assert sorted(p.name for p in folder.iterdir()) == ["a.csv", "a.json"]
+        assert (folder / "a.csv").read_text() == "old a\n" and (folder / "a.json").read_text() == "old json\n"
+    assert write_files(folder, {"a.csv": "new a\n", "a.png": b"\x89PNG"}) == [folder / "a.csv", folder / "a.png"]
+    assert (folder / "a.png").read_bytes() == b"\x89PNG" and (folder / "a.csv").read_text() == "new a\n"
+
+
 def test_atomic_write_creates_folders_and_gives_the_ordinary_mode(tmp_path):
     target = tmp_path / "a" / "b" / "f.txt"
     assert atomic_write_text(target, "x\u00e9\n") == target

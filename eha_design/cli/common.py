@@ -162,9 +162,10 @@ def write_png(path, fig) -> None:
     import io
 
     from ..io import atomic_write_bytes
+    from ..report.plots import PNG_DPI
 
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
+    fig.savefig(buf, format="png", dpi=PNG_DPI)
     if getattr(fig.canvas, "manager", None) is not None:  # a pyplot figure: release it
         import matplotlib.pyplot as plt
 

@@ -194,17 +194,21 @@ def print_sweep(args: argparse.Namespace, result: dict, table: list[str], sweeps
 
 
 def write_sweep(args: argparse.Namespace, stem: str, csv_text: str, figure, result: dict) -> None:
-    """``stem.csv``, ``stem.png`` (``figure()``) and, last, ``stem.json`` in ``--out``, each
-    atomically: the JSON's presence says the set is whole."""
+    """``stem.csv``, ``stem.png`` (``figure()``) and, last, ``stem.json`` in ``--out``, made in
+    memory first and then written as one set (:func:`eha_design.io.write_files`): an interrupt
+    leaves the folder as it was, and the JSON's presence says the set is whole."""
+    import io
     import json
 
-    from ..io import atomic_write_text
-    from .common import write_png
+    from ..io import write_files
+    from ..report.plots import PNG_DPI
 
+    buf = io.BytesIO()
+    fig = figure()
+    fig.savefig(buf, format="png", dpi=PNG_DPI)
     out = Path(args.out)
-    atomic_write_text(out / f"{stem}.csv", csv_text)
-    write_png(out / f"{stem}.png", figure())
-    atomic_write_text(out / f"{stem}.json", json.dumps(result, indent=2) + "\n")
+    write_files(out, {f"{stem}.csv": csv_text, f"{stem}.png": buf.getvalue(),
+                      f"{stem}.json": json.dumps(result, indent=2) + "\n"})
     if not args.json:
         print(f"wrote {out}/: {stem}.json, {stem}.csv, {stem}.png")
 

@@ -19,6 +19,8 @@ from matplotlib.figure import Figure
 from ..sim.metrics import ESTIMATE_SUFFIX, estimate_names
 from ..sim.trajectory import Trajectory
 
+#: Resolution of every PNG figure the commands and the report write [dots per inch].
+PNG_DPI = 110
 #: Bins of a drawn trace: a 1000-pixel-wide axes shows no more.
 MAX_POINTS = 2000
 #: Axes titles at a fixed height: matplotlib otherwise places each one above its tick labels

@@ -39,7 +39,9 @@ class ReportResult:
 
 
 def _fig_save(fig, path: Path) -> str:
-    fig.savefig(path, dpi=110)
+    from .plots import PNG_DPI
+
+    fig.savefig(path, dpi=PNG_DPI)
     if getattr(fig.canvas, "manager", None) is not None:  # a pyplot figure: release it
         import matplotlib.pyplot as plt
 
