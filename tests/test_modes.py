@@ -40,8 +40,9 @@ def test_the_piston_mode_is_the_plants_own(name):
     mode = min(a.modes, key=lambda m: abs(m.f_hz - plant_mode.frequency_hz))
     assert mode.f_hz == pytest.approx(plant_mode.frequency_hz, rel=2e-3)
     assert mode.damping == pytest.approx(-sigma / math.hypot(w, sigma), rel=0.1)
-    assert mode.controller_share < 0.01  # the plant's alone
+    assert mode.plant_own and mode.controller_share < 0.01  # the loop leaves it where it is
     assert {n for n, _ in mode.states[:2]} == {"v_e", "P_e"}
+    assert a.least_damped is not mode  # the loop's least damped mode is another
 
 
 def test_the_vdcs_lightly_damped_mode_is_where_its_stiffness_rings():
@@ -51,7 +52,7 @@ def test_the_vdcs_lightly_damped_mode_is_where_its_stiffness_rings():
     the sweep's peak at 80 Hz)."""
     ctrl, g, a = _analysis("vdc")
     m = a.least_damped
-    assert a.stable and m is not None and m.damping < md.LIGHT_DAMPING
+    assert a.stable and m is not None and m.damping < md.LIGHT_DAMPING and not m.plant_own
     assert {"w_e", "i_e"} <= {n for n, _ in m.states}
     sweep = st.dynamic_stiffness(ctrl, g, PLANT, (40.0, 60.0, 80.0, 100.0, 150.0), sensors="typical")
     peak = sweep.most_amplified.f_hz

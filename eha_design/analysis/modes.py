@@ -25,7 +25,7 @@ Two things cannot be linearised and are left out:
   ``|lambda|`` 1.0001, and its trace cap bounds it.
 
 Measured on li2018, shipped gains, ``typical`` sensors (``eha-design modes``): the VDC's
-least damped mode that the controller takes part in is at 79 Hz with a damping ratio of
+least damped mode of the loop (not one of the plant's own) is at 79 Hz with a damping ratio of
 0.34. It is the motor speed and current (participations 0.28 and 0.19, the piston
 position 0.16, the required current's filter 0.09). That is the ring of its dynamic stiffness at 80 Hz
 (``eha-design stiffness``) and of its current on Case 3's random load (62.5 A RMS, 59 % of
@@ -49,19 +49,24 @@ from ..plant.signals import STATE_NAMES
 from .stiffness import SETTLE_S, VELOCITY_M_PER_S
 
 __all__ = ["Mode", "ModeAnalysis", "closed_loop_modes", "linearisation_profile", "frozen_states",
-           "LIGHT_DAMPING", "SHARE_MIN"]
+           "LIGHT_DAMPING", "OWN_TOL"]
 
 #: Damping ratio below which a mode is called lightly damped (a resonance peak of more
 #: than ~1.15x in the loop's response).
 LIGHT_DAMPING = 0.5
-#: The participation of the controller's and sensors' states from which a mode counts as
-#: the loop's, not the plant's alone (the piston mode: ~0).
-SHARE_MIN = 0.1
+#: A closed-loop pole within this share of ``|s|`` of a pole of the plant alone (its command
+#: held) is the plant's own: the loop leaves it where it is (the piston mode: 0.03 %). The
+#: participation of the controller's states cannot tell it: a static controller (the VDC
+#: with exact rates) has none, yet moves every mode it acts on.
+OWN_TOL = 0.01
 #: ``|lambda|`` below this is a pure delay (a state the next sample overwrites, or all but:
 #: 1e-6 a sample is gone in one): not a mode.
 DEADBEAT = 1e-6
-#: A pole with ``|Im s|`` below this share of ``|s|`` is real.
-REAL_TOL = 1e-6
+#: A pole with ``|Im s|`` below this share of ``|s|`` is real: a repeated real eigenvalue
+#: splits into a pair off the axis by rounding, the more so the slower it is (``ln lambda``
+#: small), measured up to ~1e-5 here; a pair 0.1 % off the axis (damping 0.9999995) rings at
+#: no frequency one could see.
+REAL_TOL = 1e-3
 #: ``|lambda|`` up to ``1 + MARGIN`` counts as not growing (an integrator the loop does not
 #: close, at 1 up to rounding, is marginal, not unstable).
 MARGIN = 1e-9
@@ -81,6 +86,7 @@ class Mode:
     magnitude: float         # |lambda|: < 1 decays from one sample to the next
     controller_share: float  # its participation in the controller's and sensors' states (0..1)
     states: tuple[tuple[str, float], ...]  # the states taking most part, with their participation
+    plant_own: bool = False  # a pole of the plant alone, where the loop leaves it (OWN_TOL)
 
     @property
     def oscillatory(self) -> bool:
@@ -89,7 +95,9 @@ class Mode:
     def line(self) -> str:
         parts = ", ".join(f"{n} {p:.2f}" for n, p in self.states)
         kind = f"{self.f_hz:8.1f} Hz" if self.oscillatory else "    real   "
-        return f"{kind}  damping {self.damping:6.3f}  |lambda| {self.magnitude:.5f}  controller {self.controller_share:4.2f}  ({parts})"
+        own = "  the plant's own" if self.plant_own else ""
+        return (f"{kind}  damping {self.damping:6.3f}  |lambda| {self.magnitude:.5f}  controller "
+                f"{self.controller_share:4.2f}  ({parts}){own}")
 
 
 @dataclass(frozen=True)
@@ -121,8 +129,8 @@ class ModeAnalysis:
 
     @property
     def least_damped(self) -> Mode | None:
-        """The least damped oscillatory mode the controller takes part in (share >= :data:`SHARE_MIN`)."""
-        loop = [m for m in self.modes if m.oscillatory and m.controller_share >= SHARE_MIN]
+        """The least damped oscillatory mode of the loop (not the plant's own, :data:`OWN_TOL`)."""
+        loop = [m for m in self.modes if m.oscillatory and not m.plant_own]
         return min(loop, key=lambda m: m.damping) if loop else None
 
     def summary(self) -> str:
@@ -138,7 +146,7 @@ class ModeAnalysis:
                            f"{self.operating_point}: a large-signal limit cycle, not a small-signal loop")
         m = self.least_damped
         if m is None:
-            return head + "stable; no oscillatory mode that the controller takes part in"
+            return head + "stable; no oscillatory mode but the plant's own"
         word = "lightly damped" if m.damping < LIGHT_DAMPING else "damped"
         return head + (f"stable; its least damped mode is at {m.f_hz:.1f} Hz, damping {m.damping:.3f} ({word}; "
                        f"{', '.join(n for n, _ in m.states)})")
@@ -194,7 +202,7 @@ def closed_loop_modes(controller, gains, plant: PlantParams, profile=None,
 
     from ..controllers.sensors import NOISE_ROWS, load_sensors
     from ..sim.simulation import (_gain_vector, closed_loop_step_function, divergence_check, initial_loop_state,
-                                  run_chunked)
+                                  plant_sample_function, run_chunked)
     from ..errors import CaseError
     from .stiffness import available_s, ramp_case
 
@@ -241,6 +249,14 @@ def closed_loop_modes(controller, gains, plant: PlantParams, profile=None,
     names = loop_state_names(controller, lin)
     if len(names) != z_op.size:
         raise RuntimeError(f"loop state has {z_op.size} entries, its names {len(names)}")
+    # The plant alone, its command held, at the same state: the poles the loop leaves where they are.
+    xs = sym.sym("x", 5)
+    u_op = float(z_op[-profile.delay]) if profile.delay else float(
+        step(z_op, r_op, 0.0, 0.0, np.zeros(NOISE_ROWS), g, q, p)[1])
+    plant_step = plant_sample_function(controller.Ts)
+    A_own = np.asarray(ca.Function("plant_jacobian", [xs], [ca.jacobian(plant_step(xs, u_op, 0.0, p), xs)])(z_op[:5]))
+    s_own = [np.log(complex(v)) / controller.Ts for v in np.linalg.eigvals(A_own) if abs(v) >= DEADBEAT]
+
     lam, left, right = sl.eig(A[np.ix_(keep, keep)], left=True, right=True)
     modes, deadbeat = [], 0
     for k, lk in enumerate(lam):
@@ -248,7 +264,6 @@ def closed_loop_modes(controller, gains, plant: PlantParams, profile=None,
             deadbeat += 1
             continue
         s = np.log(complex(lk)) / controller.Ts
-        # (a repeated real eigenvalue splits into a pair with a rounding-sized imaginary part)
         oscillatory = abs(s.imag) > REAL_TOL * abs(s)
         if oscillatory and lk.imag < 0:  # its conjugate stands for the pair
             continue
@@ -261,6 +276,8 @@ def closed_loop_modes(controller, gains, plant: PlantParams, profile=None,
             magnitude=float(abs(lk)),
             controller_share=float(sum(part[j] for j, kk in enumerate(keep) if kk >= 5)),
             states=tuple((names[keep[j]], float(part[j])) for j in top if part[j] > 0),
+            plant_own=any(abs(s - so) <= OWN_TOL * abs(s) or abs(s - so.conjugate()) <= OWN_TOL * abs(s)
+                          for so in s_own),
         ))
     modes.sort(key=lambda m: (m.f_hz, m.magnitude))
     return ModeAnalysis(controller.name, plant.source, profile.name, float(velocity), where, tuple(modes),

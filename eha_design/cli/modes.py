@@ -1,7 +1,7 @@
 """``eha-design modes``: the closed loop's poles, their damping and what takes part in each.
 
 Runs :func:`eha_design.analysis.modes.closed_loop_modes` for each controller and prints its
-modes and the least damped one the controller takes part in. With ``--out DIR`` writes
+modes and the least damped one of the loop (not the plant's own). With ``--out DIR`` writes
 ``modes.csv``, ``modes.png`` and, last, ``modes.json``, each atomically. Every input is
 checked before anything runs or is written.
 """
@@ -22,8 +22,8 @@ def add(sub: argparse._SubParsersAction) -> None:
         description="Linearise each controller's sampled closed loop (plant, sensors' filters, delay, "
         "estimators, controller; quantisation and noise left out, adaptation frozen) on a ramp at a "
         "constant piston speed, and list its modes: frequency, damping ratio, |lambda| and the states "
-        "that take part (eha_design.analysis.modes). A lightly damped mode the controller takes part in "
-        "is where a load makes it ring (eha-design stiffness measures the ring). About 1 s. Exit 0; 1 "
+        "that take part (eha_design.analysis.modes). A lightly damped mode of the loop (not one of "
+        "the plant's own, which the loop leaves where they are) is where a load makes it ring (eha-design stiffness measures the ring). About 1 s. Exit 0; 1 "
         "when a loop is unstable there, or settles at the drive's limits (no small-signal operating "
         "point); 2 on bad input.",
     )
@@ -44,12 +44,12 @@ def add(sub: argparse._SubParsersAction) -> None:
 
 
 def _csv(analyses) -> str:
-    lines = ["controller,f_hz,damping,magnitude,controller_share,states"]
+    lines = ["controller,f_hz,damping,magnitude,controller_share,plant_own,states"]
     for a in analyses:
         for m in a.modes:
             states = " ".join(f"{n}:{p:.3g}" for n, p in m.states)
             lines.append(f"{a.controller},{m.f_hz:.10g},{m.damping:.10g},{m.magnitude:.10g},"
-                         f"{m.controller_share:.10g},{states}")
+                         f"{m.controller_share:.10g},{int(m.plant_own)},{states}")
     return "\n".join(lines) + "\n"
 
 
@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     import json
     import sys
 
-    from ..analysis.modes import LIGHT_DAMPING, SHARE_MIN, closed_loop_modes
+    from ..analysis.modes import LIGHT_DAMPING, OWN_TOL, closed_loop_modes
     from ..analysis.stiffness import VELOCITY_M_PER_S
     from ..controllers.sensors import load_sensors
     from ..errors import CaseError
@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     # --- run --------------------------------------------------------------------------------
     analyses = [closed_loop_modes(ctrl, gains, plant, profile, velocity) for _, ctrl, gains in built]
     result = {"plant": plant.source, "sensors": profile.to_dict(), "velocity_m_per_s": velocity,
-              "light_damping": LIGHT_DAMPING, "share_min": SHARE_MIN,
+              "light_damping": LIGHT_DAMPING, "plant_own_tolerance": OWN_TOL,
               "controllers": {a.controller: {"gains_origin": g.origin, "summary": a.summary(), **a.to_dict()}
                               for a, (_, _, g) in zip(analyses, built)}}
     if args.json:
@@ -99,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
         from .stiffness import write_sweep
 
         write_sweep(args, "modes", _csv(analyses), lambda: modes_figure(
-            analyses, LIGHT_DAMPING, SHARE_MIN, f"{plant.source}, sensors {profile.name}"), result)
+            analyses, LIGHT_DAMPING, f"{plant.source}, sensors {profile.name}"), result)
     bad = [a.controller for a in analyses if not a.stable]
     if bad:
         print(f"not stable at a small-signal operating point: {', '.join(bad)}", file=sys.stderr)

@@ -301,19 +301,19 @@ def bandwidth_figure(sweeps: Sequence, title: str = "") -> Figure:
                        title)
 
 
-def modes_figure(analyses: Sequence, light_damping: float, share_min: float, title: str = "") -> Figure:
+def modes_figure(analyses: Sequence, light_damping: float, title: str = "") -> Figure:
     """Each controller's closed-loop modes (:class:`eha_design.analysis.modes.ModeAnalysis`):
-    damping ratio over frequency, filled where the controller takes part (share at least
-    ``share_min``), open where the mode is the plant's alone; the line at ``light_damping``."""
+    damping ratio over frequency, filled for the loop's modes, open for the plant's own (the
+    poles the loop leaves where they are); the line at ``light_damping``."""
     fig, ax = _subplots(1, 1, (8, 4.5))
     for k, a in enumerate(analyses):
         osc = [m for m in a.modes if m.oscillatory]
         for loop, face in ((True, f"C{k}"), (False, "none")):
-            ms = [m for m in osc if (m.controller_share >= share_min) == loop]
+            ms = [m for m in osc if (not m.plant_own) == loop]
             ax.semilogx([m.f_hz for m in ms], [m.damping for m in ms], "o", color=f"C{k}", mfc=face,
                         label=f"{a.controller}" if loop else None)
     ax.axhline(light_damping, color="k", ls="--", lw=0.8, label=f"damping {light_damping:g}")
-    ax.set_xlabel("mode frequency [Hz] (open markers: modes the controller takes no part in)")
+    ax.set_xlabel("mode frequency [Hz] (open markers: the plant's own, where the loop leaves them)")
     ax.set_ylabel("damping ratio")
     ax.set_ylim(min([0.0] + [m.damping for a in analyses for m in a.modes if m.oscillatory]), 1.05)
     ax.grid(True, which="both", lw=0.3)

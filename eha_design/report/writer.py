@@ -555,9 +555,9 @@ def _bandwidth_section(runs: _Runner, sweeps: list, tmp: Path) -> list[str]:
 
 def _modes_section(runs: _Runner, tmp: Path) -> list[str]:
     """Each controller's closed-loop modes on the same ramp (:mod:`eha_design.analysis.modes`):
-    the least damped one the controller takes part in, where a load makes the loop ring."""
+    the least damped one of the loop, where a load makes it ring."""
     from . import plots
-    from ..analysis.modes import LIGHT_DAMPING, SHARE_MIN, closed_loop_modes
+    from ..analysis.modes import LIGHT_DAMPING, closed_loop_modes
 
     runs.say("closed-loop modes ...")
     analyses = []
@@ -565,11 +565,12 @@ def _modes_section(runs: _Runner, tmp: Path) -> list[str]:
         g = runs.gains[name]
         ctrl = runs.controller(name, g, runs.profile)
         analyses.append(closed_loop_modes(ctrl, g.vector(ctrl.gain_names), runs.plant, runs.profile))
-    _fig_save(plots.modes_figure(analyses, LIGHT_DAMPING, SHARE_MIN, _sweep_title(runs)), tmp / "modes.png")
+    _fig_save(plots.modes_figure(analyses, LIGHT_DAMPING, _sweep_title(runs)), tmp / "modes.png")
     md = ["### Closed-loop modes", "",
           "Each loop as it runs (plant, the sensors' filters and delay, estimators, controller) linearised on "
           "the same ramp, quantisation and noise left out, adaptation frozen (`eha-design modes`). A lightly "
-          f"damped mode (damping under {LIGHT_DAMPING:g}) that the controller takes part in is where a load "
+          f"damped mode of the loop (damping under {LIGHT_DAMPING:g}; not one of the plant's own, which the loop "
+          "leaves where they are) is where a load "
           "makes the loop ring: its stiffness peaks there, and a random load's current with it.", "",
           "| controller | least damped loop mode [Hz] | damping | states taking most part |", "|---|---|---|---|"]
     for a in analyses:
