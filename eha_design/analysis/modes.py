@@ -48,7 +48,7 @@ from ..plant.params import PlantParams
 from ..plant.signals import STATE_NAMES
 from .stiffness import SETTLE_S, VELOCITY_M_PER_S
 
-__all__ = ["Mode", "ModeAnalysis", "closed_loop_modes", "linearisation_profile", "frozen_states",
+__all__ = ["Mode", "ModeAnalysis", "closed_loop_modes", "check_ramp", "linearisation_profile", "frozen_states",
            "LIGHT_DAMPING", "OWN_TOL"]
 
 #: Damping ratio below which a mode is called lightly damped (a resonance peak of more
@@ -188,6 +188,19 @@ def loop_state_names(controller, profile) -> tuple[str, ...]:
             + tuple(f"u_delay_{k}" for k in range(profile.delay)))
 
 
+def check_ramp(plant: PlantParams, velocity: float) -> None:
+    """:class:`~eha_design.errors.CaseError` unless a ramp at ``velocity`` [m/s] settles within
+    the stroke of ``plant``."""
+    from ..errors import CaseError
+    from .stiffness import available_s
+
+    if not math.isfinite(velocity):
+        raise CaseError(f"velocity = {velocity!r} m/s must be a finite number")
+    if available_s(plant, velocity) <= 0:
+        raise CaseError(f"velocity = {velocity!r} m/s crosses the {2 * plant.stroke:g} m stroke of plant "
+                        f"{plant.source} before the {SETTLE_S:g} s start-up has settled")
+
+
 def closed_loop_modes(controller, gains, plant: PlantParams, profile=None,
                       velocity: float = VELOCITY_M_PER_S) -> ModeAnalysis:
     """The modes of ``controller``'s loop on ``plant`` (nominal and true alike) under ``profile``
@@ -203,15 +216,10 @@ def closed_loop_modes(controller, gains, plant: PlantParams, profile=None,
     from ..controllers.sensors import NOISE_ROWS, load_sensors
     from ..sim.simulation import (_gain_vector, closed_loop_step_function, divergence_check, initial_loop_state,
                                   plant_sample_function, run_chunked)
-    from ..errors import CaseError
-    from .stiffness import available_s, ramp_case
+    from .stiffness import ramp_case
 
     profile = load_sensors(profile if profile is not None else (controller.sensors or "ideal"))
-    if not math.isfinite(velocity):
-        raise CaseError(f"velocity = {velocity!r} m/s must be a finite number")
-    if available_s(plant, velocity) <= 0:
-        raise CaseError(f"velocity = {velocity!r} m/s crosses the {2 * plant.stroke:g} m stroke of plant "
-                        f"{plant.source} before the {SETTLE_S:g} s start-up has settled")
+    check_ramp(plant, velocity)
     lin = linearisation_profile(profile)
     g = _gain_vector(controller, gains)
     q = p = np.asarray(plant.as_vector(), dtype=float)

@@ -11,8 +11,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import CONTROLLER_NAMES as CONTROLLERS
-from .common import add_sensor_arguments, check_out_folder, controller_and_gains, finite_float
+from .common import add_sensor_arguments, check_out_folder, finite_float
+from .stiffness import add_controller_arguments, built_controllers
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -27,13 +27,7 @@ def add(sub: argparse._SubParsersAction) -> None:
         "when a loop is unstable there, or settles at the drive's limits (no small-signal operating "
         "point); 2 on bad input.",
     )
-    p.add_argument("--controller", default=",".join(CONTROLLERS), metavar="LIST",
-                   help=f"controllers, comma-separated, of {', '.join(CONTROLLERS)} (default all)")
-    p.add_argument("--gains", type=Path, default=None,
-                   help="gains file of the one controller given (default: the shipped tuned gains)")
-    p.add_argument("--derivatives", choices=("filter", "exact"), default=None,
-                   help="VDC: how the required values' rates are formed (default: the gains file's)")
-    p.add_argument("--plant", default=None, help="plant TOML file or built-in name (default li2018)")
+    add_controller_arguments(p)
     p.add_argument("--velocity", type=finite_float, default=None, metavar="V",
                    help="piston speed of the ramp it is linearised on [m/s] (default 0.05, past the "
                    "friction's Stribeck branch)")
@@ -57,21 +51,17 @@ def run(args: argparse.Namespace) -> int:
     import json
     import sys
 
-    from ..analysis.modes import LIGHT_DAMPING, OWN_TOL, closed_loop_modes
+    from ..analysis.modes import LIGHT_DAMPING, OWN_TOL, check_ramp, closed_loop_modes
     from ..analysis.stiffness import VELOCITY_M_PER_S
     from ..controllers.sensors import load_sensors
-    from ..errors import CaseError
     from ..plant.params import load_plant
-    from .stiffness import _controllers
 
     # --- every input first ------------------------------------------------------------------
-    names = _controllers(args.controller)
-    if args.gains is not None and len(names) != 1:
-        raise CaseError(f"--gains {args.gains} needs exactly one --controller (given: {', '.join(names)})")
     plant = load_plant(args.plant)
     profile = load_sensors(args.sensors)
     velocity = VELOCITY_M_PER_S if args.velocity is None else args.velocity
-    built = [(n, *controller_and_gains(n, args.gains, plant, args.derivatives, profile)[:2]) for n in names]
+    check_ramp(plant, velocity)
+    built = built_controllers(args, plant, profile)
     check_out_folder(args.out)
 
     # --- run --------------------------------------------------------------------------------

@@ -32,9 +32,9 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def add_sweep_arguments(p: argparse.ArgumentParser, what: str, frequencies: str, amplitude: str, stem: str) -> None:
-    """The arguments of a frequency sweep on the ramp (:mod:`eha_design.analysis.stiffness`):
-    controllers, gains, plant, ``what``'s frequencies and amplitude, speed, sensors, output."""
+def add_controller_arguments(p: argparse.ArgumentParser) -> None:
+    """``--controller``, ``--gains``, ``--derivatives`` and ``--plant``: the controllers an analysis
+    on the ramp compares (:func:`built_controllers` reads them)."""
     p.add_argument("--controller", default=",".join(CONTROLLERS), metavar="LIST",
                    help=f"controllers, comma-separated, of {', '.join(CONTROLLERS)} (default all)")
     p.add_argument("--gains", type=Path, default=None,
@@ -42,6 +42,22 @@ def add_sweep_arguments(p: argparse.ArgumentParser, what: str, frequencies: str,
     p.add_argument("--derivatives", choices=("filter", "exact"), default=None,
                    help="VDC: how the required values' rates are formed (default: the gains file's)")
     p.add_argument("--plant", default=None, help="plant TOML file or built-in name (default li2018)")
+
+
+def built_controllers(args: argparse.Namespace, plant, profile) -> list:
+    """``[(name, controller, gains)]`` of :func:`add_controller_arguments`' options, checked."""
+    from ..errors import CaseError
+
+    names = _controllers(args.controller)
+    if args.gains is not None and len(names) != 1:
+        raise CaseError(f"--gains {args.gains} needs exactly one --controller (given: {', '.join(names)})")
+    return [(n, *controller_and_gains(n, args.gains, plant, args.derivatives, profile)[:2]) for n in names]
+
+
+def add_sweep_arguments(p: argparse.ArgumentParser, what: str, frequencies: str, amplitude: str, stem: str) -> None:
+    """The arguments of a frequency sweep on the ramp (:mod:`eha_design.analysis.stiffness`):
+    controllers, gains, plant, ``what``'s frequencies and amplitude, speed, sensors, output."""
+    add_controller_arguments(p)
     p.add_argument("--frequencies", type=float_list, default=None, metavar="LIST",
                    help=f"{what} frequencies [Hz], comma-separated (default: {frequencies})")
     p.add_argument("--amplitude", type=finite_float, default=None, metavar="A", help=amplitude)
@@ -61,9 +77,6 @@ def sweep_inputs(args: argparse.Namespace, frequencies, amplitude: float, unit: 
     from ..errors import CaseError
     from ..plant.params import load_plant
 
-    names = _controllers(args.controller)
-    if args.gains is not None and len(names) != 1:
-        raise CaseError(f"--gains {args.gains} needs exactly one --controller (given: {', '.join(names)})")
     plant = load_plant(args.plant)
     profile = load_sensors(args.sensors)
     if args.noise_seed < 0:
@@ -72,7 +85,7 @@ def sweep_inputs(args: argparse.Namespace, frequencies, amplitude: float, unit: 
     amplitude = amplitude if args.amplitude is None else args.amplitude
     velocity = st.VELOCITY_M_PER_S if args.velocity is None else args.velocity
     st.check_sweep(freqs, amplitude, velocity, plant=plant, unit=unit)
-    built = [(n, *controller_and_gains(n, args.gains, plant, args.derivatives, profile)[:2]) for n in names]
+    built = built_controllers(args, plant, profile)
     check_out_folder(args.out)
     return plant, profile, freqs, amplitude, velocity, built
 
