@@ -151,3 +151,19 @@ def test_cli_exit_1_for_an_unstable_loop(tmp_path):
     r = subprocess.run([sys.executable, "-m", "eha_design", "modes", "--controller", "pid", "--gains", "hot.json"],
                        capture_output=True, text=True, cwd=tmp_path)
     assert r.returncode == 1 and "pid: UNSTABLE" in r.stdout and "not stable" in r.stderr, (r.stdout, r.stderr)
+
+
+def test_a_static_controller_moves_the_plants_modes_without_states_of_its_own():
+    """The exact-rate VDC with ideal sensors has no dynamic state in its loop (its filters run
+    but feed nothing back), so every mode's participation lies in the plant's states; yet it
+    damps the piston mode (measured 0.010 -> 0.035). Whether a mode is the plant's own is told
+    by comparing it with the plant alone, not by the participation."""
+    ctrl = get_controller("vdc", sensors=load_sensors("ideal"), derivatives="exact")
+    a = md.closed_loop_modes(ctrl, shipped_gains("vdc", PLANT), PLANT, "ideal")
+    def piston(modes):
+        return min(modes, key=lambda m: abs(m.f_hz - 553.0))
+
+    moved, left = piston(a.modes), piston(_analysis("pid", "ideal")[2].modes)
+    assert moved.controller_share < 0.01 and not moved.plant_own
+    assert left.plant_own and moved.damping > 2 * left.damping  # the PID leaves it where it is
+    assert a.least_damped is moved and a.stable
