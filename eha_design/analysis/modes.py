@@ -207,21 +207,21 @@ def closed_loop_modes(controller, gains, plant: PlantParams, profile=None,
     (default the controller's own), linearised on a ramp at ``velocity`` [m/s] after
     :data:`~eha_design.analysis.stiffness.SETTLE_S` (see the module docstring).
 
-    When the loop diverges while settling, it is linearised at its start instead, and the
-    operating point says so.
+    When the loop does not settle off the drive's limits (or diverges), it is linearised at the
+    last sample it spent off them, and the operating point says so (:attr:`ModeAnalysis.settled`).
     """
     import casadi as ca
     import scipy.linalg as sl
 
     from ..controllers.sensors import NOISE_ROWS, load_sensors
-    from ..sim.simulation import (_gain_vector, closed_loop_step_function, divergence_check, initial_loop_state,
+    from ..sim.simulation import (closed_loop_step_function, divergence_check, gain_vector, initial_loop_state,
                                   plant_sample_function, run_chunked)
     from .stiffness import ramp_case
 
     profile = load_sensors(profile if profile is not None else (controller.sensors or "ideal"))
     check_ramp(plant, velocity)
     lin = linearisation_profile(profile)
-    g = _gain_vector(controller, gains)
+    g = gain_vector(controller, gains)
     q = p = np.asarray(plant.as_vector(), dtype=float)
     case = ramp_case(plant, velocity, 2 * SETTLE_S, lambda t: 0.0 * t, controller.Ts)  # (its scored window unused)
     N = int(round(SETTLE_S / controller.Ts))

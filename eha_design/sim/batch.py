@@ -33,7 +33,7 @@ from .simulation import (
     INTEGRATOR_DEFAULT,
     N_SUB_DEFAULT,
     Trajectory,
-    _gain_vector,
+    gain_vector,
     _integration_words,
     _profile,
     bound_buffers,
@@ -162,7 +162,7 @@ def simulate_batch(
         raise CaseError(f"controller {controller.name!r} runs at Ts = {controller.Ts!r} s, "
                         f"case {case.number} at Ts = {case.Ts!r} s")
     profile = _profile(controller, sensors)
-    g = _gain_vector(controller, gains)
+    g = gain_vector(controller, gains)
     q = np.asarray(plant_nominal.as_vector(), dtype=float)
     N = case.n_samples
     if jit is None:

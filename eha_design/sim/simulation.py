@@ -634,7 +634,9 @@ def initial_loop_state(controller: "SampledController", profile: "SensorProfile"
     return np.concatenate([x0, c0, s0, np.zeros(profile.delay)])
 
 
-def _gain_vector(controller: "SampledController", gains) -> np.ndarray:
+def gain_vector(controller: "SampledController", gains) -> np.ndarray:
+    """``gains`` (a :class:`~eha_design.controllers.gains.GainSet` of this controller, or numbers
+    in ``controller.gain_names`` order) as a checked vector; :class:`GainsError` otherwise."""
     names = controller.gain_names
     if hasattr(gains, "vector"):  # a GainSet: checked for this controller by name
         if getattr(gains, "controller", controller.name) != controller.name:
@@ -713,7 +715,7 @@ def simulate_closed_loop(
                         f"case {case.number} at Ts = {case.Ts!r} s")
     integrator, n_sub = check_integrator(integrator, n_sub)
     profile = _profile(controller, sensors)
-    g = _gain_vector(controller, gains)
+    g = gain_vector(controller, gains)
     nominal = plant_true if plant_nominal is None else plant_nominal
     true = case.true_plant(plant_true)
     q = np.asarray(nominal.as_vector(), dtype=float)
