@@ -13,7 +13,8 @@ layering test holds it):
                 sensors and the estimators a real actuator needs
 ``sim/``        the cases, the sampled-data closed loop, the metrics of a run
 ``tuning/``     gain tuning with IPOPT through the simulation
-``analysis/``   preview-optimal bound, causal LQ reference, excitation, python-control
+``analysis/``   preview-optimal bound, causal LQ reference, excitation, stiffness, bandwidth,
+                closed-loop modes, python-control
 ``export/``     standalone C and NumPy controller code with test vectors
 ``report/``     the main job's report and figures
 ``bench/``      timings (assert nothing)
@@ -44,6 +45,7 @@ _LAZY = {
     "TuningConfig": "tuning.tuner", "tune": "tuning.tuner",
     "tracking_bound": "analysis.bound", "causal_reference": "analysis.causal",
     "dynamic_stiffness": "analysis.stiffness", "tracking_response": "analysis.bandwidth",
+    "closed_loop_modes": "analysis.modes",
     "ExportSpec": "export", "export_controller": ("export", "export"),
     "write_report": "report.writer",
 }
