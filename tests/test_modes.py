@@ -167,3 +167,42 @@ def test_a_static_controller_moves_the_plants_modes_without_states_of_its_own():
     assert moved.controller_share < 0.01 and not moved.plant_own
     assert left.plant_own and moved.damping > 2 * left.damping  # the PID leaves it where it is
     assert a.least_damped is moved and a.stable
+
+
+def test_a_small_signal_instability_a_nonlinearity_holds_is_reported_with_its_size():
+    """Two samples of delay and a 2 kHz low-pass on the current: the RSMC's current loop grows in
+    the small (measured 868 Hz, 1.2 % a sample), and its switching law's boundary layer holds it
+    to a limit cycle that never reaches the rails. The analysis must say both. The time domain
+    confirms it: the same loop on the ramp, noise-free, oscillates near that frequency at a size
+    that stays put (measured 851 Hz, 0.107 A RMS from 0.5 s to 1.1 s)."""
+    from dataclasses import replace
+
+    from eha_design.analysis.stiffness import ramp_case
+    from eha_design.controllers.sensors import NOISE_ROWS, SensorProfile
+    from eha_design.sim.simulation import closed_loop_step_function, initial_loop_state, run_chunked
+
+    typical = load_sensors("typical")
+    signals = dict(typical.signals, i_e=replace(typical.signals["i_e"], lowpass_hz=2000.0))
+    prof = SensorProfile("typical, delay 2, current low-pass", signals, 2)
+    ctrl = get_controller("rsmc", sensors=prof)
+    g = np.array(shipped_gains("rsmc", PLANT).vector(ctrl.gain_names))
+    a = md.closed_loop_modes(ctrl, g, PLANT, prof)
+    grow = a.growing
+    assert a.settled and not a.stable and grow is not None and 600 < grow.f_hz < 1200
+    assert 0 < a.ripple_A < 1 and "limit cycle" in a.summary()
+
+    lin = md.linearisation_profile(prof)
+    N = 11000
+    case = ramp_case(PLANT, st.VELOCITY_M_PER_S, 1.2, lambda t: 0 * t, ctrl.Ts)
+    step = closed_loop_step_function(ctrl, sensors=lin)
+    z0 = initial_loop_state(ctrl, lin, case.x0, 0.0, case.reference[0], g, PLANT.as_vector())
+    Z = run_chunked(step, z0, case.reference[:N].T, np.zeros((1, N)), np.zeros((1, N)), np.zeros((NOISE_ROWS, N)),
+                    g, PLANT.as_vector(), PLANT.as_vector())[0]
+    sizes, peaks = [], []
+    for k0 in (5000, 10000):  # 0.5-0.6 s and 1.0-1.1 s
+        i = Z[4, k0:k0 + 1000] - Z[4, k0:k0 + 1000].mean()
+        spectrum = np.abs(np.fft.rfft(i))
+        peaks.append(np.fft.rfftfreq(i.size, ctrl.Ts)[np.argmax(spectrum)])
+        sizes.append(i.std())
+    assert all(abs(f - grow.f_hz) < 0.1 * grow.f_hz for f in peaks)  # near the mode
+    assert sizes[1] == pytest.approx(sizes[0], rel=0.05) and sizes[0] > 0.01  # held, neither growing nor gone

@@ -114,6 +114,9 @@ class ModeAnalysis:
     deadbeat: int                 # eigenvalues at 0 (pure delays), not listed
     settled: bool = True          # the loop settled on the ramp off the drive's limits
     limited_share: float = 0.0    # of the settling run's last LIMIT_CHECK_S at the drive's limits
+    # the command's and the current's RMS about their trends over that stretch: a limit cycle's size
+    ripple_V: float = 0.0
+    ripple_A: float = 0.0
 
     @property
     def growing(self) -> Mode | None:
@@ -138,8 +141,10 @@ class ModeAnalysis:
         worst = self.growing
         if worst is not None:
             where = f"at {worst.f_hz:.1f} Hz" if worst.oscillatory else "(a real mode)"
+            held = (f"; the loop's nonlinearity holds it to a limit cycle (over the ramp's last {LIMIT_CHECK_S:g} s "
+                    f"{self.ripple_V:.3g} V and {self.ripple_A:.3g} A RMS about their trends)" if self.settled else "")
             return head + (f"UNSTABLE: linearised at {self.operating_point}, a mode {where} grows by a factor "
-                           f"{worst.magnitude:.6g} a sample ({', '.join(n for n, _ in worst.states)})")
+                           f"{worst.magnitude:.6g} a sample ({', '.join(n for n, _ in worst.states)}){held}")
         if not self.settled:
             return head + (f"NOT SETTLED: the loop reached the drive's limits ({100 * self.limited_share:.0f} % of the "
                            f"settling ramp's last {LIMIT_CHECK_S:g} s) or diverged, and no mode grows at "
@@ -157,7 +162,8 @@ class ModeAnalysis:
         return {"controller": self.controller, "plant": self.plant, "sensors": self.sensors,
                 "velocity_m_per_s": self.velocity_m_per_s, "operating_point": self.operating_point,
                 "stable": self.stable, "settled": self.settled,
-                "limited_share": self.limited_share, "frozen": list(self.frozen), "deadbeat": self.deadbeat,
+                "limited_share": self.limited_share, "ripple_V": self.ripple_V, "ripple_A": self.ripple_A,
+                "frozen": list(self.frozen), "deadbeat": self.deadbeat,
                 "least_damped": None if self.least_damped is None else asdict(self.least_damped),
                 "modes": [asdict(m) for m in self.modes]}
 
@@ -238,6 +244,7 @@ def closed_loop_modes(controller, gains, plant: PlantParams, profile=None,
     tail = slice(N - int(round(LIMIT_CHECK_S / controller.Ts)), N)
     limited_share = float(np.mean(~off[tail])) if finite else 1.0
     settled = finite and limited_share == 0.0
+    ripple = [_about_trend(v[tail]) if finite else math.inf for v in (u_run, Z[4])]
     if settled:
         z_op, r_op, where = Z[:, -1], R[N], f"the ramp at {velocity:g} m/s after {SETTLE_S:g} s"
     else:
@@ -289,4 +296,10 @@ def closed_loop_modes(controller, gains, plant: PlantParams, profile=None,
         ))
     modes.sort(key=lambda m: (m.f_hz, m.magnitude))
     return ModeAnalysis(controller.name, plant.source, profile.name, float(velocity), where, tuple(modes),
-                        tuple(names[k] for k in sorted(frozen)), deadbeat, settled, limited_share)
+                        tuple(names[k] for k in sorted(frozen)), deadbeat, settled, limited_share, *ripple)
+
+
+def _about_trend(y: np.ndarray) -> float:
+    """The RMS of ``y`` about its straight-line fit (a settled ramp's signals drift slowly)."""
+    k = np.arange(y.size)
+    return float(np.sqrt(np.mean((y - np.polyval(np.polyfit(k, y, 1), k)) ** 2)))
