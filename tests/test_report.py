@@ -48,7 +48,7 @@ def test_report_quick(tmp_path):
     # the closed-loop modes: each controller's least damped loop mode, with its damping
     assert "### Closed-loop modes" in md and "![closed-loop modes](modes.png)" in md
     for label in ("VDC (adaptive)", "cascade PID", "sliding mode (RSMC)"):
-        assert re.search(rf"^\| {re.escape(label)} \| [0-9.]+ \| [0-9.]+ \| ", md, re.M), label
+        assert re.search(rf"^\| {re.escape(label)} \| [0-9.]+ \| [0-9.]+ \| .* \| [0-9.]+( \(Nyquist\))? \| [0-9.]+ \|$", md, re.M), label
     # why the error bursts: the piston-mode section, with the sweep's numbers for both plants
     from eha_design.analysis.piston_mode import piston_mode_sweep
     from eha_design.plant.params import builtin_plant

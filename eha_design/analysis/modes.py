@@ -87,6 +87,14 @@ class Mode:
     controller_share: float  # its participation in the controller's and sensors' states (0..1)
     states: tuple[tuple[str, float], ...]  # the states taking most part, with their participation
     plant_own: bool = False  # a pole of the plant alone, where the loop leaves it (OWN_TOL)
+    nyquist: bool = False    # a negative real lambda: its sign flips every sample (f_hz = 1 / (2 Ts))
+
+    @property
+    def where(self) -> str:
+        """The mode's frequency in words."""
+        if self.nyquist:
+            return f"{self.f_hz:.0f} Hz (Nyquist: its sign flips every sample)"
+        return f"{self.f_hz:.1f} Hz" if self.oscillatory else "0 Hz (a real mode)"
 
     @property
     def oscillatory(self) -> bool:
@@ -94,7 +102,7 @@ class Mode:
 
     def line(self) -> str:
         parts = ", ".join(f"{n} {p:.2f}" for n, p in self.states)
-        kind = f"{self.f_hz:8.1f} Hz" if self.oscillatory else "    real   "
+        kind = ("Nyquist    " if self.nyquist else f"{self.f_hz:8.1f} Hz") if self.oscillatory else "    real   "
         own = "  the plant's own" if self.plant_own else ""
         return (f"{kind}  damping {self.damping:6.3f}  |lambda| {self.magnitude:.5f}  controller "
                 f"{self.controller_share:4.2f}  ({parts}){own}")
@@ -140,7 +148,7 @@ class ModeAnalysis:
         head = f"{self.controller}: "
         worst = self.growing
         if worst is not None:
-            where = f"at {worst.f_hz:.1f} Hz" if worst.oscillatory else "(a real mode)"
+            where = f"at {worst.where}"
             held = (f"; the loop's nonlinearity holds it to a limit cycle (over the ramp's last {LIMIT_CHECK_S:g} s "
                     f"{self.ripple_V:.3g} V and {self.ripple_A:.3g} A RMS about their trends)" if self.settled else "")
             return head + (f"UNSTABLE: linearised at {self.operating_point}, a mode {where} grows by a factor "
@@ -153,7 +161,7 @@ class ModeAnalysis:
         if m is None:
             return head + "stable; no oscillatory mode but the plant's own"
         word = "lightly damped" if m.damping < LIGHT_DAMPING else "damped"
-        return head + (f"stable; its least damped mode is at {m.f_hz:.1f} Hz, damping {m.damping:.3f} ({word}; "
+        return head + (f"stable; its least damped mode is at {m.where}, damping {m.damping:.3f} ({word}; "
                        f"{', '.join(n for n, _ in m.states)})")
 
     def to_dict(self) -> dict:
@@ -291,6 +299,7 @@ def closed_loop_modes(controller, gains, plant: PlantParams, profile=None,
             magnitude=float(abs(lk)),
             controller_share=float(sum(part[j] for j, kk in enumerate(keep) if kk >= 5)),
             states=tuple((names[keep[j]], float(part[j])) for j in top if part[j] > 0),
+            nyquist=bool(lk.real < 0 and abs(lk.imag) <= 1e-12 * abs(lk)),
             plant_own=any(abs(s - so) <= OWN_TOL * abs(s) or abs(s - so.conjugate()) <= OWN_TOL * abs(s)
                           for so in s_own),
         ))

@@ -555,29 +555,44 @@ def _bandwidth_section(runs: _Runner, sweeps: list, tmp: Path) -> list[str]:
 
 def _modes_section(runs: _Runner, tmp: Path) -> list[str]:
     """Each controller's closed-loop modes on the same ramp (:mod:`eha_design.analysis.modes`):
-    the least damped one of the loop, where a load makes it ring."""
+    the least damped one of the loop, where a load makes it ring; and the same with one more
+    sample of delay than the controller was built for (the robustness variant: its RMS error
+    alone does not show a loop that is close to ringing)."""
     from . import plots
     from ..analysis.modes import LIGHT_DAMPING, closed_loop_modes
 
     runs.say("closed-loop modes ...")
-    analyses = []
+    late = runs.profile.scaled(delay=runs.profile.delay + 1, name=f"{runs.profile.name}, delay {runs.profile.delay + 1}")
+    analyses, delayed = [], []
     for name in RUNS:
         g = runs.gains[name]
         ctrl = runs.controller(name, g, runs.profile)
-        analyses.append(closed_loop_modes(ctrl, g.vector(ctrl.gain_names), runs.plant, runs.profile))
+        for out, prof in ((analyses, runs.profile), (delayed, late)):
+            out.append(closed_loop_modes(ctrl, g.vector(ctrl.gain_names), runs.plant, prof))
     _fig_save(plots.modes_figure(analyses, LIGHT_DAMPING, _sweep_title(runs)), tmp / "modes.png")
+
+    def cells(a) -> str:
+        m = a.least_damped
+        if a.growing is not None:
+            return f"unstable ({a.growing.f_hz:.1f}{' Nyquist' if a.growing.nyquist else ''}) | {a.growing.damping:.3f}"
+        return "- | -" if m is None else f"{m.f_hz:.1f}{' (Nyquist)' if m.nyquist else ''} | {m.damping:.3f}"
+
     md = ["### Closed-loop modes", "",
           "Each loop as it runs (plant, the sensors' filters and delay, estimators, controller) linearised on "
           "the same ramp, quantisation and noise left out, adaptation frozen (`eha-design modes`). A lightly "
           f"damped mode of the loop (damping under {LIGHT_DAMPING:g}; not one of the plant's own, which the loop "
-          "leaves where they are) is where a load "
-          "makes the loop ring: its stiffness peaks there, and a random load's current with it.", "",
-          "| controller | least damped loop mode [Hz] | damping | states taking most part |", "|---|---|---|---|"]
-    for a in analyses:
+          "leaves where they are) is where a load makes the loop ring: its stiffness peaks there, and a random "
+          f"load's current with it. The last two columns: the same controllers with {late.delay} samples of "
+          f"delay where they expect {runs.profile.delay}.", "",
+          "| controller | least damped loop mode [Hz] | damping | states taking most part | "
+          f"delay {late.delay}: mode [Hz] | damping |", "|---|---|---|---|---|---|"]
+    for a, d in zip(analyses, delayed):
         m = a.least_damped
-        md.append(f"| {LABELS[a.controller]} | " + ("- | - | - |" if m is None else
-                  f"{m.f_hz:.1f} | {m.damping:.3f} | {', '.join(f'{n} {p:.2f}' for n, p in m.states)} |"))
-    md += [""] + [f"- {a.summary()}." for a in analyses] + ["", "![closed-loop modes](modes.png)", ""]
+        states = "-" if m is None else ", ".join(f"{n} {p:.2f}" for n, p in m.states)
+        md.append(f"| {LABELS[a.controller]} | {cells(a)} | {states} | {cells(d)} |")
+    md += [""] + [f"- {a.summary()}." for a in analyses]
+    md += [f"- with {late.delay} samples of delay, {d.summary()}." for d in delayed]
+    md += ["", "![closed-loop modes](modes.png)", ""]
     return md
 
 
