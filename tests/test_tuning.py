@@ -178,6 +178,7 @@ def test_cli_writes_gains(tmp_path):
              "--short-horizon", "0", "--no-jit", "--out", str(out))
     assert r.returncode == 0, r.stderr
     assert "iter" in r.stdout and "held-out plants" in r.stdout and "fresh noise seed" in r.stdout
+    assert "closed-loop modes of the tuned gains (eha-design modes): pid: " in r.stdout  # its least damped mode
     g = load_gains(out)
     assert g.controller == "pid" and g.metadata["options"]["sensors"] == "typical"
     assert "--sensors typical" in g.metadata["source"]

@@ -114,6 +114,8 @@ def run(args: argparse.Namespace) -> int:
         print(line)
     for line in validation_warnings(result):
         print(line, file=sys.stderr)
+    if result.gains is not None or result.candidate is not None:
+        print(modes_line(cfg, plant, result.gains or result.candidate))
     print(f"status: {result.status} ({result.message}); {result.iterations} iterations, "
           f"{result.wall_time_s:.1f} s")
     if result.gains is None:
@@ -138,6 +140,24 @@ def run(args: argparse.Namespace) -> int:
     gains.write(args.out)
     print(f"wrote {args.out}")
     return 0
+
+
+def modes_line(cfg, plant, gains) -> str:
+    """The tuned loop's least damped mode (:mod:`eha_design.analysis.modes`): where a load will
+    make it ring, which no RMS figure of the validation shows."""
+    from ..analysis.modes import closed_loop_modes
+    from ..controllers import get_controller
+    from ..controllers.sensors import load_sensors
+    from ..errors import EHAInputError
+
+    profile = load_sensors(cfg.sensors)
+    derivatives = gains.metadata.get("options", {}).get("derivatives")
+    options = {"derivatives": derivatives} if cfg.controller == "vdc" and derivatives else {}
+    try:
+        a = closed_loop_modes(get_controller(cfg.controller, sensors=profile, **options), gains, plant, profile)
+    except EHAInputError as exc:  # a plant whose stroke the test ramp does not fit
+        return f"closed-loop modes: not computed ({exc})"
+    return f"closed-loop modes of the tuned gains (eha-design modes): {a.summary()}"
 
 
 def validation_table(result, cfg) -> str:
