@@ -609,3 +609,15 @@ def test_held_out_plants_are_run_with_the_nominal_model():
     told = simulate_closed_loop(ctrl, held, case, g, seed=1)  # the model = the held-out plant
     w = case.window
     assert np.sqrt(np.mean((told.x[w, 0] - told.x_ref[w]) ** 2)) > 5 * rms
+
+
+def test_cli_validation_seeds_are_used_and_recorded(tmp_path):
+    """``--validation-seeds 3``: the validation says it used three fresh seeds, and the gains'
+    recorded command carries the option (the validation decides whether they are written)."""
+    out = tmp_path / "g.json"
+    r = _cli("--controller", "pid", "--cases", "1", "--max-iter", "1", "--horizon", "0.25", "--no-jit",
+             "--validation-seeds", "3", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert "3 fresh noise seed(s)" in r.stdout
+    g = load_gains(out)
+    assert "--validation-seeds 3" in g.metadata["source"] and g.metadata["options"]["validation_seeds"] == 3

@@ -52,6 +52,10 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--noise-seeds", type=int, default=2, metavar="K",
                    help="noise realisations per case and plant while optimising "
                    f"(default 2, at most {MAX_NOISE_SEEDS})")
+    p.add_argument("--validation-seeds", type=int, default=2, metavar="K",
+                   help="fresh noise seeds of the validation on the nominal plant (default 2, at most "
+                   f"{MAX_NOISE_SEEDS}; more catch gains that are good on some seeds only: measured, a tune "
+                   "validated 0.71 um on Case 2's two seeds that gives 0.98 um on three others)")
     p.add_argument("--composite-in-loop", action="store_true",
                    help="VDC: optimise the loop with the composite update on, as it is validated (default: "
                    "held off while optimising; worth it with whole cases, --horizon 0, on an uncertain plant; ignored by pid, rsmc)")
@@ -94,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
                        max_iter=args.max_iter, horizon=None if args.horizon == 0 else args.horizon,
                        short_horizon=args.short_horizon, derivatives=args.derivatives,
                        tune_filter=args.tune_filter, tune_adaptation=args.tune_adaptation, jit=not args.no_jit,
-                       sensors=args.sensors, noise_seeds=args.noise_seeds,
+                       sensors=args.sensors, noise_seeds=args.noise_seeds, validation_seeds=args.validation_seeds,
                        composite_in_loop=args.composite_in_loop,
                        **{k: v for k, v in (("increment_weight", args.increment_weight),
                                             ("current_weight", args.current_weight),

@@ -281,10 +281,11 @@ class TuningConfig:
             get_case(c)  # validates the number
         # the bounds of eha_design.limits: name -> (constant, value)
         highs = {"robust": ("MAX_ROBUST", MAX_ROBUST), "max_iter": ("MAX_TUNE_ITER", MAX_TUNE_ITER),
-                 "noise_seeds": ("MAX_NOISE_SEEDS", MAX_NOISE_SEEDS)}
+                 "noise_seeds": ("MAX_NOISE_SEEDS", MAX_NOISE_SEEDS),
+                 "validation_seeds": ("MAX_NOISE_SEEDS", MAX_NOISE_SEEDS)}
         for name in ("robust", "max_iter", "n_sub", "noise_seeds", "validation_seeds", "validation_plants"):
             v = getattr(self, name)
-            low = 1 if name in ("max_iter", "n_sub", "noise_seeds") else 0
+            low = 1 if name in ("max_iter", "n_sub", "noise_seeds", "validation_seeds") else 0
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
                 raise CaseError(f"{name} = {v!r} must be an integer >= {low}")
             if name in highs and v > highs[name][1]:
@@ -991,6 +992,8 @@ def _tune_command(config: TuningConfig, plant: PlantParams) -> str:
             + (f" --plant {plant.source}" if plant.source != "li2018" else "")
             + f" --sensors {config.sensors}"
             + (f" --noise-seeds {config.noise_seeds}" if config.noise_seeds != TuningConfig.noise_seeds else "")
+            + (f" --validation-seeds {config.validation_seeds}"
+               if config.validation_seeds != TuningConfig.validation_seeds else "")
             + (" --composite-in-loop" if config.composite_in_loop and config.controller == "vdc" else "")
             + (f" --increment-weight {config.increment_weight:g}"
                if config.increment_weight != TuningConfig.increment_weight else "")
@@ -1012,6 +1015,8 @@ def _gains_metadata(config: TuningConfig, plant: PlantParams, ctrl: SampledContr
                     "iterations": total_iter, "cost_start": c0_mean, "sensors": ctrl.sensors.name,
                     "noise_seeds": config.noise_seeds, "increment_weight": config.increment_weight,
                     **({"current_weight": config.current_weight} if config.current_weight else {}),
+                    **({"validation_seeds": config.validation_seeds}
+                       if config.validation_seeds != TuningConfig.validation_seeds else {}),
                     "hf_weight": config.hf_weight, "hf_max": config.hf_max, "at_limit_max": config.at_limit_max},
     }
     if config.controller != "vdc":
@@ -1059,7 +1064,7 @@ def _validate(config: TuningConfig, prob: TuningProblem, plant: PlantParams, g_b
     from ..io import shared
 
     ctrl = prob.controller
-    seeds = [VALIDATION_SEED_BASE + k for k in range(max(1, config.validation_seeds))]
+    seeds = [VALIDATION_SEED_BASE + k for k in range(config.validation_seeds)]
     held_out = sample_plants(plant, config.validation_plants, config.seed + 1)
     per_case = len(prob.plants) * config.noise_seeds
 
