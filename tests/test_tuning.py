@@ -621,3 +621,20 @@ def test_cli_validation_seeds_are_used_and_recorded(tmp_path):
     assert "3 fresh noise seed(s)" in r.stdout
     g = load_gains(out)
     assert "--validation-seeds 3" in g.metadata["source"] and g.metadata["options"]["validation_seeds"] == 3
+
+
+def test_a_wide_spread_across_validation_seeds_is_warned_of():
+    """Gains good on some noise realisations only: the mean over the validation's seeds hides
+    it, the spread does not (measured: a tune validated on six seeds, Case 2 0.62-0.977 um)."""
+    from eha_design.cli.tune import validation_warnings
+    from eha_design.tuning.tuner import SEED_SPREAD, CaseReport, TuningResult
+
+    def result(lo, hi):
+        c = CaseReport(2, -8.0, -8.2, 1.2e-6, 0.78e-6, rms_after_range_m=(lo, hi))
+        return TuningResult("max_iter", "", None, -8.0, -8.2, (c,), 30, 1.0)
+
+    wide = validation_warnings(result(0.62e-6, 0.977e-6))
+    assert len(wide) == 1 and "case 2" in wide[0] and "0.62-0.977 um" in wide[0]
+    assert validation_warnings(result(0.61e-6, 0.61e-6 * SEED_SPREAD)) == []  # at the bound: no warning
+    assert validation_warnings(result(0.61e-6, 0.71e-6)) == []  # the shipped VDC's spread on eight seeds
+    assert not CaseReport(2, 0, 0, None, None).seed_sensitive  # a diverged validation has no spread

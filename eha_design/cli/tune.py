@@ -240,6 +240,14 @@ def validation_notes(result, cfg) -> list[str]:
 
 def validation_warnings(result) -> list[str]:
     """A warning per case whose tuned gains' run is rated other than ok, as the start's was
-    too (then not worse than the start, so written, but not a controller to deploy)."""
-    return [f"warning: case {c.case}: the tuned gains' run is rated {c.status_after}, as the start's was "
-            f"({c.flags_after}): not a controller to deploy" for c in result.cases if c.flagged and not c.worse]
+    too (then not worse than the start, so written, but not a controller to deploy), and per
+    case whose tuned gains' error spreads widely across the validation's noise seeds."""
+    out = [f"warning: case {c.case}: the tuned gains' run is rated {c.status_after}, as the start's was "
+           f"({c.flags_after}): not a controller to deploy" for c in result.cases if c.flagged and not c.worse]
+    for c in result.cases:
+        if c.seed_sensitive:
+            lo, hi = c.rms_after_range_m
+            out.append(f"warning: case {c.case}: the tuned gains' RMS error spreads {lo * 1e6:.3g}-{hi * 1e6:.3g} um "
+                       "over the validation's noise seeds: good on some realisations only (more "
+                       "--validation-seeds see more of it)")
+    return out

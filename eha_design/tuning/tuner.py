@@ -308,6 +308,12 @@ class TuningConfig:
             raise CaseError(f"horizon = {self.horizon!r} must be a positive number of seconds or None")
 
 
+#: The largest over smallest RMS error across the validation's noise seeds beyond which the
+#: tuned gains are called sensitive to the noise realisation. Measured on Case 2: the shipped
+#: VDC 1.16 over eight seeds (0.61-0.71 um); a tune with the current weight 1.59 (0.62-0.99 um).
+SEED_SPREAD = 1.25
+
+
 @dataclass(frozen=True)
 class CaseReport:
     """Cost and validated figures of one case before and after tuning.
@@ -337,6 +343,15 @@ class CaseReport:
     status_after: str = "ok"
     flags_after: str = ""
     held_out_status: str = "ok"
+    #: The tuned gains' smallest and largest RMS error [m] over the validation's seeds.
+    rms_after_range_m: tuple[float, float] | None = None
+
+    @property
+    def seed_sensitive(self) -> bool:
+        """The tuned gains' RMS error differs across the validation's noise seeds by more than
+        :data:`SEED_SPREAD` (a controller good on some seeds only: a mean hides it)."""
+        r = self.rms_after_range_m
+        return r is not None and r[0] > 0 and r[1] > SEED_SPREAD * r[0]
 
     @property
     def flagged(self) -> bool:
@@ -1091,7 +1106,8 @@ def _validate(config: TuningConfig, prob: TuningProblem, plant: PlantParams, g_b
                             None if not h_lim or not np.isfinite(max(h_lim)) else max(h_lim), cb, ca_,
                             flag_before.status if flag_before else "ok", flag.status if flag else "ok",
                             f"seed {flag.seed}: {'; '.join(flag.flags)}" if flag else "",
-                            h_flag.status if h_flag else "ok")
+                            h_flag.status if h_flag else "ok",
+                            None if ra is None else (min(m.rms_error_m for m in rated), max(m.rms_error_m for m in rated)))
         if ra is None:
             bad = next(r for r in after if r.diverged)
             return report, [f"case {cnum} diverged on the exact plant ({bad.message})"]
