@@ -41,16 +41,20 @@ WORK = ("eha_design.sim.simulation.simulate_closed_loop", "eha_design.sim.simula
 
 @pytest.fixture
 def no_work(monkeypatch):
-    """Any of :data:`WORK` called fails the test: an input error must come first."""
+    """Any of :data:`WORK` called fails the test: an input error must come first.
+
+    Every module is imported before any is patched: a module first imported while another's
+    function is patched binds the patch for good (``from ..sim.simulation import
+    simulate_closed_loop`` in the tuner), and a later test in the same worker (the README's
+    example, which tunes) then ran into it."""
     import importlib
 
-    for dotted in WORK:
-        module, name = dotted.rsplit(".", 1)
-
+    targets = [(importlib.import_module(module), name) for module, name in (d.rsplit(".", 1) for d in WORK)]
+    for dotted, (module, name) in zip(WORK, targets):
         def started(*a, _name=dotted, **k):
             raise AssertionError(f"{_name} started before the input was refused")
 
-        monkeypatch.setattr(importlib.import_module(module), name, started)
+        monkeypatch.setattr(module, name, started)
 
 
 def _main_exit_2(argv, capsys):
