@@ -42,7 +42,7 @@ def plant():
 def test_plant_system_signals_and_params(plant):
     sys = plant_system(plant)
     assert isinstance(sys, control.NonlinearIOSystem)
-    assert sys.dt == 0  # continuous time
+    assert sys.isctime(strict=True)  # continuous time
     assert sys.state_labels == list(STATE_NAMES) == sys.output_labels
     assert sys.input_labels == ["u_e", "F_e"]
     assert set(sys.params) == set(PARAMETER_NAMES)
@@ -123,7 +123,9 @@ def test_interconnected_loop_reproduces_simulate_closed_loop(plant, name):
     # the tolerance, 1e-9 of each signal's range, allows a different evaluation order.
     case = get_case(1).truncated(0.05)
     loop = closed_loop_system(name, plant)
-    assert loop.system.isdtime() and loop.system.dt == case.Ts
+    # discrete (its sample period is the case's: python-control refuses time steps T other
+    # than the system's sampling time, and the response below steps at case.Ts)
+    assert loop.system.isdtime(strict=True)
     assert loop.system.input_labels == ["F_e", "x_ed", "dx_ed", "ddx_ed", "d3x_ed", "d4x_ed", "d5x_ed"]
     assert loop.system.output_labels == [*STATE_NAMES, "u_e"]
     T, U = loop.inputs(case)
