@@ -21,9 +21,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     # as it returned left an empty temporary file: seen once in the interrupt test.)
     tmp = _temp_name(path.parent, f".{path.name}.", ".tmp")
     try:
-        fd = _create(tmp, 0o666)  # the mode an ordinary open() gives
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
+        _fill(tmp, data)
         os.replace(tmp, path)
     except BaseException:
         _unlink(tmp)
@@ -43,10 +41,8 @@ def write_files(folder: str | Path, files: dict) -> list[Path]:
         for name, data in files.items():
             target = folder / name
             tmp = _temp_name(folder, f".{target.name}.", ".tmp")
-            temps.append((tmp, target))
-            fd = _create(tmp, 0o666)
-            with os.fdopen(fd, "wb") as fh:
-                fh.write(data.encode("utf-8") if isinstance(data, str) else data)
+            temps.append((tmp, target))  # (named before it is created: see atomic_write_bytes)
+            _fill(tmp, data.encode("utf-8") if isinstance(data, str) else data)
         for tmp, target in temps:
             os.replace(tmp, target)
     except BaseException:
@@ -55,6 +51,13 @@ def write_files(folder: str | Path, files: dict) -> list[Path]:
         remove_folders(created)
         raise
     return [target for _, target in temps]
+
+
+def _fill(tmp: Path, data: bytes) -> None:
+    """Create the new file ``tmp`` (the mode an ordinary open() gives) holding ``data``."""
+    fd = _create(tmp, 0o666)
+    with os.fdopen(fd, "wb") as fh:
+        fh.write(data)
 
 
 def _temp_name(folder: Path, prefix: str, suffix: str) -> Path:

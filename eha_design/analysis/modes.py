@@ -43,7 +43,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..plant.drive import CURRENT_LIMIT_FRACTION
 from ..plant.params import PlantParams
 from ..plant.signals import STATE_NAMES
 from .stiffness import SETTLE_S, VELOCITY_M_PER_S
@@ -230,7 +229,7 @@ def closed_loop_modes(controller, gains, plant: PlantParams, profile=None,
     from ..controllers.sensors import NOISE_ROWS, load_sensors
     from ..sim.simulation import (closed_loop_step_function, divergence_check, gain_vector, initial_loop_state,
                                   plant_sample_function, run_chunked)
-    from .stiffness import ramp_case
+    from .stiffness import limited, ramp_case
 
     profile = load_sensors(profile if profile is not None else (controller.sensors or "ideal"))
     check_ramp(plant, velocity)
@@ -246,8 +245,7 @@ def closed_loop_modes(controller, gains, plant: PlantParams, profile=None,
     Z, U = run_chunked(step, z0, R[:N].T, zero, zero, np.zeros((NOISE_ROWS, N)), g, q, p)[:2]
     x = np.vstack([case.x0, Z[:5].T])
     u_run = U.ravel()
-    off = (np.abs(u_run) < plant.u_max * (1 - 1e-9)) & (np.abs(np.concatenate([[case.x0[4]], Z[4, :-1]]))
-                                                      < CURRENT_LIMIT_FRACTION * plant.i_max)
+    off = ~limited(u_run, np.concatenate([[case.x0[4]], Z[4, :-1]]), plant)  # (the current at each command)
     finite = bool(np.all(np.isfinite(Z[:, -1]))) and not divergence_check(x, plant)
     tail = slice(N - int(round(LIMIT_CHECK_S / controller.Ts)), N)
     limited_share = float(np.mean(~off[tail])) if finite else 1.0

@@ -192,12 +192,17 @@ def ramp_case(plant: PlantParams, velocity: float, duration: float, load: Callab
                 x0=np.array([x_start, 0.0, 0.0, 0.0, 0.0]))
 
 
+def limited(u: np.ndarray, i: np.ndarray, plant: PlantParams) -> np.ndarray:
+    """Per sample, whether the command ``u`` is at the bus voltage or the current ``i`` at the
+    drive's current protection (which acts from
+    :data:`~eha_design.plant.drive.CURRENT_LIMIT_FRACTION` of ``i_max`` on): a response there
+    is not the loop's small-signal one."""
+    return (np.abs(u) >= plant.u_max * (1 - 1e-9)) | (np.abs(i) >= CURRENT_LIMIT_FRACTION * plant.i_max)
+
+
 def at_limits(run, window: np.ndarray, plant: PlantParams) -> bool:
-    """Whether ``run`` reached the bus voltage or the drive's current protection (which acts
-    from :data:`~eha_design.plant.drive.CURRENT_LIMIT_FRACTION` of ``i_max`` on) within
-    ``window``: a response there is not the loop's small-signal one."""
-    return bool(np.max(np.abs(run.u[window])) >= plant.u_max * (1 - 1e-9)
-                or np.max(np.abs(run.x[window, 4])) >= CURRENT_LIMIT_FRACTION * plant.i_max)
+    """Whether ``run`` reached the drive's limits (:func:`limited`) within ``window``."""
+    return bool(np.any(limited(run.u[window], run.x[window, 4], plant)))
 
 
 def locked_pump_compliance(plant: PlantParams, f: float, velocity: float = VELOCITY_M_PER_S) -> float:

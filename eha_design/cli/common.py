@@ -157,11 +157,10 @@ def controller_and_gains(name: str, gains_path, plant, derivatives: str | None, 
     return get_controller(name, sensors=sensors, **options), gains, options
 
 
-def write_png(path, fig) -> None:
-    """Save a matplotlib figure as PNG atomically and close it."""
+def png_bytes(fig) -> bytes:
+    """A matplotlib figure as PNG, in memory; a pyplot figure is closed."""
     import io
 
-    from ..io import atomic_write_bytes
     from ..report.plots import PNG_DPI
 
     buf = io.BytesIO()
@@ -170,4 +169,11 @@ def write_png(path, fig) -> None:
         import matplotlib.pyplot as plt
 
         plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    return buf.getvalue()
+
+
+def write_png(path, fig) -> None:
+    """Save a matplotlib figure as PNG atomically and close it."""
+    from ..io import atomic_write_bytes
+
+    atomic_write_bytes(path, png_bytes(fig))

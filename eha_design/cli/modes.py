@@ -2,8 +2,8 @@
 
 Runs :func:`eha_design.analysis.modes.closed_loop_modes` for each controller and prints its
 modes and the least damped one of the loop (not the plant's own). With ``--out DIR`` writes
-``modes.csv``, ``modes.png`` and, last, ``modes.json``, each atomically. Every input is
-checked before anything runs or is written.
+``modes.csv``, ``modes.png`` and ``modes.json`` as one set (:func:`eha_design.io.write_files`).
+Every input is checked before anything runs or is written.
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ def add(sub: argparse._SubParsersAction) -> None:
         "estimators, controller; quantisation and noise left out, adaptation frozen) on a ramp at a "
         "constant piston speed, and list its modes: frequency, damping ratio, |lambda| and the states "
         "that take part (eha_design.analysis.modes). A lightly damped mode of the loop (not one of "
-        "the plant's own, which the loop leaves where they are) is where a load makes it ring (eha-design stiffness measures the ring). About 1 s. Exit 0; 1 "
-        "when a loop is unstable there, or settles at the drive's limits (no small-signal operating "
+        "the plant's own, which the loop leaves where they are) is where a load makes it ring "
+        "(eha-design stiffness measures the ring). About 1 s. Exit 0; 1 when a loop is unstable there, or settles at the drive's limits (no small-signal operating "
         "point); 2 on bad input.",
     )
     add_controller_arguments(p)

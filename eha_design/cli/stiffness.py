@@ -210,17 +210,13 @@ def write_sweep(args: argparse.Namespace, stem: str, csv_text: str, figure, resu
     """``stem.csv``, ``stem.png`` (``figure()``) and, last, ``stem.json`` in ``--out``, made in
     memory first and then written as one set (:func:`eha_design.io.write_files`): an interrupt
     leaves the folder as it was, and the JSON's presence says the set is whole."""
-    import io
     import json
 
     from ..io import write_files
-    from ..report.plots import PNG_DPI
+    from .common import png_bytes
 
-    buf = io.BytesIO()
-    fig = figure()
-    fig.savefig(buf, format="png", dpi=PNG_DPI)
     out = Path(args.out)
-    write_files(out, {f"{stem}.csv": csv_text, f"{stem}.png": buf.getvalue(),
+    write_files(out, {f"{stem}.csv": csv_text, f"{stem}.png": png_bytes(figure()),
                       f"{stem}.json": json.dumps(result, indent=2) + "\n"})
     if not args.json:
         print(f"wrote {out}/: {stem}.json, {stem}.csv, {stem}.png")

@@ -562,7 +562,7 @@ def _modes_section(runs: _Runner, tmp: Path) -> list[str]:
     from ..analysis.modes import LIGHT_DAMPING, closed_loop_modes
 
     runs.say("closed-loop modes ...")
-    late = runs.profile.scaled(delay=runs.profile.delay + 1, name=f"{runs.profile.name}, delay {runs.profile.delay + 1}")
+    late = runs.variants[f"delay {runs.profile.delay + 1}"]
     analyses, delayed = [], []
     for name in RUNS:
         g = runs.gains[name]
