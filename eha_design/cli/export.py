@@ -37,15 +37,24 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+#: What to do about gains whose projection bounds miss the plant (the warning's last words).
+EXPORT_REMEDY = "export gains made for this plant: eha-design tune --plant FILE --out GAINS"
+
+
 def run(args: argparse.Namespace) -> int:
     from ..export import DEFAULT_CASES, ExportSpec, export
     from ..controllers.gains import load_gains
     from ..plant.params import load_plant
+    from ..controllers.vdc import bounds_warning, outside_bounds
 
     # Every input is read and checked before any work starts, so bad input writes nothing.
     spec = ExportSpec(load_gains(args.gains), load_plant(args.plant), target=args.target,
                       derivatives=args.derivatives, cases=args.cases or DEFAULT_CASES, duration=args.duration,
                       sensors=args.sensors, seed=args.noise_seed)
+    # A controller for hardware whose bounds miss the plant it is made for: said before the work.
+    items = outside_bounds(spec.gains, spec.plant) if spec.gains.controller == "vdc" else []
+    if items:
+        print(f"warning: {bounds_warning(items, spec.plant.source, EXPORT_REMEDY)}", file=sys.stderr)
     result = export(spec, args.out, check=args.check,
                     progress=lambda text: print(f"export: {text}", file=sys.stderr, flush=True))
     if not result.ok:

@@ -32,6 +32,9 @@ from .common import (
 
 CONTROLLERS = (*CONTROLLER_NAMES, "open-loop")
 FIGURES = ("error.png", "voltage_current.png", "pressure.png", "estimates.png")
+#: What to do about gains whose projection bounds miss the plant (a warning's last words).
+BOUNDS_REMEDY = ("without --gains a plant file gets the starting-gain rule's, which bracket it; "
+                 "eha-design tune --plant FILE tunes from those")
 #: The one field of metrics.json that is not a result (the run's wall time), left out with --reproducible.
 TIMING_FIELD = "elapsed_s"
 #: Each figure's drawing and encoding time [s] (Case 1, VDC, measured one by one): the
@@ -228,7 +231,24 @@ def _run_case(args: argparse.Namespace) -> int:
         return 1
     for words in metrics.flags:
         print(f"warning: {metrics.status}: {words}: not a controller to deploy", file=sys.stderr)
+    if report.get("outside_projection_bounds"):
+        from ..controllers.vdc import bounds_warning
+
+        items = [(d["parameter"], d["true_value"], d["a"], d["b"]) for d in report["outside_projection_bounds"]]
+        print(f"warning: {bounds_warning(items, report['true_plant'], BOUNDS_REMEDY)}", file=sys.stderr)
     return 0
+
+
+def _outside_bounds(name: str, gains, case, plant, options: dict) -> list[dict]:
+    """The VDC's estimated parameters whose true value on the case's plant lies outside the
+    gains' projection bounds (:func:`eha_design.controllers.vdc.outside_bounds`), for
+    metrics.json: the run is data either way, but its adaptation runs outside its proof."""
+    if name != "vdc":
+        return []
+    from ..controllers.vdc import outside_bounds
+
+    return [{"parameter": n, "true_value": v, "a": a, "b": b}
+            for n, v, a, b in outside_bounds(gains, case.true_plant(plant), options.get("design"))]
 
 
 def _case_files(args: argparse.Namespace, drawer):
@@ -274,9 +294,12 @@ def _case_files(args: argparse.Namespace, drawer):
                                 seed=args.noise_seed, jit=None, integrator=integrator)
     elapsed = time.perf_counter() - t0
     metrics = compute_metrics(traj, case, name, case.true_plant(plant))
+    outside = _outside_bounds(name, gains, case, plant, ctrl.options)
     report = {
         **metrics.to_dict(),
+        **({"outside_projection_bounds": outside} if name == "vdc" else {}),
         "plant": plant.source,
+        "true_plant": case.true_plant(plant).source,
         "true_plant_factors": dict(case.true_plant_factors),
         "duration_s": case.duration,
         "Ts_s": case.Ts,

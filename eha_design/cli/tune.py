@@ -88,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     from ..controllers import starting_gains
     from ..controllers.gains import load_gains
     from ..plant.params import load_plant
-    from ..tuning.tuner import TuningConfig, check_start, tune
+    from ..tuning.tuner import TuningConfig, check_start, start_bounds_warnings, tune
 
     from ..controllers.sensors import load_sensors
 
@@ -107,6 +107,8 @@ def run(args: argparse.Namespace) -> int:
     start = load_gains(args.start) if args.start is not None else None
     if start is not None:
         check_start(cfg, plant, start)  # before anything is compiled
+        for line in start_bounds_warnings(cfg, plant, start):
+            print(line, file=sys.stderr)
     else:  # a plant the starting-gain rule fails on (m_e = 1e12): refused before the tuner starts
         starting_gains(cfg.controller, plant)
     check_out_file(args.out)

@@ -127,6 +127,36 @@ def true_parameter_values(plant: PlantParams, design: str | None = None) -> dict
     return {f"{p[0]}_hat": float(v) for p, v in zip(fns["names"]["parameters"], vals)}
 
 
+def outside_bounds(gains, plant: PlantParams, design: str | None = None) -> list[tuple[str, float, float, float]]:
+    """``(name, true value, a, b)`` of each uncertain parameter whose true value for
+    ``plant`` lies outside the projection bounds ``[a_<name>, b_<name>]`` of ``gains`` (a
+    :class:`~eha_design.controllers.gains.GainSet` or a name -> value mapping).
+
+    The stability proof takes every true value within its bounds (Definition 1's P-function;
+    ``eha-design verify`` lists it as a stated assumption): outside them the estimate is held
+    away from the value it should reach. Gains made for one plant (their bounds bracket it,
+    :func:`design_gains`) can miss another one's by an order of magnitude."""
+    from .gains import GainSet
+
+    values = gains.values if isinstance(gains, GainSet) else gains
+    out = []
+    for key, v in true_parameter_values(plant, design).items():
+        name = key[:-len("_hat")]
+        a, b = values.get(f"a_{name}"), values.get(f"b_{name}")
+        if a is not None and b is not None and not a <= v <= b:
+            out.append((name, v, float(a), float(b)))
+    return out
+
+
+def bounds_warning(items: list[tuple[str, float, float, float]], plant_label: str, remedy: str) -> str:
+    """One line naming each parameter of :func:`outside_bounds` ``items``, what it means, and
+    ``remedy``."""
+    listed = ", ".join(f"{n} = {v:.4g} outside [{a:.4g}, {b:.4g}]" for n, v, a, b in items)
+    return (f"plant {plant_label}: {listed}: the gains' projection bounds (a_*, b_*) do not bracket "
+            "this plant, so its estimates cannot reach the true values and the stability proof's "
+            f"premise does not hold ({remedy})")
+
+
 def balance_noise(plant: PlantParams, sensors, design: str | None = None,
                   fit_velocity: str | None = None, Ts: float = TS_DEFAULT) -> dict[str, float]:
     """``{"nu_<subsystem>": value}``: the RMS noise that the sensor noise and quantisation of

@@ -96,6 +96,10 @@ def markdown_section(summary: Mapping[str, Any], figures: Sequence[str], elapsed
     lines += ["", f"Statuses: {counts}.", "",
               f"* Failure probability (not `ok`): {_pct(summary['failure_probability'])}.",
               f"* Divergence probability (diverged or failed): {_pct(summary['divergence_probability'])}."]
+    if "outside_projection_bounds" in summary:
+        lines.append("* Samples with a parameter outside the VDC's projection bounds (column `outside_bounds`; "
+                     f"there its adaptation runs outside the stability proof's premise): "
+                     f"{_pct(summary['outside_projection_bounds'])}.")
     w = summary["worst_sample"]
     if w is not None:
         params = ", ".join(f"{k} = {v:.4g}" for k, v in w["parameters"].items() if v is not None)

@@ -111,7 +111,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
         # the proof (SymPy, ~4 s) in a second process while this one simulates
         (gains, runs), (holds, text) = in_parallel(simulations, proof)
         md += text
-        md += _gains_section(gains, profile)
+        md += _gains_section(gains, profile, plant)
         _write_csv(tmp / "comparison.csv", runs.rows + runs.ideal_rows + runs.robust_rows)
         md += _comparison_section(runs)
         refs = _causal_refs(runs)
@@ -195,12 +195,27 @@ def _gains(retune: bool, plant, sensors: str, profile, tmp: Path, say) -> dict:
     return gains
 
 
-def _gains_section(gains: dict, profile) -> list[str]:
-    """Section 2: where the gains come from and what the sensors are."""
+def _gains_section(gains: dict, profile, plant) -> list[str]:
+    """Section 2: where the gains come from, whether the VDC's projection bounds bracket the
+    plants it runs, and what the sensors are."""
+    from ..controllers.vdc import outside_bounds
+    from ..sim.cases import get_case
+
     md = ["## 2. Gains and sensors", ""]
     for name in RUNS:
         g = gains[name]
         md.append(f"- {LABELS[name]}: `{g.origin}` — {g.metadata.get('source', '')}")
+    # The proof's stated premise (eha-design verify), shown here for the plants the report runs.
+    plants = (plant, get_case(5).true_plant(plant))
+    missed = [(p.source, items) for p in plants if (items := outside_bounds(gains["vdc"], p))]
+    md += [""] + ([f"The VDC's projection bounds (`a_*`, `b_*` of its gains) bracket every true parameter of {plants[0].source} "
+                   f"and of {plants[1].source}: its adaptation runs within the stability proof's premise (stated "
+                   "by `eha-design verify`, checked here by `eha_design.controllers.vdc.outside_bounds`)."]
+                  if not missed else
+                  [f"**The VDC's projection bounds (`a_*`, `b_*` of its gains) miss the true parameters of " + "; ".join(
+                      f"{src}: " + ", ".join(f"{n} = {v:.4g} outside [{a:.4g}, {b:.4g}]" for n, v, a, b in items)
+                      for src, items in missed) + "**: its estimates cannot reach them, and the stability "
+                   "proof's premise does not hold there."])
     md += ["", f"Every run below reads the sensor profile **{profile.name}** (`--sensors`; noise seed "
            f"{NOISE_SEED}) unless it says otherwise: {profile.summary()}. Measured: "
            f"{', '.join(profile.measured)}; not measured: {', '.join(profile.unmeasured) or 'none'} "

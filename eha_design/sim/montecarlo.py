@@ -223,6 +223,12 @@ def load_spread(path: str | Path | None, nominal: PlantParams) -> Spread:
     return parse_spread(parse_input_text(text, path, "spread file", SpreadError), nominal, str(path))
 
 
+#: The VDC's column of the parameters a sample draws outside the gains' projection bounds
+#: (space-separated; empty: none): there its adaptation runs outside the stability proof's
+#: premise (:func:`eha_design.controllers.vdc.outside_bounds`).
+BOUNDS_COLUMN = "outside_bounds"
+
+
 # --- the campaign ---------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Campaign:
@@ -315,6 +321,7 @@ def run_chunk(campaign: Campaign, k: int) -> tuple[list[dict[str, Any]], float]:
 
 
 def _chunk_rows(campaign: Campaign, k: int) -> list[dict[str, Any]]:
+    from ..controllers.vdc import outside_bounds
     from .batch import simulate_batch
     from .simulation import simulate_closed_loop
 
@@ -326,6 +333,9 @@ def _chunk_rows(campaign: Campaign, k: int) -> list[dict[str, Any]]:
         row = {"sample": i, "noise_seed": noise_seed, **values}
         try:
             plant = campaign.nominal.replace(**values, source=f"{campaign.nominal.source} sample {i}")
+            if campaign.controller == "vdc":  # a draw beyond the projection bounds is outside the proof
+                row[BOUNDS_COLUMN] = " ".join(n for n, *_ in outside_bounds(campaign.gains, plant,
+                                                                               campaign.options.get("design")))
             runs.append((row, plant))
         except EHAInputError as exc:  # an unphysical draw (a negative mass from a normal)
             row.update(_failed(exc))
@@ -361,7 +371,8 @@ def columns(campaign: Campaign, rows: Sequence[Mapping[str, Any]] = ()) -> list[
     """The results table's columns: sample, noise seed, the drawn parameters, the metrics,
     the final estimates the rows have, status and message."""
     est = sorted({k for r in rows for k in r if k.startswith("est_")})
-    return ["sample", "noise_seed", *campaign.spread.parameters, *METRIC_COLUMNS, *est, "status", "message"]
+    bounds = [BOUNDS_COLUMN] if campaign.controller == "vdc" else []
+    return ["sample", "noise_seed", *campaign.spread.parameters, *bounds, *METRIC_COLUMNS, *est, "status", "message"]
 
 
 def _cell(v) -> str:
@@ -390,7 +401,7 @@ def read_table(path: Path) -> list[dict[str, Any]]:
     for r in rows:
         row: dict[str, Any] = {}
         for k, v in r.items():
-            if k in ("status", "message"):
+            if k in ("status", "message", BOUNDS_COLUMN):
                 row[k] = v
             elif k in ("sample", "noise_seed"):
                 row[k] = int(v)
@@ -621,6 +632,8 @@ def summarise(campaign: Campaign, rows: Sequence[Mapping[str, Any]]) -> dict[str
         "max_abs_error_m": quantiles("max_abs_error_m"),
         "failure_probability": share(sum(r["status"] != "ok" for r in rows)),
         "divergence_probability": share(len(broken)),
+        **({"outside_projection_bounds": share(sum(bool(r.get(BOUNDS_COLUMN)) for r in rows))}
+           if campaign.controller == "vdc" else {}),
         "worst_sample": None if worst is None else {
             "sample": worst["sample"], "noise_seed": worst["noise_seed"], "status": worst["status"],
             "rms_error_m": worst.get("rms_error_m"), "message": worst.get("message", ""),

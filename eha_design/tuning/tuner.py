@@ -762,6 +762,20 @@ def check_start(config: TuningConfig, plant: PlantParams, start: GainSet) -> Non
                              "its start)")
 
 
+def start_bounds_warnings(config: TuningConfig, plant: PlantParams, start: GainSet) -> list[str]:
+    """A line for each plant the tuning cases run (the nominal one, Case 5's true plant) whose
+    true parameters lie outside the VDC start's projection bounds: the tuner keeps the
+    bounds, so the tuned gains would adapt outside the stability proof's premise
+    (:func:`eha_design.controllers.vdc.outside_bounds`). Gains made for another plant do."""
+    if config.controller != "vdc":
+        return []
+    from ..controllers.vdc import bounds_warning, outside_bounds
+
+    plants = [plant] + ([get_case(5).true_plant(plant)] if 5 in config.cases else [])
+    remedy = "without --start the tuner starts from the starting-gain rule's, which bracket the plant"
+    return [f"warning: {bounds_warning(items, p.source, remedy)}" for p in plants if (items := outside_bounds(start, p))]
+
+
 def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | None = None) -> TuningProblem:
     """The :class:`TuningProblem` of ``config`` on ``plant`` from ``start`` (default starting gains)."""
     # the start first: a plant the starting-gain rule fails on is refused before any build

@@ -54,7 +54,9 @@ EVERY_FORM = "form of dv_i/dt (every subsystem)"
 
 #: What the argument takes for granted and no step can check: stated, with where it is used.
 STATED_ASSUMPTIONS = (
-    ("Each true parameter lies within its projection bounds [a, b].",
+    ("Each true parameter lies within its projection bounds [a, b]. The design is no plant's: "
+     "where gains meet a plant, simulate, tune, montecarlo and the report check it "
+     "(eha_design.controllers.vdc.outside_bounds).",
      ("adaptation terms <= 0 (inside, below a, above b)",)),
     ("The true parameters are constant (d theta/dt = 0).",
      (EVERY_FORM,)),
