@@ -115,6 +115,22 @@ def test_the_best_setting_is_one_a_user_could_deploy():
     assert not alone.deployable and alone.best.rho == 20.0
 
 
+def _run(rho, status, rms, i):
+    return causal.CausalRun(rho, 0.0, status, rms, 0.0, 1.0, 1.0, 1.0, 0.5, du_rms_V=1.0, i_rms_A=i, hf_rms_V=1.0)
+
+
+def test_within_current_is_the_least_error_rated_ok_at_no_more_current():
+    runs = (_run(10, "chattering", 1e-6, 20.0), _run(100, "ok", 2e-6, 30.0), _run(1000, "ok", 3e-6, 26.0),
+            _run(10000, "ok", 5e-6, 24.0), _run(1e5, "diverged", None, None))
+    ref = causal.CausalReference(3, "spectrum", 0, runs, runs[1], None, 0.0)
+    assert ref.within_current(26.0) is runs[2]  # at the current itself counts
+    assert ref.within_current(25.9) is runs[3]
+    assert ref.within_current(100.0) is runs[1]
+    assert ref.within_current(23.0) is None  # the chattering one draws less, but is not one to deploy
+    assert ref.least_current == 24.0
+    assert causal.CausalReference(3, "spectrum", 0, runs[4:], None, None, 0.0).least_current is None
+
+
 def test_knowing_the_load_spectrum_helps(sweeps):
     # The spectrum model predicts the load's conditional future; the persistent one (the
     # VDC's assumption) extrapolates its rate. Measured on this piece: 4.39 vs 5.20 um
@@ -148,6 +164,10 @@ def test_cli_writes_its_result(tmp_path, capsys):
     res = json.loads((out / "causal.json").read_text())
     assert res["load_model"] == "spectrum" and len(res["runs"]) == 1
     assert res["best"]["rms_m"] == res["runs"][0]["rms_m"] > 0
+    # the effort-matched reference: the one setting, if it draws no more current than the controller
+    matched = res["within_controller_current"]
+    assert (matched == res["runs"][0]) == (res["runs"][0]["i_rms_A"] <= res["controller_i_rms_A"])
+    assert f"within vdc (filter)'s RMS current ({res['controller_i_rms_A']:.1f} A): " in capsys.readouterr().out
     assert {p.name for p in out.iterdir()} == {"causal.json", "trajectory.csv", "error.png", "voltage_current.png"}
 
 

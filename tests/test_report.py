@@ -49,6 +49,13 @@ def test_report_quick(tmp_path):
     assert "### Closed-loop modes" in md and "![closed-loop modes](modes.png)" in md
     for label in ("VDC (adaptive)", "cascade PID", "sliding mode (RSMC)"):
         assert re.search(rf"^\| {re.escape(label)} \| [0-9.]+ \| [0-9.]+ \| .* \| [0-9.]+( \(Nyquist\))? \| [0-9.]+ \|$", md, re.M), label
+    # the LQ held to the PID's current on Cases 1, 3, 5: a row each with the PID's figures from the table
+    assert "### Error against current" in md and "![error against current](tradeoff.png)" in md
+    for n in (1, 3, 5):
+        pid = next(row for row in rows
+                   if row["controller"] == "pid" and row["case"] == str(n) and row["sensors"] == "typical")
+        err, cur = float(pid["rms_error_m"]) * 1e6, float(pid["i_rms_A"])
+        assert re.search(rf"^\| {n} \| {err:.4g} \| {cur:.3g} \| {err / 3:.4g} \| ", md, re.M), n
     # why the error bursts: the piston-mode section, with the sweep's numbers for both plants
     from eha_design.analysis.piston_mode import piston_mode_sweep
     from eha_design.plant.params import builtin_plant

@@ -83,8 +83,10 @@ PERSISTENT_RATE = 1.0
 #: "ok" and its RMS error (the best rated ok): Case 1 1600 (2.83 um), Case 5 6400 (5.92 um),
 #: Case 3 with the spectrum load model 12800 (10.4 um), with the persistent one 51200
 #: (14.3 um); the least errors, all chattering: 1.88 (rho 20), 4.08 (30), 4.23 (45), 5.05 um.
+#: On up to 409600, so that on Case 3 the sweep reaches the tuned PID's RMS current (25.5 A):
+#: 25.1 A at 204800 (17.5 um), 24.1 A at 409600 (:meth:`CausalReference.within_current`).
 RHO_DEFAULT = (10.0, 20.0, 30.0, 45.0, 70.0, 100.0, 200.0, 400.0, 800.0, 1600.0, 3200.0, 6400.0,
-               12800.0, 25600.0, 51200.0)
+               12800.0, 25600.0, 51200.0, 102400.0, 204800.0, 409600.0)
 Q_V_DEFAULT = (0.0, 0.1)
 
 
@@ -399,6 +401,18 @@ class CausalReference:
     trajectory: Trajectory | None
     wall_s: float
     deployable: bool = True
+
+    def within_current(self, i_rms_A: float) -> CausalRun | None:
+        """The setting rated ok with the least RMS error among those whose RMS current is at
+        most ``i_rms_A`` (a controller's, to hold an effort target against): ``None`` when no
+        setting rated ok draws that little (:attr:`least_current` says how little it can)."""
+        ok = [r for r in self.runs if r.status == "ok" and r.i_rms_A is not None and r.i_rms_A <= i_rms_A]
+        return min(ok, key=lambda r: r.rms_m, default=None)
+
+    @property
+    def least_current(self) -> float | None:
+        """The least RMS current [A] of the settings rated ok (``None``: none is)."""
+        return min((r.i_rms_A for r in self.runs if r.status == "ok" and r.i_rms_A is not None), default=None)
 
 
 def causal_reference(plant: PlantParams, case: "Case", rhos: Sequence[float] = RHO_DEFAULT,

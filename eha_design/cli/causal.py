@@ -44,7 +44,7 @@ def add(sub: argparse._SubParsersAction) -> None:
         "VDC (every state, the exact nominal plant and, with --load-model spectrum, how the random "
         "load is generated); LQ is optimal only without limits, so the figure is a reference, "
         "not a bound (the preview bound is `eha-design bound`). The default sweep of the LQ "
-        "(30 settings) takes about 3 s on the 2 s of case 3 on 2 cores.",
+        "(36 settings) takes about 3-4 s on the 2 s of case 3 on 2 cores.",
     )
     add_comparison_arguments(p, "compared")
     p.add_argument("--load-model", choices=LOAD_MODELS, default="spectrum",
@@ -133,6 +133,13 @@ def _run(args: argparse.Namespace) -> int:
                  "no setting rated ok (each saturates, chatters or oscillates; try larger --rho); the least error")
         print(f"{which}: rho = {best.rho:g}, q_v = {best.q_v:g}; at the bus limit in "
               f"{100 * best.at_limit_fraction:.1f} % of the window ({best.status}); sweep {ref.wall_s:.1f} s")
+    matched = ref.within_current(m.i_rms_A) if m.i_rms_A is not None else None
+    if m.i_rms_A is not None:
+        print(f"within {label}'s RMS current ({m.i_rms_A:.1f} A): " + (
+            f"rho = {matched.rho:g}, q_v = {matched.q_v:g}, {matched.rms_m * 1e6:.4g} um at {matched.i_rms_A:.1f} A"
+            if matched is not None else
+            "no setting rated ok draws that little" + (f" (the least: {ref.least_current:.1f} A)"
+                                                       if ref.least_current is not None else "")))
 
     if args.out is not None:
         result = {
@@ -143,6 +150,9 @@ def _run(args: argparse.Namespace) -> int:
             "reference_sensors": ref_sensors.name, "noise_seed": args.noise_seed,
             "best": dataclasses.asdict(best) if best is not None else None,
             "best_deployable": ref.deployable,
+            # the effort-matched reference: the best setting rated ok within the controller's RMS current
+            "controller_i_rms_A": m.i_rms_A,
+            "within_controller_current": dataclasses.asdict(matched) if matched is not None else None,
             "runs": [dataclasses.asdict(r) for r in ref.runs],
             **({} if args.reproducible else {"wall_s": round(ref.wall_s, 3)}),
         }

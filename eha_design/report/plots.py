@@ -15,6 +15,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.ticker import ScalarFormatter
 
 from ..sim.metrics import ESTIMATE_SUFFIX, estimate_names
 from ..sim.trajectory import Trajectory
@@ -319,4 +320,29 @@ def modes_figure(analyses: Sequence, light_damping: float, title: str = "") -> F
     ax.grid(True, which="both", lw=0.3)
     ax.legend(fontsize="small", frameon=False)
     fig.suptitle(f"closed-loop modes: {title}" if title else "closed-loop modes")
+    return fig
+
+
+def tradeoff_figure(panels: Sequence, title: str = "") -> Figure:
+    """Error against RMS current, one axes per case: ``panels`` of ``(title, lq, marks, i_ref,
+    e_target)``, ``lq`` the LQ sweep's settings rated ok as ``(i [A], e [m])`` (a line),
+    ``marks`` the controllers as ``(label, i, e)``, ``i_ref`` the current held to (a vertical
+    line) and ``e_target`` the error aimed at (a horizontal one)."""
+    fig, axes = _subplots(1, max(1, len(panels)), (4.0 * max(1, len(panels)), 4.0), squeeze=False)
+    for ax, (name, lq, marks, i_ref, e_target) in zip(axes[0], panels):
+        if lq:
+            ax.plot([p[0] for p in lq], [p[1] * 1e6 for p in lq], ".-", color="0.5", label="causal LQ, rated ok")
+        for k, (label, i, e) in enumerate(marks):
+            ax.plot([i], [e * 1e6], "o", color=f"C{k}", ms=7, label=label)
+        ax.axvline(i_ref, color="k", ls="--", lw=0.8, label="the PID's RMS current")
+        ax.axhline(e_target * 1e6, color="k", ls=":", lw=0.8, label="a third of the PID's error")
+        ax.set_yscale("log")
+        ax.yaxis.set_major_formatter(ScalarFormatter())
+        ax.yaxis.set_minor_formatter(ScalarFormatter())
+        ax.set_xlabel("RMS current [A]")
+        ax.set_title(name, fontsize="medium")
+        ax.grid(True, which="both", lw=0.3)
+    axes[0][0].set_ylabel("RMS tracking error [um]")
+    axes[0][-1].legend(fontsize="x-small", frameon=False)
+    fig.suptitle(f"error against current: {title}" if title else "error against current", y=TITLE_Y)
     return fig

@@ -116,6 +116,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
         md += _comparison_section(runs)
         refs = _causal_refs(runs)
         md += _causal_section(runs, refs)
+        md += _effort_matched_section(runs, refs, tmp)
         md += _piston_mode_section(runs)
         stiffness, bandwidth = _frequency_sweeps(runs)
         md += _stiffness_section(runs, stiffness, tmp)
@@ -469,6 +470,49 @@ def _causal_section(runs: _Runner, refs: dict) -> list[str]:
                   + (f" | {_fmt(least.rms_m, 1e6)} ({least.rho:g}, {least.status}, {pct(least.at_limit_fraction)})"
                      if least else " | every setting diverged") + " |")
     md.append("")
+    return md
+
+
+#: The cases of the effort-matched comparison: the issue's "3x smaller error than the tuned PID
+#: with no more effort" cases.
+MATCHED_CASES = (1, 3, 5)
+
+
+def _effort_matched_section(runs: _Runner, refs: dict, tmp: Path) -> list[str]:
+    """The LQ reference held to the tuned PID's RMS current: what a causal tracker that knows
+    more reaches without drawing more current than the PID, beside a third of the PID's error
+    (a target of "3x smaller error with no more effort"); and the error-current trade-off of
+    the LQ's sweep with the three controllers on it (``tradeoff.png``)."""
+    from . import plots
+
+    md = ["### Error against current", "",
+          "Each setting of the LQ sweep above (spectrum load model) is a point of an error-current "
+          "trade-off. Held to the tuned PID's RMS current, the best setting rated ok says how much "
+          "smaller than the PID's an error can be at no more copper loss, with these sensors "
+          "(`eha-design causal --controller pid` prints it; `CausalReference.within_current`).", "",
+          "| case | PID RMS [um] | PID RMS i [A] | a third of it [um] | LQ within the PID's current [um] "
+          "(rho, its RMS i [A]) | PID / LQ | VDC RMS [um] | VDC RMS i [A] |", "|---|---|---|---|---|---|---|---|"]
+    panels = []
+    for cnum in MATCHED_CASES:
+        ref, pid, vdc = refs[(cnum, "spectrum")], runs.row("pid", cnum), runs.row("vdc", cnum)
+        if pid["i_rms_A"] is None or pid["rms_error_m"] is None:
+            md.append(f"| {cnum} | {pid['status']} | | | | | | |")
+            continue
+        m = ref.within_current(pid["i_rms_A"])
+        cell = (f"{m.rms_m * 1e6:.4g} ({m.rho:g}, {m.i_rms_A:.1f}) | {pid['rms_error_m'] / m.rms_m:.2f}" if m is not None
+                else "none rated ok draws that little" + (f" (the least: {ref.least_current:.1f} A)"
+                                                          if ref.least_current is not None else "") + " | -")
+        md.append(f"| {cnum} | {_fmt(pid['rms_error_m'], 1e6)} | {_fmt(pid['i_rms_A'], 1, 3)} | "
+                  f"{_fmt(pid['rms_error_m'] / 3, 1e6)} | {cell} | {_fmt(vdc['rms_error_m'], 1e6)} | "
+                  f"{_fmt(vdc['i_rms_A'], 1, 3)} |")
+        # the best setting's q_v, in the sweep's order of rho: the trade-off as the voltage weight grows
+        lq = ([(r.i_rms_A, r.rms_m) for r in ref.runs if r.status == "ok" and r.q_v == ref.best.q_v]
+              if ref.best is not None else [])
+        marks = [(LABELS[n], runs.row(n, cnum)["i_rms_A"], runs.row(n, cnum)["rms_error_m"]) for n in RUNS]
+        panels.append((f"Case {cnum}", lq, [mk for mk in marks if mk[1] is not None and mk[2] is not None],
+                       pid["i_rms_A"], pid["rms_error_m"] / 3))
+    _fig_save(plots.tradeoff_figure(panels, f"sensors {runs.profile.name}"), tmp / "tradeoff.png")
+    md += ["", "![error against current](tradeoff.png)", ""]
     return md
 
 
