@@ -31,7 +31,9 @@ position 0.16, the required current's filter 0.09). That is the ring of its dyna
 (``eha-design stiffness``) and of its current on Case 3's random load (62.5 A RMS, 59 % of
 its power in 50-100 Hz, against the PID's 25.5 A). Gains that damped it to 0.53 (the shipped
 recipe from the starting gains with ``--current-weight 3 --increment-weight 0.05``) ran Case 3
-at 53.3 A and 12.4 um, but Case 2 at 0.98 um on noise seeds 0-2 (0.66-0.71 shipped). The plant's piston
+at 53.3 A and 12.4 um, but Case 2 at 0.98 um on noise seeds 0-2 (0.66-0.71 shipped). The tuner's
+damping floor (``tune --min-damping``, differentiated by :func:`damping_sensitivity`) at 0.5 gave
+78 Hz, 0.50: Case 3 12.7 um at 54.7 A, Case 2 0.67-0.99 um over seeds 0-5. The plant's piston
 mode (553 Hz, damping 0.01) is the cylinder's mass on its oil column. The controller
 takes no part in it: the motor cannot move the pump at that frequency.
 """
@@ -223,6 +225,47 @@ def closed_loop_modes(controller, gains, plant: PlantParams, profile=None,
     When the loop does not settle off the drive's limits (or diverges), it is linearised at the
     last sample it spent off them, and the operating point says so (:attr:`ModeAnalysis.settled`).
     """
+    return _modes(controller, gains, plant, profile, velocity, False)[0]
+
+
+def damping_sensitivity(controller, gains, plant: PlantParams, profile=None,
+                        velocity: float = VELOCITY_M_PER_S) -> tuple[ModeAnalysis, "np.ndarray | None"]:
+    """:func:`closed_loop_modes` and the gradient of its least damped loop mode's damping ratio
+    with respect to the gain vector (``controller.gain_names`` order; ``None`` when the loop
+    has no such mode): the first-order change of the eigenvalue, ``d lambda = l^H dA r / (l^H r)``
+    (``l``, ``r`` its left and right eigenvectors, ``dA`` the change of the loop's Jacobian:
+    CasADi's exact second derivatives), carried to ``s = ln(lambda) / Ts`` and ``-Re s / |s|``.
+    The operating point is held: measured on the shipped VDC (``lambda``, ``k4``, ``k6``,
+    ``omega_f``), the gradient equals central differences with the ramp re-run to 5 digits.
+    What the tuner's damping floor differentiates (``TuningConfig.min_damping``)."""
+    return _modes(controller, gains, plant, profile, velocity, True)
+
+
+#: The loop Jacobian's functions by (step, kept states): its value, and the gradient of a bilinear
+#: form of it in the gains (the sensitivities), built once per loop.
+_JACOBIANS: dict = {}
+
+
+def _jacobians(step, keep: list[int], q: np.ndarray, p: np.ndarray):
+    import casadi as ca
+
+    from ..controllers.sensors import NOISE_ROWS
+
+    key = (id(step), tuple(keep), q.tobytes(), p.tobytes())
+    hit = _JACOBIANS.get(key)
+    if hit is None or hit[0] is not step:
+        sym = ca.SX if step.is_a("SXFunction") else ca.MX
+        zs, rs, gs = sym.sym("z", step.size1_in(0)), sym.sym("r", step.size1_in(1)), sym.sym("g", step.size1_in(5))
+        jac = ca.jacobian(step(zs, rs, 0.0, 0.0, np.zeros(NOISE_ROWS), gs, q, p)[0], zs)
+        a, b = sym.sym("a", len(keep)), sym.sym("b", len(keep))
+        kept = jac[keep, keep]
+        hit = _JACOBIANS[key] = (step, ca.Function("loop_jacobian", [zs, rs, gs], [jac]),
+                                 ca.Function("loop_jacobian_sensitivity", [zs, rs, gs, a, b],
+                                             [ca.gradient(ca.mtimes([a.T, kept, b]), gs)]))
+    return hit[1], hit[2]
+
+
+def _modes(controller, gains, plant: PlantParams, profile, velocity: float, sensitivity: bool):
     import casadi as ca
     import scipy.linalg as sl
 
@@ -262,11 +305,10 @@ def closed_loop_modes(controller, gains, plant: PlantParams, profile=None,
         z_op, r_op = (z0 if j == 0 else Z[:, j - 1]), R[j]
         where = f"t = {j * controller.Ts:.4g} s of the ramp, the last sample it spent off the drive's limits"
     sym = ca.SX if step.is_a("SXFunction") else ca.MX
-    zs = sym.sym("z", z_op.size)
-    jac = ca.Function("loop_jacobian", [zs], [ca.jacobian(step(zs, r_op, 0.0, 0.0, np.zeros(NOISE_ROWS), g, q, p)[0], zs)])
-    A = np.asarray(jac(z_op), dtype=float)
     frozen = {5 + k for k in frozen_states(controller)}
     keep = [k for k in range(z_op.size) if k not in frozen]
+    jac, jac_sensitivity = _jacobians(step, keep, q, p)
+    A = np.asarray(jac(z_op, r_op, g), dtype=float)
     names = loop_state_names(controller, lin)
     if len(names) != z_op.size:
         raise RuntimeError(f"loop state has {z_op.size} entries, its names {len(names)}")
@@ -279,7 +321,7 @@ def closed_loop_modes(controller, gains, plant: PlantParams, profile=None,
     s_own = [np.log(complex(v)) / controller.Ts for v in np.linalg.eigvals(A_own) if abs(v) >= DEADBEAT]
 
     lam, left, right = sl.eig(A[np.ix_(keep, keep)], left=True, right=True)
-    modes, deadbeat = [], 0
+    modes, deadbeat, index = [], 0, {}
     for k, lk in enumerate(lam):
         if abs(lk) < DEADBEAT:
             deadbeat += 1
@@ -291,6 +333,7 @@ def closed_loop_modes(controller, gains, plant: PlantParams, profile=None,
         part = np.abs(left[:, k].conj() * right[:, k])
         part = part / part.sum() if part.sum() > 0 else part
         top = np.argsort(-part)[:TOP_STATES]
+        index[len(modes)] = k
         modes.append(Mode(
             f_hz=float(abs(s.imag) / (2 * math.pi)) if oscillatory else 0.0,
             damping=float(-s.real / abs(s)) if abs(s) > 0 else 0.0,
@@ -301,9 +344,26 @@ def closed_loop_modes(controller, gains, plant: PlantParams, profile=None,
             plant_own=any(abs(s - so) <= OWN_TOL * abs(s) or abs(s - so.conjugate()) <= OWN_TOL * abs(s)
                           for so in s_own),
         ))
+    eig_of = {id(m): index[j] for j, m in enumerate(modes)}
     modes.sort(key=lambda m: (m.f_hz, m.magnitude))
-    return ModeAnalysis(controller.name, plant.source, profile.name, float(velocity), where, tuple(modes),
-                        tuple(names[k] for k in sorted(frozen)), deadbeat, settled, limited_share, *ripple)
+    analysis = ModeAnalysis(controller.name, plant.source, profile.name, float(velocity), where, tuple(modes),
+                            tuple(names[k] for k in sorted(frozen)), deadbeat, settled, limited_share, *ripple)
+    m = analysis.least_damped
+    if not sensitivity or m is None:
+        return analysis, None
+    k = eig_of[id(m)]
+    lk, l, r = lam[k], left[:, k], right[:, k]
+
+    def bilinear(x, y) -> np.ndarray:  # x^T dA/dg y, for real x, y
+        return np.asarray(jac_sensitivity(z_op, r_op, g, x, y), dtype=float).ravel()
+
+    # l^H dA r, split into real parts (l^H = (l_re - i l_im)^T)
+    d_num = (bilinear(l.real, r.real) + bilinear(l.imag, r.imag)) + 1j * (bilinear(l.real, r.imag) - bilinear(l.imag, r.real))
+    d_lam = d_num / (np.conj(l) @ r)
+    s = np.log(complex(lk)) / controller.Ts
+    d_s = d_lam / (lk * controller.Ts)
+    d_abs = (s.real * d_s.real + s.imag * d_s.imag) / abs(s)
+    return analysis, -(d_s.real * abs(s) - s.real * d_abs) / abs(s) ** 2
 
 
 def _about_trend(y: np.ndarray) -> float:

@@ -56,6 +56,10 @@ def add(sub: argparse._SubParsersAction) -> None:
                    help="fresh noise seeds of the validation on the nominal plant (default 2, at most "
                    f"{MAX_NOISE_SEEDS}; more catch gains that are good on some seeds only: measured, a tune "
                    "validated 0.71 um on Case 2's two seeds that gives 0.98 um on three others)")
+    p.add_argument("--min-damping", type=finite_float, default=0.0, metavar="ZETA",
+                   help="a floor on the damping ratio of the tuned loop's least damped mode (eha-design modes), "
+                   "a constraint of the optimisation (default 0: none; the shipped VDC's is 0.336 at 79 Hz, "
+                   "where Case 3's load makes its current ring)")
     p.add_argument("--composite-in-loop", action="store_true",
                    help="VDC: optimise the loop with the composite update on, as it is validated (default: "
                    "held off while optimising; worth it with whole cases, --horizon 0, on an uncertain plant; ignored by pid, rsmc)")
@@ -99,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
                        short_horizon=args.short_horizon, derivatives=args.derivatives,
                        tune_filter=args.tune_filter, tune_adaptation=args.tune_adaptation, jit=not args.no_jit,
                        sensors=args.sensors, noise_seeds=args.noise_seeds, validation_seeds=args.validation_seeds,
-                       composite_in_loop=args.composite_in_loop,
+                       composite_in_loop=args.composite_in_loop, min_damping=args.min_damping,
                        **{k: v for k, v in (("increment_weight", args.increment_weight),
                                             ("current_weight", args.current_weight),
                                             ("hf_weight", args.hf_weight), ("hf_max", args.hf_max),
@@ -121,7 +125,10 @@ def run(args: argparse.Namespace) -> int:
     for line in validation_warnings(result):
         print(line, file=sys.stderr)
     if result.gains is not None or result.candidate is not None:
-        print(modes_line(cfg, plant, result.gains or result.candidate))
+        line, below = modes_line(cfg, plant, result.gains or result.candidate)
+        print(line)
+        if below:
+            print(f"warning: {below}", file=sys.stderr)
     print(f"status: {result.status} ({result.message}); {result.iterations} iterations, "
           f"{result.wall_time_s:.1f} s")
     if result.gains is None:
@@ -148,9 +155,11 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def modes_line(cfg, plant, gains) -> str:
+def modes_line(cfg, plant, gains) -> tuple[str, str]:
     """The tuned loop's least damped mode (:mod:`eha_design.analysis.modes`): where a load will
-    make it ring, which no RMS figure of the validation shows."""
+    make it ring, which no RMS figure of the validation shows; and, when it lies below the
+    tuning's damping floor (``--min-damping``: the optimisation's constraint, which IPOPT may
+    not have met in its budget), a warning saying so (else "")."""
     from ..analysis.modes import closed_loop_modes
     from ..controllers import get_controller
     from ..controllers.sensors import load_sensors
@@ -162,8 +171,12 @@ def modes_line(cfg, plant, gains) -> str:
     try:
         a = closed_loop_modes(get_controller(cfg.controller, sensors=profile, **options), gains, plant, profile)
     except EHAInputError as exc:  # a plant whose stroke the test ramp does not fit
-        return f"closed-loop modes: not computed ({exc})"
-    return f"closed-loop modes of the tuned gains (eha-design modes): {a.summary()}"
+        return f"closed-loop modes: not computed ({exc})", ""
+    m = a.least_damped
+    below = (f"the tuned loop's least damped mode ({m.where}, damping {m.damping:.3f}) lies below "
+             f"--min-damping {cfg.min_damping:g}" if cfg.min_damping > 0 and m is not None
+             and m.damping < cfg.min_damping else "")
+    return f"closed-loop modes of the tuned gains (eha-design modes): {a.summary()}", below
 
 
 def validation_table(result, cfg) -> str:

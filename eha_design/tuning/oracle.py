@@ -30,7 +30,13 @@ class NLPOracle:
     """``J(x)`` (the mean of ``f_terms``'s costs) and ``g(x)`` (its scalar constraint), with
     their gradients, memoised on the last point of each kind."""
 
-    def __init__(self, f_terms: ca.Function, nx: int):
+    def __init__(self, f_terms: ca.Function, nx: int, extra=None, beta: float = 200.0):
+        """``extra``: another constraint (``x -> (value, gradient)``, ``value <= 1``) outside the
+        simulations' graph (the damping floor, from the loop's eigenvalues), merged with ``g``
+        by the same smooth maximum (``beta``: its sharpness, the tuner's ``LSE_BETA``)."""
+        self.extra, self.beta = extra, float(beta)
+        self._ex = None
+        self._e: tuple = ()
         lg = ca.MX.sym("lg", nx)
         c, g = f_terms(lg)
         if g.numel() != 1:
@@ -54,7 +60,10 @@ class NLPOracle:
         if key != self._vx:
             self._v = [float(v.item()) for v in self._run_values(key)]
             self._vx = key
-        return self._v[0], self._v[1]
+        if self.extra is None:
+            return self._v[0], self._v[1]
+        c, _ = self._extra(key)
+        return self._v[0], smooth_max([self._v[1], c], [None, None], self.beta)[0]
 
     def gradients(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(dJ/dx, dg/dx)`` at ``x``, each of shape ``(nx,)``."""
@@ -68,7 +77,17 @@ class NLPOracle:
             D = self._run_derivatives(key)[0]
             self._d = [D[0, :].copy(), D[1, :].copy()]
             self._dx = key
-        return self._d[0], self._d[1]
+        if self.extra is None:
+            return self._d[0], self._d[1]
+        self.values(x)  # the simulations' own g at x (memoised in _v)
+        c, dc = self._extra(key)
+        return self._d[0], smooth_max([self._v[1], c], [self._d[1], dc], self.beta)[1]
+
+    def _extra(self, key: bytes) -> tuple[float, np.ndarray]:
+        if key != self._ex:
+            self._e = self.extra(np.frombuffer(key))
+            self._ex = key
+        return self._e
 
     def nlp(self) -> tuple[dict, dict]:
         """``nlpsol``'s problem and the options that route IPOPT's four calls here."""
@@ -80,6 +99,20 @@ class NLPOracle:
                 # IPOPT's multipliers are not used: no Lagrangian gradient to build
                 "no_nlp_grad": True, "calc_lam_p": False}
         return {"x": x, "f": f_cb(x), "g": g_cb(x)}, opts
+
+
+def smooth_max(values: Sequence[float], gradients: Sequence, beta: float) -> tuple[float, np.ndarray | None]:
+    """The tuner's smooth maximum of ``|values|`` (``_lse`` of :mod:`~eha_design.tuning.tuner`, in
+    NumPy) and its gradient from the values' ``gradients`` (``None`` entries: no gradient asked)."""
+    z = np.asarray(values, dtype=float)
+    a = np.sqrt(z**2 + 1e-12)
+    m = float(np.max(a))
+    w = np.exp(beta * (a - m))
+    value = m + float(np.log(np.sum(w))) / beta
+    if any(gr is None for gr in gradients):
+        return value, None
+    w = w / np.sum(w) * z / a
+    return value, sum(wk * np.asarray(gr, dtype=float) for wk, gr in zip(w, gradients))
 
 
 class _Bound:

@@ -229,6 +229,12 @@ class TuningConfig:
         above which :mod:`eha_design.sim.metrics` flags a run (Case 3's random load needs the
         limit 1-2 % of the time with any gains tried, so a tighter bound on every case is
         infeasible; the increment penalty keeps the smooth cases well below it).
+    min_damping : float
+        A floor on the damping ratio of the loop's least damped mode (0: none): a constraint,
+        from the loop linearised as :func:`eha_design.analysis.modes.closed_loop_modes` does
+        on the nominal plant, differentiated through its eigenvalue
+        (:func:`~eha_design.analysis.modes.damping_sensitivity`). A lightly damped loop mode is
+        where a load makes the loop ring (the shipped VDC: 79 Hz, 0.34, Case 3's current).
     validation_seeds : int
         Fresh noise seeds of the validation on the nominal plant (``VALIDATION_SEED_BASE + k``).
     validation_plants : int
@@ -264,6 +270,7 @@ class TuningConfig:
     at_limit_max: float = AT_LIMIT_FLAG
     validation_seeds: int = 2
     validation_plants: int = 2
+    min_damping: float = 0.0
 
     def __post_init__(self) -> None:
         if self.cases is None:
@@ -295,6 +302,9 @@ class TuningConfig:
                                             and self.hf_max >= 0):
             raise CaseError(f"hf_max = {self.hf_max!r} must be a positive fraction of the chatter flag "
                             "(or 0: no constraint)")
+        if not (isinstance(self.min_damping, (int, float)) and not isinstance(self.min_damping, bool)
+                and 0 <= self.min_damping < 1):
+            raise CaseError(f"min_damping = {self.min_damping!r} must be a damping ratio in [0, 1) (0: no floor)")
         if not (isinstance(self.at_limit_max, (int, float)) and 0 < self.at_limit_max <= 1):
             raise CaseError(f"at_limit_max = {self.at_limit_max!r} must be a fraction in (0, 1]")
         for name in ("short_horizon", "effort_weight", "decades", "increment_weight", "current_weight",
@@ -666,6 +676,7 @@ class TuningProblem:
     plants: tuple[PlantParams, ...]
     builder: "_Builder"
     kept: dict = field(default_factory=dict)
+    floor: "DampingFloor | None" = None
 
     def gains(self, x: np.ndarray) -> np.ndarray:
         """The full gain vector for decision variables ``x``."""
@@ -810,8 +821,46 @@ def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | Non
     b = _Builder(config, loop_ctrl, g0, tun, adapt, plants, plant)
     x0 = np.concatenate([np.log10(g0[tun]), [0.0] if adapt else []])
     names = tuple(ctrl.gain_names[k] for k in tun) + (("adaptation_scale",) if adapt else ())
-    return TuningProblem(config, ctrl, g0, x0, x0 - config.decades, x0 + config.decades, names,
+    prob = TuningProblem(config, ctrl, g0, x0, x0 - config.decades, x0 + config.decades, names,
                          tuple(plants), b, kept)
+    return dataclasses.replace(prob, floor=DampingFloor(prob, config.min_damping)) if config.min_damping > 0 else prob
+
+
+class DampingFloor:
+    """The constraint ``exp((floor - zeta) / floor) <= 1`` on the damping ratio ``zeta`` of the
+    loop's least damped mode at decision variables ``x``, with its gradient: positive and
+    monotone in ``zeta``, defined for a growing mode (``zeta < 0``), 1 at the floor. The loop is
+    the one validated (``problem.controller``, its gains as written) on the nominal plant under
+    the tuning's sensors; a loop without an oscillatory mode of its own meets it (value 0)."""
+
+    def __init__(self, problem: "TuningProblem", floor: float):
+        self.problem, self.floor = problem, float(floor)
+        b = problem.builder
+        n = len(b.tunable)
+        self._n, self._tunable, self._adapt = n, b.tunable, b.adapt_idx
+
+    def damping(self, x: np.ndarray) -> tuple[float | None, np.ndarray | None]:
+        """The least damped loop mode's damping ratio at ``x`` and its gradient in ``x``."""
+        from ..analysis.modes import damping_sensitivity
+
+        prob = self.problem
+        g = prob.as_written(prob.builder.gains_of(np.asarray(x, dtype=float)))
+        analysis, dz_dg = damping_sensitivity(prob.controller, g, prob.plants[0], prob.controller.sensors)
+        if dz_dg is None:
+            return None, None
+        # x are log10 gains (and a log10 scale of the adaptation gains): dg/dx = g ln 10
+        dz_dx = np.zeros(self._n + (1 if self._adapt else 0))
+        dz_dx[:self._n] = dz_dg[self._tunable] * g[self._tunable] * math.log(10.0)
+        if self._adapt:
+            dz_dx[self._n] = float(np.sum(dz_dg[self._adapt] * g[self._adapt])) * math.log(10.0)
+        return analysis.least_damped.damping, dz_dx
+
+    def __call__(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        zeta, dz_dx = self.damping(x)
+        if zeta is None:
+            return 0.0, np.zeros(self._n + (1 if self._adapt else 0))
+        c = math.exp((self.floor - zeta) / self.floor)
+        return c, -c / self.floor * dz_dx
 
 
 def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
@@ -842,6 +891,10 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
     prob = build_problem(config, plant, start)
     ctrl = prob.controller
     say(f"  {len(prob.x0)} variables: {', '.join(prob.names)}")
+    if prob.floor is not None:
+        zeta, _ = prob.floor.damping(prob.x0)
+        say(f"  damping floor {config.min_damping:g} on the loop's least damped mode (at the start: "
+            + ("none oscillatory)" if zeta is None else f"{zeta:.3f})"))
     if any(prob.kept.values()):
         say(f"  held off while optimising, validated and written as started: "
             f"{', '.join(f'{ctrl.gain_names[k]} = {v:g}' for k, v in prob.kept.items())}")
@@ -958,7 +1011,7 @@ def _run_stage(prob: TuningProblem, f_terms: ca.Function, x: np.ndarray, budget:
     best point after a failed run: ``(best x, status, iterations used)``; a progress line
     per iteration (and a ``history`` entry)."""
     config = prob.config
-    oracle = NLPOracle(f_terms, prob.builder.nx)
+    oracle = NLPOracle(f_terms, prob.builder.nx, extra=prob.floor, beta=LSE_BETA)
     cb = _Progress(prob.builder.nx, 1, say, history, t_start, stop=lambda: oracle.interrupted)
     nlp, nlp_opts = oracle.nlp()
     solver_opts = {**_solver_options(config, budget, cb, _first_step_scale(oracle, x, config, say)), **nlp_opts}
@@ -1023,6 +1076,7 @@ def _tune_command(config: TuningConfig, plant: PlantParams) -> str:
             + (f" --noise-seeds {config.noise_seeds}" if config.noise_seeds != TuningConfig.noise_seeds else "")
             + (f" --validation-seeds {config.validation_seeds}"
                if config.validation_seeds != TuningConfig.validation_seeds else "")
+            + (f" --min-damping {config.min_damping:g}" if config.min_damping > 0 else "")
             + (" --composite-in-loop" if config.composite_in_loop and config.controller == "vdc" else "")
             + (f" --increment-weight {config.increment_weight:g}"
                if config.increment_weight != TuningConfig.increment_weight else "")
@@ -1046,6 +1100,7 @@ def _gains_metadata(config: TuningConfig, plant: PlantParams, ctrl: SampledContr
                     **({"current_weight": config.current_weight} if config.current_weight else {}),
                     **({"validation_seeds": config.validation_seeds}
                        if config.validation_seeds != TuningConfig.validation_seeds else {}),
+                    **({"min_damping": config.min_damping} if config.min_damping > 0 else {}),
                     "hf_weight": config.hf_weight, "hf_max": config.hf_max, "at_limit_max": config.at_limit_max},
     }
     if config.controller != "vdc":
