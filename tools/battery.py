@@ -542,6 +542,7 @@ def bad_arguments() -> list[Case]:
     for opt, v in (("--max-iter", "0"), ("--max-iter", "-1"), ("--max-iter", "1001"), ("--max-iter", "1e3"),
                    ("--robust", "-1"), ("--robust", "17"), ("--noise-seeds", "0"), ("--noise-seeds", "17"),
                    ("--validation-seeds", "0"), ("--validation-seeds", "17"),
+                   ("--min-damping", "1.5"), ("--min-damping", "-0.1"), ("--min-damping", "nan"),
                    ("--horizon", "-1"), ("--short-horizon", "-1"), ("--increment-weight", "-1"),
                    ("--at-limit-max", "-0.5"), ("--at-limit-max", "2")):
         i = TUNE.index(opt) if opt in TUNE else None
