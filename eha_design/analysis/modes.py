@@ -229,7 +229,7 @@ def closed_loop_modes(controller, gains, plant: PlantParams, profile=None,
 
 
 def damping_sensitivity(controller, gains, plant: PlantParams, profile=None,
-                        velocity: float = VELOCITY_M_PER_S) -> tuple[ModeAnalysis, "np.ndarray | None"]:
+                        velocity: float = VELOCITY_M_PER_S, compiled: bool = False) -> tuple[ModeAnalysis, "np.ndarray | None"]:
     """:func:`closed_loop_modes` and the gradient of its least damped loop mode's damping ratio
     with respect to the gain vector (``controller.gain_names`` order; ``None`` when the loop
     has no such mode): the first-order change of the eigenvalue, ``d lambda = l^H dA r / (l^H r)``
@@ -237,8 +237,9 @@ def damping_sensitivity(controller, gains, plant: PlantParams, profile=None,
     CasADi's exact second derivatives), carried to ``s = ln(lambda) / Ts`` and ``-Re s / |s|``.
     The operating point is held: measured on the shipped VDC (``lambda``, ``k4``, ``k6``,
     ``omega_f``), the gradient equals central differences with the ramp re-run to 5 digits.
-    What the tuner's damping floor differentiates (``TuningConfig.min_damping``)."""
-    return _modes(controller, gains, plant, profile, velocity, True)
+    What the tuner's damping floor differentiates (``TuningConfig.min_damping``); ``compiled``:
+    run the settling ramp compiled by the C compiler (cached on disk), as the tuner does."""
+    return _modes(controller, gains, plant, profile, velocity, True, compiled)
 
 
 #: The loop Jacobian's functions by (step, kept states): its value, and the gradient of a bilinear
@@ -265,13 +266,19 @@ def _jacobians(step, keep: list[int], q: np.ndarray, p: np.ndarray):
     return hit[1], hit[2]
 
 
-def _modes(controller, gains, plant: PlantParams, profile, velocity: float, sensitivity: bool):
+#: The loop step under a linearisation profile, by (controller, profile): built once (its
+#: Jacobian functions, :func:`_jacobians`, are keyed by it).
+_STEPS: dict = {}
+
+
+def _modes(controller, gains, plant: PlantParams, profile, velocity: float, sensitivity: bool,
+           compiled: bool = False):
     import casadi as ca
     import scipy.linalg as sl
 
     from ..controllers.sensors import NOISE_ROWS, load_sensors
-    from ..sim.simulation import (closed_loop_step_function, divergence_check, gain_vector, initial_loop_state,
-                                  plant_sample_function, run_chunked)
+    from ..sim.simulation import (N_SUB_DEFAULT, closed_loop_step_function, compiled_loop_step, divergence_check,
+                                  gain_vector, initial_loop_state, plant_sample_function, run_chunked)
     from .stiffness import limited, ramp_case
 
     profile = load_sensors(profile if profile is not None else (controller.sensors or "ideal"))
@@ -283,9 +290,16 @@ def _modes(controller, gains, plant: PlantParams, profile, velocity: float, sens
     N = int(round(SETTLE_S / controller.Ts))
     R = case.reference
     zero = np.zeros((1, N))
-    step = closed_loop_step_function(controller, sensors=lin)
+    key = (id(controller.step), repr(lin.to_dict()))
+    hit = _STEPS.get(key)
+    if hit is None or hit[0] is not controller.step:
+        hit = _STEPS[key] = (controller.step, closed_loop_step_function(controller, sensors=lin))
+    step = hit[1]
     z0 = initial_loop_state(controller, lin, case.x0, 0.0, R[0], g, q)
-    Z, U = run_chunked(step, z0, R[:N].T, zero, zero, np.zeros((NOISE_ROWS, N)), g, q, p)[:2]
+    # the ramp in compiled code when asked (the tuner's floor, at every point IPOPT tries: the
+    # same arithmetic); the Jacobian needs the symbolic step either way
+    ramp = compiled_loop_step(controller, N_SUB_DEFAULT, lin) if compiled else step
+    Z, U = run_chunked(ramp, z0, R[:N].T, zero, zero, np.zeros((NOISE_ROWS, N)), g, q, p)[:2]
     x = np.vstack([case.x0, Z[:5].T])
     u_run = U.ravel()
     off = ~limited(u_run, np.concatenate([[case.x0[4]], Z[4, :-1]]), plant)  # (the current at each command)

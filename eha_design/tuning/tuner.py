@@ -845,7 +845,8 @@ class DampingFloor:
 
         prob = self.problem
         g = prob.as_written(prob.builder.gains_of(np.asarray(x, dtype=float)))
-        analysis, dz_dg = damping_sensitivity(prob.controller, g, prob.plants[0], prob.controller.sensors)
+        analysis, dz_dg = damping_sensitivity(prob.controller, g, prob.plants[0], prob.controller.sensors,
+                                              compiled=prob.config.jit)
         if dz_dg is None:
             return None, None
         # x are log10 gains (and a log10 scale of the adaptation gains): dg/dx = g ln 10
