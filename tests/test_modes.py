@@ -119,6 +119,15 @@ def test_cli_writes_its_files_and_json_is_the_only_output(tmp_path):
     assert r.returncode == 0, r.stderr
     data = json.loads(r.stdout)["controllers"]["pid"]
     assert data["stable"] and data["least_damped"]["f_hz"] > 0 and list(tmp_path.iterdir()) == []
+    # which gain damps the least damped mode, and which way: the largest d zeta / d ln g first,
+    # its sign and size those of the mode's damping when that gain moves by 1 %
+    steer = data["damping_per_log_gain"]
+    name, d = next(iter(steer.items()))
+    assert abs(d) == max(abs(v) for v in steer.values()) > 0.01
+    ctrl = get_controller("pid", sensors=load_sensors("typical"))
+    gains = shipped_gains("pid", PLANT)
+    moved = md.closed_loop_modes(ctrl, gains.replace(**{name: gains.values[name] * 1.01}), PLANT).least_damped
+    assert moved.damping - data["least_damped"]["damping"] == pytest.approx(d * math.log(1.01), rel=0.02)
     r = subprocess.run([sys.executable, "-m", "eha_design", "modes", "--controller", "pid,rsmc", "--out", "m"],
                        capture_output=True, text=True, cwd=tmp_path)
     assert r.returncode == 0, r.stderr

@@ -47,11 +47,32 @@ def _csv(analyses) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: The gains named in the printed sensitivity line: the largest, at most this many.
+TOP_GAINS = 4
+
+
+def _per_log_gain(ctrl, gains, grad) -> dict[str, float]:
+    """The least damped loop mode's ``d zeta / d ln g`` for each gain that moves it, the largest
+    first (``{}`` when the loop has no such mode): which gain to turn to damp the ring, and
+    which way (:func:`eha_design.analysis.modes.damping_sensitivity`)."""
+    import numpy as np
+
+    from ..sim.simulation import gain_vector
+
+    if grad is None:
+        return {}
+    g = np.asarray(gain_vector(ctrl, gains), dtype=float)
+    d = grad * g  # per unit change of ln g: a relative step of the gain
+    scale = float(np.max(np.abs(d))) if d.size else 0.0
+    order = np.argsort(-np.abs(d))
+    return {ctrl.gain_names[k]: float(d[k]) for k in order if scale > 0 and abs(d[k]) > 1e-6 * scale}
+
+
 def run(args: argparse.Namespace) -> int:
     import json
     import sys
 
-    from ..analysis.modes import LIGHT_DAMPING, OWN_TOL, check_ramp, closed_loop_modes
+    from ..analysis.modes import LIGHT_DAMPING, OWN_TOL, check_ramp, damping_sensitivity
     from ..analysis.stiffness import VELOCITY_M_PER_S
     from ..controllers.sensors import load_sensors
     from ..plant.params import load_plant
@@ -65,11 +86,14 @@ def run(args: argparse.Namespace) -> int:
     check_out_folder(args.out)
 
     # --- run --------------------------------------------------------------------------------
-    analyses = [closed_loop_modes(ctrl, gains, plant, profile, velocity) for _, ctrl, gains in built]
+    runs = [damping_sensitivity(ctrl, gains, plant, profile, velocity) for _, ctrl, gains in built]
+    analyses = [a for a, _ in runs]
+    steers = [_per_log_gain(ctrl, gains, grad) for (_, ctrl, gains), (_, grad) in zip(built, runs)]
     result = {"plant": plant.source, "sensors": profile.to_dict(), "velocity_m_per_s": velocity,
               "light_damping": LIGHT_DAMPING, "plant_own_tolerance": OWN_TOL,
-              "controllers": {a.controller: {"gains_origin": g.origin, "summary": a.summary(), **a.to_dict()}
-                              for a, (_, _, g) in zip(analyses, built)}}
+              "controllers": {a.controller: {"gains_origin": g.origin, "summary": a.summary(), **a.to_dict(),
+                                             "damping_per_log_gain": steer}
+                              for a, (_, _, g), steer in zip(analyses, built, steers)}}
     if args.json:
         print(json.dumps(result, indent=2))
     else:
@@ -80,8 +104,12 @@ def run(args: argparse.Namespace) -> int:
                   f"{a.deadbeat} pure delays not listed):")
             for m in a.modes:
                 print("  " + m.line())
-        for a in analyses:
+        for a, steer in zip(analyses, steers):
             print(a.summary())
+            if steer:
+                top = list(steer.items())[:TOP_GAINS]
+                print(f"  its damping per +10 % of a gain (d zeta / d ln g x 0.1): "
+                      + ", ".join(f"{n} {0.1 * v:+.3g}" for n, v in top))
 
     # --- outputs ----------------------------------------------------------------------------
     if args.out is not None:
