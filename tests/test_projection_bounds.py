@@ -117,3 +117,32 @@ def test_export_warns_before_it_writes_a_controller_for_another_plant(li, tmp_pa
     assert main(["export", "--gains", str(tmp_path / "li_vdc.json"), "--target", "python",
                  "--cases", "1", "--duration", "0.01", "--out", str(tmp_path / "ex_li")]) == 0
     assert "projection bounds" not in capsys.readouterr().err
+
+
+def test_the_parameters_taken_as_exact_are_the_designs_known_ones_and_the_dead_zone():
+    from eha_design.controllers.vdc import DEAD_ZONE_PARAMETERS, differs_from_model, exact_parameters
+    from eha_design.vdc.design import load_design
+
+    known = {str(s) for sub in load_design().subsystems for s in sub.known}
+    assert known == {"A_e", "alpha", "beta", "V_p", "K_m"}  # design_eha5.toml's `known` lists
+    assert set(exact_parameters()) == known | set(DEAD_ZONE_PARAMETERS)
+    assert set(exact_parameters(dead_zone=False)) == known
+    plant = builtin_plant()
+    assert differs_from_model(plant, get_case(5).true_plant(plant), exact_parameters()) == []  # Case 5 moves none
+    assert differs_from_model(plant, plant.replace(K_m=plant.K_m * 1.05, m_e=40.0), exact_parameters()) == ["K_m"]
+
+
+def test_a_campaign_marks_the_samples_that_move_a_parameter_taken_as_exact(li):
+    plant, gains = li
+    ctrl = get_controller("vdc", sensors="typical", derivatives="filter")
+    g = dict(zip(ctrl.gain_names, gains.vector(ctrl.gain_names)))
+    spread = mc.parse_spread({"K_m": {"dist": "uniform", "rel": 0.1}}, plant)
+    c = mc.Campaign(get_case(1).truncated(0.01), "vdc", g, load_sensors("typical"), plant, spread, 3, seed=0,
+                    chunk=3, options={"derivatives": "filter"}, jit=False)
+    rows = mc._chunk_rows(c, 0)
+    assert [r[mc.EXACT_COLUMN] for r in rows] == ["K_m"] * 3 and all(r[mc.BOUNDS_COLUMN] == "" for r in rows)
+    assert mc.summarise(c, rows)["exact_parameters_differ"]["count"] == 3
+    # the default spread (the uncertain plant's ranges) moves none of them
+    d = mc.Campaign(get_case(1).truncated(0.01), "vdc", g, load_sensors("typical"), plant, mc.default_spread(plant),
+                    2, seed=0, chunk=2, options={"derivatives": "filter"}, jit=False)
+    assert [r[mc.EXACT_COLUMN] for r in mc._chunk_rows(d, 0)] == ["", ""]

@@ -137,9 +137,12 @@ def _run(args: argparse.Namespace) -> int:
     print(f"not ok: {fp['count']}/{fp['of']} (95 % CI {fp['wilson95'][0] * 100:.2f}-{fp['wilson95'][1] * 100:.2f} %); "
           f"diverged or failed: {dp['count']}/{dp['of']} (95 % CI {dp['wilson95'][0] * 100:.2f}-"
           f"{dp['wilson95'][1] * 100:.2f} %)")
-    ob = summary.get("outside_projection_bounds")
+    ob, ed = summary.get("outside_projection_bounds"), summary.get("exact_parameters_differ")
     if ob and ob["count"]:
         print(f"warning: {ob['count']}/{ob['of']} samples draw a parameter outside the VDC's projection bounds "
               "(column outside_bounds): their adaptation runs outside the stability proof's premise", file=sys.stderr)
+    if ed and ed["count"]:
+        print(f"warning: {ed['count']}/{ed['of']} samples move a parameter the VDC takes as exactly known (column "
+              "model_differs): its cancellations leave a residue outside the stability proof", file=sys.stderr)
     print(f"wrote {out}/: results.csv, summary.json, report.md, {len(figures)} figures")
     return 0

@@ -148,6 +148,32 @@ def outside_bounds(gains, plant: PlantParams, design: str | None = None) -> list
     return out
 
 
+#: The drive's dead zone, which the VDC inverts with its model's values (the proof takes the
+#: applied voltage equal to the command: a dead zone "absent or exactly inverted").
+DEAD_ZONE_PARAMETERS = ("m_p", "m_n", "b_p", "b_n")
+
+
+def exact_parameters(design: str | None = None, dead_zone: bool = True) -> tuple[str, ...]:
+    """The plant parameters the VDC's laws take as exactly known: each subsystem's ``known``
+    list of the design (``eha-design verify`` states it as an assumption) and, when it
+    compensates the dead zone, the dead zone's (:data:`DEAD_ZONE_PARAMETERS`)."""
+    from ..vdc.design import load_design
+
+    names = [str(sym) for sub in load_design(design).subsystems for sym in sub.known]
+    return tuple(dict.fromkeys(names + (list(DEAD_ZONE_PARAMETERS) if dead_zone else [])))
+
+
+def differs_from_model(model: PlantParams, true: PlantParams, names) -> list[str]:
+    """Those of ``names`` whose value in ``true`` differs from the controller's ``model``
+    (relatively, beyond rounding): where the laws' exact cancellations no longer cancel."""
+    out = []
+    for n in names:
+        a, b = float(getattr(model, n)), float(getattr(true, n))
+        if abs(a - b) > 1e-12 * max(abs(a), abs(b)):
+            out.append(n)
+    return out
+
+
 def bounds_warning(items: list[tuple[str, float, float, float]], plant_label: str, remedy: str) -> str:
     """One line naming each parameter of :func:`outside_bounds` ``items``, what it means, and
     ``remedy``."""

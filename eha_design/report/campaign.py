@@ -100,6 +100,9 @@ def markdown_section(summary: Mapping[str, Any], figures: Sequence[str], elapsed
         lines.append("* Samples with a parameter outside the VDC's projection bounds (column `outside_bounds`; "
                      f"there its adaptation runs outside the stability proof's premise): "
                      f"{_pct(summary['outside_projection_bounds'])}.")
+        lines.append("* Samples that move a parameter the VDC's laws take as exactly known (column `model_differs`: "
+                     "the design's `known` parameters and the dead zone it inverts; there its cancellations leave "
+                     f"a residue outside the proof): {_pct(summary['exact_parameters_differ'])}.")
     w = summary["worst_sample"]
     if w is not None:
         params = ", ".join(f"{k} = {v:.4g}" for k, v in w["parameters"].items() if v is not None)

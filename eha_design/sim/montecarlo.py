@@ -227,6 +227,10 @@ def load_spread(path: str | Path | None, nominal: PlantParams) -> Spread:
 #: (space-separated; empty: none): there its adaptation runs outside the stability proof's
 #: premise (:func:`eha_design.controllers.vdc.outside_bounds`).
 BOUNDS_COLUMN = "outside_bounds"
+#: ... and of the parameters its laws take as exactly known (the design's ``known``, the dead
+#: zone it inverts) that a sample draws away from the controller's model
+#: (:func:`eha_design.controllers.vdc.differs_from_model`): its cancellations then leave a residue.
+EXACT_COLUMN = "model_differs"
 
 
 # --- the campaign ---------------------------------------------------------------------------
@@ -321,7 +325,7 @@ def run_chunk(campaign: Campaign, k: int) -> tuple[list[dict[str, Any]], float]:
 
 
 def _chunk_rows(campaign: Campaign, k: int) -> list[dict[str, Any]]:
-    from ..controllers.vdc import outside_bounds
+    from ..controllers.vdc import differs_from_model, exact_parameters, outside_bounds
     from .batch import simulate_batch
     from .simulation import simulate_closed_loop
 
@@ -333,9 +337,11 @@ def _chunk_rows(campaign: Campaign, k: int) -> list[dict[str, Any]]:
         row = {"sample": i, "noise_seed": noise_seed, **values}
         try:
             plant = campaign.nominal.replace(**values, source=f"{campaign.nominal.source} sample {i}")
-            if campaign.controller == "vdc":  # a draw beyond the projection bounds is outside the proof
-                row[BOUNDS_COLUMN] = " ".join(n for n, *_ in outside_bounds(campaign.gains, plant,
-                                                                               campaign.options.get("design")))
+            if campaign.controller == "vdc":  # draws outside the proof's premises
+                design = campaign.options.get("design")
+                row[BOUNDS_COLUMN] = " ".join(n for n, *_ in outside_bounds(campaign.gains, plant, design))
+                row[EXACT_COLUMN] = " ".join(differs_from_model(campaign.nominal, plant, exact_parameters(
+                    design, campaign.options.get("dead_zone_compensation", True))))
             runs.append((row, plant))
         except EHAInputError as exc:  # an unphysical draw (a negative mass from a normal)
             row.update(_failed(exc))
@@ -371,7 +377,7 @@ def columns(campaign: Campaign, rows: Sequence[Mapping[str, Any]] = ()) -> list[
     """The results table's columns: sample, noise seed, the drawn parameters, the metrics,
     the final estimates the rows have, status and message."""
     est = sorted({k for r in rows for k in r if k.startswith("est_")})
-    bounds = [BOUNDS_COLUMN] if campaign.controller == "vdc" else []
+    bounds = [BOUNDS_COLUMN, EXACT_COLUMN] if campaign.controller == "vdc" else []
     return ["sample", "noise_seed", *campaign.spread.parameters, *bounds, *METRIC_COLUMNS, *est, "status", "message"]
 
 
@@ -401,7 +407,7 @@ def read_table(path: Path) -> list[dict[str, Any]]:
     for r in rows:
         row: dict[str, Any] = {}
         for k, v in r.items():
-            if k in ("status", "message", BOUNDS_COLUMN):
+            if k in ("status", "message", BOUNDS_COLUMN, EXACT_COLUMN):
                 row[k] = v
             elif k in ("sample", "noise_seed"):
                 row[k] = int(v)
@@ -632,7 +638,8 @@ def summarise(campaign: Campaign, rows: Sequence[Mapping[str, Any]]) -> dict[str
         "max_abs_error_m": quantiles("max_abs_error_m"),
         "failure_probability": share(sum(r["status"] != "ok" for r in rows)),
         "divergence_probability": share(len(broken)),
-        **({"outside_projection_bounds": share(sum(bool(r.get(BOUNDS_COLUMN)) for r in rows))}
+        **({"outside_projection_bounds": share(sum(bool(r.get(BOUNDS_COLUMN)) for r in rows)),
+            "exact_parameters_differ": share(sum(bool(r.get(EXACT_COLUMN)) for r in rows))}
            if campaign.controller == "vdc" else {}),
         "worst_sample": None if worst is None else {
             "sample": worst["sample"], "noise_seed": worst["noise_seed"], "status": worst["status"],
