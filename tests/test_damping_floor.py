@@ -105,3 +105,15 @@ def test_cli_records_the_floor_and_warns_when_the_budget_did_not_reach_it(tmp_pa
     err = capsys.readouterr().err
     assert "min_damping = 1.5" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "h.json").exists()
+
+
+def test_a_loop_with_nothing_to_measure_counts_as_undamped_not_as_met():
+    """Gains six decades up put the PID's loop at the drive's limits from the start of the ramp:
+    no small-signal mode to measure. The floor counts it as a growing real mode (damping -1),
+    finite, with no gradient of its own, so that IPOPT is led back by the simulations' limits."""
+    floor = 0.5
+    prob = build_problem(TuningConfig(controller="pid", min_damping=floor, **FAST), PLANT)
+    value, grad = prob.floor(prob.x0 + 6.0)
+    assert value == pytest.approx(math.exp((floor + 1.0) / floor)) and not np.any(grad)
+    value, grad = prob.floor(prob.x0)  # the start: measured, below 1 (its damping 0.742 > 0.5)
+    assert value < 1 and np.any(grad)

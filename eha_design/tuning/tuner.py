@@ -847,6 +847,12 @@ class DampingFloor:
         g = prob.as_written(prob.builder.gains_of(np.asarray(x, dtype=float)))
         analysis, dz_dg = damping_sensitivity(prob.controller, g, prob.plants[0], prob.controller.sensors,
                                               compiled=prob.config.jit)
+        grows = analysis.growing
+        if not analysis.settled or (grows is not None and grows is not analysis.least_damped):
+            # No small-signal loop to measure (it sits at the drive's limits), or a real mode
+            # grows: as damped as a growing real mode (-1), with no gradient of its own; the
+            # simulations' limits and peaks lead IPOPT back (a start stays finite, not NaN).
+            return -1.0, np.zeros(self._n + (1 if self._adapt else 0))
         if dz_dg is None:
             return None, None
         # x are log10 gains (and a log10 scale of the adaptation gains): dg/dx = g ln 10
@@ -857,9 +863,13 @@ class DampingFloor:
         return analysis.least_damped.damping, dz_dx
 
     def __call__(self, x: np.ndarray) -> tuple[float, np.ndarray]:
-        zeta, dz_dx = self.damping(x)
+        n = self._n + (1 if self._adapt else 0)
+        try:
+            zeta, dz_dx = self.damping(x)
+        except (np.linalg.LinAlgError, ValueError):  # a loop gone non-finite on the ramp: NaN,
+            return math.nan, np.full(n, math.nan)   # the tuner's divergence signal (a shorter step)
         if zeta is None:
-            return 0.0, np.zeros(self._n + (1 if self._adapt else 0))
+            return 0.0, np.zeros(n)
         c = math.exp((self.floor - zeta) / self.floor)
         return c, -c / self.floor * dz_dx
 
