@@ -4,6 +4,8 @@ least damped loop mode's damping and its exact gradient
 constraint, and binding when the floor lies above where the tuning would go."""
 
 import math
+import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -117,3 +119,15 @@ def test_a_loop_with_nothing_to_measure_counts_as_undamped_not_as_met():
     assert value == pytest.approx(math.exp((floor + 1.0) / floor)) and not np.any(grad)
     value, grad = prob.floor(prob.x0)  # the start: measured, below 1 (its damping 0.742 > 0.5)
     assert value < 1 and np.any(grad)
+
+
+def test_a_floor_on_a_plant_whose_stroke_the_ramp_does_not_fit_is_bad_input(tmp_path, capsys):
+    short = tmp_path / "short.toml"
+    text = (Path(__file__).parent / "data" / "small_eha.toml").read_text()
+    short.write_text(re.sub(r"(?m)^stroke\s*=.*$", "stroke = 0.004", text))
+    out = tmp_path / "g.json"
+    assert main(["tune", "--controller", "pid", "--plant", str(short), "--cases", "1", "--min-damping", "0.5",
+                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "min_damping = 0.5" in err and "stroke" in err
+    assert not out.exists()

@@ -92,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
     from ..controllers import starting_gains
     from ..controllers.gains import load_gains
     from ..plant.params import load_plant
-    from ..tuning.tuner import TuningConfig, check_start, start_bounds_warnings, tune
+    from ..tuning.tuner import TuningConfig, check_floor, check_start, start_bounds_warnings, tune
 
     from ..controllers.sensors import load_sensors
 
@@ -108,6 +108,7 @@ def run(args: argparse.Namespace) -> int:
                                             ("current_weight", args.current_weight),
                                             ("hf_weight", args.hf_weight), ("hf_max", args.hf_max),
                                             ("at_limit_max", args.at_limit_max)) if v is not None})
+    check_floor(cfg, plant)  # a damping floor the plant's stroke cannot linearise: before anything is compiled
     start = load_gains(args.start) if args.start is not None else None
     if start is not None:
         check_start(cfg, plant, start)  # before anything is compiled

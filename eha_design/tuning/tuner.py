@@ -773,6 +773,20 @@ def check_start(config: TuningConfig, plant: PlantParams, start: GainSet) -> Non
                              "its start)")
 
 
+def check_floor(config: TuningConfig, plant: PlantParams) -> None:
+    """:class:`~eha_design.errors.CaseError` (bad input, before any work) when ``config`` asks for
+    a damping floor on a plant whose stroke the linearisation's ramp does not fit."""
+    if config.min_damping > 0:
+        from ..analysis.modes import check_ramp
+        from ..analysis.stiffness import VELOCITY_M_PER_S
+
+        try:
+            check_ramp(plant, VELOCITY_M_PER_S)
+        except CaseError as exc:  # said in the words of what was asked
+            raise CaseError(f"min_damping = {config.min_damping:g}: the floor is measured on the loop "
+                            f"linearised on a ramp (eha-design modes), and {exc}") from None
+
+
 def start_bounds_warnings(config: TuningConfig, plant: PlantParams, start: GainSet) -> list[str]:
     """A line for each plant the tuning cases run (the nominal one, Case 5's true plant) whose
     true parameters lie outside the VDC start's projection bounds: the tuner keeps the
@@ -791,6 +805,7 @@ def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | Non
     """The :class:`TuningProblem` of ``config`` on ``plant`` from ``start`` (default starting gains)."""
     # the start first: a plant the starting-gain rule fails on is refused before any build
     profile = load_sensors(config.sensors)
+    check_floor(config, plant)
     if start is not None:
         check_start(config, plant, start)
     else:
