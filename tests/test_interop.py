@@ -172,7 +172,7 @@ def test_linearization_is_the_exact_jacobian(plant):
     x0 = np.array([1e-3, 0.1, 2e5, 500.0, 30.0])
     u0, F0 = 135.0, 1e3
     ss = linearize(plant, x0, u0, F0)
-    assert isinstance(ss, control.StateSpace) and ss.isctime()
+    assert isinstance(ss, control.StateSpace) and ss.isctime(strict=True)  # a continuous model (dt 0), not sampled
     assert ss.input_labels == ["u_e", "F_e"] and ss.state_labels == list(STATE_NAMES)
     np.testing.assert_array_equal(ss.C, np.eye(5))
     np.testing.assert_array_equal(ss.D, np.zeros((5, 2)))
