@@ -131,3 +131,18 @@ def test_a_floor_on_a_plant_whose_stroke_the_ramp_does_not_fit_is_bad_input(tmp_
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "min_damping = 0.5" in err and "stroke" in err
     assert not out.exists()
+
+
+def test_the_floors_gradient_in_the_decision_variables_is_its_own_change():
+    """The chain rule from the gains to the tuner's decision variables (log10 gains and the
+    adaptation gains' common log10 scale) against central differences of the floor's damping
+    in x, the ramp re-run at each point: tolerance 1e-3 of the largest entry."""
+    prob = build_problem(TuningConfig(controller="vdc", min_damping=0.5, tune_adaptation=True, **FAST), PLANT)
+    x0 = prob.x0
+    zeta, grad = prob.floor.damping(x0)
+    assert zeta is not None and grad.shape == x0.shape
+    h = 1e-5
+    fd = np.array([(prob.floor.damping(x0 + h * e)[0] - prob.floor.damping(x0 - h * e)[0]) / (2 * h)
+                   for e in np.eye(len(x0))])
+    assert np.max(np.abs(grad)) > 0.05
+    np.testing.assert_allclose(grad, fd, atol=1e-3 * np.max(np.abs(fd)))

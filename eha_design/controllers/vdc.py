@@ -174,11 +174,15 @@ def differs_from_model(model: PlantParams, true: PlantParams, names) -> list[str
     return out
 
 
+def bounds_listed(items: list[tuple[str, float, float, float]]) -> str:
+    """:func:`outside_bounds` ``items`` in words: ``m_e = 8 outside [10, 100], ...``."""
+    return ", ".join(f"{n} = {v:.4g} outside [{a:.4g}, {b:.4g}]" for n, v, a, b in items)
+
+
 def bounds_warning(items: list[tuple[str, float, float, float]], plant_label: str, remedy: str) -> str:
     """One line naming each parameter of :func:`outside_bounds` ``items``, what it means, and
     ``remedy``."""
-    listed = ", ".join(f"{n} = {v:.4g} outside [{a:.4g}, {b:.4g}]" for n, v, a, b in items)
-    return (f"plant {plant_label}: {listed}: the gains' projection bounds (a_*, b_*) do not bracket "
+    return (f"plant {plant_label}: {bounds_listed(items)}: the gains' projection bounds (a_*, b_*) do not bracket "
             "this plant, so its estimates cannot reach the true values and the stability proof's "
             f"premise does not hold ({remedy})")
 

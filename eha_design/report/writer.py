@@ -199,7 +199,7 @@ def _gains(retune: bool, plant, sensors: str, profile, tmp: Path, say) -> dict:
 def _gains_section(gains: dict, profile, plant) -> list[str]:
     """Section 2: where the gains come from, whether the VDC's projection bounds bracket the
     plants it runs, and what the sensors are."""
-    from ..controllers.vdc import outside_bounds
+    from ..controllers.vdc import bounds_listed, outside_bounds
     from ..sim.cases import get_case
 
     md = ["## 2. Gains and sensors", ""]
@@ -214,8 +214,7 @@ def _gains_section(gains: dict, profile, plant) -> list[str]:
                    "by `eha-design verify`, checked here by `eha_design.controllers.vdc.outside_bounds`)."]
                   if not missed else
                   [f"**The VDC's projection bounds (`a_*`, `b_*` of its gains) miss the true parameters of " + "; ".join(
-                      f"{src}: " + ", ".join(f"{n} = {v:.4g} outside [{a:.4g}, {b:.4g}]" for n, v, a, b in items)
-                      for src, items in missed) + "**: its estimates cannot reach them, and the stability "
+                      f"{src}: {bounds_listed(items)}" for src, items in missed) + "**: its estimates cannot reach them, and the stability "
                    "proof's premise does not hold there."])
     md += ["", f"Every run below reads the sensor profile **{profile.name}** (`--sensors`; noise seed "
            f"{NOISE_SEED}) unless it says otherwise: {profile.summary()}. Measured: "

@@ -850,16 +850,13 @@ class DampingFloor:
 
     def __init__(self, problem: "TuningProblem", floor: float):
         self.problem, self.floor = problem, float(floor)
-        b = problem.builder
-        n = len(b.tunable)
-        self._n, self._tunable, self._adapt = n, b.tunable, b.adapt_idx
 
     def damping(self, x: np.ndarray) -> tuple[float | None, np.ndarray | None]:
         """The least damped loop mode's damping ratio at ``x`` and its gradient in ``x``."""
         from ..analysis.modes import damping_sensitivity
 
-        prob = self.problem
-        g = prob.as_written(prob.builder.gains_of(np.asarray(x, dtype=float)))
+        prob, b = self.problem, self.problem.builder
+        g = prob.as_written(b.gains_of(np.asarray(x, dtype=float)))
         analysis, dz_dg = damping_sensitivity(prob.controller, g, prob.plants[0], prob.controller.sensors,
                                               compiled=prob.config.jit)
         grows = analysis.growing
@@ -867,18 +864,20 @@ class DampingFloor:
             # No small-signal loop to measure (it sits at the drive's limits), or a real mode
             # grows: as damped as a growing real mode (-1), with no gradient of its own; the
             # simulations' limits and peaks lead IPOPT back (a start stays finite, not NaN).
-            return -1.0, np.zeros(self._n + (1 if self._adapt else 0))
+            return -1.0, np.zeros(b.nx)
         if dz_dg is None:
             return None, None
-        # x are log10 gains (and a log10 scale of the adaptation gains): dg/dx = g ln 10
-        dz_dx = np.zeros(self._n + (1 if self._adapt else 0))
-        dz_dx[:self._n] = dz_dg[self._tunable] * g[self._tunable] * math.log(10.0)
-        if self._adapt:
-            dz_dx[self._n] = float(np.sum(dz_dg[self._adapt] * g[self._adapt])) * math.log(10.0)
+        # the chain rule through _Builder.gains_of (log10 gains, a log10 scale of the adaptation
+        # gains): dg/dx = g ln 10 (tests/test_damping_floor.py holds it to central differences in x)
+        n = len(b.tunable)
+        dz_dx = np.zeros(b.nx)
+        dz_dx[:n] = dz_dg[b.tunable] * g[b.tunable] * math.log(10.0)
+        if b.adapt_idx:
+            dz_dx[n] = float(np.sum(dz_dg[b.adapt_idx] * g[b.adapt_idx])) * math.log(10.0)
         return analysis.least_damped.damping, dz_dx
 
     def __call__(self, x: np.ndarray) -> tuple[float, np.ndarray]:
-        n = self._n + (1 if self._adapt else 0)
+        n = self.problem.builder.nx
         try:
             zeta, dz_dx = self.damping(x)
         except (np.linalg.LinAlgError, ValueError):  # a loop gone non-finite on the ramp: NaN,
