@@ -449,6 +449,7 @@ def _send_quietly(conn, message) -> None:
 def _alongside_child(conn, prepare) -> None:
     import signal
     import sys
+    import warnings
 
     working, stopped = [True], [False]
 
@@ -468,7 +469,15 @@ def _alongside_child(conn, prepare) -> None:
         try:
             conn.send("ready")
             if prepare is not None:
-                prepare()
+                # Its warnings are held until it returns: a stop inside an import that
+                # swallows it (matplotlib's ``except Exception`` around mpl_toolkits, seen in
+                # CI: "Unable to import Axes3D" on the stderr of a refused input) would
+                # otherwise print a warning that belongs to no run. Shown when not stopped.
+                with warnings.catch_warnings(record=True) as held:
+                    prepare()
+                if not stopped[0]:
+                    for w in held:
+                        warnings.showwarning(w.message, w.category, w.filename, w.lineno, w.file, w.line)
             if stopped[0]:  # the stop's KeyboardInterrupt was swallowed in prepare (seen once
                 raise KeyboardInterrupt  # under load: the child then waited for work forever)
             job = conn.recv()

@@ -121,6 +121,52 @@ def test_alongside_prepares_at_once_and_runs_the_work_it_is_given_later(tmp_path
     assert not job.proc.is_alive() and job.proc.exitcode == 0
 
 
+#: A command that runs Alongside with a preparation like matplotlib's import of mpl_toolkits: it
+#: swallows the stop's interrupt and warns instead (``except Exception`` there). In a process of
+#: its own: pytest records the warnings of its own process (and of a child forked from it).
+_STOPPED_WHILE_PREPARING = r"""
+import os, sys, time, warnings
+from pathlib import Path
+from eha_design.io import Alongside
+
+marker = Path(sys.argv[1])
+
+def swallowing():
+    marker.write_text(str(os.getpid()))
+    try:
+        time.sleep(60)  # the stop lands here (a hang guard: nothing waits for it)
+    except KeyboardInterrupt:
+        warnings.warn("prepared after the stop: belongs to no run")
+
+def warning():
+    warnings.warn("a warning of the preparation itself")
+
+if not Alongside.forks():
+    print("no fork")
+    sys.exit(0)
+try:
+    with Alongside(prepare=swallowing) as job:
+        while not marker.exists():
+            time.sleep(0.01)
+        raise ValueError("input refused")  # the block fails: the child is stopped while preparing
+except ValueError:
+    pass
+assert not job.proc.is_alive()
+with Alongside(prepare=warning):  # not stopped: its warning is shown
+    pass
+"""
+
+
+def test_alongside_shows_its_preparations_warnings_unless_it_was_stopped(tmp_path):
+    r = subprocess.run([sys.executable, "-W", "default", "-c", _STOPPED_WHILE_PREPARING, str(tmp_path / "m")],
+                       capture_output=True, text=True, timeout=300)  # a hang guard only
+    assert r.returncode == 0, r.stderr
+    if r.stdout.strip() == "no fork":
+        pytest.skip("one core here (or no fork): nothing is prepared ahead")
+    assert "belongs to no run" not in r.stderr
+    assert "a warning of the preparation itself" in r.stderr
+
+
 def test_alongside_given_no_work_ends_its_child_cleanly(tmp_path):
     from eha_design.io import Alongside
 
