@@ -418,7 +418,8 @@ class CausalReference:
 def causal_reference(plant: PlantParams, case: "Case", rhos: Sequence[float] = RHO_DEFAULT,
                      q_vs: Sequence[float] = Q_V_DEFAULT, load_model: str = "spectrum", horizon: int = 0,
                      progress: Callable[[CausalRun], None] | None = None, sensors=None,
-                     seed: int = 0) -> CausalReference:
+                     seed: int = 0, designer: Callable | None = None,
+                     controller_of: Callable | None = None) -> CausalReference:
     """Sweep the LQ reference (or its MPC) over ``rhos x q_vs`` on ``case``; the best setting wins.
 
     Parameters
@@ -445,6 +446,12 @@ def causal_reference(plant: PlantParams, case: "Case", rhos: Sequence[float] = R
         sensors only.
     seed : int
         Seed of the sensor noise.
+    designer, controller_of : callable, optional
+        Another reference over the same sweep: ``designer(plant, Ts, rho, q_v, load_model)`` makes
+        one setting's design (with ``K`` its gains, ``spectral_radius``), ``controller_of(design, Ts,
+        profile)`` its controller, which reads the sensors itself (no velocity observer around
+        it); :func:`eha_design.analysis.scheduled.scheduled_reference` passes the scheduled
+        LQG's. Not with the MPC.
 
     Raises
     ------
@@ -458,14 +465,19 @@ def causal_reference(plant: PlantParams, case: "Case", rhos: Sequence[float] = R
     rhos, q_vs = tuple(rhos), tuple(q_vs)
     check_sweep(rhos, q_vs, load_model, horizon)
     profile = load_sensors(sensors if sensors is not None else "ideal")
+    if horizon and designer is not None:
+        raise CaseError(f"the scheduled reference is the LQ's (horizon 0), not the MPC's (horizon {horizon})")
     if horizon and not profile.ideal:
         raise CaseError(f"the MPC reference (horizon {horizon}) reads ideal sensors only; "
                         f"sensors {profile.name!r} go with the LQ (horizon 0)")
-    designs = [lq_design(plant, case.Ts, rho, qv, load_model) for qv in q_vs for rho in rhos]
+    designs = [(designer or lq_design)(plant, case.Ts, rho, qv, load_model) for qv in q_vs for rho in rhos]
     t0 = time.perf_counter()
     runs, trajs = [], []
     for d in designs:
-        if horizon == 0:
+        if controller_of is not None:
+            tr = simulate_closed_loop(controller_of(d, case.Ts, profile), plant, case, np.asarray(d.K, dtype=float),
+                                      sensors=profile, seed=seed, jit=None)
+        elif horizon == 0:
             ctrl = lq_controller(d, case.Ts)
             gains = np.asarray(d.K, dtype=float)
             if "v_e" in profile.unmeasured:

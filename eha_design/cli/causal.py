@@ -59,6 +59,12 @@ def add(sub: argparse._SubParsersAction) -> None:
                    help=f"0: the LQ controller clipped at the limits (default); N >= 1 (at most {MPC_HORIZON_MAX}): "
                    "its MPC, an N-sample prediction within the bus voltage and the current limit, LQ cost-to-go at "
                    "the end (N = 50: about 13 s per setting on the 2 s of case 3)")
+    p.add_argument("--schedule", action="store_true",
+                   help="the scheduled LQG in place of the LQ: the same cost with the gain scheduled on the piston "
+                   "speed (it sees where the friction's falling branch makes the piston mode grow) and an extended "
+                   "Kalman filter for what the sensors do not give (eha_design.analysis.scheduled; case 1, typical: "
+                   "0.2 um, at 7 V RMS increments and 21 V above 250 Hz; its feedforward must be feasible, which "
+                   "case 4's is not; the first run compiles for ~10 s; not with --horizon)")
     p.add_argument("--out", type=Path, default=None, help="folder for causal.json, trajectory.csv, figures")
     from .common import add_cache_argument, add_reproducible_argument
 
@@ -83,6 +89,7 @@ def _run(args: argparse.Namespace) -> int:
     from ..plant.params import load_plant
     from ..controllers.sensors import load_sensors
     from ..sim.simulation import simulate_closed_loop
+    from ..errors import CaseError
 
     # --- every input first ----------------------------------------------------------------
     case = get_case(args.case)
@@ -92,6 +99,8 @@ def _run(args: argparse.Namespace) -> int:
     rhos = RHO_DEFAULT if args.rho is None else args.rho
     q_vs = Q_V_DEFAULT if args.q_v is None else args.q_v
     check_sweep(rhos, q_vs, args.load_model, args.horizon)  # before the first run
+    if args.schedule and args.horizon:
+        raise CaseError(f"--schedule is the LQ's scheduled form: it takes no --horizon (got {args.horizon})")
     profile = load_sensors(args.sensors)
     ctrl, gains, options = controller_and_gains(args.controller, args.gains, plant, args.derivatives, profile)
     check_out_folder(args.out)
@@ -100,10 +109,16 @@ def _run(args: argparse.Namespace) -> int:
 
     # --- run --------------------------------------------------------------------------------
     label = f"{args.controller}" + (f" ({options['derivatives']})" if options else "")
+    if args.schedule:
+        from ..analysis.scheduled import infeasible_feedforward
+
+        why = infeasible_feedforward(plant, case)
+        if why:
+            print(f"eha-design: warning: {why}", file=sys.stderr)
     run = simulate_closed_loop(ctrl, plant, case, gains.vector(ctrl.gain_names), seed=args.noise_seed, jit=None)
     m = compute_metrics(run, case, args.controller, case.true_plant(plant))
     print(f"case {case.number}, {case.duration:g} s, window from {case.window_start:g} s; plant "
-          f"{plant.source}; LQ load model: {args.load_model}; sweep rho {_csv(rhos)} x q_v {_csv(q_vs)}; "
+          f"{plant.source}; {'scheduled LQG' if args.schedule else 'LQ'} load model: {args.load_model}; sweep rho {_csv(rhos)} x q_v {_csv(q_vs)}; "
           f"sensors: controller {profile.name}, reference {ref_sensors.name}")
     print(f"  {'rho':>8s} {'q_v':>6s} {'RMS [um]':>10s} {'at u_max':>9s} {'RMS du [V]':>11s} {'RMS i [A]':>10s}"
           f" {'hf [V]':>7s} {'max|i| [A]':>11s} {'max|P| [MPa]':>13s}  status")
@@ -116,14 +131,20 @@ def _run(args: argparse.Namespace) -> int:
                  else f"{'':25s}")
         print(f"  {r.rho:8g} {r.q_v:6g} {_um(r.rms_m)} {lim} {effort} {peaks}  {r.status}", flush=True)
 
-    ref = causal_reference(plant, case, rhos, q_vs, args.load_model, args.horizon, progress=progress,
-                           sensors=ref_sensors, seed=args.noise_seed)
-    kind = "LQ" if args.horizon == 0 else f"MPC N={args.horizon}"
-    print(f"\n{'':30s}{'RMS error [um]':>16s}{'RMS du [V]':>12s}{'RMS i [A]':>11s}")
+    if args.schedule:
+        from ..analysis.scheduled import scheduled_reference
+
+        ref = scheduled_reference(plant, case, rhos, q_vs, args.load_model, progress=progress, sensors=ref_sensors,
+                                  seed=args.noise_seed)
+    else:
+        ref = causal_reference(plant, case, rhos, q_vs, args.load_model, args.horizon, progress=progress,
+                               sensors=ref_sensors, seed=args.noise_seed)
+    kind = "scheduled LQG" if args.schedule else "LQ" if args.horizon == 0 else f"MPC N={args.horizon}"
+    print(f"\n{'':36s}{'RMS error [um]':>16s}{'RMS du [V]':>12s}{'RMS i [A]':>11s}")
 
     def row(name: str, rms, du, i) -> str:
         effort = f"{du:12.3g}{i:11.1f}" if i is not None else ""
-        return f"{name:30s}{_um(rms):>16s}{effort}"
+        return f"{name:36s}{_um(rms):>16s}{effort}"
 
     print(row(label, m.rms_error_m, m.du_rms_V, m.i_rms_A))
     best = ref.best
@@ -145,6 +166,7 @@ def _run(args: argparse.Namespace) -> int:
         result = {
             "case": case.number, "duration_s": case.duration, "window_start_s": case.window_start,
             "plant": plant.source, "load_model": args.load_model, "horizon": args.horizon,
+            "scheduled": args.schedule,
             "controller": args.controller, "controller_options": options, "gains_origin": gains.origin,
             "controller_rms_error_m": m.rms_error_m, "sensors": profile.to_dict(),
             "reference_sensors": ref_sensors.name, "noise_seed": args.noise_seed,

@@ -1,0 +1,350 @@
+r"""The scheduled LQG reference: a causal tracker that knows where the friction undamps the
+piston mode.
+
+The LQ reference of :mod:`eha_design.analysis.causal` is designed on the plant linearised at
+one piston speed (:func:`eha_design.controllers._common.design_operating_point`, 0.1 m/s), where
+the friction's slope is the viscous one. Between about 3 and 27 mm/s (li2018) the slope of the
+Stribeck branch is negative and the piston mode grows, up to ~490 1/s (``eha-design
+piston-mode``); every reversal of Case 1 crosses that band twice in ~30 ms each, so whatever is
+left in the mode grows ~2000-fold: Case 1's 2.8-2.9 um of the LQ and of the VDC are this burst.
+The LQ cannot act on what its model does not have.
+
+This reference is the same LQ cost (:func:`eha_design.analysis.causal.lq_design`: ``(e_x/1 um)^2 +
+q_v (e_v/1 mm/s)^2 + rho ((u - u_d)/u_max)^2``, the flat feedforward, the load model) with
+
+* the gain **scheduled on the piston speed**: the plant linearised at each speed of
+  :data:`SPEED_GRID`, the LQ solved there, the gain interpolated linearly in the estimated speed
+  at the sample the command will act; :data:`BLEND` of it mixed with the gain at 0.1 m/s;
+* a weight :data:`INCREMENT_WEIGHT` on the command's increment (the LQ on the state augmented
+  with the last deviation), which halves the voltage increments;
+* an **extended Kalman filter** for what the sensors do not give: its prediction is the exact
+  nominal plant (:func:`eha_design.sim.simulation.plant_sample_function`, RK4 x 10) and its
+  Jacobian, its measurement noise the sensor profile's (noise and quantisation), its covariance
+  kept in scaled units (um, mm/s, kPa, ...: in SI the entries span 23 decades and the first
+  prediction lost positive definiteness);
+* the profile's computation delay handled by predicting the state at the sample the command
+  acts, through the commands still in flight. (The pressure's 3 kHz low-pass is left out of
+  the filter's model: modelled, it changed nothing measurable, 0.26 against 0.22 um.)
+
+It knows the nominal plant exactly and the case's reference as the controllers do (its
+derivatives now; the next samples' by Taylor expansion), so it is causal; it is a reference, not
+a bound. Its feedforward is the flat inverse along the reference, which must be feasible:
+through a reversal it needs the friction's jump of ``2 F_s`` within the tanh's ``beta``: on li2018
+221 V and 98 A on Case 1, 1880 V and 338 A on Case 4 (:func:`feedforward_peaks`). Where it
+is not, the scheduled gains act around a trajectory the piston cannot follow, and the
+reference fails (measured: Case 4 8 um, chattering; Cases 3 and 5 worse); ``causal --schedule``
+says so before it runs.
+
+Measured on Case 1, li2018, ``typical`` sensors, rho 400, q_v 0.1 (2026-12-18, noise seeds 0-3):
+0.19-0.26 um RMS, 6.2-7.3 V RMS increment, 17.8-20.7 V RMS above 250 Hz (chattering by the
+flag, 13.5 V), at the bus < 0.1 % of the window; the LQ at 0.1 m/s: 2.83 um, 2.4 V, 9.2 V. With
+ideal sensors 0.04-0.10 um. Holding the mode costs voltage at its frequency: ~670 V per um
+(``piston-mode``) against the estimate's error, which the encoder's 1 um and the pressure's
+0.03 MPa set (each alone made ideal: 0.13 um at 12.5 V, 0.29 um at 13.3 V, both rated ok).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from ..controllers.base import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
+from ..controllers._common import design_operating_point
+from ..controllers.estimator import OBSERVED_LOG  # its velocity estimate, logged as the observer's is
+from ..controllers.pid import V_OP
+from ..numeric.functions import flat_feedforward_function, linearize_plant, zoh
+from ..plant.params import PARAMETER_NAMES, PlantParams
+from ..sim.cases import CASE3_LOAD_CUTOFF_HZ, CASE3_LOAD_STD
+
+#: Piston speeds [m/s] at which the LQ is solved (both signs): dense where the friction's
+#: slope changes, through the stick region (|v| < ~2 beta) and the Stribeck branch.
+SPEED_GRID = np.array([0, 0.5, 1, 1.5, 2, 2.5, 3, 4, 5, 6, 8, 10, 13, 16, 20, 25, 30, 40, 60, 100]) * 1e-3
+#: Share of the scheduled gain; the rest is the gain at 0.1 m/s. Measured on Case 1 (typical,
+#: rho 1600, seeds 0-3): the scheduled gain alone 0.21-2.3 um (seed 2 at the bus 1.8 % of the
+#: window); half of it 0.17-0.26 um on every seed; 0.3 of it 3.6 um (the mode not held).
+BLEND = 0.5
+#: Weight of ``(du/u_max)^2``, the command's increment, beside ``rho``: with 0 the increments
+#: were 14.7 V RMS on Case 1, with 1e4 7.3 V at the same error; with 1e5 the mode was not held.
+INCREMENT_WEIGHT = 1e4
+#: Order of the estimated state: the plant's five, the load and its rate.
+N_STATE = 7
+#: Scale of each state in the filter's covariance (um, mm/s, kPa, rad/s, A, kN, kN/s).
+STATE_SCALE = np.array([1e6, 1e3, 1e-3, 1.0, 1.0, 1e-3, 1e-3])
+#: Scale of each measured signal (the same units), by name.
+SIGNAL_SCALE = dict(zip(MEASUREMENT_NAMES, (1e6, 1e3, 1e-3, 1.0, 1.0, 1e-3)))
+#: Variance floor of a reading [SI^2]: an exact one (the ideal profile) keeps the filter regular.
+READING_FLOOR = dict(zip(MEASUREMENT_NAMES, (1e-18, 1e-12, 1.0, 1e-6, 1e-6, 1e-2)))
+#: The filter's process noise per sample, standard deviations [SI] of the plant's states: what
+#: the exact model leaves (the integration, the friction's linearisation) ...
+PROCESS_STD = np.array([1e-8, 1e-5, 1e3, 1e-2, 1e-2])
+#: ... and of the load's, sized on Case 3's random load: a hundredth of its std on ``F_e`` per
+#: sample, and on its rate the std times 0.1 of the load filter's corner [rad/s], per root second.
+LOAD_PROCESS = (0.01 * CASE3_LOAD_STD, CASE3_LOAD_STD * 0.1 * 2 * math.pi * CASE3_LOAD_CUTOFF_HZ)
+#: Its initial standard deviations [SI] (the piston at rest, where the case starts).
+INITIAL_STD = np.array([1e-6, 1e-3, 1e5, 1.0, 1.0, 1e2, 1e4])
+
+
+@dataclass(frozen=True)
+class ScheduledDesign:
+    """The gain table of one setting.
+
+    Attributes
+    ----------
+    rho, q_v : float
+        The LQ weights (:func:`eha_design.analysis.causal.lq_design`).
+    load_model : str
+    speeds : ndarray, shape (G,)
+        The speeds of the table [m/s], increasing (:data:`SPEED_GRID` with both signs).
+    table : ndarray, shape (G, 8)
+        At each speed the gain on ``[x - x_d; F_e; dF_e/dt; du_prev]``: ``du = du_prev - K .``.
+    spectral_radius : float
+        The largest ``|eig|`` of the closed loop at any speed of the table (< 1).
+    open_radius : float
+        The largest of the open loop (> 1 where the piston mode grows).
+    """
+
+    rho: float
+    q_v: float
+    load_model: str
+    speeds: np.ndarray
+    table: np.ndarray
+    spectral_radius: float
+    open_radius: float
+
+    @property
+    def K(self) -> np.ndarray:
+        """The table as the controller's gain vector."""
+        return self.table.ravel()
+
+
+def speed_grid() -> np.ndarray:
+    """:data:`SPEED_GRID` with both signs, increasing."""
+    return np.concatenate([-SPEED_GRID[:0:-1], SPEED_GRID])
+
+
+def _increment_lq(Ad: np.ndarray, Bd: np.ndarray, Q: np.ndarray, R: np.ndarray,
+                  r_du: float) -> tuple[np.ndarray, float]:
+    """The LQ gain on ``[s; du_prev]`` with input the increment (``r_du`` its weight), and its
+    closed loop's spectral radius."""
+    from scipy import linalg
+
+    n = Ad.shape[0]
+    Aa = np.block([[Ad, Bd], [np.zeros((1, n)), np.ones((1, 1))]])
+    Ba = np.vstack([Bd, [[1.0]]])
+    Qa, Ra = linalg.block_diag(Q, R), np.array([[r_du]])
+    S = linalg.solve_discrete_are(Aa, Ba, Qa, Ra)
+    K = np.linalg.solve(Ra + Ba.T @ S @ Ba, Ba.T @ S @ Aa)
+    return K.ravel(), float(np.max(np.abs(np.linalg.eigvals(Aa - Ba @ K))))
+
+
+def lq_at_speed(plant: PlantParams, Ts: float, rho: float, q_v: float, v: float, load_model: str = "spectrum",
+                r_du: float = INCREMENT_WEIGHT) -> tuple[np.ndarray, float, float]:
+    """The gain (8,) at piston speed ``v``, the closed loop's and the open loop's spectral
+    radius. ``r_du = 0``: the plain LQ (the last entry 0), whose gain at ``V_OP`` is
+    :func:`eha_design.analysis.causal.lq_design`'s."""
+    from scipy import linalg
+
+    from .causal import POSITION_UNIT, VELOCITY_UNIT, _check_weights, load_exosystem
+
+    _check_weights(rho, q_v)
+    x_op, u_op = design_operating_point(plant, V_OP)
+    x_op = x_op.copy()
+    x_op[1] = v
+    A_F = load_exosystem(load_model)
+    A, B, E = linearize_plant(plant, x_op, u_op)
+    Ac = np.block([[A, E @ np.array([[1.0, 0.0]])], [np.zeros((2, 5)), A_F]])
+    Bc = np.vstack([B, np.zeros((2, 1))])
+    Ad, Bd = zoh(Ac, Bc, Ts)
+    Q = np.diag([POSITION_UNIT ** -2, q_v * VELOCITY_UNIT ** -2, 0, 0, 0, 0, 0])
+    R = np.array([[rho / plant.u_max ** 2]])
+    open_radius = float(np.max(np.abs(np.linalg.eigvals(Ad))))
+    if r_du > 0:
+        K, radius = _increment_lq(Ad, Bd, Q, R, r_du / plant.u_max ** 2)
+        return K, radius, open_radius
+    S = linalg.solve_discrete_are(Ad, Bd, Q, R)
+    K = np.linalg.solve(R + Bd.T @ S @ Bd, Bd.T @ S @ Ad)
+    radius = float(np.max(np.abs(np.linalg.eigvals(Ad - Bd @ K))))
+    return np.append(K.ravel(), 0.0), radius, open_radius
+
+
+def scheduled_design(plant: PlantParams, Ts: float, rho: float, q_v: float = 0.0,
+                     load_model: str = "spectrum") -> ScheduledDesign:
+    """The gain table of one setting (see the module docstring)."""
+    speeds = speed_grid()
+    fixed = lq_at_speed(plant, Ts, rho, q_v, V_OP, load_model)[0]
+    rows, radii, opens = [], [], []
+    for v in speeds:
+        K, radius, open_radius = lq_at_speed(plant, Ts, rho, q_v, float(v), load_model)
+        rows.append((1.0 - BLEND) * fixed + BLEND * K)
+        radii.append(radius)
+        opens.append(open_radius)
+    return ScheduledDesign(float(rho), float(q_v), load_model, speeds, np.array(rows), max(radii), max(opens))
+
+
+def _interpolated_gain(v: ca.SX, table: ca.SX, speeds: np.ndarray) -> ca.SX:
+    """The table's row at ``v`` by linear interpolation (held at the ends)."""
+    G = len(speeds)
+    v = ca.fmin(ca.fmax(v, speeds[0]), speeds[-1])
+    rows = ca.reshape(table, 8, G)  # column j: the gain at speeds[j] (the table is row-major)
+    K = ca.SX.zeros(8)
+    for j in range(G - 1):
+        a, b = float(speeds[j]), float(speeds[j + 1])
+        inside = ca.logic_and(v >= a, v < b) if j < G - 2 else ca.logic_and(v >= a, v <= b)
+        w = (v - a) / (b - a)
+        K += ca.if_else(inside, (1 - w) * rows[:, j] + w * rows[:, j + 1], 0)
+    return K
+
+
+def _reading_variances(profile) -> tuple[list[int], np.ndarray]:
+    """The measured signals' indices in ``y`` and their variances (noise and quantisation)."""
+    idx, var = [], []
+    for k, name in enumerate(MEASUREMENT_NAMES):
+        s = profile.signals[name]
+        if not s.measured:
+            continue
+        idx.append(k)
+        var.append(max(s.noise ** 2 + s.quantum ** 2 / 12.0, READING_FLOOR[name]))
+    return idx, np.array(var)
+
+
+def _taylor_ahead(r: ca.SX, h: float) -> ca.SX:
+    """The reference ``(x, dx, ..., d5x)`` ``h`` seconds on, by its Taylor series."""
+    return ca.vertcat(*[sum(r[i] * h ** (i - j) / math.factorial(i - j) for i in range(j, 6)) for j in range(6)])
+
+
+#: The built steps, by (Ts, the profile's fields, load model): a profile is not hashable.
+_STEPS: dict[tuple, tuple[ca.Function, int]] = {}
+
+
+def _scheduled_step(Ts: float, profile, load_model: str, n_speeds: int) -> tuple[ca.Function, int]:
+    key = (Ts, json.dumps(profile.to_dict(), sort_keys=True), load_model, n_speeds)
+    if key not in _STEPS:
+        _STEPS[key] = _build_step(Ts, profile, load_model, n_speeds)
+    return _STEPS[key]
+
+
+def _build_step(Ts: float, profile, load_model: str, n_speeds: int) -> tuple[ca.Function, int]:
+    from scipy import linalg
+
+    from ..sim.simulation import plant_sample_function
+    from .causal import drive_command_function, load_exosystem
+
+    speeds = speed_grid()
+    assert len(speeds) == n_speeds
+    nz, d = N_STATE, int(profile.delay)
+    nc = nz + nz * nz + max(d, 1) + 1  # estimate, covariance, commands in flight, last deviation
+    c, y = ca.SX.sym("c", nc), ca.SX.sym("y", len(MEASUREMENT_NAMES))
+    r, q = ca.SX.sym("r", len(REFERENCE_NAMES)), ca.SX.sym("q", len(PARAMETER_NAMES))
+    g = ca.SX.sym("g", 8 * n_speeds)
+    zp = c[:nz]
+    Pp = ca.reshape(c[nz:nz + nz * nz], nz, nz)
+    flight = c[nz + nz * nz:nz + nz * nz + max(d, 1)]
+    du_prev = c[-1]
+
+    # --- the filter's update with this sample's readings --------------------------------------
+    idx, var = _reading_variances(profile)
+    H = np.zeros((len(idx), nz))
+    for row, k in enumerate(idx):
+        H[row, k] = 1.0  # y's first six entries are the plant's states and the load, in order
+    Tz = np.diag(STATE_SCALE)
+    Tm = np.diag([SIGNAL_SCALE[MEASUREMENT_NAMES[k]] for k in idx])
+    Hs = ca.DM(Tm @ H @ np.linalg.inv(Tz))
+    Rs = ca.DM(Tm @ np.diag(var) @ Tm)
+    m = ca.vertcat(*[y[k] for k in idx])
+    S = ca.mtimes([Hs, Pp, Hs.T]) + Rs
+    L = ca.transpose(ca.solve(S, ca.mtimes(Hs, Pp)))  # P H' S^-1 (S and P symmetric)
+    innovation = ca.mtimes(ca.DM(Tm), m - ca.mtimes(ca.DM(H), zp))
+    z = zp + ca.mtimes(ca.DM(np.linalg.inv(Tz)), ca.mtimes(L, innovation))
+    IKH = ca.DM.eye(nz) - ca.mtimes(L, Hs)
+    Pf = ca.mtimes([IKH, Pp, IKH.T]) + ca.mtimes([L, Rs, L.T])  # Joseph form: stays symmetric PSD
+
+    # --- the command, for the sample at which it acts ---------------------------------------------
+    plant_step = plant_sample_function(Ts)
+    AFd = ca.DM(linalg.expm(load_exosystem(load_model) * Ts))
+    x_act, F_act = z[:5], z[5:7]
+    for k in range(d):  # through the commands in flight, oldest first
+        x_act = plant_step(x_act, flight[k], F_act[0], q)
+        F_act = ca.mtimes(AFd, F_act)
+    x_d, u_d = flat_feedforward_function()(_taylor_ahead(r, d * Ts), q)
+    K = _interpolated_gain(x_act[1], g, speeds)
+    s = ca.vertcat(x_act - x_d, F_act, du_prev)
+    du = du_prev - ca.dot(K, s)
+    u = drive_command_function(Ts)(u_d + du, x_act, q)
+
+    # --- the filter's prediction to the next sample -------------------------------------------
+    u_now = flight[0] if d else u
+    xs, us, Fs = ca.SX.sym("xs", 5), ca.SX.sym("us"), ca.SX.sym("Fs")
+    xn = plant_step(xs, us, Fs, q)
+    lin = ca.Function("ekf_prediction", [xs, us, Fs, q], [xn, ca.jacobian(xn, xs), ca.jacobian(xn, Fs)])
+    x_next, A, E = lin(z[:5], u_now, z[5], q)
+    Fd = ca.vertcat(ca.horzcat(A, E, ca.DM.zeros(5, 1)), ca.horzcat(ca.DM.zeros(2, 5), AFd))
+    Fs_ = ca.mtimes([ca.DM(Tz), Fd, ca.DM(np.linalg.inv(Tz))])
+    process = np.r_[PROCESS_STD, LOAD_PROCESS[0], LOAD_PROCESS[1] * math.sqrt(Ts)]
+    Qs = ca.DM(Tz @ np.diag(process ** 2) @ Tz)
+    Pn = ca.mtimes([Fs_, Pf, Fs_.T]) + Qs
+    Pn = (Pn + Pn.T) / 2
+    flight_next = ca.vertcat(*[flight[k] for k in range(1, d)], u)  # oldest dropped, this one in
+    c_next = ca.vertcat(x_next, ca.mtimes(AFd, z[5:7]), ca.vec(Pn), flight_next, du)
+    step = ca.Function("lqg_step", [c, y, r, g, q], [u, c_next, ca.vertcat(u_d + du, z[1])],
+                       ["c", "y", "r", "g", "q"], ["u", "c_next", "log"])
+    return step, nc
+
+
+def scheduled_controller(design: ScheduledDesign, Ts: float, profile) -> SampledController:
+    """The scheduled LQG as a :class:`~eha_design.controllers.base.SampledController` named
+    ``"lqg"`` for the sensors ``profile`` (the filter's noise and the delay are the profile's).
+    Its gains are the table (:attr:`ScheduledDesign.K`): every setting of a sweep is the same
+    code, compiled once."""
+    step, nc = _scheduled_step(float(Ts), profile, design.load_model, len(design.speeds))
+    nz, d = N_STATE, int(profile.delay)
+    P0 = (np.diag(STATE_SCALE) @ np.diag(INITIAL_STD ** 2) @ np.diag(STATE_SCALE)).ravel(order="F")
+
+    def initial_state(q_, g_, y0, r0) -> np.ndarray:
+        y0 = np.asarray(y0, dtype=float)
+        z0 = np.r_[y0[:5], y0[5], 0.0]
+        z0[1] = y0[1] if profile.signals["v_e"].measured else 0.0
+        return np.r_[z0, P0, np.zeros(max(d, 1)), 0.0]
+
+    names = tuple(f"K{j}_{i}" for j in range(len(design.speeds)) for i in range(8))
+    return SampledController(
+        "lqg", step, names, tuple(f"c{k}" for k in range(nc)), ("u_lq", OBSERVED_LOG), initial_state, Ts,
+        options={"rho": design.rho, "q_v": design.q_v, "load_model": design.load_model, "scheduled": True},
+    )
+
+
+def feedforward_peaks(plant: PlantParams, case) -> tuple[float, float]:
+    """The largest ``|u_d|`` [V] and ``|i_d|`` [A] of the flat feedforward along the case's
+    reference (no load): what the reference must be able to apply."""
+    f = flat_feedforward_function().map(case.reference.shape[0])
+    X, U = f(case.reference.T, plant.as_vector())
+    return float(np.max(np.abs(np.asarray(U)))), float(np.max(np.abs(np.asarray(X)[4])))
+
+
+def infeasible_feedforward(plant: PlantParams, case) -> str:
+    """Empty when the flat feedforward stays within the bus and the current limit on the case,
+    else the sentence saying by how much."""
+    u_pk, i_pk = feedforward_peaks(plant, case)
+    over = []
+    if u_pk > plant.u_max:
+        over.append(f"{u_pk:.0f} V against the {plant.u_max:g} V bus")
+    if i_pk > plant.i_max:
+        over.append(f"{i_pk:.0f} A against the {plant.i_max:g} A current limit")
+    if not over:
+        return ""
+    return (f"the flat feedforward of case {case.number} needs " + " and ".join(over) +
+            " through its reversals (the friction's jump within the tanh's width): the scheduled "
+            "reference tracks a trajectory the piston cannot follow and its figure means little")
+
+
+def scheduled_reference(plant: PlantParams, case, rhos, q_vs, load_model: str = "spectrum", progress=None,
+                        sensors=None, seed: int = 0):
+    """:func:`eha_design.analysis.causal.causal_reference` with the scheduled LQG of each setting
+    in place of the LQ: the same sweep, rating and best."""
+    from .causal import causal_reference
+
+    return causal_reference(plant, case, rhos, q_vs, load_model, 0, progress=progress, sensors=sensors, seed=seed,
+                            designer=scheduled_design, controller_of=scheduled_controller)

@@ -1,0 +1,75 @@
+"""The scheduled LQG reference (eha_design.analysis.scheduled): its table against the LQ's, the
+band where the piston mode grows, and what it reaches on a reversal of Case 1 beside the LQ."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from eha_design.analysis import causal, scheduled
+from eha_design.cli import main
+from eha_design.controllers.pid import V_OP
+from eha_design.controllers.estimator import OBSERVED_LOG
+from eha_design.errors import CaseError
+from eha_design.plant.params import builtin_plant
+from eha_design.sim.cases import get_case
+
+TS = 1e-4
+
+
+def test_its_gain_at_the_lqs_speed_without_the_increment_weight_is_the_lq_gain():
+    # Two constructions of one design: the table's solver at V_OP with no increment weight,
+    # and causal.lq_design.
+    plant = builtin_plant()
+    for rho, q_v in ((30.0, 0.0), (1600.0, 0.1)):
+        K, radius, _ = scheduled.lq_at_speed(plant, TS, rho, q_v, V_OP, r_du=0.0)
+        d = causal.lq_design(plant, TS, rho, q_v)
+        np.testing.assert_allclose(K[:7], d.K, rtol=1e-9)
+        assert K[7] == 0.0 and radius == pytest.approx(d.spectral_radius, rel=1e-12)
+
+
+def test_the_table_holds_the_band_where_the_mode_grows():
+    plant = builtin_plant()
+    # On the falling branch (4 mm/s on li2018, where `piston-mode` finds the fastest growth) the
+    # sampled plant has an eigenvalue outside the unit circle; at the LQ's 0.1 m/s none is.
+    assert scheduled.lq_at_speed(plant, TS, 1600.0, 0.1, 4e-3)[2] > 1.01
+    assert scheduled.lq_at_speed(plant, TS, 1600.0, 0.1, V_OP)[2] <= 1.0 + 1e-12
+    d = scheduled.scheduled_design(plant, TS, 1600.0, 0.1)
+    assert d.open_radius > 1.01 and d.spectral_radius < 1.0
+    assert d.table.shape == (len(scheduled.speed_grid()), 8) and np.all(np.isfinite(d.table))
+    assert np.all(np.diff(d.speeds) > 0) and d.speeds[0] == -d.speeds[-1]
+
+
+def test_it_holds_the_burst_after_a_reversal_that_the_lq_does_not():
+    # Case 1's first 0.8 s hold two reversals in its window (0.25 s, 0.75 s). Typical sensors,
+    # the same weights. Measured: the scheduled LQG 0.24 um, the LQ 2.77 um.
+    plant = builtin_plant()
+    case = get_case(1).truncated(0.8)
+    lq = causal.causal_reference(plant, case, (1600.0,), (0.1,), sensors="typical", seed=0)
+    lqg = scheduled.scheduled_reference(plant, case, (1600.0,), (0.1,), sensors="typical", seed=0)
+    assert lq.best.rms_m > 2e-6
+    assert lqg.best.rms_m < 1e-6
+    # its filter estimates the velocity it is not given
+    tr = lqg.trajectory
+    w = case.window
+    v_err = tr.extra[OBSERVED_LOG][w] - tr.x[w, 1]
+    assert np.sqrt(np.mean(v_err ** 2)) < 0.1 * np.sqrt(np.mean(tr.x[w, 1] ** 2))
+
+
+def test_it_says_when_its_feedforward_is_not_feasible():
+    plant = builtin_plant()
+    u1, i1 = scheduled.feedforward_peaks(plant, get_case(1))
+    assert u1 < plant.u_max and i1 < plant.i_max and scheduled.infeasible_feedforward(plant, get_case(1)) == ""
+    u4, _ = scheduled.feedforward_peaks(plant, get_case(4))
+    assert u4 > plant.u_max
+    assert f"{u4:.0f} V against the {plant.u_max:g} V bus" in scheduled.infeasible_feedforward(plant, get_case(4))
+
+
+def test_not_with_the_mpc(tmp_path, capsys):
+    with pytest.raises(CaseError, match="scheduled"):
+        causal.causal_reference(builtin_plant(), get_case(1).truncated(0.05), (30.0,), (0.1,), horizon=5,
+                                designer=scheduled.scheduled_design, controller_of=scheduled.scheduled_controller)
+    out = tmp_path / "o"
+    rc = main(["causal", "--case", "1", "--duration", "0.05", "--schedule", "--horizon", "5", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--schedule" in err and len(err.strip().splitlines()) == 1 and not out.exists()
