@@ -150,8 +150,9 @@ def _run(args: argparse.Namespace) -> int:
     best = ref.best
     if best is not None:
         print(row(f"{kind} reference ({args.load_model})", best.rms_m, best.du_rms_V, best.i_rms_A))
+        advice = "" if args.schedule else "; try larger --rho"  # the scheduled one chatters at every rho
         which = ("best setting rated ok" if ref.deployable else
-                 "no setting rated ok (each saturates, chatters or oscillates; try larger --rho); the least error")
+                 f"no setting rated ok (each saturates, chatters or oscillates{advice}); the least error")
         print(f"{which}: rho = {best.rho:g}, q_v = {best.q_v:g}; at the bus limit in "
               f"{100 * best.at_limit_fraction:.1f} % of the window ({best.status}); sweep {ref.wall_s:.1f} s")
     matched = ref.within_current(m.i_rms_A) if m.i_rms_A is not None else None
