@@ -3,6 +3,8 @@ band where the piston mode grows, and what it reaches on a reversal of Case 1 be
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -11,10 +13,11 @@ from eha_design.cli import main
 from eha_design.controllers.pid import V_OP
 from eha_design.controllers.estimator import OBSERVED_LOG
 from eha_design.errors import CaseError
-from eha_design.plant.params import builtin_plant
+from eha_design.plant.params import PlantParams, builtin_plant
 from eha_design.sim.cases import get_case
 
 TS = 1e-4
+SMALL = Path(__file__).parent / "data" / "small_eha.toml"
 
 
 def test_its_gain_at_the_lqs_speed_without_the_increment_weight_is_the_lq_gain():
@@ -36,8 +39,13 @@ def test_the_table_holds_the_band_where_the_mode_grows():
     assert scheduled.lq_at_speed(plant, TS, 1600.0, 0.1, V_OP)[2] <= 1.0 + 1e-12
     d = scheduled.scheduled_design(plant, TS, 1600.0, 0.1)
     assert d.open_radius > 1.01 and d.spectral_radius < 1.0
-    assert d.table.shape == (len(scheduled.speed_grid()), 8) and np.all(np.isfinite(d.table))
+    assert d.table.shape == (len(scheduled.speed_grid(plant)), 8) and np.all(np.isfinite(d.table))
     assert np.all(np.diff(d.speeds) > 0) and d.speeds[0] == -d.speeds[-1]
+    # the grid spans the band where the mode grows, on a plant of other friction too
+    for p in (plant, PlantParams.from_toml(SMALL)):
+        band = np.array([v for v in np.linspace(0, 0.05, 501) if scheduled.lq_at_speed(p, TS, 1600.0, 0.1, v)[2] > 1])
+        grid = scheduled.speed_grid(p)
+        assert band.size and np.sum((grid >= band.min()) & (grid <= band.max())) >= 5
 
 
 def test_it_holds_the_burst_after_a_reversal_that_the_lq_does_not():

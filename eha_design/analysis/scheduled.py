@@ -13,7 +13,7 @@ This reference is the same LQ cost (:func:`eha_design.analysis.causal.lq_design`
 q_v (e_v/1 mm/s)^2 + rho ((u - u_d)/u_max)^2``, the flat feedforward, the load model) with
 
 * the gain **scheduled on the piston speed**: the plant linearised at each speed of
-  :data:`SPEED_GRID`, the LQ solved there, the gain interpolated linearly in the estimated speed
+  :func:`speed_grid`, the LQ solved there, the gain interpolated linearly in the estimated speed
   at the sample the command will act; :data:`BLEND` of it mixed with the gain at 0.1 m/s;
 * a weight :data:`INCREMENT_WEIGHT` on the command's increment (the LQ on the state augmented
   with the last deviation), which halves the voltage increments;
@@ -60,9 +60,12 @@ from ..numeric.functions import flat_feedforward_function, linearize_plant, zoh
 from ..plant.params import PARAMETER_NAMES, PlantParams
 from ..sim.cases import CASE3_LOAD_CUTOFF_HZ, CASE3_LOAD_STD
 
-#: Piston speeds [m/s] at which the LQ is solved (both signs): dense where the friction's
-#: slope changes, through the stick region (|v| < ~2 beta) and the Stribeck branch.
-SPEED_GRID = np.array([0, 0.5, 1, 1.5, 2, 2.5, 3, 4, 5, 6, 8, 10, 13, 16, 20, 25, 30, 40, 60, 100]) * 1e-3
+#: Piston speeds at which the LQ is solved (both signs), dense where the friction's slope
+#: changes: through the stick region, in units of the tanh's width ``beta``, and along the
+#: Stribeck branch, in units of the Stribeck velocity ``alpha`` (li2018: 0-2.5 mm/s, then
+#: 3-100 mm/s).
+STICK_POINTS = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5)
+STRIBECK_POINTS = (0.3, 0.4, 0.5, 0.6, 0.8, 1.0, 1.3, 1.6, 2.0, 2.5, 3.0, 4.0, 6.0, 10.0)
 #: Share of the scheduled gain; the rest is the gain at 0.1 m/s. Measured on Case 1 (typical,
 #: rho 1600, seeds 0-3): the scheduled gain alone 0.21-2.3 um (seed 2 at the bus 1.8 % of the
 #: window); half of it 0.17-0.26 um on every seed; 0.3 of it 3.6 um (the mode not held).
@@ -98,7 +101,7 @@ class ScheduledDesign:
         The LQ weights (:func:`eha_design.analysis.causal.lq_design`).
     load_model : str
     speeds : ndarray, shape (G,)
-        The speeds of the table [m/s], increasing (:data:`SPEED_GRID` with both signs).
+        The speeds of the table [m/s], increasing (:func:`speed_grid`).
     table : ndarray, shape (G, 8)
         At each speed the gain on ``[x - x_d; F_e; dF_e/dt; du_prev]``: ``du = du_prev - K .``.
     spectral_radius : float
@@ -121,9 +124,12 @@ class ScheduledDesign:
         return self.table.ravel()
 
 
-def speed_grid() -> np.ndarray:
-    """:data:`SPEED_GRID` with both signs, increasing."""
-    return np.concatenate([-SPEED_GRID[:0:-1], SPEED_GRID])
+def speed_grid(plant: PlantParams) -> np.ndarray:
+    """The table's speeds [m/s] for ``plant`` (:data:`STICK_POINTS`, :data:`STRIBECK_POINTS`),
+    both signs, increasing; the two parts merged where they overlap (``alpha`` near ``beta``)."""
+    pos = np.unique(np.r_[np.array(STICK_POINTS) * plant.beta, np.array(STRIBECK_POINTS) * plant.alpha])
+    pos = pos[np.r_[True, np.diff(pos) > 0.1 * plant.beta]]  # no two nodes closer than beta/10
+    return np.concatenate([-pos[:0:-1], pos])
 
 
 def _increment_lq(Ad: np.ndarray, Bd: np.ndarray, Q: np.ndarray, R: np.ndarray,
@@ -174,7 +180,7 @@ def lq_at_speed(plant: PlantParams, Ts: float, rho: float, q_v: float, v: float,
 def scheduled_design(plant: PlantParams, Ts: float, rho: float, q_v: float = 0.0,
                      load_model: str = "spectrum") -> ScheduledDesign:
     """The gain table of one setting (see the module docstring)."""
-    speeds = speed_grid()
+    speeds = speed_grid(plant)
     fixed = lq_at_speed(plant, Ts, rho, q_v, V_OP, load_model)[0]
     rows, radii, opens = [], [], []
     for v in speeds:
@@ -220,21 +226,20 @@ def _taylor_ahead(r: ca.SX, h: float) -> ca.SX:
 _STEPS: dict[tuple, tuple[ca.Function, int]] = {}
 
 
-def _scheduled_step(Ts: float, profile, load_model: str, n_speeds: int) -> tuple[ca.Function, int]:
-    key = (Ts, json.dumps(profile.to_dict(), sort_keys=True), load_model, n_speeds)
+def _scheduled_step(Ts: float, profile, load_model: str, speeds: tuple[float, ...]) -> tuple[ca.Function, int]:
+    key = (Ts, json.dumps(profile.to_dict(), sort_keys=True), load_model, speeds)
     if key not in _STEPS:
-        _STEPS[key] = _build_step(Ts, profile, load_model, n_speeds)
+        _STEPS[key] = _build_step(Ts, profile, load_model, np.array(speeds))
     return _STEPS[key]
 
 
-def _build_step(Ts: float, profile, load_model: str, n_speeds: int) -> tuple[ca.Function, int]:
+def _build_step(Ts: float, profile, load_model: str, speeds: np.ndarray) -> tuple[ca.Function, int]:
     from scipy import linalg
 
     from ..sim.simulation import plant_sample_function
     from .causal import drive_command_function, load_exosystem
 
-    speeds = speed_grid()
-    assert len(speeds) == n_speeds
+    n_speeds = len(speeds)
     nz, d = N_STATE, int(profile.delay)
     nc = nz + nz * nz + max(d, 1) + 1  # estimate, covariance, commands in flight, last deviation
     c, y = ca.SX.sym("c", nc), ca.SX.sym("y", len(MEASUREMENT_NAMES))
@@ -299,7 +304,7 @@ def scheduled_controller(design: ScheduledDesign, Ts: float, profile) -> Sampled
     ``"lqg"`` for the sensors ``profile`` (the filter's noise and the delay are the profile's).
     Its gains are the table (:attr:`ScheduledDesign.K`): every setting of a sweep is the same
     code, compiled once."""
-    step, nc = _scheduled_step(float(Ts), profile, design.load_model, len(design.speeds))
+    step, nc = _scheduled_step(float(Ts), profile, design.load_model, tuple(float(v) for v in design.speeds))
     nz, d = N_STATE, int(profile.delay)
     P0 = (np.diag(STATE_SCALE) @ np.diag(INITIAL_STD ** 2) @ np.diag(STATE_SCALE)).ravel(order="F")
 
