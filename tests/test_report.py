@@ -63,6 +63,11 @@ def test_report_quick(tmp_path):
     assert "### Why the error bursts after every velocity reversal" in md
     assert piston_mode_sweep(builtin_plant()).summary() in md
     assert md.count("a mode grows for piston speeds") == 2  # nominal and Case 5 true plant
+    # ... and the scheduled LQG's run on Case 1 beside the VDC's figure from the table
+    vdc1 = next(row for row in rows if row["controller"] == "vdc" and row["case"] == "1" and row["sensors"] == "typical")
+    m = re.search(r"holds the burst on Case 1 \(typical sensors\): ([0-9.e+-]+) um RMS, against the VDC's "
+                  r"([0-9.e+-]+) um\. It pays in voltage at the mode's frequency: ([0-9.e+-]+) V RMS increments", md)
+    assert m and m.group(2) == f"{float(vdc1['rms_error_m']) * 1e6:.3g}" and float(m.group(1)) > 0
     # an interrupted or failed run must not touch an existing report: here a second run replaces it whole
     before = (out / "report.md").stat().st_mtime_ns
     r2 = subprocess.run([sys.executable, "-m", "eha_design", "report", "--out", str(out), "--duration", "0.21",

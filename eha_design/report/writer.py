@@ -535,10 +535,41 @@ def _piston_mode_section(runs: _Runner) -> list[str]:
            "has grown to micrometres, but it can keep it small by acting early (the cost is an estimate "
            "from the linearised plant). The preview optimum "
            "(`eha-design bound`), which knows the future, tracks through a reversal to nanometres "
-           "without chatter; a causal LQ tracker (`eha-design causal`) gets below the shipped "
-           "controllers only with a command that chatters, with these sensors and even with ideal "
-           "ones (measured in `eha_design.analysis.piston_mode`).", ""]
+           "without chatter; a causal LQ tracker (`eha-design causal`), designed at one piston speed, "
+           "gets below the shipped controllers only with a command that chatters, with these sensors "
+           "and even with ideal ones (measured in `eha_design.analysis.piston_mode`).", ""]
+    md += _scheduled_paragraph(runs)
     return md
+
+
+#: The scheduled LQG's one setting in the report (``causal --schedule`` sweeps them all; on
+#: Case 1 under ``typical`` sensors the sweep's least error was 0.21 um, this one's 0.22).
+SCHEDULED_SETTING = (400.0, 0.1)
+
+
+def _scheduled_paragraph(runs: _Runner) -> list[str]:
+    """What holding the mode costs, measured: the scheduled LQG on Case 1 beside the VDC."""
+    from ..analysis.scheduled import infeasible_feedforward, scheduled_reference
+    from ..sim.metrics import HF_CUTOFF_HZ
+
+    case = runs.cases[1]
+    why = infeasible_feedforward(runs.plant, case)
+    if why:
+        return [f"The scheduled LQG (`causal --schedule`) is not run: {why}.", ""]
+    runs.say("  scheduled LQG on case 1 ...")
+    rho, q_v = SCHEDULED_SETTING
+    r = scheduled_reference(runs.plant, case, (rho,), (q_v,), sensors=runs.profile, seed=NOISE_SEED).runs[0]
+    if r.rms_m is None:
+        return ["The scheduled LQG (`causal --schedule`) diverged on Case 1.", ""]
+    v = runs.row("vdc", 1)
+    return [f"A tracker that knows where the mode grows, the scheduled LQG (`eha-design causal --schedule`: "
+            f"the LQ gain scheduled on the piston speed, an extended Kalman filter; rho {rho:g}, q_v {q_v:g}), "
+            f"holds the burst on Case 1 ({runs.profile.name} sensors): {r.rms_m * 1e6:.3g} um RMS, against the "
+            f"VDC's {v['rms_error_m'] * 1e6:.3g} um. It pays in voltage at the mode's frequency: "
+            f"{r.du_rms_V:.3g} V RMS increments and {r.hf_rms_V:.3g} V above {HF_CUTOFF_HZ:g} Hz (the VDC: "
+            f"{v['du_rms_V']:.3g} V and {v['hf_rms_V']:.3g} V), rated {r.status}. Holding the mode small "
+            f"takes a command that follows its estimate, and the encoder's and the pressure sensor's "
+            f"noise set how well it is estimated.", ""]
 
 
 def _each_controller(runs: _Runner, sweep: Callable) -> list:
