@@ -565,6 +565,8 @@ def bad_arguments() -> list[Case]:
                         (CAUSAL + ["--rho", "-1"], ("rho", "-1")),
                         (CAUSAL + ["--q-v", "abc"], ("q-v",)),
                         (CAUSAL + ["--load-model", "psychic"], ("psychic",)),
+                        (CAUSAL + ["--schedule", "--horizon", "5"], ("--schedule", "5")),
+                        (CAUSAL + ["--schedule", "--rho", "nan"], ("rho", "nan")),
                         (["verify", "--budget", "-1"], ("budget", "-1")),
                         (["verify", "--budget", "0"], ("budget", "0")),
                         (SIM + ["--n-sub", "0"], ("n-sub", "0")), (SIM + ["--n-sub", "-3"], ("-3",)),
