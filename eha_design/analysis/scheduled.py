@@ -27,20 +27,23 @@ q_v (e_v/1 mm/s)^2 + rho ((u - u_d)/u_max)^2``, the flat feedforward, the load m
   the filter's model: modelled, it changed nothing measurable, 0.26 against 0.22 um.)
 
 It knows the nominal plant exactly and the case's reference as the controllers do (its
-derivatives now; the next samples' by Taylor expansion), so it is causal; it is a reference, not
-a bound. Its feedforward is the flat inverse along the reference, which must be feasible:
-through a reversal it needs the friction's jump of ``2 F_s`` within the tanh's ``beta``: on li2018
-221 V and 98 A on Case 1, 1880 V and 338 A on Case 4 (:func:`feedforward_peaks`). Where it
-is not, the scheduled gains act around a trajectory the piston cannot follow, and the
-reference fails (measured: Case 4 8 um, chattering; Cases 3 and 5 worse); ``causal --schedule``
-says so before it runs.
+derivatives now; the next samples' by Taylor expansion), and the size of the case's load
+(:data:`LOAD_FLOOR_N`), so it is causal; it is a reference, not a bound. Its feedforward is the
+flat inverse along the reference, which must be feasible: through a reversal it needs the
+friction's jump of ``2 F_s`` within the tanh's ``beta``: on li2018 221 V and 98 A on Case 1,
+1880 V and 338 A on Case 4 (:func:`feedforward_peaks`). Where it is not, the scheduled gains
+act around a trajectory the piston cannot follow, and the reference fails (measured: Case 4
+7.8 um, Cases 3 and 5 worse, all chattering); ``causal --schedule`` says so before it runs.
 
-Measured on Case 1, li2018, ``typical`` sensors, rho 400, q_v 0.1 (2026-12-18, noise seeds 0-3):
-0.19-0.26 um RMS, 6.2-7.3 V RMS increment, 17.8-20.7 V RMS above 250 Hz (chattering by the
-flag, 13.5 V), at the bus < 0.1 % of the window; the LQ at 0.1 m/s: 2.83 um, 2.4 V, 9.2 V. With
-ideal sensors 0.04-0.10 um. Holding the mode costs voltage at its frequency: ~670 V per um
-(``piston-mode``) against the estimate's error, which the encoder's 1 um and the pressure's
-0.03 MPa set (each alone made ideal: 0.13 um at 12.5 V, 0.29 um at 13.3 V, both rated ok).
+Measured on Case 1, li2018, rho 400, q_v 0.1 (2026-12-18): under ``typical`` sensors, noise seeds
+0-5, 0.087-0.124 um RMS at 2.99-3.68 V RMS increments and 10.4-11.9 V above 250 Hz, at the bus
+never, every run rated ok (the LQ at 0.1 m/s: 2.83 um, 2.4 V, 9.2 V; the shipped VDC 2.90 um,
+1.6 V, 3.9 V); every noise doubled 0.095 um (ok); two samples of delay 0.156 um at 4.4 V and
+13.6 V (chattering, just); ideal sensors 0.062 um. Holding the mode costs voltage at its
+frequency, ~670 V per um (``piston-mode``), against the estimate's error: what lets the filter
+keep that small is a model it can trust (:data:`PROCESS_STD`). Case 2 (a step) is another
+matter: the piston decelerates through the band for ~100 ms and the reference chatters there
+(0.92 um, 13 V).
 """
 
 from __future__ import annotations
@@ -58,7 +61,8 @@ from ..controllers.estimator import OBSERVED_LOG  # its velocity estimate, logge
 from ..controllers.pid import V_OP
 from ..numeric.functions import flat_feedforward_function, linearize_plant, zoh
 from ..plant.params import PARAMETER_NAMES, PlantParams
-from ..sim.cases import CASE3_LOAD_CUTOFF_HZ, CASE3_LOAD_STD
+from ..errors import CaseError
+from ..sim.cases import CASE3_LOAD_CUTOFF_HZ
 
 #: Piston speeds at which the LQ is solved (both signs), dense where the friction's slope
 #: changes: through the stick region, in units of the tanh's width ``beta``, and along the
@@ -67,11 +71,13 @@ from ..sim.cases import CASE3_LOAD_CUTOFF_HZ, CASE3_LOAD_STD
 STICK_POINTS = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5)
 STRIBECK_POINTS = (0.3, 0.4, 0.5, 0.6, 0.8, 1.0, 1.3, 1.6, 2.0, 2.5, 3.0, 4.0, 6.0, 10.0)
 #: Share of the scheduled gain; the rest is the gain at 0.1 m/s. Measured on Case 1 (typical,
-#: rho 1600, seeds 0-3): the scheduled gain alone 0.21-2.3 um (seed 2 at the bus 1.8 % of the
-#: window); half of it 0.17-0.26 um on every seed; 0.3 of it 3.6 um (the mode not held).
+#: rho 400, q_v 0.1, seed 0; with :data:`INCREMENT_WEIGHT`): the scheduled gain alone 0.23 um at
+#: 5.7 V RMS increments, 15.8 V above 250 Hz (chattering); half of it 0.11 um, 3.0 V, 10.4 V (ok).
+#: (With the filter of Case 3's load size, a third of it did not hold the mode: 3.6 um.)
 BLEND = 0.5
-#: Weight of ``(du/u_max)^2``, the command's increment, beside ``rho``: with 0 the increments
-#: were 14.7 V RMS on Case 1, with 1e4 7.3 V at the same error; with 1e5 the mode was not held.
+#: Weight of ``(du/u_max)^2``, the command's increment, beside ``rho``. Measured as above: 0
+#: 0.065 um at 3.8 V RMS increments; 3e3 0.076 um, 3.4 V; 1e4 0.11 um, 3.0 V; 3e4 0.41 um,
+#: 5.7 V (chattering: the mode is held late).
 INCREMENT_WEIGHT = 1e4
 #: Order of the estimated state: the plant's five, the load and its rate.
 N_STATE = 7
@@ -82,11 +88,16 @@ SIGNAL_SCALE = dict(zip(MEASUREMENT_NAMES, (1e6, 1e3, 1e-3, 1.0, 1.0, 1e-3)))
 #: Variance floor of a reading [SI^2]: an exact one (the ideal profile) keeps the filter regular.
 READING_FLOOR = dict(zip(MEASUREMENT_NAMES, (1e-18, 1e-12, 1.0, 1e-6, 1e-6, 1e-2)))
 #: The filter's process noise per sample, standard deviations [SI] of the plant's states: what
-#: the exact model leaves (the integration, the friction's linearisation) ...
-PROCESS_STD = np.array([1e-8, 1e-5, 1e3, 1e-2, 1e-2])
-#: ... and of the load's, sized on Case 3's random load: a hundredth of its std on ``F_e`` per
-#: sample, and on its rate the std times 0.1 of the load filter's corner [rad/s], per root second.
-LOAD_PROCESS = (0.01 * CASE3_LOAD_STD, CASE3_LOAD_STD * 0.1 * 2 * math.pi * CASE3_LOAD_CUTOFF_HZ)
+#: the exact model leaves (the integration, the friction's linearisation). Small, because the
+#: model is exact: the less the filter trusts it, the more sensor noise reaches the command.
+#: Measured on Case 1 (typical, rho 400, q_v 0.1, seed 0), with the load's below: (1e-8, 1e-5,
+#: 1e3, 1e-2, 1e-2) and a load of Case 3's size gave 0.22 um at 7.3 V RMS increments and 20.7 V
+#: above 250 Hz (chattering); these give 0.11 um at 3.0 V and 10.4 V (ok).
+PROCESS_STD = np.array([1e-8, 1e-7, 10.0, 1e-3, 1e-3])
+#: The load's process noise is sized on the case's load, its RMS ``F`` [N] (the reference knows
+#: the load's statistics, as the LQ knows its spectrum), at least this: ``0.01 F`` on ``F_e``
+#: per sample, and on its rate ``F`` times 0.1 of the load filter's corner [rad/s] per root second.
+LOAD_FLOOR_N = 1.0
 #: Its initial standard deviations [SI] (the piston at rest, where the case starts).
 INITIAL_STD = np.array([1e-6, 1e-3, 1e5, 1.0, 1.0, 1e2, 1e4])
 
@@ -226,14 +237,16 @@ def _taylor_ahead(r: ca.SX, h: float) -> ca.SX:
 _STEPS: dict[tuple, tuple[ca.Function, int]] = {}
 
 
-def _scheduled_step(Ts: float, profile, load_model: str, speeds: tuple[float, ...]) -> tuple[ca.Function, int]:
-    key = (Ts, json.dumps(profile.to_dict(), sort_keys=True), load_model, speeds)
+def _scheduled_step(Ts: float, profile, load_model: str, speeds: tuple[float, ...],
+                    load_rms: float) -> tuple[ca.Function, int]:
+    key = (Ts, json.dumps(profile.to_dict(), sort_keys=True), load_model, speeds, load_rms)
     if key not in _STEPS:
-        _STEPS[key] = _build_step(Ts, profile, load_model, np.array(speeds))
+        _STEPS[key] = _build_step(Ts, profile, load_model, np.array(speeds), load_rms)
     return _STEPS[key]
 
 
-def _build_step(Ts: float, profile, load_model: str, speeds: np.ndarray) -> tuple[ca.Function, int]:
+def _build_step(Ts: float, profile, load_model: str, speeds: np.ndarray,
+                load_rms: float) -> tuple[ca.Function, int]:
     from scipy import linalg
 
     from ..sim.simulation import plant_sample_function
@@ -288,7 +301,8 @@ def _build_step(Ts: float, profile, load_model: str, speeds: np.ndarray) -> tupl
     x_next, A, E = lin(z[:5], u_now, z[5], q)
     Fd = ca.vertcat(ca.horzcat(A, E, ca.DM.zeros(5, 1)), ca.horzcat(ca.DM.zeros(2, 5), AFd))
     Fs_ = ca.mtimes([ca.DM(Tz), Fd, ca.DM(np.linalg.inv(Tz))])
-    process = np.r_[PROCESS_STD, LOAD_PROCESS[0], LOAD_PROCESS[1] * math.sqrt(Ts)]
+    load = max(float(load_rms), LOAD_FLOOR_N)
+    process = np.r_[PROCESS_STD, 0.01 * load, load * 0.1 * 2 * math.pi * CASE3_LOAD_CUTOFF_HZ * math.sqrt(Ts)]
     Qs = ca.DM(Tz @ np.diag(process ** 2) @ Tz)
     Pn = ca.mtimes([Fs_, Pf, Fs_.T]) + Qs
     Pn = (Pn + Pn.T) / 2
@@ -299,12 +313,15 @@ def _build_step(Ts: float, profile, load_model: str, speeds: np.ndarray) -> tupl
     return step, nc
 
 
-def scheduled_controller(design: ScheduledDesign, Ts: float, profile) -> SampledController:
+def scheduled_controller(design: ScheduledDesign, Ts: float, profile, load_rms: float = 0.0) -> SampledController:
     """The scheduled LQG as a :class:`~eha_design.controllers.base.SampledController` named
-    ``"lqg"`` for the sensors ``profile`` (the filter's noise and the delay are the profile's).
-    Its gains are the table (:attr:`ScheduledDesign.K`): every setting of a sweep is the same
-    code, compiled once."""
-    step, nc = _scheduled_step(float(Ts), profile, design.load_model, tuple(float(v) for v in design.speeds))
+    ``"lqg"`` for the sensors ``profile`` (the filter's noise and the delay are the profile's)
+    and a load of RMS ``load_rms`` [N] (:data:`LOAD_FLOOR_N`). Its gains are the table
+    (:attr:`ScheduledDesign.K`): every setting of a sweep is the same code, compiled once."""
+    if not (math.isfinite(load_rms) and load_rms >= 0):
+        raise CaseError(f"load_rms = {load_rms!r} must be a finite number >= 0 [N]")
+    step, nc = _scheduled_step(float(Ts), profile, design.load_model, tuple(float(v) for v in design.speeds),
+                               float(load_rms))
     nz, d = N_STATE, int(profile.delay)
     P0 = (np.diag(STATE_SCALE) @ np.diag(INITIAL_STD ** 2) @ np.diag(STATE_SCALE)).ravel(order="F")
 
@@ -348,8 +365,13 @@ def infeasible_feedforward(plant: PlantParams, case) -> str:
 def scheduled_reference(plant: PlantParams, case, rhos, q_vs, load_model: str = "spectrum", progress=None,
                         sensors=None, seed: int = 0):
     """:func:`eha_design.analysis.causal.causal_reference` with the scheduled LQG of each setting
-    in place of the LQ: the same sweep, rating and best."""
+    in place of the LQ: the same sweep, rating and best; its filter sized on the case's load."""
     from .causal import causal_reference
 
+    load_rms = float(np.sqrt(np.mean(np.square(case.F_load))))
+
+    def controller_of(design: ScheduledDesign, Ts: float, profile) -> SampledController:
+        return scheduled_controller(design, Ts, profile, load_rms)
+
     return causal_reference(plant, case, rhos, q_vs, load_model, 0, progress=progress, sensors=sensors, seed=seed,
-                            designer=scheduled_design, controller_of=scheduled_controller)
+                            designer=scheduled_design, controller_of=controller_of)

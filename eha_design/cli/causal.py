@@ -63,8 +63,8 @@ def add(sub: argparse._SubParsersAction) -> None:
                    help="the scheduled LQG in place of the LQ: the same cost with the gain scheduled on the piston "
                    "speed (it sees where the friction's falling branch makes the piston mode grow) and an extended "
                    "Kalman filter for what the sensors do not give (eha_design.analysis.scheduled; case 1, typical: "
-                   "0.2 um, at 7 V RMS increments and 21 V above 250 Hz; its feedforward must be feasible, which "
-                   "case 4's is not; the first run compiles for ~10 s; not with --horizon)")
+                   "0.11 um at 3 V RMS increments, rated ok; its feedforward must be feasible, which case 4's is "
+                   "not; the first run compiles for ~10 s; not with --horizon)")
     p.add_argument("--out", type=Path, default=None, help="folder for causal.json, trajectory.csv, figures")
     from .common import add_cache_argument, add_reproducible_argument
 

@@ -542,8 +542,7 @@ def _piston_mode_section(runs: _Runner) -> list[str]:
     return md
 
 
-#: The scheduled LQG's one setting in the report (``causal --schedule`` sweeps them all; on
-#: Case 1 under ``typical`` sensors the sweep's least error was 0.21 um, this one's 0.22).
+#: The scheduled LQG's one setting in the report (``causal --schedule`` sweeps them all).
 SCHEDULED_SETTING = (400.0, 0.1)
 
 
@@ -568,8 +567,8 @@ def _scheduled_paragraph(runs: _Runner) -> list[str]:
             f"VDC's {v['rms_error_m'] * 1e6:.3g} um. It pays in voltage at the mode's frequency: "
             f"{r.du_rms_V:.3g} V RMS increments and {r.hf_rms_V:.3g} V above {HF_CUTOFF_HZ:g} Hz (the VDC: "
             f"{v['du_rms_V']:.3g} V and {v['hf_rms_V']:.3g} V), rated {r.status}. Holding the mode small "
-            f"takes a command that follows its estimate, and the encoder's and the pressure sensor's "
-            f"noise set how well it is estimated.", ""]
+            f"takes a command at its frequency that follows the filter's estimate of it; a filter that "
+            f"trusts the exact model keeps that estimate's error, and so the command, small.", ""]
 
 
 def _each_controller(runs: _Runner, sweep: Callable) -> list:
