@@ -68,6 +68,9 @@ def test_report_quick(tmp_path):
     m = re.search(r"holds the burst on Case 1 \(typical sensors\): ([0-9.e+-]+) um RMS, against the VDC's "
                   r"([0-9.e+-]+) um\. It pays in voltage at the mode's frequency: ([0-9.e+-]+) V RMS increments", md)
     assert m and m.group(2) == f"{float(vdc1['rms_error_m']) * 1e6:.3g}" and float(m.group(1)) > 0
+    # the same run beside the LQ's table: the VDC's error as a multiple of it
+    m2 = re.search(r"it reaches ([0-9.e+-]+) um on Case 1, rated [a-z]+: the VDC's error is ([0-9.e+-]+) times", md)
+    assert m2 and m2.group(1) == m.group(1)
     # an interrupted or failed run must not touch an existing report: here a second run replaces it whole
     before = (out / "report.md").stat().st_mtime_ns
     r2 = subprocess.run([sys.executable, "-m", "eha_design", "report", "--out", str(out), "--duration", "0.21",

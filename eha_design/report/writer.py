@@ -115,9 +115,10 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
         _write_csv(tmp / "comparison.csv", runs.rows + runs.ideal_rows + runs.robust_rows)
         md += _comparison_section(runs)
         refs = _causal_refs(runs)
-        md += _causal_section(runs, refs)
+        scheduled = _scheduled_run(runs)
+        md += _causal_section(runs, refs, scheduled)
         md += _effort_matched_section(runs, refs, tmp)
-        md += _piston_mode_section(runs)
+        md += _piston_mode_section(runs, scheduled)
         stiffness, bandwidth = _frequency_sweeps(runs)
         md += _stiffness_section(runs, stiffness, tmp)
         md += _bandwidth_section(runs, bandwidth, tmp)
@@ -417,7 +418,7 @@ def _causal_refs(runs: _Runner) -> dict:
     return dict(zip(keys, shared(jobs)))
 
 
-def _causal_section(runs: _Runner, refs: dict) -> list[str]:
+def _causal_section(runs: _Runner, refs: dict, scheduled: tuple) -> list[str]:
     """Case 3, then the VDC on every case, beside causal references: what a causal controller
     that knows more reaches."""
     pid3 = runs.row("pid", 3)["rms_error_m"]
@@ -469,6 +470,14 @@ def _causal_section(runs: _Runner, refs: dict) -> list[str]:
                   + (f" | {_fmt(least.rms_m, 1e6)} ({least.rho:g}, {least.status}, {pct(least.at_limit_fraction)})"
                      if least else " | every setting diverged") + " |")
     md.append("")
+    r, _ = scheduled
+    if r is not None and r.rms_m is not None:
+        v = runs.row("vdc", 1)["rms_error_m"]
+        rho, q_v = SCHEDULED_SETTING
+        md += [f"This LQ is designed at one piston speed. Scheduled on the speed, with an extended Kalman "
+               f"filter (`eha-design causal --schedule`, rho {rho:g}, q_v {q_v:g}), it reaches "
+               f"{r.rms_m * 1e6:.3g} um on Case 1, rated {r.status}: the VDC's error is {v / r.rms_m:.3g} "
+               f"times that (the section on the burst after a reversal says why).", ""]
     return md
 
 
@@ -515,7 +524,7 @@ def _effort_matched_section(runs: _Runner, refs: dict, tmp: Path) -> list[str]:
     return md
 
 
-def _piston_mode_section(runs: _Runner) -> list[str]:
+def _piston_mode_section(runs: _Runner, scheduled: tuple) -> list[str]:
     """Why every controller's error bursts after a reversal: the friction-undamped piston mode."""
     from ..analysis.piston_mode import piston_mode_sweep
 
@@ -538,7 +547,7 @@ def _piston_mode_section(runs: _Runner) -> list[str]:
            "without chatter; a causal LQ tracker (`eha-design causal`), designed at one piston speed, "
            "gets below the shipped controllers only with a command that chatters, with these sensors "
            "and even with ideal ones (measured in `eha_design.analysis.piston_mode`).", ""]
-    md += _scheduled_paragraph(runs)
+    md += _scheduled_paragraph(runs, scheduled)
     return md
 
 
@@ -546,18 +555,27 @@ def _piston_mode_section(runs: _Runner) -> list[str]:
 SCHEDULED_SETTING = (400.0, 0.1)
 
 
-def _scheduled_paragraph(runs: _Runner) -> list[str]:
-    """What holding the mode costs, measured: the scheduled LQG on Case 1 beside the VDC."""
+def _scheduled_run(runs: _Runner) -> tuple:
+    """``(CausalRun or None, why not)``: the scheduled LQG's :data:`SCHEDULED_SETTING` on Case 1."""
     from ..analysis.scheduled import infeasible_feedforward, scheduled_reference
-    from ..sim.metrics import HF_CUTOFF_HZ
 
     case = runs.cases[1]
     why = infeasible_feedforward(runs.plant, case)
     if why:
-        return [f"The scheduled LQG (`causal --schedule`) is not run: {why}.", ""]
+        return None, why
     runs.say("  scheduled LQG on case 1 ...")
     rho, q_v = SCHEDULED_SETTING
-    r = scheduled_reference(runs.plant, case, (rho,), (q_v,), sensors=runs.profile, seed=NOISE_SEED).runs[0]
+    return scheduled_reference(runs.plant, case, (rho,), (q_v,), sensors=runs.profile, seed=NOISE_SEED).runs[0], ""
+
+
+def _scheduled_paragraph(runs: _Runner, scheduled: tuple) -> list[str]:
+    """What holding the mode costs, measured: the scheduled LQG on Case 1 beside the VDC."""
+    from ..sim.metrics import HF_CUTOFF_HZ
+
+    r, why = scheduled
+    rho, q_v = SCHEDULED_SETTING
+    if r is None:
+        return [f"The scheduled LQG (`causal --schedule`) is not run: {why}.", ""]
     if r.rms_m is None:
         return ["The scheduled LQG (`causal --schedule`) diverged on Case 1.", ""]
     v = runs.row("vdc", 1)
