@@ -50,7 +50,7 @@ def test_the_table_holds_the_band_where_the_mode_grows():
 
 def test_it_holds_the_burst_after_a_reversal_that_the_lq_does_not():
     # Case 1's first 0.8 s hold two reversals in its window (0.25 s, 0.75 s). Typical sensors,
-    # the same weights. Measured: the scheduled LQG 0.24 um, the LQ 2.77 um.
+    # the same weights. Measured: the scheduled LQG 0.17 um, the LQ 2.77 um.
     plant = builtin_plant()
     case = get_case(1).truncated(0.8)
     lq = causal.causal_reference(plant, case, (1600.0,), (0.1,), sensors="typical", seed=0)
