@@ -65,8 +65,8 @@ def test_report_quick(tmp_path):
     assert md.count("a mode grows for piston speeds") == 2  # nominal and Case 5 true plant
     # ... and the scheduled LQG's run on Case 1 beside the VDC's figure from the table
     vdc1 = next(row for row in rows if row["controller"] == "vdc" and row["case"] == "1" and row["sensors"] == "typical")
-    m = re.search(r"holds the burst on Case 1 \(typical sensors\): ([0-9.e+-]+) um RMS, against the VDC's "
-                  r"([0-9.e+-]+) um\. It pays in voltage at the mode's frequency: ([0-9.e+-]+) V RMS increments", md)
+    m = re.search(r"reaches on Case 1 \(typical sensors\) ([0-9.e+-]+) um RMS, against the VDC's "
+                  r"([0-9.e+-]+) um\. Its command: ([0-9.e+-]+) V RMS increments", md)
     assert m and m.group(2) == f"{float(vdc1['rms_error_m']) * 1e6:.3g}" and float(m.group(1)) > 0
     # the same run beside the LQ's table: the VDC's error as a multiple of it
     m2 = re.search(r"it reaches ([0-9.e+-]+) um on Case 1, rated [a-z]+: the VDC's error is ([0-9.e+-]+) times", md)

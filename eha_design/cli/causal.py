@@ -117,8 +117,9 @@ def _run(args: argparse.Namespace) -> int:
             print(f"eha-design: warning: {why}", file=sys.stderr)
     run = simulate_closed_loop(ctrl, plant, case, gains.vector(ctrl.gain_names), seed=args.noise_seed, jit=None)
     m = compute_metrics(run, case, args.controller, case.true_plant(plant))
+    kind = "scheduled LQG" if args.schedule else "LQ" if args.horizon == 0 else f"MPC N={args.horizon}"
     print(f"case {case.number}, {case.duration:g} s, window from {case.window_start:g} s; plant "
-          f"{plant.source}; {'scheduled LQG' if args.schedule else 'LQ'} load model: {args.load_model}; sweep rho {_csv(rhos)} x q_v {_csv(q_vs)}; "
+          f"{plant.source}; {kind} load model: {args.load_model}; sweep rho {_csv(rhos)} x q_v {_csv(q_vs)}; "
           f"sensors: controller {profile.name}, reference {ref_sensors.name}")
     print(f"  {'rho':>8s} {'q_v':>6s} {'RMS [um]':>10s} {'at u_max':>9s} {'RMS du [V]':>11s} {'RMS i [A]':>10s}"
           f" {'hf [V]':>7s} {'max|i| [A]':>11s} {'max|P| [MPa]':>13s}  status")
@@ -139,7 +140,6 @@ def _run(args: argparse.Namespace) -> int:
     else:
         ref = causal_reference(plant, case, rhos, q_vs, args.load_model, args.horizon, progress=progress,
                                sensors=ref_sensors, seed=args.noise_seed)
-    kind = "scheduled LQG" if args.schedule else "LQ" if args.horizon == 0 else f"MPC N={args.horizon}"
     print(f"\n{'':36s}{'RMS error [um]':>16s}{'RMS du [V]':>12s}{'RMS i [A]':>11s}")
 
     def row(name: str, rms, du, i) -> str:
@@ -150,7 +150,7 @@ def _run(args: argparse.Namespace) -> int:
     best = ref.best
     if best is not None:
         print(row(f"{kind} reference ({args.load_model})", best.rms_m, best.du_rms_V, best.i_rms_A))
-        advice = "" if args.schedule else "; try larger --rho"  # the scheduled one chatters at every rho
+        advice = "" if args.schedule else "; try larger --rho"  # the scheduled one chatters at the largest
         which = ("best setting rated ok" if ref.deployable else
                  f"no setting rated ok (each saturates, chatters or oscillates{advice}); the least error")
         print(f"{which}: rho = {best.rho:g}, q_v = {best.q_v:g}; at the bus limit in "

@@ -581,8 +581,8 @@ def _scheduled_paragraph(runs: _Runner, scheduled: tuple) -> list[str]:
     v = runs.row("vdc", 1)
     return [f"A tracker that knows where the mode grows, the scheduled LQG (`eha-design causal --schedule`: "
             f"the LQ gain scheduled on the piston speed, an extended Kalman filter; rho {rho:g}, q_v {q_v:g}), "
-            f"holds the burst on Case 1 ({runs.profile.name} sensors): {r.rms_m * 1e6:.3g} um RMS, against the "
-            f"VDC's {v['rms_error_m'] * 1e6:.3g} um. It pays in voltage at the mode's frequency: "
+            f"reaches on Case 1 ({runs.profile.name} sensors) {r.rms_m * 1e6:.3g} um RMS, against the "
+            f"VDC's {v['rms_error_m'] * 1e6:.3g} um. Its command: "
             f"{r.du_rms_V:.3g} V RMS increments and {r.hf_rms_V:.3g} V above {HF_CUTOFF_HZ:g} Hz (the VDC: "
             f"{v['du_rms_V']:.3g} V and {v['hf_rms_V']:.3g} V), rated {r.status}. Holding the mode small "
             f"takes a command at its frequency that follows the filter's estimate of it; a filter that "
