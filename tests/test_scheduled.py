@@ -54,7 +54,10 @@ def test_it_holds_the_burst_after_a_reversal_that_the_lq_does_not():
     plant = builtin_plant()
     case = get_case(1).truncated(0.8)
     lq = causal.causal_reference(plant, case, (1600.0,), (0.1,), sensors="typical", seed=0)
-    lqg = scheduled.scheduled_reference(plant, case, (1600.0,), (0.1,), sensors="typical", seed=0)
+    # (the scheduled share alone: on this short window its run is rated chattering, 16.9 V above
+    # 250 Hz, so the sweep's best rated ok would be the unscheduled one's)
+    lqg = scheduled.scheduled_reference(plant, case, (1600.0,), (0.1,), sensors="typical", seed=0,
+                                        blends=(scheduled.BLEND,))
     assert lq.best.rms_m > 2e-6
     assert lqg.best.rms_m < 1e-6
     # its filter estimates the velocity it is not given
@@ -81,3 +84,21 @@ def test_not_with_the_mpc(tmp_path, capsys):
     rc = main(["causal", "--case", "1", "--duration", "0.05", "--schedule", "--horizon", "5", "--out", str(out)])
     err = capsys.readouterr().err
     assert rc == 2 and "--schedule" in err and len(err.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_the_sweep_over_the_share_picks_what_the_case_needs():
+    # Case 2's step decelerates through the growing band for ~100 ms (0.35-0.45 s): holding the
+    # mode that long chatters, and the unscheduled share wins. Measured on this piece: blend 0
+    # 0.32 um rated ok, blend 0.5 chattering.
+    plant = builtin_plant()
+    case = get_case(2).truncated(0.5)
+    ref = scheduled.scheduled_reference(plant, case, (409600.0,), (0.1,), sensors="typical", seed=0)
+    assert [r.variant for r in ref.runs] == ["blend 0", "blend 0.5"]
+    held, free = ref.runs[1], ref.runs[0]
+    assert free.status == "ok" and held.status != "ok"
+    assert ref.deployable and ref.best == free and ref.best.rms_m < held.rms_m
+    # the one share asked for is the only one run
+    one = scheduled.scheduled_reference(plant, case, (409600.0,), (0.1,), sensors="typical", seed=0, blends=(0.5,))
+    assert len(one.runs) == 1 and one.runs[0] == held
+    with pytest.raises(CaseError, match="blend"):
+        scheduled.scheduled_design(plant, TS, 400.0, 0.1, blend=1.5)

@@ -366,6 +366,8 @@ class CausalRun:
     du_rms_V: float | None = None
     i_rms_A: float | None = None
     hf_rms_V: float | None = None
+    # what else tells the setting apart (the scheduled LQG's share of its scheduled gain); "" for the LQ
+    variant: str = ""
 
 
 @dataclass(frozen=True)

@@ -42,15 +42,17 @@ never, every run rated ok (the LQ of ``causal``, rho 1600: 2.83 um, 14.6 V, 13.2
 13.6 V (chattering, just); ideal sensors 0.062 um. Holding the mode costs voltage at its
 frequency, ~670 V per um (``piston-mode``), against the estimate's error: what lets the filter
 keep that small is a model it can trust (:data:`PROCESS_STD`). Case 2 (a step) is another
-matter: the piston decelerates through the band for ~100 ms and the reference chatters there
-(0.92 um, 13 V).
+matter: the piston decelerates through the band for ~100 ms, and holding the mode that long
+chatters (0.92 um, 13 V); there the sweep's unscheduled share wins (:data:`BLENDS`: 0.33 um,
+0.17 V RMS increments, rated ok, against the LQ's 0.42 um).
 """
 
 from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from functools import partial
 
 import casadi as ca
 import numpy as np
@@ -70,7 +72,8 @@ from ..sim.cases import CASE3_LOAD_CUTOFF_HZ
 #: 3-100 mm/s).
 STICK_POINTS = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5)
 STRIBECK_POINTS = (0.3, 0.4, 0.5, 0.6, 0.8, 1.0, 1.3, 1.6, 2.0, 2.5, 3.0, 4.0, 6.0, 10.0)
-#: Share of the scheduled gain; the rest is the gain at 0.1 m/s. Measured on Case 1 (typical,
+#: Share of the scheduled gain; the rest is the gain at 0.1 m/s (the report's one setting; the
+#: sweep tries :data:`BLENDS`). Measured on Case 1 (typical,
 #: rho 400, q_v 0.1, seed 0; with :data:`INCREMENT_WEIGHT`): the scheduled gain alone 0.23 um at
 #: 5.7 V RMS increments, 15.8 V above 250 Hz (chattering); half of it 0.11 um, 3.0 V, 10.4 V (ok).
 #: (With the filter of Case 3's load size, a third of it did not hold the mode: 3.6 um.)
@@ -79,6 +82,11 @@ BLEND = 0.5
 #: 0.065 um at 3.8 V RMS increments; 3e3 0.076 um, 3.4 V; 1e4 0.11 um, 3.0 V; 3e4 0.41 um,
 #: 5.7 V (chattering: the mode is held late).
 INCREMENT_WEIGHT = 1e4
+#: The shares the sweep tries. Holding the mode pays where the piston crosses the growing band
+#: quickly (Case 1: 0.11 um at 0.5, 2.83 um at 0); where it decelerates through the band for
+#: ~100 ms (Case 2's step), holding it chatters and not scheduling is better (Case 2, rho 400:
+#: 0.42 um rated ok at 0, 0.92 um chattering at 0.5).
+BLENDS = (0.0, BLEND)
 #: Order of the estimated state: the plant's five, the load and its rate.
 N_STATE = 7
 #: Scale of each state in the filter's covariance (um, mm/s, kPa, rad/s, A, kN, kN/s).
@@ -189,14 +197,17 @@ def lq_at_speed(plant: PlantParams, Ts: float, rho: float, q_v: float, v: float,
 
 
 def scheduled_design(plant: PlantParams, Ts: float, rho: float, q_v: float = 0.0,
-                     load_model: str = "spectrum") -> ScheduledDesign:
-    """The gain table of one setting (see the module docstring)."""
+                     load_model: str = "spectrum", blend: float = BLEND) -> ScheduledDesign:
+    """The gain table of one setting (see the module docstring); ``blend``: the share of the
+    scheduled gain (:data:`BLEND`)."""
+    if not (math.isfinite(blend) and 0.0 <= blend <= 1.0):
+        raise CaseError(f"blend = {blend!r} must be in [0, 1]")
     speeds = speed_grid(plant)
     fixed = lq_at_speed(plant, Ts, rho, q_v, V_OP, load_model)[0]
     rows, radii, opens = [], [], []
     for v in speeds:
         K, radius, open_radius = lq_at_speed(plant, Ts, rho, q_v, float(v), load_model)
-        rows.append((1.0 - BLEND) * fixed + BLEND * K)
+        rows.append((1.0 - blend) * fixed + blend * K)
         radii.append(radius)
         opens.append(open_radius)
     return ScheduledDesign(float(rho), float(q_v), load_model, speeds, np.array(rows), max(radii), max(opens))
@@ -363,15 +374,30 @@ def infeasible_feedforward(plant: PlantParams, case) -> str:
 
 
 def scheduled_reference(plant: PlantParams, case, rhos, q_vs, load_model: str = "spectrum", progress=None,
-                        sensors=None, seed: int = 0):
+                        sensors=None, seed: int = 0, blends=BLENDS):
     """:func:`eha_design.analysis.causal.causal_reference` with the scheduled LQG of each setting
-    in place of the LQ: the same sweep, rating and best; its filter sized on the case's load."""
-    from .causal import causal_reference
+    in place of the LQ, over ``rhos x q_vs x blends`` (each run's ``variant`` names its blend): the
+    same rating, and the best of all (rated ok first); its filter sized on the case's load."""
+    from .causal import CausalReference, causal_reference
 
     load_rms = float(np.sqrt(np.mean(np.square(case.F_load))))
 
     def controller_of(design: ScheduledDesign, Ts: float, profile) -> SampledController:
         return scheduled_controller(design, Ts, profile, load_rms)
 
-    return causal_reference(plant, case, rhos, q_vs, load_model, 0, progress=progress, sensors=sensors, seed=seed,
-                            designer=scheduled_design, controller_of=controller_of)
+    refs, runs = [], []
+    for b in blends:
+        label = f"blend {b:g}"
+        said = None if progress is None else (lambda r, label=label: progress(replace(r, variant=label)))
+        ref = causal_reference(plant, case, rhos, q_vs, load_model, 0, progress=said, sensors=sensors, seed=seed,
+                               designer=partial(scheduled_design, blend=float(b)), controller_of=controller_of)
+        runs += [replace(r, variant=label) for r in ref.runs]
+        refs.append((ref, label))
+    found = [(ref, label) for ref, label in refs if ref.best is not None]
+    pool = [x for x in found if x[0].deployable] or found
+    if not pool:
+        return CausalReference(case.number, load_model, 0, tuple(runs), None, None,
+                               sum(ref.wall_s for ref, _ in refs), deployable=False)
+    ref, label = min(pool, key=lambda x: x[0].best.rms_m)
+    return CausalReference(case.number, load_model, 0, tuple(runs), replace(ref.best, variant=label), ref.trajectory,
+                           sum(r.wall_s for r, _ in refs), deployable=ref.deployable)

@@ -62,9 +62,10 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--schedule", action="store_true",
                    help="the scheduled LQG in place of the LQ: the same cost with the gain scheduled on the piston "
                    "speed (it sees where the friction's falling branch makes the piston mode grow) and an extended "
-                   "Kalman filter for what the sensors do not give (eha_design.analysis.scheduled; case 1, typical: "
-                   "0.11 um at 3 V RMS increments, rated ok; its feedforward must be feasible, which case 4's is "
-                   "not; the first run compiles for ~10 s; not with --horizon)")
+                   "Kalman filter for what the sensors do not give, the share of the scheduled gain swept too, 0 and "
+                   "0.5 (eha_design.analysis.scheduled; case 1, typical: 0.11 um at 3 V RMS increments, rated ok; "
+                   "its feedforward must be feasible, which case 4's is not; the first run compiles for ~10 s; "
+                   "not with --horizon)")
     p.add_argument("--out", type=Path, default=None, help="folder for causal.json, trajectory.csv, figures")
     from .common import add_cache_argument, add_reproducible_argument
 
@@ -130,7 +131,8 @@ def _run(args: argparse.Namespace) -> int:
                   else f"{'':30s}")
         peaks = (f"{r.peak_current_A:11.1f} {r.peak_pressure_Pa / 1e6:13.3f}" if r.peak_current_A is not None
                  else f"{'':25s}")
-        print(f"  {r.rho:8g} {r.q_v:6g} {_um(r.rms_m)} {lim} {effort} {peaks}  {r.status}", flush=True)
+        variant = f" ({r.variant})" if r.variant else ""
+        print(f"  {r.rho:8g} {r.q_v:6g} {_um(r.rms_m)} {lim} {effort} {peaks}  {r.status}{variant}", flush=True)
 
     if args.schedule:
         from ..analysis.scheduled import scheduled_reference
@@ -153,12 +155,14 @@ def _run(args: argparse.Namespace) -> int:
         advice = "" if args.schedule else "; try larger --rho"  # the scheduled one chatters at the largest
         which = ("best setting rated ok" if ref.deployable else
                  f"no setting rated ok (each saturates, chatters or oscillates{advice}); the least error")
-        print(f"{which}: rho = {best.rho:g}, q_v = {best.q_v:g}; at the bus limit in "
+        print(f"{which}: rho = {best.rho:g}, q_v = {best.q_v:g}{', ' + best.variant if best.variant else ''}; "
+              f"at the bus limit in "
               f"{100 * best.at_limit_fraction:.1f} % of the window ({best.status}); sweep {ref.wall_s:.1f} s")
     matched = ref.within_current(m.i_rms_A) if m.i_rms_A is not None else None
     if m.i_rms_A is not None:
         print(f"within {label}'s RMS current ({m.i_rms_A:.1f} A): " + (
-            f"rho = {matched.rho:g}, q_v = {matched.q_v:g}, {matched.rms_m * 1e6:.4g} um at {matched.i_rms_A:.1f} A"
+            f"rho = {matched.rho:g}, q_v = {matched.q_v:g}{', ' + matched.variant if matched.variant else ''}, "
+            f"{matched.rms_m * 1e6:.4g} um at {matched.i_rms_A:.1f} A"
             if matched is not None else
             "no setting rated ok draws that little" + (f" (the least: {ref.least_current:.1f} A)"
                                                        if ref.least_current is not None else "")))

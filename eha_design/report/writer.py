@@ -557,7 +557,7 @@ SCHEDULED_SETTING = (400.0, 0.1)
 
 def _scheduled_run(runs: _Runner) -> tuple:
     """``(CausalRun or None, why not)``: the scheduled LQG's :data:`SCHEDULED_SETTING` on Case 1."""
-    from ..analysis.scheduled import infeasible_feedforward, scheduled_reference
+    from ..analysis.scheduled import BLEND, infeasible_feedforward, scheduled_reference
 
     case = runs.cases[1]
     why = infeasible_feedforward(runs.plant, case)
@@ -565,7 +565,8 @@ def _scheduled_run(runs: _Runner) -> tuple:
         return None, why
     runs.say("  scheduled LQG on case 1 ...")
     rho, q_v = SCHEDULED_SETTING
-    return scheduled_reference(runs.plant, case, (rho,), (q_v,), sensors=runs.profile, seed=NOISE_SEED).runs[0], ""
+    return scheduled_reference(runs.plant, case, (rho,), (q_v,), sensors=runs.profile, seed=NOISE_SEED,
+                               blends=(BLEND,)).runs[0], ""
 
 
 def _scheduled_paragraph(runs: _Runner, scheduled: tuple) -> list[str]:
