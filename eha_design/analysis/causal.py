@@ -173,20 +173,33 @@ def check_sweep(rhos: Sequence[float], q_vs: Sequence[float], load_model: str, h
         _check_horizon(horizon)
 
 
+def lq_model(plant: PlantParams, Ts: float, load_model: str = "spectrum",
+             v: float = V_OP) -> tuple[np.ndarray, np.ndarray]:
+    """``(Ad, Bd)``: the plant linearised with the piston at speed ``v``
+    (:func:`~eha_design.controllers._common.design_operating_point`), augmented with the load
+    model's states, the voltage held over a sample (zero-order hold at ``Ts``)."""
+    A_F = load_exosystem(load_model)
+    x_op, u_op = design_operating_point(plant, v)
+    A, B, E = linearize_plant(plant, x_op, u_op)
+    Ac = np.block([[A, E @ np.array([[1.0, 0.0]])], [np.zeros((2, 5)), A_F]])
+    Bc = np.vstack([B, np.zeros((2, 1))])
+    return zoh(Ac, Bc, Ts)
+
+
+def lq_weights(plant: PlantParams, rho: float, q_v: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(Q, R)`` of the cost of the module docstring, on the augmented state and the voltage."""
+    _check_weights(rho, q_v)
+    Q = np.diag([POSITION_UNIT ** -2, q_v * VELOCITY_UNIT ** -2, 0, 0, 0, 0, 0])
+    return Q, np.array([[rho / plant.u_max ** 2]])
+
+
 def lq_design(plant: PlantParams, Ts: float, rho: float, q_v: float = 0.0,
               load_model: str = "spectrum") -> LQDesign:
     """The LQ gain of one setting (see the module docstring)."""
     from scipy import linalg
 
-    _check_weights(rho, q_v)
-    A_F = load_exosystem(load_model)
-    x_op, u_op = design_operating_point(plant, V_OP)
-    A, B, E = linearize_plant(plant, x_op, u_op)
-    Ac = np.block([[A, E @ np.array([[1.0, 0.0]])], [np.zeros((2, 5)), A_F]])
-    Bc = np.vstack([B, np.zeros((2, 1))])
-    Ad, Bd = zoh(Ac, Bc, Ts)  # the voltage held over a sample
-    Q = np.diag([POSITION_UNIT ** -2, q_v * VELOCITY_UNIT ** -2, 0, 0, 0, 0, 0])
-    R = np.array([[rho / plant.u_max ** 2]])
+    Q, R = lq_weights(plant, rho, q_v)
+    Ad, Bd = lq_model(plant, Ts, load_model)
     S = linalg.solve_discrete_are(Ad, Bd, Q, R)
     K = np.linalg.solve(R + Bd.T @ S @ Bd, Bd.T @ S @ Ad)
     radius = float(np.max(np.abs(np.linalg.eigvals(Ad - Bd @ K))))

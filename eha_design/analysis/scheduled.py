@@ -58,10 +58,9 @@ import casadi as ca
 import numpy as np
 
 from ..controllers.base import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
-from ..controllers._common import design_operating_point
 from ..controllers.estimator import OBSERVED_LOG  # its velocity estimate, logged as the observer's is
 from ..controllers.pid import V_OP
-from ..numeric.functions import flat_feedforward_function, linearize_plant, zoh
+from ..numeric.functions import flat_feedforward_function
 from ..plant.params import PARAMETER_NAMES, PlantParams
 from ..errors import CaseError
 from ..sim.cases import CASE3_LOAD_CUTOFF_HZ
@@ -173,19 +172,10 @@ def lq_at_speed(plant: PlantParams, Ts: float, rho: float, q_v: float, v: float,
     :func:`eha_design.analysis.causal.lq_design`'s."""
     from scipy import linalg
 
-    from .causal import POSITION_UNIT, VELOCITY_UNIT, _check_weights, load_exosystem
+    from .causal import lq_model, lq_weights
 
-    _check_weights(rho, q_v)
-    x_op, u_op = design_operating_point(plant, V_OP)
-    x_op = x_op.copy()
-    x_op[1] = v
-    A_F = load_exosystem(load_model)
-    A, B, E = linearize_plant(plant, x_op, u_op)
-    Ac = np.block([[A, E @ np.array([[1.0, 0.0]])], [np.zeros((2, 5)), A_F]])
-    Bc = np.vstack([B, np.zeros((2, 1))])
-    Ad, Bd = zoh(Ac, Bc, Ts)
-    Q = np.diag([POSITION_UNIT ** -2, q_v * VELOCITY_UNIT ** -2, 0, 0, 0, 0, 0])
-    R = np.array([[rho / plant.u_max ** 2]])
+    Q, R = lq_weights(plant, rho, q_v)
+    Ad, Bd = lq_model(plant, Ts, load_model, v)
     open_radius = float(np.max(np.abs(np.linalg.eigvals(Ad))))
     if r_du > 0:
         K, radius = _increment_lq(Ad, Bd, Q, R, r_du / plant.u_max ** 2)
