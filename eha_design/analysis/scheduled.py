@@ -225,7 +225,7 @@ def _reading_variances(profile) -> tuple[list[int], np.ndarray]:
         if not s.measured:
             continue
         idx.append(k)
-        var.append(max(s.noise ** 2 + s.quantum ** 2 / 12.0, READING_FLOOR[name]))
+        var.append(max(s.variance, READING_FLOOR[name]))
     return idx, np.array(var)
 
 

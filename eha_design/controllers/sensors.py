@@ -90,6 +90,12 @@ class SignalSensor:
     def ideal(self) -> bool:
         return self.measured and not (self.quantum or self.noise or self.bias or self.lowpass_hz)
 
+    @property
+    def variance(self) -> float:
+        """The variance of the reading's error: the noise's, and the quantiser's as a uniform
+        error one step wide (``q^2 / 12``, the tuner's model of it); 0 for an exact reading."""
+        return self.noise**2 + self.quantum**2 / 12
+
 
 @dataclass(frozen=True)
 class SensorProfile:

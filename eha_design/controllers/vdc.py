@@ -226,8 +226,7 @@ def balance_noise(plant: PlantParams, sensors, design: str | None = None,
     y, u = ca.SX.sym("y", len(MEASUREMENT_NAMES)), ca.SX.sym("u")
     jac = ca.Function("J", [y, u], [ca.jacobian(fns["balance"](y, u, q), y)])
     J = np.asarray(jac(np.zeros(len(MEASUREMENT_NAMES)), 0.0))
-    var = np.array([prof.signals[n].noise**2 + prof.signals[n].quantum**2 / 12 if prof.signals[n].measured else 0.0
-                    for n in MEASUREMENT_NAMES])
+    var = np.array([prof.signals[n].variance if prof.signals[n].measured else 0.0 for n in MEASUREMENT_NAMES])
     nu2 = (J**2) @ var
     coef = np.asarray(fns["rate"](np.zeros(len(MEASUREMENT_NAMES)), q, fns["theta"](q))).ravel()
     for k, flow in enumerate(fns["names"]["subsystem_flows"]):
