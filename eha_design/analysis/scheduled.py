@@ -281,25 +281,28 @@ def _build_step(Ts: float, profile, load_model: str, speeds: np.ndarray,
     IKH = ca.DM.eye(nz) - ca.mtimes(L, Hs)
     Pf = ca.mtimes([IKH, Pp, IKH.T]) + ca.mtimes([L, Rs, L.T])  # Joseph form: stays symmetric PSD
 
-    # --- the command, for the sample at which it acts ---------------------------------------------
+    # --- the filter's prediction to the next sample, and the command for the sample at which it acts
     plant_step = plant_sample_function(Ts)
     AFd = ca.DM(linalg.expm(load_exosystem(load_model) * Ts))
-    x_act, F_act = z[:5], z[5:7]
-    for k in range(d):  # through the commands in flight, oldest first
-        x_act = plant_step(x_act, flight[k], F_act[0], q)
-        F_act = ca.mtimes(AFd, F_act)
+    xs, us, Fs = ca.SX.sym("xs", 5), ca.SX.sym("us"), ca.SX.sym("Fs")
+    xn = plant_step(xs, us, Fs, q)
+    lin = ca.Function("ekf_prediction", [xs, us, Fs, q], [xn, ca.jacobian(xn, xs), ca.jacobian(xn, Fs)])
+    F_next = ca.mtimes(AFd, z[5:7])
+    if d:  # the prediction is the first step through the commands in flight (oldest first)
+        x_next, A, E = lin(z[:5], flight[0], z[5], q)
+        x_act, F_act = x_next, F_next
+        for k in range(1, d):
+            x_act = plant_step(x_act, flight[k], F_act[0], q)
+            F_act = ca.mtimes(AFd, F_act)
+    else:
+        x_act, F_act = z[:5], z[5:7]
     x_d, u_d = flat_feedforward_function()(_taylor_ahead(r, d * Ts), q)
     K = _interpolated_gain(x_act[1], g, speeds)
     s = ca.vertcat(x_act - x_d, F_act, du_prev)
     du = du_prev - ca.dot(K, s)
     u = drive_command_function(Ts)(u_d + du, x_act, q)
-
-    # --- the filter's prediction to the next sample -------------------------------------------
-    u_now = flight[0] if d else u
-    xs, us, Fs = ca.SX.sym("xs", 5), ca.SX.sym("us"), ca.SX.sym("Fs")
-    xn = plant_step(xs, us, Fs, q)
-    lin = ca.Function("ekf_prediction", [xs, us, Fs, q], [xn, ca.jacobian(xn, xs), ca.jacobian(xn, Fs)])
-    x_next, A, E = lin(z[:5], u_now, z[5], q)
+    if not d:  # without delay the command acts at once
+        x_next, A, E = lin(z[:5], u, z[5], q)
     Fd = ca.vertcat(ca.horzcat(A, E, ca.DM.zeros(5, 1)), ca.horzcat(ca.DM.zeros(2, 5), AFd))
     Fs_ = ca.mtimes([ca.DM(Tz), Fd, ca.DM(np.linalg.inv(Tz))])
     load = max(float(load_rms), LOAD_FLOOR_N)
@@ -308,7 +311,7 @@ def _build_step(Ts: float, profile, load_model: str, speeds: np.ndarray,
     Pn = ca.mtimes([Fs_, Pf, Fs_.T]) + Qs
     Pn = (Pn + Pn.T) / 2
     flight_next = ca.vertcat(*[flight[k] for k in range(1, d)], u)  # oldest dropped, this one in
-    c_next = ca.vertcat(x_next, ca.mtimes(AFd, z[5:7]), ca.vec(Pn), flight_next, du)
+    c_next = ca.vertcat(x_next, F_next, ca.vec(Pn), flight_next, du)
     step = ca.Function("lqg_step", [c, y, r, g, q], [u, c_next, ca.vertcat(u_d + du, z[1])],
                        ["c", "y", "r", "g", "q"], ["u", "c_next", "log"])
     return step, nc
@@ -323,7 +326,7 @@ def scheduled_controller(design: ScheduledDesign, Ts: float, profile, load_rms: 
         raise CaseError(f"load_rms = {load_rms!r} must be a finite number >= 0 [N]")
     step, nc = _scheduled_step(float(Ts), profile, design.load_model, tuple(float(v) for v in design.speeds),
                                float(load_rms))
-    nz, d = N_STATE, int(profile.delay)
+    d = int(profile.delay)
     P0 = (np.diag(STATE_SCALE) @ np.diag(INITIAL_STD ** 2) @ np.diag(STATE_SCALE)).ravel(order="F")
 
     def initial_state(q_, g_, y0, r0) -> np.ndarray:
