@@ -114,8 +114,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
         md += _gains_section(gains, profile, plant)
         _write_csv(tmp / "comparison.csv", runs.rows + runs.ideal_rows + runs.robust_rows)
         md += _comparison_section(runs)
-        refs = _causal_refs(runs)
-        scheduled = _scheduled_run(runs)
+        refs, scheduled = _causal_refs(runs)
         md += _causal_section(runs, refs, scheduled)
         md += _effort_matched_section(runs, refs, tmp)
         md += _piston_mode_section(runs, scheduled)
@@ -400,9 +399,10 @@ def _comparison_section(runs: _Runner) -> list[str]:
 CAUSAL_CASES = (1, 2, 3, 4, 5)
 
 
-def _causal_refs(runs: _Runner) -> dict:
-    """The causal LQ references: ``{(case, load model): CausalReference}``, Case 3 with each
-    load model, the other cases with the spectrum one (they have no load)."""
+def _causal_refs(runs: _Runner) -> tuple[dict, tuple]:
+    """The causal LQ references, ``{(case, load model): CausalReference}``, Case 3 with each
+    load model, the other cases with the spectrum one (they have no load); and the scheduled
+    LQG's run on Case 1 (:func:`_scheduled_run`), in the same two processes."""
     from ..analysis.causal import LOAD_MODELS, causal_reference
 
     from ..io import shared
@@ -413,9 +413,12 @@ def _causal_refs(runs: _Runner) -> dict:
         runs.say(f"case {cnum}: causal LQ reference, load model {lm} ...")
         return causal_reference(runs.plant, runs.cases[cnum], load_model=lm, sensors=runs.profile, seed=NOISE_SEED)
 
-    # the sweeps (2-5 s each) in two processes, weighted by the cases' lengths
+    # the sweeps (2-5 s each) in two processes, weighted by the cases' lengths; the scheduled
+    # LQG's one run weighs its compile (~10 s with an empty cache, ~1 s from it)
     jobs = [(runs.cases[c].duration, lambda c=c, lm=lm: sweep(c, lm)) for c, lm in keys]
-    return dict(zip(keys, shared(jobs)))
+    jobs.append((runs.cases[1].duration, lambda: _scheduled_run(runs)))
+    values = shared(jobs)
+    return dict(zip(keys, values[:-1])), values[-1]
 
 
 def _causal_section(runs: _Runner, refs: dict, scheduled: tuple) -> list[str]:
