@@ -223,7 +223,9 @@ BLEND_WEIGHT = 1e-9
 BAND = DZ_BLEND * math.atanh(1 - 2 * BLEND_WEIGHT)
 
 slopes = st.floats(0.1, 10.0)
-breaks = st.tuples(st.floats(-5.0, 5.0), st.floats(-5.0, 5.0)).filter(lambda t: t[0] < t[1])
+# A dead band with an interior: hypothesis found b_n = 0, b_p = 5e-324, whose midpoint rounds to
+# b_n, so no value lies strictly between them (a band a billionth of a volt wide still has one).
+breaks = st.tuples(st.floats(-5.0, 5.0), st.floats(-5.0, 5.0)).filter(lambda t: t[1] - t[0] >= 1e-9)
 
 
 @FAST
