@@ -73,7 +73,10 @@ def test_gains_file_round_trip(tmp_path):
     assert g == r.gains
     d = json.loads(f.read_text())
     assert d["controller"] == "pid" and d["cases"] == [1] and d["seed"] == 0 and d["plant"] == "li2018"
-    assert "status" in d and "cost" in d and set(d["gains"]) == set(r.gains.values)
+    # every gain but the model observer's, which a file carries only when it has one (not a PID's here)
+    from eha_design.controllers.gains import OBSERVER_GAIN_NAMES
+
+    assert "status" in d and "cost" in d and set(d["gains"]) == set(r.gains.values) - set(OBSERVER_GAIN_NAMES)
 
 
 def test_robust_tuning_continues_from_the_nominal_plant():

@@ -59,6 +59,7 @@ import numpy as np
 
 from ..controllers.base import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
 from ..controllers.estimator import OBSERVED_LOG  # its velocity estimate, logged as the observer's is
+from ..controllers.model_observer import STATE_SCALE as OBSERVER_SCALE, reading_variances, taylor_ahead
 from ..controllers.pid import V_OP
 from ..numeric.functions import flat_feedforward_function
 from ..plant.params import PARAMETER_NAMES, PlantParams
@@ -90,10 +91,10 @@ BLENDS = (0.0, BLEND)
 N_STATE = 7
 #: Scale of each state in the filter's covariance (um, mm/s, kPa, rad/s, A, kN, kN/s).
 STATE_SCALE = np.array([1e6, 1e3, 1e-3, 1.0, 1.0, 1e-3, 1e-3])
-#: Scale of each measured signal (the same units), by name.
-SIGNAL_SCALE = dict(zip(MEASUREMENT_NAMES, (1e6, 1e3, 1e-3, 1.0, 1.0, 1e-3)))
+#: Scale of each measured signal (the same units), by name: the model observer's.
+SIGNAL_SCALE = dict(zip(MEASUREMENT_NAMES, OBSERVER_SCALE))
 #: Variance floor of a reading [SI^2]: an exact one (the ideal profile) keeps the filter regular.
-READING_FLOOR = dict(zip(MEASUREMENT_NAMES, (1e-18, 1e-12, 1.0, 1e-6, 1e-6, 1e-2)))
+READING_FLOOR = (1e-18, 1e-12, 1.0, 1e-6, 1e-6, 1e-2)
 #: The filter's process noise per sample, standard deviations [SI] of the plant's states: what
 #: the exact model leaves (the integration, the friction's linearisation). Small, because the
 #: model is exact: the less the filter trusts it, the more sensor noise reaches the command.
@@ -217,23 +218,6 @@ def _interpolated_gain(v: ca.SX, table: ca.SX, speeds: np.ndarray) -> ca.SX:
     return K
 
 
-def _reading_variances(profile) -> tuple[list[int], np.ndarray]:
-    """The measured signals' indices in ``y`` and their variances (noise and quantisation)."""
-    idx, var = [], []
-    for k, name in enumerate(MEASUREMENT_NAMES):
-        s = profile.signals[name]
-        if not s.measured:
-            continue
-        idx.append(k)
-        var.append(max(s.variance, READING_FLOOR[name]))
-    return idx, np.array(var)
-
-
-def _taylor_ahead(r: ca.SX, h: float) -> ca.SX:
-    """The reference ``(x, dx, ..., d5x)`` ``h`` seconds on, by its Taylor series."""
-    return ca.vertcat(*[sum(r[i] * h ** (i - j) / math.factorial(i - j) for i in range(j, 6)) for j in range(6)])
-
-
 #: The built steps, by (Ts, the profile's fields, load model): a profile is not hashable.
 _STEPS: dict[tuple, tuple[ca.Function, int]] = {}
 
@@ -265,7 +249,7 @@ def _build_step(Ts: float, profile, load_model: str, speeds: np.ndarray,
     du_prev = c[-1]
 
     # --- the filter's update with this sample's readings --------------------------------------
-    idx, var = _reading_variances(profile)
+    idx, var = reading_variances(profile, READING_FLOOR)
     H = np.zeros((len(idx), nz))
     for row, k in enumerate(idx):
         H[row, k] = 1.0  # y's first six entries are the plant's states and the load, in order
@@ -296,7 +280,7 @@ def _build_step(Ts: float, profile, load_model: str, speeds: np.ndarray,
             F_act = ca.mtimes(AFd, F_act)
     else:
         x_act, F_act = z[:5], z[5:7]
-    x_d, u_d = flat_feedforward_function()(_taylor_ahead(r, d * Ts), q)
+    x_d, u_d = flat_feedforward_function()(taylor_ahead(r, d * Ts), q)
     K = _interpolated_gain(x_act[1], g, speeds)
     s = ca.vertcat(x_act - x_d, F_act, du_prev)
     du = du_prev - ca.dot(K, s)

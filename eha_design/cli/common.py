@@ -133,12 +133,15 @@ def write_comparison(out, json_name: str, result: dict, pair, case, plant, title
     return [json_name, "trajectory.csv", *figures]
 
 
-def controller_and_gains(name: str, gains_path, plant, derivatives: str | None, sensors=None):
+def controller_and_gains(name: str, gains_path, plant, derivatives: str | None, sensors=None,
+                         observer: str | None = None):
     """The controller ``name`` and its gains: from ``gains_path`` (checked to be for ``name``)
     or the shipped ones for ``plant``. Gains tuned for one way of forming the VDC's
     derivatives run that way unless ``derivatives`` says otherwise.
 
     ``sensors``: the profile the controller is built for (adds the estimators it needs).
+    ``observer``: ``"model"`` reads the model observer's estimates
+    (:mod:`eha_design.controllers.model_observer`); default: the gains file's ``options.observer``.
 
     Returns ``(controller, gains, options)``, ``options`` the controller options used.
     """
@@ -154,7 +157,16 @@ def controller_and_gains(name: str, gains_path, plant, derivatives: str | None, 
         gains = shipped_gains(name, plant)
     derivatives = derivatives or gains.metadata.get("options", {}).get("derivatives")
     options = {"derivatives": derivatives} if derivatives is not None and name == "vdc" else {}
-    return get_controller(name, sensors=sensors, **options), gains, options
+    observer = observer or gains.metadata.get("options", {}).get("observer")
+    if observer is not None:
+        options["observer"] = observer
+    ctrl = get_controller(name, sensors=sensors, **options)
+    if observer is not None:
+        from ..controllers.model_observer import needs_gain, observer_gain
+
+        if needs_gain(gains.values):  # the gains do not carry one: designed for this plant and these sensors
+            gains = gains.replace(**observer_gain(plant, ctrl.sensors, ctrl.Ts))
+    return ctrl, gains, options
 
 
 def png_bytes(fig) -> bytes:

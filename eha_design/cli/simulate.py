@@ -67,6 +67,10 @@ def add(sub: argparse._SubParsersAction) -> None:
                    "rule for other plants)")
     p.add_argument("--derivatives", choices=("filter", "exact"), default=None,
                    help="VDC: how the required signals' derivatives are formed (ignored by pid, rsmc)")
+    p.add_argument("--observer", choices=("model",), default=None,
+                   help="model: the controller reads the nominal model's estimates of every state, "
+                   "corrected by all the readings (eha_design.controllers.model_observer; default: the "
+                   "gains file's options.observer, else the readings)")
     add_sensor_arguments(p)
     p.add_argument("--integrator", default=None, metavar="NAME",
                    help="the plant's integrator between samples: rk4 (default) or a linearly implicit "
@@ -104,7 +108,7 @@ def _run_open_loop(args: argparse.Namespace) -> int:
 
     if args.controller != "open-loop":
         raise CaseError(f"--controller {args.controller} needs --case N (1-5)")
-    for opt in ("gains", "derivatives", "out"):
+    for opt in ("gains", "derivatives", "observer", "out"):
         if getattr(args, opt) is not None:
             raise CaseError(f"--{opt} needs --case N")
     for flag, given in (("--json", args.json), ("--no-figures", args.no_figures)):
@@ -283,7 +287,7 @@ def _case_files(args: argparse.Namespace, drawer):
         gains = None
         gvec: list[float] = []
     else:
-        ctrl, gains, _ = controller_and_gains(name, args.gains, plant, args.derivatives, profile)
+        ctrl, gains, _ = controller_and_gains(name, args.gains, plant, args.derivatives, profile, args.observer)
         gvec = gains.vector(ctrl.gain_names)
     out = args.out if args.out is not None else Path("out") / f"case{case.number}_{name}"
     check_out_folder(out)

@@ -39,6 +39,9 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--derivatives", choices=("filter", "exact"), default="filter",
                    help="VDC: how the required values' rates are formed (default filter: exact "
                    "derivatives differentiate the sensors' noise and chatter)")
+    p.add_argument("--observer", choices=("model",), default=None,
+                   help="model: the controller reads the nominal model's estimates of every state "
+                   "(eha_design.controllers.model_observer); its gain is designed, not tuned")
     p.add_argument("--tune-filter", action=argparse.BooleanOptionalAction, default=None,
                    help="VDC: also tune the command-filter bandwidth, and the load filter's (omega_fl) when "
                    "the start sets it above 0 (default: "
@@ -100,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
     load_sensors(args.sensors)  # a bad profile is refused before anything is compiled
     cfg = TuningConfig(controller=args.controller, cases=args.cases, robust=args.robust, seed=args.seed,
                        max_iter=args.max_iter, horizon=None if args.horizon == 0 else args.horizon,
-                       short_horizon=args.short_horizon, derivatives=args.derivatives,
+                       short_horizon=args.short_horizon, derivatives=args.derivatives, observer=args.observer,
                        tune_filter=args.tune_filter, tune_adaptation=args.tune_adaptation, jit=not args.no_jit,
                        sensors=args.sensors, noise_seeds=args.noise_seeds, validation_seeds=args.validation_seeds,
                        composite_in_loop=args.composite_in_loop, min_damping=args.min_damping,
@@ -169,6 +172,8 @@ def modes_line(cfg, plant, gains) -> tuple[str, str]:
     profile = load_sensors(cfg.sensors)
     derivatives = gains.metadata.get("options", {}).get("derivatives")
     options = {"derivatives": derivatives} if cfg.controller == "vdc" and derivatives else {}
+    if cfg.observer:
+        options["observer"] = cfg.observer
     try:
         a = closed_loop_modes(get_controller(cfg.controller, sensors=profile, **options), gains, plant, profile)
     except EHAInputError as exc:  # a plant whose stroke the test ramp does not fit

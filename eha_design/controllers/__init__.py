@@ -43,6 +43,12 @@ def get_controller(name: str, sensors: Any = None, **options: Any) -> SampledCon
         of the proof, every state measured exactly (the ``ideal`` profile). A controller with a
         ``fit_velocity`` option (the VDC's composite update) takes ``"encoder"`` when the
         profile does not measure ``v_e``, unless ``options`` say otherwise.
+    observer : {"model"}, optional (in ``options``)
+        ``"model"``: every state the controller reads is the model observer's estimate instead
+        (:mod:`eha_design.controllers.model_observer`); its gain is in the gains
+        (``L_*``, designed for the plant and sensors by
+        :func:`~eha_design.controllers.model_observer.observer_gain` when all 0).
+        ``observer_smooth=True``: its model is the smooth surrogate (the tuner's loop).
 
     Raises
     ------
@@ -51,6 +57,9 @@ def get_controller(name: str, sensors: Any = None, **options: Any) -> SampledCon
     """
     entry = controller_entry(name)
     accepted = entry.option_names
+    observer = options.pop("observer", None)
+    if observer is not None:
+        return _with_observer(entry, name, sensors, observer, options, bool(options.pop("observer_smooth", False)))
     for key in options:
         if key not in accepted:
             raise ControllerError(f"controller {name!r} has no option {key!r} "
@@ -81,6 +90,27 @@ def get_controller(name: str, sensors: Any = None, **options: Any) -> SampledCon
         raise SensorError(f"{profile.origin}: {missing[0]}.measured = false, but controller {name!r} reads "
                           f"{', '.join(missing)} and nothing estimates it (only v_e has an estimator, the "
                           "velocity observer)")
+    return replace(ctrl, sensors=profile, options={**ctrl.options, "sensors": profile.name})
+
+
+def _with_observer(entry: ControllerEntry, name: str, sensors: Any, observer: str, options: dict,
+                   smooth: bool) -> SampledController:
+    """``get_controller`` with ``observer="model"``: the controller of the proof (every state
+    read) behind the model observer (:mod:`eha_design.controllers.model_observer`), which
+    estimates every state from the profile's readings and predicts through the drive's delay."""
+    from dataclasses import replace
+
+    from .model_observer import MODEL, with_model_observer
+    from .sensors import load_sensors
+
+    if observer != MODEL:
+        raise ControllerError(f"observer = {observer!r} is not one of: {MODEL}")
+    for key in options:
+        if key not in entry.option_names:
+            raise ControllerError(f"controller {name!r} has no option {key!r} "
+                                  f"(options: {', '.join(entry.option_names) or 'none'})")
+    profile = load_sensors("ideal" if sensors is None else sensors)
+    ctrl = with_model_observer(entry.factory(**options), profile, smooth)
     return replace(ctrl, sensors=profile, options={**ctrl.options, "sensors": profile.name})
 
 

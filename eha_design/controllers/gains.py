@@ -30,6 +30,7 @@ from typing import Any, Mapping, Sequence
 
 from ..errors import GainsError, parse_input_text, read_input_text
 from ..io import atomic_write_text
+from ..plant.signals import MEASUREMENT_NAMES
 
 #: Optional top-level keys of a gains file and the JSON types they accept.
 METADATA_KEYS: dict[str, tuple[type, ...]] = {
@@ -45,6 +46,10 @@ _REQUIRED_KEYS = ("controller", "gains")
 #: Gains of the estimators any controller may be wrapped with (:mod:`eha_design.controllers.estimator`),
 #: name -> (default, unit): every controller's gains file may give them, none must.
 ESTIMATOR_GAINS: dict[str, tuple[float, str]] = {"omega_v": (1000.0, "rad/s")}
+#: The model observer's gain (:mod:`eha_design.controllers.model_observer`): ``L_<estimate>_<reading>``
+#: for the measured signals, every one in every spec, default 0 (all 0: designed for the plant and
+#: sensors of the run, :func:`~eha_design.controllers.model_observer.observer_gain`), of any sign.
+OBSERVER_GAIN_NAMES: tuple[str, ...] = tuple(f"L_{e}_{m}" for e in MEASUREMENT_NAMES for m in MEASUREMENT_NAMES)
 _RULES = ("pos", "nonneg", "real")
 
 
@@ -93,8 +98,11 @@ class GainSpec:
         # Every controller may be wrapped with the estimators, so every spec has their gains,
         # with defaults: no gains file has to name them.
         names += tuple(n for n in ESTIMATOR_GAINS if n not in names)
+        names += tuple(n for n in OBSERVER_GAIN_NAMES if n not in names)
         object.__setattr__(self, "units", {**{n: u for n, (_, u) in ESTIMATOR_GAINS.items()}, **dict(self.units)})
-        object.__setattr__(self, "defaults", {**{n: v for n, (v, _) in ESTIMATOR_GAINS.items()}, **dict(self.defaults)})
+        object.__setattr__(self, "defaults", {**{n: v for n, (v, _) in ESTIMATOR_GAINS.items()},
+                                              **{n: 0.0 for n in OBSERVER_GAIN_NAMES}, **dict(self.defaults)})
+        object.__setattr__(self, "rules", {**{n: "real" for n in OBSERVER_GAIN_NAMES}, **dict(self.rules)})
         for k, rule in self.rules.items():
             if k not in names:
                 raise GainsError(f"GainSpec {self.controller}: rule for unknown gain {k!r}")
@@ -205,7 +213,9 @@ class GainSet:
         for key in self.values:
             if key not in spec.names:
                 raise GainsError(f"{self.origin}: gains.{key} is not a gain of controller "
-                                 f"{self.controller!r} (its gains: {', '.join(spec.names)})")
+                                 f"{self.controller!r} (its gains: "
+                                 f"{', '.join(n for n in spec.names if n not in OBSERVER_GAIN_NAMES)}, and the "
+                                 f"observer's L_<estimate>_<reading>)")
         for key in spec.names:
             if key not in self.values and key not in spec.defaults:
                 raise GainsError(f"{self.origin}: gains.{key} is missing (controller "
@@ -236,10 +246,10 @@ class GainSet:
 
     def vector(self, names: Sequence[str] | None = None) -> list[float]:
         """The values in the order of ``names`` (default: the spec's order without the
-        estimator gains, i.e. the ``g`` of the controller built without estimators; a
+        estimators' and the observer's gains, i.e. the ``g`` of the controller built without estimators; a
         controller's own order is ``controller.gain_names``)."""
         if names is None:
-            names = [n for n in self.spec.names if n not in ESTIMATOR_GAINS]
+            names = [n for n in self.spec.names if n not in ESTIMATOR_GAINS and n not in OBSERVER_GAIN_NAMES]
         missing = [n for n in names if n not in self.values]
         if missing:
             raise GainsError(f"{self.origin}: no gain {missing[0]!r} in this {self.controller} gain set")
@@ -258,7 +268,9 @@ class GainSet:
         out: dict[str, Any] = {"controller": self.controller}
         if "source" in self.metadata:
             out["source"] = self.metadata["source"]
-        out["gains"] = dict(self.values)
+        # the observer's gain only when it has one (all 0: designed when run; no file then lists 36 zeros)
+        no_observer = all(self.values.get(n, 0.0) == 0.0 for n in OBSERVER_GAIN_NAMES)
+        out["gains"] = {k: v for k, v in self.values.items() if not (no_observer and k in OBSERVER_GAIN_NAMES)}
         out.update({k: v for k, v in self.metadata.items() if k != "source"})
         return out
 

@@ -216,3 +216,30 @@ def jit_function(f: ca.Function, flags: tuple[str, ...] | None = None) -> ca.Fun
     from .cache import FLAGS, compiled
 
     return compiled(f, FLAGS if flags is None else tuple(flags))
+
+
+def rk4_step(f: ca.Function, h: float, n_sub: int) -> ca.Function:
+    """``plant_sample(x, u, F_e, p) -> x_next``: ``n_sub`` RK4 steps of size ``h/n_sub``.
+
+    ``f`` has the signature of :func:`plant_function`.
+    """
+    nx = f.size1_in(0)
+    np_ = f.size1_in(3)
+    x = ca.SX.sym("x", nx)
+    u = ca.SX.sym("u")
+    F = ca.SX.sym("F_e")
+    p = ca.SX.sym("p", np_)
+    dt = h / n_sub
+    xk = x
+    for _ in range(n_sub):
+        k1 = f(xk, u, F, p)
+        k2 = f(xk + dt / 2 * k1, u, F, p)
+        k3 = f(xk + dt / 2 * k2, u, F, p)
+        k4 = f(xk + dt * k3, u, F, p)
+        xk = xk + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    # Common subexpressions merged: every stage recomputed the plant's terms in the parameters
+    # alone (the smooth surrogate's exp and log among them). The same operations on the same
+    # operands, so the same numbers (checked bit-equal), in fewer instructions (RK4 x 5:
+    # smooth 2119 -> 1130, exact 1354 -> 1031; the tuner's loop step 3303 -> 2313, its exp
+    # 118 -> 42 and log 80 -> 4).
+    return ca.Function("plant_sample", [x, u, F, p], [ca.cse(xk)], ["x", "u", "F_e", "p"], ["x_next"])

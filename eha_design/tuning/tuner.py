@@ -184,6 +184,10 @@ class TuningConfig:
         The validation always runs the full cases.
     derivatives : str
         VDC's ``derivatives`` option (ignored by the baselines).
+    observer : str or None
+        ``"model"``: the controller reads the model observer's estimates
+        (:mod:`eha_design.controllers.model_observer`), its gain designed for the nominal plant
+        and the sensors and held while the rest is tuned.
     tune_filter : bool or None
         VDC: also tune the command-filter bandwidth ``omega_f`` (``None``: the controller's
         default, :data:`eha_design.tuning.defaults.TUNE_FILTER`).
@@ -253,6 +257,7 @@ class TuningConfig:
     short_horizon: float = 0.0
     horizon: float | None = 0.6
     derivatives: str = "filter"
+    observer: str | None = None
     tune_filter: bool | None = None
     tune_adaptation: bool | None = None
     effort_weight: float = 0.1
@@ -817,7 +822,13 @@ def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | Non
     plants = [plant] + sample_plants(plant, config.robust, config.seed)
     check_cases_feasible(config.cases, plants)
     opts = {"derivatives": config.derivatives} if config.controller == "vdc" else {}
+    if config.observer is not None:
+        from ..controllers.model_observer import needs_gain, observer_gain
+
+        opts["observer"] = config.observer
     ctrl = get_controller(config.controller, sensors=profile, **opts)
+    if config.observer is not None and needs_gain(start.values):
+        start = start.replace(**observer_gain(plant, profile, ctrl.Ts))
     g0 = np.asarray(start.vector(ctrl.gain_names), dtype=float)
     kept = {k: float(g0[k]) for k, n in enumerate(ctrl.gain_names) if held_off(config, n)}
     g0[list(kept)] = 0.0
@@ -830,6 +841,7 @@ def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | Non
     # derivatives the shipped gains were tuned through, to the bit: vdc_step._filters_next);
     # the validation runs ``ctrl``, with both.
     loop_opts = {**({"composite": False} if kept else {}),
+                 **({"observer_smooth": True} if config.observer else {}),  # the loop's plant is the surrogate
                  **({"load_filter": False} if "omega_fl" in ctrl.gain_names
                     and g0[ctrl.gain_names.index("omega_fl")] == 0 else {})}
     loop_ctrl = get_controller(config.controller, sensors=profile, **opts, **loop_opts) if loop_opts else ctrl
@@ -1087,6 +1099,7 @@ def _tune_command(config: TuningConfig, plant: PlantParams) -> str:
     return (f"eha-design tune --controller {config.controller} --cases {','.join(map(str, config.cases))}"
             f" --robust {config.robust} --seed {config.seed} --max-iter {config.max_iter}"
             + (f" --derivatives {config.derivatives}" if config.controller == "vdc" else "")
+            + (f" --observer {config.observer}" if config.observer else "")
             # the VDC's own options are written whatever their defaults, so that the command
             # means the same when a default changes
             + ((" --tune-filter" if config.tune_filter else " --no-tune-filter")
@@ -1119,7 +1132,8 @@ def _gains_metadata(config: TuningConfig, plant: PlantParams, ctrl: SampledContr
         "source": _tune_command(config, plant),
         "cases": list(config.cases), "plant": plant.source, "seed": int(config.seed), "cost": c_mean,
         "status": status,
-        "options": {"derivatives": config.derivatives, "robust": config.robust, "max_iter": config.max_iter,
+        "options": {"derivatives": config.derivatives, **({"observer": config.observer} if config.observer else {}),
+                    "robust": config.robust, "max_iter": config.max_iter,
                     "iterations": total_iter, "cost_start": c0_mean, "sensors": ctrl.sensors.name,
                     "noise_seeds": config.noise_seeds, "increment_weight": config.increment_weight,
                     **({"current_weight": config.current_weight} if config.current_weight else {}),
