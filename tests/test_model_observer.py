@@ -109,3 +109,18 @@ def test_on_a_reversal_it_holds_the_piston_mode_that_the_readings_do_not():
 def test_the_command_line_takes_it_and_refuses_it_without_a_case(capsys):
     assert main(["simulate", "--observer", "model"]) == 2
     assert "--observer needs --case N" in capsys.readouterr().err
+
+
+def test_a_gains_file_that_names_the_observer_runs_with_it():
+    # tests/data/vdc_model_observer_hand.json says options.observer = "model" and carries no gain:
+    # the command line's controller reads the observer, its gain designed for the run's sensors.
+    from pathlib import Path
+
+    from eha_design.cli.common import controller_and_gains
+
+    path = Path(__file__).parent / "data" / "vdc_model_observer_hand.json"
+    plant = builtin_plant()
+    ctrl, gains, options = controller_and_gains("vdc", path, plant, None, load_sensors("typical"))
+    assert options == {"derivatives": "exact", "observer": "model"} and ctrl.options["observer"] == "model"
+    assert set(OBSERVER_GAIN_NAMES) <= set(ctrl.gain_names) and not needs_gain(gains.values)
+    assert gains.values == {**load_gains(path).values, **observer_gain(plant, load_sensors("typical"), TS)}

@@ -575,7 +575,9 @@ def bad_arguments() -> list[Case]:
                         (SIM + ["--csv", "t.csv"], ("--csv",)),
                         (["simulate", "--case", "1", "--controller", "lqr"], ("lqr",)),
                         (["frobnicate"], ("frobnicate",)),
-                        (SIM_VDC + ["--derivatives", "numeric"], ("numeric",))):
+                        (SIM_VDC + ["--derivatives", "numeric"], ("numeric",)),
+                        (SIM_VDC + ["--observer", "kalman"], ("kalman",)),
+                        (["simulate", "--duration", "0.01", "--observer", "model"], ("--observer",))):
         cmd, opt = argv[0], next((a for a in reversed(argv) if a.startswith("--")), "")
         cases.append(Case(c, f"{cmd} {' '.join(argv[-2:])}", argv, words=words,
                           requires=(f"{cmd} {opt}",) if cmd != "frobnicate" and opt else (), quiet=True))

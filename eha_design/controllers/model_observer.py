@@ -57,12 +57,25 @@ DESIGN_SPEED = 0.1
 #: covariance's entries span 23 decades and the Riccati solver loses them.
 STATE_SCALE = np.array([1e6, 1e3, 1e-3, 1.0, 1.0, 1e-3])
 #: Process noise per sample, standard deviations [SI] of ``x_e, v_e, P_e, w_e, i_e`` (what the
-#: exact model leaves) and of the load's random walk [N]. Measured on li2018, VDC in exact mode,
-#: ``typical`` sensors, seed 0 (2026-12-18): ``x 1e-8, v 1e-7, P 10, w i 1e-3`` scaled by 0.1,
-#: 0.03 and 0.01 in turn took Case 2 from 5.2 to 1.6 and 0.6 V RMS increments (Case 1 the
-#: same, 2.5 V); a load walk of 1 N per sample instead of 0.01 let the load cell's 10 N noise
-#: through (Case 1 4.8 V against 2.5 V), and one of 10 N chattered (14 um).
-PROCESS_STD = np.array([1e-8, 1e-7, 10.0, 1e-3, 1e-3, 0.0]) * math.sqrt(1e-3) + np.array([0, 0, 0, 0, 0, 0.01])
+#: exact model leaves) and of the load's random walk [N]. Measured on li2018 (2026-12-18), VDC in
+#: exact mode (the gains of the tuner's exact mode at a30980f, ``k4`` x 0.5, ``k6`` x 0.15), ``typical``
+#: sensors, seed 0, plant samples of ``sample_plants(li2018, 3, 7)``; ``x 1e-8, v 1e-7, P 10, w i 1e-3``
+#: scaled by ``sqrt(f)``:
+#:
+#: ====== ============ ============ ================================= ==================
+#: f      Case 1 [um]  Case 2 [um]  Case 1 on 3 plant samples [um]    Case 2 increments
+#: ====== ============ ============ ================================= ==================
+#: 1e-3   0.054        0.248        8.1, 27.6, 30.0                   0.71 V
+#: 1e-2   0.052        0.249        4.2, 14.3, 15.3                   0.76 V
+#: 1e-1   0.052        0.302        2.3, 7.7, 7.4                     1.33 V
+#: 1      0.098        0.398        9.6 (chattering), 5.2, 2.5 (ch.)  3.92 V
+#: 10     0.184        0.552 (ch.)  31.6 (ch.), 4.0, 4.7 (ch.)        10.3 V
+#: ====== ============ ============ ================================= ==================
+#:
+#: The less it trusts the model, the less a plant off the model biases it and the more sensor
+#: noise reaches the command: 0.1 is the compromise. A load walk of 1 N per sample instead of 0.01
+#: let the load cell's 10 N noise through (Case 1 4.8 V RMS increments against 2.5 V).
+PROCESS_STD = np.r_[np.array([1e-8, 1e-7, 10.0, 1e-3, 1e-3]) * math.sqrt(0.1), 0.01]
 #: Variance floor of a reading [SI^2]: an exact one (the ideal profile) keeps the design regular,
 #: and is taken nearly as it is (the gain's diagonal ~1) when the floor is far below the process noise.
 READING_FLOOR = (1e-2 * PROCESS_STD) ** 2
