@@ -58,12 +58,13 @@ def get_controller(name: str, sensors: Any = None, **options: Any) -> SampledCon
     entry = controller_entry(name)
     accepted = entry.option_names
     observer = options.pop("observer", None)
-    if observer is not None:
-        return _with_observer(entry, name, sensors, observer, options, bool(options.pop("observer_smooth", False)))
+    smooth = bool(options.pop("observer_smooth", False))
     for key in options:
         if key not in accepted:
             raise ControllerError(f"controller {name!r} has no option {key!r} "
                                   f"(options: {', '.join(accepted) or 'none'})")
+    if observer is not None:
+        return _with_observer(entry, sensors, observer, options, smooth)
     if sensors is None:
         return entry.factory(**options)
     from dataclasses import replace
@@ -93,11 +94,13 @@ def get_controller(name: str, sensors: Any = None, **options: Any) -> SampledCon
     return replace(ctrl, sensors=profile, options={**ctrl.options, "sensors": profile.name})
 
 
-def _with_observer(entry: ControllerEntry, name: str, sensors: Any, observer: str, options: dict,
+def _with_observer(entry: ControllerEntry, sensors: Any, observer: str, options: dict,
                    smooth: bool) -> SampledController:
     """``get_controller`` with ``observer="model"``: the controller of the proof (every state
     read) behind the model observer (:mod:`eha_design.controllers.model_observer`), which
-    estimates every state from the profile's readings and predicts through the drive's delay."""
+    estimates every state from the profile's readings and predicts through the drive's delay
+    (so neither the velocity observer nor the drive-delay wrapper; the VDC's composite update
+    fits along the observer's velocity, its own default)."""
     from dataclasses import replace
 
     from .model_observer import MODEL, with_model_observer
@@ -105,10 +108,6 @@ def _with_observer(entry: ControllerEntry, name: str, sensors: Any, observer: st
 
     if observer != MODEL:
         raise ControllerError(f"observer = {observer!r} is not one of: {MODEL}")
-    for key in options:
-        if key not in entry.option_names:
-            raise ControllerError(f"controller {name!r} has no option {key!r} "
-                                  f"(options: {', '.join(entry.option_names) or 'none'})")
     profile = load_sensors("ideal" if sensors is None else sensors)
     ctrl = with_model_observer(entry.factory(**options), profile, smooth)
     return replace(ctrl, sensors=profile, options={**ctrl.options, "sensors": profile.name})
