@@ -50,6 +50,12 @@ ESTIMATOR_GAINS: dict[str, tuple[float, str]] = {"omega_v": (1000.0, "rad/s")}
 #: for the measured signals, every one in every spec, default 0 (all 0: designed for the plant and
 #: sensors of the run, :func:`~eha_design.controllers.model_observer.observer_gain`), of any sign.
 OBSERVER_GAIN_NAMES: tuple[str, ...] = tuple(f"L_{e}_{m}" for e in MEASUREMENT_NAMES for m in MEASUREMENT_NAMES)
+
+
+def needs_observer_gain(values: Mapping[str, float]) -> bool:
+    """Whether gain values leave the model observer's gain to be designed: every entry 0 (the
+    default; an observer with no correction would be the model run open loop)."""
+    return all(float(values.get(n, 0.0)) == 0.0 for n in OBSERVER_GAIN_NAMES)
 _RULES = ("pos", "nonneg", "real")
 
 
@@ -219,7 +225,7 @@ class GainSet:
         for key in spec.names:
             if key not in self.values and key not in spec.defaults:
                 raise GainsError(f"{self.origin}: gains.{key} is missing (controller "
-                                 f"{self.controller!r} needs {', '.join(spec.names)})")
+                                 f"{self.controller!r} needs {', '.join(n for n in spec.names if n not in OBSERVER_GAIN_NAMES)})")
         values = {k: spec.check(self.origin, k, self.values[k] if k in self.values else spec.defaults[k])
                   for k in spec.names}
         meta = dict(self.metadata)
@@ -269,8 +275,8 @@ class GainSet:
         if "source" in self.metadata:
             out["source"] = self.metadata["source"]
         # the observer's gain only when it has one (all 0: designed when run; no file then lists 36 zeros)
-        no_observer = all(self.values.get(n, 0.0) == 0.0 for n in OBSERVER_GAIN_NAMES)
-        out["gains"] = {k: v for k, v in self.values.items() if not (no_observer and k in OBSERVER_GAIN_NAMES)}
+        none = needs_observer_gain(self.values)
+        out["gains"] = {k: v for k, v in self.values.items() if not (none and k in OBSERVER_GAIN_NAMES)}
         out.update({k: v for k, v in self.metadata.items() if k != "source"})
         return out
 

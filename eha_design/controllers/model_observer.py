@@ -40,7 +40,7 @@ from .base import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
 from .estimator import OBSERVED_LOG  # its velocity estimate, logged as the velocity observer's is
 # The gain's entries ``L_<estimate>_<reading>``: the correction of ``<estimate>`` per unit of
 # ``<reading>``'s innovation [SI], row-major; a reading the profile does not measure has its column 0.
-from .gains import OBSERVER_GAIN_NAMES
+from .gains import OBSERVER_GAIN_NAMES, needs_observer_gain as needs_gain  # noqa: F401 (its callers' name)
 
 #: The option value that selects this observer (``get_controller(..., observer=MODEL)``).
 MODEL = "model"
@@ -136,12 +136,6 @@ def observer_gain(plant, profile, Ts: float) -> dict[str, float]:
     L = np.zeros((n, len(MEASUREMENT_NAMES)))
     L[:, idx] = np.linalg.inv(Tz) @ Ls @ Tm  # back to SI
     return {name: float(v) for name, v in zip(OBSERVER_GAIN_NAMES, L.ravel())}
-
-
-def needs_gain(values) -> bool:
-    """Whether a gain set leaves the observer's gain to be designed: every entry 0 (the
-    default; an observer with no correction would be the model run open loop)."""
-    return all(float(values.get(n, 0.0)) == 0.0 for n in OBSERVER_GAIN_NAMES)
 
 
 def with_model_observer(ctrl: SampledController, profile, smooth: bool = False) -> SampledController:
