@@ -68,9 +68,10 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--derivatives", choices=("filter", "exact"), default=None,
                    help="VDC: how the required signals' derivatives are formed (ignored by pid, rsmc)")
     p.add_argument("--observer", choices=("model",), default=None,
-                   help="model: the controller reads the nominal model's estimates of every state, "
-                   "corrected by all the readings (eha_design.controllers.model_observer; default: the "
-                   "gains file's options.observer, else the readings)")
+                   help="model (experimental): the controller reads the nominal model's estimates of every "
+                   "state, corrected by all the readings (eha_design.controllers.model_observer); it pays with "
+                   "exact derivatives and gains made for it, e.g. tests/data/vdc_model_observer_hand.json "
+                   "(default: the gains file's options.observer, else the readings)")
     add_sensor_arguments(p)
     p.add_argument("--integrator", default=None, metavar="NAME",
                    help="the plant's integrator between samples: rk4 (default) or a linearly implicit "
