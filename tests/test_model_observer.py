@@ -124,3 +124,20 @@ def test_a_gains_file_that_names_the_observer_runs_with_it():
     assert options == {"derivatives": "exact", "observer": "model"} and ctrl.options["observer"] == "model"
     assert set(OBSERVER_GAIN_NAMES) <= set(ctrl.gain_names) and not needs_gain(gains.values)
     assert gains.values == {**load_gains(path).values, **observer_gain(plant, load_sensors("typical"), TS)}
+
+
+def test_the_export_carries_the_observer_and_replays_it(tmp_path):
+    # A gains file that names the observer exports the controller with it (its states, its
+    # designed gain), and the generated Python replays the recorded loops.
+    from pathlib import Path
+
+    from eha_design.export import ExportSpec, export
+
+    path = Path(__file__).parent / "data" / "vdc_model_observer_hand.json"
+    res = export(ExportSpec(load_gains(path), builtin_plant(), "python", cases=(1,), duration=0.05),
+                 tmp_path / "py", check=True)
+    assert res.status == "ok", res.message
+    interface = json.loads((tmp_path / "py" / "eha_vdc_interface.json").read_text())
+    text = json.dumps(interface)
+    assert "obs_x_e" in text and "L_x_e_x_e" in text
+    assert res.check.passed and res.check.max_dev_u <= 1e-9
