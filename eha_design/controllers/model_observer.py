@@ -24,8 +24,11 @@ The gain is constant, so the observer costs one plant prediction per sample (the
 filter of :mod:`eha_design.analysis.scheduled` also propagates a 7 x 7 covariance and a
 Jacobian: about twice the instructions). It trusts the model: the process noise is small. That is
 what keeps the sensors' noise out of the command, and it is also its limit: where the plant is
-not the model (Case 5's true actuator) or the load moves faster than its random walk (Case 3's
-10 kN at 20 Hz), the estimate is biased. Measured in the module's tests and in the closing notes.
+not the model, the estimate is biased (Case 1 on three plant samples around li2018: 2.3-7.7 um
+against 0.052 um on li2018, the hand-made gains of ``tests/data/vdc_model_observer_hand.json``).
+Cases 3-5 chatter with those gains, as they do under ideal sensors without the observer: there the
+exact-mode VDC meets the drive's limits, which no observer changes. Measured 2026-12-18 (closing
+note of stop 36); the mechanism is in ``tests/test_model_observer.py``.
 """
 
 from __future__ import annotations
