@@ -166,11 +166,15 @@ def with_model_observer(ctrl: SampledController, profile, smooth: bool = False) 
     innovation = ca.vertcat(*[y[k] - prior[k] for k in idx])
     z = prior + ca.mtimes(L[:, idx], innovation)
     plant_step = rk4_step(plant_function(smooth), Ts, N_SUB)
-    x_act = z[:5]
-    for k in range(d):  # through the commands still in flight, oldest first; the load held
+    # through the commands still in flight, oldest first, the load held; the first step is also
+    # the next sample's prediction (computed once: it is half the observer's arithmetic)
+    x_next = plant_step(z[:5], line[0], z[5], q) if d else None
+    x_act = x_next if d else z[:5]
+    for k in range(1, d):
         x_act = plant_step(x_act, line[k], z[5], q)
     u, c_next, log = ctrl.step(c[:nc], ca.vertcat(x_act, z[5]), taylor_ahead(r, d * Ts), g[:ng], q)
-    x_next = plant_step(z[:5], line[0] if d else u, z[5], q)
+    if not d:  # without delay the command acts at once
+        x_next = plant_step(z[:5], u, z[5], q)
     line_next = [line[k] for k in range(1, d)] + ([u] if d else [])
     step = ca.Function(f"{ctrl.name}_model_observed_step", [c, y, r, g, q],
                        [u, ca.vertcat(c_next, x_next, z[5], *line_next), ca.vertcat(log, z[1])],
