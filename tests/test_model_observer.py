@@ -141,3 +141,20 @@ def test_the_export_carries_the_observer_and_replays_it(tmp_path):
     text = json.dumps(interface)
     assert "obs_x_e" in text and "L_x_e_x_e" in text
     assert res.check.passed and res.check.max_dev_u <= 1e-9
+
+
+def test_a_gains_file_naming_an_unknown_observer_is_refused_with_its_name(tmp_path, capsys):
+    from pathlib import Path
+
+    from eha_design.errors import GainsError
+
+    text = json.loads((Path(__file__).parent / "data" / "vdc_model_observer_hand.json").read_text())
+    text["options"]["observer"] = "kalman"
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(text))
+    with pytest.raises(GainsError, match=r"bad.json: options.observer = 'kalman' must be one of model"):
+        load_gains(bad)
+    assert main(["simulate", "--case", "1", "--controller", "vdc", "--gains", str(bad), "--out",
+                 str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "options.observer = 'kalman'" in err[0] and not (tmp_path / "o").exists()

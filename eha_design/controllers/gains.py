@@ -50,6 +50,8 @@ ESTIMATOR_GAINS: dict[str, tuple[float, str]] = {"omega_v": (1000.0, "rad/s")}
 #: for the measured signals, every one in every spec, default 0 (all 0: designed for the plant and
 #: sensors of the run, :func:`~eha_design.controllers.model_observer.observer_gain`), of any sign.
 OBSERVER_GAIN_NAMES: tuple[str, ...] = tuple(f"L_{e}_{m}" for e in MEASUREMENT_NAMES for m in MEASUREMENT_NAMES)
+#: The observers a controller may read through (a gains file's ``options.observer``, any controller).
+OBSERVERS: tuple[str, ...] = ("model",)
 
 
 def needs_observer_gain(values: Mapping[str, float]) -> bool:
@@ -109,6 +111,7 @@ class GainSpec:
         object.__setattr__(self, "defaults", {**{n: v for n, (v, _) in ESTIMATOR_GAINS.items()},
                                               **{n: 0.0 for n in OBSERVER_GAIN_NAMES}, **dict(self.defaults)})
         object.__setattr__(self, "rules", {**{n: "real" for n in OBSERVER_GAIN_NAMES}, **dict(self.rules)})
+        object.__setattr__(self, "options", {"observer": OBSERVERS, **dict(self.options)})
         for k, rule in self.rules.items():
             if k not in names:
                 raise GainsError(f"GainSpec {self.controller}: rule for unknown gain {k!r}")

@@ -43,10 +43,11 @@ from .base import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
 from .estimator import OBSERVED_LOG  # its velocity estimate, logged as the velocity observer's is
 # The gain's entries ``L_<estimate>_<reading>``: the correction of ``<estimate>`` per unit of
 # ``<reading>``'s innovation [SI], row-major; a reading the profile does not measure has its column 0.
-from .gains import OBSERVER_GAIN_NAMES, needs_observer_gain as needs_gain  # noqa: F401 (its callers' name)
+from .gains import OBSERVER_GAIN_NAMES, OBSERVERS, needs_observer_gain as needs_gain  # noqa: F401 (its callers' name)
 
 #: The option value that selects this observer (``get_controller(..., observer=MODEL)``).
-MODEL = "model"
+MODEL = OBSERVERS[0]
+
 #: What it estimates: the plant's five states and the load, in :data:`MEASUREMENT_NAMES` order.
 ESTIMATED = MEASUREMENT_NAMES
 #: The observer's states in the controller's state (the estimate before this sample's correction).
