@@ -20,9 +20,10 @@ position alone. This observer uses all the readings, weighted by the nominal mod
   line, and the controller reads the state at the sample its command will act, with the
   reference there (its Taylor series); so it needs no drive-delay wrapper.
 
-The gain is constant, so the observer costs one plant prediction per sample (the extended Kalman
-filter of :mod:`eha_design.analysis.scheduled` also propagates a 7 x 7 covariance and a
-Jacobian: about twice the instructions). It trusts the model: the process noise is small. That is
+The gain is constant, so the observer costs one plant prediction per sample, where the extended
+Kalman filter of :mod:`eha_design.analysis.scheduled` also propagates a 7 x 7 covariance and a
+Jacobian (measured: the VDC's exact-mode step 5 579 instructions, with this observer under
+``typical`` 7 706; the scheduled LQG's step 19 108). It trusts the model: the process noise is small. That is
 what keeps the sensors' noise out of the command, and it is also its limit: where the plant is
 not the model, the estimate is biased (Case 1 on three plant samples around li2018: 2.3-7.7 um
 against 0.052 um on li2018, the hand-made gains of ``tests/data/vdc_model_observer_hand.json``).
