@@ -13,11 +13,11 @@ from eha_design.cli import main
 from eha_design.controllers import get_controller, starting_gains
 from eha_design.controllers.base import MEASUREMENT_NAMES
 from eha_design.controllers.estimator import OBSERVED_LOG
-from eha_design.controllers.gains import GainSet, load_gains
-from eha_design.controllers.model_observer import (OBSERVER_GAIN_NAMES, READING_FLOOR, STATE_SCALE, needs_gain,
+from eha_design.controllers.gains import GainSet, load_gains, needs_observer_gain as needs_gain
+from eha_design.controllers.model_observer import (OBSERVER_GAIN_NAMES, READING_FLOOR, STATE_SCALE,
                                                    observer_gain, reading_variances)
 from eha_design.controllers.sensors import load_sensors
-from eha_design.errors import ControllerError
+from eha_design.errors import ControllerError, GainsError
 from eha_design.plant.params import builtin_plant
 from eha_design.sim.cases import get_case
 from eha_design.sim.metrics import compute_metrics
@@ -78,7 +78,7 @@ def test_a_gains_file_carries_the_gain_only_when_it_has_one(tmp_path):
     back = load_gains(designed.write(tmp_path / "g.json"))
     assert back == designed and all(back.values[n] == designed.values[n] for n in OBSERVER_GAIN_NAMES)
     # an L entry of a mistyped name is refused like any unknown gain, naming it
-    with pytest.raises(Exception, match="gains.L_x_e_q_e is not a gain"):
+    with pytest.raises(GainsError, match="gains.L_x_e_q_e is not a gain"):
         GainSet("vdc", {**start.values, "L_x_e_q_e": 1.0})
 
 
@@ -145,8 +145,6 @@ def test_the_export_carries_the_observer_and_replays_it(tmp_path):
 
 def test_a_gains_file_naming_an_unknown_observer_is_refused_with_its_name(tmp_path, capsys):
     from pathlib import Path
-
-    from eha_design.errors import GainsError
 
     text = json.loads((Path(__file__).parent / "data" / "vdc_model_observer_hand.json").read_text())
     text["options"]["observer"] = "kalman"

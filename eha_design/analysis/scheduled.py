@@ -89,10 +89,9 @@ INCREMENT_WEIGHT = 1e4
 BLENDS = (0.0, BLEND)
 #: Order of the estimated state: the plant's five, the load and its rate.
 N_STATE = 7
-#: Scale of each state in the filter's covariance (um, mm/s, kPa, rad/s, A, kN, kN/s).
-STATE_SCALE = np.array([1e6, 1e3, 1e-3, 1.0, 1.0, 1e-3, 1e-3])
-#: Scale of each measured signal (the same units), by name: the model observer's.
-SIGNAL_SCALE = dict(zip(MEASUREMENT_NAMES, OBSERVER_SCALE))
+#: Scale of each state in the filter's covariance: the model observer's for the readings' signals
+#: (um, mm/s, kPa, rad/s, A, kN), and kN/s for the load's rate.
+STATE_SCALE = np.r_[OBSERVER_SCALE, 1e-3]
 #: Variance floor of a reading [SI^2]: an exact one (the ideal profile) keeps the filter regular.
 READING_FLOOR = (1e-18, 1e-12, 1.0, 1e-6, 1e-6, 1e-2)
 #: The filter's process noise per sample, standard deviations [SI] of the plant's states: what
@@ -254,7 +253,7 @@ def _build_step(Ts: float, profile, load_model: str, speeds: np.ndarray,
     for row, k in enumerate(idx):
         H[row, k] = 1.0  # y's first six entries are the plant's states and the load, in order
     Tz = np.diag(STATE_SCALE)
-    Tm = np.diag([SIGNAL_SCALE[MEASUREMENT_NAMES[k]] for k in idx])
+    Tm = np.diag(STATE_SCALE[idx])  # each reading in its state's units
     Hs = ca.DM(Tm @ H @ np.linalg.inv(Tz))
     Rs = ca.DM(Tm @ np.diag(var) @ Tm)
     m = ca.vertcat(*[y[k] for k in idx])

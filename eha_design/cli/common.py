@@ -162,10 +162,9 @@ def controller_and_gains(name: str, gains_path, plant, derivatives: str | None, 
         options["observer"] = observer
     ctrl = get_controller(name, sensors=sensors, **options)
     if observer is not None:
-        from ..controllers.model_observer import needs_gain, observer_gain
+        from ..controllers.model_observer import with_designed_gain
 
-        if needs_gain(gains.values):  # the gains do not carry one: designed for this plant and these sensors
-            gains = gains.replace(**observer_gain(plant, ctrl.sensors, ctrl.Ts))
+        gains = with_designed_gain(gains, plant, ctrl)
     return ctrl, gains, options
 
 

@@ -44,7 +44,7 @@ from .base import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
 from .estimator import OBSERVED_LOG  # its velocity estimate, logged as the velocity observer's is
 # The gain's entries ``L_<estimate>_<reading>``: the correction of ``<estimate>`` per unit of
 # ``<reading>``'s innovation [SI], row-major; a reading the profile does not measure has its column 0.
-from .gains import OBSERVER_GAIN_NAMES, OBSERVERS, needs_observer_gain as needs_gain  # noqa: F401 (its callers' name)
+from .gains import OBSERVER_GAIN_NAMES, OBSERVERS, needs_observer_gain
 
 #: The option value that selects this observer (``get_controller(..., observer=MODEL)``).
 MODEL = OBSERVERS[0]
@@ -143,6 +143,15 @@ def observer_gain(plant, profile, Ts: float) -> dict[str, float]:
     return {name: float(v) for name, v in zip(OBSERVER_GAIN_NAMES, L.ravel())}
 
 
+def with_designed_gain(gains, plant, ctrl: SampledController):
+    """``gains`` (a :class:`~eha_design.controllers.gains.GainSet`), with the observer's gain
+    designed for ``plant`` and ``ctrl``'s sensors and sample period (:func:`observer_gain`) when
+    they carry none: what every command that runs the observer does with a gains file."""
+    if not needs_observer_gain(gains.values):
+        return gains
+    return gains.replace(**observer_gain(plant, ctrl.sensors, ctrl.Ts))
+
+
 def with_model_observer(ctrl: SampledController, profile, smooth: bool = False) -> SampledController:
     """``ctrl`` reading the model observer's estimates, predicted to the sample its command acts
     (see the module docstring), under the sensors ``profile``. Its gains are ``ctrl``'s and
@@ -184,11 +193,9 @@ def with_model_observer(ctrl: SampledController, profile, smooth: bool = False) 
 
     def start(y0):
         # The run starts at rest: the estimate is the readings, 0 for what is not measured.
-        y0 = np.asarray(y0, dtype=float).copy()
-        for k, name in enumerate(MEASUREMENT_NAMES):
-            if k not in idx:
-                y0[k] = 0.0
-        return y0
+        z0 = np.zeros(len(MEASUREMENT_NAMES))
+        z0[idx] = np.asarray(y0, dtype=float)[idx]
+        return z0
 
     def initial_state(q0: np.ndarray, g0: np.ndarray, y0: np.ndarray, r0: np.ndarray) -> np.ndarray:
         z0 = start(y0)

@@ -194,15 +194,13 @@ def make_consistent(spec: ExportSpec) -> ControllerBundle:
         The controller's functions cannot be exported as the simulated ones.
     """
     from ..controllers import get_controller
-    from ..controllers.gains import needs_observer_gain
 
     ctrl = get_controller("vdc", sensors=spec.sensors, **spec.controller_options)
     gains = spec.gains
-    if "observer" in spec.controller_options and needs_observer_gain(gains.values):
-        # the model observer's gain, designed as every command designs it (controller_and_gains)
-        from ..controllers.model_observer import observer_gain
+    if "observer" in spec.controller_options:  # its gain designed as every command designs it
+        from ..controllers.model_observer import with_designed_gain
 
-        gains = gains.replace(**observer_gain(spec.plant, ctrl.sensors, ctrl.Ts))
+        gains = with_designed_gain(gains, spec.plant, ctrl)
     g = np.asarray(gains.vector(ctrl.gain_names), dtype=float)
     q = np.asarray(spec.plant.as_vector(), dtype=float)
     if ctrl.step.size1_in(4) != len(PARAMETER_NAMES):

@@ -823,12 +823,12 @@ def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | Non
     check_cases_feasible(config.cases, plants)
     opts = {"derivatives": config.derivatives} if config.controller == "vdc" else {}
     if config.observer is not None:
-        from ..controllers.model_observer import needs_gain, observer_gain
-
         opts["observer"] = config.observer
     ctrl = get_controller(config.controller, sensors=profile, **opts)
-    if config.observer is not None and needs_gain(start.values):
-        start = start.replace(**observer_gain(plant, profile, ctrl.Ts))
+    if config.observer is not None:
+        from ..controllers.model_observer import with_designed_gain
+
+        start = with_designed_gain(start, plant, ctrl)
     g0 = np.asarray(start.vector(ctrl.gain_names), dtype=float)
     kept = {k: float(g0[k]) for k, n in enumerate(ctrl.gain_names) if held_off(config, n)}
     g0[list(kept)] = 0.0
