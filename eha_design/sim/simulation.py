@@ -46,6 +46,7 @@ from ..controllers.base import signals_read
 from ..errors import CaseError, ControllerError, GainsError
 from ..limits import MAX_DURATION_S
 from ..numeric.functions import plant_function, rk4_step
+from ..numeric.reciprocal import share_reciprocals
 from ..plant.drive import TS_DEFAULT
 from ..plant.params import PlantParams
 # (the run's record has its own module: the figures' process imports it without CasADi)
@@ -244,9 +245,15 @@ def plant_sample_function(Ts: float = TS_DEFAULT, n_sub: int = N_SUB_DEFAULT, sm
     """
     integrator, n_sub = check_integrator(integrator, n_sub)
     f = plant_function(smooth)
-    if integrator == "rk4":
-        return rk4_step(f, Ts, n_sub)
-    return rosenbrock_step(f, Ts, n_sub, ROSENBROCK[integrator])
+    if integrator != "rk4":
+        return rosenbrock_step(f, Ts, n_sub, ROSENBROCK[integrator])
+    step = rk4_step(f, Ts, n_sub)
+    # The plant's 201 divisions a sample (RK4 x 10) are by six of its parameters (five of them
+    # 40 times, on the stages' critical path): inverted once (eha_design.numeric.reciprocal),
+    # the plant's C step took 1.05 us instead of 1.30 (bench loop), the same states to ~1e-15
+    # of their range. Not the smooth surrogate: the tuner's loop stays the graph the shipped
+    # gains were tuned through, so their recorded commands still reproduce them.
+    return step if smooth else share_reciprocals(step)
 
 
 def check_duration(duration: float, Ts: float = TS_DEFAULT) -> int:
@@ -476,7 +483,8 @@ def run_chunked(step: ca.Function, z0: np.ndarray, *columns_and_rest, z_rows: in
         k1 = min(k0 + CHUNK, N)
         for v, c in zip(col_views, cols):
             v[:, :k1 - k0] = c[:, k0:k1]
-            v[:, k1 - k0:] = c[:, k1 - 1:k1]  # padding as np.pad's "edge"
+            if k1 - k0 < CHUNK:  # the last chunk: padding as np.pad's "edge"
+                v[:, k1 - k0:] = c[:, k1 - 1:k1]
         evaluate()
         for o, v in zip(outs, views):
             o[:, k0:k1] = v[:, :k1 - k0]
