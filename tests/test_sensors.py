@@ -105,6 +105,16 @@ def _readings(profile: SensorProfile, y: np.ndarray, n: int, seed: int = 3, smoo
     return np.asarray(f(np.repeat(np.asarray(y)[:, None], n, axis=1), S, W))
 
 
+def test_noise_draw_is_the_recorded_one():
+    """A seed's noise is standard normals then uniforms on [-1/2, 1/2], drawn in that order
+    from numpy's default generator: what every recorded seed in a metrics file ran with."""
+    for n, seed in ((1, 0), (5001, 0), (777, 12345)):
+        rng = np.random.default_rng(seed)
+        h = len(SIGNALS)
+        expected = np.vstack([rng.standard_normal((h, n)), rng.uniform(-0.5, 0.5, (h, n))])
+        assert np.array_equal(noise_inputs(n, seed), expected)
+
+
 def test_noise_and_quantisation_statistics_match_the_profile():
     prof = SensorProfile("t", {"P_e": SignalSensor(noise=3e4, bias=1e3), "x_e": SignalSensor(quantum=1e-6),
                                "v_e": SignalSensor(measured=False)})

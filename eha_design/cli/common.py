@@ -6,6 +6,8 @@ import argparse
 import math
 from pathlib import Path
 
+from ..numeric.vdc_stored import DERIVATIVE_MODES
+
 
 #: The controllers a command runs: :data:`eha_design.controllers.registry.KNOWN_NAMES`, spelled
 #: here so that building the parser imports no NumPy (a test holds the two equal).
@@ -60,7 +62,7 @@ def add_comparison_arguments(p: argparse.ArgumentParser, compared: str) -> None:
                    help=f"the controller {compared} (default vdc)")
     p.add_argument("--gains", type=Path, default=None,
                    help="its gains file (default: the shipped tuned gains, or the starting-gain rule)")
-    p.add_argument("--derivatives", choices=("filter", "exact"), default=None,
+    p.add_argument("--derivatives", choices=DERIVATIVE_MODES, default=None,
                    help="VDC: how the required values' rates are formed (default: the gains file's)")
     add_sensor_arguments(p)
 

@@ -15,6 +15,7 @@ import sys
 import time
 from pathlib import Path
 
+from ..numeric.vdc_stored import DERIVATIVE_MODES
 from ..limits import MAX_MC_CHUNK, MAX_MC_SAMPLES, MAX_MC_WORKERS
 from .common import (CONTROLLER_NAMES as CONTROLLERS, add_reproducible_argument, add_sensor_arguments,
                      check_out_folder, controller_and_gains, positive_float, write_png)
@@ -36,7 +37,7 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--controller", required=True, metavar="C", help=f"controller: {', '.join(CONTROLLERS)}")
     p.add_argument("--gains", type=Path, default=None,
                    help="gains file (default: the shipped tuned gains, or the starting-gain rule)")
-    p.add_argument("--derivatives", choices=("filter", "exact"), default=None,
+    p.add_argument("--derivatives", choices=DERIVATIVE_MODES, default=None,
                    help="VDC: how the required values' rates are formed (default: the gains file's)")
     p.add_argument("--samples", type=int, required=True, metavar="S",
                    help=f"closed loops to run (at most {MAX_MC_SAMPLES})")

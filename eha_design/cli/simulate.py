@@ -18,6 +18,7 @@ import sys
 import time
 from pathlib import Path
 
+from ..numeric.vdc_stored import DERIVATIVE_MODES
 from ..limits import MAX_DURATION_S
 from .common import (
     CONTROLLER_NAMES,
@@ -65,7 +66,7 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gains", type=Path, default=None,
                    help="gains JSON file (default: the shipped tuned gains for li2018, the starting-gain "
                    "rule for other plants)")
-    p.add_argument("--derivatives", choices=("filter", "exact"), default=None,
+    p.add_argument("--derivatives", choices=DERIVATIVE_MODES, default=None,
                    help="VDC: how the required signals' derivatives are formed (ignored by pid, rsmc)")
     p.add_argument("--observer", choices=("model",), default=None,
                    help="model (experimental): the controller reads the nominal model's estimates of every "

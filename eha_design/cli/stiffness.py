@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from ..numeric.vdc_stored import DERIVATIVE_MODES
 from .common import CONTROLLER_NAMES as CONTROLLERS  # the controllers compared by default: all
 from .common import add_sensor_arguments, check_out_folder, controller_and_gains, finite_float, float_list
 
@@ -39,7 +40,7 @@ def add_controller_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"controllers, comma-separated, of {', '.join(CONTROLLERS)} (default all)")
     p.add_argument("--gains", type=Path, default=None,
                    help="gains file of the one controller given (default: the shipped tuned gains)")
-    p.add_argument("--derivatives", choices=("filter", "exact"), default=None,
+    p.add_argument("--derivatives", choices=DERIVATIVE_MODES, default=None,
                    help="VDC: how the required values' rates are formed (default: the gains file's)")
     p.add_argument("--plant", default=None, help="plant TOML file or built-in name (default li2018)")
 

@@ -6,6 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from ..numeric.vdc_stored import DERIVATIVE_MODES
 from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
 from ..tuning.defaults import (CASES, CURRENT_WEIGHT, DU_REF, HF_MAX, HF_WEIGHT, INCREMENT_WEIGHT, TUNE_ADAPTATION,
                                TUNE_FILTER)
@@ -36,7 +37,7 @@ def add(sub: argparse._SubParsersAction) -> None:
                    help="optimisation horizon: each case cut to its first HORIZON s (default 0.6; 0 = full cases)")
     p.add_argument("--short-horizon", type=float, default=0.0,
                    help="a first stage on shorter horizons [s] (default 0: none)")
-    p.add_argument("--derivatives", choices=("filter", "exact"), default="filter",
+    p.add_argument("--derivatives", choices=DERIVATIVE_MODES, default="filter",
                    help="VDC: how the required values' rates are formed (default filter: exact "
                    "derivatives differentiate the sensors' noise and chatter)")
     p.add_argument("--observer", choices=("model",), default=None,

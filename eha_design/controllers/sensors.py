@@ -261,7 +261,13 @@ def noise_inputs(n: int, seed: int) -> np.ndarray:
         raise SensorError(f"seed = {seed!r} must be a whole number >= 0")
     rng = np.random.default_rng(int(seed))
     half = len(SIGNALS)
-    return np.vstack([rng.standard_normal((half, n)), rng.uniform(-0.5, 0.5, (half, n))])
+    out = np.empty((2 * half, n))
+    # drawn in place, the same numbers as standard_normal((half, n)) then uniform(-0.5, 0.5,
+    # (half, n)) (uniform is low + (high - low) * random(): r - 0.5 exactly), without the copy
+    rng.standard_normal(out=out[:half])
+    rng.random(out=out[half:])
+    out[half:] -= 0.5
+    return out
 
 
 def lowpass_coefficient(f_hz: float, Ts: float) -> float:
