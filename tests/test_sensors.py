@@ -17,8 +17,10 @@ from eha_design.sim.metrics import (
     AT_LIMIT_FLAG,
     HF_FLAG,
     OSC_AMPLITUDE,
+    HF_CUTOFF_HZ,
     compute_metrics,
     effort_metrics,
+    error_hf_share,
     oscillation,
 )
 from eha_design.controllers.sensors import (
@@ -245,6 +247,28 @@ def test_effort_metrics_on_constructed_signals():
     assert ramp["du_rms_V"] == pytest.approx(10 / (n - 1)) and ramp["at_limit_fraction"] == 0.0
     i = np.full(n, 3.0)
     assert effort_metrics(_traj(u, i), case, PLANT.u_max)["i_rms_A"] == pytest.approx(3.0)
+
+
+def test_error_hf_share_on_constructed_errors():
+    """The share of the error's power above the cutoff: a whole number of periods of a slow
+    and of a fast sine of known amplitudes (powers a^2/2 each), an offset, and no error."""
+    Ts, n = 1e-4, 10000  # 1 s: 10 Hz and 550 Hz fit whole periods, no leakage
+    t = np.arange(n) * Ts
+    slow, fast = 3e-6 * np.sin(2 * np.pi * 10 * t), 1e-6 * np.sin(2 * np.pi * 550 * t)
+    assert error_hf_share(slow, Ts) == pytest.approx(0.0, abs=1e-12)
+    assert error_hf_share(fast, Ts) == pytest.approx(1.0, abs=1e-12)
+    assert error_hf_share(slow + fast, Ts) == pytest.approx(1.0 / (9.0 + 1.0), rel=1e-9)
+    # an offset is error below the cutoff: 1e-6 offset (power 1e-12) beside the fast sine (0.5e-12)
+    assert error_hf_share(1e-6 + fast, Ts) == pytest.approx(0.5 / 1.5, rel=1e-9)
+    assert error_hf_share(np.zeros(n), Ts) == 0.0
+    assert HF_CUTOFF_HZ < 550  # (the case the metric is for: the piston mode lies above it)
+    # through compute_metrics, over the case's window
+    case = get_case(1)
+    ref = 1e-3 * np.sin(2 * np.pi * case.t)
+    traj = _traj(np.zeros(case.t.size), x_ref=ref)
+    traj.x[:, 0] = ref + 1e-6 * np.sin(2 * np.pi * 550 * case.t)
+    m = compute_metrics(traj, case, "x", PLANT)
+    assert m.error_hf_share == pytest.approx(1.0, abs=1e-3) and m.to_dict()["error_hf_share"] == m.error_hf_share
 
 
 def test_a_chattering_run_is_flagged_and_a_smooth_one_is_not():

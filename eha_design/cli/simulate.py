@@ -347,6 +347,8 @@ def _table(r: dict, elapsed: float) -> str:
     rows = [
         ("rms error", _fmt(r["rms_error_m"], 1e6, "um"), win),
         ("max |error|", _fmt(r["max_abs_error_m"], 1e6, "um"), win),
+        ("error hf", _fmt(r["error_hf_share"], 100, "%"),
+         f"{win}, share of the error's power above {r['hf_cutoff_hz']:g} Hz (the piston mode, not the reference)"),
         ("at limit", _fmt(r["at_limit_fraction"], 100, "%"), f"{win}, share of samples at +-u_max"),
         ("rms du", _fmt(r["du_rms_V"], 1, "V"), f"{win}, sample-to-sample voltage change"),
         ("rms i_e", _fmt(r["i_rms_A"], 1, "A"), f"{win}, copper loss"),

@@ -325,7 +325,8 @@ class _Runner:
 
 
 #: The columns of ``comparison.csv``.
-CSV_COLUMNS = ("controller", "case", "sensors", "status", "rms_error_m", "max_abs_error_m", "at_limit_fraction",
+CSV_COLUMNS = ("controller", "case", "sensors", "status", "rms_error_m", "max_abs_error_m", "error_hf_share",
+               "at_limit_fraction",
                "du_rms_V", "i_rms_A", "hf_share", "peak_voltage_V", "peak_current_A", "peak_pressure_Pa",
                "diverged")
 
@@ -346,7 +347,9 @@ def _comparison_section(runs: _Runner) -> list[str]:
     profile, variants = runs.profile, runs.variants
     md = ["## 3. Controllers compared", "",
           f"Sensors **{profile.name}**. Over each case's metric window (t >= 0.2 s; Case 5: the last 2 s): "
-          "RMS and max tracking error, the share of samples with the voltage at its limit, the RMS "
+          "RMS and max tracking error, the share of the error's power above "
+          f"{HF_CUTOFF_HZ:g} Hz (the piston mode's part of it: the references lie below 50 Hz), the share "
+          "of samples with the voltage at its limit, the RMS "
           "sample-to-sample voltage change, the RMS current (copper loss) and the share of the voltage's "
           f"power above {HF_CUTOFF_HZ:g} Hz (and its RMS); peaks over the whole run; the limits are 270 V, 150 A, 28 MPa. "
           "A status other than `ok` says the run is not deployable (`eha_design.sim.metrics`: "
@@ -354,12 +357,13 @@ def _comparison_section(runs: _Runner) -> list[str]:
           f"content above the cutoff exceeds {HF_FLAG * 100:g} % of u_max RMS, `oscillating` for a "
           "sustained limit cycle of the current). "
           "[comparison.csv](comparison.csv).", "",
-          "| controller | case | status | RMS error [um] | max error [um] | at limit [%] | RMS du [V] | "
-          "RMS i [A] | HF power [%] | peak I [A] | peak P [MPa] |",
-          "|---|---|---|---|---|---|---|---|---|---|---|"]
+          "| controller | case | status | RMS error [um] | max error [um] | error HF [%] | at limit [%] | "
+          "RMS du [V] | RMS i [A] | HF power [%] | peak I [A] | peak P [MPa] |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in runs.rows:
         md.append(f"| {r['controller']} | {r['case']} | {r['status']} | {_fmt(r['rms_error_m'], 1e6)} | "
-                  f"{_fmt(r['max_abs_error_m'], 1e6)} | {_fmt(r['at_limit_fraction'], 100, 3)} | "
+                  f"{_fmt(r['max_abs_error_m'], 1e6)} | {_fmt(r['error_hf_share'], 100, 3)} | "
+                  f"{_fmt(r['at_limit_fraction'], 100, 3)} | "
                   f"{_fmt(r['du_rms_V'], 1, 3)} | {_fmt(r['i_rms_A'], 1, 3)} | {_fmt(r['hf_share'], 100, 3)} | "
                   f"{_fmt(r['peak_current_A'], 1, 4)} | {_fmt(r['peak_pressure_Pa'], 1e-6, 3)} |")
     md += ["", "### Ideal against typical sensors", "",

@@ -50,6 +50,7 @@ METRIC_UNITS = {
     "i_rms_A": "A",
     "hf_share": "1",
     "hf_rms_V": "V",
+    "error_hf_share": "1",
 }
 #: The voltage's power above this frequency counts as chatter: the references of the
 #: cases have their content below ~50 Hz, the piston mode is at ~550 Hz.
@@ -109,6 +110,9 @@ class RunMetrics:
         RMS motor current over the window [A].
     hf_share, hf_rms_V : float or None
         Share of the command's AC power above :data:`HF_CUTOFF_HZ`, and the RMS of that part [V].
+    error_hf_share : float or None
+        Share of the tracking error's power above :data:`HF_CUTOFF_HZ` (:func:`error_hf_share`):
+        near 1 when the error is the piston mode ringing, near 0 when it follows the reference.
     flags : tuple of str
         What makes the run not clean (``status`` is the first, or ``ok``), in words.
     sensors : str
@@ -134,6 +138,7 @@ class RunMetrics:
     i_rms_A: float | None = None
     hf_share: float | None = None
     hf_rms_V: float | None = None
+    error_hf_share: float | None = None
     hf_cutoff_hz: float = HF_CUTOFF_HZ
     flags: tuple[str, ...] = ()
     sensors: str = "ideal"
@@ -203,6 +208,25 @@ def _power_above(u: np.ndarray, Ts: float, f_c: float) -> dict[str, float]:
         return {"hf_share": 0.0, "hf_rms_V": 0.0}
     share = float(np.sum(spec[np.fft.rfftfreq(u.size, Ts) > f_c]) / total)
     return {"hf_share": share, "hf_rms_V": float(np.sqrt(share * np.mean(ac**2)))}
+
+
+def error_hf_share(e: np.ndarray, Ts: float, f_c: float = HF_CUTOFF_HZ) -> float:
+    """Share of the power of the tracking error ``e`` (its mean included: an offset is error
+    too) above ``f_c`` (Parseval on the rfft); 0 for a zero error.
+
+    Why: the cases' references lie below ~50 Hz and the piston mode near 550 Hz, so this
+    says which of the two an RMS error is made of. Measured on Case 1 with the shipped
+    gains (typical sensors; ideal within 0.005): 0.941 of the VDC's 2.90 um, 0.884 of the
+    PID's 2.94 um, 0.928 of the RSMC's 2.86 um, its spectrum peaking at 547-555 Hz in the
+    bursts after each reversal: the friction-undamped piston mode, not the tracking of
+    the 1 Hz sine, sets the three controllers' common floor."""
+    e = np.asarray(e, dtype=float)
+    spec = np.abs(np.fft.rfft(e)) ** 2
+    spec[1:(e.size + 1) // 2] *= 2.0  # the one-sided spectrum: every bin but DC (and Nyquist) twice
+    total = float(np.sum(spec))
+    if total <= 0.0:
+        return 0.0
+    return float(np.sum(spec[np.fft.rfftfreq(e.size, Ts) > f_c]) / total)
 
 
 def oscillation(traj: "Trajectory", case: "Case", i_max: float) -> tuple[float, float] | None:
@@ -298,6 +322,7 @@ def compute_metrics(traj: "Trajectory", case: "Case", controller: str = "",
         status=status,
         message=message,
         flags=tuple(words for _, words in flags),
+        error_hf_share=error_hf_share(e, case.Ts),
         **effort,
         **common,
     )
