@@ -19,6 +19,7 @@ go there too, never to ``$TMPDIR`` or the working directory.
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import json
 import os
@@ -163,9 +164,9 @@ def _remove(path: Path) -> None:
     shutil.rmtree(path, ignore_errors=True)
 
 
-def _load_entry(entry: Path, f: ca.Function, companions: tuple = ()) -> list[ca.Function] | None:
-    """The entry's functions (``f``'s, then its companions'), or ``None`` (missing, or bad:
-    then removed)."""
+def _load_entry(entry: Path, f: ca.Function, companions: tuple = (), c_symbols: tuple = ()) -> list | None:
+    """The entry's functions (``f``'s, then its companions', then the ctypes functions named
+    ``c_symbols``), or ``None`` (missing, or bad: then removed)."""
     if not entry.is_dir():
         return None
     try:
@@ -176,8 +177,8 @@ def _load_entry(entry: Path, f: ca.Function, companions: tuple = ()) -> list[ca.
         fn = ca.external(meta["name"], str(lib))
         if not _agrees(fn, f):
             raise ValueError("spot check failed")
-        return [fn] + [ca.external(c.name(), str(lib)) for c in companions]
-    except (OSError, ValueError, KeyError, TypeError, RuntimeError) as exc:
+        return [fn] + [ca.external(c.name(), str(lib)) for c in companions] + _c_functions(lib, c_symbols)
+    except (OSError, ValueError, KeyError, TypeError, RuntimeError, AttributeError) as exc:
         _warn(f"cache entry {entry.name} is corrupt or stale ({exc}); rebuilding it")
         _remove(entry)
         return None
@@ -253,11 +254,28 @@ def compiled_chunk(step: ca.Function, n: int, flags: tuple[str, ...] = FLAGS,
     return fn, loop
 
 
-def _compiled(f: ca.Function, flags: tuple[str, ...], derivatives: bool, companions: tuple = ()) -> list[ca.Function]:
+def _c_functions(lib: Path, names: tuple) -> list:
+    """The ctypes functions ``names`` of ``lib`` (each keeps the library loaded)."""
+    if not names:
+        return []
+    handle = ctypes.CDLL(str(lib))
+    return [getattr(handle, n) for n in names]
+
+
+def compiled_with_c(f: ca.Function, flags: tuple[str, ...], companions: tuple = (), c_code: str = "",
+                    c_symbols: tuple[str, ...] = ()) -> list:
+    """``f`` and its ``companions`` compiled as :func:`compiled_chunk` does, with the C source
+    ``c_code`` after their generated code (it may call them by name) in the same library, whose
+    functions ``c_symbols`` come back as ctypes functions after the CasADi ones."""
+    return _compiled(f, flags, False, companions, c_code, c_symbols)
+
+
+def _compiled(f: ca.Function, flags: tuple[str, ...], derivatives: bool, companions: tuple = (),
+              c_code: str = "", c_symbols: tuple = ()) -> list:
     cc = compiler()
     if cc is None:
         raise RuntimeError("no C compiler found (set CC)")
-    code = generated_code(f, derivatives, companions)
+    code = generated_code(f, derivatives, companions) + c_code
     key = hashlib.sha256("\0".join([code, _compiler_id(cc), " ".join(flags), ca.__version__,
                                     sys.platform]).encode()).hexdigest()[:32]
     label = f"{f.name()}_{key[:8]}"
@@ -268,11 +286,12 @@ def _compiled(f: ca.Function, flags: tuple[str, ...], derivatives: bool, compani
         folder = Path(tempfile.mkdtemp(prefix="eha_design_jit_"))
         try:
             lib = str(_compile(code, folder, label, _instructions(f), flags))
-            return [_checked(ca.external(f.name(), lib), f)] + [ca.external(c.name(), lib) for c in companions]
+            return ([_checked(ca.external(f.name(), lib), f)] + [ca.external(c.name(), lib) for c in companions]
+                    + _c_functions(Path(lib), c_symbols))
         finally:
             _remove(folder)
     entry = root / "jit" / f"{f.name()}-{key}"
-    hit = _load_entry(entry, f, companions)
+    hit = _load_entry(entry, f, companions, c_symbols)
     if hit is not None:
         return hit
     tmp_root = root / "tmp"
@@ -294,7 +313,7 @@ def _compiled(f: ca.Function, flags: tuple[str, ...], derivatives: bool, compani
             pass  # another process put the same entry in place first: it is used below
     finally:
         _remove(folder)
-    hit = _load_entry(entry, f, companions)
+    hit = _load_entry(entry, f, companions, c_symbols)
     if hit is None:
         raise RuntimeError(f"the cache entry {entry} just built does not load")
     return hit

@@ -441,13 +441,18 @@ _COMPILED: dict = {}
 #: chunk, called chunk after chunk (200 calls of a 100-sample chunk cost microseconds each).
 CHUNK = 100
 _CHUNKED: dict = {}
+#: The sample loops in C of the compiled loop steps (numeric.sample_loop), by the step.
+_LOOPS: dict = {}
 
 
 def run_chunked(step: ca.Function, z0: np.ndarray, *columns_and_rest, z_rows: int | None = None) -> tuple[np.ndarray, ...]:
     """``step``'s loop from ``z0``: like ``step.mapaccum(N)`` on the per-sample inputs (the
     leading arguments with ``N`` columns: reference, loads, noise) and the broadcast ones
-    (``g, q, p``), evaluated in chunks of :data:`CHUNK` samples. The same arithmetic, sample
-    by sample, as the whole accumulation; the last chunk is padded and its tail dropped.
+    (``g, q, p``). A step compiled by :func:`compiled_loop_step` runs the whole horizon in
+    one call of its sample loop in C (:mod:`eha_design.numeric.sample_loop`: 1.23-1.26x the
+    C arithmetic, against 1.40-1.42x in chunks, ``bench loop``); any other step is evaluated
+    in chunks of :data:`CHUNK` samples. The same arithmetic, sample by sample, either way as
+    the whole accumulation (the last chunk is padded and its tail dropped).
 
     The chunk reads and writes NumPy memory in place (:meth:`casadi.Function.buffer`):
     converting CasADi's outputs to NumPy cost more than the compiled loop itself.
@@ -457,6 +462,9 @@ def run_chunked(step: ca.Function, z0: np.ndarray, *columns_and_rest, z_rows: in
     cols = [np.atleast_2d(np.asarray(a, dtype=float)) for a in columns_and_rest[:n_cols]]
     rest = [np.asarray(a, dtype=float) for a in columns_and_rest[n_cols:]]
     N = cols[0].shape[1]
+    loop = _LOOPS.get(id(step))
+    if loop is not None and loop[0] is step:  # the whole horizon in one C call, the same numbers
+        return loop[1](z0, cols, rest, z_rows)
     hit = _CHUNKED.get(id(step))
     if hit is None or hit[0] is not step:
         hit = _CHUNKED[id(step)] = (step, step.mapaccum("closed_loop_chunk", CHUNK))
@@ -545,10 +553,12 @@ def compiled_loop_step(controller: "SampledController", n_sub: int = N_SUB_DEFAU
                        sensors: "SensorProfile | None" = None,
                        integrator: str = INTEGRATOR_DEFAULT) -> ca.Function:
     """:func:`closed_loop_step_function` compiled by the C compiler (through the on-disk
-    cache, :mod:`eha_design.numeric.cache`; kept for this process). Without a compiler
+    cache, :mod:`eha_design.numeric.cache`; kept for this process), with its sample loop in
+    C in the same library (:func:`run_chunked` calls it). Without a compiler
     (or when compiling fails) the loop runs in CasADi's VM, the same numbers slower, and
     a one-line note says so."""
-    from ..numeric.cache import FORWARD_FLAGS, compiled_chunk
+    from ..numeric.cache import FORWARD_FLAGS, compiled_with_c
+    from ..numeric.sample_loop import SampleLoop, driver_name, driver_source
 
     profile = _profile(controller, sensors)
     integrator, n_sub = check_integrator(integrator, n_sub)
@@ -557,9 +567,15 @@ def compiled_loop_step(controller: "SampledController", n_sub: int = N_SUB_DEFAU
     if hit is None or hit[0] is not controller.step:
         step = closed_loop_step_function(controller, n_sub, sensors=profile, integrator=integrator)
         try:
-            # the step and its CHUNK-sample loop in one library: run_chunked then loops in C
-            step, chunk = compiled_chunk(step, CHUNK, FORWARD_FLAGS)
-            _CHUNKED[id(step)] = (step, chunk)
+            # The step, its CHUNK-sample loop and its sample loop in C (numeric.sample_loop) in
+            # one library: run_chunked then runs the whole horizon in one C call.
+            n_cols = step.n_in() - 4
+            chunk = step.mapaccum(f"{step.name()}_chunk", CHUNK)
+            step_c, chunk, loop = compiled_with_c(step, FORWARD_FLAGS, (chunk,), driver_source(step, n_cols),
+                                                  (driver_name(step),))
+            _CHUNKED[id(step_c)] = (step_c, chunk)
+            _LOOPS[id(step_c)] = (step_c, SampleLoop(step, n_cols, loop, None))
+            step = step_c
         except RuntimeError as exc:
             _note_vm(str(exc).splitlines()[0] if str(exc) else "no C compiler")
         hit = _COMPILED[key] = (controller.step, step)
