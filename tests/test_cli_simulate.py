@@ -59,6 +59,10 @@ def test_case1_pid_writes_the_files(tmp_path):
         assert (out / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "rms error" in r.stdout and f"{lib.rms_error_m * 1e6:.4g} um" in r.stdout
     assert "at limit" in r.stdout and "rms du" in r.stdout and "rms i_e" in r.stdout
+    # the error's share above the cutoff, and what it means when it is most of the error
+    assert m["error_hf_share"] == pytest.approx(lib.error_hf_share, rel=1e-9)
+    assert f"{lib.error_hf_share * 100:.4g} %" in r.stdout
+    assert ("piston mode ringing" in r.stdout) == (lib.error_hf_share > 0.5)
 
 
 def test_json_output_and_default_folder(tmp_path):

@@ -359,6 +359,9 @@ def _table(r: dict, elapsed: float) -> str:
         ("peak |P_e|", _fmt(r["peak_pressure_Pa"], 1e-6, "MPa"), "whole run"),
     ]
     lines += [f"  {a:<12} {b:>12}   ({c})" for a, b, c in rows]
+    if (r.get("error_hf_share") or 0.0) > 0.5:  # say what the number means: where the error is
+        lines.append(f"  (most of the error is above {r['hf_cutoff_hz']:g} Hz: the piston mode ringing, not the "
+                     f"tracking of the reference; `eha-design piston-mode` says where it grows)")
     for k, v in r.get("estimates", {}).items():
         lines.append(f"  {k:<12} {v:>12.6g}   (final estimate)")
     lines.append(f"wrote {r['out']}/: {', '.join(r['files'])}")
