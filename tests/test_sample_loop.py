@@ -23,7 +23,7 @@ def _toy_step() -> ca.Function:
 def _compiled_loop(f: ca.Function, n_cols: int, tmp_path, monkeypatch):
     monkeypatch.setenv(cache.ENV_DIR, str(tmp_path))
     fn, loop = cache.compiled_with_c(f, cache.FORWARD_FLAGS, (), driver_source(f, n_cols), (driver_name(f),))
-    return fn, SampleLoop(f, n_cols, loop, None)
+    return fn, SampleLoop(f, n_cols, loop)
 
 
 def test_toy_loop_is_the_accumulation(tmp_path, monkeypatch):

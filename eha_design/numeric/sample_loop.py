@@ -105,10 +105,10 @@ CASADI_SYMBOL_EXPORT int {driver_name(f)}(casadi_int n, const casadi_real* z0, c
 
 class SampleLoop:
     """The compiled sample loop of ``f`` (``c_function``: its ctypes symbol, from the library
-    that holds ``f``; ``library``: that library, kept loaded while this object lives)."""
+    that holds ``f``; a ctypes function keeps its library loaded)."""
 
-    def __init__(self, f: ca.Function, n_cols: int, c_function, library):
-        self.f, self.n_cols, self._fn, self._lib = f, int(n_cols), c_function, library
+    def __init__(self, f: ca.Function, n_cols: int, c_function):
+        self.f, self.n_cols, self._fn = f, int(n_cols), c_function
         c_function.restype = ctypes.c_int
         c_function.argtypes = [ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
                                ctypes.c_void_p, ctypes.c_void_p, ctypes.c_longlong, ctypes.c_void_p]

@@ -574,7 +574,7 @@ def compiled_loop_step(controller: "SampledController", n_sub: int = N_SUB_DEFAU
             step_c, chunk, loop = compiled_with_c(step, FORWARD_FLAGS, (chunk,), driver_source(step, n_cols),
                                                   (driver_name(step),))
             _CHUNKED[id(step_c)] = (step_c, chunk)
-            _LOOPS[id(step_c)] = (step_c, SampleLoop(step, n_cols, loop, None))
+            _LOOPS[id(step_c)] = (step_c, SampleLoop(step, n_cols, loop))
             step = step_c
         except RuntimeError as exc:
             _note_vm(str(exc).splitlines()[0] if str(exc) else "no C compiler")
