@@ -537,7 +537,8 @@ def _piston_mode_section(runs: _Runner, scheduled: tuple) -> list[str]:
 
     md = ["### Why the error bursts after every velocity reversal", "",
           "Every controller's error shows a burst at the piston mode's frequency after each "
-          "reversal. The open-loop plant is unstable there: on the friction law's falling Stribeck "
+          "reversal. " + _burst_share_sentence(runs), "",
+          "The open-loop plant is unstable there: on the friction law's falling Stribeck "
           "branch, the load's damping is negative. The plant linearised at each piston speed "
           "(`eha_design.analysis.piston_mode`) gives:", ""]
     for label, plant in (("nominal plant", runs.plant), ("Case 5 true plant", runs.cases[5].true_plant(runs.plant))):
@@ -556,6 +557,19 @@ def _piston_mode_section(runs: _Runner, scheduled: tuple) -> list[str]:
            "and even with ideal ones (measured in `eha_design.analysis.piston_mode`).", ""]
     md += _scheduled_paragraph(runs, scheduled)
     return md
+
+
+def _burst_share_sentence(runs: _Runner) -> str:
+    """How much of each controller's error the bursts are, from the comparison's runs (the
+    share of the error's power above the chatter cutoff, ``error_hf_share``)."""
+    from ..sim.metrics import HF_CUTOFF_HZ
+
+    def shares(cnum: int) -> str:
+        return ", ".join(f"{name} {_fmt(runs.row(name, cnum)['error_hf_share'], 100, 3)} %" for name in RUNS)
+
+    return (f"How much of the error that is: the share of its power above {HF_CUTOFF_HZ:g} Hz "
+            f"(\"error HF\" in the table above; the references lie below 50 Hz) is, on Case 1, "
+            f"{shares(1)}; on Case 5, {shares(5)}; on Case 3, whose random load sets the error, {shares(3)}.")
 
 
 #: The scheduled LQG's one setting in the report (``causal --schedule`` sweeps them all).
