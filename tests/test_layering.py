@@ -168,3 +168,10 @@ def test_the_command_lines_controllers_are_the_registrys():
     from eha_design.controllers.registry import KNOWN_NAMES
 
     assert CONTROLLER_NAMES == KNOWN_NAMES
+
+
+def test_the_command_lines_observers_are_the_gains_files():
+    from eha_design.cli.common import OBSERVER_NAMES
+    from eha_design.controllers.gains import OBSERVERS
+
+    assert OBSERVER_NAMES == OBSERVERS

@@ -55,7 +55,7 @@ def test_wrong_inputs_are_refused(tmp_path, monkeypatch):
 
 def test_closed_loop_in_c_equals_the_chunked_loop(monkeypatch):
     """simulate's loop (VDC, typical sensors, 0.3 s of Case 1) run by the C sample loop and by
-    the 100-sample chunks it replaced: the same trajectory, bit for bit."""
+    100-sample chunks (CasADi calling the compiled step): the same trajectory, bit for bit."""
     from eha_design.controllers import get_controller, shipped_gains
     from eha_design.plant.params import builtin_plant
     from eha_design.sim import simulation as S

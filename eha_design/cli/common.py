@@ -12,6 +12,9 @@ from ..numeric.vdc_stored import DERIVATIVE_MODES
 #: The controllers a command runs: :data:`eha_design.controllers.registry.KNOWN_NAMES`, spelled
 #: here so that building the parser imports no NumPy (a test holds the two equal).
 CONTROLLER_NAMES = ("vdc", "pid", "rsmc")
+#: The observers a controller may read through: :data:`eha_design.controllers.gains.OBSERVERS`,
+#: spelled here for the same reason (a test holds the two equal).
+OBSERVER_NAMES = ("model",)
 
 
 def finite_float(text: str) -> float:

@@ -22,6 +22,7 @@ from ..numeric.vdc_stored import DERIVATIVE_MODES
 from ..limits import MAX_DURATION_S
 from .common import (
     CONTROLLER_NAMES,
+    OBSERVER_NAMES,
     add_sensor_arguments,
     check_out_file,
     check_out_folder,
@@ -68,7 +69,7 @@ def add(sub: argparse._SubParsersAction) -> None:
                    "rule for other plants)")
     p.add_argument("--derivatives", choices=DERIVATIVE_MODES, default=None,
                    help="VDC: how the required signals' derivatives are formed (ignored by pid, rsmc)")
-    p.add_argument("--observer", choices=("model",), default=None,
+    p.add_argument("--observer", choices=OBSERVER_NAMES, default=None,
                    help="model (experimental): the controller reads the nominal model's estimates of every "
                    "state, corrected by all the readings (eha_design.controllers.model_observer); it pays with "
                    "exact derivatives and gains made for it, e.g. tests/data/vdc_model_observer_hand.json "

@@ -10,7 +10,7 @@ from ..numeric.vdc_stored import DERIVATIVE_MODES
 from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
 from ..tuning.defaults import (CASES, CURRENT_WEIGHT, DU_REF, HF_MAX, HF_WEIGHT, INCREMENT_WEIGHT, TUNE_ADAPTATION,
                                TUNE_FILTER)
-from .common import CONTROLLER_NAMES, add_sensor_arguments, case_list, check_out_file, finite_float
+from .common import CONTROLLER_NAMES, OBSERVER_NAMES, add_sensor_arguments, case_list, check_out_file, finite_float
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -40,7 +40,7 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--derivatives", choices=DERIVATIVE_MODES, default="filter",
                    help="VDC: how the required values' rates are formed (default filter: exact "
                    "derivatives differentiate the sensors' noise and chatter)")
-    p.add_argument("--observer", choices=("model",), default=None,
+    p.add_argument("--observer", choices=OBSERVER_NAMES, default=None,
                    help="model: the controller reads the nominal model's estimates of every state "
                    "(eha_design.controllers.model_observer); its gain is designed, not tuned")
     p.add_argument("--tune-filter", action=argparse.BooleanOptionalAction, default=None,

@@ -34,13 +34,12 @@ def driver_name(f: ca.Function) -> str:
 
 
 def driver_source(f: ca.Function, n_cols: int) -> str:
-    """C source of ``eha_loop_<f>(n, z0, cols, fixed, outs, z_keep, z_rows, z_end)``, to be
+    """C source of ``eha_loop_<f>(n, z0, cols, fixed, outs, z_keep, z_rows)``, to be
     compiled after CasADi's code of ``f`` (it calls ``f`` and ``f_work`` by name).
 
     Runs ``n`` samples from ``z0``; ``cols[j]`` holds ``n`` columns of input ``1 + j``,
     ``fixed[j]`` input ``1 + n_cols + j``; ``outs[j]`` receives ``n`` columns of output
-    ``1 + j``; ``z_keep`` the first ``z_rows`` entries of each sample's ``z_next``; ``z_end``
-    the last ``z_next``. Returns 0, 1 when ``f`` failed at a sample, 2 when out of memory.
+    ``1 + j``; ``z_keep`` the first ``z_rows`` entries of each sample's ``z_next``. Returns 0, 1 when ``f`` failed at a sample, 2 when out of memory.
     """
     name, n_in, n_out = f.name(), f.n_in(), f.n_out()
     n_fixed = n_in - 1 - n_cols
@@ -54,7 +53,7 @@ def driver_source(f: ca.Function, n_cols: int) -> str:
 #include <stdlib.h>
 #include <string.h>
 CASADI_SYMBOL_EXPORT int {driver_name(f)}(casadi_int n, const casadi_real* z0, const casadi_real** cols,
-    const casadi_real** fixed, casadi_real** outs, casadi_real* z_keep, casadi_int z_rows, casadi_real* z_end) {{
+    const casadi_real** fixed, casadi_real** outs, casadi_real* z_keep, casadi_int z_rows) {{
   static const casadi_int col_nnz[{n_cols}] = {{{col_nnz}}};
   static const casadi_int out_nnz[{max(n_out - 1, 1)}] = {{{out_nnz}}};
   casadi_int sz_arg, sz_res, sz_iw, sz_w, k, j;
@@ -91,7 +90,6 @@ CASADI_SYMBOL_EXPORT int {driver_name(f)}(casadi_int n, const casadi_real* z0, c
       za = zb;
       zb = zt;
     }}
-    memcpy(z_end, za, sizeof(*za) * {nz});
   }}
   free(arg);
   free(res);
@@ -111,7 +109,7 @@ class SampleLoop:
         self.f, self.n_cols, self._fn = f, int(n_cols), c_function
         c_function.restype = ctypes.c_int
         c_function.argtypes = [ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
-                               ctypes.c_void_p, ctypes.c_void_p, ctypes.c_longlong, ctypes.c_void_p]
+                               ctypes.c_void_p, ctypes.c_void_p, ctypes.c_longlong]
 
     def __call__(self, z0, cols: list, fixed: list, z_rows: int | None = None) -> tuple[np.ndarray, ...]:
         """``(Z, out_1, ...)``: ``Z`` the first ``z_rows`` (default all) entries of every
@@ -134,13 +132,11 @@ class SampleLoop:
         rows = f.nnz_in(0) if z_rows is None else int(z_rows)
         keep = np.empty((rows, N), order="F")
         outs = [np.empty((f.nnz_out(1 + j), N), order="F") for j in range(f.n_out() - 1)]
-        z_end = np.empty(f.nnz_in(0))
 
         def pointers(arrays):
             return (ctypes.c_void_p * max(len(arrays), 1))(*[a.ctypes.data for a in arrays])
 
-        rc = self._fn(N, z.ctypes.data, pointers(cs), pointers(fx), pointers(outs), keep.ctypes.data,
-                      rows, z_end.ctypes.data)
+        rc = self._fn(N, z.ctypes.data, pointers(cs), pointers(fx), pointers(outs), keep.ctypes.data, rows)
         if rc:
             raise RuntimeError(f"{f.name()}: the compiled sample loop failed (code {rc})")
         return (keep, *outs)

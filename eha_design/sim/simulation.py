@@ -445,6 +445,11 @@ _CHUNKED: dict = {}
 _LOOPS: dict = {}
 
 
+def _per_sample_inputs(step: ca.Function) -> int:
+    """How many of a loop step's inputs have a column a sample: ``z``, then those, then ``g, q, p``."""
+    return step.n_in() - 4
+
+
 def run_chunked(step: ca.Function, z0: np.ndarray, *columns_and_rest, z_rows: int | None = None) -> tuple[np.ndarray, ...]:
     """``step``'s loop from ``z0``: like ``step.mapaccum(N)`` on the per-sample inputs (the
     leading arguments with ``N`` columns: reference, loads, noise) and the broadcast ones
@@ -458,7 +463,7 @@ def run_chunked(step: ca.Function, z0: np.ndarray, *columns_and_rest, z_rows: in
     converting CasADi's outputs to NumPy cost more than the compiled loop itself.
     ``z_rows``: keep only the first rows of the state output (a run's record needs the
     plant's 5, not the controller's and sensors' ~90: copying them out cost ~10 ms a run)."""
-    n_cols = step.n_in() - 4  # z, then the per-sample inputs, then g, q, p
+    n_cols = _per_sample_inputs(step)
     cols = [np.atleast_2d(np.asarray(a, dtype=float)) for a in columns_and_rest[:n_cols]]
     rest = [np.asarray(a, dtype=float) for a in columns_and_rest[n_cols:]]
     N = cols[0].shape[1]
@@ -567,13 +572,11 @@ def compiled_loop_step(controller: "SampledController", n_sub: int = N_SUB_DEFAU
     if hit is None or hit[0] is not controller.step:
         step = closed_loop_step_function(controller, n_sub, sensors=profile, integrator=integrator)
         try:
-            # The step, its CHUNK-sample loop and its sample loop in C (numeric.sample_loop) in
-            # one library: run_chunked then runs the whole horizon in one C call.
-            n_cols = step.n_in() - 4
-            chunk = step.mapaccum(f"{step.name()}_chunk", CHUNK)
-            step_c, chunk, loop = compiled_with_c(step, FORWARD_FLAGS, (chunk,), driver_source(step, n_cols),
-                                                  (driver_name(step),))
-            _CHUNKED[id(step_c)] = (step_c, chunk)
+            # The step and its sample loop in C (numeric.sample_loop) in one library:
+            # run_chunked then runs the whole horizon in one C call.
+            n_cols = _per_sample_inputs(step)
+            step_c, loop = compiled_with_c(step, FORWARD_FLAGS, (), driver_source(step, n_cols),
+                                           (driver_name(step),))
             _LOOPS[id(step_c)] = (step_c, SampleLoop(step, n_cols, loop))
             step = step_c
         except RuntimeError as exc:
