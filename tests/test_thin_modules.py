@@ -89,6 +89,35 @@ def test_a_tone_is_high_frequency_exactly_when_above_the_cutoff(side):
     assert e["at_limit_fraction"] == 0.0
 
 
+@pytest.mark.parametrize("extra", [0, 1])
+def test_the_spectral_shares_weigh_the_nyquist_bin_once(extra):
+    """A tone below the cutoff plus a sample-to-sample alternation (the Nyquist bin, there for
+    an even window only): the one-sided spectrum counts every other bin twice. Both shares
+    (the voltage's and the error's) come from the same spectrum."""
+    from eha_design.sim.metrics import error_hf_share
+
+    case = _case()
+    w = case.window
+    m = int(w.sum())
+    if m % 2 != extra:  # an even (extra 0) or odd (extra 1) window
+        case = _case(n=case.n_samples + 1)
+        w = case.window
+        m = int(w.sum())
+    a_low, a_alt = 10.0, 3.0
+    _, low = _tone(case, 0.2 * HF_CUTOFF_HZ, a_low)
+    k = np.arange(case.t.size) - int(np.argmax(w))
+    alt = a_alt * (-1.0) ** k
+    if extra:  # odd: no Nyquist bin; the highest bin below it instead, (m - 1) / 2 whole periods
+        alt = a_alt * np.cos(np.pi * (1 - 1.0 / m) * k)
+    u = low + alt
+    e = effort_metrics(_traj(case, u), case, PLANT.u_max)
+    p_low, p_alt = a_low**2 / 2, (a_alt**2 if not extra else a_alt**2 / 2)
+    share = p_alt / (p_low + p_alt)
+    assert e["hf_share"] == pytest.approx(share, rel=1e-9)
+    assert e["hf_rms_V"] == pytest.approx(math.sqrt(p_alt), rel=1e-9)
+    assert error_hf_share(u[w], case.Ts) == pytest.approx(share, rel=1e-9)
+
+
 @pytest.mark.parametrize("side", [0.5, 2.0])
 def test_a_large_tone_is_chattering_only_above_the_cutoff(side):
     case = _case()

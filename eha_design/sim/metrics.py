@@ -200,19 +200,26 @@ def effort_metrics(traj: "Trajectory", case: "Case", u_max: float) -> dict[str, 
 
 
 def _power_above(u: np.ndarray, Ts: float, f_c: float) -> dict[str, float]:
-    """Share and RMS of the part of ``u - mean(u)`` above ``f_c`` (Parseval on the rfft)."""
+    """Share and RMS of the part of ``u - mean(u)`` above ``f_c``."""
     ac = u - np.mean(u)
-    spec = np.abs(np.fft.rfft(ac)) ** 2
+    share = _share_above(ac, Ts, f_c)
+    return {"hf_share": share, "hf_rms_V": float(np.sqrt(share * np.mean(ac**2)))}
+
+
+def _share_above(x: np.ndarray, Ts: float, f_c: float) -> float:
+    """Share of the power of ``x`` above ``f_c`` (Parseval on the one-sided rfft spectrum:
+    every bin twice but DC and, for an even length, Nyquist); 0 for a zero ``x``."""
+    spec = np.abs(np.fft.rfft(x)) ** 2
+    spec[1:(x.size + 1) // 2] *= 2.0
     total = float(np.sum(spec))
     if total <= 0.0:
-        return {"hf_share": 0.0, "hf_rms_V": 0.0}
-    share = float(np.sum(spec[np.fft.rfftfreq(u.size, Ts) > f_c]) / total)
-    return {"hf_share": share, "hf_rms_V": float(np.sqrt(share * np.mean(ac**2)))}
+        return 0.0
+    return float(np.sum(spec[np.fft.rfftfreq(x.size, Ts) > f_c]) / total)
 
 
 def error_hf_share(e: np.ndarray, Ts: float, f_c: float = HF_CUTOFF_HZ) -> float:
     """Share of the power of the tracking error ``e`` (its mean included: an offset is error
-    too) above ``f_c`` (Parseval on the rfft); 0 for a zero error.
+    too) above ``f_c``; 0 for a zero error.
 
     Why: the cases' references lie below ~50 Hz and the piston mode near 550 Hz, so this
     says which of the two an RMS error is made of. Measured on Case 1 with the shipped
@@ -220,13 +227,7 @@ def error_hf_share(e: np.ndarray, Ts: float, f_c: float = HF_CUTOFF_HZ) -> float
     PID's 2.94 um, 0.928 of the RSMC's 2.86 um, its spectrum peaking at 547-555 Hz in the
     bursts after each reversal: the friction-undamped piston mode, not the tracking of
     the 1 Hz sine, sets the three controllers' common floor."""
-    e = np.asarray(e, dtype=float)
-    spec = np.abs(np.fft.rfft(e)) ** 2
-    spec[1:(e.size + 1) // 2] *= 2.0  # the one-sided spectrum: every bin but DC (and Nyquist) twice
-    total = float(np.sum(spec))
-    if total <= 0.0:
-        return 0.0
-    return float(np.sum(spec[np.fft.rfftfreq(e.size, Ts) > f_c]) / total)
+    return _share_above(np.asarray(e, dtype=float), Ts, f_c)
 
 
 def oscillation(traj: "Trajectory", case: "Case", i_max: float) -> tuple[float, float] | None:
