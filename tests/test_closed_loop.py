@@ -137,6 +137,15 @@ def test_input_errors():
         simulate_closed_loop(get_controller("pid"), PLANT, case, starting_gains("rsmc", PLANT))
 
 
+@pytest.mark.parametrize("name", ["vdc", "pid", "rsmc"])
+@pytest.mark.parametrize("Ts", [0, -1e-4, float("nan"), float("inf"), "fast", True])
+def test_a_bad_sample_period_is_refused_naming_the_controller(name, Ts):
+    from eha_design.errors import ControllerError
+
+    with pytest.raises(ControllerError, match=rf"^{name}: Ts = .* must be a positive sample period \[s\]$"):
+        get_controller(name, Ts=Ts)
+
+
 def test_gradient_through_the_loop_matches_finite_differences():
     """The tuner differentiates the mapaccum'ed loop; its AD gradient against central FD."""
     ctrl = get_controller("pid")

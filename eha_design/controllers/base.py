@@ -21,6 +21,7 @@ this one object, so the controller that is tuned is the one that is exported.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -86,6 +87,20 @@ class SampledController:
                 raise ValueError(f"{self.name}: step input {k} has size {self.step.size1_in(k)}, expected {n}")
         if self.step.size1_out(1) != nc or self.step.size1_out(2) != len(self.log_names):
             raise ValueError(f"{self.name}: step outputs do not match state_names/log_names")
+
+
+def sample_period(name: str, Ts: Any) -> float:
+    """``Ts`` as a float, or :class:`~eha_design.errors.ControllerError` naming the controller
+    ``name`` when it is not a positive, finite number of seconds."""
+    from ..errors import ControllerError
+
+    try:
+        value = float(Ts)
+    except (TypeError, ValueError):
+        value = math.nan
+    if isinstance(Ts, bool) or not (math.isfinite(value) and value > 0):
+        raise ControllerError(f"{name}: Ts = {Ts!r} must be a positive sample period [s]")
+    return value
 
 
 def signals_read(controller: SampledController) -> tuple[str, ...]:

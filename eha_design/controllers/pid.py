@@ -41,7 +41,7 @@ import math
 import casadi as ca
 import numpy as np
 
-from .base import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
+from .base import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController, sample_period
 from .gains import GainSet, GainSpec
 from ..numeric.functions import balance_inputs_function, linearize_plant, zoh
 from ..plant.drive import BASELINE_CURRENT_FRACTION, TS_DEFAULT
@@ -146,13 +146,10 @@ def pid_controller(Ts: float = TS_DEFAULT, derivatives: str | None = None) -> Sa
         Ignored: a VDC option, accepted so that one command line serves every controller
         (the cascade needs only ``dx_ed`` and ``ddx_ed``, taken from the reference).
     """
-    if not (math.isfinite(Ts) and Ts > 0):
-        from ..errors import ControllerError
-
-        raise ControllerError(f"pid: Ts = {Ts!r} must be a positive sample period [s]")
-    return SampledController(name="pid", step=_step_function(float(Ts)), gain_names=GAIN_NAMES,
+    Ts = sample_period("pid", Ts)
+    return SampledController(name="pid", step=_step_function(Ts), gain_names=GAIN_NAMES,
                              state_names=STATE_NAMES, log_names=LOG_NAMES,
-                             initial_state=_initial_state, Ts=float(Ts), options={})
+                             initial_state=_initial_state, Ts=Ts, options={})
 
 
 # --- design rule ---------------------------------------------------------------------------

@@ -51,12 +51,11 @@ loop is stable sliding and stuck (:func:`closed_loop_spectral_radius`).
 
 from __future__ import annotations
 
-import math
 
 import casadi as ca
 import numpy as np
 
-from .base import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
+from .base import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController, sample_period
 from ..errors import ControllerError
 from .gains import GainSet, GainSpec
 from ..numeric.functions import current_limit_function, linearize_plant, plant_function, plant_jacobian_function, zoh
@@ -207,11 +206,10 @@ def rsmc_controller(Ts: float = TS_DEFAULT, derivatives: str | None = None) -> S
         Ignored: a VDC option, accepted so that one command line serves every controller
         (the sliding-mode law takes the reference's derivatives, which the cases give exactly).
     """
-    if not (math.isfinite(Ts) and Ts > 0):
-        raise ControllerError(f"rsmc: Ts = {Ts!r} must be a positive sample period [s]")
-    return SampledController(name="rsmc", step=_step_function(float(Ts)), gain_names=GAIN_NAMES,
+    Ts = sample_period("rsmc", Ts)
+    return SampledController(name="rsmc", step=_step_function(Ts), gain_names=GAIN_NAMES,
                              state_names=STATE_NAMES, log_names=LOG_NAMES,
-                             initial_state=_initial_state, Ts=float(Ts), options={})
+                             initial_state=_initial_state, Ts=Ts, options={})
 
 
 GAIN_SPEC = GainSpec("rsmc", GAIN_NAMES, {n: "pos" for n in GAIN_NAMES}, GAIN_UNITS, "rsmc_default.json")

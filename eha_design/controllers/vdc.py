@@ -15,7 +15,7 @@ from ..errors import ControllerError
 from ..numeric.vdc_stored import DERIVATIVE_MODES, vdc_functions, vdc_layouts
 from ..plant.drive import TS_DEFAULT
 from ..plant.params import PlantParams
-from .base import SampledController
+from .base import SampledController, sample_period
 
 if TYPE_CHECKING:  # annotations only: the derivation (SymPy) is imported where it is used
     from ..vdc.design import Derivation, Subsystem
@@ -88,8 +88,7 @@ def vdc_controller(*, Ts: float = TS_DEFAULT, derivatives: str = "filter", desig
     """
     if derivatives not in DERIVATIVE_MODES:
         raise ControllerError(f"derivatives = {derivatives!r} must be one of {', '.join(DERIVATIVE_MODES)}")
-    if not (np.isfinite(Ts) and Ts > 0):
-        raise ControllerError(f"Ts = {Ts!r} must be a positive number [s]")
+    Ts = sample_period("vdc", Ts)
     if friction_velocity not in ("desired", "measured"):
         raise ControllerError(f"friction_velocity = {friction_velocity!r} must be 'desired' or 'measured'")
     if fit_velocity not in FIT_VELOCITIES:
