@@ -70,6 +70,8 @@ BAD = [
     ("unknown gain", {"controller": "pid", "gains": {**PID_GAINS, "Kd_x": 1.0}}, "gains.Kd_x is not a gain"),
     ("missing gain", {"controller": "pid", "gains": {k: v for k, v in PID_GAINS.items() if k != "Ki_i"}},
      "gains.Ki_i is missing"),
+    ("missing gains", {"controller": "pid", "gains": {"Kp_x": 80.0}},
+     "5 gains of controller 'pid' are missing: Ki_x, Kp_w, Ki_w, Kp_i, Ki_i ("),
     ("string value", {"controller": "pid", "gains": {**PID_GAINS, "Kp_x": "80"}}, "gains.Kp_x = '80' is not a number"),
     ("bool value", {"controller": "pid", "gains": {**PID_GAINS, "Kp_x": True}}, "gains.Kp_x = True is not a number"),
     ("nan", '{"controller": "pid", "gains": {"Kp_x": NaN, "Ki_x": 1, "Kp_w": 1, "Ki_w": 1, "Kp_i": 1, '

@@ -225,10 +225,13 @@ class GainSet:
                                  f"{self.controller!r} (its gains: "
                                  f"{', '.join(n for n in spec.names if n not in OBSERVER_GAIN_NAMES)}, and the "
                                  f"observer's L_<estimate>_<reading>)")
-        for key in spec.names:
-            if key not in self.values and key not in spec.defaults:
-                raise GainsError(f"{self.origin}: gains.{key} is missing (controller "
-                                 f"{self.controller!r} needs {', '.join(n for n in spec.names if n not in OBSERVER_GAIN_NAMES)})")
+        missing = [k for k in spec.names if k not in self.values and k not in spec.defaults]
+        if len(missing) == 1:
+            raise GainsError(f"{self.origin}: gains.{missing[0]} is missing (controller "
+                             f"{self.controller!r} needs {', '.join(n for n in spec.names if n not in OBSERVER_GAIN_NAMES)})")
+        if missing:  # name what is missing, not all that is needed
+            raise GainsError(f"{self.origin}: {len(missing)} gains of controller {self.controller!r} are missing: "
+                             f"{', '.join(missing)} (the shipped file, or one written by `eha-design tune`, has them all)")
         values = {k: spec.check(self.origin, k, self.values[k] if k in self.values else spec.defaults[k])
                   for k in spec.names}
         meta = dict(self.metadata)
