@@ -51,7 +51,6 @@ loop is stable sliding and stuck (:func:`closed_loop_spectral_radius`).
 
 from __future__ import annotations
 
-
 import casadi as ca
 import numpy as np
 
