@@ -279,7 +279,8 @@ def design_gains(plant: PlantParams, design: str | None = None):
       within 6 %, 10000 no closer (K_vis 108 %). Under ``typical`` sensors (no velocity
       sensor: the load's balance is fitted along the encoder, measured in
       :func:`eha_design.numeric.vdc_step._composite_update`), Case 5 with the cylinder's
-      update on as well: 5.07 um against 4.93 um, and C_h -18 %: the pressure's noise,
+      update on as well: 5.07 um against 4.93 um, and C_h -18 % (re-measured 2026-12-18 on the
+      shipped gains, gamma_cylinder 3000: 5.061 um against 4.909, C_h -11 %): the pressure's noise,
       differenced, is noise in the C_h column (errors in variables; a profile with the
       pressure's 0.03 MPa noise alone gave -16 %, its 3 kHz low-pass alone +0.7 %), so that
       one stays off.

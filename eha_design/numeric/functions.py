@@ -241,5 +241,5 @@ def rk4_step(f: ca.Function, h: float, n_sub: int) -> ca.Function:
     # alone (the smooth surrogate's exp and log among them). The same operations on the same
     # operands, so the same numbers (checked bit-equal), in fewer instructions (RK4 x 5:
     # smooth 2119 -> 1130, exact 1354 -> 1031; the tuner's loop step 3303 -> 2313, its exp
-    # 118 -> 42 and log 80 -> 4).
+    # 118 -> 42 and log 80 -> 4; re-measured 2026-12-18: 3305 -> 2314, 119 -> 43, 80 -> 4).
     return ca.Function("plant_sample", [x, u, F, p], [ca.cse(xk)], ["x", "u", "F_e", "p"], ["x_next"])

@@ -736,7 +736,9 @@ def check_cases_feasible(cases: Sequence[int], plants: Sequence[PlantParams]) ->
 #: (``vdc_controller(composite=False)``). Case 5's true plant is not the nominal one, and
 #: over its whole 4 s the update does identify: measured from the shipped gains, typical
 #: sensors, ``--cases 5 --horizon 0 --max-iter 15``, validated (2 fresh seeds) 5.489 um before,
-#: 6.685 um tuned with it held off, 5.181 um tuned with it on (``TuningConfig.composite_in_loop``).
+#: 6.685 um tuned with it held off, 5.181 um tuned with it on (``TuningConfig.composite_in_loop``);
+#: re-measured 2026-12-18 with the shipped gains of today, it no longer pays: 4.906 um before,
+#: 4.954 held off, 4.952 on (from the starting gains: 5.026, 4.869 held off, 4.905 on).
 #: At the default 0.6 s horizons, all five cases, the shipped command gave Case 1/3/5
 #: 3.07/16.3/5.95 um with it on against 2.92/14.1/5.51 um held off (``simulate``, seed 0),
 #: so off stays the default.
