@@ -28,7 +28,7 @@ MPC_HORIZON_MAX = 500
 #: Closed loops of one ``montecarlo`` campaign: 1000 runs of Case 1 take minutes on 2 cores
 #: (``eha-design bench montecarlo``); 100 000 is a cluster's night, and its table 30 MB.
 MAX_MC_SAMPLES = 100_000
-#: Samples per chunk (one worker's vectorised batch): memory grows with it (the plant's
+#: Samples per chunk (one worker's batch): memory grows with it (the plant's
 #: states, the command and the estimates of every run; 5 MB per run of Case 5).
 MAX_MC_CHUNK = 256
 #: Processes of the local Dask cluster ``montecarlo`` starts.

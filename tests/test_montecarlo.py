@@ -62,15 +62,17 @@ def test_default_spread_is_the_uncertain_plants_ranges(pid):
     assert factors["F_c"] != 1.0
 
 
-def test_batch_runs_are_the_single_runs(pid):
+@pytest.mark.parametrize("jit", [False, True], ids=["mapped chunks", "C sample loop"])
+def test_batch_runs_are_the_single_runs(pid, jit):
     plant, ctrl, gains = pid
     case = get_case(5).truncated(DURATION)  # the true plant given as is, the case's factors not on top
     plants = [case.true_plant(plant), plant.replace(m_e=plant.m_e * 1.2)]
-    batch = simulate_batch(ctrl, plants, case, list(gains.values()), plant, [3, 4], size=3, jit=False)
-    lean = simulate_batch(ctrl, plants, case, list(gains.values()), plant, [3, 4], size=3, jit=False,
+    batch = simulate_batch(ctrl, plants, case, list(gains.values()), plant, [3, 4], size=3, jit=jit)
+    lean = simulate_batch(ctrl, plants, case, list(gains.values()), plant, [3, 4], size=3, jit=jit,
                           readings=False, logs="final")
     free = mc._without_true_plant(case)
     for traj, small, p, seed in zip(batch, lean, plants, [3, 4]):
+        # against the virtual machine's single run: both paths are its numbers to the bit
         one = simulate_closed_loop(ctrl, p, free, list(gains.values()), plant_nominal=plant, seed=seed, jit=False)
         assert traj.status == one.status == small.status == "ok"
         np.testing.assert_array_equal(traj.x, one.x)

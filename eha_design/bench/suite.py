@@ -263,7 +263,7 @@ def bench_montecarlo(repeat: int = 1, samples: int = 32, duration: float | None 
     """Monte-Carlo throughput: campaigns of ``samples`` runs of Case 1 (2 s; ``duration`` cuts
     it) with VDC (shipped gains, typical sensors, default spread) on a local Dask cluster of 1
     and of 2 workers, each cluster warmed first (every worker builds the controller and
-    compiles its batch once: timed apart); runs/s of the warm cluster, the median of
+    loads its compiled loop once: timed apart); runs/s of the warm cluster, the median of
     ``repeat`` campaigns (fresh seeds), and the speed-up of 2 workers over 1."""
     import tempfile
 

@@ -52,7 +52,7 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=None, metavar="W",
                    help=f"processes of the local cluster (default 2, at most {MAX_MC_WORKERS})")
     p.add_argument("--chunk", type=int, default=8, metavar="M",
-                   help=f"samples per task, run as one vectorised batch (default 8, at most {MAX_MC_CHUNK})")
+                   help=f"samples per task, run as one batch (default 8, at most {MAX_MC_CHUNK})")
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     p.set_defaults(func=_run)
 

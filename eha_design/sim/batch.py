@@ -15,6 +15,15 @@ when the chunk's arguments and results went through CasADi's matrices.
 Each run in a batch does the arithmetic of its own :func:`simulate_closed_loop`, in the
 same order (``map`` evaluates the step once per run): the trajectories are the same
 numbers, and a run does not depend on the others in its batch (``tests/test_montecarlo.py``).
+
+Compiled (``jit``), a batch no longer takes the mapped chunks: each run's whole horizon is one
+call of the loop step's C sample loop (:func:`~eha_design.sim.simulation.compiled_loop_step`,
+:mod:`eha_design.numeric.sample_loop`), the library ``simulate`` uses, from the on-disk cache.
+The same numbers again; measured 2026-12-18, the same 8 runs, alternating with the mapped
+chunks: 54-55 ms of CPU a run against 83-109 ms, and a worker loads the cached library
+instead of compiling its batch (4-8 s). Python then loops over the runs, one C call each
+(~1 ms of Python beside ~50 ms of C). The mapped chunks stay for a loop without a C
+compiler, where one ``map`` in CasADi's virtual machine beats a run at a time.
 """
 
 from __future__ import annotations
@@ -39,8 +48,11 @@ from .simulation import (
     bound_buffers,
     check_integrator,
     closed_loop_step_function,
+    compiled_loop_step,
     divergence_check,
+    has_sample_loop,
     initial_loop_state,
+    run_chunked,
 )
 
 if TYPE_CHECKING:
@@ -150,7 +162,8 @@ def simulate_batch(
     ``t_N`` only (``extra[name]`` of length 1; the metrics read the estimates' final values).
     Every log is checked to be finite over the run either way, as in :func:`simulate_closed_loop`.
 
-    ``integrator``, ``n_sub``: as :func:`simulate_closed_loop`'s.
+    ``integrator``, ``n_sub``: as :func:`simulate_closed_loop`'s. Compiled, the runs go one at a
+    time through the C sample loop and ``size`` does not matter (see the module docstring).
     """
     n_runs = len(plants_true)
     if n_runs == 0 or len(seeds) != n_runs:
@@ -170,13 +183,30 @@ def simulate_batch(
     if logs not in ("full", "final"):
         raise CaseError(f"logs = {logs!r} must be 'full' or 'final'")
     integrator, n_sub = check_integrator(integrator, n_sub)
+    R, F = case.reference[:N + 1].T, case.F_load[None, :N + 1]
+    x0 = np.asarray(case.x0, dtype=float)
+    if jit:
+        step = compiled_loop_step(controller, n_sub, profile, integrator)
+        if has_sample_loop(step):
+            # Each run's whole horizon in one call of the C sample loop: the same numbers as the
+            # mapped chunks below, for less CPU (measured, 8 VDC runs of Case 1 under typical
+            # sensors: 63-68 ms of CPU a run against 85-93 ms).
+            runs = []
+            for b in range(n_runs):
+                p = np.asarray(plants_true[b].as_vector(), dtype=float)
+                W = noise_inputs(N + 1, int(seeds[b]))
+                z0 = initial_loop_state(controller, profile, x0, F[0, 0], R[:, 0], g, q, W[:, 0])
+                Z, U, LOG, Y = run_chunked(step, z0, R, F, F, W, g, q, p, z_rows=5)
+                bad = ~np.all(np.isfinite(LOG), axis=1)
+                runs.append((z0, Z[:, :N], U.reshape(-1), bad, LOG if logs == "full" else LOG[:, -1:],
+                             Y if readings else None))
+            return [_trajectory(controller, case, profile, plants_true[b], int(seeds[b]), integrator, n_sub, *run)
+                    for b, run in enumerate(runs)]
     f = batch_chunk_function(controller, B, n_sub, profile, bool(jit), readings, logs == "full", integrator)
 
     pad = list(range(n_runs)) + [n_runs - 1] * (B - n_runs)
     P = np.column_stack([np.asarray(plants_true[b].as_vector(), dtype=float) for b in pad])
     W = np.stack([noise_inputs(N + 1, int(seeds[b])) for b in pad], axis=2)  # rows x samples x runs
-    R, F = case.reference[:N + 1].T, case.F_load[None, :N + 1]
-    x0 = np.asarray(case.x0, dtype=float)
     Z0 = np.column_stack([initial_loop_state(controller, profile, x0, F[0, 0], R[:, 0], g, q, W[:, 0, b])
                           for b in pad])
 
@@ -216,22 +246,29 @@ def simulate_batch(
     LOG = np.concatenate(LOG, axis=1) if logs == "full" else log_last[:, None, :]
     Y = np.concatenate(Y, axis=1) if readings else None
 
+    return [_trajectory(controller, case, profile, plants_true[b], int(seeds[b]), integrator, n_sub, Z0[:, b],
+                        X[:, :N, b], U[:, b], log_bad[:, b] > 0, LOG[:, :, b], Y[:, :, b] if readings else None)
+            for b in range(n_runs)]
+
+
+def _trajectory(controller, case, profile, plant_true, seed, integrator, n_sub, z0, X, u, log_bad, logs,
+                readings) -> Trajectory:
+    """One run's record from its loop's outputs: ``z0`` its start, ``X`` the plant's states after
+    each sample (5 x N), ``u`` the commands (N + 1), ``log_bad`` per log whether it was ever not
+    finite, ``logs`` the logs (whole, or the last column only), ``readings`` (6 x (N + 1)) or ``None``."""
+    x0 = np.asarray(case.x0, dtype=float)
+    x = np.vstack([x0, X.T])
+    reason = divergence_check(x, plant_true)
+    if not reason and not np.all(np.isfinite(u)):
+        reason = f"controller output not finite at sample {int(np.argmax(~np.isfinite(u)))}"
+    if not reason and log_bad.any():  # the first log, in order, with a non-finite value
+        reason = f"controller log {controller.log_names[int(np.argmax(log_bad))]!r} not finite"
     nc = len(controller.state_names)
-    trajs = []
-    for b in range(n_runs):
-        x = np.vstack([x0, X[:, :N, b].T])
-        u = U[:, b]
-        reason = divergence_check(x, plants_true[b])
-        if not reason and not np.all(np.isfinite(u)):
-            reason = f"controller output not finite at sample {int(np.argmax(~np.isfinite(u)))}"
-        if not reason and log_bad[:, b].any():  # the first log, in order, with a non-finite value
-            reason = f"controller log {controller.log_names[int(np.argmax(log_bad[:, b]))]!r} not finite"
-        trajs.append(Trajectory(
-            t=case.t.copy(), x=x, u=u.copy(), x_ref=np.array(R[0]), F_load=np.array(case.F_load),
-            status="diverged" if reason else "ok",
-            message=reason or f"case {case.number}, controller {controller.name}, {N} samples, "
-                              f"{_integration_words(integrator, n_sub)}, sensors {profile.name}",
-            extra={name: LOG[k, :, b].copy() for k, name in enumerate(controller.log_names)},
-            sensors=profile.name, seed=int(seeds[b]),
-            readings=Y[:, :, b].T.copy() if readings else None, c0=Z0[5:5 + nc, b].copy()))
-    return trajs
+    return Trajectory(
+        t=case.t.copy(), x=x, u=np.array(u), x_ref=np.array(case.reference[:, 0]), F_load=np.array(case.F_load),
+        status="diverged" if reason else "ok",
+        message=reason or f"case {case.number}, controller {controller.name}, {case.n_samples} samples, "
+                          f"{_integration_words(integrator, n_sub)}, sensors {profile.name}",
+        extra={name: np.array(logs[k]) for k, name in enumerate(controller.log_names)},
+        sensors=profile.name, seed=seed,
+        readings=np.array(readings.T) if readings is not None else None, c0=np.array(z0[5:5 + nc]))

@@ -11,7 +11,8 @@ factors) is not applied on top; the default spread is that modification made a r
 (:data:`~eha_design.sim.cases.ROBUST_RANGES`, log-uniform, as the robust tuner draws).
 
 Samples go in chunks (:meth:`Campaign.chunks`) to Dask workers; a worker runs its chunk as
-one vectorised batch (:func:`~eha_design.sim.batch.simulate_batch`). Each finished chunk is
+one batch (:func:`~eha_design.sim.batch.simulate_batch`: each run one call of the compiled C
+sample loop, or one ``map`` in CasADi's VM without a compiler). Each finished chunk is
 written atomically to ``DIR/chunks/chunk_XXXXX.csv`` by the client, so an interrupted
 campaign keeps them and a rerun with the same arguments (``DIR/campaign.json``) computes
 only what is missing. A sample that diverges, or whose plant or run raises, is a row with
@@ -42,7 +43,7 @@ from .cases import FRICTION_GROUP, ROBUST_RANGES, Case
 from .metrics import METRIC_UNITS, compute_metrics
 from .simulation import N_SUB_DEFAULT
 
-#: A campaign of fewer run-samples than this runs in CasADi's VM: compiling its batch (once,
+#: A campaign of fewer run-samples than this runs in CasADi's VM: compiling its loop (once,
 #: then from the on-disk cache) would cost more than it saves.
 JIT_MIN_SAMPLES = 10000
 
@@ -239,7 +240,7 @@ class Campaign:
     """Everything that decides a campaign's results (sent to the workers; picklable).
 
     ``gains``: the gain values by name; ``options``: the controller's build options;
-    ``chunk``: samples per task (and per vectorised batch); ``jit``: compile the batch
+    ``chunk``: samples per task (and per batch); ``jit``: run the batch compiled
     (``None``: when the campaign's samples exceed :data:`JIT_MIN_SAMPLES`).
     """
 

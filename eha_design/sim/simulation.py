@@ -554,6 +554,13 @@ def accumulate(f: ca.Function, x0, columns: list, fixed: list, acc_out: int = 0,
     return tuple(np.hstack(o) for o in outs)
 
 
+def has_sample_loop(step: ca.Function) -> bool:
+    """Whether ``step`` (from :func:`compiled_loop_step`) has its sample loop in C, so that
+    :func:`run_chunked` runs a whole horizon in one C call."""
+    hit = _LOOPS.get(id(step))
+    return hit is not None and hit[0] is step
+
+
 def compiled_loop_step(controller: "SampledController", n_sub: int = N_SUB_DEFAULT,
                        sensors: "SensorProfile | None" = None,
                        integrator: str = INTEGRATOR_DEFAULT) -> ca.Function:
