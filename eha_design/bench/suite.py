@@ -259,12 +259,14 @@ def bench_tune_command(repeat: int = 3) -> Timing:
                   f"with --robust 3: median {robust.median:.1f} s ({', '.join(f'{t:.1f}' for t in robust.runs)})")
 
 
-def bench_montecarlo(repeat: int = 1, samples: int = 32, duration: float | None = None) -> Timing:
+def bench_montecarlo(repeat: int = 1, samples: int = 96, duration: float | None = None) -> Timing:
     """Monte-Carlo throughput: campaigns of ``samples`` runs of Case 1 (2 s; ``duration`` cuts
     it) with VDC (shipped gains, typical sensors, default spread) on a local Dask cluster of 1
     and of 2 workers, each cluster warmed first (every worker builds the controller and
     loads its compiled loop once: timed apart); runs/s of the warm cluster, the median of
-    ``repeat`` campaigns (fresh seeds), and the speed-up of 2 workers over 1."""
+    ``repeat`` campaigns (fresh seeds), and the speed-up of 2 workers over 1. 96 runs are 12
+    tasks of 8: with 32 (4 tasks, 2 a worker) one slow task on the shared host set the speed-up
+    (measured 2026-12-18: 1.20x and 1.83x with 32 runs; 1.72x and 2.03x with 96)."""
     import tempfile
 
     from ..controllers import get_controller, shipped_gains
