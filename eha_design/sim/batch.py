@@ -43,16 +43,15 @@ from .simulation import (
     N_SUB_DEFAULT,
     Trajectory,
     gain_vector,
-    _integration_words,
     _profile,
     bound_buffers,
     check_integrator,
     closed_loop_step_function,
     compiled_loop_step,
-    divergence_check,
     has_sample_loop,
     initial_loop_state,
     run_chunked,
+    run_record,
 )
 
 if TYPE_CHECKING:
@@ -191,17 +190,16 @@ def simulate_batch(
             # Each run's whole horizon in one call of the C sample loop: the same numbers as the
             # mapped chunks below, for less CPU (measured, 8 VDC runs of Case 1 under typical
             # sensors: 63-68 ms of CPU a run against 85-93 ms).
-            runs = []
-            for b in range(n_runs):
-                p = np.asarray(plants_true[b].as_vector(), dtype=float)
-                W = noise_inputs(N + 1, int(seeds[b]))
+            trajs = []
+            for plant, seed in zip(plants_true, seeds):
+                W = noise_inputs(N + 1, int(seed))
                 z0 = initial_loop_state(controller, profile, x0, F[0, 0], R[:, 0], g, q, W[:, 0])
-                Z, U, LOG, Y = run_chunked(step, z0, R, F, F, W, g, q, p, z_rows=5)
-                bad = ~np.all(np.isfinite(LOG), axis=1)
-                runs.append((z0, Z[:, :N], U.reshape(-1), bad, LOG if logs == "full" else LOG[:, -1:],
-                             Y if readings else None))
-            return [_trajectory(controller, case, profile, plants_true[b], int(seeds[b]), integrator, n_sub, *run)
-                    for b, run in enumerate(runs)]
+                Z, U, LOG, Y = run_chunked(step, z0, R, F, F, W, g, q, np.asarray(plant.as_vector(), dtype=float),
+                                           z_rows=5)
+                trajs.append(run_record(controller, case, profile, plant, seed, integrator, n_sub, z0, Z[:, :N],
+                                        U.reshape(-1), LOG if logs == "full" else LOG[:, -1:],
+                                        Y if readings else None, log_bad=~np.all(np.isfinite(LOG), axis=1)))
+            return trajs
     f = batch_chunk_function(controller, B, n_sub, profile, bool(jit), readings, logs == "full", integrator)
 
     pad = list(range(n_runs)) + [n_runs - 1] * (B - n_runs)
@@ -246,29 +244,7 @@ def simulate_batch(
     LOG = np.concatenate(LOG, axis=1) if logs == "full" else log_last[:, None, :]
     Y = np.concatenate(Y, axis=1) if readings else None
 
-    return [_trajectory(controller, case, profile, plants_true[b], int(seeds[b]), integrator, n_sub, Z0[:, b],
-                        X[:, :N, b], U[:, b], log_bad[:, b] > 0, LOG[:, :, b], Y[:, :, b] if readings else None)
+    return [run_record(controller, case, profile, plants_true[b], int(seeds[b]), integrator, n_sub, Z0[:, b],
+                       X[:, :N, b], U[:, b].copy(), LOG[:, :, b].copy(), Y[:, :, b].copy() if readings else None,
+                       log_bad=log_bad[:, b] > 0)
             for b in range(n_runs)]
-
-
-def _trajectory(controller, case, profile, plant_true, seed, integrator, n_sub, z0, X, u, log_bad, logs,
-                readings) -> Trajectory:
-    """One run's record from its loop's outputs: ``z0`` its start, ``X`` the plant's states after
-    each sample (5 x N), ``u`` the commands (N + 1), ``log_bad`` per log whether it was ever not
-    finite, ``logs`` the logs (whole, or the last column only), ``readings`` (6 x (N + 1)) or ``None``."""
-    x0 = np.asarray(case.x0, dtype=float)
-    x = np.vstack([x0, X.T])
-    reason = divergence_check(x, plant_true)
-    if not reason and not np.all(np.isfinite(u)):
-        reason = f"controller output not finite at sample {int(np.argmax(~np.isfinite(u)))}"
-    if not reason and log_bad.any():  # the first log, in order, with a non-finite value
-        reason = f"controller log {controller.log_names[int(np.argmax(log_bad))]!r} not finite"
-    nc = len(controller.state_names)
-    return Trajectory(
-        t=case.t.copy(), x=x, u=np.array(u), x_ref=np.array(case.reference[:, 0]), F_load=np.array(case.F_load),
-        status="diverged" if reason else "ok",
-        message=reason or f"case {case.number}, controller {controller.name}, {case.n_samples} samples, "
-                          f"{_integration_words(integrator, n_sub)}, sensors {profile.name}",
-        extra={name: np.array(logs[k]) for k, name in enumerate(controller.log_names)},
-        sensors=profile.name, seed=seed,
-        readings=np.array(readings.T) if readings is not None else None, c0=np.array(z0[5:5 + nc]))

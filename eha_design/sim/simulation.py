@@ -467,9 +467,9 @@ def run_chunked(step: ca.Function, z0: np.ndarray, *columns_and_rest, z_rows: in
     cols = [np.atleast_2d(np.asarray(a, dtype=float)) for a in columns_and_rest[:n_cols]]
     rest = [np.asarray(a, dtype=float) for a in columns_and_rest[n_cols:]]
     N = cols[0].shape[1]
-    loop = _LOOPS.get(id(step))
-    if loop is not None and loop[0] is step:  # the whole horizon in one C call, the same numbers
-        return loop[1](z0, cols, rest, z_rows)
+    loop = _sample_loop(step)
+    if loop is not None:  # the whole horizon in one C call, the same numbers
+        return loop(z0, cols, rest, z_rows)
     hit = _CHUNKED.get(id(step))
     if hit is None or hit[0] is not step:
         hit = _CHUNKED[id(step)] = (step, step.mapaccum("closed_loop_chunk", CHUNK))
@@ -554,11 +554,16 @@ def accumulate(f: ca.Function, x0, columns: list, fixed: list, acc_out: int = 0,
     return tuple(np.hstack(o) for o in outs)
 
 
+def _sample_loop(step: ca.Function):
+    """``step``'s sample loop in C (a :class:`~eha_design.numeric.sample_loop.SampleLoop`), or ``None``."""
+    hit = _LOOPS.get(id(step))
+    return hit[1] if hit is not None and hit[0] is step else None
+
+
 def has_sample_loop(step: ca.Function) -> bool:
     """Whether ``step`` (from :func:`compiled_loop_step`) has its sample loop in C, so that
     :func:`run_chunked` runs a whole horizon in one C call."""
-    hit = _LOOPS.get(id(step))
-    return hit is not None and hit[0] is step
+    return _sample_loop(step) is not None
 
 
 def compiled_loop_step(controller: "SampledController", n_sub: int = N_SUB_DEFAULT,
@@ -741,30 +746,38 @@ def simulate_closed_loop(
     step = (compiled_loop_step(controller, n_sub, profile, integrator) if jit is None or jit
             else closed_loop_step_function(controller, n_sub, sensors=profile, integrator=integrator))
     Z, U, LOG, Y = run_chunked(step, z0, R[:N + 1].T, F_true[None, :N + 1], F_m[None, :N + 1], W, g, q, p, z_rows=5)
-    Z, u, logs = Z[:, :N], U.reshape(-1), LOG
-    x = np.vstack([x0, Z[:5].T])
-    if not logs.size:
-        logs = np.zeros((0, N + 1))
-    extra = {name: logs[k] for k, name in enumerate(controller.log_names)}
+    logs = LOG if LOG.size else np.zeros((0, N + 1))  # a controller that logs nothing
+    return run_record(controller, case, profile, true, seed, integrator, n_sub, z0, Z[:, :N], U.reshape(-1), logs, Y)
 
-    reason = divergence_check(x, true)
+
+def run_record(controller: "SampledController", case: "Case", profile: "SensorProfile", plant: PlantParams,
+               seed: int, integrator: str, n_sub: int, z0: np.ndarray, X: np.ndarray, u: np.ndarray,
+               logs: np.ndarray, readings: np.ndarray | None, log_bad: np.ndarray | None = None) -> Trajectory:
+    """One run's :class:`Trajectory` from its loop's outputs, checked for divergence against
+    ``plant`` (the simulated one): ``z0`` the loop's start, ``X`` the plant's states after each
+    sample (5 x N), ``u`` the commands (N + 1), ``logs`` the logs (whole, or their last column
+    only), ``readings`` (6 x (N + 1)) or ``None``, ``log_bad`` per log whether it was ever not
+    finite (default: read off ``logs``). The arrays are kept, not copied."""
+    x = np.vstack([np.asarray(case.x0, dtype=float), X.T])
+    if log_bad is None:
+        log_bad = ~np.all(np.isfinite(logs), axis=1)
+    reason = divergence_check(x, plant)
     if not reason and not np.all(np.isfinite(u)):
         reason = f"controller output not finite at sample {int(np.argmax(~np.isfinite(u)))}"
-    if not reason and logs.size and not np.all(np.isfinite(logs)):
-        bad = int(np.argmax(~np.all(np.isfinite(logs), axis=1)))
-        reason = f"controller log {controller.log_names[bad]!r} not finite"
+    if not reason and log_bad.any():  # the first log, in order, with a non-finite value
+        reason = f"controller log {controller.log_names[int(np.argmax(log_bad))]!r} not finite"
     return Trajectory(
         t=case.t.copy(),
         x=x,
         u=u,
-        x_ref=np.array(R[:, 0]),
-        F_load=np.array(F_true),
+        x_ref=np.array(case.reference[:, 0]),
+        F_load=np.array(case.F_load),
         status="diverged" if reason else "ok",
-        message=reason or f"case {case.number}, controller {controller.name}, {N} samples, "
+        message=reason or f"case {case.number}, controller {controller.name}, {case.n_samples} samples, "
                           f"{_integration_words(integrator, n_sub)}, sensors {profile.name}",
-        extra=extra,
+        extra={name: logs[k] for k, name in enumerate(controller.log_names)},
         sensors=profile.name,
         seed=int(seed),
-        readings=Y.T,
+        readings=None if readings is None else readings.T,
         c0=z0[5:5 + len(controller.state_names)],
     )
