@@ -39,6 +39,7 @@ _LAZY = {
     "load_design": "vdc.design", "derive": "vdc.design", "verify": "vdc.verification",
     "get_controller": "controllers", "shipped_gains": "controllers", "starting_gains": "controllers",
     "available_controllers": "controllers", "load_gains": "controllers.gains", "GainSet": "controllers.gains",
+    "build_options": "controllers.gains",
     "load_sensors": "controllers.sensors",
     "get_case": "sim.cases", "simulate_closed_loop": "sim.simulation", "simulate_open_loop": "sim.simulation",
     "compute_metrics": "sim.metrics",

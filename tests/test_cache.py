@@ -207,6 +207,7 @@ def test_a_stored_build_comes_back_equal_and_a_corrupt_one_is_rebuilt(cache_dir,
 
 def test_the_stored_vdc_controller_runs_case_1_bit_identical_to_a_fresh_build(cache_dir, monkeypatch):
     from eha_design.controllers import get_controller, shipped_gains
+    from eha_design.controllers.gains import build_options
     from eha_design.numeric import vdc_step, vdc_stored
     from eha_design.plant.params import builtin_plant
     from eha_design.sim.cases import get_case
@@ -214,17 +215,17 @@ def test_the_stored_vdc_controller_runs_case_1_bit_identical_to_a_fresh_build(ca
 
     plant = builtin_plant()
     gains = shipped_gains("vdc", plant)
-    mode = gains.metadata["options"]["derivatives"]
+    opts = build_options(gains)
     vdc_stored.vdc_functions.cache_clear()
     vdc_step.build_vdc_step.cache_clear()
-    fresh = get_controller("vdc", sensors="typical", derivatives=mode)  # a miss: derived, then stored
+    fresh = get_controller("vdc", sensors="typical", **opts)  # a miss: derived, then stored
     assert len(list((cache_dir / "stored").glob("vdc-*.json"))) == 1
 
     builds = []
     real = vdc_step.build_vdc_step
     monkeypatch.setattr(vdc_step, "build_vdc_step", lambda *a: builds.append(a) or real(*a))
     vdc_stored.vdc_functions.cache_clear()
-    stored = get_controller("vdc", sensors="typical", derivatives=mode)  # a hit: nothing derived
+    stored = get_controller("vdc", sensors="typical", **opts)  # a hit: nothing derived
     assert builds == []
     assert stored.step is not fresh.step
     assert (stored.gain_names, stored.state_names, stored.log_names) == (fresh.gain_names, fresh.state_names,

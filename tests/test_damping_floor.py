@@ -14,7 +14,7 @@ from eha_design import CaseError, builtin_plant
 from eha_design.analysis.modes import closed_loop_modes, damping_sensitivity
 from eha_design.cli import main
 from eha_design.controllers import get_controller, shipped_gains
-from eha_design.controllers.gains import load_gains
+from eha_design.controllers.gains import build_options, load_gains
 from eha_design.tuning.oracle import smooth_max
 from eha_design.tuning.tuner import LSE_BETA, TuningConfig, _lse, build_problem, tune
 
@@ -25,12 +25,14 @@ FAST = dict(cases=(1,), short_horizon=0.0, horizon=0.25, jit=False)
 def test_the_damping_gradient_is_the_eigenvalues_own_change():
     """Against central differences of the damping that closed_loop_modes reports, the ramp
     re-run at each point (so the operating point moves, which the gradient holds): measured
-    to agree to 5 digits on the shipped VDC; the tolerance is 1e-3 of the largest."""
-    ctrl = get_controller("vdc", sensors="typical", derivatives="filter")
-    g0 = np.asarray(shipped_gains("vdc", PLANT).vector(ctrl.gain_names), dtype=float)
+    to agree to 5 digits on the shipped VDC; the tolerance is 1e-3 of the largest. (Its mode:
+    61.9 Hz, damping 0.60; the gains shipped before the flat rates rang at 79 Hz, 0.34.)"""
+    gains = shipped_gains("vdc", PLANT)
+    ctrl = get_controller("vdc", sensors="typical", **build_options(gains))
+    g0 = np.asarray(gains.vector(ctrl.gain_names), dtype=float)
     analysis, grad = damping_sensitivity(ctrl, g0, PLANT)
     m = analysis.least_damped
-    assert m == closed_loop_modes(ctrl, g0, PLANT).least_damped and 70 < m.f_hz < 90
+    assert m == closed_loop_modes(ctrl, g0, PLANT).least_damped and 55 < m.f_hz < 70
     names = ("lambda", "k4", "k6", "omega_f")
     ad, fd = [], []
     for name in names:

@@ -7,6 +7,7 @@ import pytest
 from eha_design import builtin_plant
 from eha_design.sim.cases import get_case
 from eha_design.controllers import get_controller, shipped_gains
+from eha_design.controllers.gains import build_options
 from eha_design.vdc.design import derive, load_design
 from eha_design.analysis.excitation import ParameterExcitation, column_excitation, excitation_report
 from eha_design.sim.simulation import simulate_closed_loop
@@ -38,7 +39,7 @@ def test_logged_regressors_are_those_of_the_updates():
     plant = builtin_plant()
     case = get_case(5).truncated(0.3)
     g = shipped_gains("vdc", plant)
-    ctrl = get_controller("vdc", derivatives=g.metadata["options"]["derivatives"])
+    ctrl = get_controller("vdc", **build_options(g))
     tr = simulate_closed_loop(ctrl, plant, case, g.vector(ctrl.gain_names))
     der = derive(load_design())
     for s in der.design.subsystems:

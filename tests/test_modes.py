@@ -4,6 +4,7 @@ import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,14 +14,19 @@ from eha_design.analysis import modes as md
 from eha_design.analysis import stiffness as st
 from eha_design.analysis.piston_mode import piston_mode_sweep
 from eha_design.controllers import get_controller, shipped_gains
+from eha_design.controllers.gains import build_options, load_gains
 from eha_design.controllers.sensors import load_sensors
 
 PLANT = builtin_plant()
+#: The VDC shipped before the flat rates, whose loop rings (79 Hz, damping 0.34); the shipped
+#: one's least damped mode is damped (61.9 Hz, 0.60).
+RINGING_VDC = Path(__file__).parent / "data" / "vdc_ringing_79hz.json"
 
 
-def _analysis(name: str, sensors: str = "typical", scale: dict | None = None):
-    ctrl = get_controller(name, sensors=load_sensors(sensors))
-    g = np.array(shipped_gains(name, PLANT).vector(ctrl.gain_names))
+def _analysis(name: str, sensors: str = "typical", scale: dict | None = None, gains=None):
+    gains = gains or shipped_gains(name, PLANT)
+    ctrl = get_controller(name, sensors=load_sensors(sensors), **build_options(gains))
+    g = np.array(gains.vector(ctrl.gain_names))
     for k, f in (scale or {}).items():
         g[ctrl.gain_names.index(k)] *= f
     return ctrl, g, md.closed_loop_modes(ctrl, g, PLANT, load_sensors(sensors))
@@ -46,11 +52,11 @@ def test_the_piston_mode_is_the_plants_own(name):
 
 
 def test_the_vdcs_lightly_damped_mode_is_where_its_stiffness_rings():
-    """The linearisation predicts what the simulation measures: the VDC's least damped loop
+    """The linearisation predicts what the simulation measures: a VDC's lightly damped loop
     mode (its motor speed and current) lies where the simulated dynamic stiffness, with the
-    sensors' quantisation and noise, amplifies the load most (measured: 79 Hz, damping 0.34;
-    the sweep's peak at 80 Hz)."""
-    ctrl, g, a = _analysis("vdc")
+    sensors' quantisation and noise, amplifies the load most (measured on the ringing gains:
+    79 Hz, damping 0.34; the sweep's peak at 80 Hz)."""
+    ctrl, g, a = _analysis("vdc", gains=load_gains(RINGING_VDC))
     m = a.least_damped
     assert a.stable and m is not None and m.damping < md.LIGHT_DAMPING and not m.plant_own
     assert {"w_e", "i_e"} <= {n for n, _ in m.states}

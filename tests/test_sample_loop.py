@@ -57,13 +57,14 @@ def test_closed_loop_in_c_equals_the_chunked_loop(monkeypatch):
     """simulate's loop (VDC, typical sensors, 0.3 s of Case 1) run by the C sample loop and by
     100-sample chunks (CasADi calling the compiled step): the same trajectory, bit for bit."""
     from eha_design.controllers import get_controller, shipped_gains
+    from eha_design.controllers.gains import build_options
     from eha_design.plant.params import builtin_plant
     from eha_design.sim import simulation as S
     from eha_design.sim.cases import get_case
 
     plant = builtin_plant()
     gains = shipped_gains("vdc", plant)
-    ctrl = get_controller("vdc", sensors="typical", derivatives=gains.metadata["options"]["derivatives"])
+    ctrl = get_controller("vdc", sensors="typical", **build_options(gains))
     case = get_case(1).truncated(0.3)
     c_loop = S.simulate_closed_loop(ctrl, plant, case, gains, seed=3)
     step = S.compiled_loop_step(ctrl, S.N_SUB_DEFAULT, ctrl.sensors)

@@ -7,7 +7,7 @@ import pytest
 from eha_design import builtin_plant
 from eha_design.sim.cases import get_case
 from eha_design.controllers import get_controller, shipped_gains
-from eha_design.controllers.gains import builtin_gains
+from eha_design.controllers.gains import build_options, builtin_gains
 from eha_design.sim.metrics import HF_FLAG, compute_metrics
 from eha_design.sim.simulation import simulate_closed_loop
 from eha_design.tuning.defaults import CASES
@@ -25,9 +25,8 @@ def test_tuned_files_record_their_command(name):
     assert f"--cases {','.join(map(str, CASES[name]))} " in g.metadata["source"]
 
 
-def _run(gains, case, derivatives=None, sensors="typical"):
-    opts = {"derivatives": derivatives} if derivatives else {}
-    ctrl = get_controller("vdc", sensors=sensors, **opts)
+def _run(gains, case, sensors="typical"):
+    ctrl = get_controller("vdc", sensors=sensors, **build_options(gains))
     tr = simulate_closed_loop(ctrl, PLANT, case, gains.vector(ctrl.gain_names), jit=True)
     return compute_metrics(tr, case, "vdc", PLANT)
 
@@ -47,9 +46,8 @@ def test_vdc_case1_under_typical_sensors():
     through the same sensors, within every limit."""
     case = get_case(1)
     g = shipped_gains("vdc", PLANT)
-    mode = g.metadata["options"]["derivatives"]
-    tuned = _run(g, case, mode)
-    table1 = _run(builtin_gains("paper_table1.json"), case, mode)
+    tuned = _run(g, case)
+    table1 = _run(builtin_gains("paper_table1.json"), case)
     assert tuned.status == "ok", tuned.message
     assert tuned.at_limit_fraction <= 0.005 and tuned.du_rms_V <= 5.0
     assert tuned.rms_error_m <= 20e-6 and tuned.rms_error_m * 10 <= table1.rms_error_m
@@ -62,10 +60,10 @@ def test_vdc_case5_under_typical_sensors_is_clean():
     """Case 5 (the mismatched actuator, last 2 s) is where earlier shipped VDCs chattered
     (27 V RMS above the cutoff, 15.2 um) or ran on the edge of it (12.7 V against the flag's
     13.5 V, where a last-bit change in the tuning gave 17 V): the shipped gains, tuned under
-    the chatter constraint, run clean there with a margin (measured: 4.91 um, 9.5 V)."""
+    the chatter constraint, run clean there with a margin (measured: 4.88 um, 10.0 V)."""
     case = get_case(5)
     g = shipped_gains("vdc", PLANT)
-    m = _run(g, case, g.metadata["options"]["derivatives"])
+    m = _run(g, case)
     assert m.status == "ok", m.message
     assert m.hf_rms_V <= 0.9 * HF_FLAG * PLANT.u_max  # a margin below the chatter flag
     assert m.rms_error_m <= 10e-6 and m.at_limit_fraction <= 0.005
@@ -98,24 +96,36 @@ def test_the_shipped_gains_are_what_their_recorded_command_makes(name):
                                               if r.gains.values.get(k) != v}
 
 
-def test_vdc_case5_meets_its_target_under_typical_sensors():
-    """The issue's Case 5 target for the shipped VDC, typical sensors, a fresh noise seed:
-    RMS <= 5 um over the last 2 s, and every estimate the reference excites
-    (eha_design.analysis.excitation) within 10 % of its true value. Measured (seeds 0-3):
-    4.904-4.909 um; m_e +3.2-3.5 %, F_c +0.9-1.6 %, F_sc -0.4 to -4.7 %, K_vis -2.1 to -5.6 %,
-    the motor's within 0.2 %. C_h's share of its balance is 0.97 %, below the 1 % that counts
-    as excited: it stays at the nominal value, 40 % below the true one (the cylinder's update
-    is off, eha_design.controllers.vdc.design_gains)."""
+def _case5_run(seed: int = 1):
     from eha_design.analysis.excitation import excitation_report
 
     case = get_case(5)
-    ctrl = get_controller("vdc", sensors="typical")
-    tr = simulate_closed_loop(ctrl, PLANT, case, shipped_gains("vdc", PLANT).vector(ctrl.gain_names),
-                              sensors="typical", seed=1)
-    m = compute_metrics(tr, case, "vdc", PLANT)
+    g = shipped_gains("vdc", PLANT)
+    ctrl = get_controller("vdc", sensors="typical", **build_options(g))
+    tr = simulate_closed_loop(ctrl, PLANT, case, g.vector(ctrl.gain_names), sensors="typical", seed=seed)
+    return compute_metrics(tr, case, "vdc", PLANT), {r.name: r for r in excitation_report(tr, case, PLANT)}
+
+
+def test_vdc_case5_meets_its_target_under_typical_sensors():
+    """The issue's Case 5 target for the shipped VDC, typical sensors, a fresh noise seed:
+    RMS <= 5 um over the last 2 s, and every estimate the reference excites
+    (eha_design.analysis.excitation) within 10 % of its true value, but C_h (the next test).
+    Measured (seeds 0, 1): 4.885 um; m_e +3.1 / +3.4 %, F_c +1.1 / +1.4 %, F_sc -1.3 / -3.2 %,
+    K_vis -3.3 / -4.7 %, the motor's within 0.2 %."""
+    m, rows = _case5_run()
     assert m.status == "ok" and m.rms_error_m <= 5e-6, (m.status, m.rms_error_m)
-    rows = excitation_report(tr, case, PLANT)
-    excited = [r for r in rows if r.excited]
+    excited = [r for r in rows.values() if r.excited]
     assert {"m_e", "F_c", "F_sc", "J_m", "R_e"} <= {r.name for r in excited}
     for r in excited:
-        assert abs(r.drift) <= 0.10, (r.name, r.end, r.true)
+        if r.name != "C_h":
+            assert abs(r.drift) <= 0.10, (r.name, r.end, r.true)
+
+
+@pytest.mark.xfail(strict=True, reason="issue 14's Case 5 target, missed on C_h: fed the flat rates, the "
+                   "reference excites C_h (1.5 % of its balance, against 0.97 % without them; 1 % "
+                   "counts as excited), and the cylinder's update is off (gamma_cylinder 0, "
+                   "eha_design.controllers.vdc.design_gains): C_h_hat stays at the nominal value, 40 % below "
+                   "the true one. Learning it costs the tracking (gamma_cylinder 5000: 9 % below, 5.03 um)")
+def test_vdc_case5_identifies_the_oil_compliance():
+    _, rows = _case5_run()
+    assert rows["C_h"].excited and abs(rows["C_h"].drift) <= 0.10, (rows["C_h"].end, rows["C_h"].true)

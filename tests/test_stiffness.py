@@ -4,6 +4,7 @@ import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ import pytest
 from eha_design import CaseError, builtin_plant
 from eha_design.analysis import stiffness as st
 from eha_design.controllers import get_controller, shipped_gains
+from eha_design.controllers.gains import build_options, load_gains
 from eha_design.controllers.sensors import load_sensors
 
 PLANT = builtin_plant()
@@ -150,12 +152,13 @@ def test_a_frequency_the_stroke_cannot_hold_is_refused():
 
 def test_a_load_that_drives_the_loop_to_its_limits_is_flagged():
     """The figure is a small-signal one: where the loaded run reaches the bus voltage or the
-    drive's current protection, the point says so. Measured, the shipped VDC at 80 Hz
-    (typical sensors): 1 kN peaks at 74 A, 5 kN at 144 A (the protection holds it at
-    0.95 i_max), and its compliance reads 6.6 instead of 10.3 um/kN."""
-    ctrl = get_controller("vdc", sensors=load_sensors("typical"),
-                          derivatives=shipped_gains("vdc", PLANT).metadata["options"]["derivatives"])
-    g = shipped_gains("vdc", PLANT).vector(ctrl.gain_names)
+    drive's current protection, the point says so. Measured, the VDC that rings at 80 Hz
+    (``tests/data/vdc_ringing_79hz.json``, the one shipped before the flat rates; typical
+    sensors): 1 kN peaks at 74 A, 5 kN at 144 A (the protection holds it at 0.95 i_max),
+    and its compliance reads 6.6 instead of 10.3 um/kN."""
+    gains = load_gains(Path(__file__).parent / "data" / "vdc_ringing_79hz.json")
+    ctrl = get_controller("vdc", sensors=load_sensors("typical"), **build_options(gains))
+    g = gains.vector(ctrl.gain_names)
     small = st.dynamic_stiffness(ctrl, g, PLANT, (80.0,), amplitude=1000.0)
     large = st.dynamic_stiffness(ctrl, g, PLANT, (80.0,), amplitude=5000.0)
     assert not small.points[0].limited and small.limited == ()

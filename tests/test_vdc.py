@@ -1,5 +1,7 @@
 """The generated VDC controller against the symbolic laws, finite differences and bounds."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import sympy as sp
@@ -196,14 +198,16 @@ def test_the_load_filter_band_limits_the_rates_of_the_measured_load():
     carry less of the load's high frequencies, whose chain to the required current grows
     with the square of the frequency: Case 3 (its random load; 0.6 s, typical, seed 0)
     measured 67.3 A RMS at 0 against 27.6 A at 80 rad/s (tracking 15.0 against 23.7 um)."""
-    from eha_design.controllers import get_controller, shipped_gains
+    from eha_design.controllers import get_controller
+    from eha_design.controllers.gains import build_options, load_gains
     from eha_design.sim.cases import get_case
     from eha_design.sim.simulation import simulate_closed_loop
 
     plant = builtin_plant()
     case = get_case(3).truncated(0.6)
-    ctrl = get_controller("vdc", sensors="typical")
-    g = shipped_gains("vdc")
+    # the gains these figures were measured with (shipped before the flat rates)
+    g = load_gains(Path(__file__).parent / "data" / "vdc_ringing_79hz.json")
+    ctrl = get_controller("vdc", sensors="typical", **build_options(g))
     runs = {fl: simulate_closed_loop(ctrl, plant, case, g.replace(omega_fl=fl).vector(ctrl.gain_names),
                                      sensors="typical", seed=0)
             for fl in (0.0, g.values["omega_f"], 80.0)}
@@ -241,3 +245,45 @@ def test_the_step_built_without_the_load_filter_is_the_same_loop_at_omega_fl_0()
     assert np.array_equal(a.x, b.x) and np.array_equal(a.u, b.u)
     assert np.array_equal(run(bare, 250.0).u, b.u)  # omega_fl ignored
     assert not np.array_equal(run(full, 250.0).u, a.u)  # ... where the full controller uses it
+
+
+def test_flat_rates_take_the_command_filters_lag_off_a_move():
+    """Filter mode: a command filter's rate lags a ramping rate by 2/omega_f, and the piston lags
+    the move by it. Fed the required values' rates along the reference's flat trajectory
+    (``flat_rates=1``), the filters delay only what feedback adds. Case 2's step accelerating
+    (0.2-0.3 s), the shipped gains, the proof's sensors: measured, a mean error of 1.89 um
+    with the filters alone against 0.012 um fed."""
+    from eha_design.controllers import get_controller, shipped_gains
+    from eha_design.sim.cases import get_case
+    from eha_design.sim.simulation import simulate_closed_loop
+
+    plant, g, case = builtin_plant(), shipped_gains("vdc"), get_case(2).truncated(0.3)
+    lag = {}
+    for share in (0.0, 1.0):
+        tr = simulate_closed_loop(get_controller("vdc", derivatives="filter", flat_rates=share), plant, case, g)
+        assert tr.status == "ok", tr.message
+        e, w = tr.x[:, 0] - tr.x_ref, (tr.t >= 0.2) & (tr.t < 0.3)
+        lag[share] = abs(float(np.mean(e[w])))
+    assert lag[0.0] > 0.5e-6  # the lag is there to take off
+    assert lag[1.0] < 0.1 * lag[0.0], lag
+
+
+@pytest.mark.parametrize("share, derivatives", [(-0.1, "filter"), (1.5, "filter"), (float("nan"), "filter"),
+                                                 (True, "filter"), ("half", "filter"), (0.5, "exact")])
+def test_a_bad_flat_rates_share_is_refused(share, derivatives):
+    from eha_design.controllers import get_controller
+    from eha_design.errors import ControllerError
+
+    with pytest.raises(ControllerError, match="flat_rates"):
+        get_controller("vdc", derivatives=derivatives, flat_rates=share)
+
+
+def test_flat_rates_off_is_the_graph_the_filters_had():
+    """``flat_rates=0`` (the default) builds the step without the flat trajectory: the same
+    instructions as a build that never heard of it, so gains made without it run as they did."""
+    from eha_design.controllers import get_controller
+
+    off, on = get_controller("vdc", derivatives="filter"), get_controller("vdc", derivatives="filter", flat_rates=1)
+    explicit = get_controller("vdc", derivatives="filter", flat_rates=0)
+    assert explicit.step.n_instructions() == off.step.n_instructions() < on.step.n_instructions()
+    assert "flat_rates" not in off.options and on.options["flat_rates"] == 1.0

@@ -128,6 +128,7 @@ def bench_loop(repeat: int = 5, case_number: int = 1, duration: float | None = N
     import casadi as ca
 
     from ..controllers import get_controller, shipped_gains
+    from ..controllers.gains import build_options
     from ..controllers.sensors import load_sensors, noise_inputs
     from ..numeric.cache import FORWARD_FLAGS, compiler
     from ..plant.params import builtin_plant
@@ -138,9 +139,9 @@ def bench_loop(repeat: int = 5, case_number: int = 1, duration: float | None = N
 
     plant = builtin_plant()
     gains = shipped_gains("vdc", plant)
-    mode = gains.metadata.get("options", {}).get("derivatives", "filter")
+
     profile = load_sensors("typical")
-    ctrl = get_controller("vdc", sensors=profile, derivatives=mode)
+    ctrl = get_controller("vdc", sensors=profile, **build_options(gains))
     case = get_case(case_number) if duration is None else get_case(case_number).truncated(duration)
     g = np.asarray(gains.vector(ctrl.gain_names), dtype=float)
     q = np.asarray(plant.as_vector(), dtype=float)

@@ -35,13 +35,14 @@ def bench_simulate(repeat: int = 5) -> Timing:
     from ..sim.cases import get_case
     from ..controllers import get_controller
     from ..controllers import shipped_gains
+    from ..controllers.gains import build_options
     from ..numeric.functions import plant_function
     from ..plant.params import builtin_plant
     from ..sim.simulation import simulate_closed_loop
 
     plant = builtin_plant()
     gains = shipped_gains("vdc", plant)
-    ctrl = get_controller("vdc", derivatives=gains.metadata.get("options", {}).get("derivatives", "filter"))
+    ctrl = get_controller("vdc", **build_options(gains))
     case = get_case(1)
     g = np.asarray(gains.vector(ctrl.gain_names))
     q = np.asarray(plant.as_vector())
@@ -158,6 +159,7 @@ def bench_cache(repeat: int = 3) -> Timing:
     import tempfile
 
     from ..controllers import get_controller, shipped_gains
+    from ..controllers.gains import build_options
     from ..numeric import vdc_step, vdc_stored
     from ..numeric.cache import ENV_DIR, compiled
     from ..sim.simulation import closed_loop_step_function
@@ -167,12 +169,10 @@ def bench_cache(repeat: int = 3) -> Timing:
     os.environ[ENV_DIR] = folder  # before anything builds (registering the VDC reads the cache)
     try:
         gains = shipped_gains("vdc")
-        mode = gains.metadata.get("options", {}).get("derivatives", "filter")
-
         def fresh_controller():
             vdc_stored.vdc_functions.cache_clear()
             vdc_step.build_vdc_step.cache_clear()
-            return get_controller("vdc", sensors="typical", derivatives=mode)
+            return get_controller("vdc", sensors="typical", **build_options(gains))
 
         def empty_cache():
             shutil.rmtree(folder, ignore_errors=True)
@@ -270,6 +270,7 @@ def bench_montecarlo(repeat: int = 1, samples: int = 96, duration: float | None 
     import tempfile
 
     from ..controllers import get_controller, shipped_gains
+    from ..controllers.gains import build_options
     from ..controllers.sensors import load_sensors
     from ..plant.params import builtin_plant
     from ..sim.cases import get_case
@@ -277,7 +278,7 @@ def bench_montecarlo(repeat: int = 1, samples: int = 96, duration: float | None 
 
     plant = builtin_plant()
     gains = shipped_gains("vdc", plant)
-    opts = {"derivatives": gains.metadata.get("options", {}).get("derivatives", "filter")}
+    opts = build_options(gains)
     profile = load_sensors("typical")
     names = get_controller("vdc", sensors=profile, **opts).gain_names
     case = get_case(1) if duration is None else get_case(1).truncated(duration)

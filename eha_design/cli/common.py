@@ -152,7 +152,7 @@ def controller_and_gains(name: str, gains_path, plant, derivatives: str | None, 
     """
     from ..controllers import get_controller, shipped_gains
     from ..errors import GainsError
-    from ..controllers.gains import load_gains
+    from ..controllers.gains import build_options, load_gains
 
     if gains_path is not None:
         gains = load_gains(gains_path)
@@ -160,8 +160,9 @@ def controller_and_gains(name: str, gains_path, plant, derivatives: str | None, 
             raise GainsError(f"{gains_path}: gains are for controller {gains.controller!r}, not {name!r}")
     else:
         gains = shipped_gains(name, plant)
-    derivatives = derivatives or gains.metadata.get("options", {}).get("derivatives")
-    options = {"derivatives": derivatives} if derivatives is not None and name == "vdc" else {}
+    options = build_options(gains)
+    if derivatives is not None and name == "vdc":
+        options["derivatives"] = derivatives
     observer = observer or gains.metadata.get("options", {}).get("observer")
     if observer is not None:
         options["observer"] = observer

@@ -9,7 +9,7 @@ from pathlib import Path
 from ..numeric.vdc_stored import DERIVATIVE_MODES
 from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
 from ..tuning.defaults import (CASES, CURRENT_WEIGHT, DU_REF, HF_MAX, HF_WEIGHT, INCREMENT_WEIGHT, TUNE_ADAPTATION,
-                               TUNE_FILTER)
+                               FLAT_RATES, TUNE_FILTER)
 from .common import CONTROLLER_NAMES, OBSERVER_NAMES, add_sensor_arguments, case_list, check_out_file, finite_float
 
 
@@ -40,6 +40,10 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--derivatives", choices=DERIVATIVE_MODES, default="filter",
                    help="VDC: how the required values' rates are formed (default filter: exact "
                    "derivatives differentiate the sensors' noise and chatter)")
+    p.add_argument("--flat-rates", type=float, default=None, metavar="K",
+                   help="VDC, filter mode: the share in [0, 1] of the reference's flat-trajectory rates fed to "
+                   "the command filters (default: " + ", ".join(f"{c} {v:g}" for c, v in FLAT_RATES.items())
+                   + "; 0: the filters alone)")
     p.add_argument("--observer", choices=OBSERVER_NAMES, default=None,
                    help="model: the controller reads the nominal model's estimates of every state "
                    "(eha_design.controllers.model_observer); its gain is designed, not tuned")
@@ -104,7 +108,8 @@ def run(args: argparse.Namespace) -> int:
     load_sensors(args.sensors)  # a bad profile is refused before anything is compiled
     cfg = TuningConfig(controller=args.controller, cases=args.cases, robust=args.robust, seed=args.seed,
                        max_iter=args.max_iter, horizon=None if args.horizon == 0 else args.horizon,
-                       short_horizon=args.short_horizon, derivatives=args.derivatives, observer=args.observer,
+                       short_horizon=args.short_horizon, derivatives=args.derivatives, flat_rates=args.flat_rates,
+                       observer=args.observer,
                        tune_filter=args.tune_filter, tune_adaptation=args.tune_adaptation, jit=not args.no_jit,
                        sensors=args.sensors, noise_seeds=args.noise_seeds, validation_seeds=args.validation_seeds,
                        composite_in_loop=args.composite_in_loop, min_damping=args.min_damping,
@@ -167,12 +172,12 @@ def modes_line(cfg, plant, gains) -> tuple[str, str]:
     not have met in its budget), a warning saying so (else "")."""
     from ..analysis.modes import closed_loop_modes
     from ..controllers import get_controller
+    from ..controllers.gains import build_options
     from ..controllers.sensors import load_sensors
     from ..errors import EHAInputError
 
     profile = load_sensors(cfg.sensors)
-    derivatives = gains.metadata.get("options", {}).get("derivatives")
-    options = {"derivatives": derivatives} if cfg.controller == "vdc" and derivatives else {}
+    options = build_options(gains)
     if cfg.observer:
         options["observer"] = cfg.observer
     try:

@@ -52,6 +52,19 @@ ESTIMATOR_GAINS: dict[str, tuple[float, str]] = {"omega_v": (1000.0, "rad/s")}
 OBSERVER_GAIN_NAMES: tuple[str, ...] = tuple(f"L_{e}_{m}" for e in MEASUREMENT_NAMES for m in MEASUREMENT_NAMES)
 #: The observers a controller may read through (a gains file's ``options.observer``, any controller).
 OBSERVERS: tuple[str, ...] = ("model",)
+#: The VDC's build options a gains file records in ``options`` because its gains were made for
+#: the loop they build (:func:`eha_design.controllers.vdc.vdc_controller`); every command that
+#: runs a file builds the controller with them (:func:`build_options`).
+BUILD_OPTIONS: tuple[str, ...] = ("derivatives", "flat_rates")
+
+
+def build_options(gains: "GainSet") -> dict[str, Any]:
+    """The controller options ``gains``' file records (:data:`BUILD_OPTIONS`), for
+    :func:`eha_design.controllers.get_controller`: ``{}`` for a controller other than the VDC."""
+    if gains.controller != "vdc":
+        return {}
+    recorded = gains.metadata.get("options", {})
+    return {k: recorded[k] for k in BUILD_OPTIONS if k in recorded}
 
 
 def needs_observer_gain(values: Mapping[str, float]) -> bool:

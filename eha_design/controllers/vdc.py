@@ -57,7 +57,8 @@ def _defaults(parameters, subsystems) -> dict[str, float]:
 
 def vdc_controller(*, Ts: float = TS_DEFAULT, derivatives: str = "filter", design: str | None = None,
                    dead_zone_compensation: bool = True, friction_velocity: str = "desired",
-                   composite: bool = True, fit_velocity: str = "reading", load_filter: bool = True) -> SampledController:
+                   composite: bool = True, fit_velocity: str = "reading", load_filter: bool = True,
+                   flat_rates: float = 0.0) -> SampledController:
     """The adaptive VDC controller of ``design`` (default: the seed's ``eha5``).
 
     Parameters
@@ -85,6 +86,12 @@ def vdc_controller(*, Ts: float = TS_DEFAULT, derivatives: str = "filter", desig
         (:func:`eha_design.numeric.vdc_step._filters_next`; its states are carried unchanged,
         ``omega_fl`` ignored): the same values as ``omega_fl = 0``, in the graph the shipped
         gains were tuned through; the tuner optimises it while ``omega_fl`` is held at 0.
+    flat_rates : float
+        Filter mode, experimental (not shipped, not tuned): the share ``k`` in [0, 1] of each
+        required value's rate along the reference's flat trajectory fed to its command filter
+        (:func:`eha_design.numeric.vdc_step._flat_rate`), which takes the filter's lag off the
+        move. 0 (the default) builds the step without it, the graph the shipped gains were
+        tuned through. Measured in ``tests/measure_flat_rates.py``.
     """
     if derivatives not in DERIVATIVE_MODES:
         raise ControllerError(f"derivatives = {derivatives!r} must be one of {', '.join(DERIVATIVE_MODES)}")
@@ -93,9 +100,13 @@ def vdc_controller(*, Ts: float = TS_DEFAULT, derivatives: str = "filter", desig
         raise ControllerError(f"friction_velocity = {friction_velocity!r} must be 'desired' or 'measured'")
     if fit_velocity not in FIT_VELOCITIES:
         raise ControllerError(f"fit_velocity = {fit_velocity!r} must be one of {', '.join(FIT_VELOCITIES)}")
+    if isinstance(flat_rates, bool) or not isinstance(flat_rates, (int, float)) or not 0 <= flat_rates <= 1:
+        raise ControllerError(f"flat_rates = {flat_rates!r} must be a number in [0, 1]")
+    if flat_rates and derivatives != "filter":
+        raise ControllerError(f"flat_rates = {flat_rates!r} needs derivatives = 'filter' (it feeds the command filters)")
     # from the on-disk cache when it holds this build (no SymPy then), else derived and stored
     fns = vdc_functions(design, derivatives, float(Ts), bool(dead_zone_compensation), friction_velocity,
-                        bool(composite), fit_velocity, bool(load_filter))
+                        bool(composite), fit_velocity, bool(load_filter), float(flat_rates))
     init, layouts = fns["init"], vdc_layouts(fns)
 
     def initial_state(q: np.ndarray, g: np.ndarray, y0: np.ndarray, r0: np.ndarray) -> np.ndarray:
@@ -107,7 +118,8 @@ def vdc_controller(*, Ts: float = TS_DEFAULT, derivatives: str = "filter", desig
                              options={"derivatives": derivatives, "design": design or "eha5",
                                       "dead_zone_compensation": bool(dead_zone_compensation),
                                       "friction_velocity": friction_velocity, "composite": bool(composite),
-                                      "fit_velocity": fit_velocity, "load_filter": bool(load_filter)},
+                                      "fit_velocity": fit_velocity, "load_filter": bool(load_filter),
+                                      **({"flat_rates": float(flat_rates)} if flat_rates else {})},
                              aux={"initial_state": init, "required_chain": fns["chain"], "layouts": layouts,
                                   # the estimates of each subsystem (the estimates figure's panels)
                                   "estimate_groups": tuple((s, tuple(f"{p}_hat" for p in ps))

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 from ..errors import EHAInputError
-from ..controllers.gains import GainSet
+from ..controllers.gains import BUILD_OPTIONS, GainSet
 from ..plant.params import PlantParams
 
 #: Export targets: a C99 library or one standalone NumPy module.
@@ -28,7 +28,7 @@ DEFAULT_CASES = (1, 3)
 TOLERANCE = 1e-9
 #: Controller options the export takes from a gains file's ``options`` (the rest of that
 #: object describes how the gains were tuned and does not change the controller).
-_CONTROLLER_OPTION_KEYS = ("derivatives", "dead_zone_compensation", "friction_velocity", "Ts", "design", "observer")
+_CONTROLLER_OPTION_KEYS = BUILD_OPTIONS + ("dead_zone_compensation", "friction_velocity", "Ts", "design", "observer")
 
 
 class ExportError(EHAInputError, ValueError):

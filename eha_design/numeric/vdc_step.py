@@ -175,10 +175,11 @@ class _Builder:
     (laid out by :func:`vdc_layouts`) and the map from the derivation's symbols to them."""
 
     def __init__(self, der: Derivation, mode: str, Ts: float, dead_zone_comp: bool, friction_velocity: str,
-                 composite: bool, fit_velocity: str = "reading", load_filter: bool = True):
+                 composite: bool, fit_velocity: str = "reading", load_filter: bool = True,
+                 flat_rates: float = 0.0):
         self.der, self.mode, self.Ts, self.dzc = der, mode, Ts, dead_zone_comp
         self.fv, self.with_composite, self.fit_velocity = friction_velocity, composite, fit_velocity
-        self.with_load_filter = load_filter
+        self.with_load_filter, self.flat_rates = load_filter, flat_rates
         self.params = der.design.parameters
         self.layouts = vdc_layouts(der)
         lc = self.layouts["c"]
@@ -398,6 +399,7 @@ class _Laws:
     theta_next: list = field(default_factory=list)  # the estimates' next values ...
     theta_held: list = field(default_factory=list)  # ... and while the loop is limited
     theta_rate: list = field(default_factory=list)  # their rates (for the exact rates)
+    rates_flat: list = field(default_factory=list)  # the exact rates along the flat trajectory (_flat_rate)
 
 
 class _PStep:
@@ -458,9 +460,30 @@ def _required_rate(b: _Builder, s: Subsystem, k_th: int, out: _Laws, ydot: ca.SX
     out.rates_exact.append(dr)
     if b.mode == "exact":
         return dr
+    if b.flat_rates:
+        out.rates_flat.append(_flat_rate(b, r_i, moving))
     if not b.with_load_filter:
         return b.C(f"d{s.required}_f")
     return ca.if_else(b.G("omega_fl") > 0, b.C(f"d{s.required}_f") + b.C(f"d{s.required}_fl"), b.C(f"d{s.required}_f"))
+
+
+def _flat_rate(b: _Builder, r_i: ca.SX, moving: list) -> ca.SX:
+    """The exact rate of the required value ``r_i`` with the plant on the reference's flat
+    trajectory (:func:`eha_design.plant.model.flat_inverse` of the nominal model, the load as
+    measured and its rate 0): what the rate is when the piston tracks, free of the sensors'
+    noise. Fed to the command filter (``flat_rates``), it takes the filter's lag off that
+    part: a critically damped filter's rate lags a ramping rate by ``2/omega_f``, and the
+    piston then lags the move (Case 2, shipped gains, ideal sensors: the error over the
+    acceleration 1.23 um at ``omega_f`` 649 rad/s, 0.63 at 1300, 0.34 at 2600; under
+    ``typical`` sensors a wider filter chatters)."""
+
+    if not hasattr(b, "_flat"):
+        states, u_d = model.flat_inverse(tuple(REFERENCE), model.F_e)
+        ff = casadi_function("vdc_flat_trajectory", [("r", REFERENCE), ("F_e", [model.F_e]), ("p", model.PARAMS)],
+                             [("x_d", list(states)), ("u_d", [u_d])])
+        b._flat = ca.vertcat(*ff(b.r, b.y[5], b.q))
+    full = ca.jtimes(r_i, ca.vertcat(*[a for a, _ in moving]), ca.vertcat(*[v for _, v in moving]))
+    return ca.substitute(full, ca.vertcat(b.y[:5], b.u_prev, b.dF), ca.vertcat(b._flat, 0))
 
 
 def _adapt(b: _Builder, pf: _PStep, k: int, p, upd: sp.Expr, y_k: sp.Expr, s_comp: ca.SX, out: _Laws) -> None:
@@ -519,12 +542,13 @@ def _filters_next(b: _Builder, laws: "_Laws") -> list:
     in another order), and the tuner follows the last bits: measured, the shipped VDC's
     recorded command gave lambda 110.4 instead of its 125.5 through the split graph."""
     levels = b.der.design.subsystems[1:]
+    flat = laws.rates_flat or [0] * len(levels)
     xs, dxs = sp.symbols("xs dxs", real=True)
     rs, ws = sp.symbols("rs ws", real=True)
     nx, ndx = filter_step(xs, dxs, rs, ws, sp.Float(b.Ts))
     on = b.G("omega_fl") > 0
     main, load = [], []
-    for s, r_i, l_i in zip(levels, laws.required, laws.load_parts):
+    for s, r_i, l_i, d_i in zip(levels, laws.required, laws.load_parts, flat):
         x_l, dx_l = b.C(f"{s.required}_fl"), b.C(f"d{s.required}_fl")
         if b.with_load_filter:
             load += to_casadi([nx, ndx], {xs: x_l, dxs: dx_l, rs: ca.if_else(on, l_i, 0),
@@ -532,6 +556,9 @@ def _filters_next(b: _Builder, laws: "_Laws") -> list:
             r_i = ca.if_else(on, r_i - l_i, r_i)
         else:
             load += [x_l, dx_l]
+        if b.flat_rates:
+            # xi'' = w^2 (r - xi) + 2 w (k D - xi'): the filter's input led by 2 k D / w
+            r_i = r_i + (2 * b.flat_rates / b.G("omega_f")) * d_i
         main += to_casadi([nx, ndx], {xs: b.C(f"{s.required}_f"), dxs: b.C(f"d{s.required}_f"),
                                       rs: r_i, ws: b.G("omega_f")})
     return main + load
@@ -592,12 +619,13 @@ def _any(flags: list) -> ca.SX:
 
 @lru_cache(maxsize=None)
 def build_vdc_step(design_spec: str | None, mode: str, Ts: float, dead_zone_comp: bool, friction_velocity: str,
-           composite: bool = True, fit_velocity: str = "reading", load_filter: bool = True):
+           composite: bool = True, fit_velocity: str = "reading", load_filter: bool = True,
+           flat_rates: float = 0.0):
     der = derive(load_design(design_spec))
     if der.design.control_input != model.u_e:
         raise ControllerError(f"design {der.design.name!r}: the VDC controller drives the motor voltage; "
                               f"its control input is {der.design.control_input}")
-    b = _Builder(der, mode, Ts, dead_zone_comp, friction_velocity, composite, fit_velocity, load_filter)
+    b = _Builder(der, mode, Ts, dead_zone_comp, friction_velocity, composite, fit_velocity, load_filter, flat_rates)
     step, chain, load_parts = _build(b)
     theta_fun = casadi_function("vdc_theta_nominal", [("q", model.PARAMS)],
                                 [("theta", [p.theta for p in der.design.parameters])])

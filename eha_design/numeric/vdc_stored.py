@@ -31,7 +31,8 @@ def _design_text(design: str | None) -> str | None:
 
 @lru_cache(maxsize=None)
 def vdc_functions(design: str | None, mode: str, Ts: float, dead_zone_comp: bool, friction_velocity: str,
-                  composite: bool = True, fit_velocity: str = "reading", load_filter: bool = True) -> dict:
+                  composite: bool = True, fit_velocity: str = "reading", load_filter: bool = True,
+                  flat_rates: float = 0.0) -> dict:
     """``{"step", "chain", "theta", "init"}`` (CasADi functions, as
     :func:`~eha_design.numeric.vdc_step.build_vdc_step` builds them), ``"balance"`` (the
     measured side of each subsystem's balance, ``b(y, u, q)``), ``"rate"`` (the coefficient of
@@ -40,7 +41,7 @@ def vdc_functions(design: str | None, mode: str, Ts: float, dead_zone_comp: bool
     :meth:`~eha_design.numeric.layout.Layout.to_json`; read them with :func:`vdc_layouts`),
     the design's parameters (``name, k, c, a, b``) and subsystems."""
     args = (design, mode, float(Ts), bool(dead_zone_comp), friction_velocity, bool(composite), fit_velocity,
-            bool(load_filter))
+            bool(load_filter)) + ((float(flat_rates),) if flat_rates else ())  # (the default's key as before)
     text = _design_text(design)
     if text is None:
         return _build(*args)
@@ -50,11 +51,12 @@ def vdc_functions(design: str | None, mode: str, Ts: float, dead_zone_comp: bool
                   lambda: _build(*args))
 
 
-def _build(design, mode, Ts, dead_zone_comp, friction_velocity, composite, fit_velocity, load_filter) -> dict:
+def _build(design, mode, Ts, dead_zone_comp, friction_velocity, composite, fit_velocity, load_filter,
+           flat_rates=0.0) -> dict:
     from .vdc_step import build_vdc_step
 
     der, b, step, chain, theta_fun, init = build_vdc_step(design, mode, Ts, dead_zone_comp, friction_velocity,
-                                                          composite, fit_velocity, load_filter)
+                                                          composite, fit_velocity, load_filter, flat_rates)
     d = der.design
     from ..plant import model
     from .bridge import casadi_function

@@ -243,13 +243,16 @@ class _Runner:
                              delay=profile.delay + 1, name=f"{profile.name}, delay {profile.delay + 1}")}
 
     def controller(self, name: str, g, prof, derivatives=None):
-        """The controller ``name`` built for profile ``prof`` and the derivative mode of its
-        gains ``g`` (unless ``derivatives``), built once."""
+        """The controller ``name`` built for profile ``prof`` with the options its gains ``g``
+        record (:func:`~eha_design.controllers.gains.build_options`; the derivative mode
+        ``derivatives`` if given), built once."""
         from ..controllers import get_controller
+        from ..controllers.gains import build_options
 
-        deriv = derivatives or g.metadata.get("options", {}).get("derivatives")
-        opts = {"derivatives": deriv} if name == "vdc" and deriv else {}
-        key = (name, deriv, prof if isinstance(prof, str) else prof.name)
+        opts = build_options(g)
+        if derivatives and name == "vdc":
+            opts["derivatives"] = derivatives
+        key = (name, tuple(sorted(opts.items())), prof if isinstance(prof, str) else prof.name)
         if key not in self.built:
             self.built[key] = get_controller(name, sensors=prof, **opts)
         return self.built[key]
@@ -300,7 +303,7 @@ class _Runner:
                 g = self.gains[name]
                 for label, prof in self.variants.items():
                     self.say(f"case {cnum}: {name}, {label} ...")
-                    ctrl = self.built.get((name, g.metadata.get("options", {}).get("derivatives"), self.profile.name))
+                    ctrl = self.controller(name, g, self.profile)
                     tr = simulate_closed_loop(ctrl, self.plant, self.cases[cnum], g.vector(ctrl.gain_names),
                                               sensors=prof, seed=NOISE_SEED, jit=None)
                     self.robust_rows.append(self.metrics(tr, self.cases[cnum], name)

@@ -66,8 +66,8 @@ from ..plant.params import PlantParams
 from ..sim.metrics import AT_LIMIT_FLAG, HF_CUTOFF_HZ, HF_FLAG, RunMetrics, compute_metrics
 from ..numeric.cache import FLAGS, compiled_chunk
 from .oracle import NLPOracle
-from .defaults import (CASES, CURRENT_WEIGHT, DU_REF, HF_MAX, HF_WEIGHT, INCREMENT_WEIGHT, TUNE_ADAPTATION,
-                       TUNE_FILTER)
+from .defaults import (CASES, CURRENT_WEIGHT, DU_REF, FLAT_RATES, HF_MAX, HF_WEIGHT, INCREMENT_WEIGHT,
+                       TUNE_ADAPTATION, TUNE_FILTER)
 from ..controllers.sensors import load_sensors, noise_inputs
 from ..sim.simulation import closed_loop_step_function, compiled_loop_step, initial_loop_state, simulate_closed_loop
 
@@ -188,6 +188,10 @@ class TuningConfig:
         ``"model"``: the controller reads the model observer's estimates
         (:mod:`eha_design.controllers.model_observer`), its gain designed for the nominal plant
         and the sensors and held while the rest is tuned.
+    flat_rates : float or None
+        VDC, filter mode: the share of the flat trajectory's rates its command filters are fed
+        (:func:`eha_design.controllers.vdc.vdc_controller`; ``None``: the default,
+        :data:`eha_design.tuning.defaults.FLAT_RATES`; 0 in exact mode).
     tune_filter : bool or None
         VDC: also tune the command-filter bandwidth ``omega_f`` (``None``: the controller's
         default, :data:`eha_design.tuning.defaults.TUNE_FILTER`).
@@ -257,6 +261,7 @@ class TuningConfig:
     short_horizon: float = 0.0
     horizon: float | None = 0.6
     derivatives: str = "filter"
+    flat_rates: float | None = None
     observer: str | None = None
     tune_filter: bool | None = None
     tune_adaptation: bool | None = None
@@ -286,6 +291,15 @@ class TuningConfig:
             object.__setattr__(self, "tune_filter", TUNE_FILTER.get(self.controller, False))
         if self.hf_max is None:
             object.__setattr__(self, "hf_max", HF_MAX.get(self.controller))
+        if self.flat_rates is None:
+            object.__setattr__(self, "flat_rates", FLAT_RATES.get(self.controller, 0.0)
+                               if self.derivatives == "filter" else 0.0)
+        v = self.flat_rates
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
+            raise CaseError(f"flat_rates = {v!r} must be a share in [0, 1]")
+        if v and (self.controller != "vdc" or self.derivatives != "filter"):
+            raise CaseError(f"flat_rates = {v!r}: only the VDC in filter mode has command filters to feed")
+        object.__setattr__(self, "flat_rates", float(v))
         if not self.cases:
             raise CaseError("cases: at least one case is needed")
         object.__setattr__(self, "cases", tuple(int(c) for c in self.cases))
@@ -824,6 +838,8 @@ def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | Non
     plants = [plant] + sample_plants(plant, config.robust, config.seed)
     check_cases_feasible(config.cases, plants)
     opts = {"derivatives": config.derivatives} if config.controller == "vdc" else {}
+    if config.flat_rates:
+        opts["flat_rates"] = config.flat_rates
     if config.observer is not None:
         opts["observer"] = config.observer
     ctrl = get_controller(config.controller, sensors=profile, **opts)
@@ -1101,6 +1117,7 @@ def _tune_command(config: TuningConfig, plant: PlantParams) -> str:
     return (f"eha-design tune --controller {config.controller} --cases {','.join(map(str, config.cases))}"
             f" --robust {config.robust} --seed {config.seed} --max-iter {config.max_iter}"
             + (f" --derivatives {config.derivatives}" if config.controller == "vdc" else "")
+            + (f" --flat-rates {config.flat_rates:g}" if config.controller == "vdc" else "")
             + (f" --observer {config.observer}" if config.observer else "")
             # the VDC's own options are written whatever their defaults, so that the command
             # means the same when a default changes
@@ -1134,7 +1151,8 @@ def _gains_metadata(config: TuningConfig, plant: PlantParams, ctrl: SampledContr
         "source": _tune_command(config, plant),
         "cases": list(config.cases), "plant": plant.source, "seed": int(config.seed), "cost": c_mean,
         "status": status,
-        "options": {"derivatives": config.derivatives, **({"observer": config.observer} if config.observer else {}),
+        "options": {"derivatives": config.derivatives, **({"flat_rates": config.flat_rates} if config.flat_rates else {}),
+                    **({"observer": config.observer} if config.observer else {}),
                     "robust": config.robust, "max_iter": config.max_iter,
                     "iterations": total_iter, "cost_start": c0_mean, "sensors": ctrl.sensors.name,
                     "noise_seeds": config.noise_seeds, "increment_weight": config.increment_weight,

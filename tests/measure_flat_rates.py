@@ -1,0 +1,85 @@
+"""The filter-mode VDC with its command filters fed the flat trajectory's rates (issue 14).
+
+    PYTHONPATH=. python3 tests/measure_flat_rates.py [--shares LIST] [--cases LIST]
+        [--gains FILE] [--sensors NAME|FILE] [--noise-seeds LIST]
+
+Why: on Case 2 (the 10 mm step) the shipped VDC is 1.59x the causal LQ (issue 14 asks for
+1.5x). Its error is the piston lagging the move: over 0.2-0.3 s, the acceleration, 1.35 um
+RMS (mean 1.15 um, 1 % of it above 250 Hz), 52 % of the case's squared error, against the
+LQ's 0.24 um there. The lag is the command filters': a critically damped filter's rate lags a
+ramping rate by 2/omega_f, and with ideal sensors the same error is 2.46, 1.23, 0.63 and
+0.34 um at omega_f 325, 649 (the shipped), 1300 and 2600 rad/s; under ``typical`` sensors
+a wider filter chatters (README, "Velocity observer"). Fed a share ``k`` of each required
+value's exact rate along the reference's flat trajectory (``get_controller("vdc",
+flat_rates=k)``, :func:`eha_design.numeric.vdc_step._flat_rate`: noise-free, it needs no
+wider filter), the filter's rate no longer lags that part. This runs the shipped gains (not
+re-tuned for it) with each share and prints each case's RMS error, effort and status.
+Asserts nothing; not collected by pytest.
+
+Measured 2026-12-18 (shipped gains, ``typical``, noise seed 0; Case 2's causal LQ 0.4165 um):
+
+======  ========  ========  ========  ========  ========
+share   Case 1    Case 2    Case 3    Case 4    Case 5
+======  ========  ========  ========  ========  ========
+0       2.904     0.6605    13.70     2.914     4.909
+0.5     2.896     0.5016    13.69     2.741     4.883
+1       2.932     0.4621    13.70     2.664     5.052
+======  ========  ========  ========  ========  ========
+
+(um; the voltage increments and the current within 10 % of the share 0's but Case 5's current
+at the share 1, +13 %). The flat trajectory is the nominal model's: on Case 5's perturbed plant the
+whole rate overshoots (5.05 um, past issue 14's 5 um), half of it does not.
+"""
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from eha_design import builtin_plant  # noqa: E402
+from eha_design.controllers import get_controller, shipped_gains  # noqa: E402
+from eha_design.controllers.gains import load_gains  # noqa: E402
+from eha_design.controllers.sensors import load_sensors  # noqa: E402
+from eha_design.sim.cases import get_case  # noqa: E402
+from eha_design.sim.metrics import compute_metrics  # noqa: E402
+from eha_design.sim.simulation import simulate_closed_loop  # noqa: E402
+
+
+def _numbers(text: str, kind=float) -> list:
+    return [kind(v) for v in text.split(",") if v.strip()]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--shares", default="0,0.5,1", help="flat-rate shares (default 0,0.5,1)")
+    ap.add_argument("--cases", default="1,2,3,4,5")
+    ap.add_argument("--gains", help="VDC gains file, filter mode (default: the shipped one)")
+    ap.add_argument("--sensors", default="typical")
+    ap.add_argument("--noise-seeds", default="0")
+    a = ap.parse_args()
+    plant = builtin_plant()
+    gains = load_gains(a.gains) if a.gains else shipped_gains("vdc", plant)
+    profile = load_sensors(a.sensors)
+    print(f"VDC (filter), gains {a.gains or 'shipped'}, sensors {profile.name}")
+    print(f"{'share':>5} {'case':>4} {'seed':>4} {'RMS [um]':>9} {'at limit':>9} {'RMS du [V]':>10} "
+          f"{'RMS i [A]':>9}  status")
+    for share in _numbers(a.shares):
+        ctrl = get_controller("vdc", sensors=profile, derivatives="filter", flat_rates=share)
+        g = np.asarray(gains.vector(ctrl.gain_names), dtype=float)
+        for number in _numbers(a.cases, int):
+            case = get_case(number)
+            for seed in _numbers(a.noise_seeds, int):
+                traj = simulate_closed_loop(ctrl, plant, case, g, sensors=profile, seed=seed)
+                m = compute_metrics(traj, case, "vdc", plant)
+                if m.diverged:
+                    print(f"{share:5g} {number:4d} {seed:4d}  diverged: {m.message}")
+                    continue
+                print(f"{share:5g} {number:4d} {seed:4d} {m.rms_error_m * 1e6:9.4g} {m.at_limit_fraction * 100:8.2f}% "
+                      f"{m.du_rms_V:10.3g} {m.i_rms_A:9.3g}  {m.status}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
