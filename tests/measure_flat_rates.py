@@ -3,20 +3,22 @@
     PYTHONPATH=. python3 tests/measure_flat_rates.py [--shares LIST] [--cases LIST]
         [--gains FILE] [--sensors NAME|FILE] [--noise-seeds LIST]
 
-Why: on Case 2 (the 10 mm step) the shipped VDC is 1.59x the causal LQ (issue 14 asks for
-1.5x). Its error is the piston lagging the move: over 0.2-0.3 s, the acceleration, 1.35 um
+Why: on Case 2 (the 10 mm step) the VDC shipped before them was 1.59x the causal LQ (issue 14
+asks for 1.5x). Its error is the piston lagging the move: over 0.2-0.3 s, the acceleration, 1.35 um
 RMS (mean 1.15 um, 1 % of it above 250 Hz), 52 % of the case's squared error, against the
 LQ's 0.24 um there. The lag is the command filters': a critically damped filter's rate lags a
 ramping rate by 2/omega_f, and with ideal sensors the same error is 2.46, 1.23, 0.63 and
-0.34 um at omega_f 325, 649 (the shipped), 1300 and 2600 rad/s; under ``typical`` sensors
+0.34 um at omega_f 325, 649 (that file's), 1300 and 2600 rad/s; under ``typical`` sensors
 a wider filter chatters (README, "Velocity observer"). Fed a share ``k`` of each required
 value's exact rate along the reference's flat trajectory (``get_controller("vdc",
 flat_rates=k)``, :func:`eha_design.numeric.vdc_step._flat_rate`: noise-free, it needs no
-wider filter), the filter's rate no longer lags that part. This runs the shipped gains (not
-re-tuned for it) with each share and prints each case's RMS error, effort and status.
+wider filter), the filter's rate no longer lags that part. This runs a gains file (not
+re-tuned for it) with each share and prints each case's RMS error, effort and status. The
+shipped file is tuned with the share 1 (``tune --flat-rates 1``, the default): README, "Flat rates".
 Asserts nothing; not collected by pytest.
 
-Measured 2026-12-18 (shipped gains, ``typical``, noise seed 0; Case 2's causal LQ 0.4165 um):
+Measured 2026-12-18 with ``--gains tests/data/vdc_ringing_79hz.json`` (the VDC shipped before
+the flat rates, tuned without them), ``typical``, noise seed 0 (Case 2's causal LQ: 0.4165 um):
 
 ======  ========  ========  ========  ========  ========
 share   Case 1    Case 2    Case 3    Case 4    Case 5

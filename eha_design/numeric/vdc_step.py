@@ -17,7 +17,10 @@ Rates of the required values (``dP_ed``, ``dw_ed``, ``di_ed``), two ways
 * ``"filter"`` (default): a critically damped command filter per required value
   (:mod:`eha_design.vdc.filters`, bandwidth ``omega_f``); its rate is the estimate of the
   derivative, while the *unfiltered* required value sets the local error, because
-  filtering the error as well costs orders of magnitude in accuracy.
+  filtering the error as well costs orders of magnitude in accuracy. With ``flat_rates``
+  (a share ``k``) each filter is also fed ``k`` times the exact rate its required value
+  has along the reference's flat trajectory (:func:`_flat_rate`), so that its lag
+  delays only what feedback adds to the rate.
 * ``"exact"``: the total time derivative by CasADi AD, along the controller's own
   model with the current estimates (the previous sample's voltage for ``di_e/dt``), the
   reference's next derivative, and the adaptation law for ``d theta_hat/dt``; the load
