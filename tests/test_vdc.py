@@ -287,3 +287,16 @@ def test_flat_rates_off_is_the_graph_the_filters_had():
     explicit = get_controller("vdc", derivatives="filter", flat_rates=0)
     assert explicit.step.n_instructions() == off.step.n_instructions() < on.step.n_instructions()
     assert "flat_rates" not in off.options and on.options["flat_rates"] == 1.0
+
+
+def test_a_gains_files_build_options_build_its_loop():
+    """The options the shipped file's gains were made for, for every command that runs them;
+    a derivative mode given instead of the file's replaces it, and exact rates take no flat ones."""
+    from eha_design.controllers import shipped_gains
+    from eha_design.controllers.gains import build_options, load_gains
+
+    g = shipped_gains("vdc")
+    assert build_options(g) == {"derivatives": "filter", "flat_rates": 1.0}
+    assert build_options(g, "exact") == {"derivatives": "exact"}
+    assert build_options(load_gains(Path(__file__).parent / "data" / "vdc_ringing_79hz.json")) == {"derivatives": "filter"}
+    assert build_options(shipped_gains("pid"), "exact") == {}

@@ -160,9 +160,7 @@ def controller_and_gains(name: str, gains_path, plant, derivatives: str | None, 
             raise GainsError(f"{gains_path}: gains are for controller {gains.controller!r}, not {name!r}")
     else:
         gains = shipped_gains(name, plant)
-    options = build_options(gains)
-    if derivatives is not None and name == "vdc":
-        options["derivatives"] = derivatives
+    options = build_options(gains, derivatives)
     observer = observer or gains.metadata.get("options", {}).get("observer")
     if observer is not None:
         options["observer"] = observer

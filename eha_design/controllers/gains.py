@@ -58,13 +58,20 @@ OBSERVERS: tuple[str, ...] = ("model",)
 BUILD_OPTIONS: tuple[str, ...] = ("derivatives", "flat_rates")
 
 
-def build_options(gains: "GainSet") -> dict[str, Any]:
+def build_options(gains: "GainSet", derivatives: str | None = None) -> dict[str, Any]:
     """The controller options ``gains``' file records (:data:`BUILD_OPTIONS`), for
-    :func:`eha_design.controllers.get_controller`: ``{}`` for a controller other than the VDC."""
+    :func:`eha_design.controllers.get_controller`: ``{}`` for a controller other than the VDC.
+    ``derivatives`` overrides the file's mode; the flat rates feed the command filters, so
+    they go with the filter mode only (exact rates need none)."""
     if gains.controller != "vdc":
         return {}
     recorded = gains.metadata.get("options", {})
-    return {k: recorded[k] for k in BUILD_OPTIONS if k in recorded}
+    opts = {k: recorded[k] for k in BUILD_OPTIONS if k in recorded}
+    if derivatives is not None:
+        opts["derivatives"] = derivatives
+    if opts.get("derivatives", "filter") != "filter":
+        opts.pop("flat_rates", None)
+    return opts
 
 
 def needs_observer_gain(values: Mapping[str, float]) -> bool:

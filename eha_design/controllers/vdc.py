@@ -87,11 +87,12 @@ def vdc_controller(*, Ts: float = TS_DEFAULT, derivatives: str = "filter", desig
         ``omega_fl`` ignored): the same values as ``omega_fl = 0``, in the graph the shipped
         gains were tuned through; the tuner optimises it while ``omega_fl`` is held at 0.
     flat_rates : float
-        Filter mode, experimental (not shipped, not tuned): the share ``k`` in [0, 1] of each
-        required value's rate along the reference's flat trajectory fed to its command filter
+        Filter mode: the share ``k`` in [0, 1] of each required value's rate along the
+        reference's flat trajectory fed to its command filter
         (:func:`eha_design.numeric.vdc_step._flat_rate`), which takes the filter's lag off the
-        move. 0 (the default) builds the step without it, the graph the shipped gains were
-        tuned through. Measured in ``tests/measure_flat_rates.py``.
+        move. 0 (the default) builds the step without it, the graph of the gains files made
+        before it; the shipped file records 1 (:func:`eha_design.controllers.gains.build_options`
+        builds a file's controller). Measured in ``tests/measure_flat_rates.py``.
     """
     if derivatives not in DERIVATIVE_MODES:
         raise ControllerError(f"derivatives = {derivatives!r} must be one of {', '.join(DERIVATIVE_MODES)}")

@@ -249,9 +249,7 @@ class _Runner:
         from ..controllers import get_controller
         from ..controllers.gains import build_options
 
-        opts = build_options(g)
-        if derivatives and name == "vdc":
-            opts["derivatives"] = derivatives
+        opts = build_options(g, derivatives)
         key = (name, tuple(sorted(opts.items())), prof if isinstance(prof, str) else prof.name)
         if key not in self.built:
             self.built[key] = get_controller(name, sensors=prof, **opts)
