@@ -19,8 +19,9 @@ Measured 2026-12-18 (ideal sensors, noise seed 0):
   ``F_sc_hat`` ends at 1242 N of the true 1250; ``E_e`` x 0.6 4.09 um, 3.7 % at the
   limit, chattering; ``J_m`` x 1.2 and ``K_vis`` x 1.5 flagged (0.18, 0.46 um); the other
   six rated ok.
-- the shipped file (filter mode): nominal 3.40 um; every factor rated ok, the worst
-  ``F_s`` x 1.5 at 9.34 um.
+- the shipped file (filter mode, flat rates 1): nominal 3.27 um; every factor rated ok, the
+  worst ``F_s`` x 1.5 at 9.41 um (the file shipped before the flat rates,
+  ``tests/data/vdc_ringing_79hz.json``: 3.40 um, worst 9.34 um).
 - the hand gains, exact, ``--observer model --sensors typical``: nominal 1.63 um rated ok;
   the motor's ``J_m`` x 1.2 (39.0 um, 11 % at the limit) and ``R_e`` x 1.2 (43.0 um, 15 %)
   chatter, and ``F_c`` x 1.5 is flagged (2.27 um): the observer predicts the motor with
@@ -38,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from eha_design import builtin_plant  # noqa: E402
 from eha_design.controllers import get_controller, shipped_gains  # noqa: E402
-from eha_design.controllers.gains import load_gains  # noqa: E402
+from eha_design.controllers.gains import build_options, load_gains  # noqa: E402
 from eha_design.controllers.sensors import load_sensors  # noqa: E402
 from eha_design.sim.cases import CASE5_TRUE_PLANT_FACTORS, get_case  # noqa: E402
 from eha_design.sim.metrics import compute_metrics  # noqa: E402
@@ -56,9 +57,9 @@ def main() -> None:
     a = ap.parse_args()
     plant = builtin_plant()
     gains = load_gains(a.gains) if a.gains else shipped_gains("vdc", plant)
-    mode = a.derivatives or gains.metadata.get("options", {}).get("derivatives", "filter")
+    options = {**build_options(gains, a.derivatives), **({"observer": a.observer} if a.observer else {})}
+    mode = options.get("derivatives", "filter")
     profile = load_sensors(a.sensors)
-    options = {"derivatives": mode, **({"observer": a.observer} if a.observer else {})}
     ctrl = get_controller("vdc", sensors=profile, **options)
     if a.observer:
         from eha_design.controllers.model_observer import with_designed_gain

@@ -24,16 +24,14 @@ Two things cannot be linearised and are left out:
   at or next to 1 (the VDC's) that hide nothing but clutter the table: the least-squares gain's forgetting makes
   ``|lambda|`` 1.0001, and its trace cap bounds it.
 
-Measured on li2018, shipped gains, ``typical`` sensors (``eha-design modes``): the VDC's
-least damped mode of the loop (not one of the plant's own) is at 79 Hz with a damping ratio of
-0.34. It is the motor speed and current (participations 0.28 and 0.19, the piston
-position 0.16, the required current's filter 0.09). That is the ring of its dynamic stiffness at 80 Hz
-(``eha-design stiffness``) and of its current on Case 3's random load (62.5 A RMS, 59 % of
-its power in 50-100 Hz, against the PID's 25.5 A). Gains that damped it to 0.53 (the shipped
-recipe from the starting gains with ``--current-weight 3 --increment-weight 0.05``) ran Case 3
-at 53.3 A and 12.4 um, but Case 2 at 0.98 um on noise seeds 0-2 (0.66-0.71 shipped). The tuner's
-damping floor (``tune --min-damping``, differentiated by :func:`damping_sensitivity`) at 0.5 gave
-78 Hz, 0.50: Case 3 12.7 um at 54.7 A, Case 2 0.67-0.99 um over seeds 0-5. The plant's piston
+Measured on li2018, ``typical`` sensors (``eha-design modes``), the VDC shipped before the flat
+rates (``tests/data/vdc_ringing_79hz.json``): its least damped mode of the loop (not one of the
+plant's own) is at 79 Hz with a damping ratio of 0.34. It is the motor speed and current
+(participations 0.28 and 0.19, the piston position 0.16, the required current's filter 0.09).
+That is the ring of its dynamic stiffness at 80 Hz (``eha-design stiffness``) and of its current
+on Case 3's random load (62.5 A RMS, 59 % of its power in 50-100 Hz, against the PID's 25.5 A).
+The shipped VDC's least damped mode is at 62 Hz, damping 0.60 (Case 3 at 50.5 A; README,
+"Damping floor"). The plant's piston
 mode (553 Hz, damping 0.01) is the cylinder's mass on its oil column. The controller
 takes no part in it: the motor cannot move the pump at that frequency.
 """
