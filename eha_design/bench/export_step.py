@@ -39,7 +39,7 @@ def _per_step(fn, n_steps: int, repeat: int) -> tuple[float, ...]:
 
 def bench_export(repeat: int = 5, duration: float = 0.2, cc: str | None = None) -> StepTiming:
     """Time one controller step: compiled C (-O2, timed in C), CasADi from Python, exported Python;
-    and the exact-derivative controller's C step.
+    and the C step of the exact-derivative controller and of the shipped gains' controller.
 
     The C library is exported to a temporary directory with Case 1 cut to ``duration``
     seconds as its vectors; its ``bench.c`` replays them (at least 2e5 steps per run) and
@@ -58,6 +58,7 @@ def bench_export(repeat: int = 5, duration: float = 0.2, cc: str | None = None) 
     import importlib.util
     import subprocess
 
+    from ..controllers import shipped_gains
     from ..controllers.gains import default_gains
     from ..plant.params import builtin_plant
     from ..export import c
@@ -96,7 +97,11 @@ def bench_export(repeat: int = 5, duration: float = 0.2, cc: str | None = None) 
         exact = make_consistent(ExportSpec(default_gains("vdc"), builtin_plant(), "c", cases=(1,),
                                            duration=duration, derivatives="exact"))
         c_runs(exact, record_vectors(exact).vectors[0], Path(tmp, "c_exact"), "C exact derivatives (-O2)")
-        notes.append(f"C step {instructions(bundle)}; exact derivatives {instructions(exact)}")
+        # the shipped controller, whose file may build another loop (its flat rates)
+        shipped = make_consistent(ExportSpec(shipped_gains("vdc"), builtin_plant(), "c", cases=(1,), duration=duration))
+        c_runs(shipped, record_vectors(shipped).vectors[0], Path(tmp, "c_shipped"), "C shipped gains (-O2)")
+        notes.append(f"C step {instructions(bundle)}; exact derivatives {instructions(exact)}; "
+                     f"shipped gains {instructions(shipped)}")
 
         ctrl, g, q = bundle.controller, bundle.g, bundle.q
         n = min(vec.n_samples, 2000)
