@@ -502,7 +502,8 @@ def test_bench_export_reports_every_variant():
     from eha_design.bench.export_step import bench_export
 
     t = bench_export(repeat=1, duration=0.02)
-    assert set(t.per_variant) == {"C (-O2)", "C exact derivatives (-O2)", "CasADi from Python", "exported Python"}
+    assert set(t.per_variant) == {"C (-O2)", "C exact derivatives (-O2)", "C shipped gains (-O2)", "CasADi from Python",
+                                  "exported Python"}
     assert all(r and all(x > 0 and math.isfinite(x) for x in r) for r in t.per_variant.values())
     assert "ns" in t.line()
 
