@@ -138,3 +138,16 @@ def test_bad_options_derivatives_names_the_file(tmp_path):
     f = _write(tmp_path, data)
     with pytest.raises(GainsError, match=f"{f}: options.derivatives = 'bogus' must be one of filter, exact"):
         load_gains(f)
+
+
+@pytest.mark.parametrize("share", [5, -0.5, "half", True, None])
+def test_a_bad_flat_rates_option_names_the_file(tmp_path, share):
+    """A file's ``options.flat_rates`` builds its loop (``build_options``): a value outside
+    [0, 1] or not a number is refused with the file, the key and the value."""
+    from eha_design.controllers.gains import build_options
+
+    data = default_gains("vdc").to_dict()
+    data["options"] = {"derivatives": "filter", "flat_rates": share}
+    f = _write(tmp_path, data)
+    with pytest.raises(GainsError, match=f"{f}: options.flat_rates = {share!r} must be a number in"):
+        build_options(load_gains(f))

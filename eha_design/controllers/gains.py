@@ -67,6 +67,10 @@ def build_options(gains: "GainSet", derivatives: str | None = None) -> dict[str,
         return {}
     recorded = gains.metadata.get("options", {})
     opts = {k: recorded[k] for k in BUILD_OPTIONS if k in recorded}
+    # (derivatives is checked on loading, GainSpec.options; the share here, where the file is known)
+    k = opts.get("flat_rates", 0.0)
+    if isinstance(k, bool) or not isinstance(k, (int, float)) or not 0 <= k <= 1:
+        raise GainsError(f"{gains.origin}: options.flat_rates = {k!r} must be a number in [0, 1]")
     if derivatives is not None:
         opts["derivatives"] = derivatives
     if opts.get("derivatives", "filter") != "filter":
