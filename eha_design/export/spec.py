@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 from ..errors import EHAInputError
-from ..controllers.gains import BUILD_OPTIONS, GainSet
+from ..controllers.gains import BUILD_OPTIONS, GainSet, build_options
 from ..plant.params import PlantParams
 
 #: Export targets: a C99 library or one standalone NumPy module.
@@ -89,6 +89,7 @@ class ExportSpec:
         if self.target not in TARGETS:
             raise ExportError(f"target = {self.target!r} is not a known target (known: {', '.join(TARGETS)})")
         file_opts = self.gains.metadata.get("options", {})
+        build_options(self.gains)  # its build options checked, a bad one named with the file
         opts = {k: file_opts[k] for k in _CONTROLLER_OPTION_KEYS if k in file_opts}
         if self.derivatives is not None:
             if self.derivatives not in DERIVATIVE_MODES:
