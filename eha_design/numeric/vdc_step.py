@@ -183,6 +183,7 @@ class _Builder:
         self.der, self.mode, self.Ts, self.dzc = der, mode, Ts, dead_zone_comp
         self.fv, self.with_composite, self.fit_velocity = friction_velocity, composite, fit_velocity
         self.with_load_filter, self.flat_rates = load_filter, flat_rates
+        self.flat_states: ca.SX | None = None  # the reference's flat trajectory, formed once (_flat_rate)
         self.params = der.design.parameters
         self.layouts = vdc_layouts(der)
         lc = self.layouts["c"]
@@ -480,13 +481,13 @@ def _flat_rate(b: _Builder, r_i: ca.SX, moving: list) -> ca.SX:
     acceleration 1.23 um at ``omega_f`` 649 rad/s, 0.63 at 1300, 0.34 at 2600; under
     ``typical`` sensors a wider filter chatters)."""
 
-    if not hasattr(b, "_flat"):
+    if b.flat_states is None:
         states, u_d = model.flat_inverse(tuple(REFERENCE), model.F_e)
         ff = casadi_function("vdc_flat_trajectory", [("r", REFERENCE), ("F_e", [model.F_e]), ("p", model.PARAMS)],
                              [("x_d", list(states)), ("u_d", [u_d])])
-        b._flat = ca.vertcat(*ff(b.r, b.y[5], b.q))
+        b.flat_states = ca.vertcat(*ff(b.r, b.y[5], b.q))
     full = ca.jtimes(r_i, ca.vertcat(*[a for a, _ in moving]), ca.vertcat(*[v for _, v in moving]))
-    return ca.substitute(full, ca.vertcat(b.y[:5], b.u_prev, b.dF), ca.vertcat(b._flat, 0))
+    return ca.substitute(full, ca.vertcat(b.y[:5], b.u_prev, b.dF), ca.vertcat(b.flat_states, 0))
 
 
 def _adapt(b: _Builder, pf: _PStep, k: int, p, upd: sp.Expr, y_k: sp.Expr, s_comp: ca.SX, out: _Laws) -> None:
