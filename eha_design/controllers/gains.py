@@ -58,6 +58,11 @@ OBSERVERS: tuple[str, ...] = ("model",)
 BUILD_OPTIONS: tuple[str, ...] = ("derivatives", "flat_rates")
 
 
+def is_flat_share(k: Any) -> bool:
+    """Whether ``k`` is a share of the flat rates (``flat_rates``): a number in [0, 1]."""
+    return not isinstance(k, bool) and isinstance(k, (int, float)) and 0 <= k <= 1
+
+
 def build_options(gains: "GainSet", derivatives: str | None = None) -> dict[str, Any]:
     """The controller options ``gains``' file records (:data:`BUILD_OPTIONS`), for
     :func:`eha_design.controllers.get_controller`: ``{}`` for a controller other than the VDC.
@@ -69,7 +74,7 @@ def build_options(gains: "GainSet", derivatives: str | None = None) -> dict[str,
     opts = {k: recorded[k] for k in BUILD_OPTIONS if k in recorded}
     # (derivatives is checked on loading, GainSpec.options; the share here, where the file is known)
     k = opts.get("flat_rates", 0.0)
-    if isinstance(k, bool) or not isinstance(k, (int, float)) or not 0 <= k <= 1:
+    if not is_flat_share(k):
         raise GainsError(f"{gains.origin}: options.flat_rates = {k!r} must be a number in [0, 1]")
     if derivatives is not None:
         opts["derivatives"] = derivatives

@@ -101,7 +101,9 @@ def vdc_controller(*, Ts: float = TS_DEFAULT, derivatives: str = "filter", desig
         raise ControllerError(f"friction_velocity = {friction_velocity!r} must be 'desired' or 'measured'")
     if fit_velocity not in FIT_VELOCITIES:
         raise ControllerError(f"fit_velocity = {fit_velocity!r} must be one of {', '.join(FIT_VELOCITIES)}")
-    if isinstance(flat_rates, bool) or not isinstance(flat_rates, (int, float)) or not 0 <= flat_rates <= 1:
+    from .gains import is_flat_share
+
+    if not is_flat_share(flat_rates):
         raise ControllerError(f"flat_rates = {flat_rates!r} must be a number in [0, 1]")
     if flat_rates and derivatives != "filter":
         raise ControllerError(f"flat_rates = {flat_rates!r} needs derivatives = 'filter' (it feeds the command filters)")

@@ -60,7 +60,7 @@ from ..sim.cases import FRICTION_GROUP, ROBUST_RANGES, Case, get_case
 from ..controllers.base import SampledController
 from ..controllers import get_controller, starting_gains
 from ..errors import CaseError, GainsError, interrupted
-from ..controllers.gains import ESTIMATOR_GAINS, GainSet, gain_spec
+from ..controllers.gains import ESTIMATOR_GAINS, GainSet, gain_spec, is_flat_share
 from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
 from ..plant.params import PlantParams
 from ..sim.metrics import AT_LIMIT_FLAG, HF_CUTOFF_HZ, HF_FLAG, RunMetrics, compute_metrics
@@ -296,7 +296,7 @@ class TuningConfig:
             object.__setattr__(self, "flat_rates", FLAT_RATES.get(self.controller, 0.0)
                                if self.derivatives == "filter" else 0.0)
         v = self.flat_rates
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
+        if not is_flat_share(v):
             raise CaseError(f"flat_rates = {v!r} must be a share in [0, 1]")
         if v and (self.controller != "vdc" or self.derivatives != "filter"):
             raise CaseError(f"flat_rates = {v!r}: only the VDC in filter mode has command filters to feed")
