@@ -279,8 +279,10 @@ def test_a_bad_flat_rates_share_is_refused(share, derivatives):
 
 
 def test_flat_rates_off_is_the_graph_the_filters_had():
-    """``flat_rates=0`` (the default) builds the step without the flat trajectory: the same
-    instructions as a build that never heard of it, so gains made without it run as they did."""
+    """``flat_rates=0`` given is the default build, without the flat trajectory, and records no
+    share; a share adds the flat trajectory's arithmetic and is recorded. (Measured, not asserted
+    here: the former shipped file on the default build gives its recorded figures to 4 digits,
+    ``tests/measure_flat_rates.py --shares 0``.)"""
     from eha_design.controllers import get_controller
 
     off, on = get_controller("vdc", derivatives="filter"), get_controller("vdc", derivatives="filter", flat_rates=1)

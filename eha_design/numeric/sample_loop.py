@@ -39,7 +39,8 @@ def driver_source(f: ca.Function, n_cols: int) -> str:
 
     Runs ``n`` samples from ``z0``; ``cols[j]`` holds ``n`` columns of input ``1 + j``,
     ``fixed[j]`` input ``1 + n_cols + j``; ``outs[j]`` receives ``n`` columns of output
-    ``1 + j``; ``z_keep`` the first ``z_rows`` entries of each sample's ``z_next``. Returns 0, 1 when ``f`` failed at a sample, 2 when out of memory.
+    ``1 + j``; ``z_keep`` the first ``z_rows`` entries of each sample's ``z_next``. Returns 0,
+    1 when ``f`` failed at a sample, 2 when out of memory.
     """
     name, n_in, n_out = f.name(), f.n_in(), f.n_out()
     n_fixed = n_in - 1 - n_cols

@@ -188,8 +188,7 @@ def simulate_batch(
         step = compiled_loop_step(controller, n_sub, profile, integrator)
         if has_sample_loop(step):
             # Each run's whole horizon in one call of the C sample loop: the same numbers as the
-            # mapped chunks below, for less CPU (measured, 8 VDC runs of Case 1 under typical
-            # sensors: 63-68 ms of CPU a run against 85-93 ms).
+            # mapped chunks below, for less CPU (measured: the module docstring).
             trajs = []
             for plant, seed in zip(plants_true, seeds):
                 W = noise_inputs(N + 1, int(seed))
