@@ -125,7 +125,9 @@ def test_vdc_case5_meets_its_target_under_typical_sensors():
                    "reference excites C_h (1.5 % of its balance, against 0.97 % without them; 1 % "
                    "counts as excited), and the cylinder's update is off (gamma_cylinder 0, "
                    "eha_design.controllers.vdc.design_gains): C_h_hat stays at the nominal value, 40 % below "
-                   "the true one. Learning it costs the tracking (gamma_cylinder 5000: 9 % below, 5.03 um)")
+                   "the true one. Learning it costs the tracking (gamma_cylinder 5000: 9 % below, 5.03 um), and so "
+                   "does knowing it: told the true E_e the same gains track at 5.26 um "
+                   "(tests/measure_case5_compliance.py)")
 def test_vdc_case5_identifies_the_oil_compliance():
     _, rows = _case5_run()
     assert rows["C_h"].excited and abs(rows["C_h"].drift) <= 0.10, (rows["C_h"].end, rows["C_h"].true)

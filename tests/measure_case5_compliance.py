@@ -1,0 +1,98 @@
+"""Case 5's oil compliance C_h: what learning it, or knowing it, does to the VDC's tracking (issue 14).
+
+    PYTHONPATH=. python3 tests/measure_case5_compliance.py [--gammas LIST] [--known LIST]
+        [--gains FILE] [--sensors NAME|FILE] [--noise-seeds LIST]
+
+Why: issue 14 asks for Case 5 <= 5 um with every estimate the reference excites within 10 % of
+its true value. The shipped VDC meets the first (4.885 um) and every estimate but ``C_h =
+V_e/(4 E_e)``, which its flat rates excite (1.5 % of the cylinder's balance) and which it does
+not learn (``gamma_cylinder = 0``, the starting-gain rule, :func:`eha_design.controllers.vdc.design_gains`):
+``C_h_hat`` stays at the nominal value, 40 % below Case 5's true one (``E_e`` x 0.6).
+This runs the gains file on Case 5
+
+* with each ``gamma_cylinder`` of ``--gammas`` (the cylinder's composite update switched on), and
+* with the cylinder's update off but the controller told a share of the true compliance from
+  the start: its nominal ``E_e`` times each factor of ``--known`` (1: li2018's, 0.6: Case 5's
+  true one; the flat trajectory and every estimate's start follow the nominal plant),
+
+and prints the RMS error over the last 2 s, the RMS voltage increment and ``C_h_hat``'s end
+value against the true one. Asserts nothing; not collected by pytest.
+
+Measured 2026-12-18 with the shipped gains, ``typical``, noise seed 0:
+
+==================  ========  ==========  ===========
+run                 RMS [um]  du [V]      C_h at end
+==================  ========  ==========  ===========
+gamma_cylinder 0    4.885     2.92        -40.0 %
+gamma_cylinder 1000 4.912     3.08        -19.2 %
+gamma_cylinder 3000 5.001     3.15        -11.1 %
+gamma_cylinder 5000 5.030     3.17        -9.0 %
+known, E_e x 0.8    4.987     3.06        -25.0 %
+known, E_e x 0.6    5.255     3.27        0.0 %
+==================  ========  ==========  ===========
+
+So the cost is not the estimator's: told the true compliance from the start, the same gains
+track worse (5.255 um) than with the wrong one, and with ``--sensors ideal`` too (4.831 um
+off, 5.234 um told E_e x 0.6). There the part of the error above 250 Hz (the piston-mode
+burst) stays 4.66 / 4.65 um and the part below doubles, 1.28 -> 2.40 um: the gains were tuned
+with ``C_h_hat`` at its nominal value (the tuner holds the composite update off) and suit it.
+Tuned with the fit in the loop (``tune ... --start`` the shipped file with ``gamma_cylinder``
+3000 ``--composite-in-loop``, the shipped recipe otherwise): 5.000 / 4.998 / 4.991 um on noise
+seeds 0 / 1 / 2 with ``C_h`` -10.9 / -11.0 / -10.9 %, both targets missed by about 1 %.
+"""
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from eha_design import builtin_plant  # noqa: E402
+from eha_design.controllers import get_controller, shipped_gains  # noqa: E402
+from eha_design.controllers.gains import build_options, load_gains  # noqa: E402
+from eha_design.controllers.sensors import load_sensors  # noqa: E402
+from eha_design.sim.cases import get_case  # noqa: E402
+from eha_design.sim.metrics import compute_metrics  # noqa: E402
+from eha_design.sim.simulation import simulate_closed_loop  # noqa: E402
+
+
+def _numbers(text: str, kind=float) -> list:
+    return [kind(v) for v in text.split(",") if v.strip()]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--gammas", default="0,1000,3000,5000", help="gamma_cylinder values (default 0,1000,3000,5000)")
+    ap.add_argument("--known", default="0.8,0.6", help="factors on the controller's nominal E_e (default 0.8,0.6)")
+    ap.add_argument("--gains", help="VDC gains file (default: the shipped one)")
+    ap.add_argument("--sensors", default="typical")
+    ap.add_argument("--noise-seeds", default="0")
+    a = ap.parse_args()
+    plant, case = builtin_plant(), get_case(5)
+    gains = load_gains(a.gains) if a.gains else shipped_gains("vdc", plant)
+    profile = load_sensors(a.sensors)
+    true = case.true_plant(plant)
+    C_h = true.V_e / (4 * true.E_e)
+    ctrl = get_controller("vdc", sensors=profile, **build_options(gains))
+    runs = [(f"gamma_cylinder {gam:g}", {"gamma_cylinder": gam}, plant) for gam in _numbers(a.gammas)]
+    runs += [(f"known, E_e x {f:g}", {"gamma_cylinder": 0.0}, dataclasses.replace(plant, E_e=plant.E_e * f))
+             for f in _numbers(a.known)]
+    print(f"VDC, gains {a.gains or 'shipped'}, sensors {profile.name}, case 5 (true C_h {C_h:.4g} m^3/Pa)")
+    print(f"{'run':<22} {'seed':>4} {'RMS [um]':>9} {'RMS du [V]':>10}  {'C_h at end':>10}  status")
+    for label, change, nominal in runs:
+        g = dataclasses.replace(gains, values={**gains.values, **change})
+        for seed in _numbers(a.noise_seeds, int):
+            traj = simulate_closed_loop(ctrl, plant, case, g.vector(ctrl.gain_names), plant_nominal=nominal,
+                                        sensors=profile, seed=seed)
+            m = compute_metrics(traj, case, "vdc", plant)
+            if m.diverged:
+                print(f"{label:<22} {seed:4d}  diverged: {m.message}")
+                continue
+            end = traj.extra["C_h_hat"][-1] / C_h - 1
+            print(f"{label:<22} {seed:4d} {m.rms_error_m * 1e6:9.4g} {m.du_rms_V:10.3g}  {end * 100:+9.1f}%  {m.status}",
+                  flush=True)
+
+
+if __name__ == "__main__":
+    main()
