@@ -4,7 +4,7 @@
         [--gains FILE] [--sensors NAME|FILE] [--noise-seeds LIST]
 
 Why: issue 14 asks for Case 5 <= 5 um with every estimate the reference excites within 10 % of
-its true value. The shipped VDC meets the first (4.885 um) and every estimate but ``C_h =
+its true value. The shipped VDC meets the first (4.786 um) and every estimate but ``C_h =
 V_e/(4 E_e)``, which its flat rates excite (1.5 % of the cylinder's balance) and which it does
 not learn (``gamma_cylinder = 0``, the starting-gain rule, :func:`eha_design.controllers.vdc.design_gains`):
 ``C_h_hat`` stays at the nominal value, 40 % below Case 5's true one (``E_e`` x 0.6).
@@ -18,7 +18,8 @@ This runs the gains file on Case 5
 and prints the RMS error over the last 2 s, the RMS voltage increment and ``C_h_hat``'s end
 value against the true one. Asserts nothing; not collected by pytest.
 
-Measured 2026-12-18 with the shipped gains, ``typical``, noise seed 0:
+Measured 2026-12-18 with ``--gains tests/data/vdc_before_rate_shares.json`` (the gains shipped
+before the rate shares, ``sigma`` 1), ``typical``, noise seed 0:
 
 ==================  ========  ==========  ===========
 run                 RMS [um]  du [V]      C_h at end
@@ -39,6 +40,12 @@ with ``C_h_hat`` at its nominal value (the tuner holds the composite update off)
 Tuned with the fit in the loop (``tune ... --start`` the shipped file with ``gamma_cylinder``
 3000 ``--composite-in-loop``, the shipped recipe otherwise): 5.000 / 4.998 / 4.991 um on noise
 seeds 0 / 1 / 2 with ``C_h`` -10.9 / -11.0 / -10.9 %, both targets missed by about 1 %.
+
+The shipped gains now (``sigma_cylinder`` 0.6, tuned with it: README, "Rate shares"), the same
+runs: off 4.786 um; ``gamma_cylinder`` 300 / 1000 / 3000 / 5000 / 30000: 4.904 / 5.000 / 5.099 /
+5.133 / 5.182 um with ``C_h`` -30.2 / -19.2 / -10.9 / -8.8 / -6.0 %; told ``E_e`` x 0.8 / 0.6:
+4.863 / 5.101 um (ideal sensors: 4.781 off, 5.156 told). Re-tuned with the share, the gains
+again suit the nominal ``C_h_hat`` they were tuned with.
 """
 
 import argparse

@@ -26,13 +26,13 @@ def test_the_damping_gradient_is_the_eigenvalues_own_change():
     """Against central differences of the damping that closed_loop_modes reports, the ramp
     re-run at each point (so the operating point moves, which the gradient holds): measured
     to agree to 5 digits on the shipped VDC; the tolerance is 1e-3 of the largest. (Its mode:
-    61.9 Hz, damping 0.60; the gains shipped before the flat rates rang at 79 Hz, 0.34.)"""
+    74.2 Hz, damping 0.57; the gains shipped before the flat rates rang at 79 Hz, 0.34.)"""
     gains = shipped_gains("vdc", PLANT)
     ctrl = get_controller("vdc", sensors="typical", **build_options(gains))
     g0 = np.asarray(gains.vector(ctrl.gain_names), dtype=float)
     analysis, grad = damping_sensitivity(ctrl, g0, PLANT)
     m = analysis.least_damped
-    assert m == closed_loop_modes(ctrl, g0, PLANT).least_damped and 55 < m.f_hz < 70
+    assert m == closed_loop_modes(ctrl, g0, PLANT).least_damped and 65 < m.f_hz < 85
     names = ("lambda", "k4", "k6", "omega_f")
     ad, fd = [], []
     for name in names:

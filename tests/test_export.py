@@ -272,6 +272,8 @@ def test_c_initial_state_and_retuned_step_equal_the_controller(clib, bundle):
     for trial in range(8):
         g = bundle.g * (1 + 0.2 * rng.uniform(-1, 1, bundle.g.size) * (trial > 0))
         g = np.where(np.array([n[:2] in ("a_", "b_") for n in ctrl.gain_names]), bundle.g, g)  # keep bounds
+        share = np.array([bundle.gain_rules[n] == "share" for n in ctrl.gain_names])
+        g = np.where(share, np.minimum(g, 1.0), g)  # a share stays within [0, 1]
         ctl.set_params(g=g)
         y0 = rng.normal(size=6) * [0.01, 0.02, 1e6, 50, 5, 1e3]
         r0 = rng.normal(size=6) * [0.01, 0.1, 1, 10, 100, 1e3]
@@ -296,9 +298,11 @@ def test_c_step_prepares_again_when_the_params_change_after_init(clib, bundle):
     g, q = bundle.g.copy(), bundle.q.copy()
     c = np.asarray(ctrl.initial_state(q, g, y, r)).ravel()
     free = np.array([n[:2] not in ("a_", "b_") for n in ctrl.gain_names])  # keep the bounds
+    share = np.array([bundle.gain_rules[n] == "share" for n in ctrl.gain_names])
     for k in range(6):
         if k in (2, 4):  # a gain, then a plant value, changed under the running controller
             g = np.where(free, g * (1 + 0.1 * rng.uniform(-1, 1, g.size)), g)
+            g = np.where(share, np.minimum(g, 1.0), g)  # a share stays within [0, 1]
             ctl.set_params(g=g)
         if k == 4:
             q = q * 1.05

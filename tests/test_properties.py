@@ -40,7 +40,8 @@ nonneg = st.floats(min_value=0.0, allow_nan=False, allow_infinity=False)
 # Text that a file must carry through unchanged: any Unicode but the surrogates (which
 # no UTF-8 file can hold), including quotes, backslashes and control characters.
 text = st.text(st.characters(blacklist_categories=("Cs",)), max_size=40)
-RULE = {"pos": positive, "nonneg": nonneg, "real": finite}
+share = st.floats(min_value=0.0, max_value=1.0, allow_nan=False, allow_infinity=False)
+RULE = {"pos": positive, "nonneg": nonneg, "real": finite, "share": share}
 
 
 # --- round trips ---------------------------------------------------------------------------

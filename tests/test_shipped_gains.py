@@ -110,8 +110,8 @@ def test_vdc_case5_meets_its_target_under_typical_sensors():
     """The issue's Case 5 target for the shipped VDC, typical sensors, a fresh noise seed:
     RMS <= 5 um over the last 2 s, and every estimate the reference excites
     (eha_design.analysis.excitation) within 10 % of its true value, but C_h (the next test).
-    Measured (seeds 0, 1): 4.885 um; m_e +3.1 / +3.4 %, F_c +1.1 / +1.4 %, F_sc -1.3 / -3.2 %,
-    K_vis -3.3 / -4.7 %, the motor's within 0.2 %."""
+    Measured (seeds 0, 1): 4.786 / 4.783 um; m_e +3.1 / +3.5 %, F_c +1.1 / +1.6 %, F_sc -2.2 / -5.0 %,
+    K_vis -3.6 / -6.0 %, A_e -0.2 %, the motor's within 0.5 %."""
     m, rows = _case5_run()
     assert m.status == "ok" and m.rms_error_m <= 5e-6, (m.status, m.rms_error_m)
     excited = [r for r in rows.values() if r.excited]
@@ -125,9 +125,8 @@ def test_vdc_case5_meets_its_target_under_typical_sensors():
                    "reference excites C_h (1.5 % of its balance, against 0.97 % without them; 1 % "
                    "counts as excited), and the cylinder's update is off (gamma_cylinder 0, "
                    "eha_design.controllers.vdc.design_gains): C_h_hat stays at the nominal value, 40 % below "
-                   "the true one. Learning it costs the tracking (gamma_cylinder 5000: 9 % below, 5.03 um), and so "
-                   "does knowing it: told the true E_e the same gains track at 5.26 um "
-                   "(tests/measure_case5_compliance.py)")
+                   "the true one. Learning it costs the tracking (gamma_cylinder 5000: 9 % below, 5.13 um), and so does "
+                   "knowing it (told the true E_e, 5.10 um: tests/measure_case5_compliance.py)")
 def test_vdc_case5_identifies_the_oil_compliance():
     _, rows = _case5_run()
     assert rows["C_h"].excited and abs(rows["C_h"].drift) <= 0.10, (rows["C_h"].end, rows["C_h"].true)

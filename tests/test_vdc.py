@@ -68,7 +68,9 @@ def test_generated_step_equals_the_symbolic_laws():
         req, upd = [], []
         for level, (s, law) in enumerate(zip(d.subsystems, DER.laws)):
             if level > 0:
-                vals[s.d_required] = c[lc.index(f"d{s.required}_f")]  # the filter's rate
+                # the filter's rate, of which the law takes the share sigma (the rule's: 0.6 for
+                # the cylinder), all of it beyond the flat trajectory's (no flat rates here)
+                vals[s.d_required] = gd[f"sigma_{s.name}"] * c[lc.index(f"d{s.required}_f")]
             upd += [float(e.subs(vals)) for e in law.update]
             vals[s.next_required] = float(law.next_required.subs(vals))
             req.append(vals[s.next_required])

@@ -54,6 +54,10 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tune-adaptation", action=argparse.BooleanOptionalAction, default=None,
                    help="VDC: also tune a common scale of the adaptation gains (default: "
                    + ", ".join(f"{c} {'yes' if v else 'no'}" for c, v in TUNE_ADAPTATION.items()) + ")")
+    p.add_argument("--tune-shares", action="store_true",
+                   help="VDC, filter mode: also tune the rate shares sigma_<subsystem> in (0, 1], the share of "
+                   "each command filter's rate beyond the flat trajectory's that its law takes (default: kept "
+                   "as started, 1)")
     p.add_argument("--start", type=Path, default=None, help="starting gains file (default: the starting gains)")
     p.add_argument("--no-jit", action="store_true", help="do not compile the loop (slower)")
     add_sensor_arguments(p, seed=False)
@@ -110,7 +114,8 @@ def run(args: argparse.Namespace) -> int:
                        max_iter=args.max_iter, horizon=None if args.horizon == 0 else args.horizon,
                        short_horizon=args.short_horizon, derivatives=args.derivatives, flat_rates=args.flat_rates,
                        observer=args.observer,
-                       tune_filter=args.tune_filter, tune_adaptation=args.tune_adaptation, jit=not args.no_jit,
+                       tune_filter=args.tune_filter, tune_adaptation=args.tune_adaptation,
+                       tune_shares=args.tune_shares, jit=not args.no_jit,
                        sensors=args.sensors, noise_seeds=args.noise_seeds, validation_seeds=args.validation_seeds,
                        composite_in_loop=args.composite_in_loop, min_damping=args.min_damping,
                        **{k: v for k, v in (("increment_weight", args.increment_weight),

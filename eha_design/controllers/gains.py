@@ -87,7 +87,7 @@ def needs_observer_gain(values: Mapping[str, float]) -> bool:
     """Whether gain values leave the model observer's gain to be designed: every entry 0 (the
     default; an observer with no correction would be the model run open loop)."""
     return all(float(values.get(n, 0.0)) == 0.0 for n in OBSERVER_GAIN_NAMES)
-_RULES = ("pos", "nonneg", "real")
+_RULES = ("pos", "nonneg", "real", "share")
 
 
 @dataclass(frozen=True)
@@ -101,7 +101,8 @@ class GainSpec:
     names : tuple of str
         Gain symbols, in the order of the controller's gain vector ``g``.
     rules : mapping
-        ``name -> "pos" | "nonneg" | "real"`` (> 0, >= 0, any finite); default ``"pos"``.
+        ``name -> "pos" | "nonneg" | "real" | "share"`` (> 0, >= 0, any finite, in [0, 1]);
+        default ``"pos"``.
     units : mapping
         ``name -> unit`` for messages and reports (optional).
     default_file : str or None
@@ -188,6 +189,8 @@ class GainSpec:
             raise GainsError(f"{origin}: gains.{key} = {raw!r} must be positive{unit}")
         if rule == "nonneg" and value < 0:
             raise GainsError(f"{origin}: gains.{key} = {raw!r} must be >= 0{unit}")
+        if rule == "share" and not 0 <= value <= 1:
+            raise GainsError(f"{origin}: gains.{key} = {raw!r} must be in [0, 1]")
         return value
 
 

@@ -52,13 +52,14 @@ def _defaults(parameters, subsystems) -> dict[str, float]:
         out.update({f"k_{name}": k, f"c_{name}": c, f"a_{name}": a, f"b_{name}": b})
     out.update({f"gamma_{s}": GAMMA_DEFAULT for s in subsystems})
     out.update({f"nu_{s}": NU_DEFAULT for s in subsystems})
+    out.update({f"sigma_{s}": 1.0 for s in subsystems[1:]})  # the filters' rates whole
     return out
 
 
 def vdc_controller(*, Ts: float = TS_DEFAULT, derivatives: str = "filter", design: str | None = None,
                    dead_zone_compensation: bool = True, friction_velocity: str = "desired",
                    composite: bool = True, fit_velocity: str = "reading", load_filter: bool = True,
-                   flat_rates: float = 0.0) -> SampledController:
+                   flat_rates: float = 0.0, rate_shares: bool = True) -> SampledController:
     """The adaptive VDC controller of ``design`` (default: the seed's ``eha5``).
 
     Parameters
@@ -93,6 +94,11 @@ def vdc_controller(*, Ts: float = TS_DEFAULT, derivatives: str = "filter", desig
         move. 0 (the default) builds the step without it, the graph of the gains files made
         before it; the shipped file records 1 (:func:`eha_design.controllers.gains.build_options`
         builds a file's controller). Measured in ``tests/measure_flat_rates.py``.
+    rate_shares : bool
+        ``False`` builds the filter-mode step without the rate shares ``sigma_<subsystem>``
+        (:func:`eha_design.numeric.vdc_step._required_rate`; the gains ignored): the same values
+        as every share at 1, in the graph the shipped gains were tuned through; the tuner
+        optimises it while the shares are 1 and not tuned.
     """
     if derivatives not in DERIVATIVE_MODES:
         raise ControllerError(f"derivatives = {derivatives!r} must be one of {', '.join(DERIVATIVE_MODES)}")
@@ -109,7 +115,7 @@ def vdc_controller(*, Ts: float = TS_DEFAULT, derivatives: str = "filter", desig
         raise ControllerError(f"flat_rates = {flat_rates!r} needs derivatives = 'filter' (it feeds the command filters)")
     # from the on-disk cache when it holds this build (no SymPy then), else derived and stored
     fns = vdc_functions(design, derivatives, float(Ts), bool(dead_zone_compensation), friction_velocity,
-                        bool(composite), fit_velocity, bool(load_filter), float(flat_rates))
+                        bool(composite), fit_velocity, bool(load_filter), float(flat_rates), bool(rate_shares))
     init, layouts = fns["init"], vdc_layouts(fns)
 
     def initial_state(q: np.ndarray, g: np.ndarray, y0: np.ndarray, r0: np.ndarray) -> np.ndarray:
@@ -122,7 +128,8 @@ def vdc_controller(*, Ts: float = TS_DEFAULT, derivatives: str = "filter", desig
                                       "dead_zone_compensation": bool(dead_zone_compensation),
                                       "friction_velocity": friction_velocity, "composite": bool(composite),
                                       "fit_velocity": fit_velocity, "load_filter": bool(load_filter),
-                                      **({"flat_rates": float(flat_rates)} if flat_rates else {})},
+                                      **({"flat_rates": float(flat_rates)} if flat_rates else {}),
+                                      **({} if rate_shares else {"rate_shares": False})},
                              aux={"initial_state": init, "required_chain": fns["chain"], "layouts": layouts,
                                   # the estimates of each subsystem (the estimates figure's panels)
                                   "estimate_groups": tuple((s, tuple(f"{p}_hat" for p in ps))
@@ -264,6 +271,8 @@ DESIGN_RATES = {"k1": 100.0, "k2": 200.0, "k4": 400.0, "k6": 3000.0}
 DESIGN_LAMBDA = 100.0
 #: Rate cap of the composite update's least-squares gain in the starting gains [1/s].
 COMPOSITE_GAMMA = 3000.0
+#: Rate share ``sigma`` of the subsystem written along the load pressure in the starting gains.
+PRESSURE_RATE_SHARE = 0.6
 
 
 def _fits_a_pressure_rate(s: "Subsystem") -> bool:
@@ -301,6 +310,17 @@ def design_gains(plant: PlantParams, design: str | None = None):
       one stays off.
     * The composite update's noise floors ``nu_<subsystem>`` from the ``typical`` profile
       (:func:`balance_noise`; the tuner takes them from the profile it tunes for).
+    * The rate share ``sigma = PRESSURE_RATE_SHARE`` (0.6) for the subsystem written along the
+      load pressure, 1 for the others (:func:`eha_design.numeric.vdc_step._required_rate`): its
+      law takes 0.6 of its command filter's rate beyond the flat trajectory's, the part that
+      feeds back the errors' and the load's rates through ``C_h``. Measured on li2018, typical
+      sensors, the gains shipped before it (tuned at 1), ``sigma_cylinder`` 1 / 0.8 / 0.7 / 0.6
+      / 0.5 / 0.4: Case 3 13.75 / 12.48 / 12.23 / 12.27 / 12.55 / 13.10 um at 50.5 / 44.9 / 42.1
+      / 39.5 / 37.0 / 34.6 A, Case 5 4.885 / 4.814 / 4.798 / 4.797 / 4.812 / 4.840 um, Cases 1
+      and 4 within 1 %, Case 2 0.512 / 0.557 / 0.532 / 0.537 / 0.522 / 0.515 um; the other
+      subsystems' shares at 0.6 helped no case by as much (``tests/measure_rate_shares.py``).
+      Tuned free from every share at 1 (``tune --tune-shares``) the cylinder's went to 0.73
+      and the others stayed above 0.97.
     """
     from ..vdc.design import load_design
     from .gains import GainSet
@@ -317,6 +337,8 @@ def design_gains(plant: PlantParams, design: str | None = None):
         **{f"gamma_{s.name}": 0.0 if _fits_a_pressure_rate(s) else COMPOSITE_GAMMA
            for s in load_design(design).subsystems},
         **balance_noise(plant, "typical", design),
+        **{f"sigma_{s.name}": PRESSURE_RATE_SHARE if _fits_a_pressure_rate(s) else 1.0
+           for s in load_design(design).subsystems[1:]},
     }
     # The design file's projection bounds and update gains are stated for li2018; for
     # another plant each is scaled by the ratio of that plant's nominal parameter to
@@ -345,10 +367,11 @@ def _register() -> None:
     ref = _reference_build(None)
     info, names = ref["names"], vdc_layouts(ref)["g"].names
     rules = {n: ("real" if n[:2] in ("a_", "b_") else "nonneg" if n.startswith(("gamma_", "nu_")) or n == "omega_fl"
-                 else "pos") for n in names}
+                 else "share" if n.startswith("sigma_") else "pos") for n in names}
     units = {"lambda": "1/s", "k1": "N*s/m", "k2": "m^3/(s*Pa)", "k3": "m^2", "k4": "N*m*s/rad",
              "k5": "m^3/rad", "k6": "V/A", "k7": "V*s/rad", "omega_f": "rad/s", "omega_fl": "rad/s", "omega_p": "rad/s", "tau_ls": "s",
              **{f"gamma_{s}": "1/s" for s in info["subsystems"]},
+             **{f"sigma_{s}": "1" for s in info["subsystems"][1:]},
              **{f"nu_{s}": BALANCE_UNITS.get(f, "balance units")
                 for s, f in zip(info["subsystems"], info["subsystem_flows"])}}
     # Definition 1's projection bounds need a < b: the design file's rule

@@ -122,7 +122,7 @@ def _doubles(values: Sequence[float], per_line: int = 3) -> str:
     return ",\n    ".join(rows)
 
 
-_RULE_CODE = {"real": 0, "pos": 1, "nonneg": 2}
+_RULE_CODE = {"real": 0, "pos": 1, "nonneg": 2, "share": 3}
 
 #: The vector-file reader shared by check.c and bench.c (two standalone programs).
 _READ_LE = template("c/read_le.c.tmpl")

@@ -58,7 +58,7 @@ class ControllerBundle:
     initial_state : casadi.Function
         ``(y0, r0, g, q) -> c0``, equal to ``controller.initial_state``.
     gain_rules, plant_rules : dict
-        ``name -> "pos" | "nonneg" | "real"``: the checks the target repeats at run time.
+        ``name -> "pos" | "nonneg" | "share" | "real"``: the checks the target repeats at run time.
     """
 
     spec: ExportSpec

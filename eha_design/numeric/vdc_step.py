@@ -129,7 +129,8 @@ def vdc_layouts(der: Derivation) -> dict[str, Layout]:
       regressor entry ``Y_*``, the prediction errors ``eps_<subsystem>``.
     * ``g``: ``core`` (:data:`CORE_GAINS`), ``adaptation`` (``k_, c_, a_, b_`` of every
       uncertain parameter), ``composite`` (``omega_p``, ``tau_ls``, ``gamma_<subsystem>``,
-      ``nu_<subsystem>``).
+      ``nu_<subsystem>``), ``rate_shares`` (``sigma_<subsystem>`` of each subsystem but the
+      first: :func:`_required_rate`).
     """
     d = der.design
     ps, levels = d.parameters, d.subsystems[1:]  # levels: the required values with a rate
@@ -146,7 +147,8 @@ def vdc_layouts(der: Derivation) -> dict[str, Layout]:
     g = Layout([("core", CORE_GAINS),
                 ("adaptation", [f"{x}_{p.name}" for p in ps for x in "kcab"]),
                 ("composite", ["omega_p", "tau_ls", *(f"gamma_{s.name}" for s in d.subsystems),
-                               *(f"nu_{s.name}" for s in d.subsystems)])])
+                               *(f"nu_{s.name}" for s in d.subsystems)]),
+                ("rate_shares", [f"sigma_{s.name}" for s in levels])])
     return {"c": c, "log": log, "g": g}
 
 
@@ -179,11 +181,15 @@ class _Builder:
 
     def __init__(self, der: Derivation, mode: str, Ts: float, dead_zone_comp: bool, friction_velocity: str,
                  composite: bool, fit_velocity: str = "reading", load_filter: bool = True,
-                 flat_rates: float = 0.0):
+                 flat_rates: float = 0.0, rate_shares: bool = True):
         self.der, self.mode, self.Ts, self.dzc = der, mode, Ts, dead_zone_comp
+        self.with_rate_shares = rate_shares
         self.fv, self.with_composite, self.fit_velocity = friction_velocity, composite, fit_velocity
         self.with_load_filter, self.flat_rates = load_filter, flat_rates
         self.flat_states: ca.SX | None = None  # the reference's flat trajectory, formed once (_flat_rate)
+        # (placeholder, flat rate) of each law's share of its flat rate (_required_rate), held
+        # fixed in the later levels' rates and replaced once all are formed (_resolve_flat_used)
+        self.flat_used: list[tuple[ca.SX, ca.SX]] = []
         self.params = der.design.parameters
         self.layouts = vdc_layouts(der)
         lc = self.layouts["c"]
@@ -466,9 +472,28 @@ def _required_rate(b: _Builder, s: Subsystem, k_th: int, out: _Laws, ydot: ca.SX
         return dr
     if b.flat_rates:
         out.rates_flat.append(_flat_rate(b, r_i, moving))
-    if not b.with_load_filter:
-        return b.C(f"d{s.required}_f")
-    return ca.if_else(b.G("omega_fl") > 0, b.C(f"d{s.required}_f") + b.C(f"d{s.required}_fl"), b.C(f"d{s.required}_f"))
+    rate = b.C(f"d{s.required}_f")
+    if b.with_load_filter:
+        rate = ca.if_else(b.G("omega_fl") > 0, rate + b.C(f"d{s.required}_fl"), rate)
+    # The filter's rate is the flat trajectory's (k D, noise-free) plus the filtered rate of
+    # what feedback and the load add to the required value, which lags it by ~2/omega_f. The
+    # law takes a share sigma of that second part: sigma = 1 (the default) the filter's rate
+    # whole, the same value to the bit (1*x + 0*y = x). Why a share: the inertia times that
+    # lagging rate (C_h dP_ed/dt in the cylinder's law) feeds back the rate of the errors
+    # and of the load; the shipped gains at sigma_cylinder 0.6, not re-tuned, typical sensors:
+    # Case 3 12.25 um at 39.5 A RMS against 13.75 um at 50.5 A, Case 5 4.753 against 4.885 um
+    # (tests/measure_rate_shares.py).
+    if not b.with_rate_shares:  # (rate_shares=False: the graph of before the shares)
+        return rate
+    sigma = b.G(f"sigma_{s.name}")
+    if not b.flat_rates:
+        return sigma * rate
+    # The flat rate enters the law as a placeholder, which the later levels' rates hold fixed
+    # as they hold the filter's state: differentiated through, it would bring the chain's
+    # second derivatives (measured: the shipped step 3 415 -> 5 999 instructions).
+    held = ca.SX.sym(f"flat_rate_{s.name}")
+    b.flat_used.append((held, b.flat_rates * out.rates_flat[-1]))
+    return sigma * rate + (1 - sigma) * held
 
 
 def _flat_rate(b: _Builder, r_i: ca.SX, moving: list) -> ca.SX:
@@ -590,8 +615,10 @@ def _build(b: _Builder) -> tuple[ca.Function, ca.Function, ca.Function]:
     log = _stack(b.layouts["log"], {"theta_hat": [b.theta_hat], "required": laws.required, "u_ed": [u_ed],
                                     "s": laws.updates, "Y": laws.regressors, "eps": eps_log})
     dF_est = (b.y[5] - b.F_prev) / b.Ts
-    u_out, c_next, log = (ca.substitute(v, b.dF, dF_est) for v in (u_out, c_next, log))
-    req_v, rates_v = (ca.substitute(ca.vertcat(*v), b.dF, dF_est) for v in (laws.required, laws.rates_exact))
+    held, flat = _resolve_flat_used(b)
+    u_out, c_next, log = (ca.substitute(ca.substitute(v, held, flat), b.dF, dF_est) for v in (u_out, c_next, log))
+    req_v, rates_v = (ca.substitute(ca.substitute(ca.vertcat(*v), held, flat), b.dF, dF_est)
+                      for v in (laws.required, laws.rates_exact))
     # Common subexpressions merged (the laws and the exact rates repeat the same model
     # terms): the same operations on the same operands, so the same numbers, in fewer
     # instructions (exact mode: 10 539 -> 6 197; filter mode: 2 310 -> 2 118). The exact
@@ -602,8 +629,18 @@ def _build(b: _Builder) -> tuple[ca.Function, ca.Function, ca.Function]:
                         ["c", "y", "r", "g", "q"], ["required", "rates"])
     # (for the initial state: the load's part starts in its own filter)
     load_parts = ca.Function("vdc_load_parts", [b.c, b.y, b.r, b.g, b.q],
-                             [ca.substitute(ca.vertcat(*laws.load_parts), b.dF, dF_est)])
+                             [ca.substitute(ca.substitute(ca.vertcat(*laws.load_parts), held, flat), b.dF, dF_est)])
     return step, chain, load_parts
+
+
+def _resolve_flat_used(b: _Builder) -> tuple[ca.SX, ca.SX]:
+    """The placeholders of :attr:`_Builder.flat_used` and their flat rates, each written without
+    the placeholders of the levels above it (a level's flat rate holds those fixed)."""
+    held, flat = [], []
+    for sym, expr in b.flat_used:
+        flat.append(ca.substitute(expr, ca.vertcat(*held), ca.vertcat(*flat)) if held else expr)
+        held.append(sym)
+    return ca.vertcat(*held), ca.vertcat(*flat)
 
 
 def _history_next(b: _Builder) -> list:
@@ -624,12 +661,13 @@ def _any(flags: list) -> ca.SX:
 @lru_cache(maxsize=None)
 def build_vdc_step(design_spec: str | None, mode: str, Ts: float, dead_zone_comp: bool, friction_velocity: str,
            composite: bool = True, fit_velocity: str = "reading", load_filter: bool = True,
-           flat_rates: float = 0.0):
+           flat_rates: float = 0.0, rate_shares: bool = True):
     der = derive(load_design(design_spec))
     if der.design.control_input != model.u_e:
         raise ControllerError(f"design {der.design.name!r}: the VDC controller drives the motor voltage; "
                               f"its control input is {der.design.control_input}")
-    b = _Builder(der, mode, Ts, dead_zone_comp, friction_velocity, composite, fit_velocity, load_filter, flat_rates)
+    b = _Builder(der, mode, Ts, dead_zone_comp, friction_velocity, composite, fit_velocity, load_filter, flat_rates,
+                 rate_shares)
     step, chain, load_parts = _build(b)
     theta_fun = casadi_function("vdc_theta_nominal", [("q", model.PARAMS)],
                                 [("theta", [p.theta for p in der.design.parameters])])

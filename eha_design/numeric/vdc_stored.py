@@ -32,7 +32,7 @@ def _design_text(design: str | None) -> str | None:
 @lru_cache(maxsize=None)
 def vdc_functions(design: str | None, mode: str, Ts: float, dead_zone_comp: bool, friction_velocity: str,
                   composite: bool = True, fit_velocity: str = "reading", load_filter: bool = True,
-                  flat_rates: float = 0.0) -> dict:
+                  flat_rates: float = 0.0, rate_shares: bool = True) -> dict:
     """``{"step", "chain", "theta", "init"}`` (CasADi functions, as
     :func:`~eha_design.numeric.vdc_step.build_vdc_step` builds them), ``"balance"`` (the
     measured side of each subsystem's balance, ``b(y, u, q)``), ``"rate"`` (the coefficient of
@@ -41,22 +41,24 @@ def vdc_functions(design: str | None, mode: str, Ts: float, dead_zone_comp: bool
     :meth:`~eha_design.numeric.layout.Layout.to_json`; read them with :func:`vdc_layouts`),
     the design's parameters (``name, k, c, a, b``) and subsystems."""
     args = (design, mode, float(Ts), bool(dead_zone_comp), friction_velocity, bool(composite), fit_velocity,
-            bool(load_filter)) + ((float(flat_rates),) if flat_rates else ())  # (the default's key as before)
+            bool(load_filter), float(flat_rates), bool(rate_shares))
     text = _design_text(design)
     if text is None:
         return _build(*args)
     from .cache import generator_digest, stored
 
-    return stored("vdc", [text, repr(args[1:]), generator_digest()],
-                  lambda: _build(*args))
+    # the key without the trailing options at their defaults (the key of the builds before them)
+    key = args[1:8] + ((args[8],) if flat_rates or not rate_shares else ()) + (() if rate_shares else (False,))
+    return stored("vdc", [text, repr(key), generator_digest()], lambda: _build(*args))
 
 
 def _build(design, mode, Ts, dead_zone_comp, friction_velocity, composite, fit_velocity, load_filter,
-           flat_rates=0.0) -> dict:
+           flat_rates=0.0, rate_shares=True) -> dict:
     from .vdc_step import build_vdc_step
 
     der, b, step, chain, theta_fun, init = build_vdc_step(design, mode, Ts, dead_zone_comp, friction_velocity,
-                                                          composite, fit_velocity, load_filter, flat_rates)
+                                                          composite, fit_velocity, load_filter, flat_rates,
+                                                          rate_shares)
     d = der.design
     from ..plant import model
     from .bridge import casadi_function

@@ -198,6 +198,10 @@ class TuningConfig:
     tune_adaptation : bool or None
         VDC: also tune one common log-scale of all adaptation gains ``k_*`` (``None``: the
         controller's default, :data:`eha_design.tuning.defaults.TUNE_ADAPTATION`).
+    tune_shares : bool
+        VDC, filter mode: also tune the rate shares ``sigma_<subsystem>`` in (0, 1] (off: they
+        keep their start, the starting-gain rule's; measured in ``tests/measure_rate_shares.py``:
+        tuned with the rest they land by their start, and neither start beat the rule's held).
     effort_weight : float
         Weight of ``mean((u/u_max)^2)`` against ``log10`` of the normalised mean-square
         tracking error (one unit = a tenfold error).
@@ -266,6 +270,7 @@ class TuningConfig:
     observer: str | None = None
     tune_filter: bool | None = None
     tune_adaptation: bool | None = None
+    tune_shares: bool = False
     effort_weight: float = 0.1
     decades: float = 2.0
     n_sub: int = 5
@@ -657,7 +662,9 @@ def _tunable_indices(controller: SampledController, config: TuningConfig) -> tup
     spec = gain_spec(controller.name)
     names = controller.gain_names
     if controller.name == "vdc":
-        core = ["lambda", "k1", "k2", "k3", "k4", "k5", "k6", "k7"] + (["omega_f", "omega_fl"] if config.tune_filter else [])
+        core = ["lambda", "k1", "k2", "k3", "k4", "k5", "k6", "k7"] + (
+            ["omega_f", "omega_fl"] if config.tune_filter else [])
+        core += [n for n in names if n.startswith("sigma_")] if config.tune_shares else []
         # The estimators a profile makes part of the controller are tuned with it.
         core += [n for n in ESTIMATOR_GAINS if n in names]
         tun = [names.index(n) for n in core]
@@ -862,12 +869,18 @@ def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | Non
     loop_opts = {**({"composite": False} if kept else {}),
                  **({"observer_smooth": True} if config.observer else {}),  # the loop's plant is the surrogate
                  **({"load_filter": False} if "omega_fl" in ctrl.gain_names
-                    and g0[ctrl.gain_names.index("omega_fl")] == 0 else {})}
+                    and g0[ctrl.gain_names.index("omega_fl")] == 0 else {}),
+                 # the rate shares while they stay at 1 (the same values, the graph of before them)
+                 **({"rate_shares": False} if not config.tune_shares and
+                    all(g0[k] == 1 for k, n in enumerate(ctrl.gain_names) if n.startswith("sigma_"))
+                    and any(n.startswith("sigma_") for n in ctrl.gain_names) else {})}
     loop_ctrl = get_controller(config.controller, sensors=profile, **opts, **loop_opts) if loop_opts else ctrl
     b = _Builder(config, loop_ctrl, g0, tun, adapt, plants, plant)
     x0 = np.concatenate([np.log10(g0[tun]), [0.0] if adapt else []])
     names = tuple(ctrl.gain_names[k] for k in tun) + (("adaptation_scale",) if adapt else ())
-    prob = TuningProblem(config, ctrl, g0, x0, x0 - config.decades, x0 + config.decades, names,
+    # a share (the VDC's rate shares sigma_*) stays within [0, 1]: its log10 at most 0
+    ub = np.where(_shares(config.controller, names), 0.0, np.inf)
+    prob = TuningProblem(config, ctrl, g0, x0, x0 - config.decades, np.minimum(x0 + config.decades, ub), names,
                          tuple(plants), b, kept)
     return dataclasses.replace(prob, floor=DampingFloor(prob, config.min_damping)) if config.min_damping > 0 else prob
 
@@ -1003,12 +1016,21 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
                         tuple(reports), total_iter, wall, tuple(history), gains)
 
 
+def _shares(controller: str, names: Sequence[str]) -> np.ndarray:
+    """Which decision variables ``names`` are shares (gain rule ``"share"``, in [0, 1]: the
+    VDC's ``sigma_*``), not gains of a loop."""
+    rules = gain_spec(controller).rules
+    return np.array([rules.get(n) == "share" for n in names], dtype=bool)
+
+
 def _choose_start(prob: TuningProblem, f_terms: ca.Function, say) -> np.ndarray | None:
     """A finite start with the least limit violation among a few scalings
-    (:data:`START_OFFSETS`); the given start when it is feasible; ``None`` when all diverge."""
+    (:data:`START_OFFSETS`) of the loop's gains (a share keeps its start); the given start
+    when it is feasible; ``None`` when all diverge."""
     best = None
+    scaled = ~_shares(prob.config.controller, prob.names)
     for off in START_OFFSETS:
-        xs = np.clip(prob.x0 + off, prob.lbx, prob.ubx)
+        xs = np.clip(prob.x0 + off * scaled, prob.lbx, prob.ubx)
         c, g_ = (np.asarray(v).ravel() for v in f_terms(xs))
         viol = float(np.max(np.maximum(g_ - 1.0, 0.0))) if g_.size else 0.0
         cost = float(np.mean(c))
@@ -1126,6 +1148,7 @@ def _tune_command(config: TuningConfig, plant: PlantParams) -> str:
                if config.controller == "vdc" else "")
             + ((" --tune-adaptation" if config.tune_adaptation else " --no-tune-adaptation")
                if config.controller == "vdc" else "")
+            + (" --tune-shares" if config.tune_shares and config.controller == "vdc" else "")
             + (f" --horizon {config.horizon:g}" if config.horizon not in (None, TuningConfig.horizon) else "")
             + (" --horizon 0" if config.horizon is None else "")
             + (f" --short-horizon {config.short_horizon:g}" if config.short_horizon else "")

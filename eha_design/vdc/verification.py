@@ -61,8 +61,9 @@ STATED_ASSUMPTIONS = (
     ("The true parameters are constant (d theta/dt = 0).",
      (EVERY_FORM,)),
     ("The time derivatives of the required values (dP_ed, dw_ed, di_ed) are exact. An "
-     "implementation that filters them (command filters) adds the filter error "
-     "inertia_i e_i (dr_i - dr_i_filtered) to dv_i/dt: the proof then gives boundedness "
+     "implementation that filters them (command filters, of which a law may take a share "
+     "sigma_i beyond the flat trajectory's rate) adds the error inertia_i e_i (dr_i - "
+     "dr_i_used) to dv_i/dt: the proof then gives boundedness "
      "of the errors in proportion to that error, not convergence to zero.",
      (EVERY_FORM, "boundedness chain (Barbalat)")),
     ("The applied input equals the command, u_e = u_ed: no saturation, and a dead zone "
