@@ -19,8 +19,9 @@ Measured 2026-12-18 (ideal sensors, noise seed 0):
   ``F_sc_hat`` ends at 1242 N of the true 1250; ``E_e`` x 0.6 4.09 um, 3.7 % at the
   limit, chattering; ``J_m`` x 1.2 and ``K_vis`` x 1.5 flagged (0.18, 0.46 um); the other
   six rated ok.
-- the shipped file (filter mode, flat rates 1): nominal 3.27 um; every factor rated ok, the
-  worst ``F_s`` x 1.5 at 9.41 um (the file shipped before the flat rates,
+- the shipped file (filter mode, flat rates 1, ``sigma_cylinder`` 0.6): nominal 3.24 um; every
+  factor rated ok, the worst ``F_s`` x 1.5 at 9.40 um (before the rate shares,
+  ``tests/data/vdc_before_rate_shares.json``: 3.27 um, worst 9.41 um; the file shipped before the flat rates,
   ``tests/data/vdc_ringing_79hz.json``: 3.40 um, worst 9.34 um).
 - the hand gains, exact, ``--observer model --sensors typical``: nominal 1.63 um rated ok;
   the motor's ``J_m`` x 1.2 (39.0 um, 11 % at the limit) and ``R_e`` x 1.2 (43.0 um, 15 %)

@@ -19,7 +19,7 @@ from eha_design.controllers.sensors import load_sensors
 
 PLANT = builtin_plant()
 #: The VDC shipped before the flat rates, whose loop rings (79 Hz, damping 0.34); the shipped
-#: one's least damped mode is damped (61.9 Hz, 0.60).
+#: one's least damped mode is damped (74.2 Hz, 0.57).
 RINGING_VDC = Path(__file__).parent / "data" / "vdc_ringing_79hz.json"
 
 

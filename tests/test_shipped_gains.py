@@ -60,7 +60,7 @@ def test_vdc_case5_under_typical_sensors_is_clean():
     """Case 5 (the mismatched actuator, last 2 s) is where earlier shipped VDCs chattered
     (27 V RMS above the cutoff, 15.2 um) or ran on the edge of it (12.7 V against the flag's
     13.5 V, where a last-bit change in the tuning gave 17 V): the shipped gains, tuned under
-    the chatter constraint, run clean there with a margin (measured: 4.88 um, 10.0 V)."""
+    the chatter constraint, run clean there with a margin (measured: 4.79 um, 10.1 V)."""
     case = get_case(5)
     g = shipped_gains("vdc", PLANT)
     m = _run(g, case)

@@ -14,10 +14,10 @@ The motor must accelerate the pump for every oscillation of the piston, so the c
 with ``f^2 A`` (:func:`inertia_current_per_m`). ``A`` also shrinks so that this current stays
 within :data:`CURRENT_SHARE` of ``i_max``: the figure is then the loop's small-signal response,
 not the drive's authority. Measured on li2018 (shipped gains, ``typical`` sensors): the VDC's
-loop peaks at +10.4 dB at 80 Hz (its -3 dB point 153 Hz), the PID's at +4.7 dB at 150 Hz, and
+loop peaks at +6.7 dB at 100 Hz (no -3 dB point up to 200 Hz), the PID's at +4.7 dB at 150 Hz, and
 the RSMC stays within 1 dB up to 200 Hz. The VDC's peak is the resonance that
-:mod:`eha_design.analysis.stiffness` finds against a load; at it, the piston moves 3.3x the
-planned amplitude and the drive reaches its current protection. (Held at 0.1 mm whatever the
+:mod:`eha_design.analysis.stiffness` finds against a load; at it, the piston moves 2.2x the
+planned amplitude, within the drive's current protection. (Held at 0.1 mm whatever the
 current, all three reached the protection from 30-60 Hz on and fell to -3 dB at 41-47 Hz: the
 drive's authority, not the loops'.) A point at the drive's limits is flagged
 (:func:`eha_design.analysis.stiffness.at_limits`), as is one whose sinusoid is smaller than the

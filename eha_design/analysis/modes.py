@@ -30,7 +30,7 @@ plant's own) is at 79 Hz with a damping ratio of 0.34. It is the motor speed and
 (participations 0.28 and 0.19, the piston position 0.16, the required current's filter 0.09).
 That is the ring of its dynamic stiffness at 80 Hz (``eha-design stiffness``) and of its current
 on Case 3's random load (62.5 A RMS, 59 % of its power in 50-100 Hz, against the PID's 25.5 A).
-The shipped VDC's least damped mode is at 62 Hz, damping 0.60 (Case 3 at 50.5 A; README,
+The shipped VDC's least damped mode is at 74 Hz, damping 0.57 (Case 3 at 42.2 A; README,
 "Damping floor"). The plant's piston
 mode (553 Hz, damping 0.01) is the cylinder's mass on its oil column. The controller
 takes no part in it: the motor cannot move the pump at that frequency.

@@ -31,7 +31,7 @@ early keeps it from growing. Measured on li2018, Case 1:
 * the causal LQ tracker (``eha-design causal --case 1``), which knows the plant but not the
   future, reaches 0.77 um with every state measured exactly (``--sensors ideal``) and 1.88 um
   with the ``typical`` sensors only by chattering: its best settings rated ok reach 2.72 and
-  2.83 um, as the shipped controllers do (2.90-2.94 um).
+  2.83 um, as the shipped controllers do (2.86-2.95 um).
 
 So a causal controller meets the burst with a high-frequency command; within the chatter
 flag it tracks, with ideal sensors or typical ones, about as the shipped controllers do. A

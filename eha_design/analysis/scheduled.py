@@ -38,7 +38,7 @@ act around a trajectory the piston cannot follow, and the reference fails (measu
 Measured on Case 1, li2018, rho 400, q_v 0.1 (2026-12-18): under ``typical`` sensors, noise seeds
 0-5, 0.087-0.124 um RMS at 2.99-3.68 V RMS increments and 10.4-11.9 V above 250 Hz, at the bus
 never, every run rated ok (the LQ of ``causal``, rho 1600: 2.83 um, 14.6 V, 13.2 V; its gain at
-0.1 m/s with this filter: 2.83 um, 2.4 V, 9.2 V; the shipped VDC 2.90 um, 1.6 V, 3.9 V); every noise doubled 0.095 um (ok); two samples of delay 0.156 um at 4.4 V and
+0.1 m/s with this filter: 2.83 um, 2.4 V, 9.2 V; the shipped VDC 2.89 um, 1.4 V, 3.3 V); every noise doubled 0.095 um (ok); two samples of delay 0.156 um at 4.4 V and
 13.6 V (chattering, just); ideal sensors 0.062 um. Holding the mode costs voltage at its
 frequency, ~670 V per um (``piston-mode``), against the estimate's error: what lets the filter
 keep that small is a model it can trust (:data:`PROCESS_STD`). Case 2 (a step) is another

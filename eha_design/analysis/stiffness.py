@@ -5,11 +5,11 @@ is a frequency response: the piston's displacement per newton of load, ``x(f) / 
 (the compliance; its inverse is the dynamic stiffness). It tells what RMS errors on a
 random load (Case 3) do not: at which frequencies a controller rejects the load and
 where it amplifies it. Measured on li2018, the shipped gains, ``typical`` sensors
-(``eha-design stiffness``): the VDC holds the piston 5.7x stiffer than the PID at 10 Hz
-(0.38 against 2.18 um/kN; below that, 1 kN moves it less than the encoder's 1 um step), but
-from 40 to 120 Hz its loop amplifies the load: 10.3 um/kN at 80 Hz, 3.7x
-the locked pump's 2.8 um/kN, against the PID's 3.2, with 68 A of current per kN against
-the PID's 4.0. That is the ring in its current on Case 3's random load (66 A RMS against
+(``eha-design stiffness``): the VDC holds the piston 3.9x stiffer than the PID at 10 Hz
+(0.56 against 2.18 um/kN; below that, 1 kN moves it less than the encoder's 1 um step), but
+from 60 to 150 Hz its loop amplifies the load: 5.5 um/kN at 80 Hz, 1.95x
+the locked pump's 2.8 um/kN, against the PID's 3.2, with 30 A of current per kN against
+the PID's 4.0. That is the ring in its current on Case 3's random load (42 A RMS against
 the PID's 25). Above their bandwidth all three controllers fall back to the locked pump
 (3.9 um/kN at 300 Hz, and the piston mode's 15 um/kN at 500 Hz).
 

@@ -70,7 +70,7 @@ def add(sub: argparse._SubParsersAction) -> None:
                    "validated 0.71 um on Case 2's two seeds that gives 0.98 um on three others)")
     p.add_argument("--min-damping", type=finite_float, default=0.0, metavar="ZETA",
                    help="a floor on the damping ratio of the tuned loop's least damped mode (eha-design modes), "
-                   "a constraint of the optimisation (default 0: none; the shipped VDC's is 0.604 at 62 Hz; "
+                   "a constraint of the optimisation (default 0: none; the shipped VDC's is 0.569 at 74 Hz; "
                    "the one shipped before the flat rates rang at 79 Hz, 0.336, in its current on Case 3)")
     p.add_argument("--composite-in-loop", action="store_true",
                    help="VDC: optimise the loop with the composite update on, as it is validated (default: "

@@ -228,8 +228,8 @@ def balance_noise(plant: PlantParams, sensors, design: str | None = None,
     the load cell's 10 N: 212 N; the encoder's 1 um step through the second difference, times
     m_e: 433 N), the motor's torque 1.84 N m (J_m times the speed's 0.1 rad/s differenced) and
     its voltage 4.86 V (L_e times the current's 0.2 A and its 0.1 A step differenced).
-    Measured on Case 2 (a step from rest, the true plant the nominal one), shipped gains,
-    seed 0: with the measured side
+    Measured on Case 2 (a step from rest, the true plant the nominal one), the gains shipped
+    before the flat rates (tests/data/vdc_ringing_79hz.json), seed 0: with the measured side
     alone (0.046 N m, 0 V) the update moved J_m -88 % and R_e -23 % in the 0.1 s at rest
     before the step, and R_e ended +20 % off (1.290 um RMS; seeds 1, 2: 0.559, 0.686 um);
     with the rate's noise too, both within 1 % (0.660, 0.713, 0.682 um)."""
@@ -303,8 +303,9 @@ def design_gains(plant: PlantParams, design: str | None = None):
       within 6 %, 10000 no closer (K_vis 108 %). Under ``typical`` sensors (no velocity
       sensor: the load's balance is fitted along the encoder, measured in
       :func:`eha_design.numeric.vdc_step._composite_update`), Case 5 with the cylinder's
-      update on as well: 5.07 um against 4.93 um, and C_h -18 % (re-measured 2026-12-18 on the
-      shipped gains, gamma_cylinder 3000: 5.061 um against 4.909, C_h -11 %): the pressure's noise,
+      update on as well: 5.07 um against 4.93 um, and C_h -18 % (re-measured 2026-12-18,
+      gamma_cylinder 3000, on tests/data/vdc_ringing_79hz.json: 5.061 um against 4.909, C_h -11 %;
+      on the shipped gains: 5.099 against 4.786 um, C_h -10.9 %): the pressure's noise,
       differenced, is noise in the C_h column (errors in variables; a profile with the
       pressure's 0.03 MPa noise alone gave -16 %, its 3 kHz low-pass alone +0.7 %), so that
       one stays off.

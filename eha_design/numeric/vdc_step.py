@@ -480,9 +480,9 @@ def _required_rate(b: _Builder, s: Subsystem, k_th: int, out: _Laws, ydot: ca.SX
     # law takes a share sigma of that second part: sigma = 1 (the default) the filter's rate
     # whole, the same value to the bit (1*x + 0*y = x). Why a share: the inertia times that
     # lagging rate (C_h dP_ed/dt in the cylinder's law) feeds back the rate of the errors
-    # and of the load; the shipped gains at sigma_cylinder 0.6, not re-tuned, typical sensors:
-    # Case 3 12.25 um at 39.5 A RMS against 13.75 um at 50.5 A, Case 5 4.753 against 4.885 um
-    # (tests/measure_rate_shares.py).
+    # and of the load; the gains shipped before the shares at sigma_cylinder 0.6, not re-tuned,
+    # typical sensors: Case 3 12.27 um at 39.5 A RMS against 13.75 um at 50.5 A, Case 5 4.797
+    # against 4.885 um (tests/measure_rate_shares.py).
     if not b.with_rate_shares:  # (rate_shares=False: the graph of before the shares)
         return rate
     sigma = b.G(f"sigma_{s.name}")
@@ -490,7 +490,7 @@ def _required_rate(b: _Builder, s: Subsystem, k_th: int, out: _Laws, ydot: ca.SX
         return sigma * rate
     # The flat rate enters the law as a placeholder, which the later levels' rates hold fixed
     # as they hold the filter's state: differentiated through, it would bring the chain's
-    # second derivatives (measured: the shipped step 3 415 -> 5 999 instructions).
+    # second derivatives (measured: the shipped step 3 430 instructions, 5 999 so).
     held = ca.SX.sym(f"flat_rate_{s.name}")
     b.flat_used.append((held, b.flat_rates * out.rates_flat[-1]))
     return sigma * rate + (1 - sigma) * held
@@ -502,9 +502,10 @@ def _flat_rate(b: _Builder, r_i: ca.SX, moving: list) -> ca.SX:
     measured and its rate 0): what the rate is when the piston tracks, free of the sensors'
     noise. Fed to the command filter (``flat_rates``), it takes the filter's lag off that
     part: a critically damped filter's rate lags a ramping rate by ``2/omega_f``, and the
-    piston then lags the move (Case 2, shipped gains, ideal sensors: the error over the
-    acceleration 1.23 um at ``omega_f`` 649 rad/s, 0.63 at 1300, 0.34 at 2600; under
-    ``typical`` sensors a wider filter chatters)."""
+    piston then lags the move (Case 2, the gains shipped before them,
+    ``tests/data/vdc_ringing_79hz.json``, ideal sensors: the error over the acceleration
+    1.23 um at ``omega_f`` 649 rad/s, 0.63 at 1300, 0.34 at 2600; under ``typical`` sensors a
+    wider filter chatters)."""
 
     if b.flat_states is None:
         states, u_d = model.flat_inverse(tuple(REFERENCE), model.F_e)
@@ -559,8 +560,9 @@ def _filters_next(b: _Builder, laws: "_Laws") -> list:
     itself keeps the whole load at once: only its rate is band-limited. Why: the chain of
     rates down to the required current differentiates the load twice, so above the loop's
     bandwidth it asks for a current growing with the square of the frequency. Measured on
-    Case 3 (shipped gains, typical), the controller's load reading replaced by the load
-    low-passed at 60 Hz without lag (not causal): 10.83 um at 38.1 A RMS against 13.70 um at
+    Case 3 (the gains shipped before the flat rates, ``tests/data/vdc_ringing_79hz.json``,
+    typical), the controller's load reading replaced by the load low-passed at 60 Hz without
+    lag (not causal): 10.83 um at 38.1 A RMS against 13.70 um at
     62.5 A; a causal low-pass of the reading itself, lag included, was worse on both (at 200 Hz:
     15.89 um, 61.7 A). ``omega_fl = 0`` (the default): one filter, as before.
 

@@ -223,7 +223,7 @@ def error_hf_share(e: np.ndarray, Ts: float, f_c: float = HF_CUTOFF_HZ) -> float
 
     Why: the cases' references lie below ~50 Hz and the piston mode near 550 Hz, so this
     says which of the two an RMS error is made of. Measured on Case 1 with the shipped
-    gains (typical sensors; ideal within 0.005): 0.941 of the VDC's 2.90 um, 0.884 of the
+    gains (typical sensors; ideal within 0.005): 0.965 of the VDC's 2.89 um, 0.884 of the
     PID's 2.94 um, 0.928 of the RSMC's 2.86 um, its spectrum peaking at 547-555 Hz in the
     bursts after each reversal: the friction-undamped piston mode, not the tracking of
     the 1 Hz sine, sets the three controllers' common floor."""

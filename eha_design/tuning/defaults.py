@@ -43,9 +43,6 @@ TUNE_ADAPTATION = {"vdc": True}
 TUNE_FILTER = {"vdc": True}
 #: The share of each required value's rate along the reference's flat trajectory the VDC's
 #: command filters are fed in filter mode (``flat_rates``, :func:`eha_design.numeric.vdc_step._flat_rate`),
-#: as its shipped gains were made: the filters' lag then delays only what feedback adds.
-#: Measured (2026-12-18, the shipped recipe with each share, typical sensors, noise seed 0;
-#: Cases 1-5, um): 0 2.904 / 0.661 / 13.70 at 62.5 A / 2.914 / 4.909 (the gains shipped before);
-#: 0.5 2.909 / 0.499 / 14.17 / 2.723 / 4.968; 0.75 2.892 / 0.471 / 14.95 / 2.720 / 4.927;
-#: 1 2.899 / 0.512 / 13.75 at 50.5 A / 2.613 / 4.885.
+#: as its shipped gains were made: the filters' lag then delays only what feedback adds
+#: (measured, the shipped recipe with each share: README, "Flat rates").
 FLAT_RATES = {"vdc": 1.0}

@@ -247,7 +247,7 @@ class TuningConfig:
         on the nominal plant, differentiated through its eigenvalue
         (:func:`~eha_design.analysis.modes.damping_sensitivity`). A lightly damped loop mode is
         where a load makes the loop ring (the VDC shipped before the flat rates: 79 Hz, 0.34,
-        Case 3's current; the shipped one: 62 Hz, 0.60).
+        Case 3's current; the shipped one: 74 Hz, 0.57).
     validation_seeds : int
         Fresh noise seeds of the validation on the nominal plant (``VALIDATION_SEED_BASE + k``).
     validation_plants : int
