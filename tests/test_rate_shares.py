@@ -9,6 +9,7 @@ import pytest
 from eha_design import builtin_plant
 from eha_design.controllers import get_controller, shipped_gains
 from eha_design.controllers.gains import GainsError, build_options, load_gains
+from eha_design.errors import CaseError
 from eha_design.sim.cases import get_case
 from eha_design.sim.metrics import compute_metrics
 from eha_design.sim.simulation import simulate_closed_loop
@@ -85,4 +86,6 @@ def test_the_tuner_keeps_shares_within_one_and_unscaled():
     assert np.all(prob.ubx[mask] == 0.0) and np.all(prob.ubx[~mask] > prob.x0[~mask])
     assert np.allclose(10 ** prob.x0[mask], [0.6, 1.0, 1.0])  # the starting-gain rule's
     assert " --tune-shares" in _tune_command(cfg, PLANT)
+    with pytest.raises(CaseError, match="tune_shares needs derivatives = 'filter'"):
+        TuningConfig(controller="vdc", derivatives="exact", tune_shares=True)
     assert " --tune-shares" not in _tune_command(dataclasses.replace(cfg, tune_shares=False), PLANT)

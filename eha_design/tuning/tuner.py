@@ -303,6 +303,8 @@ class TuningConfig:
         v = self.flat_rates
         if not is_flat_share(v):
             raise CaseError(f"flat_rates = {v!r} must be a share in [0, 1]")
+        if self.tune_shares and self.controller == "vdc" and self.derivatives != "filter":
+            raise CaseError("tune_shares needs derivatives = 'filter' (exact rates take no share)")
         if v and (self.controller != "vdc" or self.derivatives != "filter"):
             raise CaseError(f"flat_rates = {v!r}: only the VDC in filter mode has command filters to feed")
         object.__setattr__(self, "flat_rates", float(v))
