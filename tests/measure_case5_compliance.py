@@ -53,19 +53,17 @@ import dataclasses
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from measure_common import numbers, vdc_gains  # noqa: E402
 
 from eha_design import builtin_plant  # noqa: E402
-from eha_design.controllers import get_controller, shipped_gains  # noqa: E402
-from eha_design.controllers.gains import build_options, load_gains  # noqa: E402
+from eha_design.controllers import get_controller  # noqa: E402
+from eha_design.controllers.gains import build_options  # noqa: E402
 from eha_design.controllers.sensors import load_sensors  # noqa: E402
 from eha_design.sim.cases import get_case  # noqa: E402
 from eha_design.sim.metrics import compute_metrics  # noqa: E402
 from eha_design.sim.simulation import simulate_closed_loop  # noqa: E402
-
-
-def _numbers(text: str, kind=float) -> list:
-    return [kind(v) for v in text.split(",") if v.strip()]
 
 
 def main() -> None:
@@ -77,19 +75,19 @@ def main() -> None:
     ap.add_argument("--noise-seeds", default="0")
     a = ap.parse_args()
     plant, case = builtin_plant(), get_case(5)
-    gains = load_gains(a.gains) if a.gains else shipped_gains("vdc", plant)
+    gains = vdc_gains(a.gains, plant)
     profile = load_sensors(a.sensors)
     true = case.true_plant(plant)
     C_h = true.V_e / (4 * true.E_e)
     ctrl = get_controller("vdc", sensors=profile, **build_options(gains))
-    runs = [(f"gamma_cylinder {gam:g}", {"gamma_cylinder": gam}, plant) for gam in _numbers(a.gammas)]
+    runs = [(f"gamma_cylinder {gam:g}", {"gamma_cylinder": gam}, plant) for gam in numbers(a.gammas)]
     runs += [(f"known, E_e x {f:g}", {"gamma_cylinder": 0.0}, dataclasses.replace(plant, E_e=plant.E_e * f))
-             for f in _numbers(a.known)]
+             for f in numbers(a.known)]
     print(f"VDC, gains {a.gains or 'shipped'}, sensors {profile.name}, case 5 (true C_h {C_h:.4g} m^3/Pa)")
     print(f"{'run':<22} {'seed':>4} {'RMS [um]':>9} {'RMS du [V]':>10}  {'C_h at end':>10}  status")
     for label, change, nominal in runs:
         g = dataclasses.replace(gains, values={**gains.values, **change})
-        for seed in _numbers(a.noise_seeds, int):
+        for seed in numbers(a.noise_seeds, int):
             traj = simulate_closed_loop(ctrl, plant, case, g.vector(ctrl.gain_names), plant_nominal=nominal,
                                         sensors=profile, seed=seed)
             m = compute_metrics(traj, case, "vdc", plant)

@@ -57,19 +57,17 @@ import dataclasses
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from measure_common import FIGURES_HEAD, figures, numbers, vdc_gains  # noqa: E402
 
 from eha_design import builtin_plant  # noqa: E402
-from eha_design.controllers import get_controller, shipped_gains  # noqa: E402
-from eha_design.controllers.gains import build_options, load_gains  # noqa: E402
+from eha_design.controllers import get_controller  # noqa: E402
+from eha_design.controllers.gains import build_options  # noqa: E402
 from eha_design.controllers.sensors import load_sensors  # noqa: E402
 from eha_design.sim.cases import get_case  # noqa: E402
 from eha_design.sim.metrics import compute_metrics  # noqa: E402
 from eha_design.sim.simulation import simulate_closed_loop  # noqa: E402
-
-
-def _numbers(text: str, kind=float) -> list:
-    return [kind(v) for v in text.split(",") if v.strip()]
 
 
 def main() -> None:
@@ -83,7 +81,7 @@ def main() -> None:
     ap.add_argument("--noise-seeds", default="0")
     a = ap.parse_args()
     plant = builtin_plant()
-    gains = load_gains(a.gains) if a.gains else shipped_gains("vdc", plant)
+    gains = vdc_gains(a.gains, plant)
     profile = load_sensors(a.sensors)
     ctrl = get_controller("vdc", sensors=profile, **build_options(gains))
     names = [f"sigma_{s.strip()}" for s in a.subsystems.split(",") if s.strip()]
@@ -91,20 +89,18 @@ def main() -> None:
     if unknown:
         sys.exit(f"--subsystems: {', '.join(unknown)} is not a gain of this VDC")
     print(f"VDC, gains {a.gains or 'shipped'}, sensors {profile.name}, shares on {', '.join(names)}")
-    print(f"{'share':>5} {'case':>4} {'seed':>4} {'RMS [um]':>9} {'at limit':>9} {'RMS du [V]':>10} "
-          f"{'RMS i [A]':>9}  status")
-    for share in _numbers(a.shares):
+    print(f"{'share':>5} {'case':>4} {'seed':>4} {FIGURES_HEAD}  status")
+    for share in numbers(a.shares):
         g = dataclasses.replace(gains, values={**gains.values, **{n: share for n in names}})
-        for number in _numbers(a.cases, int):
+        for number in numbers(a.cases, int):
             case = get_case(number)
-            for seed in _numbers(a.noise_seeds, int):
+            for seed in numbers(a.noise_seeds, int):
                 traj = simulate_closed_loop(ctrl, plant, case, g.vector(ctrl.gain_names), sensors=profile, seed=seed)
                 m = compute_metrics(traj, case, "vdc", plant)
                 if m.diverged:
                     print(f"{share:5g} {number:4d} {seed:4d}  diverged: {m.message}")
                     continue
-                print(f"{share:5g} {number:4d} {seed:4d} {m.rms_error_m * 1e6:9.4g} {m.at_limit_fraction * 100:8.2f}% "
-                      f"{m.du_rms_V:10.3g} {m.i_rms_A:9.3g}  {m.status}", flush=True)
+                print(f"{share:5g} {number:4d} {seed:4d} {figures(m)}  {m.status}", flush=True)
 
 
 if __name__ == "__main__":

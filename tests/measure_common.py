@@ -1,0 +1,31 @@
+"""What the ``tests/measure_*.py`` scripts share: their list arguments, the gains file they run,
+and the row of figures they print per run. Not collected by pytest."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from eha_design.controllers import shipped_gains  # noqa: E402
+from eha_design.controllers.gains import GainSet, load_gains  # noqa: E402
+
+#: The header of :func:`figures` (after the scripts' own columns).
+FIGURES_HEAD = f"{'RMS [um]':>9} {'at limit':>9} {'RMS du [V]':>10} {'RMS i [A]':>9}"
+
+
+def numbers(text: str, kind=float) -> list:
+    """A comma-separated list argument (``"0,0.5,1"``) as numbers."""
+    return [kind(v) for v in text.split(",") if v.strip()]
+
+
+def vdc_gains(path: str | None, plant) -> GainSet:
+    """The VDC gains file ``path``, or the shipped one."""
+    return load_gains(path) if path else shipped_gains("vdc", plant)
+
+
+def figures(m) -> str:
+    """A run's RMS error, at-limit share, RMS voltage increment and RMS current
+    (:class:`eha_design.sim.metrics.RunMetrics`), under :data:`FIGURES_HEAD`."""
+    return f"{m.rms_error_m * 1e6:9.4g} {m.at_limit_fraction * 100:8.2f}% {m.du_rms_V:10.3g} {m.i_rms_A:9.3g}"
