@@ -10,6 +10,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from eha_design.controllers import shipped_gains  # noqa: E402
 from eha_design.controllers.gains import GainSet, load_gains  # noqa: E402
+from eha_design.sim.cases import get_case  # noqa: E402
+from eha_design.sim.metrics import compute_metrics  # noqa: E402
+from eha_design.sim.simulation import simulate_closed_loop  # noqa: E402
 
 #: The header of :func:`figures` (after the scripts' own columns).
 FIGURES_HEAD = f"{'RMS [um]':>9} {'at limit':>9} {'RMS du [V]':>10} {'RMS i [A]':>9}"
@@ -29,3 +32,15 @@ def figures(m) -> str:
     """A run's RMS error, at-limit share, RMS voltage increment and RMS current
     (:class:`eha_design.sim.metrics.RunMetrics`), under :data:`FIGURES_HEAD`."""
     return f"{m.rms_error_m * 1e6:9.4g} {m.at_limit_fraction * 100:8.2f}% {m.du_rms_V:10.3g} {m.i_rms_A:9.3g}"
+
+
+def print_cases(label: str, ctrl, gains, plant, profile, cases: str, seeds: str) -> None:
+    """Run the VDC ``ctrl`` with ``gains`` (a vector or a GainSet) on each case and noise seed of
+    the list arguments ``cases``, ``seeds``, and print a row each, starting with ``label``."""
+    for number in numbers(cases, int):
+        case = get_case(number)
+        for seed in numbers(seeds, int):
+            traj = simulate_closed_loop(ctrl, plant, case, gains, sensors=profile, seed=seed)
+            m = compute_metrics(traj, case, "vdc", plant)
+            row = f"{label} {number:4d} {seed:4d}"
+            print(f"{row}  diverged: {m.message}" if m.diverged else f"{row} {figures(m)}  {m.status}", flush=True)

@@ -41,14 +41,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from measure_common import FIGURES_HEAD, figures, numbers, vdc_gains  # noqa: E402
+from measure_common import FIGURES_HEAD, numbers, print_cases, vdc_gains  # noqa: E402
 
 from eha_design import builtin_plant  # noqa: E402
 from eha_design.controllers import get_controller  # noqa: E402
 from eha_design.controllers.sensors import load_sensors  # noqa: E402
-from eha_design.sim.cases import get_case  # noqa: E402
-from eha_design.sim.metrics import compute_metrics  # noqa: E402
-from eha_design.sim.simulation import simulate_closed_loop  # noqa: E402
 
 
 def main() -> None:
@@ -67,15 +64,7 @@ def main() -> None:
     for share in numbers(a.shares):
         ctrl = get_controller("vdc", sensors=profile, derivatives="filter", flat_rates=share)
         g = np.asarray(gains.vector(ctrl.gain_names), dtype=float)
-        for number in numbers(a.cases, int):
-            case = get_case(number)
-            for seed in numbers(a.noise_seeds, int):
-                traj = simulate_closed_loop(ctrl, plant, case, g, sensors=profile, seed=seed)
-                m = compute_metrics(traj, case, "vdc", plant)
-                if m.diverged:
-                    print(f"{share:5g} {number:4d} {seed:4d}  diverged: {m.message}")
-                    continue
-                print(f"{share:5g} {number:4d} {seed:4d} {figures(m)}  {m.status}", flush=True)
+        print_cases(f"{share:5g}", ctrl, g, plant, profile, a.cases, a.noise_seeds)
 
 
 if __name__ == "__main__":

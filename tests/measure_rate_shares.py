@@ -59,15 +59,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from measure_common import FIGURES_HEAD, figures, numbers, vdc_gains  # noqa: E402
+from measure_common import FIGURES_HEAD, numbers, print_cases, vdc_gains  # noqa: E402
 
 from eha_design import builtin_plant  # noqa: E402
 from eha_design.controllers import get_controller  # noqa: E402
 from eha_design.controllers.gains import build_options  # noqa: E402
 from eha_design.controllers.sensors import load_sensors  # noqa: E402
-from eha_design.sim.cases import get_case  # noqa: E402
-from eha_design.sim.metrics import compute_metrics  # noqa: E402
-from eha_design.sim.simulation import simulate_closed_loop  # noqa: E402
 
 
 def main() -> None:
@@ -92,15 +89,7 @@ def main() -> None:
     print(f"{'share':>5} {'case':>4} {'seed':>4} {FIGURES_HEAD}  status")
     for share in numbers(a.shares):
         g = dataclasses.replace(gains, values={**gains.values, **{n: share for n in names}})
-        for number in numbers(a.cases, int):
-            case = get_case(number)
-            for seed in numbers(a.noise_seeds, int):
-                traj = simulate_closed_loop(ctrl, plant, case, g.vector(ctrl.gain_names), sensors=profile, seed=seed)
-                m = compute_metrics(traj, case, "vdc", plant)
-                if m.diverged:
-                    print(f"{share:5g} {number:4d} {seed:4d}  diverged: {m.message}")
-                    continue
-                print(f"{share:5g} {number:4d} {seed:4d} {figures(m)}  {m.status}", flush=True)
+        print_cases(f"{share:5g}", ctrl, g, plant, profile, a.cases, a.noise_seeds)
 
 
 if __name__ == "__main__":
