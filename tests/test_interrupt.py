@@ -2,6 +2,7 @@
 
 import functools
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -442,6 +443,37 @@ def test_an_interrupted_simulate_leaves_its_previous_files_whole_and_nothing_els
         assert _processes_in(work) == []
     assert 130 in codes  # at least one of them was interrupted
     assert list(tmp.iterdir()) == []
+
+
+@pytest.mark.skipif(not Path("/proc/self/cwd").exists(), reason="needs /proc")
+def test_an_interrupted_simulate_into_a_new_folder_leaves_no_folder(tmp_path):
+    """Ctrl-C into a run whose --out did not exist: the folders it made are taken back, files
+    and all (a finished run leaves them complete, metrics.json last)."""
+    work, tmp = tmp_path / "work", tmp_path / "tmp"
+    work.mkdir()
+    tmp.mkdir()
+    cmd = [sys.executable, "-m", "eha_design", "simulate", "--case", "1", "--controller", "vdc", "--out", "new/o"]
+    warm = subprocess.run(cmd[:-1] + ["warm"], cwd=work, env=_env(tmp), capture_output=True, text=True, timeout=900)
+    assert warm.returncode == 0, warm.stderr[-2000:]
+    codes = []
+    for delay in (0.5, 1.0, 1.5, 2.0, 3.0):  # into the build, the run or the writing, wherever it is
+        p = subprocess.Popen(cmd, cwd=work, env=_env(tmp), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True, start_new_session=True)
+        try:
+            time.sleep(delay)
+            os.killpg(p.pid, signal.SIGINT)
+            _, err = p.communicate(timeout=120)
+        finally:
+            if p.poll() is None:
+                p.kill()
+        codes.append(p.returncode)
+        assert p.returncode in (0, 130, -signal.SIGINT) and "Traceback" not in err, err[-3000:]
+        if p.returncode == 0:
+            assert (work / "new" / "o" / "metrics.json").is_file()
+            shutil.rmtree(work / "new")
+        assert not (work / "new").exists(), sorted(str(q) for q in (work / "new").rglob("*"))
+        assert _processes_in(work) == []
+    assert 130 in codes  # at least one of them was interrupted
 
 
 def test_an_interrupt_while_the_command_line_is_built_is_an_interrupt(monkeypatch, capsys):

@@ -216,17 +216,25 @@ def _run_case(args: argparse.Namespace) -> int:
 
     import numpy  # noqa: F401  (both processes need it: imported once, before the fork)
 
-    from ..io import Alongside, atomic_write_text
+    from ..io import Alongside, atomic_write_text, remove_folders
 
     # The figures are drawn by a second process, forked now so that its import of matplotlib
     # overlaps this one's imports (CasADi), build and run of the loop; meanwhile this one
     # writes the CSV (~0.5 s of formatting). Nothing is written before every input is checked:
     # the second process only draws what it is handed after the run.
     drawer = None if args.no_figures else Alongside(prepare=_import_plots)
-    with drawer or contextlib.nullcontext():
-        out, report, metrics, elapsed = _case_files(args, drawer)
-    # metrics last, once the figures are written too: its presence says the run's files are complete
-    atomic_write_text(out / "metrics.json", json.dumps(report, indent=2) + "\n")
+    created: list[Path] = []  # the folders this run makes for --out (_case_files)
+    try:
+        with drawer or contextlib.nullcontext():
+            out, report, metrics, elapsed = _case_files(args, drawer, created)
+        # metrics last, once the figures are written too: its presence says the run's files are complete
+        atomic_write_text(out / "metrics.json", json.dumps(report, indent=2) + "\n")
+    except BaseException:
+        if created:  # a folder this run made holds nothing of the user's: take it back whole
+            for fname in (*FIGURES, "trajectory.csv", "metrics.json"):
+                (created[-1] / fname).unlink(missing_ok=True)
+            remove_folders(created)
+        raise
     report["out"] = str(out)
 
     if args.json:
@@ -258,9 +266,9 @@ def _outside_bounds(name: str, gains, case, plant, options: dict) -> list[dict]:
             for n, v, a, b in outside_bounds(gains, case.true_plant(plant), options.get("design"))]
 
 
-def _case_files(args: argparse.Namespace, drawer):
+def _case_files(args: argparse.Namespace, drawer, created: list):
     """Check the inputs, run the case, hand the figures to ``drawer`` and write the CSV:
-    ``(out, report, metrics, elapsed)``."""
+    ``(out, report, metrics, elapsed)``; ``created`` receives the folders it makes for them."""
     from ..sim.cases import get_case
     from ..controllers.open_loop import open_loop_controller
     from ..errors import CaseError, GainsError
@@ -320,6 +328,9 @@ def _case_files(args: argparse.Namespace, drawer):
     }
 
     # --- outputs (each atomically) ----------------------------------------------------------
+    from ..io import make_folders
+
+    created.extend(make_folders(out))
     files = ("metrics.json", "trajectory.csv")
     figure_args = (traj, case, name, plant, profile.name, ctrl.aux.get("estimate_groups"))
     figures = () if drawer is None else tuple(_figures(*figure_args))

@@ -82,7 +82,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
         profile is run beside it on :data:`COMPARED_CASES`.
     """
     from ..controllers.sensors import load_sensors
-    from ..io import in_parallel
+    from ..io import in_parallel, make_folders, remove_folders
     from ..plant.params import builtin_plant
 
     say = progress or (lambda s: None)
@@ -90,7 +90,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
     out = Path(out).resolve()  # the export builds and runs its check inside it
     plant = builtin_plant()
     profile = load_sensors(sensors)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    created = make_folders(out.parent)  # taken back if the report does not finish
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
         md: list[str] = ["# eha_design report", ""]
@@ -134,6 +134,7 @@ def write_report(out: str | Path, *, retune: bool = False, duration: float | Non
         _replace_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        remove_folders(created)
         raise
     return ReportResult(out, tuple(runs.rows), holds, export_ok, wall,
                         f"report written to {out / 'report.md'} in {wall:.0f} s")
