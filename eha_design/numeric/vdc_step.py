@@ -20,7 +20,9 @@ Rates of the required values (``dP_ed``, ``dw_ed``, ``di_ed``), two ways
   filtering the error as well costs orders of magnitude in accuracy. With ``flat_rates``
   (a share ``k``) each filter is also fed ``k`` times the exact rate its required value
   has along the reference's flat trajectory (:func:`_flat_rate`), so that its lag
-  delays only what feedback adds to the rate.
+  delays only what feedback adds to the rate. Of that added part each subsystem's law
+  takes the share ``sigma_<subsystem>`` (gains in [0, 1], 1 the filter's rate whole:
+  :func:`_required_rate`).
 * ``"exact"``: the total time derivative by CasADi AD, along the controller's own
   model with the current estimates (the previous sample's voltage for ``di_e/dt``), the
   reference's next derivative, and the adaptation law for ``d theta_hat/dt``; the load
@@ -490,7 +492,7 @@ def _required_rate(b: _Builder, s: Subsystem, k_th: int, out: _Laws, ydot: ca.SX
         return sigma * rate
     # The flat rate enters the law as a placeholder, which the later levels' rates hold fixed
     # as they hold the filter's state: differentiated through, it would bring the chain's
-    # second derivatives (measured: the shipped step 3 430 instructions, 5 999 so).
+    # second derivatives (measured on the shipped step: 3 430 instructions held, 5 999 not).
     held = ca.SX.sym(f"flat_rate_{s.name}")
     b.flat_used.append((held, b.flat_rates * out.rates_flat[-1]))
     return sigma * rate + (1 - sigma) * held
