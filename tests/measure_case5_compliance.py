@@ -55,12 +55,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from measure_common import numbers, vdc_gains  # noqa: E402
+from measure_common import add_run_arguments, numbers, run_inputs  # noqa: E402
 
-from eha_design import builtin_plant  # noqa: E402
 from eha_design.controllers import get_controller  # noqa: E402
 from eha_design.controllers.gains import build_options  # noqa: E402
-from eha_design.controllers.sensors import load_sensors  # noqa: E402
 from eha_design.sim.cases import get_case  # noqa: E402
 from eha_design.sim.metrics import compute_metrics  # noqa: E402
 from eha_design.sim.simulation import simulate_closed_loop  # noqa: E402
@@ -70,13 +68,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--gammas", default="0,1000,3000,5000", help="gamma_cylinder values (default 0,1000,3000,5000)")
     ap.add_argument("--known", default="0.8,0.6", help="factors on the controller's nominal E_e (default 0.8,0.6)")
-    ap.add_argument("--gains", help="VDC gains file (default: the shipped one)")
-    ap.add_argument("--sensors", default="typical")
-    ap.add_argument("--noise-seeds", default="0")
+    add_run_arguments(ap, cases=False)
     a = ap.parse_args()
-    plant, case = builtin_plant(), get_case(5)
-    gains = vdc_gains(a.gains, plant)
-    profile = load_sensors(a.sensors)
+    plant, gains, profile = run_inputs(a)
+    case = get_case(5)
     true = case.true_plant(plant)
     C_h = true.V_e / (4 * true.E_e)
     ctrl = get_controller("vdc", sensors=profile, **build_options(gains))

@@ -8,8 +8,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from eha_design import builtin_plant  # noqa: E402
 from eha_design.controllers import shipped_gains  # noqa: E402
 from eha_design.controllers.gains import GainSet, load_gains  # noqa: E402
+from eha_design.controllers.sensors import load_sensors  # noqa: E402
 from eha_design.sim.cases import get_case  # noqa: E402
 from eha_design.sim.metrics import compute_metrics  # noqa: E402
 from eha_design.sim.simulation import simulate_closed_loop  # noqa: E402
@@ -26,6 +28,23 @@ def numbers(text: str, kind=float) -> list:
 def vdc_gains(path: str | None, plant) -> GainSet:
     """The VDC gains file ``path``, or the shipped one."""
     return load_gains(path) if path else shipped_gains("vdc", plant)
+
+
+def add_run_arguments(ap, cases: bool = True) -> None:
+    """The scripts' common options: ``--cases`` (unless the script has its case), ``--gains``,
+    ``--sensors``, ``--noise-seeds``."""
+    if cases:
+        ap.add_argument("--cases", default="1,2,3,4,5")
+    ap.add_argument("--gains", help="VDC gains file (default: the shipped one)")
+    ap.add_argument("--sensors", default="typical")
+    ap.add_argument("--noise-seeds", default="0")
+
+
+def run_inputs(a):
+    """``(plant, gains, profile)`` of the parsed :func:`add_run_arguments`: li2018, the gains file
+    and the sensor profile."""
+    plant = builtin_plant()
+    return plant, vdc_gains(a.gains, plant), load_sensors(a.sensors)
 
 
 def figures(m) -> str:

@@ -41,24 +41,17 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from measure_common import FIGURES_HEAD, numbers, print_cases, vdc_gains  # noqa: E402
+from measure_common import FIGURES_HEAD, add_run_arguments, numbers, print_cases, run_inputs  # noqa: E402
 
-from eha_design import builtin_plant  # noqa: E402
 from eha_design.controllers import get_controller  # noqa: E402
-from eha_design.controllers.sensors import load_sensors  # noqa: E402
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--shares", default="0,0.5,1", help="flat-rate shares (default 0,0.5,1)")
-    ap.add_argument("--cases", default="1,2,3,4,5")
-    ap.add_argument("--gains", help="VDC gains file, filter mode (default: the shipped one)")
-    ap.add_argument("--sensors", default="typical")
-    ap.add_argument("--noise-seeds", default="0")
+    add_run_arguments(ap)
     a = ap.parse_args()
-    plant = builtin_plant()
-    gains = vdc_gains(a.gains, plant)
-    profile = load_sensors(a.sensors)
+    plant, gains, profile = run_inputs(a)
     print(f"VDC (filter), gains {a.gains or 'shipped'}, sensors {profile.name}")
     print(f"{'share':>5} {'case':>4} {'seed':>4} {FIGURES_HEAD}  status")
     for share in numbers(a.shares):

@@ -59,12 +59,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from measure_common import FIGURES_HEAD, numbers, print_cases, vdc_gains  # noqa: E402
+from measure_common import FIGURES_HEAD, add_run_arguments, numbers, print_cases, run_inputs  # noqa: E402
 
-from eha_design import builtin_plant  # noqa: E402
 from eha_design.controllers import get_controller  # noqa: E402
 from eha_design.controllers.gains import build_options  # noqa: E402
-from eha_design.controllers.sensors import load_sensors  # noqa: E402
 
 
 def main() -> None:
@@ -72,14 +70,9 @@ def main() -> None:
     ap.add_argument("--shares", default="1,0.6,0.3", help="rate shares (default 1,0.6,0.3)")
     ap.add_argument("--subsystems", default="cylinder", help="the subsystems they are set on, comma-separated "
                     "(default cylinder; any of cylinder, motor_torque, motor_electrical)")
-    ap.add_argument("--cases", default="1,2,3,4,5")
-    ap.add_argument("--gains", help="VDC gains file, filter mode (default: the shipped one)")
-    ap.add_argument("--sensors", default="typical")
-    ap.add_argument("--noise-seeds", default="0")
+    add_run_arguments(ap)
     a = ap.parse_args()
-    plant = builtin_plant()
-    gains = vdc_gains(a.gains, plant)
-    profile = load_sensors(a.sensors)
+    plant, gains, profile = run_inputs(a)
     ctrl = get_controller("vdc", sensors=profile, **build_options(gains))
     names = [f"sigma_{s.strip()}" for s in a.subsystems.split(",") if s.strip()]
     unknown = [n for n in names if n not in ctrl.gain_names]

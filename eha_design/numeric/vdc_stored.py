@@ -47,9 +47,7 @@ def vdc_functions(design: str | None, mode: str, Ts: float, dead_zone_comp: bool
         return _build(*args)
     from .cache import generator_digest, stored
 
-    # the key without the trailing options at their defaults (the key of the builds before them)
-    key = args[1:8] + ((args[8],) if flat_rates or not rate_shares else ()) + (() if rate_shares else (False,))
-    return stored("vdc", [text, repr(key), generator_digest()], lambda: _build(*args))
+    return stored("vdc", [text, repr(args[1:]), generator_digest()], lambda: _build(*args))
 
 
 def _build(design, mode, Ts, dead_zone_comp, friction_velocity, composite, fit_velocity, load_filter,

@@ -666,7 +666,7 @@ def _tunable_indices(controller: SampledController, config: TuningConfig) -> tup
     if controller.name == "vdc":
         core = ["lambda", "k1", "k2", "k3", "k4", "k5", "k6", "k7"] + (
             ["omega_f", "omega_fl"] if config.tune_filter else [])
-        core += [n for n in names if n.startswith("sigma_")] if config.tune_shares else []
+        core += [n for n, share in zip(names, _shares(controller.name, names)) if share] if config.tune_shares else []
         # The estimators a profile makes part of the controller are tuned with it.
         core += [n for n in ESTIMATOR_GAINS if n in names]
         tun = [names.index(n) for n in core]
@@ -868,14 +868,14 @@ def build_problem(config: TuningConfig, plant: PlantParams, start: GainSet | Non
     # a cheaper step), and the load filter while omega_fl stays 0 (the same values, the
     # derivatives the shipped gains were tuned through, to the bit: vdc_step._filters_next);
     # the validation runs ``ctrl``, with both.
+    shares = _shares(config.controller, ctrl.gain_names)
     loop_opts = {**({"composite": False} if kept else {}),
                  **({"observer_smooth": True} if config.observer else {}),  # the loop's plant is the surrogate
                  **({"load_filter": False} if "omega_fl" in ctrl.gain_names
                     and g0[ctrl.gain_names.index("omega_fl")] == 0 else {}),
                  # the rate shares while they stay at 1 (the same values, the graph of before them)
-                 **({"rate_shares": False} if not config.tune_shares and
-                    all(g0[k] == 1 for k, n in enumerate(ctrl.gain_names) if n.startswith("sigma_"))
-                    and any(n.startswith("sigma_") for n in ctrl.gain_names) else {})}
+                 **({"rate_shares": False} if not config.tune_shares and shares.any() and np.all(g0[shares] == 1)
+                    else {})}
     loop_ctrl = get_controller(config.controller, sensors=profile, **opts, **loop_opts) if loop_opts else ctrl
     b = _Builder(config, loop_ctrl, g0, tun, adapt, plants, plant)
     x0 = np.concatenate([np.log10(g0[tun]), [0.0] if adapt else []])
