@@ -574,6 +574,11 @@ def _filters_next(b: _Builder, laws: "_Laws") -> list:
     at ``omega_fl = 0``, but not the same derivatives to the last bit (the reverse sweep sums
     in another order), and the tuner follows the last bits: measured, the shipped VDC's
     recorded command gave lambda 110.4 instead of its 125.5 through the split graph."""
+    if b.mode == "exact":
+        # Exact derivatives read no filter (_required_rate): the filters' states are held,
+        # not stepped. The same command to the bit, in fewer instructions (the exact-mode
+        # step with typical sensors 5 278 -> 5 014).
+        return [b.c[b.layouts["c"].slice("filters")]]
     levels = b.der.design.subsystems[1:]
     flat = laws.rates_flat or [0] * len(levels)
     xs, dxs = sp.symbols("xs dxs", real=True)
