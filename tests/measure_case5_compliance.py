@@ -46,6 +46,15 @@ runs: off 4.786 um; ``gamma_cylinder`` 300 / 1000 / 3000 / 5000 / 30000: 4.904 /
 5.133 / 5.182 um with ``C_h`` -30.2 / -19.2 / -10.9 / -8.8 / -6.0 %; told ``E_e`` x 0.8 / 0.6:
 4.863 / 5.101 um (ideal sensors: 4.781 off, 5.156 told). Re-tuned with the share, the gains
 again suit the nominal ``C_h_hat`` they were tuned with.
+
+A larger share with the update on (2026-12-18, ``--gammas 5000 --sigma-cylinder S``): ``S`` 0.3 /
+0.45 / 0.6 / 0.75 / 0.9 / 1 gave 5.566 / 5.323 / 5.133 / 5.008 / 4.965 / 4.973 um, ``C_h``
+-8.8 to -9.1 % each. At 0.9 both Case 5 targets hold on noise seeds 0 / 1 / 2 (4.965 / 4.961 /
+4.947 um, ``C_h`` -9.0 %), but not for free: the RMS voltage increment 2.71 -> 3.23 V and the
+RMS current 29.0 -> 32.0 A (the PID: 2.70 V, 26.0 A); on Case 3 11.06 um at 42.2 A -> 11.41 um
+at 52.2 A; and on Case 2, where the plant is the nominal one and the step hardly excites the
+compliance, ``C_h_hat`` wanders 22 % low (0.488 -> 0.613 um). Re-tuned from there by the
+shipped recipe with ``--composite-in-loop``: Case 5 5.043 um, Case 3 12.18 um. Not shipped.
 """
 
 import argparse
@@ -68,6 +77,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--gammas", default="0,1000,3000,5000", help="gamma_cylinder values (default 0,1000,3000,5000)")
     ap.add_argument("--known", default="0.8,0.6", help="factors on the controller's nominal E_e (default 0.8,0.6)")
+    ap.add_argument("--sigma-cylinder", type=float, help="the cylinder's rate share in every run (default: the file's)")
     add_run_arguments(ap, cases=False)
     a = ap.parse_args()
     plant, gains, profile = run_inputs(a)
@@ -81,6 +91,8 @@ def main() -> None:
     print(f"VDC, gains {a.gains or 'shipped'}, sensors {profile.name}, case 5 (true C_h {C_h:.4g} m^3/Pa)")
     print(f"{'run':<22} {'seed':>4} {'RMS [um]':>9} {'RMS du [V]':>10}  {'C_h at end':>10}  status")
     for label, change, nominal in runs:
+        if a.sigma_cylinder is not None:
+            change = {**change, "sigma_cylinder": a.sigma_cylinder}
         g = dataclasses.replace(gains, values={**gains.values, **change})
         for seed in numbers(a.noise_seeds, int):
             traj = simulate_closed_loop(ctrl, plant, case, g.vector(ctrl.gain_names), plant_nominal=nominal,
