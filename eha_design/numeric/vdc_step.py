@@ -461,6 +461,10 @@ def _required_rate(b: _Builder, s: Subsystem, k_th: int, out: _Laws, ydot: ca.SX
         # a sweep per argument repeats the partials of the shared terms (exact-mode step
         # 6 197 -> 4 827 instructions; the same rates to ~1e-13 of their range, measured on
         # recorded runs: only the order of the sums differs).
+        # Where the rest goes: the estimates' rate holds the composite step, which the later
+        # levels' rates differentiate through the current reading; held fixed there, the step
+        # (built alone, ideal sensors) is 2 903 instructions, not 4 928, but the values move
+        # (starting gains, Case 3, ideal: 14.86 -> 17.66 um), so it is differentiated.
         dr = ca.jtimes(r_i, ca.vertcat(*[a for a, _ in moving]), ca.vertcat(*[v for _, v in moving]))
     else:
         # Filter mode evaluates these rates once, for the filters' start (the initial
