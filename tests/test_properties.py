@@ -281,7 +281,10 @@ def _outside(P, a, b):
 
 pf_params = st.fixed_dictionaries({
     "a": st.floats(-10.0, 10.0), "width": st.floats(1e-3, 10.0), "k": st.floats(1e-3, 1e3),
-    "c": st.floats(1e-3, 1e3), "Ts": st.floats(1e-5, 1e-2), "S": st.floats(0.0, 1e3)})
+    "c": st.floats(1e-3, 1e3), "Ts": st.floats(1e-5, 1e-2),
+    # (no subnormal bound: there a float keeps no relative precision, and the margin's 1e-12
+    # relative check failed at S = 2.2e-309, hypothesis' draw of 2026-12-18)
+    "S": st.floats(0.0, 1e3, allow_subnormal=False)})
 
 
 @FAST
