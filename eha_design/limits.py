@@ -13,6 +13,12 @@ from __future__ import annotations
 #: rate, a 45 MB trajectory (9 columns of float64) and a CSV of about 100 MB; the longest
 #: case lasts 4 s.
 MAX_DURATION_S = 60.0
+#: Integration steps per sample period (``simulate --n-sub``): the per-sample map is one
+#: expression graph with every step in it, so its size, compile time and memory grow with
+#: it (measured: 100 steps 23 038 instructions, 10.6 s to compile, 0.43 GB; 1000 steps
+#: 198 539, 68 s, 1 GB). The default is 10, and 5 already meets the accuracy target in
+#: closed loop.
+MAX_N_SUB = 100
 #: IPOPT iterations of one ``tune`` (all stages): the default is 30 and the shipped gains
 #: took fewer than 200; each iteration simulates every case, plant and noise seed.
 MAX_TUNE_ITER = 1000

@@ -157,6 +157,10 @@ def test_bad_output_path_one_line_from_the_command(tmp_path, argv):
 # --- bounded work -----------------------------------------------------------------------------
 @pytest.mark.parametrize("argv, words", [
     (["simulate", "--duration", "60.5"], "duration = 60.5 s is longer than the 60 s"),
+    (["simulate", "--case", "1", "--n-sub", "101", "--out", "{tmp}/o"], "--n-sub = 101 must be an integer in 1..100"),
+    (["simulate", "--voltage", "1e9", "--csv", "{tmp}/o.csv"], "--voltage = 1e+09 V is beyond the plant's u_max = 270 V"),
+    (["simulate", "--case", "1", "--controller", "pid", "--voltage", "50", "--out", "{tmp}/o"],
+     "--voltage is the open loop's step"),
     (["tune", "--max-iter", "1001", "--out", "{tmp}/g.json"], "max_iter = 1001 must be at most 1000"),
     (["tune", "--robust", "17", "--out", "{tmp}/g.json"], "robust = 17 must be at most 16"),
     (["tune", "--noise-seeds", "17", "--out", "{tmp}/g.json"], "noise_seeds = 17 must be at most 16"),
@@ -177,6 +181,7 @@ def test_bounds_are_documented_where_they_are_stated():
     sub = next(a for a in build_parser()._actions if a.dest == "command").choices
     readme = (ROOT / "README.md").read_text()
     for command, option, value in [("simulate", "--duration", f"{limits.MAX_DURATION_S:g}"),
+                                   ("simulate", "--n-sub", limits.MAX_N_SUB),
                                    ("tune", "--max-iter", limits.MAX_TUNE_ITER),
                                    ("tune", "--robust", limits.MAX_ROBUST),
                                    ("tune", "--noise-seeds", limits.MAX_NOISE_SEEDS),

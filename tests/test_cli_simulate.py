@@ -243,3 +243,26 @@ def test_an_unknown_flag_is_one_line():
     r = _cli("--no-such-flag")
     assert r.returncode == 2 and r.stderr.strip() == (
         "eha-design: error: unrecognized arguments: --no-such-flag (see eha-design --help)"), r.stderr
+
+
+def test_a_case_without_controller_runs_the_shipped_vdc(tmp_path):
+    """``simulate --case N`` alone runs the deployable VDC: it ran the open loop, rated "ok"
+    beside a 2.4e4 um error."""
+    r = _cli("--case", 2, "--duration", 0.3, "--no-figures", "--json", "--out", tmp_path / "o")
+    assert r.returncode == 0, r.stderr
+    m = json.loads(r.stdout)
+    assert m["controller"] == "vdc" and m["gains_origin"].endswith("vdc_tuned.json") and m["status"] == "ok"
+
+
+def test_output_to_a_closed_pipe_is_no_traceback(tmp_path):
+    """The reader gone (``| head``, a pager quit) before the output: status 141 (SIGPIPE's),
+    no traceback (it printed BrokenPipeError's and exited 1)."""
+    p = subprocess.Popen([sys.executable, "-m", "eha_design", "simulate", "--case", "2", "--controller", "pid",
+                          "--duration", "0.3", "--no-figures", "--out", str(tmp_path / "o")],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+    p.stdout.close()  # before the command prints anything
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=600) == 141, err
+    assert "Traceback" not in err and "BrokenPipe" not in err, err
+    assert (tmp_path / "o" / "metrics.json").is_file()  # the files were written before the output

@@ -72,6 +72,18 @@ def _unraisable(info) -> None:
 
 #: The exit status of an interrupted command (128 + SIGINT, as shells report it).
 INTERRUPTED = 130
+#: The exit status when the output's reader has gone (128 + SIGPIPE, as shells report it).
+BROKEN_PIPE = 141
+
+
+def _silence_stdout() -> None:
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):  # (a stdout without a file descriptor: a test's capture)
+        pass
 
 
 def run() -> None:
@@ -121,6 +133,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("eha-design: interrupted", file=sys.stderr)
         return INTERRUPTED
+    except BrokenPipeError:
+        # The reader of the output has gone (``| head``, a pager quit): nothing is left to
+        # say to it. Further output goes nowhere, so that the interpreter's last flush at
+        # exit does not fail again with a traceback; the status is the shell's for SIGPIPE.
+        _silence_stdout()
+        return BROKEN_PIPE
     except Exception:
         # CasADi turns a KeyboardInterrupt raised inside its C++ (a callback's construction,
         # a JIT compile) into a RuntimeError; after a noted interrupt it is the interrupt.

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 from ..numeric.vdc_stored import DERIVATIVE_MODES
-from ..limits import MAX_DURATION_S
+from ..limits import MAX_DURATION_S, MAX_N_SUB
 from .common import (
     CONTROLLER_NAMES,
     OBSERVER_NAMES,
@@ -53,12 +53,12 @@ def add(sub: argparse._SubParsersAction) -> None:
         "--case N the controller runs case N (1-5, seed Section V) and metrics, trajectory and "
         "figures are written to --out.",
     )
-    p.add_argument("--controller", choices=CONTROLLERS, default="open-loop",
-                   help="controller (default: open-loop)")
+    p.add_argument("--controller", choices=CONTROLLERS, default=None,
+                   help="controller (default: vdc with --case, the shipped deployable one; open-loop without)")
     p.add_argument("--case", default=None, metavar="N",
                    help="simulation case 1-5 (reference, load, true plant, metric window)")
-    p.add_argument("--voltage", type=finite_float, default=20.0,
-                   help="open-loop voltage step [V] (default 20)")
+    p.add_argument("--voltage", type=finite_float, default=None,
+                   help="open-loop voltage step [V] (default 20; within the plant's u_max)")
     p.add_argument("--duration", type=positive_float, default=None,
                    help=f"simulated time [s] (open loop: default 0.5, at most {MAX_DURATION_S:g}; with --case: "
                    "cut the case to its first DURATION seconds, at most the case's length)")
@@ -80,7 +80,7 @@ def add(sub: argparse._SubParsersAction) -> None:
                    "Rosenbrock method ros2, ros3, ros3p (exact Jacobian; cheaper, less accurate at the "
                    "default steps: see eha_design.sim.simulation)")
     p.add_argument("--n-sub", type=int, default=None, metavar="N",
-                   help="integration steps per sample period (default 10)")
+                   help=f"integration steps per sample period (default 10, at most {MAX_N_SUB})")
     p.add_argument("--out", type=Path, default=None,
                    help="output folder with --case (default out/case<N>_<controller>)")
     p.add_argument("--json", action="store_true",
@@ -99,9 +99,27 @@ def add(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_simulate(args: argparse.Namespace) -> int:
+    from ..errors import CaseError
+
+    if args.controller is None:
+        args.controller = "open-loop" if args.case is None else "vdc"
+    if args.voltage is not None and args.controller != "open-loop":
+        raise CaseError(f"--voltage is the open loop's step; --controller {args.controller} sets its own voltage")
     if args.case is None:
         return _run_open_loop(args)
     return _run_case(args)
+
+
+def _open_loop_voltage(args: argparse.Namespace, plant) -> float:
+    """``--voltage`` (default 20 V), within the plant's rail: the drive clips beyond it, and the
+    run would record a voltage it never applied."""
+    from ..errors import CaseError
+
+    voltage = 20.0 if args.voltage is None else args.voltage
+    if abs(voltage) > plant.u_max:
+        raise CaseError(f"--voltage = {voltage:g} V is beyond the plant's u_max = {plant.u_max:g} V "
+                        f"({plant.source})")
+    return voltage
 
 
 def _run_open_loop(args: argparse.Namespace) -> int:
@@ -122,7 +140,7 @@ def _run_open_loop(args: argparse.Namespace) -> int:
     duration = 0.5 if args.duration is None else args.duration
     check_duration(duration)
     check_out_file(args.csv, "--csv")
-    traj = simulate_open_loop(plant, args.voltage, duration, n_sub=n_sub, integrator=integrator)
+    traj = simulate_open_loop(plant, _open_loop_voltage(args, plant), duration, n_sub=n_sub, integrator=integrator)
     if args.csv is not None:
         traj.write_csv(args.csv)
     x = traj.x[-1]
@@ -142,8 +160,8 @@ def _n_sub(value: int | None, default: int) -> int:
 
     if value is None:
         return default
-    if value < 1:
-        raise CaseError(f"--n-sub = {value} must be a positive integer")
+    if not 1 <= value <= MAX_N_SUB:
+        raise CaseError(f"--n-sub = {value} must be an integer in 1..{MAX_N_SUB}")
     return value
 
 
@@ -294,7 +312,7 @@ def _case_files(args: argparse.Namespace, drawer, created: list):
     if name == "open-loop":
         if args.gains is not None:
             raise GainsError(f"{args.gains}: the open-loop controller takes no gains")
-        ctrl = open_loop_controller(args.voltage, case.Ts)
+        ctrl = open_loop_controller(_open_loop_voltage(args, plant), case.Ts)
         gains = None
         gvec: list[float] = []
     else:

@@ -44,7 +44,7 @@ import numpy as np
 
 from ..controllers.base import signals_read
 from ..errors import CaseError, ControllerError, GainsError
-from ..limits import MAX_DURATION_S
+from ..limits import MAX_DURATION_S, MAX_N_SUB
 from ..numeric.functions import plant_function, rk4_step
 from ..numeric.reciprocal import share_reciprocals
 from ..plant.drive import TS_DEFAULT
@@ -229,8 +229,8 @@ def check_integrator(integrator: str, n_sub) -> tuple[str, int]:
     an integrator of :data:`INTEGRATORS`, a positive integer of steps per sample."""
     if not isinstance(integrator, str) or integrator not in INTEGRATORS:
         raise CaseError(f"unknown integrator {integrator!r} (known: {', '.join(INTEGRATORS)})")
-    if isinstance(n_sub, bool) or not (isinstance(n_sub, (int, np.integer)) and n_sub >= 1):
-        raise CaseError(f"n_sub = {n_sub!r} must be a positive integer")
+    if isinstance(n_sub, bool) or not (isinstance(n_sub, (int, np.integer)) and 1 <= n_sub <= MAX_N_SUB):
+        raise CaseError(f"n_sub = {n_sub!r} must be an integer in 1..{MAX_N_SUB} (eha_design.limits.MAX_N_SUB)")
     return integrator, int(n_sub)
 
 
