@@ -137,6 +137,14 @@ def test_vdc_unavailable_is_an_input_error(monkeypatch):
     assert str(exc.value).startswith("controller 'vdc' is not available")
 
 
+def test_an_unknown_controller_lists_the_plugins_too():
+    """In a fresh process (the vdc plug-in not yet imported) the list names vdc: it said
+    "available: pid, rsmc"."""
+    r = subprocess.run([sys.executable, "-c", "from eha_design.controllers import get_controller; get_controller('foo')"],
+                       capture_output=True, text=True, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert "controller 'foo' is not available (available: pid, rsmc, vdc)" in r.stderr, r.stderr
+
+
 def test_registering_a_controller_needs_no_cli_change(monkeypatch, tmp_path):
     """A controller registered under a CLI name runs through simulate --case unchanged."""
     from eha_design import controllers

@@ -57,8 +57,9 @@ def controller_entry(name: str) -> ControllerEntry:
     try:
         return _REGISTRY[name]
     except KeyError:
+        # (the list after loading the plug-ins: it left out vdc when not yet imported)
         raise ControllerError(f"controller {name!r} is not available (available: "
-                              f"{', '.join(sorted(_REGISTRY))})") from None
+                              f"{', '.join(available_controllers())})") from None
 
 
 def registered_gain_spec(name: str) -> "GainSpec | None":
