@@ -53,6 +53,44 @@ def write_files(folder: str | Path, files: dict) -> list[Path]:
     return [target for _, target in temps]
 
 
+def staging_folder(folder: str | Path, prefix: str) -> Path:
+    """A new hidden folder inside the existing ``folder``, where a set of files that different
+    writers make (a forked process draws the figures) is gathered before
+    :func:`commit_staged` moves it into place; :func:`discard_staged` takes it back."""
+    stage = _temp_name(Path(folder), f".{prefix}.", ".tmp")
+    stage.mkdir()
+    return stage
+
+
+def commit_staged(stage: Path, folder: str | Path, names, remove=()) -> None:
+    """Move the files ``names`` of ``stage`` into ``folder`` in their order (the set's summary
+    last), after removing ``remove`` there (an earlier set's files that this one does not
+    replace), and remove ``stage``. Interrupts are held until it is done (microseconds), so
+    the folder holds the earlier set or this one, never a mix of both."""
+    import signal
+
+    folder = Path(folder)
+    held = {signal.SIGINT, signal.SIGTERM}
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, held) if hasattr(signal, "pthread_sigmask") else None
+    try:
+        for name in remove:
+            _unlink(folder / name)
+        for name in names:
+            os.replace(stage / name, folder / name)
+        stage.rmdir()
+    finally:
+        if mask is not None:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+
+
+def discard_staged(stage: Path | None) -> None:
+    """Remove a :func:`staging_folder` and whatever was written in it."""
+    import shutil
+
+    if stage is not None:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
 def _fill(tmp: Path, data: bytes) -> None:
     """Create the new file ``tmp`` (the mode an ordinary open() gives) holding ``data``."""
     fd = _create(tmp, 0o666)

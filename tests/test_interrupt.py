@@ -542,3 +542,49 @@ def test_ctrl_c_into_a_campaign_stops_it_cleanly_with_its_workers(tmp_path):
     assert "Traceback" not in text and "leaked" not in text, text[-3000:]  # (multiprocessing's semaphores)
     assert _processes_in(work) == []
     assert list(tmp.iterdir()) == []
+
+
+@pytest.mark.skipif(not Path("/proc/self/cwd").exists(), reason="needs /proc")
+def test_an_interrupted_simulate_into_an_earlier_runs_folder_leaves_one_run_whole(tmp_path):
+    """Ctrl-C into a second run into the folder of a first: the folder holds the first run
+    whole or the second whole, never a mix (it held the second's CSV beside the first's
+    metrics.json, seen in 3 of 6 tries at 1.65 s), a user's own file untouched, nothing hidden
+    left behind."""
+    import json
+
+    work, tmp = tmp_path / "work", tmp_path / "tmp"
+    work.mkdir()
+    tmp.mkdir()
+    out = work / "o"
+    base = [sys.executable, "-m", "eha_design", "simulate", "--case", "2", "--controller", "vdc", "--out", "o"]
+    first = subprocess.run(base, cwd=work, env=_env(tmp), capture_output=True, text=True, timeout=900)
+    assert first.returncode == 0, first.stderr[-2000:]
+    (out / "notes.txt").write_text("mine")
+    before = {q.name: q.read_bytes() for q in out.iterdir()}
+    codes = []
+    for delay in (0.5, 0.8, 1.0, 1.2, 1.5, 2.0):  # into the build, the run or the writing, wherever it is
+        p = subprocess.Popen(base + ["--noise-seed", "3"], cwd=work, env=_env(tmp), stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True, start_new_session=True)
+        try:
+            time.sleep(delay)
+            os.killpg(p.pid, signal.SIGINT)
+            _, err = p.communicate(timeout=120)
+        finally:
+            if p.poll() is None:
+                p.kill()
+        codes.append(p.returncode)
+        assert p.returncode in (0, 130, -signal.SIGINT) and "Traceback" not in err, err[-3000:]
+        now = {q.name: q.read_bytes() for q in out.iterdir()}
+        assert now["notes.txt"] == b"mine" and not [n for n in now if n.startswith(".")], sorted(now)
+        report = json.loads(now["metrics.json"])
+        if report["seed"] == 0:  # the first run, every file as it was
+            assert now == before, sorted(n for n in now if now[n] != before.get(n))
+        else:  # the second, whole: the files it lists and no other of a run's
+            assert report["seed"] == 3 and set(report["files"]) | {"notes.txt"} == set(now)
+            assert now["trajectory.csv"] != before["trajectory.csv"]
+        shutil.rmtree(out)  # the first run's folder again, for the next try
+        out.mkdir()
+        for name, data in before.items():
+            (out / name).write_bytes(data)
+        assert _processes_in(work) == []
+    assert 130 in codes  # at least one of them was interrupted

@@ -234,7 +234,7 @@ def _run_case(args: argparse.Namespace) -> int:
 
     import numpy  # noqa: F401  (both processes need it: imported once, before the fork)
 
-    from ..io import Alongside, atomic_write_text, remove_folders
+    from ..io import Alongside, atomic_write_text, commit_staged, discard_staged, remove_folders
 
     # The figures are drawn by a second process, forked now so that its import of matplotlib
     # overlaps this one's imports (CasADi), build and run of the loop; meanwhile this one
@@ -242,16 +242,19 @@ def _run_case(args: argparse.Namespace) -> int:
     # the second process only draws what it is handed after the run.
     drawer = None if args.no_figures else Alongside(prepare=_import_plots)
     created: list[Path] = []  # the folders this run makes for --out (_case_files)
+    staged: list[Path] = []  # where it writes its files before they replace an earlier run's
     try:
         with drawer or contextlib.nullcontext():
-            out, report, metrics, elapsed = _case_files(args, drawer, created)
-        # metrics last, once the figures are written too: its presence says the run's files are complete
-        atomic_write_text(out / "metrics.json", json.dumps(report, indent=2) + "\n")
+            out, report, metrics, elapsed = _case_files(args, drawer, created, staged)
+        atomic_write_text(staged[0] / "metrics.json", json.dumps(report, indent=2) + "\n")
+        # Into place together, metrics last (its presence says the run's files are complete):
+        # interrupted before, --out holds the earlier run whole (it held the new CSV beside the
+        # old metrics); a figure this run does not make goes with the earlier run.
+        commit_staged(staged[0], out, [f for f in report["files"] if f != "metrics.json"] + ["metrics.json"],
+                      remove=[f for f in FIGURES if f not in report["files"]])
     except BaseException:
-        if created:  # a folder this run made holds nothing of the user's: take it back whole
-            for fname in (*FIGURES, "trajectory.csv", "metrics.json"):
-                (created[-1] / fname).unlink(missing_ok=True)
-            remove_folders(created)
+        discard_staged(staged[0] if staged else None)
+        remove_folders(created)  # a folder this run made holds nothing of the user's
         raise
     report["out"] = str(out)
 
@@ -284,9 +287,10 @@ def _outside_bounds(name: str, gains, case, plant, options: dict) -> list[dict]:
             for n, v, a, b in outside_bounds(gains, case.true_plant(plant), options.get("design"))]
 
 
-def _case_files(args: argparse.Namespace, drawer, created: list):
+def _case_files(args: argparse.Namespace, drawer, created: list, staged: list):
     """Check the inputs, run the case, hand the figures to ``drawer`` and write the CSV:
-    ``(out, report, metrics, elapsed)``; ``created`` receives the folders it makes for them."""
+    ``(out, report, metrics, elapsed)``; ``created`` receives the folders it makes for them,
+    ``staged`` the staging folder in ``out`` the files are written to (:func:`eha_design.io.staging_folder`)."""
     from ..sim.cases import get_case
     from ..controllers.open_loop import open_loop_controller
     from ..errors import CaseError, GainsError
@@ -346,22 +350,18 @@ def _case_files(args: argparse.Namespace, drawer, created: list):
     }
 
     # --- outputs (each atomically) ----------------------------------------------------------
-    from ..io import make_folders
+    from ..io import make_folders, staging_folder
 
     created.extend(make_folders(out))
+    staged.append(staging_folder(out, "simulate"))
     files = ("metrics.json", "trajectory.csv")
     figure_args = (traj, case, name, plant, profile.name, ctrl.aux.get("estimate_groups"))
     figures = () if drawer is None else tuple(_figures(*figure_args))
     if "estimates.png" in figures:
         figure_args += (_true_values(case, name, plant, ctrl.options),)
-    # A figure this run does not make must not survive from an earlier run in the folder.
-    for fname in FIGURES:
-        stale = out / fname
-        if fname not in figures and stale.is_file():
-            stale.unlink()
     if drawer is not None:
-        drawer.submit(_draw_figures, out, *figure_args)
-    traj.write_csv(out / "trajectory.csv")
+        drawer.submit(_draw_figures, staged[0], *figure_args)
+    traj.write_csv(staged[0] / "trajectory.csv")
     report["files"] = sorted(list(files) + list(figures))
     return out, report, metrics, elapsed
 
