@@ -588,3 +588,34 @@ def test_an_interrupted_simulate_into_an_earlier_runs_folder_leaves_one_run_whol
             (out / name).write_bytes(data)
         assert _processes_in(work) == []
     assert 130 in codes  # at least one of them was interrupted
+
+
+@pytest.mark.skipif(not Path("/proc/self/cwd").exists(), reason="needs /proc")
+def test_an_export_interrupted_in_its_check_is_taken_back(tmp_path):
+    """Ctrl-C while ``export --check`` builds and replays: no folder is left (it left the
+    sources without their check, and the same command then refused the non-empty --out)."""
+    work, tmp = tmp_path / "work", tmp_path / "tmp"
+    work.mkdir()
+    tmp.mkdir()
+    cmd = [sys.executable, "-m", "eha_design", "export", "--gains", str(ROOT / "eha_design" / "data" / "vdc_tuned.json"),
+           "--target", "c", "--cases", "1", "--duration", "0.2", "--out", "new/exp", "--check"]
+    for delay in (0.0, 0.1, 0.3):
+        p = subprocess.Popen(cmd, cwd=work, env=_env(tmp), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True, start_new_session=True)
+        try:
+            for line in iter(p.stderr.readline, ""):  # the stage's line is printed as it starts
+                if "building and replaying" in line:
+                    time.sleep(delay)
+                    os.killpg(p.pid, signal.SIGINT)
+                    break
+            else:
+                raise AssertionError("the export never reached its check")
+            p.communicate(timeout=120)
+        finally:
+            if p.poll() is None:
+                p.kill()
+        assert p.returncode in (0, 130, -signal.SIGINT)
+        if p.returncode == 0:
+            shutil.rmtree(work / "new")
+        assert not (work / "new").exists(), sorted(str(q) for q in (work / "new").rglob("*"))
+        assert list(tmp.iterdir()) == [] and _processes_in(work) == []

@@ -253,11 +253,28 @@ def export(spec: ExportSpec, out: str | Path, *, check: bool = False, cc: str | 
         return ExportResult("failed", rec.message)
     say(f"generating and rendering the {spec.target} target")
     files = render_files(bundle, rec.vectors)
-    write_tree(files, out)
-    names = tuple(sorted(files))
-    result = ExportResult("ok", f"wrote {len(files)} files to {out} ({rec.message})", out, names)
-    if not check:
-        return result
+    existed = out.is_dir()  # (then empty: check_target)
+    created = make_folders(out.resolve().parent)
+    try:
+        write_tree(files, out)
+        names = tuple(sorted(files))
+        result = ExportResult("ok", f"wrote {len(files)} files to {out} ({rec.message})", out, names)
+        return _checked(spec, out, rec, names, result, cc, say) if check else result
+    except BaseException:
+        # Interrupted before the check's verdict: the export is taken back whole, and the
+        # folders made for it (it left the sources without their check, and a re-run was
+        # refused because --out was not empty). A verdict, pass or fail, keeps the tree.
+        if out.is_dir():
+            shutil.rmtree(out, ignore_errors=True)
+        if existed:
+            out.mkdir(exist_ok=True)  # the empty folder it was
+        remove_folders(created)
+        raise
+
+
+def _checked(spec: ExportSpec, out: Path, rec, names: tuple, result: "ExportResult", cc, say) -> "ExportResult":
+    """The written export built (C: strict flags) and its vectors replayed: ``result`` with the
+    replay's figures, or a failed result that says why."""
     say("building and replaying the vectors")
     vec = [f"{VECTOR_DIR}/{v.file_name}" for v in rec.vectors]
     if spec.target == "c":
