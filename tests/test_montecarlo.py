@@ -300,3 +300,23 @@ def test_an_interrupted_campaign_keeps_its_finished_chunks_and_completes(pid, re
     r = mc.run_campaign(c, out, progress=lines.append)
     assert r.computed == 2 and lines[0].startswith("1 of 2 chunks already finished")
     assert mc.table_text(r.columns, r.rows) == (reference / "results.csv").read_text()
+
+
+def test_a_campaign_interrupted_before_its_first_chunk_leaves_nothing(pid, tmp_path, monkeypatch):
+    """Ctrl-C before any chunk is kept: no folder (it kept new/mc/campaign.json alone, which
+    then refused other arguments); a resumed campaign keeps its record."""
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(mc, "run_chunk", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        mc.run_campaign(_campaign(pid, seed=5), tmp_path / "new" / "mc")
+    assert list(tmp_path.iterdir()) == []
+    monkeypatch.undo()
+    c = _campaign(pid, seed=5)
+    mc.run_campaign(c, tmp_path / "mc", progress=lambda line: None)
+    (tmp_path / "mc" / "chunks" / "chunk_00001.csv").unlink()  # one chunk to redo
+    monkeypatch.setattr(mc, "run_chunk", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        mc.run_campaign(c, tmp_path / "mc")
+    assert sorted(p.name for p in (tmp_path / "mc").rglob("*") if p.is_file()) == ["campaign.json", "chunk_00000.csv"]

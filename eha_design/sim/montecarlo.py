@@ -36,7 +36,7 @@ import numpy as np
 
 from ..controllers.sensors import SensorProfile
 from ..errors import CaseError, EHAInputError, OutputError, ParameterError, parse_input_text, read_input_text
-from ..io import atomic_write_text
+from ..io import atomic_write_text, make_folders, remove_folders
 from ..limits import MAX_MC_CHUNK, MAX_MC_SAMPLES
 from ..plant.params import PARAMETER_INFO, PARAMETER_NAMES, PlantParams
 from .cases import FRICTION_GROUP, ROBUST_RANGES, Case
@@ -485,8 +485,22 @@ def run_campaign(campaign: Campaign, out: str | Path, client=None,
     per finished chunk. Interrupted (Ctrl-C), the finished chunks stay and no partial file
     is left; run again to complete. Returns the rows of every sample, in order."""
     out = Path(out)
-    check_campaign_folder(campaign, out)
+    resumed = check_campaign_folder(campaign, out)
+    created = make_folders(out)
     atomic_write_text(out / "campaign.json", json.dumps(campaign.identity(), indent=2) + "\n")
+    try:
+        return _run_pending(campaign, out, client, progress)
+    except BaseException:
+        # Interrupted before a chunk was kept, a new campaign leaves nothing: its record alone
+        # (it did) keeps no result, yet made the folder refuse other arguments.
+        if not resumed and not any(chunk_path(out, k).exists() for k in range(len(campaign.chunks()))):
+            (out / "campaign.json").unlink(missing_ok=True)
+            remove_folders([*created, out / "chunks"] if (out / "chunks").is_dir() else created)
+        raise
+
+
+def _run_pending(campaign: Campaign, out: Path, client, progress) -> CampaignResult:
+    """:func:`run_campaign`'s work, its record written: the chunks not finished yet."""
     chunks = campaign.chunks()
     done = {k: rows for k in range(len(chunks)) if (rows := _finished_chunk(campaign, out, k)) is not None}
     pending = [k for k in range(len(chunks)) if k not in done]
