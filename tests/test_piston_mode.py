@@ -72,3 +72,16 @@ def test_cli_prints_the_sweep_and_refuses_a_bad_plant(tmp_path, capsys):
     assert main(["piston-mode", "--plant", str(bad)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "m_e" in err[0] and "p.toml" in err[0]
+
+
+def test_the_band_is_where_the_growth_changes_sign(li2018_sweep):
+    """The band's edges are the growth rate's zero crossings, not the sweep's grid points: the
+    command's table (other speeds) showed a growing mode at 30 mm/s beside a band that ended
+    at 27.2 mm/s, the grid's last growing point."""
+    from eha_design.cli.piston_mode import TABLE_VELOCITIES
+
+    lo, hi = li2018_sweep.band
+    table = piston_mode_sweep(builtin_plant(), TABLE_VELOCITIES)
+    assert all(lo <= q.v <= hi for q in table.growing) and any(q.v == 0.03 for q in table.growing)
+    near = piston_mode_sweep(builtin_plant(), [lo * 0.999, lo * 1.001, hi * 0.999, hi * 1.001])
+    assert [q.growth_rate > 0 for q in near.points] == [False, True, True, False]

@@ -73,17 +73,15 @@ class PistonModeSweep:
     A_e: float                # piston area [m^2]
     u_max: float              # bus voltage [V]
     pressure_per_volt: float  # |P_e / u_e| at the fastest mode's frequency, piston held [Pa/V]
+    #: ``(v_low, v_high)`` [m/s]: where the growth rate crosses 0 below the first growing
+    #: point and above the last (bisected between them and their neighbours; a growing end
+    #: of the sweep is its own edge), or ``None`` when no point grows.
+    band: tuple[float, float] | None = None
 
     @property
     def growing(self) -> tuple[PistonModePoint, ...]:
         """The points where a mode grows (growth rate > 0)."""
         return tuple(p for p in self.points if p.growth_rate > 0)
-
-    @property
-    def band(self) -> tuple[float, float] | None:
-        """``(v_low, v_high)``: the lowest and highest swept velocities where a mode grows."""
-        g = self.growing
-        return (g[0].v, g[-1].v) if g else None
 
     @property
     def fastest(self) -> PistonModePoint:
@@ -143,19 +141,42 @@ def piston_mode_sweep(plant: PlantParams, velocities=DEFAULT_VELOCITIES) -> Pist
     if v.ndim != 1 or v.size == 0 or not np.all(np.isfinite(v)) or np.any(v < 0):
         raise ValueError("velocities must be a non-empty list of finite speeds >= 0 [m/s]")
     u_op = float(plant.b_p) + 1.0  # 1 V beyond the positive break point
-    points = []
-    for vk in np.sort(v):
+
+    def point(vk: float) -> tuple[PistonModePoint, np.ndarray, np.ndarray]:
         A, B, _ = linearize_plant(plant, x0=[0.0, vk, 0.0, 0.0, 0.0], u0=u_op)
         ev = np.linalg.eigvals(A[1:, 1:])
         lam = ev[np.argmax(ev.real)]
-        points.append(PistonModePoint(
+        return PistonModePoint(
             v=float(vk),
             friction_slope=float(-A[1, 1] * plant.m_e - plant.B_e),  # m dv/dt = ... - B_e v - F_f(v)
             growth_rate=float(lam.real),
             frequency_hz=float(abs(lam.imag) / (2 * np.pi)),
-        ))
+        ), A, B
+
+    def crossing(a: float, b: float) -> float:
+        """Where the growth rate changes sign between the speeds ``a`` and ``b`` (bisection)."""
+        grows_at_a = point(a)[0].growth_rate > 0
+        for _ in range(40):
+            m = 0.5 * (a + b)
+            if (point(m)[0].growth_rate > 0) == grows_at_a:
+                a = m
+            else:
+                b = m
+        return 0.5 * (a + b)
+
+    points = [point(float(vk))[0] for vk in np.sort(v)]
+    grows = [p.growth_rate > 0 for p in points]
+    band = None
+    if any(grows):
+        # (the grid's own first and last growing speeds were printed as the band: "grows from
+        # 2.81 to 27.2 mm/s" beside a growing row at 30 mm/s)
+        i, j = grows.index(True), len(grows) - 1 - grows[::-1].index(True)
+        band = (points[i].v if i == 0 else crossing(points[i - 1].v, points[i].v),
+                points[j].v if j == len(points) - 1 else crossing(points[j].v, points[j + 1].v))
     fastest = max(points, key=lambda p: p.growth_rate)
+    A, B = point(fastest.v)[1:]
     # The drive's own pressure authority: the (P_e, w_e, i_e) block with the piston held.
     w = 2 * np.pi * fastest.frequency_hz
     G = np.linalg.solve(1j * w * np.eye(3) - A[2:, 2:], B[2:])
-    return PistonModeSweep(plant.source, tuple(points), float(plant.A_e), float(plant.u_max), float(abs(G[0, 0])))
+    return PistonModeSweep(plant.source, tuple(points), float(plant.A_e), float(plant.u_max), float(abs(G[0, 0])),
+                           band)
