@@ -144,14 +144,17 @@ def test_cli_load_models_match_the_module():
 
 
 @pytest.mark.parametrize("argv,msg", [
-    (["--rho", "-1"], "rho"),
-    (["--q-v", "nan"], "q_v"),
+    (["--rho", "-1"], "argument --rho: '-1': every value must be a finite number > 0"),
+    (["--q-v", "nan"], "argument --q-v: 'nan'"),
     (["--case", "9"], "case"),
 ])
 def test_cli_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, argv, msg):
     out = tmp_path / "o"
     args = ["causal", "--case", "3", "--duration", "0.05", "--out", str(out)]
-    rc = main(args + argv)
+    try:
+        rc = main(args + argv)
+    except SystemExit as exc:  # argparse's refusals (an option's type names the option)
+        rc = exc.code
     err = capsys.readouterr().err
     assert rc == 2 and msg in err and len(err.strip().splitlines()) == 1
     assert not out.exists()

@@ -21,7 +21,8 @@ from .common import (
     add_comparison_arguments,
     check_out_folder,
     controller_and_gains,
-    float_list,
+    nonneg_float_list,
+    positive_float_list,
     write_comparison,
 )
 
@@ -50,10 +51,10 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--load-model", choices=LOAD_MODELS, default="spectrum",
                    help="what the LQ knows of the load: its generating spectrum, or only that its "
                    "rate persists (what the VDC's exact rates assume); default spectrum")
-    p.add_argument("--rho", type=float_list, default=None, metavar="LIST",
+    p.add_argument("--rho", type=positive_float_list, default=None, metavar="LIST",
                    help="voltage weights swept, comma-separated (default: eha_design.analysis.causal.RHO_DEFAULT, "
                    "printed when the command runs)")
-    p.add_argument("--q-v", type=float_list, default=None, metavar="LIST",
+    p.add_argument("--q-v", type=nonneg_float_list, default=None, metavar="LIST",
                    help="velocity weights swept, comma-separated (default: eha_design.analysis.causal.Q_V_DEFAULT)")
     p.add_argument("--horizon", type=int, default=0, metavar="N",
                    help=f"0: the LQ controller clipped at the limits (default); N >= 1 (at most {MPC_HORIZON_MAX}): "

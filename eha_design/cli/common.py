@@ -34,6 +34,44 @@ def positive_float(text: str) -> float:
     return value
 
 
+def _integer(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+
+
+def nonneg_int(text: str) -> int:
+    """An integer >= 0 (a seed), refused by the parser: the message names the option."""
+    value = _integer(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be an integer >= 0")
+    return value
+
+
+def positive_int(text: str) -> int:
+    """An integer >= 1 (an iteration count)."""
+    value = _integer(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be an integer >= 1")
+    return value
+
+
+def nonneg_float(text: str) -> float:
+    value = finite_float(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return value
+
+
+def share_float(text: str) -> float:
+    """A number in [0, 1] (a share)."""
+    value = finite_float(text)
+    if not 0 <= value <= 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a number in [0, 1]")
+    return value
+
+
 def _number_list(text: str, convert, what: str) -> tuple:
     try:
         out = tuple(convert(v) for v in text.split(",") if v.strip())
@@ -52,6 +90,22 @@ def case_list(text: str) -> tuple[int, ...]:
 def float_list(text: str) -> tuple[float, ...]:
     """``"10,20,30"`` -> ``(10.0, 20.0, 30.0)``; the values themselves are checked where used."""
     return _number_list(text, float, "numbers")
+
+
+def positive_float_list(text: str) -> tuple[float, ...]:
+    """A :func:`float_list` of finite numbers > 0 (weights)."""
+    out = float_list(text)
+    if not all(math.isfinite(v) and v > 0 for v in out):
+        raise argparse.ArgumentTypeError(f"{text!r}: every value must be a finite number > 0")
+    return out
+
+
+def nonneg_float_list(text: str) -> tuple[float, ...]:
+    """A :func:`float_list` of finite numbers >= 0."""
+    out = float_list(text)
+    if not all(math.isfinite(v) and v >= 0 for v in out):
+        raise argparse.ArgumentTypeError(f"{text!r}: every value must be a finite number >= 0")
+    return out
 
 
 def add_comparison_arguments(p: argparse.ArgumentParser, compared: str) -> None:
@@ -78,7 +132,7 @@ def add_sensor_arguments(p: argparse.ArgumentParser, seed: bool = True) -> None:
                    help=f"sensor profile: {', '.join(BUILTIN_PROFILES)} or a TOML file (default "
                    f"{DEFAULT_PROFILE}: what a real EHA reads; ideal = every state exact, the proof's loop)")
     if seed:
-        p.add_argument("--noise-seed", type=int, default=0, metavar="S",
+        p.add_argument("--noise-seed", type=nonneg_int, default=0, metavar="S",
                        help="seed of the sensor noise (default 0; recorded in the outputs)")
 
 

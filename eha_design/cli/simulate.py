@@ -310,8 +310,6 @@ def _case_files(args: argparse.Namespace, drawer, created: list, staged: list):
     integrator, n_sub = _integration(args)
     plant = load_plant(args.plant)
     profile = load_sensors(args.sensors)
-    if args.noise_seed < 0:
-        raise CaseError(f"--noise-seed = {args.noise_seed} must be >= 0")
     name = args.controller
     if name == "open-loop":
         if args.gains is not None:

@@ -80,8 +80,6 @@ def sweep_inputs(args: argparse.Namespace, frequencies, amplitude: float, unit: 
 
     plant = load_plant(args.plant)
     profile = load_sensors(args.sensors)
-    if args.noise_seed < 0:
-        raise CaseError(f"--noise-seed = {args.noise_seed} must be >= 0")
     freqs = frequencies if args.frequencies is None else args.frequencies
     amplitude = amplitude if args.amplitude is None else args.amplitude
     velocity = st.VELOCITY_M_PER_S if args.velocity is None else args.velocity

@@ -10,7 +10,8 @@ from ..numeric.vdc_stored import DERIVATIVE_MODES
 from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
 from ..tuning.defaults import (CASES, CURRENT_WEIGHT, DU_REF, HF_MAX, HF_WEIGHT, INCREMENT_WEIGHT, TUNE_ADAPTATION,
                                FLAT_RATES, TUNE_FILTER)
-from .common import CONTROLLER_NAMES, OBSERVER_NAMES, add_sensor_arguments, case_list, check_out_file, finite_float
+from .common import (CONTROLLER_NAMES, OBSERVER_NAMES, add_sensor_arguments, case_list, check_out_file, finite_float,
+                     nonneg_float, nonneg_int, positive_int, share_float)
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -27,20 +28,20 @@ def add(sub: argparse._SubParsersAction) -> None:
                    help="cases in the objective (default: those of the shipped gains, "
                    + "; ".join(f"{c} {','.join(map(str, v))}" for c, v in CASES.items()) + ")")
     p.add_argument("--plant", default=None, help="plant TOML file or built-in name (default li2018)")
-    p.add_argument("--robust", type=int, default=0,
+    p.add_argument("--robust", type=nonneg_int, default=0,
                    help=f"extra plant samples around the nominal (default 0, at most {MAX_ROBUST}); tuned "
                    "on the nominal plant first, then a third as many iterations more with the samples")
-    p.add_argument("--seed", type=int, default=0, help="seed of the robust samples (default 0)")
-    p.add_argument("--max-iter", type=int, default=30,
+    p.add_argument("--seed", type=nonneg_int, default=0, help="seed of the robust samples (default 0)")
+    p.add_argument("--max-iter", type=positive_int, default=30,
                    help=f"IPOPT iterations in all on the nominal plant (default 30, at most {MAX_TUNE_ITER})")
-    p.add_argument("--horizon", type=float, default=0.6,
+    p.add_argument("--horizon", type=nonneg_float, default=0.6,
                    help="optimisation horizon: each case cut to its first HORIZON s (default 0.6; 0 = full cases)")
-    p.add_argument("--short-horizon", type=float, default=0.0,
+    p.add_argument("--short-horizon", type=nonneg_float, default=0.0,
                    help="a first stage on shorter horizons [s] (default 0: none)")
     p.add_argument("--derivatives", choices=DERIVATIVE_MODES, default="filter",
                    help="VDC: how the required values' rates are formed (default filter: exact "
                    "derivatives differentiate the sensors' noise and chatter)")
-    p.add_argument("--flat-rates", type=float, default=None, metavar="K",
+    p.add_argument("--flat-rates", type=share_float, default=None, metavar="K",
                    help="VDC, filter mode: the share in [0, 1] of the reference's flat-trajectory rates fed to "
                    "the command filters (default: " + ", ".join(f"{c} {v:g}" for c, v in FLAT_RATES.items())
                    + "; 0: the filters alone)")
@@ -61,10 +62,10 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--start", type=Path, default=None, help="starting gains file (default: the starting gains)")
     p.add_argument("--no-jit", action="store_true", help="do not compile the loop (slower)")
     add_sensor_arguments(p, seed=False)
-    p.add_argument("--noise-seeds", type=int, default=2, metavar="K",
+    p.add_argument("--noise-seeds", type=positive_int, default=2, metavar="K",
                    help="noise realisations per case and plant while optimising "
                    f"(default 2, at most {MAX_NOISE_SEEDS})")
-    p.add_argument("--validation-seeds", type=int, default=2, metavar="K",
+    p.add_argument("--validation-seeds", type=positive_int, default=2, metavar="K",
                    help="fresh noise seeds of the validation on the nominal plant (default 2, at most "
                    f"{MAX_NOISE_SEEDS}; more catch gains that are good on some seeds only: measured, a tune "
                    "validated 0.71 um on Case 2's two seeds that gives 0.98 um on three others)")
