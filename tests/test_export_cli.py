@@ -105,3 +105,12 @@ def test_a_diverged_recording_is_a_failed_result_and_writes_nothing(tmp_path, ca
     err = capsys.readouterr().err
     assert status == 1 and "diverged" in err and "sample 7" in err
     assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_without_gains_the_shipped_vdc_is_exported(tmp_path, capsys):
+    """``export`` without ``--gains`` exports the deployable VDC (it was required, and the README's
+    example named the file by a path into the source tree)."""
+    out = tmp_path / "c"
+    assert main(["export", "--target", "python", "--cases", "1", "--duration", "0.05", "--out", str(out)]) == 0
+    desc = json.loads((out / "eha_vdc_interface.json").read_text())
+    assert desc["sources"]["gains"].endswith("vdc_tuned.json")

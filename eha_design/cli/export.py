@@ -20,7 +20,9 @@ def add(sub: argparse._SubParsersAction) -> None:
         "controller. The directory is written completely or not at all. Exit 0 success, 1 a failed "
         "result (a diverged loop, a failed --check), 2 bad input.",
     )
-    p.add_argument("--gains", required=True, type=Path, help="gains file (JSON) of the vdc controller")
+    p.add_argument("--gains", default=None, type=Path,
+                   help="gains file (JSON) of the vdc controller (default: the shipped deployable gains for "
+                   "li2018, the starting-gain rule for another --plant)")
     p.add_argument("--plant", default=None, help="nominal plant TOML file or built-in name (default li2018)")
     p.add_argument("--derivatives", default=None, metavar="filter|exact",
                    help="how the required values' rates are formed (default: the gains file's "
@@ -43,12 +45,15 @@ EXPORT_REMEDY = "export gains made for this plant: eha-design tune --plant FILE 
 
 def run(args: argparse.Namespace) -> int:
     from ..export import DEFAULT_CASES, ExportSpec, export
+    from ..controllers import shipped_gains
     from ..controllers.gains import load_gains
     from ..plant.params import load_plant
     from ..controllers.vdc import bounds_warning, outside_bounds
 
     # Every input is read and checked before any work starts, so bad input writes nothing.
-    spec = ExportSpec(load_gains(args.gains), load_plant(args.plant), target=args.target,
+    plant = load_plant(args.plant)
+    gains = shipped_gains("vdc", plant) if args.gains is None else load_gains(args.gains)
+    spec = ExportSpec(gains, plant, target=args.target,
                       derivatives=args.derivatives, cases=args.cases or DEFAULT_CASES, duration=args.duration,
                       sensors=args.sensors, seed=args.noise_seed)
     # A controller for hardware whose bounds miss the plant it is made for: said before the work.
