@@ -445,6 +445,22 @@ def test_an_interrupted_simulate_leaves_its_previous_files_whole_and_nothing_els
     assert list(tmp.iterdir()) == []
 
 
+def _interrupted_at(delay: float, cmd: list, work: Path, tmp: Path) -> int:
+    """``cmd`` run in ``work``, Ctrl-C'd after ``delay`` s (its process group): its status,
+    checked to be a clean end (finished, or interrupted without a traceback)."""
+    p = subprocess.Popen(cmd, cwd=work, env=_env(tmp), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, start_new_session=True)
+    try:
+        time.sleep(delay)
+        os.killpg(p.pid, signal.SIGINT)
+        _, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode in (0, 130, -signal.SIGINT) and "Traceback" not in err, err[-3000:]
+    return p.returncode
+
+
 @pytest.mark.skipif(not Path("/proc/self/cwd").exists(), reason="needs /proc")
 def test_an_interrupted_simulate_into_a_new_folder_leaves_no_folder(tmp_path):
     """Ctrl-C into a run whose --out did not exist: the folders it made are taken back, files
@@ -457,18 +473,9 @@ def test_an_interrupted_simulate_into_a_new_folder_leaves_no_folder(tmp_path):
     assert warm.returncode == 0, warm.stderr[-2000:]
     codes = []
     for delay in (0.5, 1.0, 1.5, 2.0, 3.0):  # into the build, the run or the writing, wherever it is
-        p = subprocess.Popen(cmd, cwd=work, env=_env(tmp), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                             text=True, start_new_session=True)
-        try:
-            time.sleep(delay)
-            os.killpg(p.pid, signal.SIGINT)
-            _, err = p.communicate(timeout=120)
-        finally:
-            if p.poll() is None:
-                p.kill()
-        codes.append(p.returncode)
-        assert p.returncode in (0, 130, -signal.SIGINT) and "Traceback" not in err, err[-3000:]
-        if p.returncode == 0:
+        rc = _interrupted_at(delay, cmd, work, tmp)
+        codes.append(rc)
+        if rc == 0:
             assert (work / "new" / "o" / "metrics.json").is_file()
             shutil.rmtree(work / "new")
         assert not (work / "new").exists(), sorted(str(q) for q in (work / "new").rglob("*"))
@@ -563,17 +570,7 @@ def test_an_interrupted_simulate_into_an_earlier_runs_folder_leaves_one_run_whol
     before = {q.name: q.read_bytes() for q in out.iterdir()}
     codes = []
     for delay in (0.5, 0.8, 1.0, 1.2, 1.5, 2.0):  # into the build, the run or the writing, wherever it is
-        p = subprocess.Popen(base + ["--noise-seed", "3"], cwd=work, env=_env(tmp), stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True, start_new_session=True)
-        try:
-            time.sleep(delay)
-            os.killpg(p.pid, signal.SIGINT)
-            _, err = p.communicate(timeout=120)
-        finally:
-            if p.poll() is None:
-                p.kill()
-        codes.append(p.returncode)
-        assert p.returncode in (0, 130, -signal.SIGINT) and "Traceback" not in err, err[-3000:]
+        codes.append(_interrupted_at(delay, base + ["--noise-seed", "3"], work, tmp))
         now = {q.name: q.read_bytes() for q in out.iterdir()}
         assert now["notes.txt"] == b"mine" and not [n for n in now if n.startswith(".")], sorted(now)
         report = json.loads(now["metrics.json"])

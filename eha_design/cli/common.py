@@ -34,27 +34,25 @@ def positive_float(text: str) -> float:
     return value
 
 
-def _integer(text: str) -> int:
+def _integer_from(text: str, lowest: int) -> int:
+    """An integer >= ``lowest``, refused by the parser otherwise (its message names the option)."""
     try:
-        return int(text)
+        value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < lowest:
+        raise argparse.ArgumentTypeError(f"{text!r} must be an integer >= {lowest}")
+    return value
 
 
 def nonneg_int(text: str) -> int:
-    """An integer >= 0 (a seed), refused by the parser: the message names the option."""
-    value = _integer(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be an integer >= 0")
-    return value
+    """An integer >= 0 (a seed)."""
+    return _integer_from(text, 0)
 
 
 def positive_int(text: str) -> int:
     """An integer >= 1 (an iteration count)."""
-    value = _integer(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} must be an integer >= 1")
-    return value
+    return _integer_from(text, 1)
 
 
 def nonneg_float(text: str) -> float:
