@@ -111,6 +111,27 @@ def _estimated_plant(q, theta_hat):
     return out
 
 
+def test_exact_mode_reads_no_command_filter_and_holds_its_states():
+    """Exact derivatives read no filter: the command and every other state come out the same
+    whatever the filters hold, and the filters' states come out as they went in (so holding
+    them, not stepping them, left every exact-mode trajectory the same to the bit)."""
+    ctrl = vdc_controller(derivatives="exact")
+    gd = _gains()
+    g = np.array([gd[n] for n in ctrl.gain_names])
+    q = np.array(PLANT.as_vector())
+    filt = ctrl.aux["layouts"]["c"].slice("filters")
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        c, y, r = _random_point(rng, ctrl, g)
+        u, c_next, log = (np.asarray(v).ravel() for v in ctrl.step(c, y, r, g, q))
+        c2 = c.copy()
+        c2[filt] = rng.normal(size=c2[filt].size) * 10
+        u2, c_next2, log2 = (np.asarray(v).ravel() for v in ctrl.step(c2, y, r, g, q))
+        assert np.array_equal(u, u2) and np.array_equal(log, log2)
+        assert np.array_equal(np.delete(c_next, np.arange(c.size)[filt]), np.delete(c_next2, np.arange(c.size)[filt]))
+        assert np.array_equal(c_next[filt], c[filt]) and np.array_equal(c_next2[filt], c2[filt])
+
+
 def test_exact_rates_match_finite_differences():
     """The AD rates equal the derivative of the required values along the model, the
     reference and the adaptation law (central differences, step 1e-7 s)."""
