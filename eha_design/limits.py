@@ -26,8 +26,8 @@ MAX_TUNE_ITER = 1000
 #: work grows with their product (16 x 16 = 256 closed loops per case and iteration).
 MAX_ROBUST = 16
 MAX_NOISE_SEEDS = 16
-#: IPOPT iterations of ``bound``: the first 0.4 s of case 3 converges in 216 (about 3.3
-#: minutes on 2 cores); 2000 allows ten times that.
+#: IPOPT iterations of ``bound``: the first 0.4 s of case 3, started from the shipped VDC,
+#: converges in 292 (13 minutes on 2 cores, measured 2026-12-18); 2000 allows seven times that.
 MAX_BOUND_ITER = 2000
 #: Longest MPC prediction of ``causal`` [samples] (the condensed QP is dense in it).
 MPC_HORIZON_MAX = 500

@@ -32,8 +32,8 @@ def add(sub: argparse._SubParsersAction) -> None:
         "simulator's discretisation), knowing the plant, the reference and the load in advance, "
         "within |u_e| <= u_max, |i_e| <= i_max, |P_e| <= P_max; compare its RMS error over the "
         "case's window with a controller's. No causal controller can beat the global optimum; "
-        "IPOPT's is local. Long cases are slow (the first 0.4 s of case 3: 216 iterations, "
-        "about 3.3 minutes on 2 cores): cut them with --duration.",
+        "IPOPT's is local. Long cases are slow (the first 0.4 s of case 3, from the shipped VDC: 292 "
+        "iterations, 13 minutes on 2 cores): cut them with --duration.",
     )
     add_comparison_arguments(p, "compared and started from")
     p.add_argument("--window-start", type=positive_float, default=None, metavar="S",
