@@ -3,11 +3,13 @@
 Without ``--case`` (the original behaviour): a voltage step ``--voltage`` for
 ``--duration`` seconds, optionally written to ``--csv``.
 
-With ``--case N``: the controller runs the case and the command writes, in ``--out``
-(default ``out/case<N>_<controller>``), ``metrics.json``, ``trajectory.csv`` and the
-figures ``error.png``, ``voltage_current.png``, ``pressure.png`` (and ``estimates.png``
-when the controller logs parameter estimates; none with ``--no-figures``). Every input is checked before anything
-is written, and every file is written atomically.
+With ``--case N``: the controller (default the shipped VDC) runs the case and the command
+writes, in ``--out`` (default ``out/case<N>_<controller>``), ``metrics.json``,
+``trajectory.csv`` and the figures ``error.png``, ``voltage_current.png``, ``pressure.png``
+(and ``estimates.png`` when the controller logs parameter estimates; none with
+``--no-figures``). Every input is checked before anything is written; the files are written
+in a staging folder and moved into ``--out`` together (:func:`eha_design.io.commit_staged`),
+so an earlier run there stays whole until this one is complete.
 """
 
 from __future__ import annotations
