@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import secrets
+from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -29,11 +30,28 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     return path
 
 
-def write_files(folder: str | Path, files: dict) -> list[Path]:
+@contextmanager
+def _signals_held():
+    """SIGINT and SIGTERM held back (delivered on exit) while a set of files is renamed into
+    place: microseconds, after which the folder holds one whole set."""
+    import signal
+
+    held = {signal.SIGINT, signal.SIGTERM}
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, held) if hasattr(signal, "pthread_sigmask") else None
+    try:
+        yield
+    finally:
+        if mask is not None:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+
+
+def write_files(folder: str | Path, files: dict, remove=()) -> list[Path]:
     """Write a set of files into ``folder`` (made if missing) as one step: every file
     (``name -> str or bytes``) to a temporary beside its target first, then all renamed in
-    their order (the last one, the set's summary, last). An interrupt while they are written
-    leaves the folder as it was, without the folders this made; the renames take microseconds."""
+    their order (the last one, the set's summary, last), after removing ``remove`` there (an
+    earlier set's files that this one does not replace). An interrupt while they are written
+    leaves the folder as it was, without the folders this made; the renames take microseconds,
+    with interrupts held."""
     folder = Path(folder)
     created = make_folders(folder)
     temps: list[tuple[Path, Path]] = []
@@ -43,8 +61,11 @@ def write_files(folder: str | Path, files: dict) -> list[Path]:
             tmp = _temp_name(folder, f".{target.name}.", ".tmp")
             temps.append((tmp, target))  # (named before it is created: see atomic_write_bytes)
             _fill(tmp, data.encode("utf-8") if isinstance(data, str) else data)
-        for tmp, target in temps:
-            os.replace(tmp, target)
+        with _signals_held():
+            for name in remove:
+                _unlink(folder / name)
+            for tmp, target in temps:
+                os.replace(tmp, target)
     except BaseException:
         for tmp, _ in temps:
             _unlink(tmp)
@@ -67,20 +88,13 @@ def commit_staged(stage: Path, folder: str | Path, names, remove=()) -> None:
     last), after removing ``remove`` there (an earlier set's files that this one does not
     replace), and remove ``stage``. Interrupts are held until it is done (microseconds), so
     the folder holds the earlier set or this one, never a mix of both."""
-    import signal
-
     folder = Path(folder)
-    held = {signal.SIGINT, signal.SIGTERM}
-    mask = signal.pthread_sigmask(signal.SIG_BLOCK, held) if hasattr(signal, "pthread_sigmask") else None
-    try:
+    with _signals_held():
         for name in remove:
             _unlink(folder / name)
         for name in names:
             os.replace(stage / name, folder / name)
         stage.rmdir()
-    finally:
-        if mask is not None:
-            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
 
 
 def discard_staged(stage: Path | None) -> None:

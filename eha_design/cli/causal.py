@@ -18,6 +18,7 @@ from pathlib import Path
 
 from ..limits import MPC_HORIZON_MAX
 from .common import (
+    COMPARISON_FILES,
     add_comparison_arguments,
     check_out_folder,
     controller_and_gains,
@@ -86,7 +87,7 @@ def _um(v: float | None) -> str:
 def _run(args: argparse.Namespace) -> int:
     from ..analysis.causal import Q_V_DEFAULT, RHO_DEFAULT, causal_reference, check_sweep
     from ..sim.cases import get_case
-    from ..io import atomic_write_text
+    from ..io import write_files
     from ..sim.metrics import compute_metrics
     from ..plant.params import load_plant
     from ..controllers.sensors import load_sensors
@@ -188,8 +189,8 @@ def _run(args: argparse.Namespace) -> int:
             pair = [(label, run), (f"{kind}, {args.load_model} (rho {best.rho:g}, q_v {best.q_v:g})", ref.trajectory)]
             written = write_comparison(args.out, "causal.json", result, pair, case, plant,
                                        f"case {case.number}: {label} vs causal {kind}")
-        else:  # nothing to draw: the sweep's table alone
-            atomic_write_text(args.out / "causal.json", json.dumps(result, indent=2) + "\n")
+        else:  # nothing to draw: the sweep's table alone (an earlier run's figures go)
+            write_files(args.out, {"causal.json": json.dumps(result, indent=2) + "\n"}, remove=COMPARISON_FILES)
             written = ["causal.json"]
         print(f"wrote {args.out}/" + ", ".join(written))
     if best is None:

@@ -169,25 +169,29 @@ def check_out_file(out, option: str = "--out") -> None:
         check_output_file(out, f"{option} {out}")
 
 
+#: The files of :func:`write_comparison` besides its JSON.
+COMPARISON_FILES = ("trajectory.csv", "error.png", "voltage_current.png")
+
+
 def write_comparison(out, json_name: str, result: dict, pair, case, plant, title: str) -> list[str]:
     """Write a controller's run beside a reference run into ``out``: ``trajectory.csv`` (the
     reference, the last of ``pair``), ``error.png``, ``voltage_current.png`` and, last,
-    ``json_name`` holding ``result``; each file atomically. Returns the names written."""
+    ``json_name`` holding ``result``; as one set (:func:`eha_design.io.write_files`: an
+    interrupted run into an earlier one's folder left a mix of both). Returns the names written."""
     import json
 
     from ..report import plots
-    from ..io import atomic_write_text
+    from ..io import write_files
 
-    figures = {
-        "error.png": plots.tracking_error_figure(pair, case.window_start, title),
-        "voltage_current.png": plots.voltage_current_figure(pair, plant.u_max, plant.i_max,
-                                                            f"case {case.number}"),
+    files = {
+        "trajectory.csv": pair[-1][1].to_csv_text(),
+        "error.png": png_bytes(plots.tracking_error_figure(pair, case.window_start, title)),
+        "voltage_current.png": png_bytes(plots.voltage_current_figure(pair, plant.u_max, plant.i_max,
+                                                                      f"case {case.number}")),
+        json_name: json.dumps(result, indent=2) + "\n",
     }
-    atomic_write_text(out / "trajectory.csv", pair[-1][1].to_csv_text())
-    for name, fig in figures.items():
-        write_png(out / name, fig)
-    atomic_write_text(out / json_name, json.dumps(result, indent=2) + "\n")
-    return [json_name, "trajectory.csv", *figures]
+    write_files(out, files)
+    return [json_name, *COMPARISON_FILES]
 
 
 def controller_and_gains(name: str, gains_path, plant, derivatives: str | None, sensors=None,

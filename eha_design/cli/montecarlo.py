@@ -18,7 +18,7 @@ from pathlib import Path
 from ..numeric.vdc_stored import DERIVATIVE_MODES
 from ..limits import MAX_MC_CHUNK, MAX_MC_SAMPLES, MAX_MC_WORKERS
 from .common import (CONTROLLER_NAMES as CONTROLLERS, add_reproducible_argument, add_sensor_arguments,
-                     check_out_folder, controller_and_gains, positive_float, write_png)
+                     check_out_folder, controller_and_gains, png_bytes, positive_float)
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -108,7 +108,7 @@ def _run(args: argparse.Namespace) -> int:
     elapsed = time.perf_counter() - t0
 
     # --- outputs (each atomically; the summary last) -------------------------------------------
-    from ..io import atomic_write_text
+    from ..io import write_files
     from ..report import campaign as figs
 
     out = args.out
@@ -118,16 +118,15 @@ def _run(args: argparse.Namespace) -> int:
                              "runs_per_s": round(result.runs_per_s, 4) if result.computed else None,
                              "worker_cpu_s": round(result.cpu_s, 3),
                              "where": where}
-    atomic_write_text(out / "results.csv", table_text(result.columns, result.rows))
     title = f"case {case.number}, {args.controller}, {args.samples} samples"
     figures = {"hist_rms.png": figs.rms_histogram(result.rows, title)}
     for p in spread.parameters:
         figures[f"rms_vs_{p}.png"] = figs.rms_against(result.rows, p, getattr(plant, p), title)
-    for name, fig in figures.items():
-        write_png(out / name, fig)
-    atomic_write_text(out / "report.md", figs.markdown_section(summary, list(figures),
-                                                                None if args.reproducible else elapsed))
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    # One set, the summary last: interrupted, the folder keeps an earlier run's whole.
+    write_files(out, {"results.csv": table_text(result.columns, result.rows),
+                      **{name: png_bytes(fig) for name, fig in figures.items()},
+                      "report.md": figs.markdown_section(summary, list(figures), None if args.reproducible else elapsed),
+                      "summary.json": json.dumps(summary, indent=2) + "\n"})
 
     fp, dp = summary["failure_probability"], summary["divergence_probability"]
     q = summary["rms_error_m"]
