@@ -32,17 +32,25 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
 
 @contextmanager
 def _signals_held():
-    """SIGINT and SIGTERM held back (delivered on exit) while a set of files is renamed into
-    place: microseconds, after which the folder holds one whole set."""
+    """SIGINT and SIGTERM held back while a set of files is renamed into place (microseconds),
+    then delivered: the folder holds one whole set. The Python handlers are swapped for a
+    recorder, not the signals masked: a mask holds them for this thread only, and another
+    (a BLAS pool's) takes them while Python runs its handler here at once."""
     import signal
+    import threading
 
-    held = {signal.SIGINT, signal.SIGTERM}
-    mask = signal.pthread_sigmask(signal.SIG_BLOCK, held) if hasattr(signal, "pthread_sigmask") else None
+    if threading.current_thread() is not threading.main_thread():  # (handlers live in the main thread)
+        yield
+        return
+    arrived: list[int] = []
+    kept = {s: signal.signal(s, lambda signum, frame: arrived.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
-        if mask is not None:
-            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        for s, handler in kept.items():
+            signal.signal(s, handler)
+        if arrived:
+            signal.raise_signal(arrived[0])
 
 
 def write_files(folder: str | Path, files: dict, remove=()) -> list[Path]:

@@ -384,6 +384,31 @@ def test_a_set_of_files_interrupted_leaves_the_folder_as_it_was(tmp_path, monkey
     assert (folder / "a.png").read_bytes() == b"\x89PNG" and (folder / "a.csv").read_text() == "new a\n"
 
 
+def test_a_set_replaces_an_earlier_one_whole_and_holds_interrupts_while_it_renames(tmp_path, monkeypatch):
+    """:func:`write_files` with ``remove``: an earlier set's file this one does not make goes
+    with the renames, and a SIGINT that lands among the renames waits until they are done."""
+    import signal
+
+    from eha_design.io import write_files
+
+    folder = tmp_path / "o"
+    write_files(folder, {"t.csv": "old\n", "f.png": b"old", "r.json": "old\n"})
+    real_replace, renamed = os.replace, []
+
+    def replace(src, dst):  # Ctrl-C as the first rename starts
+        if not renamed:
+            os.kill(os.getpid(), signal.SIGINT)
+        real_replace(src, dst)
+        renamed.append(dst)
+
+    monkeypatch.setattr(os, "replace", replace)
+    with pytest.raises(KeyboardInterrupt):  # delivered once the set is in place
+        write_files(folder, {"t.csv": "new\n", "r.json": "new\n"}, remove=["f.png"])
+    assert len(renamed) == 2
+    assert {p.name: p.read_text() for p in folder.iterdir()} == {"t.csv": "new\n", "r.json": "new\n"}
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler put back
+
+
 def test_atomic_write_creates_folders_and_gives_the_ordinary_mode(tmp_path):
     target = tmp_path / "a" / "b" / "f.txt"
     assert atomic_write_text(target, "x\u00e9\n") == target
