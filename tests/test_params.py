@@ -48,6 +48,8 @@ def _write(tmp_path, changes=None, drop=None, extra=None, raw=None):
         (dict(changes={"E_e": "inf"}), "E_e = inf is not a finite number"),
         (dict(changes={"R_e": '"high"'}), "R_e = 'high' is not a number"),
         (dict(changes={"b_n": 0.7}), "b_n < b_p"),
+        (dict(changes={"b_p": 300.0}), "the dead zone must lie within the bus voltage"),  # (piston-mode divided by 0)
+        (dict(changes={"b_n": -300.0}), "got b_n = -300.0, b_p = 0.5, u_max = 270.0"),
         (dict(drop="K_vis"), "missing parameter key 'K_vis'"),
         (dict(extra="K_x = 1.0"), "unknown parameter key 'K_x'"),
         (dict(raw="m_e = = 3\n"), "not valid TOML"),

@@ -127,6 +127,12 @@ class PlantParams:
             raise ParameterError(
                 f"{self.source}: dead zone needs b_n < b_p, got b_n = {self.b_n!r}, b_p = {self.b_p!r}"
             )
+        # (a break point beyond the bus: no voltage the drive can apply turns the motor that way)
+        if not (-self.u_max < self.b_n and self.b_p < self.u_max):
+            raise ParameterError(
+                f"{self.source}: the dead zone must lie within the bus voltage, -u_max < b_n < b_p < u_max; "
+                f"got b_n = {self.b_n!r}, b_p = {self.b_p!r}, u_max = {self.u_max!r}"
+            )
 
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], source: str = "<mapping>") -> "PlantParams":
