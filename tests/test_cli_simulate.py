@@ -274,3 +274,21 @@ def test_output_to_a_closed_pipe_is_no_traceback(tmp_path):
     assert p.wait(timeout=600) == 141, err
     assert "Traceback" not in err and "BrokenPipe" not in err, err
     assert (tmp_path / "o" / "metrics.json").is_file()  # the files were written before the output
+
+
+@pytest.mark.parametrize("key, value, words", [
+    ("L_e", 1e-12, "use --integrator ros3"),   # it left the piston still, rated ok
+    ("V_e", 1e-9, "use --n-sub 88 or --integrator ros3"),  # it "diverged" at sample 8, no reason given
+])
+def test_a_plant_faster_than_the_integrator_is_refused(tmp_path, key, value, words):
+    """A plant mode RK4's step cannot follow is bad input (its run would be the integrator's
+    instability), named with the fix; the Rosenbrock option runs it."""
+    f = tmp_path / "p.toml"
+    f.write_text(builtin_plant().replace(**{key: value}).to_toml())
+    line = _one_line_error(_cli("--case", 1, "--controller", "pid", "--plant", f, "--out", tmp_path / "o"))
+    assert str(f) in line and "is beyond RK4 at 10 steps a sample" in line and words in line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.toml"]
+    from eha_design.sim.simulation import check_step
+
+    check_step(builtin_plant().replace(**{key: value}), 1e-4, 10, "ros3")  # (L-stable: not checked)
+    check_step(builtin_plant(), 1e-4, 10, "rk4")  # li2018: |h lambda| 0.50

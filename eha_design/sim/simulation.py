@@ -234,6 +234,33 @@ def check_integrator(integrator: str, n_sub) -> tuple[str, int]:
     return integrator, int(n_sub)
 
 
+#: RK4's stability bound on the negative real axis is |h lambda| < 2.785; below it with a margin,
+#: since the friction's slope changes within a step.
+RK4_H_LAMBDA_MAX = 2.5
+
+
+def check_step(plant: PlantParams, Ts: float, n_sub: int, integrator: str) -> None:
+    """:class:`~eha_design.errors.CaseError` (one line) when RK4's step ``Ts / n_sub`` cannot follow
+    the plant's fastest mode: linearised at rest, where the friction's slope is steepest
+    (``F_s / beta``), ``|h lambda| > RK4_H_LAMBDA_MAX``. Such a run is the integrator's
+    instability, not the actuator's (measured: ``L_e`` = 1e-12 H left the piston still, rated
+    "ok"; ``V_e`` = 1e-9 m^3 "diverged" at sample 8). The Rosenbrock methods are L- or
+    A-stable: not checked."""
+    from ..numeric.functions import linearize_plant
+
+    if integrator != "rk4":
+        return
+    A, _, _ = linearize_plant(plant, u0=float(plant.b_p) + 1.0)
+    fastest = float(np.max(np.abs(np.linalg.eigvals(A))))
+    h = Ts / n_sub
+    if fastest * h > RK4_H_LAMBDA_MAX:
+        need = math.ceil(fastest * Ts / RK4_H_LAMBDA_MAX)
+        fix = (f"--n-sub {need} or " if need <= MAX_N_SUB else "") + "--integrator ros3 (n_sub, integrator in Python)"
+        raise CaseError(f"{plant.source}: its fastest mode, |lambda| = {fastest:.3g} 1/s, is beyond RK4 at "
+                        f"{n_sub} steps a sample (|h lambda| = {fastest * h:.3g} > {RK4_H_LAMBDA_MAX:g}): "
+                        f"use {fix}, or check the plant's parameters")
+
+
 @lru_cache(maxsize=None)
 def plant_sample_function(Ts: float = TS_DEFAULT, n_sub: int = N_SUB_DEFAULT, smooth: bool = False,
                           integrator: str = INTEGRATOR_DEFAULT) -> ca.Function:
@@ -322,6 +349,7 @@ def simulate_open_loop(
     n = check_duration(duration, Ts)
     x0 = np.zeros(5) if x0 is None else np.asarray(x0, dtype=float)
     integrator, n_sub = check_integrator(integrator, n_sub)
+    check_step(plant, Ts, n_sub, integrator)
     step = plant_sample_function(float(Ts), n_sub, False, integrator)
     X = accumulate(step, x0, [np.full((1, n), float(voltage)), np.zeros((1, n))], [plant.as_vector()],
                    name="open_loop")[0]
@@ -725,10 +753,11 @@ def simulate_closed_loop(
         raise CaseError(f"controller {controller.name!r} runs at Ts = {controller.Ts!r} s, "
                         f"case {case.number} at Ts = {case.Ts!r} s")
     integrator, n_sub = check_integrator(integrator, n_sub)
+    true = case.true_plant(plant_true)
+    check_step(true, case.Ts, n_sub, integrator)
     profile = _profile(controller, sensors)
     g = gain_vector(controller, gains)
     nominal = plant_true if plant_nominal is None else plant_nominal
-    true = case.true_plant(plant_true)
     q = np.asarray(nominal.as_vector(), dtype=float)
     p = np.asarray(true.as_vector(), dtype=float)
     N = case.n_samples
