@@ -223,13 +223,36 @@ def test_velocity_observer_tracks_the_piston():
     assert np.sqrt(np.mean((vh - v) ** 2)) < 0.05 * np.sqrt(np.mean(v**2))
 
 
-def _traj(u, i=None, x_ref=None, Ts=1e-4):
+def _traj(u, i=None, x_ref=None, Ts=1e-4, x=None):
+    """A constructed run: command ``u``, current ``i``, the piston at ``x`` (default on the
+    reference: the effort's flags alone)."""
     n = u.size
-    x = np.zeros((n, 5))
+    x_ref = np.zeros(n) if x_ref is None else x_ref
+    states = np.zeros((n, 5))
+    states[:, 0] = x_ref if x is None else x
     if i is not None:
-        x[:, 4] = i
-    return Trajectory(t=np.arange(n) * Ts, x=x, u=u, x_ref=np.zeros(n) if x_ref is None else x_ref,
-                      F_load=np.zeros(n))
+        states[:, 4] = i
+    return Trajectory(t=np.arange(n) * Ts, x=states, u=u, x_ref=x_ref, F_load=np.zeros(n))
+
+
+def test_a_loop_that_does_not_follow_the_reference_is_flagged():
+    """The piston still while the reference moves: not clean (a plant whose motor never turned
+    was rated ok); an error just below TRACKING_FLAG of the half range is not flagged, just
+    above it is, and an effort flag keeps its status first."""
+    from eha_design.sim.metrics import TRACKING_FLAG
+
+    case = get_case(1)
+    x_ref = 1e-3 * np.sin(2 * np.pi * case.t)
+    u = 50 * np.sin(2 * np.pi * case.t)
+    m = compute_metrics(_traj(u, x_ref=x_ref, x=np.zeros(case.t.size)), case, "x", PLANT)
+    assert m.status == "not_tracking" and "of the reference's half range 1 mm" in m.flags[0]
+    for share, flagged in ((0.9, False), (1.1, True)):
+        # a constant offset: its RMS is the offset itself
+        x = x_ref + share * TRACKING_FLAG * 1e-3
+        assert (compute_metrics(_traj(u, x_ref=x_ref, x=x), case, "x", PLANT).status == "not_tracking") == flagged
+    bang = np.where(np.arange(case.t.size) % 2 == 0, 1.0, -1.0) * PLANT.u_max
+    m = compute_metrics(_traj(bang, x_ref=x_ref, x=np.zeros(case.t.size)), case, "x", PLANT)
+    assert m.status == "chattering" and any("half range" in f for f in m.flags)
 
 
 def test_effort_metrics_on_constructed_signals():

@@ -18,7 +18,7 @@ import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 _COLOURS = {"ok": "tab:blue", "saturating": "tab:orange", "chattering": "tab:purple",
-            "oscillating": "tab:brown"}
+            "oscillating": "tab:brown", "not_tracking": "tab:red"}
 
 
 def rms_histogram(rows: Sequence[Mapping[str, Any]], title: str = "") -> Figure:

@@ -13,7 +13,8 @@ the window), ``chattering`` (the voltage's content above the cutoff over :data:`
 of ``u_max`` RMS) or
 ``oscillating`` (a sustained limit cycle: a line of the current's spectrum that the
 reference does not have, above :data:`OSC_AMPLITUDE` of ``i_max`` in both halves of the
-window). Only ``ok`` is a clean run.
+window); after those, ``not_tracking`` (the RMS error above :data:`TRACKING_FLAG` of the
+reference's half range). Only ``ok`` is a clean run.
 
 Logged signals whose names end in ``_hat`` are parameter estimates (the convention of
 the adaptive controllers); their final values are reported in ``estimates``.
@@ -68,7 +69,10 @@ OSC_AMPLITUDE = 0.10
 #: power within OSC_BINS bins of it.
 OSC_REFERENCE_SHARE = 1e-3
 OSC_BINS = 2
-STATUSES = ("ok", "saturating", "chattering", "oscillating", "diverged")
+#: ... and the RMS error over the window above this share of the reference's half range: the
+#: loop does not follow the reference at all (a plant whose motor never turned was "ok").
+TRACKING_FLAG = 0.3
+STATUSES = ("ok", "saturating", "chattering", "oscillating", "not_tracking", "diverged")
 
 
 def _opt_float(name: str, v: float | None) -> float | None:
@@ -263,8 +267,11 @@ def oscillation(traj: "Trajectory", case: "Case", i_max: float) -> tuple[float, 
 
 
 def effort_flags(effort: Mapping[str, float], osc: tuple[float, float] | None,
-                 u_max: float) -> list[tuple[str, str]]:
-    """``(status, words)`` for each reason the run is not clean, most serious first."""
+                 u_max: float, tracking: tuple[float, float] | None = None) -> list[tuple[str, str]]:
+    """``(status, words)`` for each reason the run is not clean, the effort's first (most
+    serious first), then ``tracking`` = ``(RMS error, the reference's half range)`` [m] when the
+    error is above :data:`TRACKING_FLAG` of the range: a run flagged for its command keeps
+    that status, and a quiet loop that does not move is no longer clean."""
     out = []
     if osc is not None:
         out.append(("oscillating", f"sustained oscillation of the current at {osc[0]:.4g} Hz, "
@@ -276,6 +283,10 @@ def effort_flags(effort: Mapping[str, float], osc: tuple[float, float] | None,
     if effort["at_limit_fraction"] > AT_LIMIT_FLAG:
         out.append(("saturating", f"voltage at its limit {effort['at_limit_fraction'] * 100:.1f} % of the "
                                   f"window (more than {AT_LIMIT_FLAG * 100:g} %)"))
+    if tracking is not None and tracking[1] > 0 and tracking[0] > TRACKING_FLAG * tracking[1]:
+        out.append(("not_tracking", f"RMS error {tracking[0] * 1e3:.3g} mm, {tracking[0] / tracking[1] * 100:.0f} % "
+                                    f"of the reference's half range {tracking[1] * 1e3:.3g} mm (more than "
+                                    f"{TRACKING_FLAG * 100:g} %)"))
     return out
 
 
@@ -307,10 +318,12 @@ def compute_metrics(traj: "Trajectory", case: "Case", controller: str = "",
                           max_abs_error_m=None, peak_voltage_V=None, peak_current_A=None,
                           peak_pressure_Pa=None, **common)
     effort = effort_metrics(traj, case, limits.u_max)
-    flags = effort_flags(effort, oscillation(traj, case, limits.i_max), limits.u_max)
+    e = (traj.x[:, 0] - traj.x_ref)[case.window]
+    half_range = float(np.ptp(traj.x_ref)) / 2
+    flags = effort_flags(effort, oscillation(traj, case, limits.i_max), limits.u_max,
+                         (float(np.sqrt(np.mean(e**2))), half_range))
     status = flags[0][0] if flags else "ok"
     message = traj.message + "".join(f"; {words}" for _, words in flags)
-    e = (traj.x[:, 0] - traj.x_ref)[case.window]
     estimates = {k: float(traj.extra[k][-1]) for k in estimate_names(traj)}
     return RunMetrics(
         diverged=False,
