@@ -292,3 +292,17 @@ def test_a_plant_faster_than_the_integrator_is_refused(tmp_path, key, value, wor
 
     check_step(builtin_plant().replace(**{key: value}), 1e-4, 10, "ros3")  # (L-stable: not checked)
     check_step(builtin_plant(), 1e-4, 10, "rk4")  # li2018: |h lambda| 0.50
+
+
+def test_gains_made_for_another_plant_are_named(tmp_path):
+    """Gains whose file records another plant than --plant get a warning naming both (PID and
+    RSMC gains ran on another plant without a word); on their own plant, none."""
+    gains = ROOT / "eha_design" / "data" / "pid_tuned.json"
+    small = ROOT / "tests" / "data" / "small_eha.toml"
+    r = _cli("--case", 2, "--controller", "pid", "--gains", gains, "--plant", small, "--duration", 0.3,
+             "--no-figures", "--out", tmp_path / "a")
+    assert r.returncode == 0, r.stderr
+    assert f"warning: {gains}: the gains were made for plant li2018, not {small}" in r.stderr
+    r = _cli("--case", 2, "--controller", "pid", "--gains", gains, "--duration", 0.3, "--no-figures",
+             "--out", tmp_path / "b")
+    assert r.returncode == 0 and "made for plant" not in r.stderr, r.stderr

@@ -214,6 +214,13 @@ def controller_and_gains(name: str, gains_path, plant, derivatives: str | None, 
         gains = load_gains(gains_path)
         if gains.controller != name:
             raise GainsError(f"{gains_path}: gains are for controller {gains.controller!r}, not {name!r}")
+        other = made_for_another_plant(gains, plant)
+        if other:
+            import sys
+
+            print(f"warning: {gains_path}: the gains were made for plant {other}, not {plant.source}: their tuning "
+                  f"and margins are that plant's (eha-design tune --plant FILE makes gains for this one)",
+                  file=sys.stderr)
     else:
         gains = shipped_gains(name, plant)
     options = build_options(gains, derivatives)
@@ -226,6 +233,23 @@ def controller_and_gains(name: str, gains_path, plant, derivatives: str | None, 
 
         gains = with_designed_gain(gains, plant, ctrl)
     return ctrl, gains, options
+
+
+def made_for_another_plant(gains, plant) -> str | None:
+    """The plant the gains file records (``plant``: a built-in name or a TOML file) when it
+    differs from ``plant`` in its values; ``None`` when they agree or the file says nothing
+    that can be read (a path that is gone is not a difference that can be shown)."""
+    from ..errors import EHAInputError
+    from ..plant.params import load_plant
+
+    recorded = gains.metadata.get("plant")
+    if not recorded:
+        return None
+    try:
+        theirs = load_plant(recorded)
+    except EHAInputError:
+        return None
+    return None if theirs == plant else str(recorded)
 
 
 def png_bytes(fig) -> bytes:
