@@ -306,3 +306,15 @@ def test_gains_made_for_another_plant_are_named(tmp_path):
     r = _cli("--case", 2, "--controller", "pid", "--gains", gains, "--duration", 0.3, "--no-figures",
              "--out", tmp_path / "b")
     assert r.returncode == 0 and "made for plant" not in r.stderr, r.stderr
+
+
+def test_the_starting_gain_rule_is_named_and_a_flagged_run_points_to_tune(tmp_path):
+    """On a plant of one's own without --gains: metrics.json names the rule that made the gains
+    (it said "<python>"), and a flagged run says how to tune them."""
+    f = tmp_path / "var.toml"
+    f.write_text(builtin_plant().replace(m_e=80.0, A_e=5e-3, V_e=2.5e-4, F_c=400.0, F_s=600.0, i_max=80.0).to_toml())
+    r = _cli("--case", 3, "--controller", "vdc", "--plant", f, "--no-figures", "--out", tmp_path / "o")
+    assert r.returncode == 0, r.stderr
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert m["gains_origin"] == f"the vdc starting-gain rule for {f}"
+    assert (m["status"] != "ok") == ("eha-design tune --controller vdc --plant FILE" in r.stderr)

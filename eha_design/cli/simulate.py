@@ -269,6 +269,9 @@ def _run_case(args: argparse.Namespace) -> int:
         return 1
     for words in metrics.flags:
         print(f"warning: {metrics.status}: {words}: not a controller to deploy", file=sys.stderr)
+    if metrics.flags and "starting-gain rule" in str(report.get("gains_origin")):
+        print(f"note: the gains are {report['gains_origin']}, a start, not tuned: eha-design tune --controller "
+              f"{args.controller} --plant FILE --out GAINS tunes them for it", file=sys.stderr)
     if report.get("outside_projection_bounds"):
         from ..controllers.vdc import bounds_warning
 

@@ -12,6 +12,8 @@ small table, the work in the entries.
 
 from __future__ import annotations
 
+import dataclasses
+
 from typing import Any
 
 from ..errors import ControllerError, GainsError, ParameterError
@@ -139,7 +141,9 @@ def _design_for(name: str, entry: ControllerEntry, plant: PlantParams) -> GainSe
     try:
         with warnings.catch_warnings(), np.errstate(all="ignore"):
             warnings.simplefilter("ignore", RuntimeWarning)
-            return entry.design_gains(plant)
+            gains = entry.design_gains(plant)
+        # (named for what made them: outputs said "gains <python>")
+        return dataclasses.replace(gains, origin=f"the {name} starting-gain rule for {plant.source}")
     except (ArithmeticError, ValueError, RuntimeError) as exc:  # GainsError, LinAlgError are ValueErrors
         why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         why = why.removeprefix("<python>: ")
