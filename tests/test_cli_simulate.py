@@ -153,6 +153,10 @@ def test_registering_a_controller_needs_no_cli_change(monkeypatch, tmp_path):
     from eha_design.controllers.gains import GainSpec
 
     entry = controllers.controller_entry("pid")
+    # The real plug-in registered first, so that undoing the fake puts it back: registered by
+    # the run below instead (simulate imports the vdc module for its bounds check), it was
+    # removed with the fake, and the tests after this one in the process found no vdc.
+    controllers.controller_entry("vdc")
     fake = ControllerEntry("vdc", lambda derivatives=None: controllers.pid.pid_controller(),
                            GainSpec("vdc", entry.gain_spec.names, default_file="pid_default.json"))
     monkeypatch.setitem(controllers.registry._REGISTRY, "vdc", fake)

@@ -17,6 +17,11 @@ CONTROLLER_NAMES = ("vdc", "pid", "rsmc")
 OBSERVER_NAMES = ("model",)
 
 
+#: What to do about gains whose projection bounds miss the plant (a warning's last words).
+BOUNDS_REMEDY = ("without --gains a plant file gets the starting-gain rule's, which bracket it; "
+                 "eha-design tune --plant FILE tunes from those")
+
+
 def finite_float(text: str) -> float:
     try:
         value = float(text)

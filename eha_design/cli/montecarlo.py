@@ -107,7 +107,7 @@ def _run(args: argparse.Namespace) -> int:
         result = run_campaign(campaign, args.out, client, progress)
     elapsed = time.perf_counter() - t0
 
-    # --- outputs (each atomically; the summary last) -------------------------------------------
+    # --- outputs (one set, the summary last) --------------------------------------------------
     from ..io import write_files
     from ..report import campaign as figs
 
@@ -118,7 +118,7 @@ def _run(args: argparse.Namespace) -> int:
                              "runs_per_s": round(result.runs_per_s, 4) if result.computed else None,
                              "worker_cpu_s": round(result.cpu_s, 3),
                              "where": where}
-    title = f"case {case.number}, {args.controller}, {args.samples} samples"
+    title = f"case {case.number}, {args.controller}, {args.samples} samples, plant {plant.source}"
     figures = {"hist_rms.png": figs.rms_histogram(result.rows, title)}
     for p in spread.parameters:
         figures[f"rms_vs_{p}.png"] = figs.rms_against(result.rows, p, getattr(plant, p), title)

@@ -23,6 +23,7 @@ from pathlib import Path
 from ..numeric.vdc_stored import DERIVATIVE_MODES
 from ..limits import MAX_DURATION_S, MAX_N_SUB
 from .common import (
+    BOUNDS_REMEDY,
     CONTROLLER_NAMES,
     OBSERVER_NAMES,
     add_sensor_arguments,
@@ -36,9 +37,6 @@ from .common import (
 
 CONTROLLERS = (*CONTROLLER_NAMES, "open-loop")
 FIGURES = ("error.png", "voltage_current.png", "pressure.png", "estimates.png")
-#: What to do about gains whose projection bounds miss the plant (a warning's last words).
-BOUNDS_REMEDY = ("without --gains a plant file gets the starting-gain rule's, which bracket it; "
-                 "eha-design tune --plant FILE tunes from those")
 #: The one field of metrics.json that is not a result (the run's wall time), left out with --reproducible.
 TIMING_FIELD = "elapsed_s"
 #: Each figure's drawing and encoding time [s] (Case 1, VDC, measured one by one): the
@@ -269,6 +267,8 @@ def _run_case(args: argparse.Namespace) -> int:
         return 1
     for words in metrics.flags:
         print(f"warning: {metrics.status}: {words}: not a controller to deploy", file=sys.stderr)
+    for words in report["limit_notes"]:
+        print(f"note: {words}", file=sys.stderr)
     if metrics.flags and "starting-gain rule" in str(report.get("gains_origin")):
         print(f"note: the gains are {report['gains_origin']}, a start, not tuned: eha-design tune --controller "
               f"{args.controller} --plant FILE --out GAINS tunes them for it", file=sys.stderr)
@@ -278,6 +278,29 @@ def _run_case(args: argparse.Namespace) -> int:
         items = [(d["parameter"], d["true_value"], d["a"], d["b"]) for d in report["outside_projection_bounds"]]
         print(f"warning: {bounds_warning(items, report['true_plant'], BOUNDS_REMEDY)}", file=sys.stderr)
     return 0
+
+
+def _limit_notes(traj, plant, metrics) -> list[str]:
+    """What went past the actuator's limits, in words: the current above ``i_max`` (the drive's
+    limit bounds the command, not the current), the pressure above ``P_max``, and a load beyond
+    the force the cylinder can make (``P_max A_e``: no controller can hold it). These runs were
+    rated without a word (measured on a user's plant: 86.3 A against i_max 80 A, rated ok)."""
+    if metrics.diverged:
+        return []
+    out = []
+    if metrics.peak_current_A > plant.i_max:
+        out.append(f"the current peaked at {metrics.peak_current_A:.4g} A, above i_max = {plant.i_max:g} A")
+    if metrics.peak_pressure_Pa > plant.P_max:
+        out.append(f"the pressure peaked at {metrics.peak_pressure_Pa / 1e6:.4g} MPa, above P_max = "
+                   f"{plant.P_max / 1e6:g} MPa")
+    import numpy as np
+
+    force = plant.P_max * plant.A_e
+    load = float(np.max(np.abs(traj.F_load)))
+    if load > force:
+        out.append(f"the case's load peaks at {load / 1e3:.3g} kN, beyond the force P_max A_e = {force / 1e3:.3g} kN "
+                   "this cylinder can make: no controller holds it")
+    return out
 
 
 def _outside_bounds(name: str, gains, case, plant, options: dict) -> list[dict]:
@@ -337,6 +360,7 @@ def _case_files(args: argparse.Namespace, drawer, created: list, staged: list):
     outside = _outside_bounds(name, gains, case, plant, ctrl.options)
     report = {
         **metrics.to_dict(),
+        "limit_notes": _limit_notes(traj, case.true_plant(plant), metrics),
         **({"outside_projection_bounds": outside} if name == "vdc" else {}),
         "plant": plant.source,
         "true_plant": case.true_plant(plant).source,

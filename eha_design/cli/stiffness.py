@@ -13,7 +13,8 @@ from pathlib import Path
 
 from ..numeric.vdc_stored import DERIVATIVE_MODES
 from .common import CONTROLLER_NAMES as CONTROLLERS  # the controllers compared by default: all
-from .common import add_sensor_arguments, check_out_folder, controller_and_gains, finite_float, float_list
+from .common import (BOUNDS_REMEDY, add_sensor_arguments, check_out_folder, controller_and_gains, finite_float,
+                     float_list)
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -47,12 +48,20 @@ def add_controller_arguments(p: argparse.ArgumentParser) -> None:
 
 def built_controllers(args: argparse.Namespace, plant, profile) -> list:
     """``[(name, controller, gains)]`` of :func:`add_controller_arguments`' options, checked."""
+    import sys
+
+    from ..controllers.vdc import bounds_warning, outside_bounds
     from ..errors import CaseError
 
     names = _controllers(args.controller)
     if args.gains is not None and len(names) != 1:
         raise CaseError(f"--gains {args.gains} needs exactly one --controller (given: {', '.join(names)})")
-    return [(n, *controller_and_gains(n, args.gains, plant, args.derivatives, profile)[:2]) for n in names]
+    built = [(n, *controller_and_gains(n, args.gains, plant, args.derivatives, profile)[:2]) for n in names]
+    for n, _, gains in built:  # (simulate and export said so; these three did not)
+        items = outside_bounds(gains, plant) if n == "vdc" else []
+        if items:
+            print(f"warning: {bounds_warning(items, plant.source, BOUNDS_REMEDY)}", file=sys.stderr)
+    return built
 
 
 def add_sweep_arguments(p: argparse.ArgumentParser, what: str, frequencies: str, amplitude: str, stem: str) -> None:

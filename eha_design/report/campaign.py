@@ -79,9 +79,9 @@ def markdown_section(summary: Mapping[str, Any], figures: Sequence[str], elapsed
     """The campaign's section of a report (Markdown), from ``summary.json``."""
     c = summary["campaign"]
     lines = [f"## Monte-Carlo campaign: case {c['case']}, {c['controller']}, {summary['samples']} samples", "",
-             f"Case: {c['case_title']}; sensors `{c['sensors'].get('name', '?')}`; "
-             f"seed {c['seed']}; plants drawn from the spread below (the drawn plant is the true plant, "
-             "the controller keeps its nominal model).", ""]
+             f"Case: {c['case_title']}; nominal plant `{summary.get('plant', '?')}`; sensors "
+             f"`{c['sensors'].get('name', '?')}`; seed {c['seed']}; plants drawn from the spread below (the "
+             "drawn plant is the true plant, the controller keeps its nominal model).", ""]
     lines += ["| parameter | distribution |", "|---|---|"]
     for name, d in c["spread"].items():
         bounds = ", ".join(f"{k} {v:.4g}" for k, v in d.items() if isinstance(v, float))

@@ -648,6 +648,7 @@ def summarise(campaign: Campaign, rows: Sequence[Mapping[str, Any]]) -> dict[str
     worst = broken[0] if broken else max(measured, key=lambda r: r["rms_error_m"], default=None)
     return {
         "samples": n,
+        "plant": campaign.nominal.source,  # (the campaign's record holds its values, not its name)
         "status_counts": counts,
         "rms_error_m": quantiles("rms_error_m"),
         "max_abs_error_m": quantiles("max_abs_error_m"),
