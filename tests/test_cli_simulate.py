@@ -322,3 +322,25 @@ def test_the_starting_gain_rule_is_named_and_a_flagged_run_points_to_tune(tmp_pa
     m = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert m["gains_origin"] == f"the vdc starting-gain rule for {f}"
     assert (m["status"] != "ok") == ("eha-design tune --controller vdc --plant FILE" in r.stderr)
+
+
+def test_what_passed_the_actuators_limits_is_noted(tmp_path):
+    """Case 3's load on the small EHA is beyond the force its cylinder can make: the run says so
+    (it blamed the controller alone), in metrics.json and on stderr; li2018's Case 2 notes nothing."""
+    small = ROOT / "tests" / "data" / "small_eha.toml"
+    r = _cli("--case", 3, "--controller", "pid", "--plant", small, "--no-figures", "--out", tmp_path / "a")
+    assert r.returncode == 0, r.stderr
+    notes = json.loads((tmp_path / "a" / "metrics.json").read_text())["limit_notes"]
+    assert any("beyond the force P_max A_e" in n for n in notes), notes
+    assert all(f"note: {n}" in r.stderr for n in notes)
+    r = _cli("--case", 2, "--controller", "pid", "--duration", 0.3, "--no-figures", "--out", tmp_path / "b")
+    assert json.loads((tmp_path / "b" / "metrics.json").read_text())["limit_notes"] == []
+
+
+def test_modes_warns_of_projection_bounds_that_miss_the_plant(tmp_path):
+    small = ROOT / "tests" / "data" / "small_eha.toml"
+    r = subprocess.run([sys.executable, "-m", "eha_design", "modes", "--controller", "vdc", "--gains",
+                        str(ROOT / "eha_design" / "data" / "vdc_tuned.json"), "--plant", str(small),
+                        "--out", str(tmp_path / "m")], capture_output=True, text=True, cwd=ROOT,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert f"warning: plant {small}: m_e = 8 outside" in r.stderr, r.stderr
