@@ -51,6 +51,9 @@ def plants(draw):
     lo, hi = sorted((values["b_n"], values["b_p"]))
     assume(lo < hi)
     values["b_n"], values["b_p"] = lo, hi
+    # (the dead zone within the bus, the plant's own rule: u_max drawn above both break points)
+    values["u_max"] = math.nextafter(max(abs(lo), abs(hi)), math.inf) * draw(st.floats(1.0, 2.0))
+    assume(math.isfinite(values["u_max"]))
     return PlantParams(**values, source=draw(text))
 
 

@@ -402,11 +402,17 @@ def test_a_set_replaces_an_earlier_one_whole_and_holds_interrupts_while_it_renam
         renamed.append(dst)
 
     monkeypatch.setattr(os, "replace", replace)
-    with pytest.raises(KeyboardInterrupt):  # delivered once the set is in place
-        write_files(folder, {"t.csv": "new\n", "r.json": "new\n"}, remove=["f.png"])
+    # Python's own handler for the test (an earlier test's CLI run may have left the CLI's,
+    # which notes the interrupt for the commands after it in the process)
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):  # delivered once the set is in place
+            write_files(folder, {"t.csv": "new\n", "r.json": "new\n"}, remove=["f.png"])
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler put back
+    finally:
+        signal.signal(signal.SIGINT, before)
     assert len(renamed) == 2
     assert {p.name: p.read_text() for p in folder.iterdir()} == {"t.csv": "new\n", "r.json": "new\n"}
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler put back
 
 
 def test_atomic_write_creates_folders_and_gives_the_ordinary_mode(tmp_path):
