@@ -53,6 +53,16 @@ def _signals_held():
             signal.raise_signal(arrived[0])
 
 
+def _into_place(folder: Path, moves, remove) -> None:
+    """Remove ``remove`` in ``folder``, then rename each ``(source, target)`` of ``moves`` in
+    order, with interrupts held: the folder goes from one whole set to the next."""
+    with _signals_held():
+        for name in remove:
+            _unlink(folder / name)
+        for source, target in moves:
+            os.replace(source, target)
+
+
 def write_files(folder: str | Path, files: dict, remove=()) -> list[Path]:
     """Write a set of files into ``folder`` (made if missing) as one step: every file
     (``name -> str or bytes``) to a temporary beside its target first, then all renamed in
@@ -69,11 +79,7 @@ def write_files(folder: str | Path, files: dict, remove=()) -> list[Path]:
             tmp = _temp_name(folder, f".{target.name}.", ".tmp")
             temps.append((tmp, target))  # (named before it is created: see atomic_write_bytes)
             _fill(tmp, data.encode("utf-8") if isinstance(data, str) else data)
-        with _signals_held():
-            for name in remove:
-                _unlink(folder / name)
-            for tmp, target in temps:
-                os.replace(tmp, target)
+        _into_place(folder, temps, remove)
     except BaseException:
         for tmp, _ in temps:
             _unlink(tmp)
@@ -97,12 +103,8 @@ def commit_staged(stage: Path, folder: str | Path, names, remove=()) -> None:
     replace), and remove ``stage``. Interrupts are held until it is done (microseconds), so
     the folder holds the earlier set or this one, never a mix of both."""
     folder = Path(folder)
-    with _signals_held():
-        for name in remove:
-            _unlink(folder / name)
-        for name in names:
-            os.replace(stage / name, folder / name)
-        stage.rmdir()
+    _into_place(folder, [(stage / name, folder / name) for name in names], remove)
+    stage.rmdir()
 
 
 def discard_staged(stage: Path | None) -> None:

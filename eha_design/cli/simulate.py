@@ -285,6 +285,8 @@ def _limit_notes(traj, plant, metrics) -> list[str]:
     limit bounds the command, not the current), the pressure above ``P_max``, and a load beyond
     the force the cylinder can make (``P_max A_e``: no controller can hold it). These runs were
     rated without a word (measured on a user's plant: 86.3 A against i_max 80 A, rated ok)."""
+    import numpy as np
+
     if metrics.diverged:
         return []
     out = []
@@ -293,8 +295,6 @@ def _limit_notes(traj, plant, metrics) -> list[str]:
     if metrics.peak_pressure_Pa > plant.P_max:
         out.append(f"the pressure peaked at {metrics.peak_pressure_Pa / 1e6:.4g} MPa, above P_max = "
                    f"{plant.P_max / 1e6:g} MPa")
-    import numpy as np
-
     force = plant.P_max * plant.A_e
     load = float(np.max(np.abs(traj.F_load)))
     if load > force:

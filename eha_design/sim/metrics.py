@@ -319,15 +319,15 @@ def compute_metrics(traj: "Trajectory", case: "Case", controller: str = "",
                           peak_pressure_Pa=None, **common)
     effort = effort_metrics(traj, case, limits.u_max)
     e = (traj.x[:, 0] - traj.x_ref)[case.window]
-    half_range = float(np.ptp(traj.x_ref)) / 2
+    rms = float(np.sqrt(np.mean(e**2)))
     flags = effort_flags(effort, oscillation(traj, case, limits.i_max), limits.u_max,
-                         (float(np.sqrt(np.mean(e**2))), half_range))
+                         (rms, float(np.ptp(traj.x_ref)) / 2))
     status = flags[0][0] if flags else "ok"
     message = traj.message + "".join(f"; {words}" for _, words in flags)
     estimates = {k: float(traj.extra[k][-1]) for k in estimate_names(traj)}
     return RunMetrics(
         diverged=False,
-        rms_error_m=float(np.sqrt(np.mean(e**2))),
+        rms_error_m=rms,
         max_abs_error_m=float(np.max(np.abs(e))),
         peak_voltage_V=float(np.max(np.abs(traj.u))),
         peak_current_A=float(np.max(np.abs(traj.x[:, 4]))),

@@ -495,7 +495,7 @@ def run_campaign(campaign: Campaign, out: str | Path, client=None,
         # (it did) keeps no result, yet made the folder refuse other arguments.
         if not resumed and not any(chunk_path(out, k).exists() for k in range(len(campaign.chunks()))):
             (out / "campaign.json").unlink(missing_ok=True)
-            remove_folders([*created, out / "chunks"] if (out / "chunks").is_dir() else created)
+            remove_folders([*created, out / "chunks"])  # (a folder not there, or not empty, stays)
         raise
 
 

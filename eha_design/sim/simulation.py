@@ -250,7 +250,7 @@ def check_step(plant: PlantParams, Ts: float, n_sub: int, integrator: str) -> No
 
     if integrator != "rk4":
         return
-    A, _, _ = linearize_plant(plant, u0=float(plant.b_p) + 1.0)
+    A, _, _ = linearize_plant(plant)  # (at rest; the voltage enters B only)
     fastest = float(np.max(np.abs(np.linalg.eigvals(A))))
     h = Ts / n_sub
     if fastest * h > RK4_H_LAMBDA_MAX:
