@@ -7,6 +7,8 @@ turn any :class:`EHAInputError` into a one-line message and exit status 2.
 
 from __future__ import annotations
 
+import os
+import sys
 import threading
 from pathlib import Path
 
@@ -28,6 +30,41 @@ def clear_interrupt() -> None:
 def interrupted() -> bool:
     """Whether the run was interrupted (:func:`note_interrupt`)."""
     return _INTERRUPTED.is_set()
+
+
+def unraisable_hook(info) -> None:
+    """``sys.unraisablehook`` while a command runs. A signal that arrives while Python runs a
+    finalizer (a weakref callback as matplotlib frees a figure) raises KeyboardInterrupt
+    where it cannot propagate, and Python would print it with a traceback; it is noted
+    (:func:`raise_interrupt`) and the CLI honours it when the command returns. Anything else
+    is reported as Python reports it."""
+    if isinstance(info.exc_value, KeyboardInterrupt):
+        return
+    sys.__unraisablehook__(info)
+
+
+#: How long a signal that landed inside :func:`unraisable_hook` waits to be sent again [s].
+REDELIVER_S = 0.01
+
+
+def raise_interrupt(signum, frame) -> None:
+    """The signal handler that stops a command (SIGINT, SIGTERM; in the CLI and in its forked
+    children): the interrupt is noted and raised as KeyboardInterrupt where it lands.
+
+    Except inside :func:`unraisable_hook`: raised there, Python prints "Exception ignored in
+    sys.unraisablehook" and a traceback (seen in CI: a process group's Ctrl-C swallowed in a
+    child's finalizer, then the parent's SIGTERM landing as the child's hook reported it).
+    The signal is then sent again :data:`REDELIVER_S` later, once the hook has returned."""
+    note_interrupt()
+    f = frame
+    while f is not None:
+        if f.f_code is unraisable_hook.__code__:
+            timer = threading.Timer(REDELIVER_S, os.kill, (os.getpid(), signum))
+            timer.daemon = True
+            timer.start()
+            return
+        f = f.f_back
+    raise KeyboardInterrupt
 
 
 class EHAInputError(Exception):

@@ -7,6 +7,8 @@ import secrets
 from contextlib import contextmanager
 from pathlib import Path
 
+from .errors import raise_interrupt
+
 
 def atomic_write_text(path: str | Path, text: str) -> Path:
     """Write ``text`` to ``path`` via a temporary file in the same folder and a rename."""
@@ -404,7 +406,7 @@ def in_parallel(here, there) -> tuple:
         status = 1
         try:
             os.close(r)
-            signal.signal(signal.SIGTERM, _raise_interrupt)
+            signal.signal(signal.SIGTERM, raise_interrupt)
             data = pickle.dumps(there())
             with os.fdopen(w, "wb") as fh:
                 fh.write(data)
@@ -451,10 +453,6 @@ def shared(jobs) -> list:
         for k, v in zip(ks, vs):
             values[k] = v
     return values
-
-
-def _raise_interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt
 
 
 #: How long a stopped child may take to end after SIGTERM [s] (it turns it into
@@ -522,7 +520,7 @@ def _alongside_child(conn, prepare) -> None:
         # its last word (seen: a stop while the exception was pickled, and a traceback)
         stopped[0] = True
         if working[0]:
-            raise KeyboardInterrupt
+            raise_interrupt(signum, frame)
 
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)

@@ -513,6 +513,41 @@ def _workers_of(session: int) -> list[int]:
 
 
 @pytest.mark.skipif(not Path("/proc/self/cwd").exists(), reason="needs /proc")
+def test_a_signal_inside_the_unraisable_hook_is_sent_again_once_the_hook_returns(monkeypatch, capsys):
+    """Seen in CI: a Ctrl-C to the process group was swallowed in a forked child's finalizer,
+    and the parent's SIGTERM landed while the child's hook reported it; raised there, Python
+    printed "Exception ignored in sys.unraisablehook" and a traceback. The handler notes it,
+    the hook ends its report, and the interrupt comes once the hook has returned."""
+    from eha_design import errors
+
+    reported, after = [], []
+
+    def report(info):  # Python's own report, here in Python: the signal lands inside the hook
+        signal.raise_signal(signal.SIGINT)
+        for _ in range(1000):  # (a handler runs between bytecodes)
+            pass
+        reported.append(info.exc_type)
+
+    class Faulty:
+        def __del__(self):
+            raise ValueError("from a finalizer")
+
+    monkeypatch.setattr(sys, "__unraisablehook__", report)
+    monkeypatch.setattr(sys, "unraisablehook", errors.unraisable_hook)
+    previous = signal.signal(signal.SIGINT, errors.raise_interrupt)
+    errors.clear_interrupt()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            Faulty()  # freed at once: the hook reports its error, and the signal lands in it
+            after.append((list(reported), errors.interrupted()))
+            time.sleep(10)  # the signal again, once the hook has returned
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        errors.clear_interrupt()
+    assert after == [([ValueError], True)]  # not raised in the hook, which ended its report
+    assert "unraisablehook" not in capsys.readouterr().err
+
+
 def test_ctrl_c_into_a_campaign_stops_it_cleanly_with_its_workers(tmp_path):
     """A terminal's Ctrl-C reaches the whole process group, Dask's workers too. One as the
     workers start (they are spawned, and import) is ignored: they ignore it for good, and so

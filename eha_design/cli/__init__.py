@@ -9,7 +9,7 @@ from __future__ import annotations
 import sys
 from typing import TYPE_CHECKING
 
-from ..errors import EHAInputError, clear_interrupt, interrupted
+from ..errors import EHAInputError, clear_interrupt, interrupted, raise_interrupt, unraisable_hook
 
 if TYPE_CHECKING:
     import argparse
@@ -49,25 +49,6 @@ def build_parser() -> argparse.ArgumentParser:
     for add in _commands():
         add(sub)
     return parser
-
-
-def _terminate(signum, frame) -> None:  # pragma: no cover - exercised by subprocess tests
-    # SIGTERM ends the command like Ctrl-C: cleanups (temporary folders, atomic writes) run.
-    # Recorded as well: inside IPOPT's C++ the KeyboardInterrupt may be swallowed.
-    from ..errors import note_interrupt
-
-    note_interrupt()
-    raise KeyboardInterrupt
-
-
-def _unraisable(info) -> None:
-    """A signal that arrives while Python runs a finalizer (a weakref callback as matplotlib
-    frees a figure) raises KeyboardInterrupt where it cannot propagate, and Python would print
-    it with a traceback; it is noted (:func:`_terminate`) and :func:`main` honours it when
-    the command returns. Anything else is reported as Python reports it."""
-    if isinstance(info.exc_value, KeyboardInterrupt):
-        return
-    sys.__unraisablehook__(info)
 
 
 #: The exit status of an interrupted command (128 + SIGINT, as shells report it).
@@ -111,11 +92,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     import threading
 
     if threading.current_thread() is threading.main_thread():
+        # SIGTERM ends the command like Ctrl-C: cleanups (temporary folders, atomic writes)
+        # run. Noted as well: inside IPOPT's C++ the KeyboardInterrupt may be swallowed.
         # (SIGINT too, also where a parent started us with SIGINT ignored, as a background job)
-        signal.signal(signal.SIGTERM, _terminate)
-        signal.signal(signal.SIGINT, _terminate)
+        signal.signal(signal.SIGTERM, raise_interrupt)
+        signal.signal(signal.SIGINT, raise_interrupt)
     clear_interrupt()
-    previous_hook, sys.unraisablehook = sys.unraisablehook, _unraisable
+    previous_hook, sys.unraisablehook = sys.unraisablehook, unraisable_hook
     try:
         # the parser imports CasADi (~0.25 s): an interrupt then is an interrupt too
         args = build_parser().parse_args(argv)
@@ -124,7 +107,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             disable()
         rc = int(args.func(args))
-        if interrupted():  # an interrupt that landed in a finalizer (see _unraisable): honoured now
+        if interrupted():  # an interrupt that landed in a finalizer (unraisable_hook): honoured now
             raise KeyboardInterrupt
         return rc
     except EHAInputError as exc:
