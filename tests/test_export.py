@@ -501,6 +501,49 @@ def test_write_tree_makes_the_missing_folders_and_takes_them_back_when_it_fails(
         write_tree({"a.txt": b"1"}, tmp_path / "f" / "c")
 
 
+def test_write_tree_fails_and_leaves_another_exports_tree_that_got_there_first(tmp_path, monkeypatch):
+    """Two exports into the same --out: each found it free, the other renamed its tree into
+    place first. This one fails with the one-line error and the other's files stay."""
+    import eha_design.export.pipeline as pipeline
+
+    out = tmp_path / "c"
+    publish = pipeline._publish_modes
+
+    def the_other_first(root):  # the other export's tree lands at --out meanwhile
+        publish(root)
+        out.mkdir(exist_ok=True)
+        (out / "theirs.txt").write_text("the other export")
+
+    monkeypatch.setattr(pipeline, "_publish_modes", the_other_first)
+    with pytest.raises(ExportError, match="another process wrote there meanwhile"):
+        write_tree({"mine.txt": b"1"}, out)
+    assert [p.name for p in tmp_path.iterdir()] == ["c"]  # and no temporary folder of its own
+    assert [p.name for p in out.iterdir()] == ["theirs.txt"]
+
+
+def test_an_export_that_lost_the_race_for_its_out_leaves_the_winners_export(tmp_path, monkeypatch):
+    """Seen by a user: the losing export's take-back removed the winner's whole tree (which
+    had reported success) and left --out empty."""
+    import eha_design.export.consistent as consistent
+    import eha_design.export.pipeline as pipeline
+    import eha_design.export.vectors as vectors
+
+    out = tmp_path / "c"
+
+    def the_winner_first(files, target):  # the other export wrote its tree in the meantime
+        out.mkdir()
+        (out / "theirs.txt").write_text("the winner's export")
+        return write_tree(files, target)
+
+    monkeypatch.setattr(consistent, "make_consistent", lambda spec: None)
+    monkeypatch.setattr(vectors, "record_vectors", lambda bundle: vectors.Recording("ok", "no vectors", ()))
+    monkeypatch.setattr(pipeline, "render_files", lambda bundle, vectors: {"mine.txt": b"1"})
+    monkeypatch.setattr(pipeline, "write_tree", the_winner_first)
+    with pytest.raises(ExportError, match="not empty|another process"):
+        pipeline.export(ExportSpec(load_gains(GAINS), builtin_plant(), "c"), out)
+    assert [p.name for p in out.iterdir()] == ["theirs.txt"]
+
+
 @needs_gcc
 def test_bench_export_reports_every_variant():
     from eha_design.bench.export_step import bench_export

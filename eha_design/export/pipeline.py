@@ -22,6 +22,7 @@ or a check that fails is an :class:`ExportResult` with ``status = "failed"``.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -166,9 +167,19 @@ def write_tree(files: Mapping[str, bytes], out: str | Path) -> Path:
                 raise ExportError(f"file name {rel!r} leaves the export directory")
             atomic_write_bytes(path, data)
         _publish_modes(tmp)
-        if out.is_dir():
-            out.rmdir()  # empty (checked); the rename needs the name free on every platform
-        os.replace(tmp, out)
+        # Another export into the same --out may have got there first: then this one fails
+        # and leaves that one as it is (a rename onto a folder that is not empty fails).
+        try:
+            if out.is_dir():
+                try:
+                    out.rmdir()  # empty (checked); the rename needs the name free on every platform
+                except FileNotFoundError:  # (the other took the empty folder away: the name is free)
+                    pass
+            os.replace(tmp, out)
+        except OSError as exc:
+            if exc.errno not in (errno.ENOTEMPTY, errno.EEXIST):
+                raise
+            raise ExportError(f"--out {out}: another process wrote there meanwhile; its files are left as they are") from exc
     except BaseException:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -255,8 +266,10 @@ def export(spec: ExportSpec, out: str | Path, *, check: bool = False, cc: str | 
     files = render_files(bundle, rec.vectors)
     existed = out.is_dir()  # (then empty: check_target)
     created = make_folders(out.resolve().parent)
+    written = False
     try:
         write_tree(files, out)
+        written = True
         names = tuple(sorted(files))
         result = ExportResult("ok", f"wrote {len(files)} files to {out} ({rec.message})", out, names)
         return _checked(spec, out, rec, names, result, cc, say) if check else result
@@ -264,10 +277,11 @@ def export(spec: ExportSpec, out: str | Path, *, check: bool = False, cc: str | 
         # Interrupted before the check's verdict: the export is taken back whole, and the
         # folders made for it (it left the sources without their check, and a re-run was
         # refused because --out was not empty). A verdict, pass or fail, keeps the tree.
-        if out.is_dir():
+        # Only its own tree: when write_tree failed, what is at --out is another process's.
+        if written:
             shutil.rmtree(out, ignore_errors=True)
-        if existed:
-            out.mkdir(exist_ok=True)  # the empty folder it was
+            if existed:
+                out.mkdir(exist_ok=True)  # the empty folder it was
         remove_folders(created)
         raise
 
