@@ -61,6 +61,7 @@ def test_builtin_profiles_and_round_trip(tmp_path):
     ("[x_e]\nresolution = 1e-6\n", "unknown key x_e.resolution"),
     ("[x_e]\nmeasured = 1\n", "x_e.measured = 1 must be true or false"),
     ("delay = [\n", "not valid TOML"),
+    ("# nothing but a comment\n", "the sensor profile is empty"),
 ])
 def test_bad_profiles_exit_2_with_one_line(tmp_path, capsys, text, words):
     from eha_design.cli import main
@@ -74,6 +75,22 @@ def test_bad_profiles_exit_2_with_one_line(tmp_path, capsys, text, words):
     err = capsys.readouterr().err.strip()
     assert rc == 2 and words in err and str(f) in err and "\n" not in err and "Traceback" not in err
     assert not (tmp_path / "o").exists()  # nothing written
+
+
+def test_the_drive_applies_no_voltage_beyond_its_bus():
+    """The current protection's window can lie wholly beyond the bus (a current far past its
+    limit): the bus wins. Seen with 10 samples of delay: the VDC applied -712 V on 270 V."""
+    from eha_design.numeric.functions import within_drive
+
+    for u, lo, hi, want in [(50.0, -100.0, 100.0, 50.0),  # inside everything: the command
+                            (-500.0, -100.0, 100.0, -100.0), (500.0, -100.0, 100.0, 100.0),  # the window
+                            (0.0, -900.0, -700.0, -270.0), (0.0, 700.0, 900.0, 270.0),  # window beyond the bus
+                            (-900.0, -900.0, 900.0, -270.0)]:  # the bus inside the window
+        assert float(within_drive(u, lo, hi, 270.0)) == want
+    ctrl = get_controller("vdc", sensors=dataclasses.replace(load_sensors("ideal"), delay=10))
+    tr = simulate_closed_loop(ctrl, PLANT, get_case(1).truncated(0.01), shipped_gains("vdc"))
+    assert np.max(np.abs(tr.x[:, 4])) > PLANT.i_max  # the case: the current past the drive's limit
+    assert np.max(np.abs(tr.u)) <= PLANT.u_max
 
 
 @pytest.mark.parametrize("controller, signal", [("pid", "x_e"), ("vdc", "i_e"), ("rsmc", "P_e")])

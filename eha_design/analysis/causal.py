@@ -62,6 +62,7 @@ from ..numeric.functions import (
     dead_zone_inverse_function,
     flat_feedforward_function,
     linearize_plant,
+    within_drive,
     zoh,
 )
 from ..plant.params import PARAMETER_NAMES, PlantParams
@@ -227,7 +228,7 @@ def drive_command_function(Ts: float) -> ca.Function:
     u_cmd = dead_zone_inverse_function()(u_a, q)
     u_lo, u_hi = current_limit_function(Ts)(x, q)
     u_max = q[PARAMETER_NAMES.index("u_max")]
-    u = ca.fmin(ca.fmax(u_cmd, ca.fmax(-u_max, u_lo)), ca.fmin(u_max, u_hi))
+    u = within_drive(u_cmd, u_lo, u_hi, u_max)
     return ca.Function("causal_command", [u_a, x, q], [u], ["u_a", "x", "q"], ["u"])
 
 

@@ -57,10 +57,11 @@ import numpy as np
 from .base import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController, sample_period
 from ..errors import ControllerError
 from .gains import GainSet, GainSpec
-from ..numeric.functions import current_limit_function, linearize_plant, plant_function, plant_jacobian_function, zoh
+from ..numeric.functions import (current_limit_function, linearize_plant, plant_function, plant_jacobian_function,
+                                 within_drive, zoh)
 from ..plant.drive import BASELINE_CURRENT_FRACTION, TS_DEFAULT
 from ..plant.params import PARAMETER_NAMES, PlantParams
-from ._common import clamp, design_operating_point, qget, sat_unit
+from ._common import design_operating_point, qget, sat_unit
 from ._entry import ControllerEntry
 
 GAIN_NAMES = ("lambda_s", "zeta_h", "omega_h", "k_s", "eta", "phi")
@@ -168,7 +169,7 @@ def _laws(c, y, r, g, q, Ts: float) -> dict:
     # controller's fraction and the limiter's bandwidth), then the bus
     u_lo, u_hi = current_limit_function(Ts, I_LIMIT_FRACTION, 1.0 / W_LIMIT)(x, q)
     u_max = qget(q, "u_max")
-    u = clamp(clamp(u_raw, u_lo, u_hi), -u_max, u_max)
+    u = within_drive(u_raw, u_lo, u_hi, u_max)
 
     # integral with conditional integration: u falls as z grows when S_z/SB > 0
     e_x = x[0] - r[0]

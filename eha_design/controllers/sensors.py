@@ -230,6 +230,9 @@ def _toml_str(s: str) -> str:
 
 def _parse(text: str, name: str, origin: str) -> SensorProfile:
     data = parse_input_text(text, origin, "sensor profile", SensorError)
+    if not data:  # (every key has a default, the exact reading: an empty file would be `ideal`)
+        raise SensorError(f"{origin}: the sensor profile is empty; give its signals and delay "
+                          f"(as eha_design/data/sensors_typical.toml does), or --sensors ideal for exact readings")
     return SensorProfile.from_mapping(data, name, origin)
 
 

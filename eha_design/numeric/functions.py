@@ -141,6 +141,15 @@ def current_limit_function(Ts: float, fraction: float = drive.CURRENT_LIMIT_FRAC
                            [("u_lo", [lo]), ("u_hi", [hi])])
 
 
+def within_drive(u, u_lo, u_hi, u_max):
+    """The voltage the drive applies for the command ``u``: within its current protection's
+    window ``[u_lo, u_hi]`` (:func:`current_limit_function`), then within the bus
+    ``+-u_max``. The bus is last because it is the hardware's: when the whole window lies
+    beyond it (a current far past its limit, seen at 6 samples of delay: -712 V on a 270 V
+    bus), the rail, not the window's edge."""
+    return ca.fmin(ca.fmax(ca.fmin(ca.fmax(u, u_lo), u_hi), -u_max), u_max)
+
+
 @generated
 def balance_inputs_function() -> ca.Function:
     """``eha_balance_inputs(x[5], rates[3], p) -> (w_e, i_e, u)``: the fluid, rotor and

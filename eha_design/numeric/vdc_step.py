@@ -60,6 +60,7 @@ from ..vdc import pfunction
 from ..vdc.design import REFERENCE, Derivation, Subsystem, derive, load_design, parameter_coordinates
 from ..vdc.filters import filter_step
 from .bridge import casadi_function, to_casadi
+from .functions import within_drive
 from .layout import Layout
 
 
@@ -554,7 +555,7 @@ def _voltage(b: _Builder) -> tuple[ca.SX, ca.SX, ca.SX]:
     u_cmd = b.T(dead_zone_inverse(b.der.design.command)) if b.dzc else u_ed
     u_max = b.q[PARAMETER_NAMES.index("u_max")]
     u_lo, u_hi = (b.T(e) for e in current_limit_voltages(b.Ts))
-    return u_ed, u_cmd, ca.fmin(ca.fmax(u_cmd, ca.fmax(-u_max, u_lo)), ca.fmin(u_max, u_hi))
+    return u_ed, u_cmd, within_drive(u_cmd, u_lo, u_hi, u_max)
 
 
 def _filters_next(b: _Builder, laws: "_Laws") -> list:
