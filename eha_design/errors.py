@@ -119,8 +119,21 @@ def parse_input_text(text: str, source: str | Path, what: str, error: type[EHAIn
     import re
     import tomllib
 
+    class _Twice(Exception):
+        pass
+
+    def _once(pairs):  # (JSON keeps the last of a key given twice, silently; TOML refuses it)
+        seen = {}
+        for k, v in pairs:
+            if k in seen:
+                raise _Twice(k)
+            seen[k] = v
+        return seen
+
     try:
-        return tomllib.loads(text) if fmt == "toml" else json.loads(text)
+        return tomllib.loads(text) if fmt == "toml" else json.loads(text, object_pairs_hook=_once)
+    except _Twice as exc:
+        raise error(f"{source}: key {exc.args[0]!r} is given twice") from None
     except RecursionError:
         raise error(f"{source}: nested too deeply to be a {what}") from None
     except json.JSONDecodeError as exc:

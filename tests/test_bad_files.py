@@ -224,6 +224,13 @@ ABSURD_FILES = {
     "bad options.derivatives": (
         "opt.json", _vdc_gains_with(options={"derivatives": "bogus"}),
         ["simulate", "--case", "1", "--controller", "vdc", "--gains", "{f}"], ["options.derivatives = 'bogus'"]),
+    "misspelt option": (  # seen: ignored, the run built in the other derivative mode, rated ok
+        "opt.json", _vdc_gains_with(options={"derivative": "exact"}),
+        ["simulate", "--case", "1", "--controller", "vdc", "--gains", "{f}"],
+        ["unknown key options.derivative", "did you mean options.derivatives?"]),
+    "duplicate gains key": (  # JSON keeps the last one, silently
+        "dup.json", _vdc_gains_with()[:-1] + ', "controller": "pid"}',
+        ["export", "--gains", "{f}", "--target", "c", "--out", "{tmp}/x"], ["key 'controller' is given twice"]),
     "nested gains JSON": ("deep.json", "[" * 100_000, ["simulate", "--case", "1", "--controller", "pid",
                                                        "--gains", "{f}"], ["nested too deeply", "gains file"]),
     "nested plant TOML": ("deep.toml", "x = " + "[" * 100_000, ["simulate", "--case", "1", "--controller", "pid",

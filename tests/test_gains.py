@@ -19,7 +19,7 @@ def _write(tmp_path, data, name="g.json"):
 
 def test_round_trip(tmp_path):
     g = GainSet("pid", PID_GAINS, {"source": "test", "cases": [1, 3], "plant": "li2018", "seed": 0,
-                                   "cost": 1.5e-5, "status": "converged", "options": {"n_sub": 10}})
+                                   "cost": 1.5e-5, "status": "converged", "options": {"max_iter": 10}})
     f = g.write(tmp_path / "sub" / "g.json")
     back = load_gains(f)
     assert back == g and back.origin == str(f)

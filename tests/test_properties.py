@@ -92,7 +92,7 @@ def gain_sets(draw):
             "cost": st.one_of(st.none(), finite),
             "options": st.fixed_dictionaries({}, optional={
                 **{o: st.sampled_from(allowed) for o, allowed in spec.options.items()},
-                "note": text}),
+                "sensors": text}),
         }[k])
     return GainSet(name, values, meta)
 

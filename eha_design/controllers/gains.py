@@ -56,6 +56,14 @@ OBSERVERS: tuple[str, ...] = ("model",)
 #: the loop they build (:func:`eha_design.controllers.vdc.vdc_controller`); every command that
 #: runs a file builds the controller with them (:func:`build_options`).
 BUILD_OPTIONS: tuple[str, ...] = ("derivatives", "flat_rates")
+#: What else a gains file's ``options`` may hold: how its gains were made, as the tuner records
+#: it (:func:`eha_design.tuning.tuner`'s metadata). Any other key is refused: a misspelt build
+#: option (``derivative``) would otherwise be ignored and change the run unseen.
+RECORD_OPTIONS: tuple[str, ...] = ("robust", "max_iter", "iterations", "cost_start", "sensors", "noise_seeds",
+                                   "increment_weight", "current_weight", "validation_seeds", "min_damping",
+                                   "hf_weight", "hf_max", "at_limit_max", "wall_time_s")
+#: Every key a gains file's ``options`` may hold (``observer``: :data:`OBSERVERS`).
+OPTION_KEYS: tuple[str, ...] = (*BUILD_OPTIONS, "observer", *RECORD_OPTIONS)
 
 
 def is_flat_share(k: Any) -> bool:
@@ -279,6 +287,14 @@ class GainSet:
             raise GainsError(f"{self.origin}: cases = {meta['cases']!r} must be a list of case numbers")
         if isinstance(meta.get("cost"), float) and not math.isfinite(meta["cost"]):
             raise GainsError(f"{self.origin}: cost = {meta['cost']!r} is not finite (use null)")
+        for key in meta.get("options", {}):
+            if key not in OPTION_KEYS:
+                import difflib
+
+                near = difflib.get_close_matches(key, OPTION_KEYS, n=1)
+                raise GainsError(f"{self.origin}: unknown key options.{key}"
+                                 + (f" (did you mean options.{near[0]}?)" if near else
+                                    f" (allowed: {', '.join(OPTION_KEYS)})"))
         spec.check_set(self.origin, values, meta.get("options", {}))
         object.__setattr__(self, "values", values)
         object.__setattr__(self, "metadata", meta)
