@@ -132,6 +132,8 @@ def run(args: argparse.Namespace) -> int:
     else:  # a plant the starting-gain rule fails on (m_e = 1e12): refused before the tuner starts
         starting_gains(cfg.controller, plant)
     check_out_file(args.out)
+    for tag in ("rejected", "worse"):  # (a result may go beside --out: a folder there lost it after the work)
+        check_out_file(_beside(args.out, tag), f"--out {args.out}: the file for {tag} gains,")
     result = tune(cfg, plant, start, progress=lambda s: print(s, flush=True))
     print()
     print(validation_table(result, cfg))
@@ -150,14 +152,14 @@ def run(args: argparse.Namespace) -> int:
     if result.gains is None:
         where = ""
         if result.candidate is not None:
-            aside = args.out.with_name(args.out.stem + ".rejected" + (args.out.suffix or ".json"))
+            aside = _beside(args.out, "rejected")
             result.candidate.write(aside)
             where = f"; the rejected gains are in {aside} to examine ({args.out} is left as it was)"
         print(f"eha-design: no valid gains: {result.message}{where}", file=sys.stderr)
         return 1
     if notes and not args.allow_worse:
         # Nothing is lost: the result goes beside the target, which keeps its old gains.
-        aside = args.out.with_name(args.out.stem + ".worse" + (args.out.suffix or ".json"))
+        aside = _beside(args.out, "worse")
         result.gains.write(aside)
         print(f"eha-design: the tuned gains validate worse than the start on case(s) "
               f"{', '.join(str(c.case) for c in result.cases if c.worse)}; {args.out} is left as it was, "
@@ -169,6 +171,11 @@ def run(args: argparse.Namespace) -> int:
     gains.write(args.out)
     print(f"wrote {args.out}")
     return 0
+
+
+def _beside(out, tag: str):
+    """Where a result that does not go to ``--out`` is written: beside it, ``NAME.tag.json``."""
+    return out.with_name(out.stem + f".{tag}" + (out.suffix or ".json"))
 
 
 def modes_line(cfg, plant, gains) -> tuple[str, str]:

@@ -979,7 +979,13 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
     f_terms = first.terms_function(stages[0][1])
     x_start = _choose_start(first, f_terms, say)
     if x_start is None:
-        return TuningResult("infeasible", "every starting point diverged", None, math.nan, math.nan, (), 0,
+        hz = stages[0][1]
+        early = [c for c in config.cases if hz is not None and hz <= get_case(c).window_start]
+        why = (f" on {hz:g} s horizons, within the start-up of case(s) {', '.join(map(str, early))} (scored from "
+               f"{get_case(early[0]).window_start:g} s on the whole case): the start-up's error alone, against the "
+               f"reference's amplitude within them, passes the divergence envelope; try a longer --horizon"
+               if early else "")
+        return TuningResult("infeasible", "every starting point diverged" + why, None, math.nan, math.nan, (), 0,
                             time.perf_counter() - t_start)
     x = x_start
     iters_left, total_iter, status = config.max_iter, 0, "not run"
