@@ -59,6 +59,19 @@ def test_derivative_mode_contradicting_the_gains_file(tmp_path, capsys):
     _bad(tmp_path, capsys, ["--gains", str(f), "--target", "c", "--derivatives", "exact"], "contradicts")
 
 
+def test_a_gain_that_makes_the_initial_state_infinite(tmp_path, capsys, recwarn):
+    """Seen: a NumPy warning, then "differs ... by nan", naming neither the file nor a gain."""
+    data = json.loads((ROOT / "eha_design" / "data" / "vdc_tuned.json").read_text())  # (the shipped VDC's)
+    data["gains"]["k1"] = 1e300
+    f = tmp_path / "huge.json"
+    f.write_text(json.dumps(data))
+    status = main(["export", "--gains", str(f), "--target", "c", "--out", str(tmp_path / "out")])
+    err = [line for line in capsys.readouterr().err.strip().splitlines() if not line.startswith("export: ")]
+    assert status == 2 and len(err) == 1 and f"{f}: the controller's initial state is not finite" in err[0], err
+    assert not (tmp_path / "out").exists()  # (the progress lines, "export: ...", aside)
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+
+
 def test_output_directory_not_empty_is_left_alone(tmp_path, capsys):
     out = tmp_path / "out"
     out.mkdir()

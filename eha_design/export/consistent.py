@@ -176,6 +176,11 @@ def check_initial_state(bundle: "ControllerBundle", points: list[tuple[np.ndarra
     worst = 0.0
     for y0, r0 in points:
         want = np.asarray(bundle.controller.initial_state(bundle.q, bundle.g, y0, r0), dtype=float).ravel()
+        if not np.all(np.isfinite(want)):  # (seen: k1 = 1e300, inf - inf; nothing to compare)
+            bad = [n for n, v in zip(bundle.controller.state_names, want) if not np.isfinite(v)]
+            raise ExportError(f"{bundle.spec.gains.origin}: the controller's initial state is not finite with "
+                              f"these gains ({', '.join(bad[:4])}{', ...' if len(bad) > 4 else ''}): a gain "
+                              f"far outside its range for the plant?")
         got = np.asarray(bundle.initial_state(y0, r0, bundle.g, bundle.q)).ravel()
         dev = float(np.max(np.abs(got - want) / np.maximum(np.abs(want), 1.0)))
         worst = max(worst, dev)
