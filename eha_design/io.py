@@ -2,12 +2,26 @@
 
 from __future__ import annotations
 
+import math
 import os
 import secrets
 from contextlib import contextmanager
 from pathlib import Path
 
 from .errors import raise_interrupt
+
+
+def strict_json_data(obj):
+    """``obj`` (dicts, lists, tuples, numbers, strings) with every non-finite float made
+    ``None``: ``json.dumps`` writes ``Infinity`` and ``NaN`` otherwise, which strict JSON
+    readers refuse."""
+    if isinstance(obj, dict):
+        return {k: strict_json_data(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict_json_data(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
 
 
 def atomic_write_text(path: str | Path, text: str) -> Path:

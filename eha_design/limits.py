@@ -39,3 +39,7 @@ MAX_MC_SAMPLES = 100_000
 MAX_MC_CHUNK = 256
 #: Processes of the local Dask cluster ``montecarlo`` starts.
 MAX_MC_WORKERS = 64
+#: Time budget of one step of ``verify`` [s] (``--budget``, ``eha_design.verify(budget=)``): a
+#: day. A good design takes a few seconds in all (default 120 s per step); the alarm timer
+#: (``setitimer``) overflows on 1e10 s.
+MAX_VERIFY_BUDGET_S = 86_400.0

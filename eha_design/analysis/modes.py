@@ -50,6 +50,8 @@ from .stiffness import SETTLE_S, VELOCITY_M_PER_S
 __all__ = ["Mode", "ModeAnalysis", "closed_loop_modes", "check_ramp", "linearisation_profile", "frozen_states",
            "LIGHT_DAMPING", "OWN_TOL"]
 
+
+
 #: Damping ratio below which a mode is called lightly damped (a resonance peak of more
 #: than ~1.15x in the loop's response).
 LIGHT_DAMPING = 0.5
@@ -121,7 +123,8 @@ class ModeAnalysis:
     deadbeat: int                 # eigenvalues at 0 (pure delays), not listed
     settled: bool = True          # the loop settled on the ramp off the drive's limits
     limited_share: float = 0.0    # of the settling run's last LIMIT_CHECK_S at the drive's limits
-    # the command's and the current's RMS about their trends over that stretch: a limit cycle's size
+    # the command's and the current's RMS about their trends over that stretch: a limit cycle's size;
+    # infinite when the settling run diverged (null in to_dict and the JSON: no size to give)
     ripple_V: float = 0.0
     ripple_A: float = 0.0
 
@@ -164,15 +167,20 @@ class ModeAnalysis:
                        f"{', '.join(n for n, _ in m.states)})")
 
     def to_dict(self) -> dict:
+        """The analysis as strict JSON data (:func:`eha_design.io.strict_json_data`): ``ripple_V`` and
+        ``ripple_A`` are ``None`` when the settling run diverged."""
         from dataclasses import asdict
 
-        return {"controller": self.controller, "plant": self.plant, "sensors": self.sensors,
+        data = {"controller": self.controller, "plant": self.plant, "sensors": self.sensors,
                 "velocity_m_per_s": self.velocity_m_per_s, "operating_point": self.operating_point,
                 "stable": self.stable, "settled": self.settled,
                 "limited_share": self.limited_share, "ripple_V": self.ripple_V, "ripple_A": self.ripple_A,
                 "frozen": list(self.frozen), "deadbeat": self.deadbeat,
                 "least_damped": None if self.least_damped is None else asdict(self.least_damped),
                 "modes": [asdict(m) for m in self.modes]}
+        from ..io import strict_json_data
+
+        return strict_json_data(data)
 
 
 def linearisation_profile(profile):

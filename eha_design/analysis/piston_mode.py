@@ -41,10 +41,12 @@ grown, and can compare another actuator.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import ParameterError
 from ..plant.params import PlantParams
 
 __all__ = ["PistonModePoint", "PistonModeSweep", "piston_mode_sweep", "DEFAULT_VELOCITIES"]
@@ -101,15 +103,25 @@ class PistonModeSweep:
         return abs(c) * 2 * np.pi * self.fastest.frequency_hz * 1e-6 / self.A_e
 
     @property
-    def volts_per_um(self) -> float:
-        """Command amplitude [V] at the mode frequency that builds :attr:`pressure_per_um`."""
-        return self.pressure_per_um / self.pressure_per_volt
+    def volts_per_um(self) -> float | None:
+        """Command amplitude [V] at the mode frequency that builds :attr:`pressure_per_um`;
+        ``None`` when the drive's pressure authority is not a positive finite number."""
+        ppv = self.pressure_per_volt
+        if not (math.isfinite(ppv) and ppv > 0):
+            return None
+        return self.pressure_per_um / ppv
 
     @property
-    def damped_at_most_m(self) -> float:
+    def damped_at_most_m(self) -> float | None:
         """The largest oscillation amplitude [m] the bus voltage can damp, ``u_max`` over
-        :attr:`volts_per_um` (per micrometre)."""
-        return 1e-6 * self.u_max / self.volts_per_um
+        :attr:`volts_per_um` (per micrometre); ``None`` when damping costs nothing (no
+        falling friction slope, or a real mode that does not oscillate) or the cost is
+        undefined: there is no bound to give."""
+        vpu = self.volts_per_um
+        if vpu is None or not vpu > 0:
+            return None
+        bound = 1e-6 * self.u_max / vpu
+        return bound if math.isfinite(bound) else None
 
     def summary(self) -> str:
         """One sentence: the band, the fastest growth and what damping a micrometre costs."""
@@ -118,13 +130,34 @@ class PistonModeSweep:
                     f"({self.points[0].v:g} to {self.points[-1].v:g} m/s)")
         lo, hi = self.band
         f = self.fastest
-        return (f"a mode grows for piston speeds {lo * 1e3:.3g} to {hi * 1e3:.3g} mm/s "
+        head = (f"a mode grows for piston speeds {lo * 1e3:.3g} to {hi * 1e3:.3g} mm/s "
                 f"(the friction's falling branch); fastest at {f.v * 1e3:.3g} mm/s, growth rate "
-                f"{f.growth_rate:.3g} 1/s at {f.frequency_hz:.0f} Hz; damping 1 um of it takes "
+                f"{f.growth_rate:.3g} 1/s")
+        if self.damped_at_most_m is None:
+            # A real mode (frequency 0: a mass of 1e300 kg) or no falling slope: the cost of
+            # damping an oscillation, linear in its frequency, gives no bound.
+            return (f"{head} at {f.frequency_hz:.0f} Hz; no damping cost follows from the "
+                    f"linearised plant (the mode does not oscillate, or no friction slope falls)")
+        return (f"{head} at {f.frequency_hz:.0f} Hz; damping 1 um of it takes "
                 f"{self.pressure_per_um / 1e3:.3g} kPa of pressure, about {self.volts_per_um:.0f} V "
                 f"of command at that frequency; within the {self.u_max:g} V bus the drive damps at most "
                 f"about {self.damped_at_most_m * 1e6:.2g} um of it once grown (less costs "
                 f"proportionally less: a controller that acts early keeps it small)")
+
+    def to_dict(self) -> dict:
+        """The sweep as strict JSON data (``eha-design piston-mode --json``): ``grows`` says
+        whether any mode grows; an undefined quantity (:attr:`damped_at_most_m` when damping
+        costs nothing) is ``None``, never NaN or infinity."""
+        from dataclasses import asdict
+
+        from ..io import strict_json_data
+
+        return strict_json_data({
+            "plant": self.plant, "grows": self.band is not None,
+            "band_m_per_s": None if self.band is None else list(self.band), "fastest": asdict(self.fastest),
+            "pressure_per_volt_Pa_per_V": self.pressure_per_volt, "pressure_per_um_Pa": self.pressure_per_um,
+            "volts_per_um": self.volts_per_um, "damped_at_most_m": self.damped_at_most_m,
+            "summary": self.summary(), "points": [asdict(q) for q in self.points]})
 
 
 def piston_mode_sweep(plant: PlantParams, velocities=DEFAULT_VELOCITIES) -> PistonModeSweep:
@@ -144,6 +177,11 @@ def piston_mode_sweep(plant: PlantParams, velocities=DEFAULT_VELOCITIES) -> Pist
 
     def point(vk: float) -> tuple[PistonModePoint, np.ndarray, np.ndarray]:
         A, B, _ = linearize_plant(plant, x0=[0.0, vk, 0.0, 0.0, 0.0], u0=u_op)
+        if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
+            # (m_e = 1e-320 overflowed the Jacobian and numpy raised LinAlgError)
+            raise ParameterError(f"{plant.source}: the plant linearised at v = {vk:g} m/s is not "
+                                 f"finite: a parameter is out of any meaningful range (the load "
+                                 f"mass divides it: m_e = {plant.m_e!r})")
         ev = np.linalg.eigvals(A[1:, 1:])
         lam = ev[np.argmax(ev.real)]
         return PistonModePoint(
@@ -177,6 +215,8 @@ def piston_mode_sweep(plant: PlantParams, velocities=DEFAULT_VELOCITIES) -> Pist
     A, B = point(fastest.v)[1:]
     # The drive's own pressure authority: the (P_e, w_e, i_e) block with the piston held.
     w = 2 * np.pi * fastest.frequency_hz
-    G = np.linalg.solve(1j * w * np.eye(3) - A[2:, 2:], B[2:])
-    return PistonModeSweep(plant.source, tuple(points), float(plant.A_e), float(plant.u_max), float(abs(G[0, 0])),
-                           band)
+    try:
+        ppv = float(abs(np.linalg.solve(1j * w * np.eye(3) - A[2:, 2:], B[2:])[0, 0]))
+    except np.linalg.LinAlgError:  # a singular drive block at w = 0: no authority to state
+        ppv = math.nan
+    return PistonModeSweep(plant.source, tuple(points), float(plant.A_e), float(plant.u_max), ppv, band)

@@ -76,12 +76,19 @@ def share_float(text: str) -> float:
 
 
 def _number_list(text: str, convert, what: str) -> tuple:
+    words = [v.strip() for v in text.split(",") if v.strip()]
     try:
-        out = tuple(convert(v) for v in text.split(",") if v.strip())
+        out = tuple(convert(v) for v in words)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of {what}") from None
     if not out:
         raise argparse.ArgumentTypeError(f"no {what[:-1]} given")
+    # A repeat is a typo, not a request: "--cases 1,1" tuned case 1 twice, at twice the cost.
+    for j, v in enumerate(out):
+        if v in out[:j]:
+            first = words[out.index(v)]
+            raise argparse.ArgumentTypeError(f"{words[j]} is given twice" if words[j] == first
+                                             else f"{words[j]} repeats {first}")
     return out
 
 

@@ -33,7 +33,9 @@ def add(sub: argparse._SubParsersAction) -> None:
                    "friction's Stribeck branch)")
     add_sensor_arguments(p, seed=False)
     p.add_argument("--out", type=Path, default=None, help="folder for modes.json, .csv and .png")
-    p.add_argument("--json", action="store_true", help="print the modes as JSON")
+    p.add_argument("--json", action="store_true",
+                   help="print the modes as JSON (strict: a number with no finite value, such as the "
+                   "ripple_V and ripple_A of a loop that diverged while settling, is null)")
     p.set_defaults(func=run)
 
 
@@ -73,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
     import sys
 
     from ..analysis.modes import LIGHT_DAMPING, OWN_TOL, check_ramp, damping_sensitivity
+    from ..io import strict_json_data
     from ..analysis.stiffness import VELOCITY_M_PER_S
     from ..controllers.sensors import load_sensors
     from ..plant.params import load_plant
@@ -94,8 +97,11 @@ def run(args: argparse.Namespace) -> int:
               "controllers": {a.controller: {"gains_origin": g.origin, "summary": a.summary(), **a.to_dict(),
                                              "damping_per_log_gain": steer}
                               for a, (_, _, g), steer in zip(analyses, built, steers)}}
+    result = strict_json_data(result)  # a diverged loop's ripples are infinite: null
+    # (the writer of modes.json below dumps the same dict: allow_nan=False here proves it strict)
+    text = json.dumps(result, indent=2, allow_nan=False)
     if args.json:
-        print(json.dumps(result, indent=2))
+        print(text)
     else:
         print(f"plant {plant.source}, sensors {profile.name} (quantisation and noise left out, adaptation "
               f"frozen): the closed loop linearised on a ramp at {velocity:g} m/s")

@@ -20,13 +20,14 @@ def add(sub: argparse._SubParsersAction) -> None:
         "Exit 0; 2 on bad input.",
     )
     p.add_argument("--plant", default=None, metavar="FILE", help="plant TOML (default: li2018)")
-    p.add_argument("--json", action="store_true", help="print the sweep as JSON")
+    p.add_argument("--json", action="store_true",
+                   help="print the sweep as JSON (grows: whether any mode grows; a quantity with no "
+                   "value, such as damped_at_most_m when damping costs nothing, is null)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     import json
-    from dataclasses import asdict
 
     from ..analysis.piston_mode import piston_mode_sweep
     from ..plant.params import load_plant
@@ -34,11 +35,7 @@ def run(args: argparse.Namespace) -> int:
     plant = load_plant(args.plant)
     s = piston_mode_sweep(plant)
     if args.json:
-        print(json.dumps({"plant": s.plant, "band_m_per_s": s.band, "fastest": asdict(s.fastest),
-                          "pressure_per_volt_Pa_per_V": s.pressure_per_volt,
-                          "pressure_per_um_Pa": s.pressure_per_um, "volts_per_um": s.volts_per_um,
-                          "damped_at_most_m": s.damped_at_most_m,
-                          "points": [asdict(q) for q in s.points]}, indent=2))
+        print(json.dumps(s.to_dict(), indent=2, allow_nan=False))
         return 0
     table = piston_mode_sweep(plant, TABLE_VELOCITIES)
     print(f"plant {s.plant}: the fastest mode of the plant linearised at each piston speed")

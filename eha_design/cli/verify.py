@@ -6,11 +6,20 @@ import argparse
 import json
 import sys
 
+from ..limits import MAX_VERIFY_BUDGET_S
 from .common import positive_float
 
 #: eha_design.vdc.deciding.DEFAULT_BUDGET (not imported here: the parser is built without SymPy;
 #: tests/test_verification.py holds the two equal).
 _DEFAULT_BUDGET_TEXT = "120"
+
+
+def _budget(text: str) -> float:
+    """A ``--budget`` in (0, a day]: the alarm timer overflows on 1e10 s (a traceback)."""
+    value = positive_float(text)
+    if value > MAX_VERIFY_BUDGET_S:
+        raise argparse.ArgumentTypeError(f"{text!r} must be at most {MAX_VERIFY_BUDGET_S:g} s (a day)")
+    return value
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -25,9 +34,10 @@ def add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--design", default=None,
                    help="design TOML file or built-in name (eha5 default, eha3)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
-    p.add_argument("--budget", type=positive_float, default=None, metavar="SECONDS",
+    p.add_argument("--budget", type=_budget, default=None, metavar="SECONDS",
                    help="time each step of the proof may take before it fails as 'could not decide' "
-                   f"(default {_DEFAULT_BUDGET_TEXT} s; a good design takes a few seconds in all)")
+                   f"(default {_DEFAULT_BUDGET_TEXT} s, at most {MAX_VERIFY_BUDGET_S:g} s; a good design "
+                   "takes a few seconds in all)")
     p.set_defaults(func=run)
 
 

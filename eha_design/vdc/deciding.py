@@ -20,6 +20,7 @@ Two rules keep :func:`eha_design.vdc.verification.verify` honest and finite:
 
 from __future__ import annotations
 
+import math
 import random
 import signal
 import threading
@@ -29,6 +30,9 @@ from typing import Iterator
 import mpmath
 import sympy as sp
 
+from ..errors import EHAInputError
+from ..limits import MAX_VERIFY_BUDGET_S
+
 #: Seconds each step of the proof may take before it is "could not decide".
 DEFAULT_BUDGET = 120.0
 
@@ -37,6 +41,25 @@ PROBE_POINTS = 4
 PROBE_DIGITS = 50
 #: A probe value below this fraction of the terms' magnitude counts as round-off.
 PROBE_TOLERANCE = mpmath.mpf(10) ** -30
+
+
+class BudgetError(EHAInputError, ValueError):
+    """A time budget that is not a number of seconds in (0, :data:`MAX_VERIFY_BUDGET_S`]."""
+
+
+def check_budget(seconds: float | None) -> float | None:
+    """``seconds`` as a float, or ``None`` (no limit); :class:`BudgetError` for anything the
+    alarm timer cannot hold: not a number, not finite, not positive, above a day
+    (:data:`~eha_design.limits.MAX_VERIFY_BUDGET_S`)."""
+    if seconds is None:
+        return None
+    if isinstance(seconds, bool) or not isinstance(seconds, (int, float)):
+        raise BudgetError(f"budget = {seconds!r} is not a number of seconds (None: no limit)")
+    value = float(seconds)
+    if not (math.isfinite(value) and 0 < value <= MAX_VERIFY_BUDGET_S):
+        raise BudgetError(f"budget = {seconds!r} must be a number of seconds in (0, {MAX_VERIFY_BUDGET_S:g}] "
+                          f"(None: no limit)")
+    return value
 
 
 class Undecided(RuntimeError):
@@ -52,9 +75,11 @@ class Undecided(RuntimeError):
 def time_budget(seconds: float | None, step: str) -> Iterator[None]:
     """Raise :class:`Undecided` for ``step`` if the block runs longer than ``seconds``.
 
-    ``None`` (or no ``SIGALRM`` in this thread) means no limit. The previous handler and
-    timer are restored on the way out, whatever happens inside.
+    ``None`` (or no ``SIGALRM`` in this thread) means no limit; any other value must pass
+    :func:`check_budget`. The previous handler and timer are restored on the way out,
+    whatever happens inside.
     """
+    seconds = check_budget(seconds)  # before the handler is swapped: setitimer overflows on 1e10
     usable = (seconds is not None and hasattr(signal, "SIGALRM")
               and threading.current_thread() is threading.main_thread())
     if not usable:

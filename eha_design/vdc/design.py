@@ -434,11 +434,11 @@ def parse_design(data: Mapping[str, Any], source: str = "<design>") -> Design:
             if not (isinstance(bounds[0], (int, float)) and isinstance(bounds[1], (int, float))
                     and bounds[0] < bounds[1]):
                 raise DesignError(f"{pw} ({name}): bounds = {_shown(bounds)}: need [a, b] with a < b")
+            # The numbers' own errors name pw already (wrapped below, it was printed twice).
+            numbers = {f: _number(v, f"{pw}: {f}")
+                       for f, v in (("a", bounds[0]), ("b", bounds[1]), ("k", pr["k"]), ("c", pr["c"]))}
             try:
-                params.append(DesignParameter(
-                    name=name, theta=theta, a=_number(bounds[0], f"{pw}: a"),
-                    b=_number(bounds[1], f"{pw}: b"), k=_number(pr["k"], f"{pw}: k"),
-                    c=_number(pr["c"], f"{pw}: c")))
+                params.append(DesignParameter(name=name, theta=theta, **numbers))
             except DesignError as exc:
                 raise DesignError(f"{pw}: {exc}") from None
         subsystems.append(Subsystem(

@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import sympy as sp
 
 from ..plant import model
-from .deciding import DEFAULT_BUDGET, Undecided, is_zero, sign_of, time_budget
+from .deciding import DEFAULT_BUDGET, Undecided, check_budget, is_zero, sign_of, time_budget
 from .design import MACROS, REFERENCE, Derivation, Design, derive
 from ..plant.params import PARAMETER_INFO
 
@@ -406,8 +406,11 @@ def verify(design: Design, derivation: Derivation | None = None,
         limit).
 
     Returns a :class:`VerificationResult`; a proof that fails is a result with
-    ``holds=False`` and the reasons in ``failures``, not an exception.
+    ``holds=False`` and the reasons in ``failures``, not an exception. A ``budget`` that is
+    not finite, not positive or above :data:`eha_design.limits.MAX_VERIFY_BUDGET_S` raises
+    :class:`~eha_design.vdc.deciding.BudgetError` (a ``ValueError``) before any work.
     """
+    budget = check_budget(budget)
     pf = _Proof(budget)
     n = len(design.subsystems)
     e = [sp.Symbol(f"e{k + 1}", real=True) for k in range(n + 1)]
