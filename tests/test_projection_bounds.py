@@ -146,3 +146,17 @@ def test_a_campaign_marks_the_samples_that_move_a_parameter_taken_as_exact(li):
     d = mc.Campaign(get_case(1).truncated(0.01), "vdc", g, load_sensors("typical"), plant, mc.default_spread(plant),
                     2, seed=0, chunk=2, options={"derivatives": "filter"}, jit=False)
     assert [r[mc.EXACT_COLUMN] for r in mc._chunk_rows(d, 0)] == ["", ""]
+
+
+def test_bounds_from_the_starting_gain_rule_that_miss_the_plant_do_not_point_back_to_it(tmp_path, capsys):
+    """F_s < F_c makes F_sc negative, which the rule's bounds (li2018's scaled by each nominal
+    value) cannot bracket; the warning pointed to that rule as the remedy."""
+    from eha_design import builtin_plant
+
+    plant = tmp_path / "fs500.toml"
+    plant.write_text(builtin_plant().replace(F_s=500.0).to_toml())
+    assert main(["simulate", "--case", "1", "--duration", "0.05", "--controller", "vdc", "--plant", str(plant),
+                 "--no-figures", "--out", str(tmp_path / "run")]) == 0
+    line = next(ln for ln in capsys.readouterr().err.splitlines() if "projection bounds" in ln)
+    assert "F_sc = -500 outside [0, 5000]" in line and "these are the starting-gain rule's" in line
+    assert "without --gains" not in line

@@ -20,6 +20,16 @@ OBSERVER_NAMES = ("model",)
 #: What to do about gains whose projection bounds miss the plant (a warning's last words).
 BOUNDS_REMEDY = ("without --gains a plant file gets the starting-gain rule's, which bracket it; "
                  "eha-design tune --plant FILE tunes from those")
+#: ... and when the gains are that rule's already: it scales li2018's bounds by each nominal
+#: value's ratio to li2018's, which cannot reach a value of the other sign or zero (a plant
+#: with F_s < F_c has F_sc < 0; seen: the warning pointed to the rule it came from).
+RULE_BOUNDS_REMEDY = ("these are the starting-gain rule's, which scales li2018's bounds by each nominal value and "
+                      "so cannot bracket one of the other sign or zero: give --gains FILE with a_*, b_* around it")
+
+
+def bounds_remedy(origin) -> str:
+    """What to do about projection bounds that miss the plant, for gains of ``origin``."""
+    return RULE_BOUNDS_REMEDY if "starting-gain rule" in str(origin) else BOUNDS_REMEDY
 
 
 def finite_float(text: str) -> float:

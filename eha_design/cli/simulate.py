@@ -23,10 +23,10 @@ from pathlib import Path
 from ..numeric.vdc_stored import DERIVATIVE_MODES
 from ..limits import MAX_DURATION_S, MAX_N_SUB
 from .common import (
-    BOUNDS_REMEDY,
     CONTROLLER_NAMES,
     OBSERVER_NAMES,
     add_sensor_arguments,
+    bounds_remedy,
     check_out_file,
     check_out_folder,
     controller_and_gains,
@@ -276,7 +276,8 @@ def _run_case(args: argparse.Namespace) -> int:
         from ..controllers.vdc import bounds_warning
 
         items = [(d["parameter"], d["true_value"], d["a"], d["b"]) for d in report["outside_projection_bounds"]]
-        print(f"warning: {bounds_warning(items, report['true_plant'], BOUNDS_REMEDY)}", file=sys.stderr)
+        print(f"warning: {bounds_warning(items, report['true_plant'], bounds_remedy(report.get('gains_origin')))}",
+              file=sys.stderr)
     return 0
 
 

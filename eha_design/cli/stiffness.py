@@ -13,7 +13,7 @@ from pathlib import Path
 
 from ..numeric.vdc_stored import DERIVATIVE_MODES
 from .common import CONTROLLER_NAMES as CONTROLLERS  # the controllers compared by default: all
-from .common import (BOUNDS_REMEDY, add_sensor_arguments, check_out_folder, controller_and_gains, finite_float,
+from .common import (add_sensor_arguments, bounds_remedy, check_out_folder, controller_and_gains, finite_float,
                      float_list)
 
 
@@ -60,7 +60,7 @@ def built_controllers(args: argparse.Namespace, plant, profile) -> list:
     for n, _, gains in built:  # (simulate and export said so; these three did not)
         items = outside_bounds(gains, plant) if n == "vdc" else []
         if items:
-            print(f"warning: {bounds_warning(items, plant.source, BOUNDS_REMEDY)}", file=sys.stderr)
+            print(f"warning: {bounds_warning(items, plant.source, bounds_remedy(gains.origin))}", file=sys.stderr)
     return built
 
 
