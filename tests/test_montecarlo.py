@@ -121,10 +121,12 @@ def test_diverging_and_failing_samples_are_rows(pid, tmp_path):
     assert s["divergence_probability"]["count"] == 4 and s["rms_error_m"] is None
     assert s["worst_sample"]["sample"] == 0
     # a normal draw that makes a mass negative: the plant cannot be built, the row says why
-    negative = mc.parse_spread({"m_e": {"dist": "normal", "mean": -plant.m_e, "std": 1.0}}, plant)
+    # (an invalid plant, not the controller's failure: tests/test_montecarlo_inputs.py)
+    negative = mc.parse_spread({"m_e": {"dist": "normal", "mean": plant.m_e, "std": 100 * plant.m_e}}, plant)
     r = mc.run_campaign(_campaign(pid, spread=negative), tmp_path / "f")
-    assert [x["status"] for x in r.rows] == ["failed"] * 4
-    assert all("m_e" in x["message"] and "must be positive" in x["message"] for x in r.rows)
+    bad = [x for x in r.rows if x["m_e"] <= 0]
+    assert bad and all(x["status"] == mc.STATUS_INVALID for x in bad)
+    assert all("m_e" in x["message"] and "must be positive" in x["message"] for x in bad)
 
 
 def test_wilson_interval():

@@ -137,6 +137,10 @@ def _run(args: argparse.Namespace) -> int:
     print(f"not ok: {fp['count']}/{fp['of']} (95 % CI {fp['wilson95'][0] * 100:.2f}-{fp['wilson95'][1] * 100:.2f} %); "
           f"diverged or failed: {dp['count']}/{dp['of']} (95 % CI {dp['wilson95'][0] * 100:.2f}-"
           f"{dp['wilson95'][1] * 100:.2f} %)")
+    iv = summary["invalid_plants"]
+    if iv["count"]:
+        print(f"warning: {iv['count']}/{iv['of']} samples drew a plant that breaks the plant's rules (status "
+              "invalid_plant, not run): left out of the probabilities above", file=sys.stderr)
     ob, ed = summary.get("outside_projection_bounds"), summary.get("exact_parameters_differ")
     if ob and ob["count"]:
         print(f"warning: {ob['count']}/{ob['of']} samples draw a parameter outside the VDC's projection bounds "
@@ -146,3 +150,4 @@ def _run(args: argparse.Namespace) -> int:
               "model_differs): its cancellations leave a residue outside the stability proof", file=sys.stderr)
     print(f"wrote {out}/: results.csv, summary.json, report.md, {len(figures)} figures")
     return 0
+

@@ -96,6 +96,10 @@ def markdown_section(summary: Mapping[str, Any], figures: Sequence[str], elapsed
     lines += ["", f"Statuses: {counts}.", "",
               f"* Failure probability (not `ok`): {_pct(summary['failure_probability'])}.",
               f"* Divergence probability (diverged or failed): {_pct(summary['divergence_probability'])}."]
+    iv = summary.get("invalid_plants")
+    if iv and iv["count"]:
+        lines.append(f"* Invalid plants (drawn outside the plant's rules, status `invalid_plant`, not run; left out "
+                     f"of the probabilities above): {iv['count']}/{iv['of']}.")
     if "outside_projection_bounds" in summary:
         lines.append("* Samples with a parameter outside the VDC's projection bounds (column `outside_bounds`; "
                      f"there its adaptation runs outside the stability proof's premise): "

@@ -15,8 +15,9 @@ one batch (:func:`~eha_design.sim.batch.simulate_batch`: each run one call of th
 sample loop, or one ``map`` in CasADi's VM without a compiler). Each finished chunk is
 written atomically to ``DIR/chunks/chunk_XXXXX.csv`` by the client, so an interrupted
 campaign keeps them and a rerun with the same arguments (``DIR/campaign.json``) computes
-only what is missing. A sample that diverges, or whose plant or run raises, is a row with
-status ``diverged`` or ``failed``, never a crash of the campaign.
+only what is missing. A sample that diverges, or whose run raises, is a row with status
+``diverged`` or ``failed``, never a crash of the campaign; one whose drawn plant breaks the
+plant's rules is an ``invalid_plant`` row, left out of the failure probabilities.
 """
 
 from __future__ import annotations
@@ -56,6 +57,9 @@ _OPTIONAL_KEYS = {"normal": {"mean"}}
 #: Columns of the results table besides the parameters and the estimates.
 METRIC_COLUMNS = tuple(METRIC_UNITS)
 STATUS_FAILED = "failed"
+#: A sample whose drawn plant breaks the plant's rules (a normal's tail below 0, a dead zone
+#: drawn past ``b_p``): not run, and no failure of the controller's, so out of the probabilities.
+STATUS_INVALID = "invalid_plant"
 #: z of a two-sided 95 % normal interval (Wilson's score interval of a failure share).
 Z95 = 1.959963984540054
 
@@ -133,6 +137,16 @@ def _number(source, name: str, key: str, value) -> float:
     return float(value)
 
 
+def _outside_domain(name: str, value: float) -> str | None:
+    """Why ``value`` is outside ``name``'s domain (its sign rule in PARAMETER_INFO), or None."""
+    rule, unit, what = PARAMETER_INFO[name]
+    if rule == "pos" and not value > 0:
+        return f"must be positive ({what}, {unit})"
+    if rule == "nonneg" and not value >= 0:
+        return f"must be >= 0 ({what}, {unit})"
+    return None
+
+
 def parse_spread(data: Mapping[str, Any], nominal: PlantParams, source: str = "<mapping>") -> Spread:
     """A :class:`Spread` from a spread file's tables (see :func:`load_spread`), checked."""
     if not data:
@@ -164,6 +178,9 @@ def parse_spread(data: Mapping[str, Any], nominal: PlantParams, source: str = "<
             key, bad = ("std", b < 0) if "std" in v else ("rel_std", v["rel_std"] < 0)
             if bad:
                 raise SpreadError(f"{source}: [{name}] {key} = {table[key]!r} must be >= 0")
+            # (inside it, the tails may still cross the domain's edge: those draws are invalid plants)
+            if "mean" in v and (why := _outside_domain(name, a)):
+                raise SpreadError(f"{source}: [{name}] mean = {table['mean']!r} {why}")
         else:
             if "rel" in v:
                 if not 0 <= v["rel"] <= 1:
@@ -196,6 +213,11 @@ def parse_spread(data: Mapping[str, Any], nominal: PlantParams, source: str = "<
             seen.add(n)
         if getattr(nominal, name) == 0 and together:
             raise SpreadError(f"{source}: [{name}] together needs a nominal {name} other than 0 (a factor)")
+        for t in together:  # scaled by drawn / nominal: the ends (a normal's mean) in t's domain too
+            for end in ((a,) if kind == "normal" else (a, b)):
+                moved = getattr(nominal, t) * end / nom
+                if why := _outside_domain(t, moved):
+                    raise SpreadError(f"{source}: [{name}] together: {t} = {moved!r} at {name} = {end!r} {why}")
         dists.append(Distribution(name, kind, a, b, tuple(together)))
     return Spread(tuple(dists), str(source))
 
@@ -318,9 +340,9 @@ def _failed(exc: BaseException) -> dict[str, Any]:
 
 def run_chunk(campaign: Campaign, k: int) -> tuple[list[dict[str, Any]], float]:
     """The rows of chunk ``k`` (runs on a worker) and the worker's CPU time for them [s]: one
-    batch of closed loops; a sample whose plant cannot be built, or whose run raises, is a
-    ``failed`` row. (CPU time beside wall time: on a shared machine the wall time measures
-    the neighbours too.)"""
+    batch of closed loops; a sample whose drawn plant breaks the plant's rules is an
+    ``invalid_plant`` row (not run), one whose run raises a ``failed`` row. (CPU time beside
+    wall time: on a shared machine the wall time measures the neighbours too.)"""
     cpu0 = time.process_time()
     return _chunk_rows(campaign, k), time.process_time() - cpu0
 
@@ -336,17 +358,21 @@ def _chunk_rows(campaign: Campaign, k: int) -> list[dict[str, Any]]:
     for i in campaign.chunks()[k]:
         values, noise_seed = campaign.draw(i)
         row = {"sample": i, "noise_seed": noise_seed, **values}
+        rows.append(row)
         try:
             plant = campaign.nominal.replace(**values, source=f"{campaign.nominal.source} sample {i}")
+        except ParameterError as exc:  # a normal's tail below 0, b_n drawn above b_p, ...
+            row.update(_failed(exc), status=STATUS_INVALID)
+            continue
+        try:
             if campaign.controller == "vdc":  # draws outside the proof's premises
                 design = campaign.options.get("design")
                 row[BOUNDS_COLUMN] = " ".join(n for n, *_ in outside_bounds(campaign.gains, plant, design))
                 row[EXACT_COLUMN] = " ".join(differs_from_model(campaign.nominal, plant, exact_parameters(
                     design, campaign.options.get("dead_zone_compensation", True))))
             runs.append((row, plant))
-        except EHAInputError as exc:  # an unphysical draw (a negative mass from a normal)
+        except EHAInputError as exc:
             row.update(_failed(exc))
-        rows.append(row)
     if runs:
         try:
             trajs = simulate_batch(ctrl, [p for _, p in runs], campaign.case, gains, campaign.nominal,
@@ -439,17 +465,28 @@ def _finished_chunk(campaign: Campaign, out: Path, k: int) -> list[dict[str, Any
 # --- running -----------------------------------------------------------------------------
 def check_campaign_folder(campaign: Campaign, out: Path) -> bool:
     """Whether ``out`` already holds this campaign (``campaign.json`` equal); :class:`OutputError`
-    when it holds another one, naming the first argument that differs. Writes nothing."""
+    when it holds another one, naming the first argument that differs, or, without a
+    ``campaign.json``, anything at all (an unrelated folder). Writes nothing."""
     path = Path(out) / "campaign.json"
     if not path.exists():
+        # Without the record, anything in the folder is someone else's: not ours to mix in
+        # (an empty chunks/ aside, as an interrupted first run may leave it).
         chunks = Path(out) / "chunks"
-        if chunks.is_dir() and any(chunks.iterdir()):  # chunks of an unknown campaign: not ours to mix in
+        if chunks.is_dir() and any(chunks.iterdir()):
             raise OutputError(f"{out}: holds chunks/ but no campaign.json; give another --out or remove it")
+        other = sorted(p.name for p in Path(out).iterdir() if p != chunks or not p.is_dir()) \
+            if Path(out).is_dir() else []
+        if other:
+            more = f" and {len(other) - 1} more" if len(other) > 1 else ""
+            raise OutputError(f"{out}: not empty ({other[0]!r}{more}) and not an earlier campaign "
+                              "(no campaign.json); give an empty or new --out")
         return False
     try:
         old = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
         raise OutputError(f"{path}: not a campaign record ({exc}); give another --out") from None
+    if not isinstance(old, dict):
+        raise OutputError(f"{path}: not a campaign record (a JSON {type(old).__name__}); give another --out")
     new = json.loads(json.dumps(campaign.identity()))
     if old != new:
         key = next((k for k in new if old.get(k) != new[k]), next(iter(set(old) - set(new)), "?"))
@@ -520,11 +557,13 @@ def _run_pending(campaign: Campaign, out: Path, client, progress) -> CampaignRes
         computed += len(rows)
         if progress:
             rows_all = [r for rs in done.values() for r in rs]
-            bad = sum(r["status"] != "ok" for r in rows_all)
+            bad = sum(r["status"] not in ("ok", STATUS_INVALID) for r in rows_all)
             failed = sum(r["status"] in ("diverged", STATUS_FAILED) for r in rows_all)
+            invalid = sum(r["status"] == STATUS_INVALID for r in rows_all)
             rate = computed / (time.perf_counter() - t0)
             progress(f"chunk {k + 1}/{len(chunks)}: {n_done}/{campaign.samples} runs, {rate:.2f} runs/s "
-                     f"({computed / cpu:.2f} per worker CPU-second), {bad} not ok ({failed} diverged or failed)")
+                     f"({computed / cpu:.2f} per worker CPU-second), {bad} not ok ({failed} diverged or failed)"
+                     + (f", {invalid} invalid plants" if invalid else ""))
 
     if client is None:
         for k in pending:
@@ -577,8 +616,7 @@ def dask_client(scheduler: str | None = None, workers: int = 2) -> Iterator[Any]
         # mid-import with a traceback each (seen), instead of being closed by this process.
         # Started while this process ignores SIGINT, they ignore it for good (an ignored
         # signal stays ignored through exec; a blocked one does not: CPython unblocks it).
-        # The price: a Ctrl-C during the cluster's start (~1-3 s) is lost, and the next one
-        # stops the campaign.
+        # This process then misses a Ctrl-C meanwhile; a watcher process catches it for it.
         with _ctrl_c_ignored(), dask.config.set({"distributed.worker.profile.enabled": False,
                                                  "temporary-directory": scratch}):
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
@@ -596,20 +634,58 @@ def dask_client(scheduler: str | None = None, workers: int = 2) -> Iterator[Any]
         shutil.rmtree(scratch, ignore_errors=True)
 
 
+#: The interrupt watcher (:func:`_ctrl_c_ignored`): in the caller's process group, with
+#: SIGINT and SIGTERM blocked (a blocked signal stays pending, an ignored one is discarded), it
+#: waits for its stdin to close (the caller done, or dead) and exits 1 if one is pending, else 0.
+_WATCHER = """
+import os, signal
+stop = {signal.SIGINT, signal.SIGTERM}
+signal.pthread_sigmask(signal.SIG_BLOCK, stop)
+while os.read(0, 1):
+    pass
+os._exit(1 if stop & signal.sigpending() else 0)
+"""
+
+
 @contextmanager
 def _ctrl_c_ignored() -> Iterator[None]:
-    """SIGINT ignored by this process (and by the processes it starts meanwhile)."""
+    """SIGINT ignored by this process (and by the processes it starts meanwhile); a Ctrl-C
+    to the process group meanwhile is raised as KeyboardInterrupt once the block has run.
+
+    Ignored, this process never sees that Ctrl-C: a watcher process in the same group,
+    started before, records it. Any exit of the watcher but its clean 0 (killed by a SIGINT
+    before its mask was set, say) counts as an interrupt. A SIGINT sent to this process
+    alone (``kill -INT PID``) in the block reaches neither and is still lost; SIGTERM is not
+    ignored and stops it as ever."""
     import signal
+    import subprocess
+    import sys
     import threading
+
+    from ..errors import note_interrupt
 
     if threading.current_thread() is not threading.main_thread():  # only the main thread may set it
         yield
         return
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    watcher = subprocess.Popen([sys.executable, "-I", "-S", "-c", _WATCHER], stdin=subprocess.PIPE,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGINT, previous)  # from here on, this process sees a Ctrl-C itself
+        watcher.stdin.close()
+        hit = watcher.wait() != 0
+    finally:  # (interrupted or failed: the watcher must not outlive the block)
+        if watcher.poll() is None:
+            watcher.kill()
+            watcher.wait()
+        if not watcher.stdin.closed:
+            watcher.stdin.close()
+    if hit:
+        note_interrupt()
+        raise KeyboardInterrupt
 
 
 # --- summary --------------------------------------------------------------------------------
@@ -628,8 +704,13 @@ def summarise(campaign: Campaign, rows: Sequence[Mapping[str, Any]]) -> dict[str
     """``summary.json``: counts per status, 5/50/95 % quantiles of the RMS and peak error over
     the runs that have them, the failure probability (share not ``ok``) and the divergence
     probability (``diverged`` or ``failed``) with Wilson 95 % intervals, and the worst sample
-    (the first diverged or failed one, else the largest RMS error) with its parameters."""
-    n = len(rows)
+    (the first diverged or failed one, else the largest RMS error) with its parameters.
+
+    The shares are of the samples whose drawn plant is valid: an ``invalid_plant`` row says
+    nothing of the controller (``invalid_plants`` counts them, of all samples)."""
+    n_all = len(rows)
+    valid = [r for r in rows if r["status"] != STATUS_INVALID]
+    n = len(valid)
     counts = {s: sum(r["status"] == s for r in rows) for s in sorted({r["status"] for r in rows})}
     measured = [r for r in rows if r.get("rms_error_m") is not None]
 
@@ -644,18 +725,19 @@ def summarise(campaign: Campaign, rows: Sequence[Mapping[str, Any]]) -> dict[str
         lo, hi = wilson_interval(k, n)
         return {"count": k, "of": n, "p": k / n if n else None, "wilson95": [lo, hi]}
 
-    broken = [r for r in rows if r["status"] in ("diverged", STATUS_FAILED)]
+    broken = [r for r in valid if r["status"] in ("diverged", STATUS_FAILED)]
     worst = broken[0] if broken else max(measured, key=lambda r: r["rms_error_m"], default=None)
     return {
-        "samples": n,
+        "samples": n_all,
         "plant": campaign.nominal.source,  # (the campaign's record holds its values, not its name)
         "status_counts": counts,
+        "invalid_plants": {"count": n_all - n, "of": n_all},
         "rms_error_m": quantiles("rms_error_m"),
         "max_abs_error_m": quantiles("max_abs_error_m"),
-        "failure_probability": share(sum(r["status"] != "ok" for r in rows)),
+        "failure_probability": share(sum(r["status"] != "ok" for r in valid)),
         "divergence_probability": share(len(broken)),
-        **({"outside_projection_bounds": share(sum(bool(r.get(BOUNDS_COLUMN)) for r in rows)),
-            "exact_parameters_differ": share(sum(bool(r.get(EXACT_COLUMN)) for r in rows))}
+        **({"outside_projection_bounds": share(sum(bool(r.get(BOUNDS_COLUMN)) for r in valid)),
+            "exact_parameters_differ": share(sum(bool(r.get(EXACT_COLUMN)) for r in valid))}
            if campaign.controller == "vdc" else {}),
         "worst_sample": None if worst is None else {
             "sample": worst["sample"], "noise_seed": worst["noise_seed"], "status": worst["status"],
