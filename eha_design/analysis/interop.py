@@ -48,7 +48,7 @@ import casadi as ca
 import numpy as np
 
 from ..controllers.base import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledController
-from ..errors import ControllerError, GainsError, ParameterError
+from ..errors import CaseError, ControllerError, GainsError, ParameterError
 from ..plant.model import STATE_NAMES
 from ..numeric.functions import plant_function, plant_jacobian_function, zoh
 from ..plant.params import PARAMETER_NAMES, PlantParams, builtin_plant
@@ -474,6 +474,11 @@ def loop_analysis(controller: SampledController | str = "pid", plant: PlantParam
     -------
     LoopAnalysis
     """
+    if isinstance(n_points, (bool, np.bool_)) or not isinstance(n_points, (int, np.integer)) or n_points < 2:
+        raise CaseError(f"loop_analysis: n_points = {n_points!r} must be an integer >= 2 (points of the Bode plot)")
+    if plant is not None and not isinstance(plant, PlantParams):
+        raise ParameterError(f"loop_analysis: plant = {plant!r} is not a PlantParams "
+                             "(load_plant(...), builtin_plant() or None)")
     import control
     from matplotlib.figure import Figure
 

@@ -39,12 +39,15 @@ takes no part in it: the motor cannot move the pump at that frequency.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ..errors import ControllerError, ParameterError
 from ..plant.params import PlantParams
 from ..plant.signals import STATE_NAMES
+from ..profiles import BUILTIN_PROFILES
 from .stiffness import SETTLE_S, VELOCITY_M_PER_S
 
 __all__ = ["Mode", "ModeAnalysis", "closed_loop_modes", "check_ramp", "linearisation_profile", "frozen_states",
@@ -231,6 +234,18 @@ def closed_loop_modes(controller, gains, plant: PlantParams, profile=None,
     When the loop does not settle off the drive's limits (or diverges), it is linearised at the
     last sample it spent off them, and the operating point says so (:attr:`ModeAnalysis.settled`).
     """
+    from ..controllers.base import SampledController
+    from ..controllers.sensors import SensorError, SensorProfile
+
+    if not isinstance(controller, SampledController):
+        raise ControllerError(f"closed_loop_modes: controller = {controller!r} is not a SampledController "
+                              "(get_controller(...))")
+    if not isinstance(plant, PlantParams):
+        raise ParameterError(f"closed_loop_modes: plant = {plant!r} is not a PlantParams "
+                             "(load_plant(...) or builtin_plant())")
+    if profile is not None and not isinstance(profile, (str, os.PathLike, SensorProfile)):
+        raise SensorError(f"closed_loop_modes: profile = {profile!r} is not a sensor profile (a name: "
+                          f"{', '.join(BUILTIN_PROFILES)}; a file path; a SensorProfile; or None)")
     return _modes(controller, gains, plant, profile, velocity, False)[0]
 
 

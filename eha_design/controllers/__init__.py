@@ -13,10 +13,12 @@ small table, the work in the entries.
 from __future__ import annotations
 
 import dataclasses
+import os
 
 from typing import Any
 
 from ..errors import ControllerError, GainsError, ParameterError
+from ..profiles import BUILTIN_PROFILES
 from ..plant.params import PlantParams, builtin_plant
 from ._entry import ControllerEntry
 from .base import SampledController
@@ -57,6 +59,12 @@ def get_controller(name: str, sensors: Any = None, **options: Any) -> SampledCon
     ControllerError
         Unknown or unavailable controller, or an option it does not take.
     """
+    if sensors is not None and not isinstance(sensors, (str, os.PathLike)):
+        from .sensors import SensorError, SensorProfile
+
+        if not isinstance(sensors, SensorProfile):
+            raise SensorError(f"get_controller: sensors = {sensors!r} is not a sensor profile (a name: "
+                              f"{', '.join(BUILTIN_PROFILES)}; a file path; a SensorProfile; or None)")
     entry = controller_entry(name)
     accepted = entry.option_names
     observer = options.pop("observer", None)
@@ -175,6 +183,9 @@ def shipped_gains(name: str, plant: PlantParams | None = None) -> GainSet:
     """
     from .gains import builtin_gains
 
+    if plant is not None and not isinstance(plant, PlantParams):
+        raise ParameterError(f"shipped_gains: plant = {plant!r} is not a PlantParams "
+                             "(load_plant(...), builtin_plant() or None)")
     controller_entry(name)
     if plant is None or plant == builtin_plant():
         try:

@@ -23,13 +23,14 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from ..errors import GainsError, parse_input_text, read_input_text
-from ..io import atomic_write_text
+from ..errors import GainsError, OutputError, parse_input_text, read_input_text
+from ..io import atomic_write_text, check_output_file
 from ..plant.signals import MEASUREMENT_NAMES
 
 #: Optional top-level keys of a gains file and the JSON types they accept.
@@ -339,7 +340,11 @@ class GainSet:
         return json.dumps(self.to_dict(), indent=2) + "\n"
 
     def write(self, path: str | Path) -> Path:
-        """Write :meth:`to_json` to ``path`` atomically."""
+        """Write :meth:`to_json` to ``path`` atomically (:class:`~eha_design.errors.OutputError`,
+        before writing, when ``path`` is a folder or cannot be written)."""
+        if not isinstance(path, (str, os.PathLike)):
+            raise OutputError(f"GainSet.write: path = {path!r} is not a file name")
+        check_output_file(path, f"GainSet.write: path = {str(path)!r}")
         return atomic_write_text(path, self.to_json())
 
     @classmethod

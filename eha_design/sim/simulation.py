@@ -34,22 +34,23 @@ over a step represents it poorly. RK4 needs ``n_sub >= 2`` for stability
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import casadi as ca
 import numpy as np
 
-from ..controllers.base import signals_read
-from ..errors import CaseError, ControllerError, GainsError
+from ..controllers.base import SampledController, signals_read
+from ..errors import CaseError, ControllerError, GainsError, ParameterError
 from ..limits import MAX_DURATION_S, MAX_N_SUB
 from ..numeric.functions import plant_function, rk4_step
 from ..numeric.reciprocal import share_reciprocals
 from ..plant.drive import TS_DEFAULT
 from ..plant.params import PlantParams
 # (the run's record has its own module: the figures' process imports it without CasADi)
+from .cases import Case
 from .trajectory import Trajectory
 from ..controllers.sensors import (
     NOISE_ROWS,
@@ -60,9 +61,6 @@ from ..controllers.sensors import (
     noise_inputs,
 )
 
-if TYPE_CHECKING:  # imported for annotations only: simulation does not depend on them at run time
-    from .cases import Case
-    from ..controllers.base import SampledController
 
 #: Default RK4 sub-steps per sample period: of 10, 5 and 3, only 10 meet issue 17's accuracy
 #: target (metrics within 0.1 %, every state within 1e-4 of its range, against DOP853 / Radau
@@ -344,10 +342,23 @@ def simulate_open_loop(
     integrator : str
         The plant's integrator between samples (:data:`INTEGRATORS`; default RK4).
     """
+    if not isinstance(plant, PlantParams):
+        raise ParameterError(f"simulate_open_loop: plant = {plant!r} is not a PlantParams "
+                             "(load_plant(...) or builtin_plant())")
+    for name, v in (("voltage", voltage), ("duration", duration), ("Ts", Ts)):
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Real):
+            raise CaseError(f"simulate_open_loop: {name} = {v!r} is not a number")
     if not np.isfinite(voltage):
         raise CaseError(f"voltage = {voltage!r} is not a finite number [V]")
     n = check_duration(duration, Ts)
-    x0 = np.zeros(5) if x0 is None else np.asarray(x0, dtype=float)
+    if x0 is not None:
+        try:
+            x0_given, x0 = x0, np.asarray(x0, dtype=float)
+        except (TypeError, ValueError):
+            raise CaseError(f"simulate_open_loop: x0 = {x0!r} is not a state vector of 5 numbers") from None
+        if x0.shape != (5,):
+            raise CaseError(f"simulate_open_loop: x0 = {x0_given!r} is not a state vector of 5 numbers")
+    x0 = np.zeros(5) if x0 is None else x0
     integrator, n_sub = check_integrator(integrator, n_sub)
     check_step(plant, Ts, n_sub, integrator)
     step = plant_sample_function(float(Ts), n_sub, False, integrator)
@@ -749,6 +760,15 @@ def simulate_closed_loop(
         controller's log columns by ``controller.log_names``; ``sensors`` and ``seed``
         say what it ran with.
     """
+    if not isinstance(controller, SampledController):
+        raise ControllerError(f"simulate_closed_loop: controller = {controller!r} is not a SampledController "
+                              "(get_controller(...))")
+    for name, plant in (("plant_true", plant_true), ("plant_nominal", plant_nominal)):
+        if not isinstance(plant, PlantParams) and not (plant is None and name == "plant_nominal"):
+            raise ParameterError(f"simulate_closed_loop: {name} = {plant!r} is not a PlantParams "
+                                 "(load_plant(...) or builtin_plant())")
+    if not isinstance(case, Case):
+        raise CaseError(f"simulate_closed_loop: case = {case!r} is not a Case (get_case(...))")
     if not math.isclose(controller.Ts, case.Ts, rel_tol=1e-9):
         raise CaseError(f"controller {controller.name!r} runs at Ts = {controller.Ts!r} s, "
                         f"case {case.number} at Ts = {case.Ts!r} s")

@@ -49,17 +49,17 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 import casadi as ca
 import numpy as np
 
 # ROBUST_RANGES: the relative ranges of the robust plant samples (log-uniform), stated with
 # Case 5 whose uncertainty they are; "F_c" moves the whole FRICTION_GROUP by one factor.
-from ..sim.cases import FRICTION_GROUP, ROBUST_RANGES, Case, get_case
+from ..sim.cases import CASE_NUMBERS, FRICTION_GROUP, ROBUST_RANGES, Case, get_case
 from ..controllers.base import SampledController
 from ..controllers import get_controller, starting_gains
-from ..errors import CaseError, GainsError, interrupted
+from ..errors import CaseError, GainsError, ParameterError, interrupted
 from ..controllers.gains import ESTIMATOR_GAINS, GainSet, gain_spec, is_flat_share
 from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
 from ..plant.params import PlantParams
@@ -308,11 +308,21 @@ class TuningConfig:
         if v and (self.controller != "vdc" or self.derivatives != "filter"):
             raise CaseError(f"flat_rates = {v!r}: only the VDC in filter mode has command filters to feed")
         object.__setattr__(self, "flat_rates", float(v))
-        if not self.cases:
+        known = ", ".join(map(str, CASE_NUMBERS))
+        try:  # a sequence of case numbers, not a string ("12" was cases 1 and 2) nor a mapping
+            if isinstance(self.cases, (str, bytes, Mapping)):
+                raise TypeError
+            cases = tuple(self.cases)
+        except TypeError:
+            raise CaseError(f"cases = {self.cases!r} must be a tuple of case numbers (known: {known}), "
+                            "e.g. (1, 3)") from None
+        if not cases:
             raise CaseError("cases: at least one case is needed")
-        object.__setattr__(self, "cases", tuple(int(c) for c in self.cases))
-        for c in self.cases:
-            get_case(c)  # validates the number
+        for c in cases:  # whole numbers of known cases only (int(1.5) was case 1)
+            if (isinstance(c, (bool, np.bool_)) or not isinstance(c, (int, np.integer))
+                    or int(c) not in CASE_NUMBERS):
+                raise CaseError(f"cases = {cases!r}: {c!r} is not a case number (known: {known})")
+        object.__setattr__(self, "cases", tuple(int(c) for c in cases))
         # the bounds of eha_design.limits: name -> (constant, value)
         highs = {"robust": ("MAX_ROBUST", MAX_ROBUST), "max_iter": ("MAX_TUNE_ITER", MAX_TUNE_ITER),
                  "noise_seeds": ("MAX_NOISE_SEEDS", MAX_NOISE_SEEDS),
@@ -955,6 +965,12 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
         validated result is finite and within the limits, else ``infeasible`` (and
         ``gains`` is ``None``).
     """
+    if not isinstance(config, TuningConfig):
+        raise CaseError(f"tune: config = {config!r} is not a TuningConfig (TuningConfig(controller=..., ...))")
+    if not isinstance(plant, PlantParams):
+        raise ParameterError(f"tune: plant = {plant!r} is not a PlantParams (load_plant(...) or builtin_plant())")
+    if start is not None and not isinstance(start, GainSet):
+        raise GainsError(f"tune: start = {start!r} is not a GainSet (load_gains(...), shipped_gains(...) or None)")
     say = progress or (lambda s: None)
     t_start = time.perf_counter()
     say(f"tuning {config.controller} on cases {', '.join(map(str, config.cases))} x "
