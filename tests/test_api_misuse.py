@@ -174,6 +174,14 @@ def test_closed_loop_modes_plant_not_a_plant(pid, plant):
             f"plant = {plant!r}", "PlantParams")
 
 
+def test_damping_sensitivity_checks_its_arguments_as_closed_loop_modes_does(pid):
+    from eha_design.analysis.modes import damping_sensitivity
+
+    ctrl, gains = pid
+    _raises(ParameterError, lambda: damping_sensitivity(ctrl, gains, None), "damping_sensitivity",
+            "plant = None", "PlantParams")
+
+
 def test_closed_loop_modes_controller_and_profile_checked(pid):
     from eha_design.analysis.modes import closed_loop_modes
 

@@ -145,6 +145,16 @@ def test_invalid_plants_are_not_the_controllers_failures(pid, tmp_path):
     assert "Invalid plants" in report and f": {len(invalid)}/{len(rows)}." in report
 
 
+def test_a_spread_that_gives_no_valid_plant_is_refused_before_the_campaign(pid):
+    """Every draw of b_n in [0.6, 0.9] crosses b_p = 0.5: a campaign of invalid rows alone and a
+    failure probability of 0/0. Refused when the campaign is made, naming the rule."""
+    spread = mc.parse_spread({"b_n": {"dist": "uniform", "low": 0.6, "high": 0.9}}, pid[0])
+    with pytest.raises(mc.SpreadError, match="none of the first 6 drawn plants keeps the plant's rules.*b_n < b_p"):
+        _campaign(pid, spread)
+    some = mc.parse_spread({"b_n": {"dist": "uniform", "low": -1.0, "high": 1.0}}, pid[0])
+    assert _campaign(pid, some).samples == 6  # some valid, some not: a campaign
+
+
 # --- defect C: --out into a folder that is not a campaign's -------------------------------------
 def test_out_into_an_unrelated_folder_is_refused(tmp_path, capsys):
     out = tmp_path / "mine"

@@ -234,19 +234,24 @@ def closed_loop_modes(controller, gains, plant: PlantParams, profile=None,
     When the loop does not settle off the drive's limits (or diverges), it is linearised at the
     last sample it spent off them, and the operating point says so (:attr:`ModeAnalysis.settled`).
     """
+    _check_arguments("closed_loop_modes", controller, plant, profile)
+    return _modes(controller, gains, plant, profile, velocity, False)[0]
+
+
+def _check_arguments(caller: str, controller, plant, profile) -> None:
+    """The project's own error, naming the argument, for a wrong one (before any work)."""
     from ..controllers.base import SampledController
     from ..controllers.sensors import SensorError, SensorProfile
 
     if not isinstance(controller, SampledController):
-        raise ControllerError(f"closed_loop_modes: controller = {controller!r} is not a SampledController "
+        raise ControllerError(f"{caller}: controller = {controller!r} is not a SampledController "
                               "(get_controller(...))")
     if not isinstance(plant, PlantParams):
-        raise ParameterError(f"closed_loop_modes: plant = {plant!r} is not a PlantParams "
+        raise ParameterError(f"{caller}: plant = {plant!r} is not a PlantParams "
                              "(load_plant(...) or builtin_plant())")
     if profile is not None and not isinstance(profile, (str, os.PathLike, SensorProfile)):
-        raise SensorError(f"closed_loop_modes: profile = {profile!r} is not a sensor profile (a name: "
+        raise SensorError(f"{caller}: profile = {profile!r} is not a sensor profile (a name: "
                           f"{', '.join(BUILTIN_PROFILES)}; a file path; a SensorProfile; or None)")
-    return _modes(controller, gains, plant, profile, velocity, False)[0]
 
 
 def damping_sensitivity(controller, gains, plant: PlantParams, profile=None,
@@ -260,6 +265,7 @@ def damping_sensitivity(controller, gains, plant: PlantParams, profile=None,
     ``omega_f``), the gradient equals central differences with the ramp re-run to 5 digits.
     What the tuner's damping floor differentiates (``TuningConfig.min_damping``); ``compiled``:
     run the settling ramp compiled by the C compiler (cached on disk), as the tuner does."""
+    _check_arguments("damping_sensitivity", controller, plant, profile)
     return _modes(controller, gains, plant, profile, velocity, True, compiled)
 
 

@@ -257,6 +257,10 @@ EXACT_COLUMN = "model_differs"
 
 
 # --- the campaign ---------------------------------------------------------------------------
+#: Samples drawn when a campaign is made, to see that its spread gives some valid plant.
+PROBE_DRAWS = 64
+
+
 @dataclass(frozen=True)
 class Campaign:
     """Everything that decides a campaign's results (sent to the workers; picklable).
@@ -288,6 +292,21 @@ class Campaign:
             raise CaseError(f"seed = {self.seed!r} must be a whole number >= 0")
         if self.jit is None:
             object.__setattr__(self, "jit", self.samples * (self.case.n_samples + 1) > JIT_MIN_SAMPLES)
+        self._check_some_plant_is_valid()
+
+    def _check_some_plant_is_valid(self) -> None:
+        """:class:`SpreadError` when none of the first :data:`PROBE_DRAWS` samples draws a plant
+        that keeps the plant's rules: such a campaign would run nothing and state 0/0 (seen:
+        b_n uniform in [0.6, 0.9] against b_p 0.5, every row invalid_plant)."""
+        first = None
+        for i in range(min(self.samples, PROBE_DRAWS)):
+            try:
+                self.nominal.replace(**self.draw(i)[0])
+                return
+            except ParameterError as exc:
+                first = first or exc
+        raise SpreadError(f"{self.spread.source}: none of the first {min(self.samples, PROBE_DRAWS)} drawn plants "
+                          f"keeps the plant's rules (sample 0: {first}); the spread gives no plant to run")
 
     def draw(self, i: int) -> tuple[dict[str, float], int]:
         """Sample ``i``'s drawn parameter values and its noise seed."""
