@@ -197,6 +197,10 @@ def test_step_over_budget_is_undecided_and_the_alarm_is_cleared():
 def test_cli_budget_option(tmp_path):
     r = _cli("--budget", "0.0001")
     assert r.returncode == 1 and "could not decide" in r.stdout
+    # what it did not show it does not call held, nor false (seen: "all hold (0 parameters)",
+    # "Claimed weights are WRONG" and "the stability proof FAILS" for a spent budget)
+    assert "all hold" not in r.stdout and "WRONG" not in r.stdout and "FAILS" not in r.stdout
+    assert "RESULT: could not decide: the stability proof is not shown" in r.stdout
     from eha_design.cli import verify as cli_verify
     assert float(cli_verify._DEFAULT_BUDGET_TEXT) == deciding.DEFAULT_BUDGET
 

@@ -54,6 +54,12 @@ def verification_dict(result: VerificationResult, errata: list[Erratum]) -> dict
     }
 
 
+def _undecided(result: VerificationResult) -> bool:
+    """Whether the proof failed only for want of a decision (a budget spent, a form not
+    analysed): then it is not shown, which is not the same as shown false."""
+    return not result.holds and bool(result.failures) and all("could not decide" in f for f in result.failures)
+
+
 def verification_text(result: VerificationResult, errata: list[Erratum]) -> str:
     """A readable report of the proof, with the equations."""
     d = result.design
@@ -89,8 +95,11 @@ def verification_text(result: VerificationResult, errata: list[Erratum]) -> str:
         L.append(f"residual: {result.residual}")
     L.append("")
     ok = all(c["inside"] and c["below_a"] and c["above_b"] for c in result.adaptation_cases)
-    L.append(f"Adaptation terms <= 0 for theta in [a, b] (inside / below a / above b): "
-             f"{'all hold' if ok else 'SOME FAIL'} ({len(result.adaptation_cases)} parameters)")
+    if result.adaptation_cases or not d.parameters:
+        verdict = f"{'all hold' if ok else 'SOME FAIL'} ({len(result.adaptation_cases)} parameters)"
+    else:  # (the derivation stopped before them: nothing was shown, so nothing "holds")
+        verdict = f"not checked (0 of {len(d.parameters)} parameters reached)"
+    L.append(f"Adaptation terms <= 0 for theta in [a, b] (inside / below a / above b): {verdict}")
     for c in result.adaptation_cases:
         if not (c["inside"] and c["below_a"] and c["above_b"]):
             L.append(f"  {c['parameter']}: {c}")
@@ -119,12 +128,14 @@ def verification_text(result: VerificationResult, errata: list[Erratum]) -> str:
         L.append("Conclusions (lemma: " + LEMMA + "):")
         L += [f"  {c}" for c in result.conclusions]
     else:
-        L.append("THE PROOF FAILS:")
+        L.append("THE PROOF IS NOT SHOWN (could not decide):" if _undecided(result) else "THE PROOF FAILS:")
         L += [f"  - {f}" for f in result.failures]
     if d.claimed_weights is not None:
         L.append("")
+        claimed = "[" + ", ".join(map(str, d.claimed_weights)) + "]"
         L.append("Claimed weights " + ("hold (equal up to scale)." if result.claimed_weights_hold else
-                                      "are WRONG: [" + ", ".join(map(str, d.claimed_weights)) + "]"))
+                                      f"not compared (no weights were derived): {claimed}"
+                                      if result.claimed_weights_hold is None else f"are WRONG: {claimed}"))
     if errata:
         L.append("")
         L.append(f"Errata against the seed ({len(errata)}):")
@@ -133,5 +144,7 @@ def verification_text(result: VerificationResult, errata: list[Erratum]) -> str:
             L.append(f"  {' ' * len(e.equation)}  derived  {e.derived}")
             L.append(f"  {' ' * len(e.equation)}  why      {e.explanation}")
     L.append("")
-    L.append("RESULT: " + ("the stability proof holds" if result.holds else "the stability proof FAILS"))
+    L.append("RESULT: " + ("the stability proof holds" if result.holds else
+                           "could not decide: the stability proof is not shown" if _undecided(result) else
+                           "the stability proof FAILS"))
     return "\n".join(L) + "\n"
