@@ -224,13 +224,37 @@ def check_output_folder(path: str | Path, what: str) -> Path:
     from .errors import OutputError
 
     path = Path(path)
-    if path.exists():
-        if not path.is_dir():
-            raise OutputError(f"{what}: exists and is not a folder")
-        check_writable_folder(path, what)
-    else:
-        check_parent_chain(path, what)
+    with path_errors(what, path):
+        if path.exists():
+            if not path.is_dir():
+                raise OutputError(f"{what}: exists and is not a folder")
+            check_writable_folder(path, what)
+        else:
+            check_parent_chain(path, what)
     return path
+
+
+@contextmanager
+def path_errors(what: str, path: str | Path | None = None):
+    """An OSError of looking at a path itself as one line naming the option (a name longer
+    than the file system allows: ``Path.exists`` raises it). With ``path``, its names are
+    measured first: below a folder still to be made the file system says ENOENT instead, and
+    the run then failed after the work, making folders (seen: ``--out ok/<300 x>/sub``)."""
+    from .errors import OutputError
+
+    try:
+        if path is not None:
+            base = _nearest_existing(Path(os.path.abspath(path)))
+            name_max, path_max = (os.pathconf(base, n) for n in ("PC_NAME_MAX", "PC_PATH_MAX"))
+            long = next((part for part in Path(path).parts if len(os.fsencode(part)) > name_max), None)
+            if long is not None:
+                raise OutputError(f"{what}: a name in it is {len(os.fsencode(long))} bytes long, longer than "
+                                  f"the file system's {name_max}")
+            if len(os.fsencode(os.path.abspath(path))) >= path_max:
+                raise OutputError(f"{what}: longer than the file system's {path_max} bytes")
+        yield
+    except OSError as exc:
+        raise OutputError(f"{what}: {exc.strerror or exc}") from None
 
 
 def check_output_file(path: str | Path, what: str) -> Path:
@@ -240,9 +264,10 @@ def check_output_file(path: str | Path, what: str) -> Path:
     from .errors import OutputError
 
     path = Path(path)
-    if path.is_dir():
-        raise OutputError(f"{what}: is a folder; give a file name")
-    check_parent_chain(path, what)
+    with path_errors(what, path):
+        if path.is_dir():
+            raise OutputError(f"{what}: is a folder; give a file name")
+        check_parent_chain(path, what)
     return path
 
 

@@ -93,6 +93,10 @@ def _stage(tmp_path, kind):
         return old / "sub" / "x", old
     if kind == "existing folder":
         return tmp_path, old
+    if kind == "name too long":  # (an OSError traceback from Path.exists)
+        return tmp_path / ("x" * 300), old
+    if kind == "name too long below a new folder":  # (ENOENT first: the run made new/, then failed)
+        return tmp_path / "new" / ("x" * 300) / "sub", old
     if kind == "read-only folder":
         ro = tmp_path / "ro"
         ro.mkdir()
@@ -101,7 +105,8 @@ def _stage(tmp_path, kind):
     raise ValueError(kind)
 
 
-@pytest.mark.parametrize("kind", ["existing file", "parent is a file",
+@pytest.mark.parametrize("kind", ["existing file", "parent is a file", "name too long",
+                                  "name too long below a new folder",
                                   pytest.param("read-only folder", marks=READ_ONLY_SKIP)])
 @pytest.mark.parametrize("command", list(FOLDER_COMMANDS))
 def test_bad_out_folder_is_refused_before_work(tmp_path, capsys, no_work, command, kind):
@@ -111,7 +116,8 @@ def test_bad_out_folder_is_refused_before_work(tmp_path, capsys, no_work, comman
     assert old.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir() if p.name != "ro") == ["old.txt"]
 
 
-@pytest.mark.parametrize("kind", ["existing folder", "parent is a file",
+@pytest.mark.parametrize("kind", ["existing folder", "parent is a file", "name too long",
+                                  "name too long below a new folder",
                                   pytest.param("read-only folder", marks=READ_ONLY_SKIP)])
 @pytest.mark.parametrize("command", list(FILE_COMMANDS))
 def test_bad_out_file_is_refused_before_work(tmp_path, capsys, no_work, command, kind):
@@ -120,6 +126,17 @@ def test_bad_out_file_is_refused_before_work(tmp_path, capsys, no_work, command,
     msg = _main_exit_2([*args, option, out], capsys)
     assert f"{option} {out}" in msg
     assert old.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir() if p.name != "ro") == ["old.txt"]
+
+
+@pytest.mark.parametrize("argv", [["simulate", "--case", "1", "--out", ""], ["causal", "--case", "1", "--out", ""],
+                                  ["tune", "--controller", "pid", "--out", ""], ["export", "--target", "c", "--out", " "]])
+def test_an_empty_path_option_is_refused(capsys, no_work, argv):
+    """``--out ''`` (an unset shell variable) wrote into the current folder."""
+    from eha_design.cli import main
+
+    with pytest.raises(SystemExit) as stop:  # (argparse's exit, as for any bad argument)
+        main(argv)
+    assert stop.value.code == 2 and "argument --out: is empty; give a path" in capsys.readouterr().err
 
 
 def test_write_probe_catches_what_os_access_allows(tmp_path, monkeypatch):

@@ -12,10 +12,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
-from pathlib import Path
 
 from ..limits import MAX_BOUND_ITER
 from .common import (
+    path_arg,
     add_comparison_arguments,
     check_out_folder,
     controller_and_gains,
@@ -41,7 +41,7 @@ def add(sub: argparse._SubParsersAction) -> None:
                    "ends before it)")
     p.add_argument("--max-iter", type=int, default=300,
                    help=f"IPOPT iterations (default 300, at most {MAX_BOUND_ITER})")
-    p.add_argument("--out", type=Path, default=None, help="folder for bound.json, trajectory.csv, figures")
+    p.add_argument("--out", type=path_arg, default=None, help="folder for bound.json, trajectory.csv, figures")
     from .common import add_cache_argument, add_reproducible_argument
 
     add_cache_argument(p)

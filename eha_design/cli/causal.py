@@ -14,10 +14,10 @@ import argparse
 import dataclasses
 import json
 import sys
-from pathlib import Path
 
 from ..limits import MPC_HORIZON_MAX
 from .common import (
+    path_arg,
     COMPARISON_FILES,
     add_comparison_arguments,
     check_out_folder,
@@ -68,7 +68,7 @@ def add(sub: argparse._SubParsersAction) -> None:
                    "0.5 (eha_design.analysis.scheduled; case 1, typical: 0.11 um at 3 V RMS increments, rated ok; "
                    "its feedforward must be feasible, which case 4's is not; the first run compiles for ~10 s; "
                    "not with --horizon)")
-    p.add_argument("--out", type=Path, default=None, help="folder for causal.json, trajectory.csv, figures")
+    p.add_argument("--out", type=path_arg, default=None, help="folder for causal.json, trajectory.csv, figures")
     from .common import add_cache_argument, add_reproducible_argument
 
     add_cache_argument(p)

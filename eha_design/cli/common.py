@@ -32,6 +32,14 @@ def bounds_remedy(origin) -> str:
     return RULE_BOUNDS_REMEDY if "starting-gain rule" in str(origin) else BOUNDS_REMEDY
 
 
+def path_arg(text: str) -> Path:
+    """A path option's value, refused when empty: ``--out ''`` (an unset shell variable) was
+    the current folder, and a message then named ``.``, which the user never gave."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("is empty; give a path")
+    return Path(text)
+
+
 def finite_float(text: str) -> float:
     try:
         value = float(text)
@@ -137,7 +145,7 @@ def add_comparison_arguments(p: argparse.ArgumentParser, compared: str) -> None:
     p.add_argument("--plant", default=None, help="plant TOML file or built-in name (default li2018)")
     p.add_argument("--controller", choices=CONTROLLER_NAMES, default="vdc",
                    help=f"the controller {compared} (default vdc)")
-    p.add_argument("--gains", type=Path, default=None,
+    p.add_argument("--gains", type=path_arg, default=None,
                    help="its gains file (default: the shipped tuned gains, or the starting-gain rule)")
     p.add_argument("--derivatives", choices=DERIVATIVE_MODES, default=None,
                    help="VDC: how the required values' rates are formed (default: the gains file's)")

@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
-from .common import add_sensor_arguments, case_list, positive_float
+from .common import add_sensor_arguments, case_list, positive_float, path_arg
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -20,7 +19,7 @@ def add(sub: argparse._SubParsersAction) -> None:
         "controller. The directory is written completely or not at all. Exit 0 success, 1 a failed "
         "result (a diverged loop, a failed --check), 2 bad input.",
     )
-    p.add_argument("--gains", default=None, type=Path,
+    p.add_argument("--gains", default=None, type=path_arg,
                    help="gains file (JSON) of the vdc controller (default: the shipped deployable gains for "
                    "li2018, the starting-gain rule for another --plant)")
     p.add_argument("--plant", default=None, help="nominal plant TOML file or built-in name (default li2018)")
@@ -28,7 +27,7 @@ def add(sub: argparse._SubParsersAction) -> None:
                    help="how the required values' rates are formed (default: the gains file's "
                    "options.derivatives, else filter)")
     p.add_argument("--target", required=True, metavar="c|python", help="what to generate")
-    p.add_argument("--out", required=True, type=Path, help="output directory (must not exist or be empty)")
+    p.add_argument("--out", required=True, type=path_arg, help="output directory (must not exist or be empty)")
     p.add_argument("--cases", type=case_list, default=None, metavar="N,M",
                    help="cases recorded as test vectors (default 1,3)")
     p.add_argument("--duration", type=positive_float, default=None,

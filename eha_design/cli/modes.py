@@ -9,9 +9,8 @@ Every input is checked before anything runs or is written.
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
-from .common import add_sensor_arguments, check_out_folder, finite_float
+from .common import add_sensor_arguments, check_out_folder, finite_float, path_arg
 from .stiffness import add_controller_arguments, built_controllers
 
 
@@ -32,7 +31,7 @@ def add(sub: argparse._SubParsersAction) -> None:
                    help="piston speed of the ramp it is linearised on [m/s] (default 0.05, past the "
                    "friction's Stribeck branch)")
     add_sensor_arguments(p, seed=False)
-    p.add_argument("--out", type=Path, default=None, help="folder for modes.json, .csv and .png")
+    p.add_argument("--out", type=path_arg, default=None, help="folder for modes.json, .csv and .png")
     p.add_argument("--json", action="store_true",
                    help="print the modes as JSON (strict: a number with no finite value, such as the "
                    "ripple_V and ripple_A of a loop that diverged while settling, is null)")

@@ -13,12 +13,11 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
 
 from ..numeric.vdc_stored import DERIVATIVE_MODES
 from ..limits import MAX_MC_CHUNK, MAX_MC_SAMPLES, MAX_MC_WORKERS
 from .common import (CONTROLLER_NAMES as CONTROLLERS, add_reproducible_argument, add_sensor_arguments,
-                     check_out_folder, controller_and_gains, png_bytes, positive_float)
+                     check_out_folder, controller_and_gains, png_bytes, positive_float, path_arg)
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -35,13 +34,13 @@ def add(sub: argparse._SubParsersAction) -> None:
                    help="cut the case to its first DURATION seconds (default: the whole case)")
     p.add_argument("--plant", default=None, help="nominal plant TOML file or built-in name (default li2018)")
     p.add_argument("--controller", required=True, metavar="C", help=f"controller: {', '.join(CONTROLLERS)}")
-    p.add_argument("--gains", type=Path, default=None,
+    p.add_argument("--gains", type=path_arg, default=None,
                    help="gains file (default: the shipped tuned gains, or the starting-gain rule)")
     p.add_argument("--derivatives", choices=DERIVATIVE_MODES, default=None,
                    help="VDC: how the required values' rates are formed (default: the gains file's)")
     p.add_argument("--samples", type=int, required=True, metavar="S",
                    help=f"closed loops to run (at most {MAX_MC_SAMPLES})")
-    p.add_argument("--spread", type=Path, default=None, metavar="FILE",
+    p.add_argument("--spread", type=path_arg, default=None, metavar="FILE",
                    help="TOML of distributions per plant parameter (default: the Case 5 ranges)")
     add_sensor_arguments(p, seed=False)
     add_reproducible_argument(p)
@@ -53,7 +52,7 @@ def add(sub: argparse._SubParsersAction) -> None:
                    help=f"processes of the local cluster (default 2, at most {MAX_MC_WORKERS})")
     p.add_argument("--chunk", type=int, default=8, metavar="M",
                    help=f"samples per task, run as one batch (default 8, at most {MAX_MC_CHUNK})")
-    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    p.add_argument("--out", type=path_arg, required=True, metavar="DIR", help="output folder")
     p.set_defaults(func=_run)
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import add_reproducible_argument, add_sensor_arguments, check_out_folder, positive_float
+from .common import add_reproducible_argument, add_sensor_arguments, check_out_folder, positive_float, path_arg
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -17,7 +17,7 @@ def add(sub: argparse._SubParsersAction) -> None:
         "and run its replay check; everything linked from DIR/report.md. Exit 0 when the proof holds and "
         "the export check passes, 1 otherwise.",
     )
-    p.add_argument("--out", type=Path, default=Path("report"), help="report folder (default ./report)")
+    p.add_argument("--out", type=path_arg, default=Path("report"), help="report folder (default ./report)")
     p.add_argument("--retune", action="store_true", help="tune the three controllers first (minutes)")
     p.add_argument("--duration", type=positive_float, default=None,
                    help="cut every case to its first DURATION seconds (a quick look)")

@@ -23,6 +23,7 @@ from pathlib import Path
 from ..numeric.vdc_stored import DERIVATIVE_MODES
 from ..limits import MAX_DURATION_S, MAX_N_SUB
 from .common import (
+    path_arg,
     CONTROLLER_NAMES,
     OBSERVER_NAMES,
     add_sensor_arguments,
@@ -64,7 +65,7 @@ def add(sub: argparse._SubParsersAction) -> None:
                    "cut the case to its first DURATION seconds, at most the case's length)")
     p.add_argument("--plant", default=None,
                    help="plant TOML file or built-in name (default li2018)")
-    p.add_argument("--gains", type=Path, default=None,
+    p.add_argument("--gains", type=path_arg, default=None,
                    help="gains JSON file (default: the shipped tuned gains for li2018, the starting-gain "
                    "rule for other plants)")
     p.add_argument("--derivatives", choices=DERIVATIVE_MODES, default=None,
@@ -81,14 +82,14 @@ def add(sub: argparse._SubParsersAction) -> None:
                    "default steps: see eha_design.sim.simulation)")
     p.add_argument("--n-sub", type=int, default=None, metavar="N",
                    help=f"integration steps per sample period (default 10, at most {MAX_N_SUB})")
-    p.add_argument("--out", type=Path, default=None,
+    p.add_argument("--out", type=path_arg, default=None,
                    help="output folder with --case (default out/case<N>_<controller>)")
     p.add_argument("--json", action="store_true",
                    help="with --case: print one JSON object instead of the table")
     p.add_argument("--no-figures", action="store_true",
                    help="with --case: write metrics.json and trajectory.csv only (drawing the figures "
                    "is most of the command's time; figures of an earlier run in --out are removed)")
-    p.add_argument("--csv", type=Path, default=None,
+    p.add_argument("--csv", type=path_arg, default=None,
                    help="open loop without --case: write the trajectory here "
                    "(t,x,v,P,w,i,u,x_ref,F_load; SI units)")
     from .common import add_cache_argument, add_reproducible_argument

@@ -14,7 +14,7 @@ from pathlib import Path
 from ..numeric.vdc_stored import DERIVATIVE_MODES
 from .common import CONTROLLER_NAMES as CONTROLLERS  # the controllers compared by default: all
 from .common import (add_sensor_arguments, bounds_remedy, check_out_folder, controller_and_gains, finite_float,
-                     float_list)
+                     float_list, path_arg)
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -39,7 +39,7 @@ def add_controller_arguments(p: argparse.ArgumentParser) -> None:
     on the ramp compares (:func:`built_controllers` reads them)."""
     p.add_argument("--controller", default=",".join(CONTROLLERS), metavar="LIST",
                    help=f"controllers, comma-separated, of {', '.join(CONTROLLERS)} (default all)")
-    p.add_argument("--gains", type=Path, default=None,
+    p.add_argument("--gains", type=path_arg, default=None,
                    help="gains file of the one controller given (default: the shipped tuned gains)")
     p.add_argument("--derivatives", choices=DERIVATIVE_MODES, default=None,
                    help="VDC: how the required values' rates are formed (default: the gains file's)")
@@ -75,7 +75,7 @@ def add_sweep_arguments(p: argparse.ArgumentParser, what: str, frequencies: str,
                    help="piston speed of the ramp reference [m/s] (default 0.05, past the friction's "
                    "Stribeck branch)")
     add_sensor_arguments(p)
-    p.add_argument("--out", type=Path, default=None, help=f"folder for {stem}.json, .csv and .png")
+    p.add_argument("--out", type=path_arg, default=None, help=f"folder for {stem}.json, .csv and .png")
     p.add_argument("--json", action="store_true", help="print the sweeps as JSON")
 
 

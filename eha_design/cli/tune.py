@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 from ..numeric.vdc_stored import DERIVATIVE_MODES
 from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
 from ..tuning.defaults import (CASES, CURRENT_WEIGHT, DU_REF, HF_MAX, HF_WEIGHT, INCREMENT_WEIGHT, TUNE_ADAPTATION,
                                FLAT_RATES, TUNE_FILTER)
 from .common import (CONTROLLER_NAMES, OBSERVER_NAMES, add_sensor_arguments, case_list, check_out_file, finite_float,
-                     nonneg_float, nonneg_int, positive_int, share_float)
+                     nonneg_float, nonneg_int, positive_int, share_float, path_arg)
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -59,7 +58,7 @@ def add(sub: argparse._SubParsersAction) -> None:
                    help="VDC, filter mode: also tune the rate shares sigma_<subsystem> in (0, 1], the share of "
                    "each command filter's rate beyond the flat trajectory's that its law takes (default: kept "
                    "as started, 1)")
-    p.add_argument("--start", type=Path, default=None, help="starting gains file (default: the starting gains)")
+    p.add_argument("--start", type=path_arg, default=None, help="starting gains file (default: the starting gains)")
     p.add_argument("--no-jit", action="store_true", help="do not compile the loop (slower)")
     add_sensor_arguments(p, seed=False)
     p.add_argument("--noise-seeds", type=positive_int, default=2, metavar="K",
@@ -94,7 +93,7 @@ def add(sub: argparse._SubParsersAction) -> None:
                    "above which a run is flagged)")
     p.add_argument("--allow-worse", action="store_true",
                    help="write the gains even when they validate worse than the start on a tuning case")
-    p.add_argument("--out", type=Path, required=True, help="gains JSON file to write")
+    p.add_argument("--out", type=path_arg, required=True, help="gains JSON file to write")
     from .common import add_cache_argument
 
     add_cache_argument(p)

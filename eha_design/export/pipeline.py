@@ -34,7 +34,7 @@ from typing import Mapping
 
 import casadi as ca
 
-from ..io import atomic_write_bytes, check_parent_chain, make_folders, remove_folders
+from ..io import atomic_write_bytes, check_parent_chain, make_folders, path_errors, remove_folders
 from .spec import PREFIX, TOLERANCE, ExportError, ExportSpec
 from .vectors import U_FLOOR, VectorSet
 
@@ -141,10 +141,11 @@ def check_target(out: str | Path) -> Path:
     """``out`` as a Path if an export may be written there (:class:`ExportError` otherwise;
     :class:`~eha_design.errors.OutputError` when its parent is not writable)."""
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise ExportError(f"--out {out}: exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()):
-        raise ExportError(f"--out {out}: directory exists and is not empty (choose another or remove it)")
+    with path_errors(f"--out {out}", out):
+        if out.exists() and not out.is_dir():
+            raise ExportError(f"--out {out}: exists and is not a directory")
+        if out.is_dir() and any(out.iterdir()):
+            raise ExportError(f"--out {out}: directory exists and is not empty (choose another or remove it)")
     # (missing folders above it are created, as every command's --out does)
     check_parent_chain(out, f"--out {out}")
     return out
