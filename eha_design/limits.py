@@ -43,3 +43,8 @@ MAX_MC_WORKERS = 64
 #: day. A good design takes a few seconds in all (default 120 s per step); the alarm timer
 #: (``setitimer``) overflows on 1e10 s.
 MAX_VERIFY_BUDGET_S = 86_400.0
+#: Values of one list option (``--frequencies``, ``--rho``, ``--q-v``, ``--cases``, ...): each is
+#: a closed-loop run or a sweep's axis, and 5000 of them were accepted and started (days of work).
+MAX_LIST_ITEMS = 100
+#: Runs per benchmark (``bench --repeat``): 1e8 was accepted and ran until killed.
+MAX_BENCH_REPEAT = 100

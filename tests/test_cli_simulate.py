@@ -251,10 +251,11 @@ def test_bad_arguments_are_one_line_too(args, words):
 
 
 def test_an_unknown_flag_is_one_line():
-    """(argparse leaves unknown flags to the top-level parser: its name, its help.)"""
+    """(argparse leaves unknown flags to the top-level parser; the CLI hands them back to the
+    command's, so the line names the command and its own help.)"""
     r = _cli("--no-such-flag")
     assert r.returncode == 2 and r.stderr.strip() == (
-        "eha-design: error: unrecognized arguments: --no-such-flag (see eha-design --help)"), r.stderr
+        "eha-design simulate: error: unrecognized arguments: --no-such-flag (see eha-design simulate --help)"), r.stderr
 
 
 def test_a_case_without_controller_runs_the_shipped_vdc(tmp_path):

@@ -33,3 +33,29 @@ def test_cli_exits_2_before_any_work(tmp_path, capsys, argv, option):
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].endswith(f"argument {option}: {argv[-1].split(',')[0]} is given twice "
                             f"(see eha-design {argv[0]} --help)")
+
+
+@pytest.mark.parametrize("text, message", [("1,,2", "'1,,2' has an empty item"), ("1,2,", "'1,2,' has an empty item"),
+                                           (",".join(str(k) for k in range(1, 102)), "101 values, more than 100")])
+def test_an_empty_item_and_a_list_too_long_are_refused(text, message):
+    """"--rho 1,,2" ran rho 1 and 2, and 5000 frequencies were accepted and started."""
+    with pytest.raises(argparse.ArgumentTypeError, match=message):
+        float_list(text)
+    assert len(float_list(",".join(str(k) for k in range(1, 101)))) == 100  # the limit itself passes
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["stiffness", "--controller", "vdc,,pid"], "--controller 'vdc,,pid' has an empty item"),
+    (["bench", "verify", "verify"], "benchmark 'verify' is named twice"),
+    (["bench", "--repeat", "1000000"], "--repeat = 1000000 must be in [1, 100]")])
+def test_list_like_options_refuse_empty_items_repeats_and_huge_counts(capsys, argv, words):
+    assert main(argv) == 2 and words in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv", [["causal", "--case", "1"], ["simulate"], ["tune", "--controller", "pid", "--out", "g.json"]])
+def test_an_unrecognised_argument_points_to_the_commands_own_help(capsys, argv):
+    command = argv[0]
+    with pytest.raises(SystemExit) as stop:
+        main([*argv, "--bogus"])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and "unrecognized arguments: --bogus" in err and f"(see eha-design {command} --help)" in err

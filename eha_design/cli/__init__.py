@@ -40,6 +40,15 @@ def build_parser() -> argparse.ArgumentParser:
         def error(self, message: str):
             self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
+        def parse_args(self, args=None, namespace=None):
+            # Arguments the command does not take are the command's error, pointing to its own
+            # --help (argparse reports them from the top-level parser: "see eha-design --help").
+            ns, extra = self.parse_known_args(args, namespace)
+            if extra:
+                commands = getattr(self, "commands", {})
+                commands.get(getattr(ns, "command", None), self).error(f"unrecognized arguments: {' '.join(extra)}")
+            return ns
+
     parser = OneLineParser(
         prog="eha-design",
         description="Adaptive Virtual Decomposition Control of electro-hydrostatic actuators: "
@@ -48,6 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for add in _commands():
         add(sub)
+    parser.commands = sub.choices
     return parser
 
 

@@ -26,11 +26,16 @@ def run(args: argparse.Namespace) -> int:
     from ..bench import BENCHMARKS, DEFAULT_BENCHMARKS
     from ..errors import CaseError
 
-    if args.repeat < 1:
-        raise CaseError(f"--repeat = {args.repeat} must be at least 1")
+    from ..limits import MAX_BENCH_REPEAT
+
+    if not 1 <= args.repeat <= MAX_BENCH_REPEAT:
+        raise CaseError(f"--repeat = {args.repeat} must be in [1, {MAX_BENCH_REPEAT}] (eha_design.limits.MAX_BENCH_REPEAT)")
     unknown = [w for w in args.which if w not in BENCHMARKS]
     if unknown:
         raise CaseError(f"unknown benchmark {unknown[0]!r} (known: {', '.join(BENCHMARKS)})")
+    twice = next((w for k, w in enumerate(args.which) if w in args.which[:k]), None)
+    if twice is not None:  # ("bench verify verify" ran it twice)
+        raise CaseError(f"benchmark {twice!r} is named twice")
     print(f"machine: {os.cpu_count()} cores")
     failed = 0
     for name in args.which or list(DEFAULT_BENCHMARKS):

@@ -94,7 +94,15 @@ def share_float(text: str) -> float:
 
 
 def _number_list(text: str, convert, what: str) -> tuple:
-    words = [v.strip() for v in text.split(",") if v.strip()]
+    from ..limits import MAX_LIST_ITEMS
+
+    words = [v.strip() for v in text.split(",")]
+    if len(words) > 1 and not all(words):  # ("1,,2" ran 1 and 2: a value left out, most likely)
+        raise argparse.ArgumentTypeError(f"{text!r} has an empty item")
+    words = [w for w in words if w]
+    if len(words) > MAX_LIST_ITEMS:
+        raise argparse.ArgumentTypeError(f"{len(words)} values, more than {MAX_LIST_ITEMS} "
+                                         "(eha_design.limits.MAX_LIST_ITEMS)")
     try:
         out = tuple(convert(v) for v in words)
     except ValueError:

@@ -101,7 +101,10 @@ def sweep_inputs(args: argparse.Namespace, frequencies, amplitude: float, unit: 
 def _controllers(text: str) -> tuple[str, ...]:
     from ..errors import CaseError
 
-    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    names = tuple(n.strip() for n in text.split(","))
+    if len(names) > 1 and not all(names):
+        raise CaseError(f"--controller {text!r} has an empty item")
+    names = tuple(n for n in names if n)
     for n in names:
         if n not in CONTROLLERS:
             raise CaseError(f"--controller {n!r} is not known (known: {', '.join(CONTROLLERS)})")
