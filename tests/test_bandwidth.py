@@ -132,3 +132,18 @@ def test_cli_json_is_the_only_output(tmp_path, command):
     data = json.loads(r.stdout)
     assert list(data["controllers"]) == ["pid"] and data["controllers"]["pid"]["points"][0]["f_hz"] == 300.0
     assert list(tmp_path.iterdir()) == []  # no --out: nothing written
+
+
+def test_a_sweep_that_starts_past_the_level_says_so_not_that_it_is_not_reached():
+    """Seen: gains of -10.6 and -25.5 dB at 800 and 1250 Hz summarised as "-3 dB not reached
+    up to 1250 Hz"."""
+    from eha_design.analysis.bandwidth import BandwidthPoint, BandwidthSweep
+
+    def sweep(*gain_phase):
+        pts = tuple(BandwidthPoint(f, 1e-4, g, ph, 1.0) for f, (g, ph) in zip((800.0, 1250.0), gain_phase))
+        return BandwidthSweep("pid", "li2018", "typical", 0, 0.01, pts).summary()
+
+    text = sweep((0.294, -120.0), (0.053, -160.0))
+    assert "-3 dB below the sweep's first frequency, 800 Hz" in text
+    assert "90 deg of lag below the sweep's first frequency, 800 Hz" in text and "not reached" not in text
+    assert "-3 dB not reached up to 1250 Hz" in sweep((1.0, -10.0), (0.9, -20.0))

@@ -116,12 +116,21 @@ class BandwidthSweep:
             return f"{self.controller}: every run diverged"
 
         top = self.points[-1].f_hz
+        first = next(q for q in self.points if q.gain is not None)
 
-        def at(v, what: str) -> str:
-            return f"{what} at {v:.3g} Hz" if v is not None else f"{what} not reached up to {top:g} Hz"
+        def at(v, what: str, past: bool) -> str:
+            if v is not None:
+                return f"{what} at {v:.3g} Hz"
+            # (a sweep that starts past the level has no crossing in it: "not reached" was false)
+            return (f"{what} below the sweep's first frequency, {first.f_hz:g} Hz" if past
+                    else f"{what} not reached up to {top:g} Hz")
+
+        past_3db = first.gain < HALF_POWER
+        past_90 = first.phase_deg is not None and first.phase_deg < -90.0
 
         limited = [q.f_hz for q in self.points if q.limited]
-        return (f"{self.controller}: {at(self.bandwidth_hz, '-3 dB')}, {at(self.lag90_hz, '90 deg of lag')}, "
+        return (f"{self.controller}: {at(self.bandwidth_hz, '-3 dB', past_3db)}, "
+                f"{at(self.lag90_hz, '90 deg of lag', past_90)}, "
                 f"peak {p.gain_db:+.2g} dB at {p.f_hz:g} Hz"
                 + (f"; at the drive's limits from {limited[0]:g} Hz (there the figure is the drive's "
                    "authority at this amplitude, not the loop's small-signal response)" if limited else ""))
