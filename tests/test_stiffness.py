@@ -88,6 +88,13 @@ def test_bad_sweeps_are_refused(freqs, amplitude, velocity, what):
         st.check_sweep(freqs, amplitude, velocity, 1e-4)
 
 
+def test_a_load_beyond_what_the_cylinder_holds_is_refused():
+    """1e6 N on li2018 (P_max A_e = 1.97e5 N) ran and was rated stiffer than the locked oil."""
+    with pytest.raises(CaseError, match="more than the cylinder of plant li2018 holds"):
+        st.check_sweep((50.0,), 1e6, 0.01, 1e-4, plant=PLANT)
+    assert st.check_sweep((50.0,), 1e5, 0.01, 1e-4, plant=PLANT) == (50.0,)
+
+
 def _cli(*argv, cwd=None):
     return subprocess.run([sys.executable, "-m", "eha_design", "stiffness", *argv], capture_output=True,
                           text=True, cwd=cwd)

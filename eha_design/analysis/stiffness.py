@@ -155,6 +155,10 @@ def check_sweep(frequencies: Sequence[float], amplitude: float, velocity: float,
         raise CaseError(f"amplitude = {amplitude!r} {unit} must be a positive number")
     if not math.isfinite(velocity):
         raise CaseError(f"velocity = {velocity!r} m/s must be a finite number")
+    if plant is not None and unit == "N" and amplitude > plant.P_max * plant.A_e:
+        # (seen: 1e6 N, five times what the cylinder holds, rated stiffer than the locked oil)
+        raise CaseError(f"amplitude = {amplitude!r} N is more than the cylinder of plant {plant.source} holds, "
+                        f"P_max A_e = {plant.P_max * plant.A_e:.4g} N")
     if plant is not None:
         room = available_s(plant, velocity)
         if room <= 0:
