@@ -345,3 +345,11 @@ def test_modes_warns_of_projection_bounds_that_miss_the_plant(tmp_path):
                         "--out", str(tmp_path / "m")], capture_output=True, text=True, cwd=ROOT,
                        env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert f"warning: plant {small}: m_e = 8 outside" in r.stderr, r.stderr
+
+
+def test_a_run_off_the_default_integrator_says_its_figures_are_not_the_accurate_ones(tmp_path):
+    """Seen: ros2 at 1 step gave Case 1's VDC 0.537 um "ok", against 2.892 um by RK4 x 10."""
+    r = _cli("--case", 1, "--integrator", "ros2", "--n-sub", 1, "--duration", 0.02, "--no-figures",
+             "--out", tmp_path / "o")
+    assert r.returncode == 0, r.stderr
+    assert "note: the plant was integrated by ros2 x 1, not the default rk4 x 10" in r.stderr

@@ -270,6 +270,14 @@ def _run_case(args: argparse.Namespace) -> int:
         print(f"warning: {metrics.status}: {words}: not a controller to deploy", file=sys.stderr)
     for words in report["limit_notes"]:
         print(f"note: {words}", file=sys.stderr)
+    from ..sim.simulation import INTEGRATOR_DEFAULT, N_SUB_DEFAULT
+
+    integrator, n_sub = _integration(args)
+    if (integrator, n_sub) != (INTEGRATOR_DEFAULT, N_SUB_DEFAULT):
+        # (seen: ros2 at 1 step, Case 1's VDC 0.537 um "ok" against 2.892 um by RK4 x 10)
+        print(f"note: the plant was integrated by {integrator} x {n_sub}, not the default {INTEGRATOR_DEFAULT} x "
+              f"{N_SUB_DEFAULT}, the one shown to meet the accuracy target; its figures can differ several-fold "
+              "(tests/measure_integrators.py measures them)", file=sys.stderr)
     if metrics.flags and "starting-gain rule" in str(report.get("gains_origin")):
         print(f"note: the gains are {report['gains_origin']}, a start, not tuned: eha-design tune --controller "
               f"{args.controller} --plant FILE --out GAINS tunes them for it", file=sys.stderr)
