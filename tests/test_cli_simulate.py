@@ -353,3 +353,14 @@ def test_a_run_off_the_default_integrator_says_its_figures_are_not_the_accurate_
              "--out", tmp_path / "o")
     assert r.returncode == 0, r.stderr
     assert "note: the plant was integrated by ros2 x 1, not the default rk4 x 10" in r.stderr
+
+
+def test_a_flagged_run_names_its_rating_once_and_each_flag_in_its_own_words(tmp_path):
+    """Each flag was prefixed by the run's status: a saturation and a tracking miss read
+    "warning: chattering: ..." (Case 5 cut to 10 ms)."""
+    r = _cli("--case", 5, "--duration", 0.01, "--no-figures", "--out", tmp_path / "o")
+    warns = [ln for ln in r.stderr.splitlines() if ln.startswith("warning: ")]
+    assert r.returncode == 0 and len(warns) == 1, r.stderr
+    status = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert warns[0].startswith(f"warning: rated {status['status']}, not a controller to deploy: ")
+    assert all(words in warns[0] for words in status["flags"]) and len(status["flags"]) > 1

@@ -266,8 +266,9 @@ def _run_case(args: argparse.Namespace) -> int:
     if metrics.diverged:
         print(f"diverged: {metrics.message}", file=sys.stderr)
         return 1
-    for words in metrics.flags:
-        print(f"warning: {metrics.status}: {words}: not a controller to deploy", file=sys.stderr)
+    if metrics.flags:  # (each flag's own words: prefixed by the status, a saturation read "chattering: ...")
+        print(f"warning: rated {metrics.status}, not a controller to deploy: " + "; ".join(metrics.flags),
+              file=sys.stderr)
     for words in report["limit_notes"]:
         print(f"note: {words}", file=sys.stderr)
     from ..sim.simulation import INTEGRATOR_DEFAULT, N_SUB_DEFAULT
