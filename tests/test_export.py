@@ -435,6 +435,10 @@ def test_python_fault_behaviour_and_api(py_dir, recording):
     assert m.init(s, p, v.y[0], v.r[0]) == m.ERR_PARAMS
     with pytest.raises(AttributeError):
         p.Ts = 1.0  # fixed at generation
+    with pytest.raises(KeyError, match="'k99' is not a gain of this controller"):  # (was "x not in tuple")
+        p.set_gain("k99", 1.0)
+    with pytest.raises(KeyError, match="'A_x' is not a plant parameter"):
+        p.set_plant("A_x", 1.0)
 
 
 # ---- description, vectors, atomic writing ----------------------------------------------------------
