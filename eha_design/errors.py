@@ -130,6 +130,8 @@ def parse_input_text(text: str, source: str | Path, what: str, error: type[EHAIn
             seen[k] = v
         return seen
 
+    if text.startswith("\ufeff"):  # (an editor's "UTF-8 with BOM": "Invalid statement at line 1, column 1")
+        raise error(f"{source}: starts with a byte-order mark (saved as UTF-8 with BOM); save it as plain UTF-8")
     try:
         return tomllib.loads(text) if fmt == "toml" else json.loads(text, object_pairs_hook=_once)
     except _Twice as exc:

@@ -245,6 +245,12 @@ ABSURD_FILES = {
         "opt.json", _vdc_gains_with(options={"derivative": "exact"}),
         ["simulate", "--case", "1", "--controller", "vdc", "--gains", "{f}"],
         ["unknown key options.derivative", "did you mean options.derivatives?"]),
+    "a design file saved with a byte-order mark": (
+        "design.toml", "\ufeff" + (ROOT / "eha_design" / "data" / "design_eha5.toml").read_text(),
+        ["verify", "--design", "{f}"], ["starts with a byte-order mark"]),
+    "design bounds not numbers": (  # (was "need [a, b] with a < b")
+        "design.toml", (ROOT / "eha_design" / "data" / "design_eha5.toml").read_text().replace(
+            "bounds = [10.0,", 'bounds = ["10",', 1), ["verify", "--design", "{f}"], ["a = '10' is not a number"]),
     "duplicate gains key": (  # JSON keeps the last one, silently
         "dup.json", _vdc_gains_with()[:-1] + ', "controller": "pid"}',
         ["export", "--gains", "{f}", "--target", "c", "--out", "{tmp}/x"], ["key 'controller' is given twice"]),

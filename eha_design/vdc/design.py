@@ -431,12 +431,12 @@ def parse_design(data: Mapping[str, Any], source: str = "<design>") -> Design:
             bounds = pr["bounds"]
             if not isinstance(bounds, list) or len(bounds) != 2:
                 raise DesignError(f"{pw}: bounds must be [a, b], got {bounds!r}")
-            if not (isinstance(bounds[0], (int, float)) and isinstance(bounds[1], (int, float))
-                    and bounds[0] < bounds[1]):
-                raise DesignError(f"{pw} ({name}): bounds = {_shown(bounds)}: need [a, b] with a < b")
-            # The numbers' own errors name pw already (wrapped below, it was printed twice).
+            # The numbers' own errors name pw already (wrapped below, it was printed twice); they
+            # come first: bounds = ["10", 100] was "need [a, b] with a < b", not "'10' is not a number".
             numbers = {f: _number(v, f"{pw}: {f}")
                        for f, v in (("a", bounds[0]), ("b", bounds[1]), ("k", pr["k"]), ("c", pr["c"]))}
+            if not numbers["a"] < numbers["b"]:
+                raise DesignError(f"{pw} ({name}): bounds = {_shown(bounds)}: need [a, b] with a < b")
             try:
                 params.append(DesignParameter(name=name, theta=theta, **numbers))
             except DesignError as exc:
