@@ -301,3 +301,12 @@ def test_absurd_plant_gives_one_line_naming_the_plant(tmp_path, controller, chan
     assert len(lines) == 1 and lines[0].startswith(f"eha-design: error: {plant}: "), lines
     assert f"{key} = {change[key]!r}" in lines[0] and "<python>" not in lines[0] and "np.float64" not in lines[0]
     assert not out.exists()
+
+
+def test_a_folder_with_another_commands_run_is_refused(tmp_path, capsys, no_work):
+    """simulate, bound and causal share trajectory.csv and their figures' names: a causal run
+    into a bound's folder replaced the 13-minute bound's trajectory beside its bound.json."""
+    (tmp_path / "bound.json").write_text("{}")
+    msg = _main_exit_2([*FOLDER_COMMANDS["causal"], "--out", tmp_path], capsys)
+    assert "holds a bound run (bound.json)" in msg and "this causal would replace" in msg
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bound.json"]

@@ -70,7 +70,7 @@ def _run(args: argparse.Namespace) -> int:
     plant = load_plant(args.plant)
     profile = load_sensors(args.sensors)
     ctrl, gains, options = controller_and_gains(args.controller, args.gains, plant, args.derivatives, profile)
-    check_out_folder(args.out)
+    check_out_folder(args.out, command="bound")
 
     # --- run --------------------------------------------------------------------------------
     # The controller runs under the sensors; the preview optimum knows the plant exactly.

@@ -106,7 +106,7 @@ def _run(args: argparse.Namespace) -> int:
         raise CaseError(f"--schedule is the LQ's scheduled form: it takes no --horizon (got {args.horizon})")
     profile = load_sensors(args.sensors)
     ctrl, gains, options = controller_and_gains(args.controller, args.gains, plant, args.derivatives, profile)
-    check_out_folder(args.out)
+    check_out_folder(args.out, command="causal")
     # The MPC form reads ideal sensors only (eha_design.analysis.causal.causal_reference).
     ref_sensors = profile if args.horizon == 0 else load_sensors("ideal")
 

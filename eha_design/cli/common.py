@@ -188,14 +188,29 @@ def add_reproducible_argument(p: argparse.ArgumentParser) -> None:
                    "write byte-identical files; the timings are still printed)")
 
 
-def check_out_folder(out, option: str = "--out") -> None:
+#: The record each command that writes ``trajectory.csv`` and its figures leaves in its folder.
+RUN_RECORDS = {"simulate": "metrics.json", "bound": "bound.json", "causal": "causal.json"}
+
+
+def check_out_folder(out, option: str = "--out", command: str | None = None) -> None:
     """The folder ``option`` = ``out`` can take the outputs (a writable folder, or a path whose
     nearest existing parent is one): :func:`eha_design.io.check_output_folder`, checked
-    before anything runs. ``None`` (no output asked for) passes."""
+    before anything runs. ``None`` (no output asked for) passes. With ``command`` (one of
+    :data:`RUN_RECORDS`), a folder that holds another of those commands' run is refused: they
+    share file names, and a ``causal`` run replaced a 13-minute ``bound``'s trajectory and
+    figures beside its ``bound.json``."""
+    from pathlib import Path
+
+    from ..errors import OutputError
     from ..io import check_output_folder
 
-    if out is not None:
-        check_output_folder(out, f"{option} {out}")
+    if out is None:
+        return
+    check_output_folder(out, f"{option} {out}")
+    for other, record in RUN_RECORDS.items():
+        if command is not None and other != command and (Path(out) / record).is_file():
+            raise OutputError(f"{option} {out}: holds a {other} run ({record}), whose trajectory.csv and figures "
+                              f"this {command} would replace; give another folder")
 
 
 def check_out_file(out, option: str = "--out") -> None:

@@ -360,7 +360,7 @@ def _case_files(args: argparse.Namespace, drawer, created: list, staged: list):
         ctrl, gains, _ = controller_and_gains(name, args.gains, plant, args.derivatives, profile, args.observer)
         gvec = gains.vector(ctrl.gain_names)
     out = args.out if args.out is not None else Path("out") / f"case{case.number}_{name}"
-    check_out_folder(out)
+    check_out_folder(out, command="simulate")
 
     # --- run --------------------------------------------------------------------------------
     t0 = time.perf_counter()
