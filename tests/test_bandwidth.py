@@ -147,3 +147,21 @@ def test_a_sweep_that_starts_past_the_level_says_so_not_that_it_is_not_reached()
     assert "-3 dB below the sweep's first frequency, 800 Hz" in text
     assert "90 deg of lag below the sweep's first frequency, 800 Hz" in text and "not reached" not in text
     assert "-3 dB not reached up to 1250 Hz" in sweep((1.0, -10.0), (0.9, -20.0))
+
+
+def test_the_default_sweep_leaves_out_what_does_not_fit_a_shorter_stroke(tmp_path):
+    """The default grid (1-200 Hz) is li2018's: on the small EHA one period at 1 Hz does not fit
+    its stroke, and the default command was refused outright."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    small = Path(__file__).parent / "data" / "small_eha.toml"
+    r = subprocess.run([sys.executable, "-m", "eha_design", "bandwidth", "--controller", "pid", "--plant", str(small),
+                        "--json", "--out", str(tmp_path / "bw")], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "note: 1 Hz left out of the default sweep" in r.stderr
+    import json
+
+    freqs = [p["f_hz"] for p in json.loads(r.stdout)["controllers"]["pid"]["points"]]
+    assert 1.0 not in freqs and freqs[-1] == 200.0

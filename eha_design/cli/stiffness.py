@@ -92,6 +92,17 @@ def sweep_inputs(args: argparse.Namespace, frequencies, amplitude: float, unit: 
     freqs = frequencies if args.frequencies is None else args.frequencies
     amplitude = amplitude if args.amplitude is None else args.amplitude
     velocity = st.VELOCITY_M_PER_S if args.velocity is None else args.velocity
+    if args.frequencies is None and st.available_s(plant, velocity) > 0:
+        # The default grid is li2018's: on a shorter stroke its lowest frequencies do not fit one
+        # period (seen: the default bandwidth sweep refused the small EHA outright). Left out, said.
+        fit = tuple(f for f in freqs if st.periods_at(f, plant, velocity) >= 1)
+        if fit and len(fit) < len(freqs):
+            import sys
+
+            print(f"note: {', '.join(f'{f:g}' for f in freqs if f not in fit)} Hz left out of the default sweep: one "
+                  f"period does not fit the stroke of plant {plant.source} at {velocity:g} m/s (--velocity, "
+                  "--frequencies)", file=sys.stderr)
+            freqs = fit
     st.check_sweep(freqs, amplitude, velocity, plant=plant, unit=unit)
     built = built_controllers(args, plant, profile)
     check_out_folder(args.out)
