@@ -245,7 +245,10 @@ def path_errors(what: str, path: str | Path | None = None):
     try:
         if path is not None:
             base = _nearest_existing(Path(os.path.abspath(path)))
-            name_max, path_max = (os.pathconf(base, n) for n in ("PC_NAME_MAX", "PC_PATH_MAX"))
+            try:
+                name_max, path_max = (os.pathconf(base, n) for n in ("PC_NAME_MAX", "PC_PATH_MAX"))
+            except (OSError, ValueError):  # (a file system that does not say: the usual limits)
+                name_max, path_max = 255, 4096
             long = next((part for part in Path(path).parts if len(os.fsencode(part)) > name_max), None)
             if long is not None:
                 raise OutputError(f"{what}: a name in it is {len(os.fsencode(long))} bytes long, longer than "
