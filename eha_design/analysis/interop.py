@@ -51,7 +51,7 @@ from ..controllers.base import MEASUREMENT_NAMES, REFERENCE_NAMES, SampledContro
 from ..errors import CaseError, ControllerError, GainsError, ParameterError
 from ..plant.model import STATE_NAMES
 from ..numeric.functions import plant_function, plant_jacobian_function, zoh
-from ..plant.params import PARAMETER_NAMES, PlantParams, builtin_plant
+from ..plant.params import PARAMETER_NAMES, PlantParams, builtin_plant, check_plant
 from ..sim.simulation import N_SUB_DEFAULT, TS_DEFAULT, plant_sample_function
 
 if TYPE_CHECKING:  # annotations only: python-control and matplotlib load when used
@@ -476,9 +476,7 @@ def loop_analysis(controller: SampledController | str = "pid", plant: PlantParam
     """
     if isinstance(n_points, (bool, np.bool_)) or not isinstance(n_points, (int, np.integer)) or n_points < 2:
         raise CaseError(f"loop_analysis: n_points = {n_points!r} must be an integer >= 2 (points of the Bode plot)")
-    if plant is not None and not isinstance(plant, PlantParams):
-        raise ParameterError(f"loop_analysis: plant = {plant!r} is not a PlantParams "
-                             "(load_plant(...), builtin_plant() or None)")
+    check_plant(plant, "loop_analysis: plant", optional=True)
     import control
     from matplotlib.figure import Figure
 

@@ -39,21 +39,17 @@ takes no part in it: the motor cannot move the pump at that frequency.
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..errors import ControllerError, ParameterError
+from ..errors import ControllerError
 from ..plant.params import PlantParams
 from ..plant.signals import STATE_NAMES
-from ..profiles import BUILTIN_PROFILES
 from .stiffness import SETTLE_S, VELOCITY_M_PER_S
 
 __all__ = ["Mode", "ModeAnalysis", "closed_loop_modes", "check_ramp", "linearisation_profile", "frozen_states",
            "LIGHT_DAMPING", "OWN_TOL"]
-
-
 
 #: Damping ratio below which a mode is called lightly damped (a resonance peak of more
 #: than ~1.15x in the loop's response).
@@ -174,6 +170,8 @@ class ModeAnalysis:
         ``ripple_A`` are ``None`` when the settling run diverged."""
         from dataclasses import asdict
 
+        from ..io import strict_json_data
+
         data = {"controller": self.controller, "plant": self.plant, "sensors": self.sensors,
                 "velocity_m_per_s": self.velocity_m_per_s, "operating_point": self.operating_point,
                 "stable": self.stable, "settled": self.settled,
@@ -181,8 +179,6 @@ class ModeAnalysis:
                 "frozen": list(self.frozen), "deadbeat": self.deadbeat,
                 "least_damped": None if self.least_damped is None else asdict(self.least_damped),
                 "modes": [asdict(m) for m in self.modes]}
-        from ..io import strict_json_data
-
         return strict_json_data(data)
 
 
@@ -241,17 +237,14 @@ def closed_loop_modes(controller, gains, plant: PlantParams, profile=None,
 def _check_arguments(caller: str, controller, plant, profile) -> None:
     """The project's own error, naming the argument, for a wrong one (before any work)."""
     from ..controllers.base import SampledController
-    from ..controllers.sensors import SensorError, SensorProfile
+    from ..controllers.sensors import check_sensor_spec
+    from ..plant.params import check_plant
 
     if not isinstance(controller, SampledController):
         raise ControllerError(f"{caller}: controller = {controller!r} is not a SampledController "
                               "(get_controller(...))")
-    if not isinstance(plant, PlantParams):
-        raise ParameterError(f"{caller}: plant = {plant!r} is not a PlantParams "
-                             "(load_plant(...) or builtin_plant())")
-    if profile is not None and not isinstance(profile, (str, os.PathLike, SensorProfile)):
-        raise SensorError(f"{caller}: profile = {profile!r} is not a sensor profile (a name: "
-                          f"{', '.join(BUILTIN_PROFILES)}; a file path; a SensorProfile; or None)")
+    check_plant(plant, f"{caller}: plant")
+    check_sensor_spec(profile, f"{caller}: profile")
 
 
 def damping_sensitivity(controller, gains, plant: PlantParams, profile=None,

@@ -15,10 +15,10 @@ import sys
 
 from ..limits import MAX_BOUND_ITER
 from .common import (
-    path_arg,
     add_comparison_arguments,
     check_out_folder,
     controller_and_gains,
+    path_arg,
     positive_float,
     write_comparison,
 )

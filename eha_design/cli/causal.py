@@ -17,12 +17,12 @@ import sys
 
 from ..limits import MPC_HORIZON_MAX
 from .common import (
-    path_arg,
     COMPARISON_FILES,
     add_comparison_arguments,
     check_out_folder,
     controller_and_gains,
     nonneg_float_list,
+    path_arg,
     positive_float_list,
     write_comparison,
 )

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .common import add_sensor_arguments, case_list, positive_float, path_arg
+from .common import add_sensor_arguments, case_list, path_arg, positive_float
 
 
 def add(sub: argparse._SubParsersAction) -> None:

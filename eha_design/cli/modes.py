@@ -74,8 +74,8 @@ def run(args: argparse.Namespace) -> int:
     import sys
 
     from ..analysis.modes import LIGHT_DAMPING, OWN_TOL, check_ramp, damping_sensitivity
-    from ..io import strict_json_data
     from ..analysis.stiffness import VELOCITY_M_PER_S
+    from ..io import strict_json_data
     from ..controllers.sensors import load_sensors
     from ..plant.params import load_plant
 

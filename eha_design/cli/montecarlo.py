@@ -17,7 +17,7 @@ import time
 from ..numeric.vdc_stored import DERIVATIVE_MODES
 from ..limits import MAX_MC_CHUNK, MAX_MC_SAMPLES, MAX_MC_WORKERS
 from .common import (CONTROLLER_NAMES as CONTROLLERS, add_reproducible_argument, add_sensor_arguments,
-                     check_out_folder, controller_and_gains, png_bytes, positive_float, path_arg)
+                     check_out_folder, controller_and_gains, path_arg, png_bytes, positive_float)
 
 
 def add(sub: argparse._SubParsersAction) -> None:
@@ -149,4 +149,3 @@ def _run(args: argparse.Namespace) -> int:
               "model_differs): its cancellations leave a residue outside the stability proof", file=sys.stderr)
     print(f"wrote {out}/: results.csv, summary.json, report.md, {len(figures)} figures")
     return 0
-

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .common import add_reproducible_argument, add_sensor_arguments, check_out_folder, positive_float, path_arg
+from .common import add_reproducible_argument, add_sensor_arguments, check_out_folder, path_arg, positive_float
 
 
 def add(sub: argparse._SubParsersAction) -> None:

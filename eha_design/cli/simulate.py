@@ -23,7 +23,6 @@ from pathlib import Path
 from ..numeric.vdc_stored import DERIVATIVE_MODES
 from ..limits import MAX_DURATION_S, MAX_N_SUB
 from .common import (
-    path_arg,
     CONTROLLER_NAMES,
     OBSERVER_NAMES,
     add_sensor_arguments,
@@ -32,6 +31,7 @@ from .common import (
     check_out_folder,
     controller_and_gains,
     finite_float,
+    path_arg,
     positive_float,
     write_png,
 )

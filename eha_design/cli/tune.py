@@ -10,7 +10,7 @@ from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
 from ..tuning.defaults import (CASES, CURRENT_WEIGHT, DU_REF, HF_MAX, HF_WEIGHT, INCREMENT_WEIGHT, TUNE_ADAPTATION,
                                FLAT_RATES, TUNE_FILTER)
 from .common import (CONTROLLER_NAMES, OBSERVER_NAMES, add_sensor_arguments, case_list, check_out_file, finite_float,
-                     nonneg_float, nonneg_int, positive_int, share_float, path_arg)
+                     nonneg_float, nonneg_int, path_arg, positive_int, share_float)
 
 
 def add(sub: argparse._SubParsersAction) -> None:

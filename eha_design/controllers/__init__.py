@@ -13,13 +13,11 @@ small table, the work in the entries.
 from __future__ import annotations
 
 import dataclasses
-import os
 
 from typing import Any
 
 from ..errors import ControllerError, GainsError, ParameterError
-from ..profiles import BUILTIN_PROFILES
-from ..plant.params import PlantParams, builtin_plant
+from ..plant.params import PlantParams, builtin_plant, check_plant
 from ._entry import ControllerEntry
 from .base import SampledController
 from .gains import GainSet, default_gains
@@ -59,12 +57,9 @@ def get_controller(name: str, sensors: Any = None, **options: Any) -> SampledCon
     ControllerError
         Unknown or unavailable controller, or an option it does not take.
     """
-    if sensors is not None and not isinstance(sensors, (str, os.PathLike)):
-        from .sensors import SensorError, SensorProfile
+    from .sensors import check_sensor_spec
 
-        if not isinstance(sensors, SensorProfile):
-            raise SensorError(f"get_controller: sensors = {sensors!r} is not a sensor profile (a name: "
-                              f"{', '.join(BUILTIN_PROFILES)}; a file path; a SensorProfile; or None)")
+    check_sensor_spec(sensors, "get_controller: sensors")
     entry = controller_entry(name)
     accepted = entry.option_names
     observer = options.pop("observer", None)
@@ -183,9 +178,7 @@ def shipped_gains(name: str, plant: PlantParams | None = None) -> GainSet:
     """
     from .gains import builtin_gains
 
-    if plant is not None and not isinstance(plant, PlantParams):
-        raise ParameterError(f"shipped_gains: plant = {plant!r} is not a PlantParams "
-                             "(load_plant(...), builtin_plant() or None)")
+    check_plant(plant, "shipped_gains: plant", optional=True)
     controller_entry(name)
     if plant is None or plant == builtin_plant():
         try:

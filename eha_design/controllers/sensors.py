@@ -236,6 +236,16 @@ def _parse(text: str, name: str, origin: str) -> SensorProfile:
     return SensorProfile.from_mapping(data, name, origin)
 
 
+def check_sensor_spec(value: Any, where: str) -> None:
+    """:class:`SensorError` naming ``where`` unless ``value`` is what :func:`load_sensors`
+    takes: a built-in name, a file path, a :class:`SensorProfile` or ``None``."""
+    import os
+
+    if value is not None and not isinstance(value, (str, os.PathLike, SensorProfile)):
+        raise SensorError(f"{where} = {value!r} is not a sensor profile (a name: {', '.join(BUILTIN_PROFILES)}; "
+                          "a file path; a SensorProfile; or None)")
+
+
 def load_sensors(spec: "str | Path | SensorProfile | None" = None) -> SensorProfile:
     """A profile from a built-in name (``ideal``, ``typical``), a TOML path, or a profile.
 

@@ -50,18 +50,35 @@ PARAMETER_INFO: dict[str, tuple[str, str, str]] = {
 PARAMETER_NAMES: tuple[str, ...] = tuple(PARAMETER_INFO)
 
 
+def check_plant(value: Any, where: str, optional: bool = False) -> None:
+    """:class:`~eha_design.errors.ParameterError` naming ``where`` (``"tune: plant"``) unless
+    ``value`` is a :class:`PlantParams` (or, ``optional``, ``None``): a public function's
+    argument checked before any work, not an AttributeError from deep inside."""
+    if not (isinstance(value, PlantParams) or (optional and value is None)):
+        raise ParameterError(f"{where} = {value!r} is not a PlantParams (load_plant(...), builtin_plant()"
+                             + (" or None)" if optional else ")"))
+
+
 def _check_number(source: str, name: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ParameterError(f"{source}: {name} = {value!r} is not a number")
     value = float(value)
     if not math.isfinite(value):
         raise ParameterError(f"{source}: {name} = {value!r} is not a finite number")
-    rule, unit, what = PARAMETER_INFO[name]
-    if rule == "pos" and value <= 0.0:
-        raise ParameterError(f"{source}: {name} = {value!r} must be positive ({what}, {unit})")
-    if rule == "nonneg" and value < 0.0:
-        raise ParameterError(f"{source}: {name} = {value!r} must be >= 0 ({what}, {unit})")
+    why = outside_domain(name, value)
+    if why is not None:
+        raise ParameterError(f"{source}: {name} = {value!r} {why}")
     return value
+
+
+def outside_domain(name: str, value: float) -> str | None:
+    """Why ``value`` breaks parameter ``name``'s sign rule (:data:`PARAMETER_INFO`), or ``None``."""
+    rule, unit, what = PARAMETER_INFO[name]
+    if rule == "pos" and not value > 0.0:
+        return f"must be positive ({what}, {unit})"
+    if rule == "nonneg" and not value >= 0.0:
+        return f"must be >= 0 ({what}, {unit})"
+    return None
 
 
 @dataclass(frozen=True)

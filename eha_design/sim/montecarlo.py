@@ -39,7 +39,7 @@ from ..controllers.sensors import SensorProfile
 from ..errors import CaseError, EHAInputError, OutputError, ParameterError, parse_input_text, read_input_text
 from ..io import atomic_write_text, make_folders, remove_folders
 from ..limits import MAX_MC_CHUNK, MAX_MC_SAMPLES
-from ..plant.params import PARAMETER_INFO, PARAMETER_NAMES, PlantParams
+from ..plant.params import PARAMETER_INFO, PARAMETER_NAMES, PlantParams, outside_domain
 from .cases import FRICTION_GROUP, ROBUST_RANGES, Case
 from .metrics import METRIC_UNITS, compute_metrics
 from .simulation import N_SUB_DEFAULT
@@ -137,16 +137,6 @@ def _number(source, name: str, key: str, value) -> float:
     return float(value)
 
 
-def _outside_domain(name: str, value: float) -> str | None:
-    """Why ``value`` is outside ``name``'s domain (its sign rule in PARAMETER_INFO), or None."""
-    rule, unit, what = PARAMETER_INFO[name]
-    if rule == "pos" and not value > 0:
-        return f"must be positive ({what}, {unit})"
-    if rule == "nonneg" and not value >= 0:
-        return f"must be >= 0 ({what}, {unit})"
-    return None
-
-
 def parse_spread(data: Mapping[str, Any], nominal: PlantParams, source: str = "<mapping>") -> Spread:
     """A :class:`Spread` from a spread file's tables (see :func:`load_spread`), checked."""
     if not data:
@@ -179,7 +169,7 @@ def parse_spread(data: Mapping[str, Any], nominal: PlantParams, source: str = "<
             if bad:
                 raise SpreadError(f"{source}: [{name}] {key} = {table[key]!r} must be >= 0")
             # (inside it, the tails may still cross the domain's edge: those draws are invalid plants)
-            if "mean" in v and (why := _outside_domain(name, a)):
+            if "mean" in v and (why := outside_domain(name, a)):
                 raise SpreadError(f"{source}: [{name}] mean = {table['mean']!r} {why}")
         else:
             if "rel" in v:
@@ -216,7 +206,7 @@ def parse_spread(data: Mapping[str, Any], nominal: PlantParams, source: str = "<
         for t in together:  # scaled by drawn / nominal: the ends (a normal's mean) in t's domain too
             for end in ((a,) if kind == "normal" else (a, b)):
                 moved = getattr(nominal, t) * end / nom
-                if why := _outside_domain(t, moved):
+                if why := outside_domain(t, moved):
                     raise SpreadError(f"{source}: [{name}] together: {t} = {moved!r} at {name} = {end!r} {why}")
         dists.append(Distribution(name, kind, a, b, tuple(together)))
     return Spread(tuple(dists), str(source))

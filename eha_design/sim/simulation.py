@@ -43,12 +43,12 @@ import casadi as ca
 import numpy as np
 
 from ..controllers.base import SampledController, signals_read
-from ..errors import CaseError, ControllerError, GainsError, ParameterError
+from ..errors import CaseError, ControllerError, GainsError
 from ..limits import MAX_DURATION_S, MAX_N_SUB
 from ..numeric.functions import plant_function, rk4_step
 from ..numeric.reciprocal import share_reciprocals
 from ..plant.drive import TS_DEFAULT
-from ..plant.params import PlantParams
+from ..plant.params import PlantParams, check_plant
 # (the run's record has its own module: the figures' process imports it without CasADi)
 from .cases import Case
 from .trajectory import Trajectory
@@ -342,9 +342,7 @@ def simulate_open_loop(
     integrator : str
         The plant's integrator between samples (:data:`INTEGRATORS`; default RK4).
     """
-    if not isinstance(plant, PlantParams):
-        raise ParameterError(f"simulate_open_loop: plant = {plant!r} is not a PlantParams "
-                             "(load_plant(...) or builtin_plant())")
+    check_plant(plant, "simulate_open_loop: plant")
     for name, v in (("voltage", voltage), ("duration", duration), ("Ts", Ts)):
         if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Real):
             raise CaseError(f"simulate_open_loop: {name} = {v!r} is not a number")
@@ -763,10 +761,8 @@ def simulate_closed_loop(
     if not isinstance(controller, SampledController):
         raise ControllerError(f"simulate_closed_loop: controller = {controller!r} is not a SampledController "
                               "(get_controller(...))")
-    for name, plant in (("plant_true", plant_true), ("plant_nominal", plant_nominal)):
-        if not isinstance(plant, PlantParams) and not (plant is None and name == "plant_nominal"):
-            raise ParameterError(f"simulate_closed_loop: {name} = {plant!r} is not a PlantParams "
-                                 "(load_plant(...) or builtin_plant())")
+    check_plant(plant_true, "simulate_closed_loop: plant_true")
+    check_plant(plant_nominal, "simulate_closed_loop: plant_nominal", optional=True)
     if not isinstance(case, Case):
         raise CaseError(f"simulate_closed_loop: case = {case!r} is not a Case (get_case(...))")
     if not math.isclose(controller.Ts, case.Ts, rel_tol=1e-9):

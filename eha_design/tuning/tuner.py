@@ -59,10 +59,10 @@ import numpy as np
 from ..sim.cases import CASE_NUMBERS, FRICTION_GROUP, ROBUST_RANGES, Case, get_case
 from ..controllers.base import SampledController
 from ..controllers import get_controller, starting_gains
-from ..errors import CaseError, GainsError, ParameterError, interrupted
+from ..errors import CaseError, GainsError, interrupted
 from ..controllers.gains import ESTIMATOR_GAINS, GainSet, gain_spec, is_flat_share
 from ..limits import MAX_NOISE_SEEDS, MAX_ROBUST, MAX_TUNE_ITER
-from ..plant.params import PlantParams
+from ..plant.params import PlantParams, check_plant
 from ..sim.metrics import AT_LIMIT_FLAG, HF_CUTOFF_HZ, HF_FLAG, RunMetrics, compute_metrics
 from ..numeric.cache import FLAGS, compiled_chunk
 from .oracle import NLPOracle
@@ -967,8 +967,7 @@ def tune(config: TuningConfig, plant: PlantParams, start: GainSet | None = None,
     """
     if not isinstance(config, TuningConfig):
         raise CaseError(f"tune: config = {config!r} is not a TuningConfig (TuningConfig(controller=..., ...))")
-    if not isinstance(plant, PlantParams):
-        raise ParameterError(f"tune: plant = {plant!r} is not a PlantParams (load_plant(...) or builtin_plant())")
+    check_plant(plant, "tune: plant")
     if start is not None and not isinstance(start, GainSet):
         raise GainsError(f"tune: start = {start!r} is not a GainSet (load_gains(...), shipped_gains(...) or None)")
     say = progress or (lambda s: None)
